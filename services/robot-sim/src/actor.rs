@@ -1,0 +1,526 @@
+//! The simulator actor: one thread owns the episode (physics world, robot, task) and serves
+//! requests in arrival order. Motions and demonstrations advance a few physics steps at a time
+//! between polls of the queue, so captures, streams and Stop are answered while the arm moves,
+//! as on a real robot. Handles are cheap clones holding the sending end of the queue.
+
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use miles::robot::{Gripper, Image, ImageEncoding, Observation, RobotState};
+use miles::se3::Pose;
+use thiserror::Error;
+use tokio::sync::{mpsc as tmpsc, oneshot};
+use tokio_util::sync::CancellationToken;
+use tracing::{debug, info, warn};
+
+use crate::demo::{DemoFrame, DemoRun};
+use crate::episode::{Episode, GroundTruth, Variation};
+use crate::motion::{Motion, MotionResult, MoveSpec};
+use crate::tasks::{TaskInfo, TaskKind};
+use crate::world::RobotConfig;
+
+/// Physics steps between two looks at the request queue while something is moving (≈ 33 ms of
+/// robot time, well under a millisecond of wall time).
+const STEPS_PER_POLL: usize = 8;
+
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum SimError {
+    #[error("{0}")]
+    InvalidArgument(String),
+    #[error("{0}")]
+    Busy(String),
+    #[error("{0}")]
+    Failed(String),
+    #[error("the simulator has shut down")]
+    Unavailable,
+}
+
+impl From<miles::ValidationError> for SimError {
+    fn from(e: miles::ValidationError) -> Self {
+        SimError::InvalidArgument(e.to_string())
+    }
+}
+
+/// The reply to one relative action.
+#[derive(Debug, Clone)]
+pub struct ActionReply {
+    pub result: MotionResult,
+    pub state: RobotState,
+    pub observation: Option<Observation>,
+}
+
+/// An image the caller wants: square size and encoding.
+#[derive(Debug, Clone, Copy)]
+pub struct ImageSpec {
+    pub size: u32,
+    pub encoding: ImageEncoding,
+}
+
+type Reply<T> = oneshot::Sender<T>;
+
+enum Request {
+    State(Reply<RobotState>),
+    Capture(ImageSpec, Reply<Observation>),
+    MoveTo(MoveSpec, Reply<Result<(MotionResult, RobotState), SimError>>),
+    Action {
+        delta: Pose,
+        gripper: Option<Gripper>,
+        duration: f64,
+        observe: Option<ImageSpec>,
+        reply: Reply<Result<ActionReply, SimError>>,
+    },
+    Stop(Reply<(bool, RobotState)>),
+    Subscribe {
+        rate_hz: f64,
+        image: ImageSpec,
+        max_frames: u32,
+        tx: tmpsc::Sender<Observation>,
+    },
+    Reset {
+        task: TaskKind,
+        seed: u64,
+        variation: Variation,
+        reply: Reply<Result<(TaskInfo, RobotState), SimError>>,
+    },
+    Demonstrate {
+        record_hz: f64,
+        image: ImageSpec,
+        tx: tmpsc::Sender<Result<DemoFrame, SimError>>,
+    },
+    GroundTruth(Reply<(TaskKind, u64, GroundTruth)>),
+    Overview {
+        width: u32,
+        height: u32,
+        encoding: ImageEncoding,
+        reply: Reply<Image>,
+    },
+}
+
+/// A cloneable handle to the simulator actor.
+#[derive(Clone)]
+pub struct SimHandle {
+    tx: mpsc::Sender<Request>,
+}
+
+impl SimHandle {
+    /// Starts the actor on its own thread with an initial episode.
+    pub fn spawn(config: RobotConfig, task: TaskKind, seed: u64, cancel: CancellationToken) -> Self {
+        let (tx, rx) = mpsc::channel();
+        let episode = Episode::reset(task, seed, Variation::default(), config.clone());
+        let actor = SimActor {
+            rx,
+            config,
+            episode,
+            activity: None,
+            subscribers: Vec::new(),
+            cancel,
+        };
+        std::thread::Builder::new()
+            .name("miles-sim-actor".into())
+            .spawn(move || actor.run())
+            .expect("spawning the simulator thread");
+        Self { tx }
+    }
+
+    async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, SimError> {
+        let (reply, rx) = oneshot::channel();
+        self.tx.send(make(reply)).map_err(|_| SimError::Unavailable)?;
+        rx.await.map_err(|_| SimError::Unavailable)
+    }
+
+    pub async fn state(&self) -> Result<RobotState, SimError> {
+        self.call(Request::State).await
+    }
+
+    pub async fn capture(&self, image: ImageSpec) -> Result<Observation, SimError> {
+        self.call(|r| Request::Capture(image, r)).await
+    }
+
+    /// Dropping the returned future (a cancelled RPC) interrupts the motion and holds the pose.
+    pub async fn move_to(&self, spec: MoveSpec) -> Result<(MotionResult, RobotState), SimError> {
+        self.call(|r| Request::MoveTo(spec, r)).await?
+    }
+
+    pub async fn action(
+        &self,
+        delta: Pose,
+        gripper: Option<Gripper>,
+        duration: f64,
+        observe: Option<ImageSpec>,
+    ) -> Result<ActionReply, SimError> {
+        self.call(|reply| Request::Action {
+            delta,
+            gripper,
+            duration,
+            observe,
+            reply,
+        })
+        .await?
+    }
+
+    pub async fn stop(&self) -> Result<(bool, RobotState), SimError> {
+        self.call(Request::Stop).await
+    }
+
+    /// Frames at `rate_hz` of robot time into a bounded channel; frames are dropped when full.
+    pub fn subscribe(&self, rate_hz: f64, image: ImageSpec, max_frames: u32) -> Result<tmpsc::Receiver<Observation>, SimError> {
+        let (tx, rx) = tmpsc::channel(4);
+        self.tx
+            .send(Request::Subscribe {
+                rate_hz,
+                image,
+                max_frames,
+                tx,
+            })
+            .map_err(|_| SimError::Unavailable)?;
+        Ok(rx)
+    }
+
+    pub async fn reset(&self, task: TaskKind, seed: u64, variation: Variation) -> Result<(TaskInfo, RobotState), SimError> {
+        self.call(|reply| Request::Reset {
+            task,
+            seed,
+            variation,
+            reply,
+        })
+        .await?
+    }
+
+    /// Runs the demonstrator; frames arrive on the channel, an error ends it early.
+    pub fn demonstrate(&self, record_hz: f64, image: ImageSpec) -> Result<tmpsc::Receiver<Result<DemoFrame, SimError>>, SimError> {
+        let (tx, rx) = tmpsc::channel(64);
+        self.tx
+            .send(Request::Demonstrate { record_hz, image, tx })
+            .map_err(|_| SimError::Unavailable)?;
+        Ok(rx)
+    }
+
+    pub async fn ground_truth(&self) -> Result<(TaskKind, u64, GroundTruth), SimError> {
+        self.call(Request::GroundTruth).await
+    }
+
+    pub async fn overview(&self, width: u32, height: u32, encoding: ImageEncoding) -> Result<Image, SimError> {
+        self.call(|reply| Request::Overview {
+            width,
+            height,
+            encoding,
+            reply,
+        })
+        .await
+    }
+}
+
+enum Activity {
+    Move {
+        motion: Motion,
+        reply: Reply<Result<(MotionResult, RobotState), SimError>>,
+    },
+    Action {
+        motion: Motion,
+        observe: Option<ImageSpec>,
+        reply: Reply<Result<ActionReply, SimError>>,
+    },
+    Demo {
+        run: Box<DemoRun>,
+        tx: tmpsc::Sender<Result<DemoFrame, SimError>>,
+    },
+}
+
+impl Activity {
+    fn name(&self) -> &'static str {
+        match self {
+            Activity::Move { .. } => "a MoveTo",
+            Activity::Action { .. } => "an ApplyAction",
+            Activity::Demo { .. } => "a demonstration",
+        }
+    }
+    /// The caller went away (cancelled RPC): the robot stops safely.
+    fn abandoned(&self) -> bool {
+        match self {
+            Activity::Move { reply, .. } => reply.is_closed(),
+            Activity::Action { reply, .. } => reply.is_closed(),
+            Activity::Demo { tx, .. } => tx.is_closed(),
+        }
+    }
+}
+
+struct Subscriber {
+    period: f64,
+    image: ImageSpec,
+    remaining: Option<u32>,
+    next_robot_time: f64,
+    next_wall: Instant,
+    tx: tmpsc::Sender<Observation>,
+}
+
+struct SimActor {
+    rx: mpsc::Receiver<Request>,
+    config: RobotConfig,
+    episode: Episode,
+    activity: Option<Activity>,
+    subscribers: Vec<Subscriber>,
+    cancel: CancellationToken,
+}
+
+impl SimActor {
+    fn run(mut self) {
+        info!(task = self.episode.task.info().name, seed = self.episode.seed, "simulator ready");
+        while !self.cancel.is_cancelled() {
+            if self.activity.is_some() {
+                loop {
+                    match self.rx.try_recv() {
+                        Ok(req) => self.handle(req),
+                        Err(mpsc::TryRecvError::Empty) => break,
+                        Err(mpsc::TryRecvError::Disconnected) => return,
+                    }
+                }
+                for _ in 0..STEPS_PER_POLL {
+                    if self.activity.is_none() {
+                        break;
+                    }
+                    self.step_activity();
+                    self.feed_subscribers(false);
+                }
+            } else {
+                let wait = self.idle_wait();
+                match self.rx.recv_timeout(wait) {
+                    Ok(req) => self.handle(req),
+                    Err(mpsc::RecvTimeoutError::Timeout) => {}
+                    Err(mpsc::RecvTimeoutError::Disconnected) => return,
+                }
+                self.feed_subscribers(true);
+            }
+        }
+        debug!("simulator actor stopped");
+    }
+
+    fn busy(&self) -> Option<SimError> {
+        self.activity.as_ref().map(|a| {
+            SimError::Busy(format!(
+                "the robot is executing {}; wait for it to finish or call Stop",
+                a.name()
+            ))
+        })
+    }
+
+    fn handle(&mut self, req: Request) {
+        let busy = self.busy();
+        let world = &mut self.episode.world;
+        match req {
+            Request::State(r) => {
+                let _ = r.send(world.robot_state());
+            }
+            Request::Capture(img, r) => {
+                let _ = r.send(self.episode.capture(img.size, img.encoding));
+            }
+            Request::MoveTo(spec, reply) => match busy {
+                Some(e) => {
+                    let _ = reply.send(Err(e));
+                }
+                None => {
+                    let motion = Motion::move_to(world, &spec);
+                    self.activity = Some(Activity::Move { motion, reply });
+                }
+            },
+            Request::Action {
+                delta,
+                gripper,
+                duration,
+                observe,
+                reply,
+            } => match busy {
+                Some(e) => {
+                    let _ = reply.send(Err(e));
+                }
+                None => {
+                    let motion = Motion::action(world, &delta, gripper, duration);
+                    self.activity = Some(Activity::Action {
+                        motion,
+                        observe,
+                        reply,
+                    });
+                }
+            },
+            Request::Stop(reply) => {
+                let interrupted = self.interrupt();
+                let _ = reply.send((interrupted, self.episode.world.robot_state()));
+            }
+            Request::Subscribe {
+                rate_hz,
+                image,
+                max_frames,
+                tx,
+            } => {
+                let period = 1.0 / rate_hz;
+                self.subscribers.push(Subscriber {
+                    period,
+                    image,
+                    remaining: (max_frames > 0).then_some(max_frames),
+                    next_robot_time: world.time_s,
+                    next_wall: Instant::now(),
+                    tx,
+                });
+                self.feed_subscribers(true);
+            }
+            Request::Reset {
+                task,
+                seed,
+                variation,
+                reply,
+            } => {
+                self.interrupt();
+                self.episode = Episode::reset(task, seed, variation, self.config.clone());
+                info!(task = task.info().name, seed, "reset");
+                let _ = reply.send(Ok((task.info(), self.episode.world.robot_state())));
+            }
+            Request::Demonstrate { record_hz, image, tx } => match busy {
+                Some(e) => {
+                    let _ = tx.try_send(Err(e));
+                }
+                None => {
+                    let run = DemoRun::new(&self.episode, record_hz, image.size, image.encoding);
+                    info!(task = self.episode.task.info().name, "demonstration started");
+                    self.activity = Some(Activity::Demo {
+                        run: Box::new(run),
+                        tx,
+                    });
+                }
+            },
+            Request::GroundTruth(r) => {
+                let _ = r.send((self.episode.task, self.episode.seed, self.episode.ground_truth()));
+            }
+            Request::Overview {
+                width,
+                height,
+                encoding,
+                reply,
+            } => {
+                let _ = reply.send(self.episode.render_overview(width, height, encoding));
+            }
+        }
+    }
+
+    /// Stops whatever is running and holds the pose; true if something was interrupted.
+    fn interrupt(&mut self) -> bool {
+        let Some(activity) = self.activity.take() else {
+            return false;
+        };
+        let world = &mut self.episode.world;
+        match activity {
+            Activity::Move { mut motion, reply } => {
+                let r = motion.interrupt(world);
+                let _ = reply.send(Ok((r, world.robot_state())));
+            }
+            Activity::Action {
+                mut motion, reply, ..
+            } => {
+                let result = motion.interrupt(world);
+                let _ = reply.send(Ok(ActionReply {
+                    result,
+                    state: world.robot_state(),
+                    observation: None,
+                }));
+            }
+            Activity::Demo { tx, .. } => {
+                crate::motion::hold_current_pose(world);
+                let _ = tx.try_send(Err(SimError::Failed("the demonstration was stopped".into())));
+            }
+        }
+        true
+    }
+
+    fn step_activity(&mut self) {
+        if self.activity.as_ref().is_some_and(Activity::abandoned) {
+            warn!("caller went away; stopping the robot");
+            self.interrupt();
+            return;
+        }
+        let ep = &mut self.episode;
+        let done = match self.activity.as_mut().expect("called with an activity") {
+            Activity::Move { motion, .. } | Activity::Action { motion, .. } => motion.tick(&mut ep.world),
+            Activity::Demo { run, tx } => {
+                match run.tick(ep) {
+                    Ok(Some(frame)) => {
+                        // The demonstrator waits for a slow reader rather than dropping frames.
+                        if tx.blocking_send(Ok(frame)).is_err() {
+                            self.activity = None;
+                            return;
+                        }
+                    }
+                    Ok(None) => {}
+                    Err(e) => {
+                        crate::motion::hold_current_pose(&mut ep.world);
+                        let _ = tx.blocking_send(Err(SimError::Failed(e)));
+                        self.activity = None;
+                        return;
+                    }
+                }
+                if run.is_finished() {
+                    info!("demonstration finished");
+                    self.activity = None;
+                }
+                return;
+            }
+        };
+        let Some(result) = done else { return };
+        let world = &ep.world;
+        match self.activity.take().expect("checked above") {
+            Activity::Move { reply, .. } => {
+                let _ = reply.send(Ok((result, world.robot_state())));
+            }
+            Activity::Action { observe, reply, .. } => {
+                let observation = observe.map(|img| ep.capture(img.size, img.encoding));
+                let _ = reply.send(Ok(ActionReply {
+                    result,
+                    state: world.robot_state(),
+                    observation,
+                }));
+            }
+            Activity::Demo { .. } => unreachable!("handled above"),
+        }
+    }
+
+    /// How long the idle actor may sleep before a subscriber is due.
+    fn idle_wait(&self) -> Duration {
+        let now = Instant::now();
+        self.subscribers
+            .iter()
+            .map(|s| s.next_wall.saturating_duration_since(now))
+            .min()
+            .unwrap_or(Duration::from_millis(200))
+            .min(Duration::from_millis(200))
+    }
+
+    /// Sends frames to subscribers that are due: by robot time while moving, by wall time while idle.
+    fn feed_subscribers(&mut self, idle: bool) {
+        if self.subscribers.is_empty() {
+            return;
+        }
+        let now = Instant::now();
+        let t = self.episode.world.time_s;
+        let ep = &self.episode;
+        self.subscribers.retain_mut(|s| {
+            if s.tx.is_closed() {
+                return false;
+            }
+            let due = if idle { now >= s.next_wall } else { t + 1e-9 >= s.next_robot_time };
+            if !due {
+                return true;
+            }
+            s.next_robot_time = t + s.period;
+            s.next_wall = now + Duration::from_secs_f64(s.period);
+            let obs = ep.capture(s.image.size, s.image.encoding);
+            match s.tx.try_send(obs) {
+                Ok(()) => {
+                    if let Some(n) = s.remaining.as_mut() {
+                        *n -= 1;
+                        return *n > 0;
+                    }
+                    true
+                }
+                Err(tmpsc::error::TrySendError::Full(_)) => true,
+                Err(tmpsc::error::TrySendError::Closed(_)) => false,
+            }
+        });
+    }
+}

@@ -1,0 +1,163 @@
+//! An episode: a task's scene built from a seed with its variation, the robot in it, and the
+//! ground truth that only the simulator knows.
+
+use miles::robot::{Gripper, Image, ImageEncoding, Observation};
+use miles::se3::{self, Pose};
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::camera;
+use crate::tasks::{add_distractors, Evaluation, TaskKind, TaskScene};
+use crate::world::{Lighting, Role, RobotConfig, SceneBuilder, SimWorld};
+
+/// Appearance and sensor variation of an episode (the evaluation protocol's variations).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Variation {
+    /// 0 = nominal light; 1 = full jitter of direction (±25°) and intensity (±30%).
+    pub lighting: f64,
+    /// Per-pixel Gaussian noise, 8-bit units.
+    pub camera_noise: f64,
+    pub distractors: u32,
+    pub shadows: bool,
+    pub wrench_noise: f64,
+}
+
+/// Ground truth about one object.
+#[derive(Debug, Clone)]
+pub struct ObjectTruth {
+    pub name: String,
+    pub pose: Pose,
+    pub moved_m: f64,
+    pub rotated_rad: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct GroundTruth {
+    pub evaluation: Evaluation,
+    pub disturbed: bool,
+    pub disturbance: String,
+    pub objects: Vec<ObjectTruth>,
+}
+
+/// Thresholds above which a fragile object counts as disturbed.
+pub const DISTURB_MOVE_M: f64 = 0.005;
+pub const DISTURB_TILT_RAD: f64 = 0.087;
+
+pub struct Episode {
+    pub world: SimWorld,
+    pub task: TaskKind,
+    pub scene: TaskScene,
+    pub seed: u64,
+    pub variation: Variation,
+}
+
+impl Episode {
+    /// Builds the task's scene from `seed`, puts the robot at the demonstration start (holding the
+    /// tool if the task starts grasped) and lets everything come to rest.
+    pub fn reset(task: TaskKind, seed: u64, variation: Variation, config: RobotConfig) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut b = SceneBuilder::new();
+        let scene = task.build(&mut b, &mut rng);
+        if variation.distractors > 0 {
+            let main = b.objects[1].rest_pose;
+            add_distractors(&mut b, &mut rng, &main, variation.distractors.min(4));
+        }
+        let mut world = b.finish(scene.start, config, seed);
+        world.lighting = lighting_for(&mut rng, &variation);
+        world.wrench_noise = variation.wrench_noise;
+        if let Some((tool, width)) = scene.held {
+            world.robot.gripper.command = Gripper::Close;
+            world.robot.gripper.width = width;
+            world.grasp(tool);
+            // Fingers at the tool's width.
+            world.set_gripper_width(width);
+        }
+        world.settle(0.3);
+        world.time_s = 0.0;
+        Self {
+            world,
+            task,
+            scene,
+            seed,
+            variation,
+        }
+    }
+
+    pub fn capture(&self, size: u32, encoding: ImageEncoding) -> Observation {
+        let cam = camera::wrist_camera(&self.world, size);
+        let rgb = camera::render(&self.world, &cam);
+        Observation {
+            state: self.world.robot_state(),
+            wrist_rgb: camera::encode(size, size, rgb, encoding),
+        }
+    }
+
+    pub fn render_overview(&self, width: u32, height: u32, encoding: ImageEncoding) -> Image {
+        let cam = camera::overview_camera(width, height);
+        camera::encode(width, height, camera::render(&self.world, &cam), encoding)
+    }
+
+    pub fn evaluate(&self) -> Evaluation {
+        self.task.evaluate(&self.scene, &self.world)
+    }
+
+    pub fn ground_truth(&self) -> GroundTruth {
+        let mut objects = Vec::new();
+        let mut reasons = Vec::new();
+        for (i, o) in self.world.objects.iter().enumerate() {
+            if o.role == Role::Fixture && o.name == "table" {
+                continue;
+            }
+            let pose = self.world.object_pose(i);
+            let moved = (pose.translation.vector - o.rest_pose.translation.vector).norm();
+            let rotated = o.rest_pose.rotation.angle_to(&pose.rotation);
+            if matches!(o.role, Role::Fragile | Role::Distractor)
+                && (moved > DISTURB_MOVE_M || rotated > DISTURB_TILT_RAD)
+            {
+                let tilt = (pose.rotation * Vector3::z()).angle(&Vector3::z());
+                let what = if tilt > 0.5 { "toppled" } else { "moved" };
+                reasons.push(format!(
+                    "{} {what} ({:.1} mm, {:.1} deg)",
+                    o.name,
+                    moved * 1e3,
+                    rotated.to_degrees()
+                ));
+            }
+            objects.push(ObjectTruth {
+                name: o.name.clone(),
+                pose,
+                moved_m: moved,
+                rotated_rad: rotated,
+            });
+        }
+        GroundTruth {
+            evaluation: self.evaluate(),
+            disturbed: !reasons.is_empty(),
+            disturbance: reasons.join("; "),
+            objects,
+        }
+    }
+
+    /// Error between the current pose and the demonstration start (for tests and the harness).
+    pub fn distance_from_start(&self) -> se3::PoseError {
+        se3::pose_error(&self.world.tcp_pose(), &self.scene.start)
+    }
+}
+
+fn lighting_for(rng: &mut ChaCha8Rng, v: &Variation) -> Lighting {
+    let mut l = Lighting::default();
+    let j = v.lighting.clamp(0.0, 1.0);
+    if j > 0.0 {
+        let axis = miles::se3::random_unit_vector(rng);
+        let angle = rng.random_range(0.0..=25f64.to_radians() * j);
+        let r = nalgebra::UnitQuaternion::from_axis_angle(&axis, angle);
+        let d = r * l.direction;
+        l.direction = if d.z > 0.2 { d.normalize() } else { l.direction };
+        l.intensity *= 1.0 + rng.random_range(-0.3..=0.3) * j;
+        l.ambient *= 1.0 + rng.random_range(-0.25..=0.25) * j;
+    }
+    l.shadows = v.shadows;
+    l.noise_std = v.camera_noise.max(0.0);
+    l
+}

@@ -1,0 +1,182 @@
+//! `miles-sim`: the simulated robot server, plus tools to look at and measure it.
+//!
+//! ```text
+//! miles-sim --listen 127.0.0.1:50051            # serve RobotControl + SimControl
+//! miles-sim render --task usb_insertion --seed 3 --out scene.png
+//! miles-sim demo --task key_insert_twist --seed 1
+//! miles-sim bench
+//! ```
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use miles::robot::ImageEncoding;
+use miles_robot_sim::camera;
+use miles_robot_sim::demo::run_demonstration;
+use miles_robot_sim::episode::{Episode, Variation};
+use miles_robot_sim::tasks::TaskKind;
+use miles_robot_sim::world::RobotConfig;
+use miles_robot_sim::{serve, ServerConfig};
+use tokio_util::sync::CancellationToken;
+
+mod bench;
+
+#[derive(Parser)]
+#[command(name = "miles-sim", version, about = "Simulated robot arm over gRPC (RobotControl + SimControl)")]
+struct Cli {
+    /// Address to serve on (port 0 picks a free port and prints it).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: String,
+    /// Task loaded at start-up (SimControl.Reset changes it).
+    #[arg(long, default_value = "usb_insertion")]
+    task: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write the overview and the wrist image of a task (`OUT` and `OUT` with `_wrist`).
+    Render {
+        #[arg(long)]
+        task: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "scene.png")]
+        out: PathBuf,
+        /// Wrist image size: 64, 128 or 224.
+        #[arg(long, default_value_t = 128)]
+        size: u32,
+        /// Render after running the demonstrator (shows the solved task).
+        #[arg(long)]
+        after_demo: bool,
+        /// Lighting jitter 0..1, distractor count, shadows.
+        #[arg(long, default_value_t = 0.0)]
+        lighting: f64,
+        #[arg(long, default_value_t = 0)]
+        distractors: u32,
+        #[arg(long)]
+        shadows: bool,
+    },
+    /// Run a task's demonstrator and print what happened as JSON.
+    Demo {
+        #[arg(long)]
+        task: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Measure physics steps/s per task, render times and Capture round trips over loopback.
+    Bench {
+        /// Fewer repetitions (a smoke run).
+        #[arg(long)]
+        quick: bool,
+        /// Also write the numbers as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+fn task(name: &str) -> Result<TaskKind> {
+    TaskKind::from_name(name).with_context(|| {
+        format!("unknown task {name:?}; known: {}", TaskKind::names().join(", "))
+    })
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        None => {
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(async {
+                let listener = tokio::net::TcpListener::bind(&cli.listen)
+                    .await
+                    .with_context(|| format!("binding {}", cli.listen))?;
+                println!("miles-sim listening on {}", listener.local_addr()?);
+                let cancel = CancellationToken::new();
+                let c2 = cancel.clone();
+                tokio::spawn(async move {
+                    let _ = tokio::signal::ctrl_c().await;
+                    tracing::info!("shutting down");
+                    c2.cancel();
+                });
+                let cfg = ServerConfig {
+                    task: task(&cli.task)?,
+                    seed: cli.seed,
+                    ..Default::default()
+                };
+                serve(listener, cfg, cancel).await?;
+                Ok(())
+            })
+        }
+        Some(Command::Render {
+            task: t,
+            seed,
+            out,
+            size,
+            after_demo,
+            lighting,
+            distractors,
+            shadows,
+        }) => {
+            if !camera::WRIST_SIZES.contains(&size) {
+                bail!("--size must be one of {:?}", camera::WRIST_SIZES);
+            }
+            let variation = Variation {
+                lighting,
+                distractors,
+                shadows,
+                ..Default::default()
+            };
+            let mut ep = Episode::reset(task(&t)?, seed, variation, RobotConfig::default());
+            if after_demo {
+                run_demonstration(&mut ep, 10.0, 64).map_err(anyhow::Error::msg)?;
+            }
+            let overview = ep.render_overview(640, 480, ImageEncoding::Png);
+            std::fs::write(&out, &overview.data).with_context(|| format!("writing {}", out.display()))?;
+            let wrist = ep.capture(size, ImageEncoding::Png);
+            let stem = out.file_stem().unwrap_or_default().to_string_lossy();
+            let wrist_path = out.with_file_name(format!("{stem}_wrist.png"));
+            std::fs::write(&wrist_path, &wrist.wrist_rgb.data)?;
+            println!("wrote {} and {}", out.display(), wrist_path.display());
+            Ok(())
+        }
+        Some(Command::Demo { task: t, seed }) => {
+            let mut ep = Episode::reset(task(&t)?, seed, Variation::default(), RobotConfig::default());
+            let started = std::time::Instant::now();
+            let frames = run_demonstration(&mut ep, 10.0, 128).map_err(anyhow::Error::msg)?;
+            let gt = ep.ground_truth();
+            let stage_starts: Vec<usize> = frames
+                .iter()
+                .enumerate()
+                .filter(|(_, f)| f.stage_start)
+                .map(|(i, _)| i)
+                .collect();
+            let summary = serde_json::json!({
+                "task": t,
+                "seed": seed,
+                "frames": frames.len(),
+                "stage_starts": stage_starts,
+                "robot_time_s": ep.world.time_s,
+                "wall_time_s": started.elapsed().as_secs_f64(),
+                "success": gt.evaluation.success,
+                "progress": gt.evaluation.progress,
+                "disturbed": gt.disturbed,
+                "disturbance": gt.disturbance,
+                "peak_force_n": frames.iter().map(|f| f.observation.state.wrench.force_norm()).fold(0.0, f64::max),
+            });
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(())
+        }
+        Some(Command::Bench { quick, json }) => bench::run(quick, json),
+    }
+}

@@ -1,0 +1,410 @@
+//! The gRPC edge: validates every request, forwards it to the simulator actor, and maps errors
+//! to `tonic::Status` in one place ([`status`]). Health and reflection (v1 and v1alpha, so both
+//! current and older grpcurl builds work) are served beside the two services.
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use miles::robot::ImageEncoding;
+use miles::validate;
+use miles_proto::v1::{
+    self,
+    robot_control_server::{RobotControl, RobotControlServer},
+    sim_control_server::{SimControl, SimControlServer},
+};
+use miles_proto::{
+    encoding_from_pb, gripper_from_pb, image_to_pb, observation_to_pb, pose_from_pb, pose_to_pb,
+    state_to_pb,
+};
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::{Stream, StreamExt};
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status};
+
+use crate::actor::{ImageSpec, SimError, SimHandle};
+use crate::camera::{DEFAULT_WRIST_SIZE, WRIST_SIZES};
+use crate::episode::Variation;
+use crate::motion::{MotionResult, MoveSpec};
+use crate::tasks::{TaskInfo, TaskKind, ALL_TASKS};
+use crate::world::{camera_in_ee, Outcome, RobotConfig};
+
+/// Largest message either side may send: a 224² RGB8 observation is 150 kB, a PNG overview a few MB.
+pub const MAX_MESSAGE_BYTES: usize = 32 * 1024 * 1024;
+
+/// How the server starts.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    pub robot: RobotConfig,
+    pub task: TaskKind,
+    pub seed: u64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            robot: RobotConfig::default(),
+            task: TaskKind::UsbInsertion,
+            seed: 0,
+        }
+    }
+}
+
+/// The one place where simulator errors become gRPC status codes.
+pub fn status(e: SimError) -> Status {
+    match e {
+        SimError::InvalidArgument(m) => Status::invalid_argument(m),
+        SimError::Busy(m) => Status::failed_precondition(m),
+        SimError::Failed(m) => Status::aborted(m),
+        SimError::Unavailable => Status::unavailable("the simulator has shut down"),
+    }
+}
+
+fn invalid(e: miles::ValidationError) -> Status {
+    status(e.into())
+}
+
+/// Serves RobotControl, SimControl, health and reflection on `listener` until `shutdown`.
+pub async fn serve(
+    listener: TcpListener,
+    config: ServerConfig,
+    shutdown: CancellationToken,
+) -> Result<(), tonic::transport::Error> {
+    let handle = SimHandle::spawn(config.robot.clone(), config.task, config.seed, shutdown.clone());
+    let svc = SimService {
+        sim: handle,
+        config: Arc::new(config.robot),
+    };
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter.set_serving::<RobotControlServer<SimService>>().await;
+    reporter.set_serving::<SimControlServer<SimService>>().await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the contract's descriptor set is valid");
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .expect("the contract's descriptor set is valid");
+    tracing::info!(addr = ?listener.local_addr().ok(), "miles-sim listening");
+    tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(
+            RobotControlServer::new(svc.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .add_service(
+            SimControlServer::new(svc)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown.cancelled_owned())
+        .await
+}
+
+#[derive(Clone)]
+struct SimService {
+    sim: SimHandle,
+    config: Arc<RobotConfig>,
+}
+
+fn image_spec(req: Option<&v1::ImageRequest>) -> Result<ImageSpec, Status> {
+    let (size, enc) = req.map(|r| (r.size, r.encoding)).unwrap_or((0, 0));
+    let size = if size == 0 { DEFAULT_WRIST_SIZE } else { size };
+    if !WRIST_SIZES.contains(&size) {
+        return Err(Status::invalid_argument(format!(
+            "image size {size} is not supported; use one of {WRIST_SIZES:?} (0 = {DEFAULT_WRIST_SIZE})"
+        )));
+    }
+    let encoding = encoding_from_pb("image.encoding", enc).map_err(invalid)?;
+    Ok(ImageSpec { size, encoding })
+}
+
+fn outcome_to_pb(o: Outcome) -> v1::MotionOutcome {
+    match o {
+        Outcome::Settled => v1::MotionOutcome::Settled,
+        Outcome::Stalled => v1::MotionOutcome::Stalled,
+        Outcome::Timeout => v1::MotionOutcome::Timeout,
+        Outcome::ForceLimit => v1::MotionOutcome::ForceLimit,
+        Outcome::WorkspaceLimit => v1::MotionOutcome::WorkspaceLimit,
+        Outcome::Stopped => v1::MotionOutcome::Stopped,
+        Outcome::PeriodElapsed => v1::MotionOutcome::PeriodElapsed,
+    }
+}
+
+fn task_info_to_pb(t: &TaskInfo, kind: TaskKind) -> v1::TaskInfo {
+    // Object names come from a scene built once for seed 0.
+    let ep = crate::episode::Episode::reset(kind, 0, Variation::default(), RobotConfig::default());
+    v1::TaskInfo {
+        name: t.name.into(),
+        description: t.description.into(),
+        stages: t.stages.iter().map(|s| s.to_string()).collect(),
+        step_budget: t.step_budget,
+        object_position_range_m: t.object_position_range_m,
+        object_yaw_range_rad: t.object_yaw_range_rad,
+        starts_grasped: t.starts_grasped,
+        objects: ep
+            .world
+            .objects
+            .iter()
+            .filter(|o| o.name != "table")
+            .map(|o| o.name.clone())
+            .collect(),
+    }
+}
+
+/// An optional positive number: 0 means "use the default".
+fn positive_or_default(field: &str, v: f64, default: f64, max: f64) -> Result<f64, Status> {
+    if v == 0.0 {
+        return Ok(default);
+    }
+    validate::in_range(field, v, f64::MIN_POSITIVE, max).map_err(invalid)
+}
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl RobotControl for SimService {
+    async fn get_info(&self, _: Request<v1::GetInfoRequest>) -> Result<Response<v1::RobotInfo>, Status> {
+        let c = &self.config;
+        Ok(Response::new(v1::RobotInfo {
+            name: "miles-sim (rapier3d free-flying Cartesian arm, two-finger gripper)".into(),
+            workspace_min: Some(miles_proto::vec3_to_pb(&c.workspace.min)),
+            workspace_max: Some(miles_proto::vec3_to_pb(&c.workspace.max)),
+            control_period_s: c.control_period_s,
+            max_force_n: c.max_force_n,
+            max_torque_nm: c.max_torque_nm,
+            max_action_translation_m: c.max_action_translation_m,
+            max_action_rotation_rad: c.max_action_rotation_rad,
+            image_sizes: WRIST_SIZES.to_vec(),
+            default_image_size: DEFAULT_WRIST_SIZE,
+            camera_fov_rad: c.camera_fov_rad,
+            camera_in_ee: Some(pose_to_pb(&camera_in_ee())),
+            gripper_max_width: c.gripper_max_width,
+            default_position_tolerance_m: c.position_tolerance_m,
+            default_rotation_tolerance_rad: c.rotation_tolerance_rad,
+        }))
+    }
+
+    async fn get_state(&self, _: Request<v1::GetStateRequest>) -> Result<Response<v1::RobotState>, Status> {
+        let s = self.sim.state().await.map_err(status)?;
+        Ok(Response::new(state_to_pb(&s)))
+    }
+
+    async fn capture(&self, req: Request<v1::CaptureRequest>) -> Result<Response<v1::Observation>, Status> {
+        let img = image_spec(req.get_ref().image.as_ref())?;
+        let o = self.sim.capture(img).await.map_err(status)?;
+        Ok(Response::new(observation_to_pb(&o)))
+    }
+
+    async fn move_to(&self, req: Request<v1::MoveToRequest>) -> Result<Response<v1::MoveToResponse>, Status> {
+        let r = req.get_ref();
+        let c = &self.config;
+        let target = pose_from_pb("target", r.target.as_ref()).map_err(invalid)?;
+        validate::in_workspace("target.position", &target, &c.workspace).map_err(invalid)?;
+        let spec = MoveSpec {
+            target,
+            gripper: gripper_from_pb("gripper", r.gripper).map_err(invalid)?,
+            position_tolerance_m: positive_or_default("position_tolerance_m", r.position_tolerance_m, c.position_tolerance_m, 0.1)?,
+            rotation_tolerance_rad: positive_or_default("rotation_tolerance_rad", r.rotation_tolerance_rad, c.rotation_tolerance_rad, 1.0)?,
+            timeout_s: positive_or_default("timeout_s", r.timeout_s, 0.0, 600.0)?,
+            max_linear_speed: positive_or_default("max_linear_speed", r.max_linear_speed, c.default_linear_speed, 1.0)?,
+            max_angular_speed: positive_or_default("max_angular_speed", r.max_angular_speed, c.default_angular_speed, 3.0)?,
+        };
+        let (m, state) = self.sim.move_to(spec).await.map_err(status)?;
+        Ok(Response::new(move_response(&m, &state)))
+    }
+
+    async fn apply_action(&self, req: Request<v1::ApplyActionRequest>) -> Result<Response<v1::ApplyActionResponse>, Status> {
+        let r = req.get_ref();
+        let c = &self.config;
+        let delta = pose_from_pb("delta", r.delta.as_ref()).map_err(invalid)?;
+        let t = delta.translation.vector.norm();
+        if t > c.max_action_translation_m {
+            return Err(Status::invalid_argument(format!(
+                "delta translation {:.1} mm exceeds the per-step limit of {:.1} mm; split the motion into smaller actions",
+                t * 1e3,
+                c.max_action_translation_m * 1e3
+            )));
+        }
+        let a = delta.rotation.angle();
+        if a > c.max_action_rotation_rad {
+            return Err(Status::invalid_argument(format!(
+                "delta rotation {:.2} deg exceeds the per-step limit of {:.2} deg",
+                a.to_degrees(),
+                c.max_action_rotation_rad.to_degrees()
+            )));
+        }
+        let gripper = gripper_from_pb("gripper", r.gripper).map_err(invalid)?;
+        let duration = positive_or_default("duration_s", r.duration_s, c.control_period_s, 2.0)?;
+        let observe = r.observe.as_ref().map(|o| image_spec(Some(o))).transpose()?;
+        // The target must stay in the workspace.
+        let state = self.sim.state().await.map_err(status)?;
+        let target = state.ee_pose * delta;
+        validate::in_workspace("resulting target", &target, &c.workspace).map_err(invalid)?;
+        let reply = self.sim.action(delta, gripper, duration, observe).await.map_err(status)?;
+        Ok(Response::new(v1::ApplyActionResponse {
+            state: Some(state_to_pb(&reply.state)),
+            outcome: outcome_to_pb(reply.result.outcome) as i32,
+            peak_force_n: reply.result.peak_force_n,
+            peak_torque_nm: reply.result.peak_torque_nm,
+            observation: reply.observation.as_ref().map(observation_to_pb),
+        }))
+    }
+
+    type StreamObservationsStream = BoxStream<v1::Observation>;
+
+    async fn stream_observations(
+        &self,
+        req: Request<v1::StreamObservationsRequest>,
+    ) -> Result<Response<Self::StreamObservationsStream>, Status> {
+        let r = req.get_ref();
+        let rate = validate::in_range("rate_hz", r.rate_hz, 0.1, 60.0).map_err(invalid)?;
+        let img = image_spec(r.image.as_ref())?;
+        let rx = self.sim.subscribe(rate, img, r.max_frames).map_err(status)?;
+        let stream = ReceiverStream::new(rx).map(|o| Ok(observation_to_pb(&o)));
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn stop(&self, _: Request<v1::StopRequest>) -> Result<Response<v1::StopResponse>, Status> {
+        let (interrupted, s) = self.sim.stop().await.map_err(status)?;
+        Ok(Response::new(v1::StopResponse {
+            state: Some(state_to_pb(&s)),
+            interrupted,
+        }))
+    }
+}
+
+fn move_response(m: &MotionResult, s: &miles::RobotState) -> v1::MoveToResponse {
+    v1::MoveToResponse {
+        state: Some(state_to_pb(s)),
+        settled: m.settled && m.outcome == Outcome::Settled,
+        outcome: outcome_to_pb(m.outcome) as i32,
+        peak_force_n: m.peak_force_n,
+        peak_torque_nm: m.peak_torque_nm,
+        position_error_m: m.position_error_m,
+        rotation_error_rad: m.rotation_error_rad,
+        duration_s: m.duration_s,
+    }
+}
+
+fn variation_from_pb(v: Option<&v1::Variation>) -> Result<Variation, Status> {
+    let Some(v) = v else { return Ok(Variation::default()) };
+    Ok(Variation {
+        lighting: validate::in_range("variation.lighting", v.lighting, 0.0, 1.0).map_err(invalid)?,
+        camera_noise: validate::in_range("variation.camera_noise", v.camera_noise, 0.0, 50.0).map_err(invalid)?,
+        distractors: if v.distractors > 4 {
+            return Err(Status::invalid_argument(format!(
+                "variation.distractors = {} is out of range: at most 4",
+                v.distractors
+            )));
+        } else {
+            v.distractors
+        },
+        shadows: v.shadows,
+        wrench_noise: validate::in_range("variation.wrench_noise", v.wrench_noise, 0.0, 10.0).map_err(invalid)?,
+    })
+}
+
+fn parse_task(name: &str) -> Result<TaskKind, Status> {
+    TaskKind::from_name(name).ok_or_else(|| {
+        Status::invalid_argument(format!(
+            "unknown task {name:?}; known tasks: {}",
+            TaskKind::names().join(", ")
+        ))
+    })
+}
+
+#[tonic::async_trait]
+impl SimControl for SimService {
+    async fn list_tasks(&self, _: Request<v1::ListTasksRequest>) -> Result<Response<v1::ListTasksResponse>, Status> {
+        let tasks = tokio::task::spawn_blocking(|| {
+            ALL_TASKS.iter().map(|t| task_info_to_pb(&t.info(), *t)).collect()
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?;
+        Ok(Response::new(v1::ListTasksResponse { tasks }))
+    }
+
+    async fn reset(&self, req: Request<v1::ResetRequest>) -> Result<Response<v1::ResetResponse>, Status> {
+        let r = req.get_ref();
+        let task = parse_task(&r.task)?;
+        let variation = variation_from_pb(r.variation.as_ref())?;
+        let (info, state) = self.sim.reset(task, r.seed, variation).await.map_err(status)?;
+        let info = tokio::task::spawn_blocking(move || task_info_to_pb(&info, task))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
+        Ok(Response::new(v1::ResetResponse {
+            task: Some(info),
+            state: Some(state_to_pb(&state)),
+        }))
+    }
+
+    type RunDemonstratorStream = BoxStream<v1::DemonstrationFrame>;
+
+    async fn run_demonstrator(
+        &self,
+        req: Request<v1::RunDemonstratorRequest>,
+    ) -> Result<Response<Self::RunDemonstratorStream>, Status> {
+        let r = req.get_ref();
+        let hz = positive_or_default("record_hz", r.record_hz, 10.0, 60.0)?;
+        let img = image_spec(r.image.as_ref())?;
+        let rx = self.sim.demonstrate(hz, img).map_err(status)?;
+        let stream = ReceiverStream::new(rx).map(|f| {
+            f.map(|f| v1::DemonstrationFrame {
+                observation: Some(observation_to_pb(&f.observation)),
+                stage: f.stage,
+                stage_start: f.stage_start,
+            })
+            .map_err(status)
+        });
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_ground_truth(&self, _: Request<v1::GetGroundTruthRequest>) -> Result<Response<v1::GroundTruth>, Status> {
+        let (task, seed, gt) = self.sim.ground_truth().await.map_err(status)?;
+        Ok(Response::new(v1::GroundTruth {
+            task: task.info().name.into(),
+            seed,
+            success: gt.evaluation.success,
+            disturbed: gt.disturbed,
+            disturbance: gt.disturbance,
+            objects: gt
+                .objects
+                .iter()
+                .map(|o| v1::ObjectState {
+                    name: o.name.clone(),
+                    pose: Some(pose_to_pb(&o.pose)),
+                    moved_m: o.moved_m,
+                    rotated_rad: o.rotated_rad,
+                })
+                .collect(),
+            stage: gt.evaluation.stage,
+            progress: gt.evaluation.progress,
+        }))
+    }
+
+    async fn render_overview(&self, req: Request<v1::RenderOverviewRequest>) -> Result<Response<v1::Image>, Status> {
+        let r = req.get_ref();
+        let (w, h) = (
+            if r.width == 0 { 640 } else { r.width },
+            if r.height == 0 { 480 } else { r.height },
+        );
+        if !(16..=1920).contains(&w) || !(16..=1080).contains(&h) {
+            return Err(Status::invalid_argument(format!(
+                "overview size {w}x{h} is out of range: width 16..=1920, height 16..=1080 (0 = 640x480)"
+            )));
+        }
+        let enc = match encoding_from_pb("encoding", r.encoding).map_err(invalid)? {
+            ImageEncoding::Rgb8 if r.encoding == 0 => ImageEncoding::Png,
+            e => e,
+        };
+        let img = self.sim.overview(w, h, enc).await.map_err(status)?;
+        Ok(Response::new(image_to_pb(&img)))
+    }
+}

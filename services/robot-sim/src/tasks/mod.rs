@@ -1,0 +1,330 @@
+//! The task suite, modelled on the MILES paper's tasks and its official task list, plus two
+//! multi-stage tasks for Self-Replay. Each task places its objects from a seed, knows where a
+//! demonstration starts, scripts a demonstration from ground truth (as a human would show it),
+//! and judges success. Ground truth is only reachable through `SimControl`.
+
+mod insertion;
+mod pick;
+
+use miles::robot::Gripper;
+use miles::se3::Pose;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::world::{BodyKind, Material, Part, Role, SceneBuilder, SimWorld, Texture};
+
+/// Static description of a task, as `ListTasks` reports it.
+#[derive(Debug, Clone)]
+pub struct TaskInfo {
+    pub name: &'static str,
+    pub description: &'static str,
+    pub stages: &'static [&'static str],
+    pub step_budget: u32,
+    pub object_position_range_m: f64,
+    pub object_yaw_range_rad: f64,
+    pub starts_grasped: bool,
+}
+
+/// Every task of the suite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TaskKind {
+    UsbInsertion,
+    KeyInsertTwist,
+    PlugInSocket,
+    Screwdriver,
+    OpenLid,
+    BreadInToaster,
+    PickAndPlace,
+    StackBlocks,
+}
+
+pub const ALL_TASKS: [TaskKind; 8] = [
+    TaskKind::UsbInsertion,
+    TaskKind::KeyInsertTwist,
+    TaskKind::PlugInSocket,
+    TaskKind::Screwdriver,
+    TaskKind::OpenLid,
+    TaskKind::BreadInToaster,
+    TaskKind::PickAndPlace,
+    TaskKind::StackBlocks,
+];
+
+/// Objects are placed within ±3 cm and ±15° of their nominal pose.
+pub const POSITION_RANGE: f64 = 0.03;
+pub const YAW_RANGE: f64 = 0.2618;
+
+impl TaskKind {
+    pub fn from_name(name: &str) -> Option<Self> {
+        ALL_TASKS.iter().copied().find(|t| t.info().name == name)
+    }
+
+    pub fn names() -> Vec<&'static str> {
+        ALL_TASKS.iter().map(|t| t.info().name).collect()
+    }
+
+    pub fn info(self) -> TaskInfo {
+        let base = |name, description, stages, step_budget, starts_grasped| TaskInfo {
+            name,
+            description,
+            stages,
+            step_budget,
+            object_position_range_m: POSITION_RANGE,
+            object_yaw_range_rad: YAW_RANGE,
+            starts_grasped,
+        };
+        match self {
+            TaskKind::UsbInsertion => base(
+                "usb_insertion",
+                "Insert the grasped USB stick into its port (0.4 mm clearance per side).",
+                &["insert"],
+                150,
+                true,
+            ),
+            TaskKind::KeyInsertTwist => base(
+                "key_insert_twist",
+                "Insert the grasped key into the lock cylinder and turn it 90 degrees against its spring.",
+                &["insert", "twist"],
+                200,
+                true,
+            ),
+            TaskKind::PlugInSocket => base(
+                "plug_in_socket",
+                "Plug the grasped three-pin plug into the socket (0.5 mm clearance per side).",
+                &["insert"],
+                150,
+                true,
+            ),
+            TaskKind::Screwdriver => base(
+                "screwdriver",
+                "Put the grasped screwdriver's blade into the screw's slot and twist the screw 90 degrees.",
+                &["insert", "twist"],
+                200,
+                true,
+            ),
+            TaskKind::OpenLid => base(
+                "open_lid",
+                "Grasp the lid's handle and lift the lid off the box by at least 5 cm.",
+                &["grasp", "lift"],
+                150,
+                false,
+            ),
+            TaskKind::BreadInToaster => base(
+                "bread_in_toaster",
+                "Pick up the slice of bread and put it into the toaster's slot.",
+                &["pick", "insert"],
+                300,
+                false,
+            ),
+            TaskKind::PickAndPlace => base(
+                "pick_and_place",
+                "Multi-stage: pick up the red cube and place it in the tray.",
+                &["grasp cube", "place in tray"],
+                300,
+                false,
+            ),
+            TaskKind::StackBlocks => base(
+                "stack_blocks",
+                "Multi-stage: stack the green block on the blue one, then the red block on the green one.",
+                &["grasp green", "place on blue", "grasp red", "place on green"],
+                500,
+                false,
+            ),
+        }
+    }
+
+    /// Builds the scene of this task from a seed.
+    pub fn build(self, b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
+        add_table(b);
+        match self {
+            TaskKind::UsbInsertion => insertion::usb(b, rng),
+            TaskKind::KeyInsertTwist => insertion::key(b, rng),
+            TaskKind::PlugInSocket => insertion::plug(b, rng),
+            TaskKind::Screwdriver => insertion::screwdriver(b, rng),
+            TaskKind::OpenLid => pick::open_lid(b, rng),
+            TaskKind::BreadInToaster => pick::bread(b, rng),
+            TaskKind::PickAndPlace => pick::pick_and_place(b, rng),
+            TaskKind::StackBlocks => pick::stack(b, rng),
+        }
+    }
+
+    /// The demonstration, scripted from the current ground truth.
+    pub fn demonstration(self, scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
+        match self {
+            TaskKind::UsbInsertion | TaskKind::PlugInSocket => insertion::insert_script(scene, world),
+            TaskKind::KeyInsertTwist | TaskKind::Screwdriver => insertion::twist_script(scene, world),
+            TaskKind::OpenLid => pick::open_lid_script(scene, world),
+            TaskKind::BreadInToaster => pick::bread_script(scene, world),
+            TaskKind::PickAndPlace => pick::pick_and_place_script(scene, world),
+            TaskKind::StackBlocks => pick::stack_script(scene, world),
+        }
+    }
+
+    /// Success, progress in [0, 1] and the stage the task is in.
+    pub fn evaluate(self, scene: &TaskScene, world: &SimWorld) -> Evaluation {
+        match self {
+            TaskKind::UsbInsertion | TaskKind::PlugInSocket => insertion::evaluate_insert(scene, world),
+            TaskKind::KeyInsertTwist | TaskKind::Screwdriver => insertion::evaluate_twist(scene, world),
+            TaskKind::OpenLid => pick::evaluate_lid(scene, world),
+            TaskKind::BreadInToaster => pick::evaluate_bread(scene, world),
+            TaskKind::PickAndPlace => pick::evaluate_pick_and_place(scene, world),
+            TaskKind::StackBlocks => pick::evaluate_stack(scene, world),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Evaluation {
+    pub success: bool,
+    pub progress: f64,
+    pub stage: u32,
+}
+
+/// What a built task remembers about its scene.
+#[derive(Debug, Clone)]
+pub struct TaskScene {
+    /// Where the demonstration starts (tool centre point).
+    pub start: Pose,
+    /// Object grasped at the start, and the gripper opening it needs.
+    pub held: Option<(usize, f64)>,
+    /// The task's objects, by role in the task (meaning depends on the task).
+    pub parts: Vec<usize>,
+    /// Task-specific geometry: a feature (hole or slot top, grasp point) in its object's frame,
+    /// the held tool's tip in the tool frame, and the insertion depth the demonstration goes to.
+    pub feature: Pose,
+    pub tip: Vector3<f64>,
+    pub depth: f64,
+}
+
+/// One step of a scripted demonstration.
+#[derive(Debug, Clone)]
+pub enum DemoStep {
+    /// The interaction of stage `n` starts here (its bottleneck pose).
+    Stage(u32),
+    /// Move the tool centre point to a pose at a speed (m/s).
+    Move { pose: Pose, speed: f64 },
+    /// Move so that the held object reaches this pose.
+    MoveHeld { object_pose: Pose, speed: f64 },
+    /// Twist about the tool's own z axis by an angle (rad), in place.
+    Twist { angle: f64, speed: f64 },
+    /// Move straight up by this much (m), keeping orientation.
+    Lift(f64),
+    Gripper(Gripper),
+    Wait(f64),
+}
+
+/// A tool pointing down (end-effector z = world -z) with the given yaw.
+pub fn down(yaw: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)
+        * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+}
+
+/// Yaw of a pose about world z.
+pub fn yaw_of(p: &Pose) -> f64 {
+    let x = p.rotation * Vector3::x();
+    x.y.atan2(x.x)
+}
+
+pub fn pose_xyz_yaw(x: f64, y: f64, z: f64, yaw: f64) -> Pose {
+    Isometry3::from_parts(
+        Translation3::new(x, y, z),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+    )
+}
+
+/// A nominal placement perturbed within the task's randomisation range.
+pub fn randomised(rng: &mut ChaCha8Rng, x: f64, y: f64, yaw: f64) -> Pose {
+    pose_xyz_yaw(
+        x + rng.random_range(-POSITION_RANGE..=POSITION_RANGE),
+        y + rng.random_range(-POSITION_RANGE..=POSITION_RANGE),
+        0.0,
+        yaw + rng.random_range(-YAW_RANGE..=YAW_RANGE),
+    )
+}
+
+/// A tool-centre-point pose over a point of an object frame, pointing down, aligned with the object.
+pub fn tcp_over(object: &Pose, local: Vector3<f64>, height: f64) -> Pose {
+    let p = object * nalgebra::Point3::from(local);
+    Isometry3::from_parts(
+        Translation3::new(p.x, p.y, p.z + height),
+        down(yaw_of(object)),
+    )
+}
+
+pub const WOOD: Material = Material {
+    color: [0.62, 0.47, 0.33],
+    texture: Texture::Grain { freq: 180.0, amp: 0.12 },
+};
+
+fn add_table(b: &mut SceneBuilder) {
+    b.add_object(
+        "table",
+        Role::Fixture,
+        BodyKind::Fixed,
+        Isometry3::translation(0.5, 0.0, -0.02),
+        vec![Part::cuboid([0.0, 0.0, 0.0], [0.6, 0.6, 0.02], WOOD)],
+    );
+}
+
+/// A light bottle that topples when bumped: what a careless motion disturbs.
+pub fn add_fragile(b: &mut SceneBuilder, near: &Pose, local_xy: [f64; 2]) -> usize {
+    let p = near * nalgebra::Point3::new(local_xy[0], local_xy[1], 0.0);
+    b.add_object(
+        "bottle",
+        Role::Fragile,
+        BodyKind::Dynamic { mass: 0.04 },
+        Isometry3::translation(p.x, p.y, 0.0),
+        vec![
+            Part::cylinder_z([0.0, 0.0, 0.05], 0.014, 0.05, Material::noisy(0.15, 0.55, 0.3, 90.0, 0.15)),
+            Part::cylinder_z([0.0, 0.0, 0.11], 0.007, 0.01, Material::plain(0.9, 0.9, 0.85)),
+        ],
+    )
+}
+
+/// Unseen objects in view, away from the task's path (fixed, so they never count as disturbed).
+pub fn add_distractors(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, around: &Pose, n: u32) {
+    let palette = [
+        [0.9, 0.8, 0.1],
+        [0.6, 0.2, 0.7],
+        [0.1, 0.6, 0.8],
+        [0.9, 0.4, 0.6],
+        [0.3, 0.3, 0.3],
+    ];
+    for i in 0..n {
+        let ang = rng.random_range(0.0..std::f64::consts::TAU);
+        let r = rng.random_range(0.16..0.24);
+        let c = around.translation.vector;
+        let (x, y) = (c.x + r * ang.cos(), c.y + r * ang.sin());
+        let col = palette[rng.random_range(0..palette.len())];
+        let mat = Material::noisy(col[0], col[1], col[2], 60.0, 0.2);
+        let h = rng.random_range(0.015..0.05);
+        let part = if rng.random_bool(0.5) {
+            Part::cuboid(
+                [0.0, 0.0, h],
+                [rng.random_range(0.012..0.03), rng.random_range(0.012..0.03), h],
+                mat,
+            )
+        } else {
+            Part::cylinder_z([0.0, 0.0, h], rng.random_range(0.01..0.025), h, mat)
+        };
+        b.add_object(
+            &format!("distractor_{i}"),
+            Role::Distractor,
+            BodyKind::Fixed,
+            pose_xyz_yaw(x, y, 0.0, rng.random_range(0.0..3.0)),
+            vec![part],
+        );
+    }
+}
+
+/// Depth of a point below a reference height (positive = below).
+pub fn depth_below(point_z: f64, reference_z: f64) -> f64 {
+    reference_z - point_z
+}
+
+/// Rotation of `body` relative to `base` about the base's z axis, radians in (-π, π].
+pub fn relative_yaw(base: &Pose, body: &Pose) -> f64 {
+    let r = base.rotation.inverse() * body.rotation;
+    let x = r * Vector3::x();
+    x.y.atan2(x.x)
+}

@@ -1,0 +1,19 @@
+//! # miles
+//!
+//! The library half of miles: domain types of a robot that learns manipulation from one
+//! demonstration, and the algorithms of MILES and Self-Replay written over traits, free of I/O.
+//!
+//! - [`se3`]: rigid-transform helpers (relative poses, pose errors, sampling within a range).
+//! - [`robot`]: what a robot reports (state, observations, images) and what it accepts.
+//! - [`validate`]: checks for numbers that arrive from clients (NaN, non-unit quaternions,
+//!   out-of-workspace poses), shared by every service so they all answer alike.
+//!
+//! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`.
+
+pub mod robot;
+pub mod se3;
+pub mod validate;
+
+pub use robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Workspace, Wrench};
+pub use se3::{Pose, PoseError};
+pub use validate::ValidationError;
