@@ -192,7 +192,7 @@ pub fn wrist_camera(world: &SimWorld, size: u32) -> CameraSpec {
 
 /// The fixed third-person camera of the overview image.
 pub fn overview_camera(width: u32, height: u32) -> CameraSpec {
-    let eye = Vector3::new(1.05, -0.55, 0.55);
+    let eye = Vector3::new(0.88, -0.38, 0.36);
     let target = Vector3::new(0.5, 0.0, 0.04);
     CameraSpec {
         pose: crate::world::look_at(&eye, &target, &Vector3::new(0.0, 0.0, 1.0)),

@@ -253,7 +253,7 @@ pub fn tcp_over(object: &Pose, local: Vector3<f64>, height: f64) -> Pose {
 
 pub const WOOD: Material = Material {
     color: [0.62, 0.47, 0.33],
-    texture: Texture::Grain { freq: 180.0, amp: 0.12 },
+    texture: Texture::Grain { freq: 140.0, amp: 0.07 },
 };
 
 fn add_table(b: &mut SceneBuilder) {
