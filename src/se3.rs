@@ -102,7 +102,11 @@ impl Default for SamplingRange {
 /// rotation about a uniformly random axis by an angle uniform in [0, r_rot], applied about the
 /// centre's own position (so the tool tip does not swing away). This is both MILES' augmentation
 /// start distribution and the evaluation protocol's start perturbation.
-pub fn sample_pose_within<R: Rng + ?Sized>(center: &Pose, range: &SamplingRange, rng: &mut R) -> Pose {
+pub fn sample_pose_within<R: Rng + ?Sized>(
+    center: &Pose,
+    range: &SamplingRange,
+    rng: &mut R,
+) -> Pose {
     let r = range.translation_m;
     let dt = if r > 0.0 {
         Vector3::new(
@@ -208,8 +212,16 @@ mod tests {
     #[test]
     fn sampling_is_reproducible_from_a_seed() {
         let c = some_pose();
-        let a = sample_pose_within(&c, &SamplingRange::default(), &mut ChaCha8Rng::seed_from_u64(1));
-        let b = sample_pose_within(&c, &SamplingRange::default(), &mut ChaCha8Rng::seed_from_u64(1));
+        let a = sample_pose_within(
+            &c,
+            &SamplingRange::default(),
+            &mut ChaCha8Rng::seed_from_u64(1),
+        );
+        let b = sample_pose_within(
+            &c,
+            &SamplingRange::default(),
+            &mut ChaCha8Rng::seed_from_u64(1),
+        );
         assert_eq!(a, b);
     }
 

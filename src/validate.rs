@@ -63,7 +63,10 @@ pub fn vector3(field: &str, v: [f64; 3]) -> Result<Vector3<f64>, ValidationError
 }
 
 /// A unit quaternion given as (w, x, y, z). Within the tolerance it is renormalised exactly.
-pub fn unit_quaternion(field: &str, wxyz: [f64; 4]) -> Result<UnitQuaternion<f64>, ValidationError> {
+pub fn unit_quaternion(
+    field: &str,
+    wxyz: [f64; 4],
+) -> Result<UnitQuaternion<f64>, ValidationError> {
     for (c, x) in ["w", "x", "y", "z"].iter().zip(wxyz) {
         finite(&format!("{field}.{c}"), x)?;
     }

@@ -7,12 +7,12 @@ use miles_proto::v1::{
     self, robot_control_client::RobotControlClient, sim_control_client::SimControlClient,
 };
 use miles_proto::{pose_from_pb, pose_to_pb};
-use miles_robot_sim::{serve, ServerConfig};
+use miles_robot_sim::{ServerConfig, serve};
 use nalgebra::{Isometry3, Translation3, Vector3};
 use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::Channel;
 use tonic::Code;
+use tonic::transport::Channel;
 
 struct Sim {
     robot: RobotControlClient<Channel>,
@@ -92,15 +92,28 @@ async fn health_info_and_state() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(h.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    assert_eq!(
+        h.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
 
-    let info = s.robot.get_info(v1::GetInfoRequest {}).await.unwrap().into_inner();
+    let info = s
+        .robot
+        .get_info(v1::GetInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(info.image_sizes, vec![64, 128, 224]);
     assert_eq!(info.max_force_n, 50.0);
     assert_eq!(info.max_torque_nm, 20.0);
     assert!((info.control_period_s - 0.1).abs() < 1e-12);
 
-    let st = s.robot.get_state(v1::GetStateRequest {}).await.unwrap().into_inner();
+    let st = s
+        .robot
+        .get_state(v1::GetStateRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     let q = st.ee_pose.as_ref().unwrap().orientation.as_ref().unwrap();
     let norm = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
     assert!((norm - 1.0).abs() < 1e-9);
@@ -128,7 +141,11 @@ async fn capture_every_size_and_encoding() {
         let mut colours: Vec<&[u8]> = im.data.chunks(3).collect();
         colours.sort();
         colours.dedup();
-        assert!(colours.len() > 200, "{size}: only {} colours", colours.len());
+        assert!(
+            colours.len() > 200,
+            "{size}: only {} colours",
+            colours.len()
+        );
         assert!(o.state.is_some());
     }
     let png = s
@@ -149,14 +166,22 @@ async fn capture_every_size_and_encoding() {
 async fn move_to_and_relative_action() {
     let mut s = start().await;
     reset(&mut s, "open_lid", 4).await;
-    let st = s.robot.get_state(v1::GetStateRequest {}).await.unwrap().into_inner();
+    let st = s
+        .robot
+        .get_state(v1::GetStateRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     let start = ee_pose(&st);
     let target = start * pose_from_xyz_rotvec([0.02, 0.01, -0.03], [0.0, 0.0, 0.1]);
     let r = move_to(&mut s, target, 0.0).await;
     assert!(r.settled, "{r:?}");
     assert_eq!(r.outcome, v1::MotionOutcome::Settled as i32);
     let e = se3::pose_error(&ee_pose(r.state.as_ref().unwrap()), &target);
-    assert!(e.max_axis_m <= 1e-3 && e.rotation_rad <= 0.5f64.to_radians(), "{e:?}");
+    assert!(
+        e.max_axis_m <= 1e-3 && e.rotation_rad <= 0.5f64.to_radians(),
+        "{e:?}"
+    );
 
     // One relative action, in the end-effector frame: +1 cm along the tool's z is 1 cm down.
     let before = ee_pose(r.state.as_ref().unwrap());
@@ -174,7 +199,10 @@ async fn move_to_and_relative_action() {
             .into_inner();
         after = ee_pose(a.state.as_ref().unwrap());
     }
-    assert!(se3::pose_error(&after, &before).translation_m < 1e-3, "identity actions hold still");
+    assert!(
+        se3::pose_error(&after, &before).translation_m < 1e-3,
+        "identity actions hold still"
+    );
     let a = s
         .robot
         .apply_action(v1::ApplyActionRequest {
@@ -218,21 +246,33 @@ async fn stream_observations_at_a_rate() {
         .into_inner();
     let mut n = 0;
     let t = std::time::Instant::now();
-    while let Some(o) = tokio::time::timeout(Duration::from_secs(5), stream.next()).await.unwrap() {
+    while let Some(o) = tokio::time::timeout(Duration::from_secs(5), stream.next())
+        .await
+        .unwrap()
+    {
         let o = o.unwrap();
         assert_eq!(o.wrist_rgb.unwrap().width, 64);
         n += 1;
     }
     assert_eq!(n, 5);
     // Idle robot: frames come at the wall-clock rate (4 intervals of 50 ms).
-    assert!(t.elapsed() >= Duration::from_millis(150), "{:?}", t.elapsed());
+    assert!(
+        t.elapsed() >= Duration::from_millis(150),
+        "{:?}",
+        t.elapsed()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stream_while_moving_and_stop() {
     let mut s = start().await;
     reset(&mut s, "open_lid", 5).await;
-    let st = s.robot.get_state(v1::GetStateRequest {}).await.unwrap().into_inner();
+    let st = s
+        .robot
+        .get_state(v1::GetStateRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     let far = ee_pose(&st) * pose_from_xyz_rotvec([0.0, 0.0, -0.15], [0.0; 3]);
     let mut robot2 = s.robot.clone();
     let slow = tokio::spawn(async move {
@@ -274,9 +314,18 @@ async fn stream_while_moving_and_stop() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_task_demonstrator_succeeds_over_grpc() {
     let mut s = start().await;
-    let tasks = s.sim.list_tasks(v1::ListTasksRequest {}).await.unwrap().into_inner().tasks;
+    let tasks = s
+        .sim
+        .list_tasks(v1::ListTasksRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .tasks;
     assert!(tasks.len() >= 8);
-    let multi_stage = tasks.iter().filter(|t| t.stages.len() >= 2 && !t.starts_grasped).count();
+    let multi_stage = tasks
+        .iter()
+        .filter(|t| t.stages.len() >= 2 && !t.starts_grasped)
+        .count();
     assert!(multi_stage >= 2);
     for t in &tasks {
         for seed in [21u64, 22] {
@@ -301,7 +350,12 @@ async fn every_task_demonstrator_succeeds_over_grpc() {
             assert!(n >= 20, "{}: only {n} frames", t.name);
             assert_eq!(stage_starts as usize, t.stages.len(), "{}", t.name);
             assert_eq!(last_stage as usize, t.stages.len() - 1);
-            let gt = s.sim.get_ground_truth(v1::GetGroundTruthRequest {}).await.unwrap().into_inner();
+            let gt = s
+                .sim
+                .get_ground_truth(v1::GetGroundTruthRequest {})
+                .await
+                .unwrap()
+                .into_inner();
             assert!(gt.success, "{} seed {seed} not solved: {gt:?}", t.name);
             assert!(!gt.disturbed, "{} seed {seed}: {}", t.name, gt.disturbance);
         }
@@ -312,37 +366,64 @@ async fn every_task_demonstrator_succeeds_over_grpc() {
 async fn misaligned_insertion_ends_unreachable() {
     let mut s = start().await;
     reset(&mut s, "usb_insertion", 9).await;
-    let gt = s.sim.get_ground_truth(v1::GetGroundTruthRequest {}).await.unwrap().into_inner();
+    let gt = s
+        .sim
+        .get_ground_truth(v1::GetGroundTruthRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     let port = gt.objects.iter().find(|o| o.name == "usb_port").unwrap();
     let port = pose_from_pb("port", port.pose.as_ref()).unwrap();
-    let st = s.robot.get_state(v1::GetStateRequest {}).await.unwrap().into_inner();
+    let st = s
+        .robot
+        .get_state(v1::GetStateRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     let rot = ee_pose(&st).rotation;
     let top = port.translation.vector + Vector3::new(0.0, 0.0, 0.045);
     let offset = port.rotation * Vector3::new(0.0, 0.0035, 0.0);
-    let above = Isometry3::from_parts(Translation3::from(top + offset + Vector3::new(0.0, 0.0, 0.03)), rot);
+    let above = Isometry3::from_parts(
+        Translation3::from(top + offset + Vector3::new(0.0, 0.0, 0.03)),
+        rot,
+    );
     assert!(move_to(&mut s, above, 0.0).await.settled);
-    let inserted = Isometry3::from_parts(Translation3::from(top + offset + Vector3::new(0.0, 0.0, 0.015 - 0.01)), rot);
+    let inserted = Isometry3::from_parts(
+        Translation3::from(top + offset + Vector3::new(0.0, 0.0, 0.015 - 0.01)),
+        rot,
+    );
     let r = move_to(&mut s, inserted, 0.02).await;
     assert!(!r.settled, "{r:?}");
     assert!(
-        [v1::MotionOutcome::Stalled as i32, v1::MotionOutcome::Timeout as i32, v1::MotionOutcome::ForceLimit as i32]
-            .contains(&r.outcome),
+        [
+            v1::MotionOutcome::Stalled as i32,
+            v1::MotionOutcome::Timeout as i32,
+            v1::MotionOutcome::ForceLimit as i32
+        ]
+        .contains(&r.outcome),
         "{r:?}"
     );
     assert!(r.position_error_m > 0.005);
     assert!(r.peak_force_n > 5.0, "the contact is felt: {r:?}");
-    let gt = s.sim.get_ground_truth(v1::GetGroundTruthRequest {}).await.unwrap().into_inner();
+    let gt = s
+        .sim
+        .get_ground_truth(v1::GetGroundTruthRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     assert!(!gt.success);
 }
 
 fn fnv(b: &[u8]) -> u64 {
-    b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x100_0000_01b3))
+    b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| {
+        (h ^ x as u64).wrapping_mul(0x100_0000_01b3)
+    })
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn same_seed_same_commands_same_observations() {
     let mut s = start().await;
-    let mut run = async |s: &mut Sim| {
+    let run = async |s: &mut Sim| {
         s.sim
             .reset(v1::ResetRequest {
                 task: "plug_in_socket".into(),
@@ -371,7 +452,11 @@ async fn same_seed_same_commands_same_observations() {
                 .into_inner();
             let o = a.observation.unwrap();
             let st = o.state.unwrap();
-            hashes.push((fnv(&o.wrist_rgb.unwrap().data), format!("{:?}", st.ee_pose), format!("{:?}", st.wrench)));
+            hashes.push((
+                fnv(&o.wrist_rgb.unwrap().data),
+                format!("{:?}", st.ee_pose),
+                format!("{:?}", st.wrench),
+            ));
         }
         hashes
     };
@@ -385,33 +470,82 @@ async fn same_seed_same_commands_same_observations() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_gets_invalid_argument_with_a_useful_message() {
     let mut s = start().await;
-    let st = s.robot.get_state(v1::GetStateRequest {}).await.unwrap().into_inner();
-    let good = st.ee_pose.clone().unwrap();
+    let st = s
+        .robot
+        .get_state(v1::GetStateRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let good = st.ee_pose.unwrap();
 
     let expect = |r: Result<tonic::Response<v1::MoveToResponse>, tonic::Status>, needle: &str| {
         let e = r.unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
-        assert!(e.message().contains(needle), "{:?} does not mention {needle:?}", e.message());
+        assert!(
+            e.message().contains(needle),
+            "{:?} does not mention {needle:?}",
+            e.message()
+        );
     };
-    let mut nan = good.clone();
+    let mut nan = good;
     nan.position.as_mut().unwrap().x = f64::NAN;
-    expect(s.robot.move_to(v1::MoveToRequest { target: Some(nan), ..Default::default() }).await, "target.position.x");
-    let mut sloppy = good.clone();
-    sloppy.orientation = Some(v1::Quaternion { w: 1.0, x: 0.5, y: 0.0, z: 0.0 });
-    expect(s.robot.move_to(v1::MoveToRequest { target: Some(sloppy), ..Default::default() }).await, "1.118034");
-    let mut far = good.clone();
-    far.position.as_mut().unwrap().z = 2.0;
-    expect(s.robot.move_to(v1::MoveToRequest { target: Some(far), ..Default::default() }).await, "outside the workspace");
-    expect(s.robot.move_to(v1::MoveToRequest::default()).await, "target is missing");
     expect(
         s.robot
-            .move_to(v1::MoveToRequest { target: Some(good.clone()), gripper: 9, ..Default::default() })
+            .move_to(v1::MoveToRequest {
+                target: Some(nan),
+                ..Default::default()
+            })
+            .await,
+        "target.position.x",
+    );
+    let mut sloppy = good;
+    sloppy.orientation = Some(v1::Quaternion {
+        w: 1.0,
+        x: 0.5,
+        y: 0.0,
+        z: 0.0,
+    });
+    expect(
+        s.robot
+            .move_to(v1::MoveToRequest {
+                target: Some(sloppy),
+                ..Default::default()
+            })
+            .await,
+        "1.118034",
+    );
+    let mut far = good;
+    far.position.as_mut().unwrap().z = 2.0;
+    expect(
+        s.robot
+            .move_to(v1::MoveToRequest {
+                target: Some(far),
+                ..Default::default()
+            })
+            .await,
+        "outside the workspace",
+    );
+    expect(
+        s.robot.move_to(v1::MoveToRequest::default()).await,
+        "target is missing",
+    );
+    expect(
+        s.robot
+            .move_to(v1::MoveToRequest {
+                target: Some(good),
+                gripper: 9,
+                ..Default::default()
+            })
             .await,
         "GripperCommand",
     );
     expect(
         s.robot
-            .move_to(v1::MoveToRequest { target: Some(good.clone()), max_linear_speed: -1.0, ..Default::default() })
+            .move_to(v1::MoveToRequest {
+                target: Some(good),
+                max_linear_speed: -1.0,
+                ..Default::default()
+            })
             .await,
         "max_linear_speed",
     );
@@ -419,7 +553,9 @@ async fn bad_input_gets_invalid_argument_with_a_useful_message() {
     let code_and_msg = |e: tonic::Status| (e.code(), e.message().to_string());
     let (c, m) = code_and_msg(
         s.robot
-            .capture(v1::CaptureRequest { image: img(100, v1::ImageEncoding::Rgb8) })
+            .capture(v1::CaptureRequest {
+                image: img(100, v1::ImageEncoding::Rgb8),
+            })
             .await
             .unwrap_err(),
     );
@@ -438,7 +574,11 @@ async fn bad_input_gets_invalid_argument_with_a_useful_message() {
     assert!(m.contains("per-step limit"), "{m}");
     let (c, m) = code_and_msg(
         s.sim
-            .reset(v1::ResetRequest { task: "juggling".into(), seed: 0, variation: None })
+            .reset(v1::ResetRequest {
+                task: "juggling".into(),
+                seed: 0,
+                variation: None,
+            })
             .await
             .unwrap_err(),
     );
@@ -446,13 +586,21 @@ async fn bad_input_gets_invalid_argument_with_a_useful_message() {
     assert!(m.contains("usb_insertion"), "lists the known tasks: {m}");
     let stream_err = s
         .robot
-        .stream_observations(v1::StreamObservationsRequest { rate_hz: 0.0, image: None, max_frames: 1 })
+        .stream_observations(v1::StreamObservationsRequest {
+            rate_hz: 0.0,
+            image: None,
+            max_frames: 1,
+        })
         .await
         .unwrap_err();
     assert_eq!(stream_err.code(), Code::InvalidArgument);
     let (c, _) = code_and_msg(
         s.sim
-            .render_overview(v1::RenderOverviewRequest { width: 5000, height: 10, encoding: 0 })
+            .render_overview(v1::RenderOverviewRequest {
+                width: 5000,
+                height: 10,
+                encoding: 0,
+            })
             .await
             .unwrap_err(),
     );
@@ -466,7 +614,11 @@ async fn overview_image() {
     let mut s = start().await;
     let im = s
         .sim
-        .render_overview(v1::RenderOverviewRequest { width: 320, height: 240, encoding: 0 })
+        .render_overview(v1::RenderOverviewRequest {
+            width: 320,
+            height: 240,
+            encoding: 0,
+        })
         .await
         .unwrap()
         .into_inner();

@@ -10,7 +10,8 @@ pub mod v1 {
     tonic::include_proto!("miles.v1");
 
     /// Encoded `FileDescriptorSet` of the contract, for gRPC server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("miles_v1_descriptor");
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("miles_v1_descriptor");
 }
 
 use miles::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
@@ -52,12 +53,18 @@ pub fn pose_from_pb(field: &str, p: Option<&v1::Pose>) -> Result<Pose, Validatio
     let p = p.ok_or_else(|| ValidationError::Missing {
         field: field.to_string(),
     })?;
-    let t = p.position.as_ref().ok_or_else(|| ValidationError::Missing {
-        field: format!("{field}.position"),
-    })?;
-    let q = p.orientation.as_ref().ok_or_else(|| ValidationError::Missing {
-        field: format!("{field}.orientation"),
-    })?;
+    let t = p
+        .position
+        .as_ref()
+        .ok_or_else(|| ValidationError::Missing {
+            field: format!("{field}.position"),
+        })?;
+    let q = p
+        .orientation
+        .as_ref()
+        .ok_or_else(|| ValidationError::Missing {
+            field: format!("{field}.orientation"),
+        })?;
     validate::pose(field, [t.x, t.y, t.z], [q.w, q.x, q.y, q.z])
 }
 
@@ -182,9 +189,12 @@ pub fn observation_from_pb(o: &v1::Observation) -> Result<Observation, Validatio
     let state = o.state.as_ref().ok_or_else(|| ValidationError::Missing {
         field: "observation.state".into(),
     })?;
-    let img = o.wrist_rgb.as_ref().ok_or_else(|| ValidationError::Missing {
-        field: "observation.wrist_rgb".into(),
-    })?;
+    let img = o
+        .wrist_rgb
+        .as_ref()
+        .ok_or_else(|| ValidationError::Missing {
+            field: "observation.wrist_rgb".into(),
+        })?;
     Ok(Observation {
         state: state_from_pb(state)?,
         wrist_rgb: image_from_pb(img)?,

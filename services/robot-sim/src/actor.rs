@@ -61,7 +61,10 @@ type Reply<T> = oneshot::Sender<T>;
 enum Request {
     State(Reply<RobotState>),
     Capture(ImageSpec, Reply<Observation>),
-    MoveTo(MoveSpec, Reply<Result<(MotionResult, RobotState), SimError>>),
+    MoveTo(
+        MoveSpec,
+        Reply<Result<(MotionResult, RobotState), SimError>>,
+    ),
     Action {
         delta: Pose,
         gripper: Option<Gripper>,
@@ -104,7 +107,12 @@ pub struct SimHandle {
 
 impl SimHandle {
     /// Starts the actor on its own thread with an initial episode.
-    pub fn spawn(config: RobotConfig, task: TaskKind, seed: u64, cancel: CancellationToken) -> Self {
+    pub fn spawn(
+        config: RobotConfig,
+        task: TaskKind,
+        seed: u64,
+        cancel: CancellationToken,
+    ) -> Self {
         let (tx, rx) = mpsc::channel();
         let episode = Episode::reset(task, seed, Variation::default(), config.clone());
         let actor = SimActor {
@@ -124,7 +132,9 @@ impl SimHandle {
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, SimError> {
         let (reply, rx) = oneshot::channel();
-        self.tx.send(make(reply)).map_err(|_| SimError::Unavailable)?;
+        self.tx
+            .send(make(reply))
+            .map_err(|_| SimError::Unavailable)?;
         rx.await.map_err(|_| SimError::Unavailable)
     }
 
@@ -163,7 +173,12 @@ impl SimHandle {
     }
 
     /// Frames at `rate_hz` of robot time into a bounded channel; frames are dropped when full.
-    pub fn subscribe(&self, rate_hz: f64, image: ImageSpec, max_frames: u32) -> Result<tmpsc::Receiver<Observation>, SimError> {
+    pub fn subscribe(
+        &self,
+        rate_hz: f64,
+        image: ImageSpec,
+        max_frames: u32,
+    ) -> Result<tmpsc::Receiver<Observation>, SimError> {
         let (tx, rx) = tmpsc::channel(4);
         self.tx
             .send(Request::Subscribe {
@@ -176,7 +191,12 @@ impl SimHandle {
         Ok(rx)
     }
 
-    pub async fn reset(&self, task: TaskKind, seed: u64, variation: Variation) -> Result<(TaskInfo, RobotState), SimError> {
+    pub async fn reset(
+        &self,
+        task: TaskKind,
+        seed: u64,
+        variation: Variation,
+    ) -> Result<(TaskInfo, RobotState), SimError> {
         self.call(|reply| Request::Reset {
             task,
             seed,
@@ -187,10 +207,18 @@ impl SimHandle {
     }
 
     /// Runs the demonstrator; frames arrive on the channel, an error ends it early.
-    pub fn demonstrate(&self, record_hz: f64, image: ImageSpec) -> Result<tmpsc::Receiver<Result<DemoFrame, SimError>>, SimError> {
+    pub fn demonstrate(
+        &self,
+        record_hz: f64,
+        image: ImageSpec,
+    ) -> Result<tmpsc::Receiver<Result<DemoFrame, SimError>>, SimError> {
         let (tx, rx) = tmpsc::channel(64);
         self.tx
-            .send(Request::Demonstrate { record_hz, image, tx })
+            .send(Request::Demonstrate {
+                record_hz,
+                image,
+                tx,
+            })
             .map_err(|_| SimError::Unavailable)?;
         Ok(rx)
     }
@@ -199,7 +227,12 @@ impl SimHandle {
         self.call(Request::GroundTruth).await
     }
 
-    pub async fn overview(&self, width: u32, height: u32, encoding: ImageEncoding) -> Result<Image, SimError> {
+    pub async fn overview(
+        &self,
+        width: u32,
+        height: u32,
+        encoding: ImageEncoding,
+    ) -> Result<Image, SimError> {
         self.call(|reply| Request::Overview {
             width,
             height,
@@ -264,7 +297,11 @@ struct SimActor {
 
 impl SimActor {
     fn run(mut self) {
-        info!(task = self.episode.task.info().name, seed = self.episode.seed, "simulator ready");
+        info!(
+            task = self.episode.task.info().name,
+            seed = self.episode.seed,
+            "simulator ready"
+        );
         while !self.cancel.is_cancelled() {
             if self.activity.is_some() {
                 loop {
@@ -373,13 +410,20 @@ impl SimActor {
                 info!(task = task.info().name, seed, "reset");
                 let _ = reply.send(Ok((task.info(), self.episode.world.robot_state())));
             }
-            Request::Demonstrate { record_hz, image, tx } => match busy {
+            Request::Demonstrate {
+                record_hz,
+                image,
+                tx,
+            } => match busy {
                 Some(e) => {
                     let _ = tx.try_send(Err(e));
                 }
                 None => {
                     let run = DemoRun::new(&self.episode, record_hz, image.size, image.encoding);
-                    info!(task = self.episode.task.info().name, "demonstration started");
+                    info!(
+                        task = self.episode.task.info().name,
+                        "demonstration started"
+                    );
                     self.activity = Some(Activity::Demo {
                         run: Box::new(run),
                         tx,
@@ -387,7 +431,11 @@ impl SimActor {
                 }
             },
             Request::GroundTruth(r) => {
-                let _ = r.send((self.episode.task, self.episode.seed, self.episode.ground_truth()));
+                let _ = r.send((
+                    self.episode.task,
+                    self.episode.seed,
+                    self.episode.ground_truth(),
+                ));
             }
             Request::Overview {
                 width,
@@ -423,7 +471,9 @@ impl SimActor {
             }
             Activity::Demo { tx, .. } => {
                 crate::motion::hold_current_pose(world);
-                let _ = tx.try_send(Err(SimError::Failed("the demonstration was stopped".into())));
+                let _ = tx.try_send(Err(SimError::Failed(
+                    "the demonstration was stopped".into(),
+                )));
             }
         }
         true
@@ -437,7 +487,9 @@ impl SimActor {
         }
         let ep = &mut self.episode;
         let done = match self.activity.as_mut().expect("called with an activity") {
-            Activity::Move { motion, .. } | Activity::Action { motion, .. } => motion.tick(&mut ep.world),
+            Activity::Move { motion, .. } | Activity::Action { motion, .. } => {
+                motion.tick(&mut ep.world)
+            }
             Activity::Demo { run, tx } => {
                 match run.tick(ep) {
                     Ok(Some(frame)) => {
@@ -503,7 +555,11 @@ impl SimActor {
             if s.tx.is_closed() {
                 return false;
             }
-            let due = if idle { now >= s.next_wall } else { t + 1e-9 >= s.next_robot_time };
+            let due = if idle {
+                now >= s.next_wall
+            } else {
+                t + 1e-9 >= s.next_robot_time
+            };
             if !due {
                 return true;
             }

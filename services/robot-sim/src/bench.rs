@@ -6,12 +6,12 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Result;
-use miles_proto::v1::{robot_control_client::RobotControlClient, CaptureRequest, ImageRequest};
+use miles_proto::v1::{CaptureRequest, ImageRequest, robot_control_client::RobotControlClient};
 use miles_robot_sim::camera;
 use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::tasks::ALL_TASKS;
 use miles_robot_sim::world::RobotConfig;
-use miles_robot_sim::{serve, ServerConfig};
+use miles_robot_sim::{ServerConfig, serve};
 use tokio_util::sync::CancellationToken;
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -41,7 +41,12 @@ pub fn run(quick: bool, json: Option<PathBuf>) -> Result<()> {
 
     println!("\nwrist render (usb_insertion, RGB8)");
     println!("{:<8} {:>10} {:>10}", "size", "p50 ms", "p99 ms");
-    let ep = Episode::reset(ALL_TASKS[0], 1, Variation::default(), RobotConfig::default());
+    let ep = Episode::reset(
+        ALL_TASKS[0],
+        1,
+        Variation::default(),
+        RobotConfig::default(),
+    );
     let reps = if quick { 20 } else { 200 };
     let mut render = serde_json::Map::new();
     for size in camera::WRIST_SIZES {
@@ -56,13 +61,16 @@ pub fn run(quick: bool, json: Option<PathBuf>) -> Result<()> {
         times.sort_by(f64::total_cmp);
         let (p50, p99) = (percentile(&times, 0.5), percentile(&times, 0.99));
         println!("{:<8} {:>10.2} {:>10.2}", format!("{size}²"), p50, p99);
-        render.insert(format!("{size}"), serde_json::json!({"p50_ms": p50, "p99_ms": p99}));
+        render.insert(
+            format!("{size}"),
+            serde_json::json!({"p50_ms": p50, "p99_ms": p99}),
+        );
     }
     report.insert("render_ms".into(), render.into());
 
     println!("\nCapture round trip over loopback gRPC (128², RGB8)");
     let rt = tokio::runtime::Runtime::new()?;
-    let (p50, p99) = rt.block_on(async {
+    let (fresh, repeat) = rt.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let addr = listener.local_addr()?;
         let cancel = CancellationToken::new();
@@ -78,19 +86,56 @@ pub fn run(quick: bool, json: Option<PathBuf>) -> Result<()> {
             client.capture(req()).await?;
         }
         let n = if quick { 100 } else { 1000 };
-        let mut times = Vec::with_capacity(n);
+        // Repeated: the robot is idle, so the frame of this physics step is served again.
+        let mut repeat = Vec::with_capacity(n);
         for _ in 0..n {
             let t = Instant::now();
             client.capture(req()).await?;
-            times.push(t.elapsed().as_secs_f64() * 1e3);
+            repeat.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        // Fresh: a zero action between captures advances the world, so every capture renders.
+        let mut control = miles_proto::v1::robot_control_client::RobotControlClient::connect(
+            format!("http://{addr}"),
+        )
+        .await?;
+        let identity = miles_proto::pose_to_pb(&miles::se3::Pose::identity());
+        let mut fresh = Vec::with_capacity(n);
+        for _ in 0..n {
+            control
+                .apply_action(miles_proto::v1::ApplyActionRequest {
+                    delta: Some(identity),
+                    duration_s: 1.0 / 240.0,
+                    ..Default::default()
+                })
+                .await?;
+            let t = Instant::now();
+            client.capture(req()).await?;
+            fresh.push(t.elapsed().as_secs_f64() * 1e3);
         }
         cancel.cancel();
         let _ = server.await;
-        times.sort_by(f64::total_cmp);
-        anyhow::Ok((percentile(&times, 0.5), percentile(&times, 0.99)))
+        fresh.sort_by(f64::total_cmp);
+        repeat.sort_by(f64::total_cmp);
+        anyhow::Ok((
+            (percentile(&fresh, 0.5), percentile(&fresh, 0.99)),
+            (percentile(&repeat, 0.5), percentile(&repeat, 0.99)),
+        ))
     })?;
-    println!("p50 {p50:.2} ms, p99 {p99:.2} ms");
-    report.insert("capture_128_rgb8_ms".into(), serde_json::json!({"p50": p50, "p99": p99}));
+    println!(
+        "fresh frame (renders):   p50 {:.2} ms, p99 {:.2} ms",
+        fresh.0, fresh.1
+    );
+    println!(
+        "same step (frame reused): p50 {:.2} ms, p99 {:.2} ms",
+        repeat.0, repeat.1
+    );
+    report.insert(
+        "capture_128_rgb8_ms".into(),
+        serde_json::json!({
+            "fresh": {"p50": fresh.0, "p99": fresh.1},
+            "same_step": {"p50": repeat.0, "p99": repeat.1},
+        }),
+    );
 
     if let Some(path) = json {
         std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;

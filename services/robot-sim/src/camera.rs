@@ -59,7 +59,9 @@ pub fn render(world: &SimWorld, cam: &CameraSpec) -> Vec<u8> {
             );
             let mut noise = (light.noise_std > 0.0).then(|| {
                 (
-                    ChaCha8Rng::seed_from_u64(noise_seed ^ (chunk as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)),
+                    ChaCha8Rng::seed_from_u64(
+                        noise_seed ^ (chunk as u64).wrapping_mul(0xD1B5_4A32_D192_ED03),
+                    ),
                     Normal::new(0.0, light.noise_std).expect("finite noise std"),
                 )
             });
@@ -137,13 +139,18 @@ fn texture(t: &Texture, p: &Vector3<f64>) -> f64 {
     match *t {
         Texture::Plain => 1.0,
         Texture::Noise { freq, amp } => {
-            let n = value_noise(p * freq as f64) * 0.65 + value_noise(p * (freq as f64 * 2.7)) * 0.35;
+            let n =
+                value_noise(p * freq as f64) * 0.65 + value_noise(p * (freq as f64 * 2.7)) * 0.35;
             1.0 + amp as f64 * (2.0 * n - 1.0)
         }
         Texture::Checker { cell, amp } => {
             let c = cell as f64;
             let s = (p.x / c).floor() as i64 + (p.y / c).floor() as i64 + (p.z / c).floor() as i64;
-            if s.rem_euclid(2) == 0 { 1.0 + amp as f64 } else { 1.0 - amp as f64 }
+            if s.rem_euclid(2) == 0 {
+                1.0 + amp as f64
+            } else {
+                1.0 - amp as f64
+            }
         }
         Texture::Grain { freq, amp } => {
             let warp = value_noise(Vector3::new(p.x * 8.0, p.y * 30.0, p.z * 8.0));
@@ -224,7 +231,8 @@ pub fn encode_png(width: u32, height: u32, rgb: &[u8]) -> Vec<u8> {
         enc.set_depth(png::BitDepth::Eight);
         enc.set_compression(png::Compression::Fast);
         let mut w = enc.write_header().expect("PNG header to a Vec cannot fail");
-        w.write_image_data(rgb).expect("PNG data to a Vec cannot fail");
+        w.write_image_data(rgb)
+            .expect("PNG data to a Vec cannot fail");
     }
     out
 }

@@ -8,7 +8,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use crate::episode::Episode;
 use crate::motion::{Motion, MoveSpec};
 use crate::tasks::DemoStep;
-use crate::world::{Outcome, DT};
+use crate::world::{DT, Outcome};
 
 /// One recorded frame of a demonstration.
 #[derive(Debug, Clone)]
@@ -106,9 +106,13 @@ impl DemoRun {
     fn next_active(&mut self, ep: &mut Episode) -> Result<Option<Active>, String> {
         let w = &mut ep.world;
         loop {
-            let Some(step) = self.steps.next() else { return Ok(None) };
+            let Some(step) = self.steps.next() else {
+                return Ok(None);
+            };
             let setpoint = w.robot.setpoint;
-            let spec = |w: &crate::world::SimWorld, target, speed: f64| MoveSpec::new(w, target).speed(speed);
+            let spec = |w: &crate::world::SimWorld, target, speed: f64| {
+                MoveSpec::new(w, target).speed(speed)
+            };
             let motion = match step {
                 DemoStep::Stage(n) => {
                     self.stage = n;
@@ -124,14 +128,17 @@ impl DemoRun {
                     Motion::move_to(w, &spec(w, tcp, speed))
                 }
                 DemoStep::Twist { angle, speed } => {
-                    let target = setpoint * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), angle);
+                    let target =
+                        setpoint * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), angle);
                     let mut s = MoveSpec::new(w, target);
                     s.max_angular_speed = speed;
                     Motion::move_to(w, &s)
                 }
                 DemoStep::Lift(dz) => {
                     let target = Isometry3::from_parts(
-                        Translation3::from(setpoint.translation.vector + Vector3::new(0.0, 0.0, dz)),
+                        Translation3::from(
+                            setpoint.translation.vector + Vector3::new(0.0, 0.0, dz),
+                        ),
                         setpoint.rotation,
                     );
                     Motion::move_to(w, &spec(w, target, 0.06))
@@ -142,7 +149,11 @@ impl DemoRun {
                     s.rotation_tolerance_rad = 2f64.to_radians();
                     Motion::move_to(w, &s)
                 }
-                DemoStep::Wait(t) => return Ok(Some(Active::Wait { until: w.time_s + t.max(DT) })),
+                DemoStep::Wait(t) => {
+                    return Ok(Some(Active::Wait {
+                        until: w.time_s + t.max(DT),
+                    }));
+                }
             };
             return Ok(Some(Active::Motion(motion)));
         }
@@ -150,7 +161,11 @@ impl DemoRun {
 }
 
 /// Runs a whole demonstration, collecting its frames (tests and the render command).
-pub fn run_demonstration(ep: &mut Episode, record_hz: f64, size: u32) -> Result<Vec<DemoFrame>, String> {
+pub fn run_demonstration(
+    ep: &mut Episode,
+    record_hz: f64,
+    size: u32,
+) -> Result<Vec<DemoFrame>, String> {
     let mut run = DemoRun::new(ep, record_hz, size, ImageEncoding::Rgb8);
     let mut frames = Vec::new();
     let limit = ep.world.time_s + 120.0;

@@ -1,6 +1,8 @@
 //! An episode: a task's scene built from a seed with its variation, the robot in it, and the
 //! ground truth that only the simulator knows.
 
+use std::cell::RefCell;
+
 use miles::robot::{Gripper, Image, ImageEncoding, Observation};
 use miles::se3::{self, Pose};
 use nalgebra::Vector3;
@@ -8,8 +10,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::camera;
-use crate::tasks::{add_distractors, Evaluation, TaskKind, TaskScene};
-use crate::world::{Lighting, Role, RobotConfig, SceneBuilder, SimWorld};
+use crate::tasks::{Evaluation, TaskKind, TaskScene, add_distractors};
+use crate::world::{Lighting, RobotConfig, Role, SceneBuilder, SimWorld};
 
 /// Appearance and sensor variation of an episode (the evaluation protocol's variations).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -44,12 +46,16 @@ pub struct GroundTruth {
 pub const DISTURB_MOVE_M: f64 = 0.005;
 pub const DISTURB_TILT_RAD: f64 = 0.087;
 
+/// A rendered wrist frame is valid for one (physics step, size, encoding).
+type FrameKey = (u64, u32, ImageEncoding);
+
 pub struct Episode {
     pub world: SimWorld,
     pub task: TaskKind,
     pub scene: TaskScene,
     pub seed: u64,
     pub variation: Variation,
+    last_frame: RefCell<Option<(FrameKey, Image)>>,
 }
 
 impl Episode {
@@ -81,15 +87,28 @@ impl Episode {
             scene,
             seed,
             variation,
+            last_frame: RefCell::new(None),
         }
     }
 
+    /// The wrist observation now. Nothing changes between physics steps, so a frame rendered
+    /// at this step is reused (a camera polled faster than the world moves sees the same frame).
     pub fn capture(&self, size: u32, encoding: ImageEncoding) -> Observation {
-        let cam = camera::wrist_camera(&self.world, size);
-        let rgb = camera::render(&self.world, &cam);
+        let key = (self.world.steps, size, encoding);
+        let mut cache = self.last_frame.borrow_mut();
+        let image = match cache.as_ref() {
+            Some((k, img)) if *k == key => img.clone(),
+            _ => {
+                let cam = camera::wrist_camera(&self.world, size);
+                let rgb = camera::render(&self.world, &cam);
+                let img = camera::encode(size, size, rgb, encoding);
+                *cache = Some((key, img.clone()));
+                img
+            }
+        };
         Observation {
             state: self.world.robot_state(),
-            wrist_rgb: camera::encode(size, size, rgb, encoding),
+            wrist_rgb: image,
         }
     }
 
@@ -153,7 +172,11 @@ fn lighting_for(rng: &mut ChaCha8Rng, v: &Variation) -> Lighting {
         let angle = rng.random_range(0.0..=25f64.to_radians() * j);
         let r = nalgebra::UnitQuaternion::from_axis_angle(&axis, angle);
         let d = r * l.direction;
-        l.direction = if d.z > 0.2 { d.normalize() } else { l.direction };
+        l.direction = if d.z > 0.2 {
+            d.normalize()
+        } else {
+            l.direction
+        };
         l.intensity *= 1.0 + rng.random_range(-0.3..=0.3) * j;
         l.ambient *= 1.0 + rng.random_range(-0.25..=0.25) * j;
     }

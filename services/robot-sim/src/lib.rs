@@ -21,5 +21,4 @@ pub mod server;
 pub mod tasks;
 pub mod world;
 
-
-pub use server::{serve, ServerConfig};
+pub use server::{ServerConfig, serve};

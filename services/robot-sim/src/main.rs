@@ -9,7 +9,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use miles::robot::ImageEncoding;
 use miles_robot_sim::camera;
@@ -17,13 +17,17 @@ use miles_robot_sim::demo::run_demonstration;
 use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::tasks::TaskKind;
 use miles_robot_sim::world::RobotConfig;
-use miles_robot_sim::{serve, ServerConfig};
+use miles_robot_sim::{ServerConfig, serve};
 use tokio_util::sync::CancellationToken;
 
 mod bench;
 
 #[derive(Parser)]
-#[command(name = "miles-sim", version, about = "Simulated robot arm over gRPC (RobotControl + SimControl)")]
+#[command(
+    name = "miles-sim",
+    version,
+    about = "Simulated robot arm over gRPC (RobotControl + SimControl)"
+)]
 struct Cli {
     /// Address to serve on (port 0 picks a free port and prints it).
     #[arg(long, default_value = "127.0.0.1:50051")]
@@ -81,15 +85,17 @@ enum Command {
 
 fn task(name: &str) -> Result<TaskKind> {
     TaskKind::from_name(name).with_context(|| {
-        format!("unknown task {name:?}; known: {}", TaskKind::names().join(", "))
+        format!(
+            "unknown task {name:?}; known: {}",
+            TaskKind::names().join(", ")
+        )
     })
 }
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -142,7 +148,8 @@ fn main() -> Result<()> {
                 run_demonstration(&mut ep, 10.0, 64).map_err(anyhow::Error::msg)?;
             }
             let overview = ep.render_overview(640, 480, ImageEncoding::Png);
-            std::fs::write(&out, &overview.data).with_context(|| format!("writing {}", out.display()))?;
+            std::fs::write(&out, &overview.data)
+                .with_context(|| format!("writing {}", out.display()))?;
             let wrist = ep.capture(size, ImageEncoding::Png);
             let stem = out.file_stem().unwrap_or_default().to_string_lossy();
             let wrist_path = out.with_file_name(format!("{stem}_wrist.png"));
@@ -151,7 +158,12 @@ fn main() -> Result<()> {
             Ok(())
         }
         Some(Command::Demo { task: t, seed }) => {
-            let mut ep = Episode::reset(task(&t)?, seed, Variation::default(), RobotConfig::default());
+            let mut ep = Episode::reset(
+                task(&t)?,
+                seed,
+                Variation::default(),
+                RobotConfig::default(),
+            );
             let started = std::time::Instant::now();
             let frames = run_demonstration(&mut ep, 10.0, 128).map_err(anyhow::Error::msg)?;
             let gt = ep.ground_truth();

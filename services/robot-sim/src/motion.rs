@@ -7,7 +7,7 @@ use miles::se3::{self, Pose};
 use nalgebra::{Isometry3, Translation3, Vector3};
 use serde::Serialize;
 
-use crate::world::{Outcome, SimWorld, DT};
+use crate::world::{DT, Outcome, SimWorld};
 
 /// Parameters of an absolute move.
 #[derive(Debug, Clone, Copy)]
@@ -115,8 +115,17 @@ impl Motion {
         }
         world.robot.safety_stop = false;
         let start = Self::base_pose(world);
-        let travel = travel_time(&start, &spec.target, spec.max_linear_speed, spec.max_angular_speed);
-        let timeout = if spec.timeout_s > 0.0 { spec.timeout_s } else { travel + 3.0 };
+        let travel = travel_time(
+            &start,
+            &spec.target,
+            spec.max_linear_speed,
+            spec.max_angular_speed,
+        );
+        let timeout = if spec.timeout_s > 0.0 {
+            spec.timeout_s
+        } else {
+            travel + 3.0
+        };
         Self {
             kind: Kind::MoveTo,
             start,
@@ -133,7 +142,12 @@ impl Motion {
     }
 
     /// One relative action in the end-effector frame, spread over `duration` seconds.
-    pub fn action(world: &mut SimWorld, delta: &Pose, gripper: Option<Gripper>, duration: f64) -> Self {
+    pub fn action(
+        world: &mut SimWorld,
+        delta: &Pose,
+        gripper: Option<Gripper>,
+        duration: f64,
+    ) -> Self {
         if let Some(g) = gripper {
             world.robot.gripper.command = g;
         }
@@ -186,7 +200,9 @@ impl Motion {
         }
         let now = world.time_s;
         match self.kind {
-            Kind::Action => (now >= self.deadline - 1e-9).then(|| self.finish(world, Outcome::PeriodElapsed)),
+            Kind::Action => {
+                (now >= self.deadline - 1e-9).then(|| self.finish(world, Outcome::PeriodElapsed))
+            }
             Kind::MoveTo => {
                 if now < self.t0 + self.travel {
                     return None;
@@ -238,7 +254,8 @@ impl Motion {
 /// Sets the controller's setpoint to where the hand is now.
 pub fn hold_current_pose(world: &mut SimWorld) {
     let p = world.tcp_pose();
-    world.robot.setpoint = Isometry3::from_parts(Translation3::from(p.translation.vector), p.rotation);
+    world.robot.setpoint =
+        Isometry3::from_parts(Translation3::from(p.translation.vector), p.rotation);
     world.robot.setpoint_linvel = Vector3::zeros();
     world.robot.setpoint_angvel = Vector3::zeros();
 }

@@ -26,8 +26,8 @@ use crate::actor::{ImageSpec, SimError, SimHandle};
 use crate::camera::{DEFAULT_WRIST_SIZE, WRIST_SIZES};
 use crate::episode::Variation;
 use crate::motion::{MotionResult, MoveSpec};
-use crate::tasks::{TaskInfo, TaskKind, ALL_TASKS};
-use crate::world::{camera_in_ee, Outcome, RobotConfig};
+use crate::tasks::{ALL_TASKS, TaskInfo, TaskKind};
+use crate::world::{Outcome, RobotConfig, camera_in_ee};
 
 /// Largest message either side may send: a 224² RGB8 observation is 150 kB, a PNG overview a few MB.
 pub const MAX_MESSAGE_BYTES: usize = 32 * 1024 * 1024;
@@ -70,13 +70,20 @@ pub async fn serve(
     config: ServerConfig,
     shutdown: CancellationToken,
 ) -> Result<(), tonic::transport::Error> {
-    let handle = SimHandle::spawn(config.robot.clone(), config.task, config.seed, shutdown.clone());
+    let handle = SimHandle::spawn(
+        config.robot.clone(),
+        config.task,
+        config.seed,
+        shutdown.clone(),
+    );
     let svc = SimService {
         sim: handle,
         config: Arc::new(config.robot),
     };
     let (reporter, health) = tonic_health::server::health_reporter();
-    reporter.set_serving::<RobotControlServer<SimService>>().await;
+    reporter
+        .set_serving::<RobotControlServer<SimService>>()
+        .await;
     reporter.set_serving::<SimControlServer<SimService>>().await;
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(v1::FILE_DESCRIPTOR_SET)
@@ -103,8 +110,18 @@ pub async fn serve(
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown.cancelled_owned())
+        .serve_with_incoming_shutdown(incoming(listener), shutdown.cancelled_owned())
         .await
+}
+
+/// Accepted connections with Nagle's algorithm off: small replies must not wait for an ACK
+/// (with it on, a Capture round trip costs ~40 ms of delayed-ACK stall).
+fn incoming(listener: TcpListener) -> impl Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    TcpListenerStream::new(listener).map(|conn| {
+        let conn = conn?;
+        conn.set_nodelay(true)?;
+        Ok(conn)
+    })
 }
 
 #[derive(Clone)]
@@ -170,7 +187,10 @@ type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl RobotControl for SimService {
-    async fn get_info(&self, _: Request<v1::GetInfoRequest>) -> Result<Response<v1::RobotInfo>, Status> {
+    async fn get_info(
+        &self,
+        _: Request<v1::GetInfoRequest>,
+    ) -> Result<Response<v1::RobotInfo>, Status> {
         let c = &self.config;
         Ok(Response::new(v1::RobotInfo {
             name: "miles-sim (rapier3d free-flying Cartesian arm, two-finger gripper)".into(),
@@ -191,18 +211,27 @@ impl RobotControl for SimService {
         }))
     }
 
-    async fn get_state(&self, _: Request<v1::GetStateRequest>) -> Result<Response<v1::RobotState>, Status> {
+    async fn get_state(
+        &self,
+        _: Request<v1::GetStateRequest>,
+    ) -> Result<Response<v1::RobotState>, Status> {
         let s = self.sim.state().await.map_err(status)?;
         Ok(Response::new(state_to_pb(&s)))
     }
 
-    async fn capture(&self, req: Request<v1::CaptureRequest>) -> Result<Response<v1::Observation>, Status> {
+    async fn capture(
+        &self,
+        req: Request<v1::CaptureRequest>,
+    ) -> Result<Response<v1::Observation>, Status> {
         let img = image_spec(req.get_ref().image.as_ref())?;
         let o = self.sim.capture(img).await.map_err(status)?;
         Ok(Response::new(observation_to_pb(&o)))
     }
 
-    async fn move_to(&self, req: Request<v1::MoveToRequest>) -> Result<Response<v1::MoveToResponse>, Status> {
+    async fn move_to(
+        &self,
+        req: Request<v1::MoveToRequest>,
+    ) -> Result<Response<v1::MoveToResponse>, Status> {
         let r = req.get_ref();
         let c = &self.config;
         let target = pose_from_pb("target", r.target.as_ref()).map_err(invalid)?;
@@ -210,17 +239,40 @@ impl RobotControl for SimService {
         let spec = MoveSpec {
             target,
             gripper: gripper_from_pb("gripper", r.gripper).map_err(invalid)?,
-            position_tolerance_m: positive_or_default("position_tolerance_m", r.position_tolerance_m, c.position_tolerance_m, 0.1)?,
-            rotation_tolerance_rad: positive_or_default("rotation_tolerance_rad", r.rotation_tolerance_rad, c.rotation_tolerance_rad, 1.0)?,
+            position_tolerance_m: positive_or_default(
+                "position_tolerance_m",
+                r.position_tolerance_m,
+                c.position_tolerance_m,
+                0.1,
+            )?,
+            rotation_tolerance_rad: positive_or_default(
+                "rotation_tolerance_rad",
+                r.rotation_tolerance_rad,
+                c.rotation_tolerance_rad,
+                1.0,
+            )?,
             timeout_s: positive_or_default("timeout_s", r.timeout_s, 0.0, 600.0)?,
-            max_linear_speed: positive_or_default("max_linear_speed", r.max_linear_speed, c.default_linear_speed, 1.0)?,
-            max_angular_speed: positive_or_default("max_angular_speed", r.max_angular_speed, c.default_angular_speed, 3.0)?,
+            max_linear_speed: positive_or_default(
+                "max_linear_speed",
+                r.max_linear_speed,
+                c.default_linear_speed,
+                1.0,
+            )?,
+            max_angular_speed: positive_or_default(
+                "max_angular_speed",
+                r.max_angular_speed,
+                c.default_angular_speed,
+                3.0,
+            )?,
         };
         let (m, state) = self.sim.move_to(spec).await.map_err(status)?;
         Ok(Response::new(move_response(&m, &state)))
     }
 
-    async fn apply_action(&self, req: Request<v1::ApplyActionRequest>) -> Result<Response<v1::ApplyActionResponse>, Status> {
+    async fn apply_action(
+        &self,
+        req: Request<v1::ApplyActionRequest>,
+    ) -> Result<Response<v1::ApplyActionResponse>, Status> {
         let r = req.get_ref();
         let c = &self.config;
         let delta = pose_from_pb("delta", r.delta.as_ref()).map_err(invalid)?;
@@ -242,12 +294,20 @@ impl RobotControl for SimService {
         }
         let gripper = gripper_from_pb("gripper", r.gripper).map_err(invalid)?;
         let duration = positive_or_default("duration_s", r.duration_s, c.control_period_s, 2.0)?;
-        let observe = r.observe.as_ref().map(|o| image_spec(Some(o))).transpose()?;
+        let observe = r
+            .observe
+            .as_ref()
+            .map(|o| image_spec(Some(o)))
+            .transpose()?;
         // The target must stay in the workspace.
         let state = self.sim.state().await.map_err(status)?;
         let target = state.ee_pose * delta;
         validate::in_workspace("resulting target", &target, &c.workspace).map_err(invalid)?;
-        let reply = self.sim.action(delta, gripper, duration, observe).await.map_err(status)?;
+        let reply = self
+            .sim
+            .action(delta, gripper, duration, observe)
+            .await
+            .map_err(status)?;
         Ok(Response::new(v1::ApplyActionResponse {
             state: Some(state_to_pb(&reply.state)),
             outcome: outcome_to_pb(reply.result.outcome) as i32,
@@ -266,12 +326,18 @@ impl RobotControl for SimService {
         let r = req.get_ref();
         let rate = validate::in_range("rate_hz", r.rate_hz, 0.1, 60.0).map_err(invalid)?;
         let img = image_spec(r.image.as_ref())?;
-        let rx = self.sim.subscribe(rate, img, r.max_frames).map_err(status)?;
+        let rx = self
+            .sim
+            .subscribe(rate, img, r.max_frames)
+            .map_err(status)?;
         let stream = ReceiverStream::new(rx).map(|o| Ok(observation_to_pb(&o)));
         Ok(Response::new(Box::pin(stream)))
     }
 
-    async fn stop(&self, _: Request<v1::StopRequest>) -> Result<Response<v1::StopResponse>, Status> {
+    async fn stop(
+        &self,
+        _: Request<v1::StopRequest>,
+    ) -> Result<Response<v1::StopResponse>, Status> {
         let (interrupted, s) = self.sim.stop().await.map_err(status)?;
         Ok(Response::new(v1::StopResponse {
             state: Some(state_to_pb(&s)),
@@ -294,10 +360,14 @@ fn move_response(m: &MotionResult, s: &miles::RobotState) -> v1::MoveToResponse 
 }
 
 fn variation_from_pb(v: Option<&v1::Variation>) -> Result<Variation, Status> {
-    let Some(v) = v else { return Ok(Variation::default()) };
+    let Some(v) = v else {
+        return Ok(Variation::default());
+    };
     Ok(Variation {
-        lighting: validate::in_range("variation.lighting", v.lighting, 0.0, 1.0).map_err(invalid)?,
-        camera_noise: validate::in_range("variation.camera_noise", v.camera_noise, 0.0, 50.0).map_err(invalid)?,
+        lighting: validate::in_range("variation.lighting", v.lighting, 0.0, 1.0)
+            .map_err(invalid)?,
+        camera_noise: validate::in_range("variation.camera_noise", v.camera_noise, 0.0, 50.0)
+            .map_err(invalid)?,
         distractors: if v.distractors > 4 {
             return Err(Status::invalid_argument(format!(
                 "variation.distractors = {} is out of range: at most 4",
@@ -307,7 +377,8 @@ fn variation_from_pb(v: Option<&v1::Variation>) -> Result<Variation, Status> {
             v.distractors
         },
         shadows: v.shadows,
-        wrench_noise: validate::in_range("variation.wrench_noise", v.wrench_noise, 0.0, 10.0).map_err(invalid)?,
+        wrench_noise: validate::in_range("variation.wrench_noise", v.wrench_noise, 0.0, 10.0)
+            .map_err(invalid)?,
     })
 }
 
@@ -322,20 +393,33 @@ fn parse_task(name: &str) -> Result<TaskKind, Status> {
 
 #[tonic::async_trait]
 impl SimControl for SimService {
-    async fn list_tasks(&self, _: Request<v1::ListTasksRequest>) -> Result<Response<v1::ListTasksResponse>, Status> {
+    async fn list_tasks(
+        &self,
+        _: Request<v1::ListTasksRequest>,
+    ) -> Result<Response<v1::ListTasksResponse>, Status> {
         let tasks = tokio::task::spawn_blocking(|| {
-            ALL_TASKS.iter().map(|t| task_info_to_pb(&t.info(), *t)).collect()
+            ALL_TASKS
+                .iter()
+                .map(|t| task_info_to_pb(&t.info(), *t))
+                .collect()
         })
         .await
         .map_err(|e| Status::internal(e.to_string()))?;
         Ok(Response::new(v1::ListTasksResponse { tasks }))
     }
 
-    async fn reset(&self, req: Request<v1::ResetRequest>) -> Result<Response<v1::ResetResponse>, Status> {
+    async fn reset(
+        &self,
+        req: Request<v1::ResetRequest>,
+    ) -> Result<Response<v1::ResetResponse>, Status> {
         let r = req.get_ref();
         let task = parse_task(&r.task)?;
         let variation = variation_from_pb(r.variation.as_ref())?;
-        let (info, state) = self.sim.reset(task, r.seed, variation).await.map_err(status)?;
+        let (info, state) = self
+            .sim
+            .reset(task, r.seed, variation)
+            .await
+            .map_err(status)?;
         let info = tokio::task::spawn_blocking(move || task_info_to_pb(&info, task))
             .await
             .map_err(|e| Status::internal(e.to_string()))?;
@@ -366,7 +450,10 @@ impl SimControl for SimService {
         Ok(Response::new(Box::pin(stream)))
     }
 
-    async fn get_ground_truth(&self, _: Request<v1::GetGroundTruthRequest>) -> Result<Response<v1::GroundTruth>, Status> {
+    async fn get_ground_truth(
+        &self,
+        _: Request<v1::GetGroundTruthRequest>,
+    ) -> Result<Response<v1::GroundTruth>, Status> {
         let (task, seed, gt) = self.sim.ground_truth().await.map_err(status)?;
         Ok(Response::new(v1::GroundTruth {
             task: task.info().name.into(),
@@ -389,7 +476,10 @@ impl SimControl for SimService {
         }))
     }
 
-    async fn render_overview(&self, req: Request<v1::RenderOverviewRequest>) -> Result<Response<v1::Image>, Status> {
+    async fn render_overview(
+        &self,
+        req: Request<v1::RenderOverviewRequest>,
+    ) -> Result<Response<v1::Image>, Status> {
         let r = req.get_ref();
         let (w, h) = (
             if r.width == 0 { 640 } else { r.width },

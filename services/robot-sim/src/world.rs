@@ -12,7 +12,7 @@ use rand_distr::{Distribution, Normal};
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::{from_rpose, from_rvec, to_rpose, to_rvec, Cuboid};
+use crate::geometry::{Cuboid, from_rpose, from_rvec, to_rpose, to_rvec};
 
 /// Physics step, seconds.
 pub const DT: f64 = 1.0 / 240.0;
@@ -31,11 +31,20 @@ pub struct Material {
 pub enum Texture {
     Plain,
     /// Value noise of the given spatial frequency (1/m) and amplitude.
-    Noise { freq: f32, amp: f32 },
+    Noise {
+        freq: f32,
+        amp: f32,
+    },
     /// Checkerboard of the given cell size (m) and contrast.
-    Checker { cell: f32, amp: f32 },
+    Checker {
+        cell: f32,
+        amp: f32,
+    },
     /// Stripes along local x (wood grain), frequency (1/m) and amplitude.
-    Grain { freq: f32, amp: f32 },
+    Grain {
+        freq: f32,
+        amp: f32,
+    },
 }
 
 impl Material {
@@ -152,7 +161,11 @@ pub fn camera_in_ee() -> Pose {
 pub fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>, up: &Vector3<f64>) -> Pose {
     let z = (target - eye).normalize();
     let x = z.cross(up).normalize();
-    let x = if x.iter().all(|v| v.is_finite()) { x } else { Vector3::x() };
+    let x = if x.iter().all(|v| v.is_finite()) {
+        x
+    } else {
+        Vector3::x()
+    };
     let y = z.cross(&x);
     let m = nalgebra::Matrix3::from_columns(&[x, y, z]);
     let r = UnitQuaternion::from_matrix(&m);
@@ -466,11 +479,7 @@ impl SceneBuilder {
 
 /// Pose of a finger in the end-effector frame for a gripper opening `width`; `side` = ±1 (EE y).
 pub fn finger_pose(width: f64, side: f64) -> Pose {
-    Isometry3::translation(
-        0.0,
-        side * (width / 2.0 + FINGER_HALF[1]),
-        -FINGER_HALF[2],
-    )
+    Isometry3::translation(0.0, side * (width / 2.0 + FINGER_HALF[1]), -FINGER_HALF[2])
 }
 
 /// What one physics step measured.
@@ -604,9 +613,14 @@ impl SimWorld {
                             continue;
                         }
                         // Impulse on collider2 along +normal (normal points from 1 to 2).
-                        let imp = n * pt.data.impulse as f64 + from_rvec(pt.data.warmstart_tangent_world);
+                        let imp =
+                            n * pt.data.impulse as f64 + from_rvec(pt.data.warmstart_tangent_world);
                         let on_me = if hand_is_first { -imp } else { imp };
-                        let local = if hand_is_first { pt.local_p1 } else { pt.local_p2 };
+                        let local = if hand_is_first {
+                            pt.local_p1
+                        } else {
+                            pt.local_p2
+                        };
                         let p = from_rvec(me_pose.transform_point(local));
                         let f = on_me / DT;
                         force += f;
@@ -621,7 +635,9 @@ impl SimWorld {
             torque: r_inv * torque,
         };
         if self.wrench_noise > 0.0 {
-            let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ self.steps.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                self.seed ^ self.steps.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
             let n = Normal::new(0.0, self.wrench_noise).expect("finite std");
             for i in 0..3 {
                 w.force[i] += n.sample(&mut rng);
@@ -683,7 +699,11 @@ impl SimWorld {
                 .contact_pairs_with(finger)
                 .filter(|p| p.has_any_active_contact())
                 .filter_map(|p| {
-                    let other = if p.collider1 == finger { p.collider2 } else { p.collider1 };
+                    let other = if p.collider1 == finger {
+                        p.collider2
+                    } else {
+                        p.collider1
+                    };
                     self.phys.colliders[other].parent()
                 })
                 .filter(|b| self.phys.bodies[*b].is_dynamic() && *b != self.robot.hand)
@@ -721,7 +741,9 @@ impl SimWorld {
 
     /// Gives a held object its own body back, at the pose and velocity it has in the hand.
     pub fn release(&mut self) {
-        let Some(idx) = self.robot.gripper.held.take() else { return };
+        let Some(idx) = self.robot.gripper.held.take() else {
+            return;
+        };
         let body = self.objects[idx].body;
         let hand = self.robot.hand;
         let (v, w) = {
@@ -755,7 +777,9 @@ impl SimWorld {
 
     /// While held, the parked body follows the hand so that its pose stays the object's pose.
     fn sync_held_object(&mut self) {
-        let Some(idx) = self.robot.gripper.held else { return };
+        let Some(idx) = self.robot.gripper.held else {
+            return;
+        };
         let body = self.objects[idx].body;
         let pose = self.tcp_pose() * self.robot.gripper.held_in_tcp;
         self.phys.bodies[body].set_position(to_rpose(&pose), false);

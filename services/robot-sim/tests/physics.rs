@@ -5,8 +5,8 @@ use miles::robot::{Gripper, ImageEncoding};
 use miles::se3::{self, pose_from_xyz_rotvec};
 use miles_robot_sim::demo::run_demonstration;
 use miles_robot_sim::episode::{Episode, Variation};
-use miles_robot_sim::motion::{move_to, run_to_end, Motion, MoveSpec};
-use miles_robot_sim::tasks::{TaskKind, ALL_TASKS};
+use miles_robot_sim::motion::{Motion, MoveSpec, move_to, run_to_end};
+use miles_robot_sim::tasks::{ALL_TASKS, TaskKind};
 use miles_robot_sim::world::{Outcome, RobotConfig};
 use nalgebra::{Isometry3, Translation3, Vector3};
 
@@ -24,7 +24,10 @@ fn free_space_move_settles_within_tolerance() {
     let r = run_to_end(&mut ep.world, m);
     assert_eq!(r.outcome, Outcome::Settled, "{r:?}");
     let e = se3::pose_error(&ep.world.tcp_pose(), &target);
-    assert!(e.max_axis_m < 1e-3 && e.rotation_rad < 0.5f64.to_radians(), "{e:?}");
+    assert!(
+        e.max_axis_m < 1e-3 && e.rotation_rad < 0.5f64.to_radians(),
+        "{e:?}"
+    );
     assert!(r.peak_force_n < 1.0, "no contact in free space: {r:?}");
 }
 
@@ -32,19 +35,35 @@ fn free_space_move_settles_within_tolerance() {
 fn pressing_on_the_table_is_felt_by_the_wrist_sensor() {
     let mut ep = episode(TaskKind::OpenLid, 2);
     // Well away from the box: press the open fingertips 2 cm into the table.
-    let above = Isometry3::from_parts(Translation3::new(0.3, -0.25, 0.05), ep.world.tcp_pose().rotation);
+    let above = Isometry3::from_parts(
+        Translation3::new(0.3, -0.25, 0.05),
+        ep.world.tcp_pose().rotation,
+    );
     move_to(&mut ep.world, above, 0.15);
     let into = Isometry3::from_parts(Translation3::new(0.3, -0.25, -0.005), above.rotation);
     let r = move_to(&mut ep.world, into, 0.15);
-    assert_eq!(r.outcome, Outcome::Stalled, "the table stops the hand: {r:?}");
+    assert_eq!(
+        r.outcome,
+        Outcome::Stalled,
+        "the table stops the hand: {r:?}"
+    );
     assert!(!r.settled);
-    assert!(ep.world.tcp_pose().translation.z > -0.001, "fingers do not sink into the table");
+    assert!(
+        ep.world.tcp_pose().translation.z > -0.001,
+        "fingers do not sink into the table"
+    );
     // The controller pushes down with Kp * 5 mm = 10 N; the table pushes back up. In the tool
     // frame (z pointing down) that reaction is along -z.
     let w = ep.world.robot.wrench;
     let world_force = ep.world.tcp_pose().rotation * w.force;
-    assert!((world_force.z - 10.0).abs() < 2.0, "reaction {world_force:?}");
-    assert!(world_force.xy().norm() < 1.0, "no side force {world_force:?}");
+    assert!(
+        (world_force.z - 10.0).abs() < 2.0,
+        "reaction {world_force:?}"
+    );
+    assert!(
+        world_force.xy().norm() < 1.0,
+        "no side force {world_force:?}"
+    );
     assert!(w.force.z < -8.0, "tool-frame force {:?}", w.force);
 }
 
@@ -55,12 +74,24 @@ fn misaligned_insertion_is_unreachable() {
     let top = (port * ep.scene.feature).translation.vector;
     // 3 mm off in y: the connector lands on the port's face.
     let r0 = ep.world.tcp_pose().rotation;
-    let above = Isometry3::from_parts(Translation3::from(top + Vector3::new(0.0, 0.003, 0.025)), r0);
+    let above = Isometry3::from_parts(
+        Translation3::from(top + Vector3::new(0.0, 0.003, 0.025)),
+        r0,
+    );
     move_to(&mut ep.world, above, 0.15);
-    let inserted = Isometry3::from_parts(Translation3::from(top + Vector3::new(0.0, 0.003, 0.015 - 0.01)), r0);
+    let inserted = Isometry3::from_parts(
+        Translation3::from(top + Vector3::new(0.0, 0.003, 0.015 - 0.01)),
+        r0,
+    );
     let r = move_to(&mut ep.world, inserted, 0.02);
     assert!(!r.settled, "{r:?}");
-    assert!(matches!(r.outcome, Outcome::Stalled | Outcome::Timeout | Outcome::ForceLimit), "{r:?}");
+    assert!(
+        matches!(
+            r.outcome,
+            Outcome::Stalled | Outcome::Timeout | Outcome::ForceLimit
+        ),
+        "{r:?}"
+    );
     assert!(r.position_error_m > 0.005, "{r:?}");
     assert!(!ep.evaluate().success);
 }
@@ -76,10 +107,17 @@ fn every_demonstrator_succeeds() {
                 Ok(frames) => {
                     let gt = ep.ground_truth();
                     if !gt.evaluation.success {
-                        failures.push(format!("{name} seed {seed}: not solved ({:?}), {} frames", gt.evaluation, frames.len()));
+                        failures.push(format!(
+                            "{name} seed {seed}: not solved ({:?}), {} frames",
+                            gt.evaluation,
+                            frames.len()
+                        ));
                     }
                     if gt.disturbed {
-                        failures.push(format!("{name} seed {seed}: demo disturbed the scene: {}", gt.disturbance));
+                        failures.push(format!(
+                            "{name} seed {seed}: demo disturbed the scene: {}",
+                            gt.disturbance
+                        ));
                     }
                 }
                 Err(e) => failures.push(format!("{name} seed {seed}: {e}")),
@@ -95,7 +133,12 @@ fn same_seed_same_commands_same_observations() {
         let mut ep = Episode::reset(
             TaskKind::KeyInsertTwist,
             11,
-            Variation { camera_noise: 3.0, lighting: 0.5, wrench_noise: 0.1, ..Default::default() },
+            Variation {
+                camera_noise: 3.0,
+                lighting: 0.5,
+                wrench_noise: 0.1,
+                ..Default::default()
+            },
             RobotConfig::default(),
         );
         let mut digest = Vec::new();
@@ -119,5 +162,7 @@ fn same_seed_same_commands_same_observations() {
 
 fn hash(b: &[u8]) -> u64 {
     // FNV-1a: stable across runs and platforms.
-    b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x100_0000_01b3))
+    b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| {
+        (h ^ x as u64).wrapping_mul(0x100_0000_01b3)
+    })
 }

@@ -5,10 +5,8 @@ use miles::se3::Pose;
 use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 use rand_chacha::ChaCha8Rng;
 
-use super::{
-    add_fragile, down, randomised, relative_yaw, yaw_of, DemoStep, Evaluation, TaskScene,
-};
-use crate::geometry::{plate_with_holes, Rect};
+use super::{DemoStep, Evaluation, TaskScene, add_fragile, down, randomised, relative_yaw, yaw_of};
+use crate::geometry::{Rect, plate_with_holes};
 use crate::world::{BodyKind, Material, Part, Role, SceneBuilder, SimWorld};
 
 const PLASTIC_GREY: Material = Material::noisy(0.35, 0.37, 0.40, 150.0, 0.1);
@@ -37,8 +35,19 @@ fn start_over(fixture: &Pose, feature_top: f64, tip: f64) -> Pose {
 pub fn usb(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     let port_pose = randomised(rng, 0.5, 0.0, 0.0);
     let top = 0.045;
-    let mut parts = vec![Part::cuboid([0.0, 0.0, 0.015], [0.03, 0.025, 0.015], PLASTIC_GREY)];
-    parts.extend(holed(0.02, 0.015, 0.03, 0.015, &[Rect::new(0.0, 0.0, 0.0064, 0.00265)], PORT_BLACK));
+    let mut parts = vec![Part::cuboid(
+        [0.0, 0.0, 0.015],
+        [0.03, 0.025, 0.015],
+        PLASTIC_GREY,
+    )];
+    parts.extend(holed(
+        0.02,
+        0.015,
+        0.03,
+        0.015,
+        &[Rect::new(0.0, 0.0, 0.0064, 0.00265)],
+        PORT_BLACK,
+    ));
     let port = b.add_object("usb_port", Role::Fixture, BodyKind::Fixed, port_pose, parts);
     let tip = 0.015;
     let start = start_over(&port_pose, top, tip);
@@ -76,17 +85,31 @@ pub fn plug(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
         .iter()
         .map(|&(x, y, hx, hy)| Rect::new(x, y, hx + 0.0005, hy + 0.0005))
         .collect();
-    let mut parts = vec![Part::cuboid([0.0, 0.0, 0.015], [0.035, 0.035, 0.015], PLASTIC_GREY)];
+    let mut parts = vec![Part::cuboid(
+        [0.0, 0.0, 0.015],
+        [0.035, 0.035, 0.015],
+        PLASTIC_GREY,
+    )];
     parts.extend(holed(0.028, 0.028, 0.03, 0.018, &holes, WHITE));
     let socket = b.add_object("socket", Role::Fixture, BodyKind::Fixed, socket_pose, parts);
     let tip = 0.014;
     let start = start_over(&socket_pose, top, tip);
     // The tool frame is the end-effector frame: its y axis is the socket's -y.
-    let mut plug_parts = vec![Part::cuboid([0.0, 0.0, -0.012], [0.02, 0.015, 0.012], WHITE)];
+    let mut plug_parts = vec![Part::cuboid(
+        [0.0, 0.0, -0.012],
+        [0.02, 0.015, 0.012],
+        WHITE,
+    )];
     for &(x, y, hx, hy) in &pins {
         plug_parts.push(Part::cuboid([x, -y, 0.007], [hx, hy, 0.007], BRASS));
     }
-    let plug = b.add_object("plug", Role::Task, BodyKind::Dynamic { mass: 0.05 }, start, plug_parts);
+    let plug = b.add_object(
+        "plug",
+        Role::Task,
+        BodyKind::Dynamic { mass: 0.05 },
+        start,
+        plug_parts,
+    );
     let bottle = add_fragile(b, &socket_pose, [0.02, 0.095]);
     TaskScene {
         start,
@@ -108,18 +131,58 @@ struct Rotor {
     mass: f64,
 }
 
-fn add_rotor(b: &mut SceneBuilder, base_pose: &Pose, base_parts: Vec<Part>, r: &Rotor, names: [&str; 2]) -> (usize, usize, f64) {
-    let base = b.add_object(names[0], Role::Fixture, BodyKind::Fixed, *base_pose, base_parts);
+fn add_rotor(
+    b: &mut SceneBuilder,
+    base_pose: &Pose,
+    base_parts: Vec<Part>,
+    r: &Rotor,
+    names: [&str; 2],
+) -> (usize, usize, f64) {
+    let base = b.add_object(
+        names[0],
+        Role::Fixture,
+        BodyKind::Fixed,
+        *base_pose,
+        base_parts,
+    );
     let floor = 0.002;
-    let mut parts = vec![Part::cuboid([0.0, 0.0, floor / 2.0], [r.outer, r.outer, floor / 2.0], BRASS)];
-    parts.extend(holed(r.outer, r.outer, floor, r.slot_depth, &[r.slot], BRASS));
+    let mut parts = vec![Part::cuboid(
+        [0.0, 0.0, floor / 2.0],
+        [r.outer, r.outer, floor / 2.0],
+        BRASS,
+    )];
+    parts.extend(holed(
+        r.outer,
+        r.outer,
+        floor,
+        r.slot_depth,
+        &[r.slot],
+        BRASS,
+    ));
     let top = floor + r.slot_depth;
     // A red index mark shows how far the rotor has turned.
-    parts.push(Part::cuboid([r.outer * 0.7, r.outer * 0.7, top + 0.0005], [0.002, 0.002, 0.0005], Material::plain(0.85, 0.1, 0.1)));
+    parts.push(Part::cuboid(
+        [r.outer * 0.7, r.outer * 0.7, top + 0.0005],
+        [0.002, 0.002, 0.0005],
+        Material::plain(0.85, 0.1, 0.1),
+    ));
     let rotor_pose = base_pose * Isometry3::translation(0.0, 0.0, r.base_height);
-    let rotor = b.add_object(names[1], Role::Task, BodyKind::Dynamic { mass: r.mass }, rotor_pose, parts);
+    let rotor = b.add_object(
+        names[1],
+        Role::Task,
+        BodyKind::Dynamic { mass: r.mass },
+        rotor_pose,
+        parts,
+    );
     let lim = 100f64.to_radians();
-    b.add_revolute(base, rotor, [0.0, 0.0, r.base_height], r.stiffness, r.stiffness * 0.1, [-lim, lim]);
+    b.add_revolute(
+        base,
+        rotor,
+        [0.0, 0.0, r.base_height],
+        r.stiffness,
+        r.stiffness * 0.1,
+        [-lim, lim],
+    );
     (base, rotor, top)
 }
 
@@ -133,8 +196,13 @@ pub fn key(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
         stiffness: 0.08,
         mass: 0.05,
     };
-    let base_parts = vec![Part::cuboid([0.0, 0.0, 0.02], [0.03, 0.03, 0.02], PLASTIC_GREY)];
-    let (base, rotor_obj, top) = add_rotor(b, &base_pose, base_parts, &rotor, ["lock", "lock_cylinder"]);
+    let base_parts = vec![Part::cuboid(
+        [0.0, 0.0, 0.02],
+        [0.03, 0.03, 0.02],
+        PLASTIC_GREY,
+    )];
+    let (base, rotor_obj, top) =
+        add_rotor(b, &base_pose, base_parts, &rotor, ["lock", "lock_cylinder"]);
     let tip = 0.015;
     let start = start_over(&base_pose, rotor.base_height + top, tip);
     let key = b.add_object(
@@ -168,8 +236,13 @@ pub fn screwdriver(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
         stiffness: 0.06,
         mass: 0.02,
     };
-    let base_parts = vec![Part::cuboid([0.0, 0.0, 0.02], [0.04, 0.04, 0.02], super::WOOD)];
-    let (base, rotor_obj, top) = add_rotor(b, &base_pose, base_parts, &rotor, ["wood_block", "screw"]);
+    let base_parts = vec![Part::cuboid(
+        [0.0, 0.0, 0.02],
+        [0.04, 0.04, 0.02],
+        super::WOOD,
+    )];
+    let (base, rotor_obj, top) =
+        add_rotor(b, &base_pose, base_parts, &rotor, ["wood_block", "screw"]);
     let tip = 0.042;
     let start = start_over(&base_pose, rotor.base_height + top, tip);
     let tool = b.add_object(
@@ -178,7 +251,11 @@ pub fn screwdriver(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
         BodyKind::Dynamic { mass: 0.04 },
         start,
         vec![
-            Part::cuboid([0.0, 0.0, -0.015], [0.007, 0.007, 0.02], Material::noisy(0.85, 0.2, 0.1, 80.0, 0.1)),
+            Part::cuboid(
+                [0.0, 0.0, -0.015],
+                [0.007, 0.007, 0.02],
+                Material::noisy(0.85, 0.2, 0.1, 80.0, 0.1),
+            ),
             Part::cylinder_z([0.0, 0.0, 0.02], 0.0025, 0.015, METAL),
             Part::cuboid([0.0, 0.0, 0.0385], [0.006, 0.0006, 0.0035], METAL),
         ],
@@ -269,7 +346,8 @@ pub fn evaluate_twist(scene: &TaskScene, world: &SimWorld) -> Evaluation {
     let turned = angle.to_degrees() >= 80.0;
     Evaluation {
         success: inserted && turned,
-        progress: 0.5 * (depth / scene.depth).clamp(0.0, 1.0) + 0.5 * (angle / std::f64::consts::FRAC_PI_2).clamp(0.0, 1.0),
+        progress: 0.5 * (depth / scene.depth).clamp(0.0, 1.0)
+            + 0.5 * (angle / std::f64::consts::FRAC_PI_2).clamp(0.0, 1.0),
         stage: u32::from(inserted),
     }
 }

@@ -126,7 +126,12 @@ impl TaskKind {
             TaskKind::StackBlocks => base(
                 "stack_blocks",
                 "Multi-stage: stack the green block on the blue one, then the red block on the green one.",
-                &["grasp green", "place on blue", "grasp red", "place on green"],
+                &[
+                    "grasp green",
+                    "place on blue",
+                    "grasp red",
+                    "place on green",
+                ],
                 500,
                 false,
             ),
@@ -151,8 +156,12 @@ impl TaskKind {
     /// The demonstration, scripted from the current ground truth.
     pub fn demonstration(self, scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
         match self {
-            TaskKind::UsbInsertion | TaskKind::PlugInSocket => insertion::insert_script(scene, world),
-            TaskKind::KeyInsertTwist | TaskKind::Screwdriver => insertion::twist_script(scene, world),
+            TaskKind::UsbInsertion | TaskKind::PlugInSocket => {
+                insertion::insert_script(scene, world)
+            }
+            TaskKind::KeyInsertTwist | TaskKind::Screwdriver => {
+                insertion::twist_script(scene, world)
+            }
             TaskKind::OpenLid => pick::open_lid_script(scene, world),
             TaskKind::BreadInToaster => pick::bread_script(scene, world),
             TaskKind::PickAndPlace => pick::pick_and_place_script(scene, world),
@@ -163,8 +172,12 @@ impl TaskKind {
     /// Success, progress in [0, 1] and the stage the task is in.
     pub fn evaluate(self, scene: &TaskScene, world: &SimWorld) -> Evaluation {
         match self {
-            TaskKind::UsbInsertion | TaskKind::PlugInSocket => insertion::evaluate_insert(scene, world),
-            TaskKind::KeyInsertTwist | TaskKind::Screwdriver => insertion::evaluate_twist(scene, world),
+            TaskKind::UsbInsertion | TaskKind::PlugInSocket => {
+                insertion::evaluate_insert(scene, world)
+            }
+            TaskKind::KeyInsertTwist | TaskKind::Screwdriver => {
+                insertion::evaluate_twist(scene, world)
+            }
             TaskKind::OpenLid => pick::evaluate_lid(scene, world),
             TaskKind::BreadInToaster => pick::evaluate_bread(scene, world),
             TaskKind::PickAndPlace => pick::evaluate_pick_and_place(scene, world),
@@ -202,11 +215,20 @@ pub enum DemoStep {
     /// The interaction of stage `n` starts here (its bottleneck pose).
     Stage(u32),
     /// Move the tool centre point to a pose at a speed (m/s).
-    Move { pose: Pose, speed: f64 },
+    Move {
+        pose: Pose,
+        speed: f64,
+    },
     /// Move so that the held object reaches this pose.
-    MoveHeld { object_pose: Pose, speed: f64 },
+    MoveHeld {
+        object_pose: Pose,
+        speed: f64,
+    },
     /// Twist about the tool's own z axis by an angle (rad), in place.
-    Twist { angle: f64, speed: f64 },
+    Twist {
+        angle: f64,
+        speed: f64,
+    },
     /// Move straight up by this much (m), keeping orientation.
     Lift(f64),
     Gripper(Gripper),
@@ -253,7 +275,10 @@ pub fn tcp_over(object: &Pose, local: Vector3<f64>, height: f64) -> Pose {
 
 pub const WOOD: Material = Material {
     color: [0.62, 0.47, 0.33],
-    texture: Texture::Grain { freq: 140.0, amp: 0.07 },
+    texture: Texture::Grain {
+        freq: 140.0,
+        amp: 0.07,
+    },
 };
 
 fn add_table(b: &mut SceneBuilder) {
@@ -275,8 +300,18 @@ pub fn add_fragile(b: &mut SceneBuilder, near: &Pose, local_xy: [f64; 2]) -> usi
         BodyKind::Dynamic { mass: 0.04 },
         Isometry3::translation(p.x, p.y, 0.0),
         vec![
-            Part::cylinder_z([0.0, 0.0, 0.05], 0.014, 0.05, Material::noisy(0.15, 0.55, 0.3, 90.0, 0.15)),
-            Part::cylinder_z([0.0, 0.0, 0.11], 0.007, 0.01, Material::plain(0.9, 0.9, 0.85)),
+            Part::cylinder_z(
+                [0.0, 0.0, 0.05],
+                0.014,
+                0.05,
+                Material::noisy(0.15, 0.55, 0.3, 90.0, 0.15),
+            ),
+            Part::cylinder_z(
+                [0.0, 0.0, 0.11],
+                0.007,
+                0.01,
+                Material::plain(0.9, 0.9, 0.85),
+            ),
         ],
     )
 }
@@ -301,7 +336,11 @@ pub fn add_distractors(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, around: &Pose
         let part = if rng.random_bool(0.5) {
             Part::cuboid(
                 [0.0, 0.0, h],
-                [rng.random_range(0.012..0.03), rng.random_range(0.012..0.03), h],
+                [
+                    rng.random_range(0.012..0.03),
+                    rng.random_range(0.012..0.03),
+                    h,
+                ],
                 mat,
             )
         } else {

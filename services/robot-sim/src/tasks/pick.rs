@@ -7,8 +7,8 @@ use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{add_fragile, randomised, tcp_over, yaw_of, DemoStep, Evaluation, TaskScene};
-use crate::geometry::{plate_with_holes, Rect};
+use super::{DemoStep, Evaluation, TaskScene, add_fragile, randomised, tcp_over, yaw_of};
+use crate::geometry::{Rect, plate_with_holes};
 use crate::world::{BodyKind, Material, Part, Role, SceneBuilder, SimWorld};
 
 const BOX_TEAL: Material = Material::noisy(0.15, 0.5, 0.55, 90.0, 0.1);
@@ -35,7 +35,10 @@ fn lifted(p: &Pose, dz: f64) -> Pose {
 
 /// A pose of a held object: position `at` (its frame origin, world), upright with yaw.
 fn object_at(at: Vector3<f64>, yaw: f64) -> Pose {
-    Isometry3::from_parts(Translation3::from(at), nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw))
+    Isometry3::from_parts(
+        Translation3::from(at),
+        nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+    )
 }
 
 /// Grasp an object of height `h` (frame at its bottom centre) at `grip_below_top` under its top.
@@ -43,8 +46,14 @@ fn grasp_steps(obj: &Pose, h: f64, grip_below_top: f64, stage: u32) -> Vec<DemoS
     let at = tcp_over(obj, Vector3::zeros(), h - grip_below_top);
     vec![
         DemoStep::Stage(stage),
-        DemoStep::Move { pose: lifted(&at, 0.05), speed: 0.08 },
-        DemoStep::Move { pose: at, speed: 0.03 },
+        DemoStep::Move {
+            pose: lifted(&at, 0.05),
+            speed: 0.08,
+        },
+        DemoStep::Move {
+            pose: at,
+            speed: 0.03,
+        },
         DemoStep::Gripper(Gripper::Close),
         DemoStep::Wait(0.2),
     ]
@@ -58,8 +67,14 @@ fn place_steps(goal: &Pose, approach: f64, stage: u32) -> Vec<DemoStep> {
     );
     vec![
         DemoStep::Stage(stage),
-        DemoStep::MoveHeld { object_pose: above, speed: 0.08 },
-        DemoStep::MoveHeld { object_pose: *goal, speed: 0.025 },
+        DemoStep::MoveHeld {
+            object_pose: above,
+            speed: 0.08,
+        },
+        DemoStep::MoveHeld {
+            object_pose: *goal,
+            speed: 0.025,
+        },
         DemoStep::Gripper(Gripper::Open),
         DemoStep::Wait(0.3),
         DemoStep::Lift(0.06),
@@ -107,12 +122,21 @@ pub fn open_lid_script(scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
     let at = tcp_over(&lid, Vector3::zeros(), 0.014);
     vec![
         DemoStep::Stage(0),
-        DemoStep::Move { pose: lifted(&at, 0.04), speed: 0.08 },
-        DemoStep::Move { pose: at, speed: 0.025 },
+        DemoStep::Move {
+            pose: lifted(&at, 0.04),
+            speed: 0.08,
+        },
+        DemoStep::Move {
+            pose: at,
+            speed: 0.025,
+        },
         DemoStep::Gripper(Gripper::Close),
         DemoStep::Wait(0.2),
         DemoStep::Stage(1),
-        DemoStep::Move { pose: lifted(&at, 0.10), speed: 0.05 },
+        DemoStep::Move {
+            pose: lifted(&at, 0.10),
+            speed: 0.05,
+        },
         DemoStep::Wait(0.3),
     ]
 }
@@ -137,7 +161,13 @@ pub fn bread(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
             .iter()
             .map(|c| Part::from_cuboid(c, CHROME)),
     );
-    let toaster = b.add_object("toaster", Role::Fixture, BodyKind::Fixed, toaster_pose, parts);
+    let toaster = b.add_object(
+        "toaster",
+        Role::Fixture,
+        BodyKind::Fixed,
+        toaster_pose,
+        parts,
+    );
     let offset = Point3::new(
         rng.random_range(-0.01..=0.01),
         -0.16 + rng.random_range(-0.01..=0.01),
@@ -199,7 +229,13 @@ pub fn evaluate_bread(scene: &TaskScene, world: &SimWorld) -> Evaluation {
 pub fn pick_and_place(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     let cube_pose = randomised(rng, 0.45, -0.08, 0.0);
     let tray_pose = randomised(rng, 0.52, 0.10, 0.0);
-    let c = b.add_object("red_cube", Role::Task, BodyKind::Dynamic { mass: 0.08 }, cube_pose, cube(0.02, RED));
+    let c = b.add_object(
+        "red_cube",
+        Role::Task,
+        BodyKind::Dynamic { mass: 0.08 },
+        cube_pose,
+        cube(0.02, RED),
+    );
     let mut parts = vec![Part::cuboid([0.0, 0.0, 0.0025], [0.07, 0.07, 0.0025], TRAY)];
     parts.extend(
         plate_with_holes(0.07, 0.07, 0.005, 0.025, &[Rect::new(0.0, 0.0, 0.05, 0.05)])
@@ -225,7 +261,10 @@ pub fn pick_and_place_script(scene: &TaskScene, world: &SimWorld) -> Vec<DemoSte
     let mut steps = grasp_steps(&cube, 0.04, 0.015, 0);
     steps.push(DemoStep::Lift(0.08));
     let floor = tray * scene.feature;
-    let goal = object_at(floor.translation.vector + Vector3::new(0.0, 0.0, 0.006), yaw_of(&tray));
+    let goal = object_at(
+        floor.translation.vector + Vector3::new(0.0, 0.0, 0.006),
+        yaw_of(&tray),
+    );
     steps.extend(place_steps(&goal, 0.07, 1));
     steps
 }
@@ -238,7 +277,13 @@ pub fn evaluate_pick_and_place(scene: &TaskScene, world: &SimWorld) -> Evaluatio
     let held = world.robot.gripper.held == Some(scene.parts[0]);
     Evaluation {
         success: inside && !held,
-        progress: if inside { 1.0 } else if held { 0.5 } else { 0.0 },
+        progress: if inside {
+            1.0
+        } else if held {
+            0.5
+        } else {
+            0.0
+        },
         stage: u32::from(held || inside),
     }
 }
@@ -246,14 +291,40 @@ pub fn evaluate_pick_and_place(scene: &TaskScene, world: &SimWorld) -> Evaluatio
 pub fn stack(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     let blue_pose = randomised(rng, 0.52, 0.0, 0.0);
     let place = |rng: &mut ChaCha8Rng, dx: f64, dy: f64| {
-        let p = blue_pose * Point3::new(dx + rng.random_range(-0.01..=0.01), dy + rng.random_range(-0.01..=0.01), 0.0);
-        object_at(Vector3::new(p.x, p.y, 0.0), yaw_of(&blue_pose) + rng.random_range(-0.1..=0.1))
+        let p = blue_pose
+            * Point3::new(
+                dx + rng.random_range(-0.01..=0.01),
+                dy + rng.random_range(-0.01..=0.01),
+                0.0,
+            );
+        object_at(
+            Vector3::new(p.x, p.y, 0.0),
+            yaw_of(&blue_pose) + rng.random_range(-0.1..=0.1),
+        )
     };
     let green_pose = place(rng, -0.08, -0.09);
     let red_pose = place(rng, 0.06, -0.10);
-    let blue = b.add_object("blue_block", Role::Task, BodyKind::Dynamic { mass: 0.3 }, blue_pose, cube(0.025, BLUE));
-    let green = b.add_object("green_block", Role::Task, BodyKind::Dynamic { mass: 0.08 }, green_pose, cube(0.02, GREEN));
-    let red = b.add_object("red_block", Role::Task, BodyKind::Dynamic { mass: 0.06 }, red_pose, cube(0.0175, RED));
+    let blue = b.add_object(
+        "blue_block",
+        Role::Task,
+        BodyKind::Dynamic { mass: 0.3 },
+        blue_pose,
+        cube(0.025, BLUE),
+    );
+    let green = b.add_object(
+        "green_block",
+        Role::Task,
+        BodyKind::Dynamic { mass: 0.08 },
+        green_pose,
+        cube(0.02, GREEN),
+    );
+    let red = b.add_object(
+        "red_block",
+        Role::Task,
+        BodyKind::Dynamic { mass: 0.06 },
+        red_pose,
+        cube(0.0175, RED),
+    );
     let bottle = add_fragile(b, &blue_pose, [0.02, 0.11]);
     let start = tcp_over(&green_pose, Vector3::new(-0.02, 0.01, 0.0), 0.12);
     TaskScene {
@@ -273,11 +344,17 @@ pub fn stack_script(scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
     let yaw = yaw_of(&blue);
     let mut steps = grasp_steps(&green, 0.04, 0.015, 0);
     steps.push(DemoStep::Lift(0.08));
-    let on_blue = object_at(blue.translation.vector + Vector3::new(0.0, 0.0, 0.05 + 0.003), yaw);
+    let on_blue = object_at(
+        blue.translation.vector + Vector3::new(0.0, 0.0, 0.05 + 0.003),
+        yaw,
+    );
     steps.extend(place_steps(&on_blue, 0.05, 1));
     steps.extend(grasp_steps(&red, 0.035, 0.012, 2));
     steps.push(DemoStep::Lift(0.1));
-    let on_green = object_at(blue.translation.vector + Vector3::new(0.0, 0.0, 0.09 + 0.003), yaw);
+    let on_green = object_at(
+        blue.translation.vector + Vector3::new(0.0, 0.0, 0.09 + 0.003),
+        yaw,
+    );
     steps.extend(place_steps(&on_green, 0.05, 3));
     steps
 }
