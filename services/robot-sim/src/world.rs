@@ -316,6 +316,10 @@ impl SceneBuilder {
         // Millimetre-scale clearances: allow at most 0.25 mm penetration, predict 1 mm ahead.
         ip.length_unit = 0.05;
         ip.num_solver_iterations = 8;
+        // Stiffer contacts than rapier's defaults (30 / 60 Hz): a light rotor pushed by a 2 mm
+        // key blade otherwise lets the blade sink 2 mm into the slot wall and turns 25° short.
+        ip.contact_softness.natural_frequency = 120.0;
+        ip.static_contact_softness.natural_frequency = 240.0;
         Self {
             phys,
             objects: Vec::new(),
@@ -395,6 +399,8 @@ impl SceneBuilder {
             ))
             .local_anchor2(Vector::ZERO)
             .limits([limits[0] as f32, limits[1] as f32])
+            // Force-based: the spring's torque is `stiffness` Nm/rad whatever the rotor's inertia.
+            .motor_model(MotorModel::ForceBased)
             .motor_position(0.0, stiffness as f32, damping as f32)
             .contacts_enabled(false);
         let (ba, bb) = (self.objects[a].body, self.objects[b].body);
@@ -482,6 +488,15 @@ pub fn finger_pose(width: f64, side: f64) -> Pose {
     Isometry3::translation(0.0, side * (width / 2.0 + FINGER_HALF[1]), -FINGER_HALF[2])
 }
 
+/// The hand's velocities before a step and the wrench the controller applied during it.
+#[derive(Debug, Clone, Copy)]
+struct Momentum {
+    linvel: Vector3<f64>,
+    angvel: Vector3<f64>,
+    force: Vector3<f64>,
+    torque_about_com: Vector3<f64>,
+}
+
 /// What one physics step measured.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct StepReport {
@@ -545,16 +560,17 @@ impl SimWorld {
     /// with the hand.
     pub fn step(&mut self) -> StepReport {
         self.step_gripper();
-        self.apply_controller();
+        let before = self.apply_controller();
         self.phys.step();
         self.sync_held_object();
         self.time_s += DT;
         self.steps += 1;
-        self.measure_wrench()
+        self.measure_wrench(&before)
     }
 
     /// The impedance law: F = Kp (x* - x) + Kd (v* - v), saturated, applied at the TCP.
-    fn apply_controller(&mut self) {
+    /// Returns the hand's momentum state and the applied wrench, for the sensor.
+    fn apply_controller(&mut self) -> Momentum {
         let cfg = &self.config;
         let m = cfg.hand_mass + self.held_mass();
         let kd = 2.0 * cfg.damping_ratio * (cfg.kp_linear * m).sqrt();
@@ -578,6 +594,13 @@ impl SimWorld {
         let tcp = rb.position().translation;
         rb.add_force_at_point(to_rvec(&f), tcp, true);
         rb.add_torque(to_rvec(&t), true);
+        let com = from_rvec(rb.mass_properties().world_com);
+        Momentum {
+            linvel: from_rvec(rb.linvel()),
+            angvel: from_rvec(rb.angvel()),
+            force: f,
+            torque_about_com: t + (from_rvec(tcp) - com).cross(&f),
+        }
     }
 
     fn held_mass(&self) -> f64 {
@@ -588,49 +611,35 @@ impl SimWorld {
             .unwrap_or(0.0)
     }
 
-    /// Sums the contact impulses on every collider attached to the hand (palm, fingers, held
-    /// object) into a wrench about the TCP, in the end-effector frame.
-    fn measure_wrench(&mut self) -> StepReport {
+    /// The external wrench on the hand from its change of momentum over the step, minus what
+    /// the controller applied: `F_ext = m Δv/Δt − F_ctrl`, `τ_ext = I Δω/Δt − τ_ctrl`. This is
+    /// what a torque-sensing arm (e.g. a Franka's `O_F_ext_hat_K`) estimates from its model, and it
+    /// includes every contact of the palm, fingers and held object, friction too. Expressed about
+    /// the tool centre point, in the end-effector frame, payload-compensated.
+    fn measure_wrench(&mut self, before: &Momentum) -> StepReport {
+        let rb = &self.phys.bodies[self.robot.hand];
+        let mprops = rb.mass_properties();
+        let m = rb.mass() as f64;
+        let com = from_rvec(mprops.world_com);
+        let i = mprops.effective_angular_inertia();
+        let inertia = nalgebra::Matrix3::new(
+            i.m11 as f64,
+            i.m12 as f64,
+            i.m13 as f64,
+            i.m12 as f64,
+            i.m22 as f64,
+            i.m23 as f64,
+            i.m13 as f64,
+            i.m23 as f64,
+            i.m33 as f64,
+        );
+        let (v, w) = (from_rvec(rb.linvel()), from_rvec(rb.angvel()));
+        let force = m * (v - before.linvel) / DT - before.force;
+        let torque_com = inertia * (w - before.angvel) / DT - before.torque_about_com;
         let tcp = self.tcp_pose();
-        let tcp_p = tcp.translation.vector;
-        let mut force = Vector3::zeros();
-        let mut torque = Vector3::zeros();
-        let hand = &self.phys.bodies[self.robot.hand];
-        for &ch in hand.colliders() {
-            for pair in self.phys.narrow_phase.contact_pairs_with(ch) {
-                let Some(rigid) = pair.rigid() else { continue };
-                let hand_is_first = pair.collider1 == ch;
-                let (me, _) = if hand_is_first {
-                    (pair.collider1, pair.collider2)
-                } else {
-                    (pair.collider2, pair.collider1)
-                };
-                let me_pose = *self.phys.colliders[me].position();
-                for m in rigid.solver_manifolds() {
-                    let n = from_rvec(m.data.normal);
-                    for pt in &m.points {
-                        if pt.data.impulse == 0.0 {
-                            continue;
-                        }
-                        // Impulse on collider2 along +normal (normal points from 1 to 2).
-                        let imp =
-                            n * pt.data.impulse as f64 + from_rvec(pt.data.warmstart_tangent_world);
-                        let on_me = if hand_is_first { -imp } else { imp };
-                        let local = if hand_is_first {
-                            pt.local_p1
-                        } else {
-                            pt.local_p2
-                        };
-                        let p = from_rvec(me_pose.transform_point(local));
-                        let f = on_me / DT;
-                        force += f;
-                        torque += (p - tcp_p).cross(&f);
-                    }
-                }
-            }
-        }
+        let torque = torque_com + (com - tcp.translation.vector).cross(&force);
         let r_inv = tcp.rotation.inverse();
-        let mut w = Wrench {
+        let mut wrench = Wrench {
             force: r_inv * force,
             torque: r_inv * torque,
         };
@@ -639,12 +648,12 @@ impl SimWorld {
                 self.seed ^ self.steps.wrapping_mul(0x9E37_79B9_7F4A_7C15),
             );
             let n = Normal::new(0.0, self.wrench_noise).expect("finite std");
-            for i in 0..3 {
-                w.force[i] += n.sample(&mut rng);
-                w.torque[i] += n.sample(&mut rng) * 0.1;
+            for k in 0..3 {
+                wrench.force[k] += n.sample(&mut rng);
+                wrench.torque[k] += n.sample(&mut rng) * 0.1;
             }
         }
-        self.robot.wrench = w;
+        self.robot.wrench = wrench;
         StepReport {
             force_n: force.norm(),
             torque_nm: torque.norm(),

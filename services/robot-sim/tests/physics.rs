@@ -166,3 +166,59 @@ fn hash(b: &[u8]) -> u64 {
         (h ^ x as u64).wrapping_mul(0x100_0000_01b3)
     })
 }
+
+#[test]
+fn friction_while_dragging_opposes_the_motion() {
+    let mut ep = episode(TaskKind::OpenLid, 2);
+    let r = ep.world.tcp_pose().rotation;
+    let at = |x: f64, z: f64| Isometry3::from_parts(Translation3::new(x, -0.25, z), r);
+    move_to(&mut ep.world, at(0.3, 0.05), 0.15);
+    move_to(&mut ep.world, at(0.3, -0.005), 0.05);
+    let r = move_to(&mut ep.world, at(0.36, -0.005), 0.03);
+    // Stiction holds the fingers a few millimetres short of the target: friction balances the spring.
+    assert_eq!(r.outcome, Outcome::Stalled, "{r:?}");
+    let f = ep.world.tcp_pose().rotation * ep.world.robot.wrench.force;
+    assert!(
+        f.x < -4.0 && f.x > -12.0,
+        "friction opposes +x motion: {f:?}"
+    );
+    let normal = f.z;
+    assert!(
+        (f.x.abs() / normal - 0.8).abs() < 0.15,
+        "Coulomb ratio {:.2}",
+        f.x.abs() / normal
+    );
+}
+
+#[test]
+fn turning_the_key_is_felt_as_torque_about_the_tool_axis() {
+    let mut ep = episode(TaskKind::KeyInsertTwist, 4);
+    let mut run = miles_robot_sim::demo::DemoRun::new(&ep, 10.0, 64, ImageEncoding::Rgb8);
+    let mut peak_tz: f64 = 0.0;
+    while !run.is_finished() {
+        run.tick(&mut ep).unwrap();
+        peak_tz = peak_tz.max(ep.world.robot.wrench.torque.z.abs());
+    }
+    // The lock's spring resists with 0.08 Nm/rad: about 0.12 Nm at 90°.
+    assert!(
+        peak_tz > 0.08 && peak_tz < 2.0,
+        "peak torque about tool z {peak_tz}"
+    );
+    assert!(ep.evaluate().success);
+}
+
+#[test]
+fn an_impact_trips_the_force_limit_and_the_next_command_clears_it() {
+    let mut ep = episode(TaskKind::OpenLid, 6);
+    let r0 = ep.world.tcp_pose().rotation;
+    let at = |z: f64| Isometry3::from_parts(Translation3::new(0.3, -0.25, z), r0);
+    move_to(&mut ep.world, at(0.12), 0.15);
+    // Slam into the table at 0.5 m/s.
+    let r = move_to(&mut ep.world, at(-0.03), 0.5);
+    assert_eq!(r.outcome, Outcome::ForceLimit, "{r:?}");
+    assert!(r.peak_force_n > 50.0);
+    assert!(ep.world.robot_state().safety_stop);
+    let r = move_to(&mut ep.world, at(0.1), 0.1);
+    assert_eq!(r.outcome, Outcome::Settled, "{r:?}");
+    assert!(!ep.world.robot_state().safety_stop);
+}
