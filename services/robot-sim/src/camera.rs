@@ -30,6 +30,80 @@ pub struct CameraSpec {
 
 /// Pixels per rayon task: enough to amortise scheduling, small enough to balance two cores.
 const ROWS_PER_TASK: usize = 4;
+/// Screen tiles for binning colliders (pixels per side).
+const TILE: usize = 8;
+
+/// Which colliders can be seen in each screen tile: every collider's world AABB projected into
+/// the image. A primary ray then tests only the few colliders of its tile instead of walking
+/// the whole scene's BVH.
+struct Bins<'a> {
+    colliders: Vec<&'a Collider>,
+    tiles_x: usize,
+    tiles: Vec<Vec<u16>>,
+}
+
+fn bin_colliders<'a>(set: &'a ColliderSet, cam: &CameraSpec, f: f64) -> Bins<'a> {
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let (tiles_x, tiles_y) = (w.div_ceil(TILE), h.div_ceil(TILE));
+    let mut tiles = vec![Vec::new(); tiles_x * tiles_y];
+    let mut colliders = Vec::new();
+    let inv = cam.pose.inverse();
+    for (_, c) in set.iter() {
+        if !c.is_enabled() {
+            continue;
+        }
+        let aabb = c.compute_aabb();
+        let (lo, hi) = (from_rvec(aabb.mins), from_rvec(aabb.maxs));
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        let mut behind = false;
+        for k in 0..8 {
+            let corner = Vector3::new(
+                if k & 1 == 0 { lo.x } else { hi.x },
+                if k & 2 == 0 { lo.y } else { hi.y },
+                if k & 4 == 0 { lo.z } else { hi.z },
+            );
+            let p = inv * nalgebra::Point3::from(corner);
+            if p.z <= 1e-3 {
+                behind = true;
+                break;
+            }
+            let (u, v) = (
+                p.x / p.z * f + w as f64 / 2.0,
+                p.y / p.z * f + h as f64 / 2.0,
+            );
+            x0 = x0.min(u);
+            x1 = x1.max(u);
+            y0 = y0.min(v);
+            y1 = y1.max(v);
+        }
+        let (tx0, tx1, ty0, ty1) = if behind {
+            (0, tiles_x - 1, 0, tiles_y - 1)
+        } else {
+            if x1 < 0.0 || y1 < 0.0 || x0 > w as f64 || y0 > h as f64 {
+                continue;
+            }
+            let t = |v: f64, n: usize| ((v.max(0.0) as usize) / TILE).min(n - 1);
+            (
+                t(x0 - 1.0, tiles_x),
+                t(x1 + 1.0, tiles_x),
+                t(y0 - 1.0, tiles_y),
+                t(y1 + 1.0, tiles_y),
+            )
+        };
+        let idx = colliders.len() as u16;
+        colliders.push(c);
+        for ty in ty0..=ty1 {
+            for tx in tx0..=tx1 {
+                tiles[ty * tiles_x + tx].push(idx);
+            }
+        }
+    }
+    Bins {
+        colliders,
+        tiles_x,
+        tiles,
+    }
+}
 
 /// Renders RGB8 pixels (row-major, top row first).
 pub fn render(world: &SimWorld, cam: &CameraSpec) -> Vec<u8> {
@@ -41,6 +115,7 @@ pub fn render(world: &SimWorld, cam: &CameraSpec) -> Vec<u8> {
     let phys = &world.phys;
     let (bodies, colliders) = (&phys.bodies, &phys.colliders);
     let (broad, narrow) = (&phys.broad_phase, &phys.narrow_phase);
+    let bins = bin_colliders(colliders, cam, f);
     let materials = &world.materials;
     let light = world.lighting;
     let noise_seed = world
@@ -50,7 +125,8 @@ pub fn render(world: &SimWorld, cam: &CameraSpec) -> Vec<u8> {
     rgb.par_chunks_mut(w * 3 * ROWS_PER_TASK)
         .enumerate()
         .for_each(|(chunk, buf)| {
-            // The query pipeline borrows a dispatcher that is not `Sync`: one per task.
+            // Shadow rays go through the query pipeline, which borrows a dispatcher that is
+            // not `Sync`: one per task.
             let qp = broad.as_query_pipeline(
                 narrow.query_dispatcher(),
                 bodies,
@@ -75,7 +151,12 @@ pub fn render(world: &SimWorld, cam: &CameraSpec) -> Vec<u8> {
                     )
                     .normalize();
                     let dir = rot * d_cam;
-                    let mut c = shade(&qp, materials, &light, &origin, &dir);
+                    let tile = &bins.tiles[(y / TILE) * bins.tiles_x + x / TILE];
+                    let hit = first_hit(&bins.colliders, tile, &origin, &dir);
+                    let mut c = match hit {
+                        Some((col, hit)) => shade(&qp, col, &hit, materials, &light, &origin, &dir),
+                        None => background(&dir),
+                    };
                     if let Some((rng, n)) = noise.as_mut() {
                         for ch in &mut c {
                             *ch += n.sample(rng) / 255.0;
@@ -90,18 +171,144 @@ pub fn render(world: &SimWorld, cam: &CameraSpec) -> Vec<u8> {
     rgb
 }
 
+/// The nearest of the tile's colliders along the ray.
+fn first_hit<'a>(
+    colliders: &[&'a Collider],
+    candidates: &[u16],
+    origin: &Vector3<f64>,
+    dir: &Vector3<f64>,
+) -> Option<(&'a Collider, RayIntersection)> {
+    let ray = Ray::new(to_rvec(origin), to_rvec(dir));
+    let mut best = None;
+    let mut max_toi = 5.0f32;
+    for &i in candidates {
+        let c = colliders[i as usize];
+        let shape = c.shape();
+        // Closed forms for the two shapes scenes are made of: parry's generic casts (GJK for
+        // cylinders) cost several times more per ray.
+        let hit = if let Some(b) = shape.as_cuboid() {
+            ray_cuboid(c.position(), b.half_extents, &ray, max_toi)
+        } else if let Some(cyl) = shape.as_cylinder() {
+            ray_cylinder(c.position(), cyl.half_height, cyl.radius, &ray, max_toi)
+        } else {
+            shape.cast_ray_and_get_normal(c.position(), &ray, max_toi, true)
+        };
+        if let Some(hit) = hit {
+            max_toi = hit.time_of_impact;
+            best = Some((c, hit));
+        }
+    }
+    best
+}
+
+/// A ray against a box (slab test in the box's frame), entering face normal.
+fn ray_cuboid(
+    pose: &rapier3d::math::Pose,
+    half: rapier3d::math::Vector,
+    ray: &Ray,
+    max_toi: f32,
+) -> Option<RayIntersection> {
+    let o = pose.inverse_transform_point(ray.origin);
+    let d = pose.inverse_transform_vector(ray.dir);
+    let (o, d, h) = (o.to_array(), d.to_array(), half.to_array());
+    let (mut t0, mut t1) = (0.0f32, max_toi);
+    let mut axis = 0usize;
+    let mut sign = 0.0f32;
+    for k in 0..3 {
+        if d[k].abs() < 1e-12 {
+            if o[k].abs() > h[k] {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / d[k];
+        let (mut near, mut far) = ((-h[k] - o[k]) * inv, (h[k] - o[k]) * inv);
+        let mut s = -1.0;
+        if near > far {
+            std::mem::swap(&mut near, &mut far);
+            s = 1.0;
+        }
+        if near > t0 {
+            t0 = near;
+            axis = k;
+            sign = s;
+        }
+        t1 = t1.min(far);
+        if t0 > t1 {
+            return None;
+        }
+    }
+    if sign == 0.0 {
+        return None; // The ray starts inside the box: the camera never is.
+    }
+    let mut n = [0.0f32; 3];
+    n[axis] = sign;
+    Some(RayIntersection::new(
+        t0,
+        pose.rotation * rapier3d::math::Vector::from_array(n),
+        rapier3d::parry::shape::FeatureId::Unknown,
+    ))
+}
+
+/// A ray against a capped cylinder along its local y axis (parry's convention), closed form.
+fn ray_cylinder(
+    pose: &rapier3d::math::Pose,
+    half_height: f32,
+    radius: f32,
+    ray: &Ray,
+    max_toi: f32,
+) -> Option<RayIntersection> {
+    let o = pose.inverse_transform_point(ray.origin);
+    let d = pose.inverse_transform_vector(ray.dir);
+    let mut best: Option<(f32, rapier3d::math::Vector)> = None;
+    let mut consider = |t: f32, n: rapier3d::math::Vector| {
+        if t >= 0.0 && t <= max_toi && best.is_none_or(|(bt, _)| t < bt) {
+            best = Some((t, n));
+        }
+    };
+    // Side: (ox + t dx)^2 + (oz + t dz)^2 = r^2, with |y| <= h.
+    let a = d.x * d.x + d.z * d.z;
+    if a > 1e-12 {
+        let b = o.x * d.x + o.z * d.z;
+        let c = o.x * o.x + o.z * o.z - radius * radius;
+        let disc = b * b - a * c;
+        if disc >= 0.0 {
+            let t = (-b - disc.sqrt()) / a;
+            let y = o.y + t * d.y;
+            if y.abs() <= half_height {
+                let p = o + d * t;
+                consider(t, rapier3d::math::Vector::new(p.x, 0.0, p.z) / radius);
+            }
+        }
+    }
+    // Caps: y = ±h, with x^2 + z^2 <= r^2.
+    if d.y.abs() > 1e-12 {
+        for s in [1.0f32, -1.0] {
+            let t = (s * half_height - o.y) / d.y;
+            let p = o + d * t;
+            if p.x * p.x + p.z * p.z <= radius * radius {
+                consider(t, rapier3d::math::Vector::new(0.0, s, 0.0));
+            }
+        }
+    }
+    best.map(|(t, n)| {
+        RayIntersection::new(
+            t,
+            pose.rotation * n,
+            rapier3d::parry::shape::FeatureId::Unknown,
+        )
+    })
+}
+
 fn shade(
     qp: &QueryPipeline<'_>,
+    collider: &Collider,
+    hit: &RayIntersection,
     materials: &[Material],
     light: &crate::world::Lighting,
     origin: &Vector3<f64>,
     dir: &Vector3<f64>,
 ) -> [f64; 3] {
-    let ray = Ray::new(to_rvec(origin), to_rvec(dir));
-    let Some((handle, hit)) = qp.cast_ray_and_get_normal(&ray, 5.0, true) else {
-        return background(dir);
-    };
-    let collider = &qp.colliders[handle];
     let p = origin + dir * hit.time_of_impact as f64;
     let mut n = from_rvec(hit.normal);
     if n.dot(dir) > 0.0 {
