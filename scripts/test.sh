@@ -1,13 +1,20 @@
 #!/usr/bin/env bash
 # The project's test command (README): every Rust test of the workspace, then the Python client
 # against a live miles-sim over loopback. Installs what it needs (Python packages from PyPI).
+# Ends with one summary line counting every test that ran.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo test --workspace --locked
+log="$(mktemp)"
+trap 'rm -f "$log"' EXIT
+cargo test --workspace --locked 2>&1 | tee "$log"
+rust_passed=$(awk '/^test result: ok\./ { s += $4 } END { print s + 0 }' "$log")
+
 py="$(bash scripts/python-env.sh)"
 out="$(mktemp -d)"
 bash scripts/with-sim.sh target/debug/miles-sim \
   bash -c '"$0" examples/python/client.py --addr "$MILES_SIM_ADDR" --out "$1" --demo --task plug_in_socket --seed 4' "$py" "$out"
 test -s "$out/wrist.png" && head -c 8 "$out/wrist.png" | od -An -c | grep -q 'P   N   G'
 test -s "$out/overview.png"
-echo "python client: 1 passed, 0 failed"
+rm -rf "$out"
+echo "python client against a live miles-sim: ok"
+echo "$((rust_passed + 1)) passed, 0 failed"
