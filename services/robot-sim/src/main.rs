@@ -37,6 +37,10 @@ struct Cli {
     task: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// JSON file overriding the robot's gains, limits and workspace (fields of `RobotConfig`;
+    /// `miles-sim print-config` shows the defaults).
+    #[arg(long)]
+    robot_config: Option<PathBuf>,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -72,6 +76,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Print the default robot configuration (gains, limits, workspace) as JSON.
+    PrintConfig,
     /// Measure physics steps/s per task, render times and Capture round trips over loopback.
     Bench {
         /// Fewer repetitions (a smoke run).
@@ -102,6 +108,17 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         None => {
+            let robot = match &cli.robot_config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path)
+                        .with_context(|| format!("reading {}", path.display()))?;
+                    let c: RobotConfig = serde_json::from_str(&text)
+                        .with_context(|| format!("parsing {} as a RobotConfig", path.display()))?;
+                    c.validate().map_err(anyhow::Error::msg)?;
+                    c
+                }
+                None => RobotConfig::default(),
+            };
             let rt = tokio::runtime::Runtime::new()?;
             rt.block_on(async {
                 let listener = tokio::net::TcpListener::bind(&cli.listen)
@@ -116,9 +133,9 @@ fn main() -> Result<()> {
                     c2.cancel();
                 });
                 let cfg = ServerConfig {
+                    robot,
                     task: task(&cli.task)?,
                     seed: cli.seed,
-                    ..Default::default()
                 };
                 serve(listener, cfg, cancel).await?;
                 Ok(())
@@ -187,6 +204,10 @@ fn main() -> Result<()> {
                 "peak_force_n": frames.iter().map(|f| f.observation.state.wrench.force_norm()).fold(0.0, f64::max),
             });
             println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(())
+        }
+        Some(Command::PrintConfig) => {
+            println!("{}", serde_json::to_string_pretty(&RobotConfig::default())?);
             Ok(())
         }
         Some(Command::Bench { quick, json }) => bench::run(quick, json),

@@ -143,6 +143,48 @@ impl Default for RobotConfig {
     }
 }
 
+impl RobotConfig {
+    /// Checks a configuration loaded from a file: positive gains, limits and speeds, a
+    /// non-empty workspace.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("kp_linear", self.kp_linear),
+            ("kp_angular", self.kp_angular),
+            ("damping_ratio", self.damping_ratio),
+            ("max_controller_force", self.max_controller_force),
+            ("max_controller_torque", self.max_controller_torque),
+            ("max_force_n", self.max_force_n),
+            ("max_torque_nm", self.max_torque_nm),
+            ("control_period_s", self.control_period_s),
+            ("max_action_translation_m", self.max_action_translation_m),
+            ("max_action_rotation_rad", self.max_action_rotation_rad),
+            ("gripper_max_width", self.gripper_max_width),
+            ("gripper_speed", self.gripper_speed),
+            ("hand_mass", self.hand_mass),
+            ("hand_inertia", self.hand_inertia),
+            ("camera_fov_rad", self.camera_fov_rad),
+            ("position_tolerance_m", self.position_tolerance_m),
+            ("rotation_tolerance_rad", self.rotation_tolerance_rad),
+            ("default_linear_speed", self.default_linear_speed),
+            ("default_angular_speed", self.default_angular_speed),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!(
+                    "robot config: {name} must be a positive number, got {v}"
+                ));
+            }
+        }
+        let (lo, hi) = (self.workspace.min, self.workspace.max);
+        if (0..3).any(|i| !(lo[i].is_finite() && hi[i].is_finite() && lo[i] < hi[i])) {
+            return Err(format!(
+                "robot config: workspace min {lo:?} must be below max {hi:?}"
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Finger geometry (half extents, metres), in the end-effector frame.
 pub const FINGER_HALF: [f64; 3] = [0.009, 0.005, 0.0275];
 pub const PALM_HALF: [f64; 3] = [0.03, 0.055, 0.012];
