@@ -13,6 +13,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "miles/v1/types.proto",
         "miles/v1/robot_control.proto",
         "miles/v1/sim_control.proto",
+        "miles/v1/perception.proto",
     ];
     for p in &protos {
         println!("cargo:rerun-if-changed={p}");

@@ -6,6 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 log="$(mktemp)"
 trap 'rm -f "$log"' EXIT
+bash scripts/fetch-models.sh   # ONNX Runtime + the DINO model, for the perception tests
 cargo test --workspace --locked 2>&1 | tee "$log"
 rust_passed=$(awk '/^test result: ok\./ { s += $4 } END { print s + 0 }' "$log")
 

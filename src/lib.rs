@@ -7,12 +7,14 @@
 //! - [`robot`]: what a robot reports (state, observations, images) and what it accepts.
 //! - [`validate`]: checks for numbers that arrive from clients (NaN, non-unit quaternions,
 //!   out-of-workspace poses), shared by every service so they all answer alike.
+//! - [`vision`]: ViT input preprocessing and the patch-similarity disturbance statistics.
 //!
 //! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`.
 
 pub mod robot;
 pub mod se3;
 pub mod validate;
+pub mod vision;
 
 pub use robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Workspace, Wrench};
 pub use se3::{Pose, PoseError};

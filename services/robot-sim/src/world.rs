@@ -587,12 +587,17 @@ impl SimWorld {
         }
     }
 
-    /// Lets the scene come to rest (objects settle on the table) and records rest poses.
-    pub fn settle(&mut self, seconds: f64) {
+    /// Steps the world for a while with the controller holding its setpoint.
+    pub fn run_for(&mut self, seconds: f64) {
         let n = (seconds / DT).round() as usize;
         for _ in 0..n {
             self.step();
         }
+    }
+
+    /// Lets the scene come to rest (objects settle on the table) and records rest poses.
+    pub fn settle(&mut self, seconds: f64) {
+        self.run_for(seconds);
         for i in 0..self.objects.len() {
             self.objects[i].rest_pose = self.object_pose(i);
         }

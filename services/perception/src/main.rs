@@ -1,0 +1,62 @@
+//! `miles-perception`: DINO disturbance checks on ONNX Runtime, over gRPC.
+//!
+//! ```text
+//! bash scripts/fetch-models.sh                      # once: ONNX Runtime + the DINO model
+//! miles-perception --listen 127.0.0.1:50052
+//! ```
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use miles_perception::server::{PerceptionConfig, default_models_dir, load, serve};
+use tokio_util::sync::CancellationToken;
+
+#[derive(Parser)]
+#[command(
+    name = "miles-perception",
+    version,
+    about = "DINO disturbance checks on ONNX Runtime over gRPC"
+)]
+struct Cli {
+    /// Address to serve on (port 0 picks a free port and prints it).
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    listen: String,
+    /// Models directory (onnxruntime/ and dino/); default $MILES_MODELS or the workspace's .cache/models.
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// ONNX Runtime intra-op threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let config = PerceptionConfig {
+        models: cli.models.unwrap_or_else(default_models_dir),
+        threads: cli.threads,
+        ..Default::default()
+    };
+    let cancel = CancellationToken::new();
+    let (handle, library) = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind(&cli.listen)
+            .await
+            .with_context(|| format!("binding {}", cli.listen))?;
+        println!("miles-perception listening on {}", listener.local_addr()?);
+        let c2 = cancel.clone();
+        tokio::spawn(async move {
+            let _ = tokio::signal::ctrl_c().await;
+            c2.cancel();
+        });
+        serve(listener, handle, library, cancel).await?;
+        Ok(())
+    })
+}

@@ -1,0 +1,42 @@
+//! Where the ONNX Runtime shared library comes from. It is not bundled: `scripts/fetch-models.sh`
+//! extracts the pinned `libonnxruntime.so.1.32.0` from the `onnxruntime` wheel on PyPI into the
+//! models directory; `ORT_DYLIB_PATH` overrides it.
+
+use std::path::{Path, PathBuf};
+
+use ort::environment::Environment;
+
+use crate::PerceptionError;
+
+pub const ORT_LIBRARY: &str = "libonnxruntime.so.1.32.0";
+pub const FETCH_HINT: &str = "run `bash scripts/fetch-models.sh` (or set ORT_DYLIB_PATH)";
+
+/// The library to load: `ORT_DYLIB_PATH` if set, else `<models>/onnxruntime/libonnxruntime.so.1.32.0`.
+pub fn find_library(models: &Path) -> Result<PathBuf, PerceptionError> {
+    let path = match std::env::var_os("ORT_DYLIB_PATH") {
+        Some(p) => PathBuf::from(p),
+        None => models.join("onnxruntime").join(ORT_LIBRARY),
+    };
+    if !path.is_file() {
+        return Err(PerceptionError::Setup(format!(
+            "ONNX Runtime library not found at {}; {FETCH_HINT}",
+            path.display()
+        )));
+    }
+    Ok(path)
+}
+
+/// Loads the library and creates the process-wide ONNX Runtime environment. A library of the
+/// wrong version is an error naming its version, not a crash.
+pub fn init_environment(library: &Path) -> Result<Environment, PerceptionError> {
+    let builder = ort::init_from(library).map_err(|e| {
+        PerceptionError::Setup(format!(
+            "cannot load ONNX Runtime from {}: {e}; {FETCH_HINT}",
+            library.display()
+        ))
+    })?;
+    builder
+        .with_name("miles-perception")
+        .build()
+        .map_err(|e| PerceptionError::Setup(format!("ONNX Runtime environment: {e}")))
+}

@@ -1,0 +1,308 @@
+//! The gRPC edge of perception: decodes and checks images, forwards to the actor, maps errors to
+//! status codes in one place ([`status`]).
+
+use std::path::PathBuf;
+
+use miles_proto::v1::{
+    self,
+    perception_server::{Perception, PerceptionServer},
+};
+use tokio::net::TcpListener;
+use tokio_stream::StreamExt;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status};
+
+use crate::actor::{PerceptionHandle, Reference, Rgb};
+use crate::features::FeatureModel;
+use crate::{PerceptionError, runtime};
+
+/// The MILES paper's similarity threshold θ.
+pub const DEFAULT_THRESHOLD: f64 = 0.94;
+/// Images larger than this are refused rather than resampled.
+pub const MAX_IMAGE_SIDE: u32 = 4096;
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+#[derive(Debug, Clone)]
+pub struct PerceptionConfig {
+    /// Directory with `onnxruntime/` and `dino/manifest.json` (scripts/fetch-models.sh fills it).
+    pub models: PathBuf,
+    /// ONNX Runtime intra-op threads per session.
+    pub threads: usize,
+    pub max_cached_references: usize,
+}
+
+impl Default for PerceptionConfig {
+    fn default() -> Self {
+        Self {
+            models: default_models_dir(),
+            threads: 2,
+            max_cached_references: 4096,
+        }
+    }
+}
+
+/// `$MILES_MODELS`, else `.cache/models` under the workspace this binary was built from.
+pub fn default_models_dir() -> PathBuf {
+    std::env::var_os("MILES_MODELS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../.cache/models"))
+        })
+}
+
+/// The one place where perception errors become gRPC status codes.
+pub fn status(e: PerceptionError) -> Status {
+    match e {
+        PerceptionError::InvalidArgument(m) => Status::invalid_argument(m),
+        PerceptionError::NotFound(m) => Status::not_found(m),
+        PerceptionError::Setup(m) => Status::failed_precondition(m),
+        PerceptionError::Runtime(m) => Status::internal(m),
+        PerceptionError::Unavailable => Status::unavailable("the perception service has shut down"),
+    }
+}
+
+/// Loads the runtime and the feature model; fails with a message naming the fix.
+pub fn load(
+    config: &PerceptionConfig,
+    cancel: CancellationToken,
+) -> Result<(PerceptionHandle, PathBuf), PerceptionError> {
+    let library = runtime::find_library(&config.models)?;
+    let env = runtime::init_environment(&library)?;
+    let manifest = config.models.join("dino").join("manifest.json");
+    let model = FeatureModel::load(&env, &manifest, config.threads)?;
+    Ok((
+        PerceptionHandle::spawn(model, config.max_cached_references, cancel),
+        library,
+    ))
+}
+
+/// Serves `miles.v1.Perception` (+ health, reflection) on `listener` until `shutdown`.
+pub async fn serve(
+    listener: TcpListener,
+    handle: PerceptionHandle,
+    library: PathBuf,
+    shutdown: CancellationToken,
+) -> Result<(), tonic::transport::Error> {
+    let svc = PerceptionService { handle, library };
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter
+        .set_serving::<PerceptionServer<PerceptionService>>()
+        .await;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let v1r = reflection().build_v1().expect("valid descriptors");
+    let v1a = reflection().build_v1alpha().expect("valid descriptors");
+    let incoming = TcpListenerStream::new(listener).map(|c| {
+        let c = c?;
+        c.set_nodelay(true)?;
+        Ok::<_, std::io::Error>(c)
+    });
+    tracing::info!("miles-perception serving");
+    tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(v1r)
+        .add_service(v1a)
+        .add_service(
+            PerceptionServer::new(svc)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .serve_with_incoming_shutdown(incoming, shutdown.cancelled_owned())
+        .await
+}
+
+#[derive(Clone)]
+struct PerceptionService {
+    handle: PerceptionHandle,
+    library: PathBuf,
+}
+
+/// Decodes a wire image (RGB8 or PNG) into RGB8, with messages that say what is wrong.
+pub fn decode(field: &str, img: Option<&v1::Image>) -> Result<Rgb, Status> {
+    let img = img.ok_or_else(|| Status::invalid_argument(format!("{field} is missing")))?;
+    let (w, h) = (img.width, img.height);
+    let rgb = match v1::ImageEncoding::try_from(img.encoding) {
+        Ok(v1::ImageEncoding::Rgb8) | Ok(v1::ImageEncoding::Unspecified) => {
+            if w == 0 || h == 0 || w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
+                return Err(Status::invalid_argument(format!(
+                    "{field}: {w}x{h} is not a usable size (1..={MAX_IMAGE_SIDE} per side)"
+                )));
+            }
+            let expected = (w as usize) * (h as usize) * 3;
+            if img.data.len() != expected {
+                return Err(Status::invalid_argument(format!(
+                    "{field}: an RGB8 image of {w}x{h} needs {expected} bytes, got {}",
+                    img.data.len()
+                )));
+            }
+            Rgb {
+                width: w,
+                height: h,
+                data: img.data.clone(),
+            }
+        }
+        Ok(v1::ImageEncoding::Png) => decode_png(field, &img.data)?,
+        Err(_) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.encoding = {} is not an ImageEncoding (1 RGB8, 2 PNG)",
+                img.encoding
+            )));
+        }
+    };
+    if rgb.width < 14 || rgb.height < 14 {
+        return Err(Status::invalid_argument(format!(
+            "{field}: {}x{} is smaller than one 14-pixel ViT patch",
+            rgb.width, rgb.height
+        )));
+    }
+    Ok(rgb)
+}
+
+fn decode_png(field: &str, bytes: &[u8]) -> Result<Rgb, Status> {
+    let bad = |e: String| Status::invalid_argument(format!("{field}: undecodable PNG: {e}"));
+    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = decoder.read_info().map_err(|e| bad(e.to_string()))?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    if w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
+        return Err(bad(format!("{w}x{h} exceeds {MAX_IMAGE_SIDE} per side")));
+    }
+    let mut buf = vec![
+        0;
+        reader
+            .output_buffer_size()
+            .ok_or_else(|| bad("too large".into()))?
+    ];
+    let frame = reader
+        .next_frame(&mut buf)
+        .map_err(|e| bad(e.to_string()))?;
+    buf.truncate(frame.buffer_size());
+    let data = match frame.color_type {
+        png::ColorType::Rgb => buf,
+        png::ColorType::Rgba => buf.chunks(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+        png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
+        png::ColorType::GrayscaleAlpha => buf.chunks(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
+        other => return Err(bad(format!("unsupported colour type {other:?}"))),
+    };
+    Ok(Rgb {
+        width: w,
+        height: h,
+        data,
+    })
+}
+
+fn check_id(id: &str) -> Result<(), Status> {
+    if id.is_empty() || id.len() > 256 {
+        return Err(Status::invalid_argument(
+            "reference id must be 1..=256 bytes",
+        ));
+    }
+    Ok(())
+}
+
+#[tonic::async_trait]
+impl Perception for PerceptionService {
+    async fn get_perception_info(
+        &self,
+        _: Request<v1::GetPerceptionInfoRequest>,
+    ) -> Result<Response<v1::PerceptionInfo>, Status> {
+        let i = self.handle.info().await.map_err(status)?;
+        let m = &i.manifest;
+        Ok(Response::new(v1::PerceptionInfo {
+            feature_model: Some(v1::FeatureModelInfo {
+                name: m.name.clone(),
+                description: m.description.clone(),
+                input_size: m.input.size,
+                patches: m.patches() as u32,
+                dim: m.output.dim as u32,
+                sha256: i.sha256,
+            }),
+            cached_references: i.cached as u32,
+            max_cached_references: i.max_cached as u32,
+            onnxruntime_library: self.library.display().to_string(),
+        }))
+    }
+
+    async fn set_reference(
+        &self,
+        req: Request<v1::SetReferenceRequest>,
+    ) -> Result<Response<v1::SetReferenceResponse>, Status> {
+        let r = req.into_inner();
+        check_id(&r.id)?;
+        let img = decode("image", r.image.as_ref())?;
+        let (patches, ms) = self
+            .handle
+            .set_reference(r.id.clone(), img)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(v1::SetReferenceResponse {
+            id: r.id,
+            patches: patches as u32,
+            elapsed_ms: ms,
+        }))
+    }
+
+    async fn delete_reference(
+        &self,
+        req: Request<v1::DeleteReferenceRequest>,
+    ) -> Result<Response<v1::DeleteReferenceResponse>, Status> {
+        let existed = self
+            .handle
+            .delete_reference(req.into_inner().id)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(v1::DeleteReferenceResponse { existed }))
+    }
+
+    async fn check_disturbance(
+        &self,
+        req: Request<v1::CheckDisturbanceRequest>,
+    ) -> Result<Response<v1::DisturbanceCheck>, Status> {
+        let r = req.into_inner();
+        let threshold = if r.threshold == 0.0 {
+            DEFAULT_THRESHOLD
+        } else if r.threshold.is_finite() && (-1.0..=1.0).contains(&r.threshold) {
+            r.threshold
+        } else {
+            return Err(Status::invalid_argument(format!(
+                "threshold = {} is out of range: a cosine similarity in [-1, 1] (0 = {DEFAULT_THRESHOLD})",
+                r.threshold
+            )));
+        };
+        let reference = match r.reference {
+            Some(v1::check_disturbance_request::Reference::ReferenceId(id)) => {
+                check_id(&id)?;
+                Reference::Cached(id)
+            }
+            Some(v1::check_disturbance_request::Reference::ReferenceImage(img)) => {
+                Reference::Image(decode("reference_image", Some(&img))?)
+            }
+            None => {
+                return Err(Status::invalid_argument(
+                    "set reference_id or reference_image",
+                ));
+            }
+        };
+        let img = decode("image", r.image.as_ref())?;
+        let c = self
+            .handle
+            .check(reference, img, threshold)
+            .await
+            .map_err(status)?;
+        let s = c.similarity;
+        Ok(Response::new(v1::DisturbanceCheck {
+            mean_similarity: s.mean,
+            min_similarity: s.min,
+            p05_similarity: s.p05,
+            fraction_below_threshold: s.fraction_below,
+            threshold: s.threshold,
+            disturbed: c.disturbed,
+            patches: s.patches as u32,
+            elapsed_ms: c.elapsed_ms,
+        }))
+    }
+}

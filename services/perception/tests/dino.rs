@@ -1,0 +1,136 @@
+//! The real DINO model through ONNX Runtime on images rendered by the simulator. Needs
+//! `bash scripts/fetch-models.sh` (the README's test command runs it first).
+
+use std::sync::OnceLock;
+
+use miles::robot::ImageEncoding;
+use miles::vision::{check_env_disturbance, patch_similarity};
+use miles_perception::features::FeatureModel;
+use miles_perception::runtime;
+use miles_perception::server::default_models_dir;
+use miles_robot_sim::episode::{Episode, Variation};
+use miles_robot_sim::tasks::TaskKind;
+use miles_robot_sim::world::RobotConfig;
+
+fn env() -> &'static ort::environment::Environment {
+    static ENV: OnceLock<ort::environment::Environment> = OnceLock::new();
+    ENV.get_or_init(|| {
+        let lib = runtime::find_library(&default_models_dir()).unwrap_or_else(|e| panic!("{e}"));
+        runtime::init_environment(&lib).unwrap_or_else(|e| panic!("{e}"))
+    })
+}
+
+fn model() -> FeatureModel {
+    let manifest = default_models_dir().join("dino").join("manifest.json");
+    FeatureModel::load(env(), &manifest, 2).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn wrist(ep: &Episode) -> (u32, Vec<u8>) {
+    let o = ep.capture(224, ImageEncoding::Rgb8);
+    (224, o.wrist_rgb.data)
+}
+
+fn sim(
+    m: &mut FeatureModel,
+    a: &(u32, Vec<u8>),
+    b: &(u32, Vec<u8>),
+) -> miles::vision::PatchSimilarity {
+    let (fa, _) = m.extract(a.0, a.0, &a.1).unwrap();
+    let (fb, _) = m.extract(b.0, b.0, &b.1).unwrap();
+    patch_similarity(&fa, &fb, m.manifest.output.dim, 0.94).unwrap()
+}
+
+fn reset(task: TaskKind, seed: u64, v: Variation) -> Episode {
+    Episode::reset(task, seed, v, RobotConfig::default())
+}
+
+#[test]
+fn the_same_image_scores_one() {
+    let mut m = model();
+    assert_eq!(m.manifest.patches(), 256);
+    let ep = reset(TaskKind::UsbInsertion, 3, Variation::default());
+    let a = wrist(&ep);
+    let s = sim(&mut m, &a, &a);
+    assert!((s.mean - 1.0).abs() < 1e-5, "{s:?}");
+    assert!(!check_env_disturbance(&s));
+}
+
+#[test]
+fn lighting_changes_stay_above_threshold_and_disturbances_fall_below() {
+    let mut m = model();
+    for (task, seed) in [
+        (TaskKind::UsbInsertion, 3u64),
+        (TaskKind::PickAndPlace, 5),
+        (TaskKind::OpenLid, 7),
+    ] {
+        let base = reset(task, seed, Variation::default());
+        let a = wrist(&base);
+        let lit = reset(
+            task,
+            seed,
+            Variation {
+                lighting: 1.0,
+                camera_noise: 2.0,
+                ..Default::default()
+            },
+        );
+        let s_light = sim(&mut m, &a, &wrist(&lit));
+
+        // Knock the bottle over (the harness may touch ground truth; the learner never does).
+        let mut knocked = reset(task, seed, Variation::default());
+        let bottle = knocked.world.object_index("bottle").unwrap();
+        let body = knocked.world.objects[bottle].body;
+        let rb = &mut knocked.world.phys.bodies[body];
+        let top = rb.position().translation + rapier3d::math::Vector::new(0.0, 0.0, 0.1);
+        rb.apply_impulse_at_point(rapier3d::math::Vector::new(0.0, 0.02, 0.0), top, true);
+        knocked.world.run_for(1.5);
+        let gt = knocked.ground_truth();
+        assert!(gt.disturbed, "{task:?}: the bottle should be down: {gt:?}");
+        let s_knock = sim(&mut m, &a, &wrist(&knocked));
+
+        // Move the main task object 3 cm.
+        let mut moved = reset(task, seed, Variation::default());
+        let main = moved.scene.parts[0];
+        let body = moved.world.objects[main].body;
+        let rb = &mut moved.world.phys.bodies[body];
+        let p = rb.position().translation + rapier3d::math::Vector::new(0.03, 0.02, 0.0);
+        rb.set_translation(p, true);
+        moved.world.run_for(0.5);
+        let s_moved = sim(&mut m, &a, &wrist(&moved));
+        println!(
+            "{task:?}: lighting {:.3} (min {:.3}), bottle knocked {:.3} ({:.0}% below), moved {:.3} (p05 {:.3})",
+            s_light.mean,
+            s_light.min,
+            s_knock.mean,
+            100.0 * s_knock.fraction_below,
+            s_moved.mean,
+            s_moved.p05
+        );
+        // MILES' mean rule at θ = 0.94: lighting and sensor noise pass, a toppled bottle does not.
+        assert!(
+            !check_env_disturbance(&s_light),
+            "{task:?} lighting: {s_light:?}"
+        );
+        assert!(
+            check_env_disturbance(&s_knock),
+            "{task:?} knocked: {s_knock:?}"
+        );
+        // The per-patch statistics separate with a wide margin, also for a moved object that
+        // covers little of the view (the USB port under the stick).
+        assert!(s_light.min > 0.85, "{task:?} lighting: {s_light:?}");
+        assert!(
+            s_knock.fraction_below > 0.2,
+            "{task:?} knocked: {s_knock:?}"
+        );
+        assert!(
+            s_moved.fraction_below > 0.05 && s_moved.p05 < 0.8,
+            "{task:?} moved: {s_moved:?}"
+        );
+        if task == TaskKind::PickAndPlace {
+            assert!(
+                check_env_disturbance(&s_moved),
+                "the moved cube fills the view: {s_moved:?}"
+            );
+        }
+    }
+}

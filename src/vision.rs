@@ -1,0 +1,228 @@
+//! Image preprocessing for ViT feature models and the patch-similarity statistics of MILES'
+//! environment-disturbance check (Algorithm 5), as pure functions over buffers: the perception
+//! service feeds them ONNX Runtime outputs, tests feed them anything.
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum VisionError {
+    #[error("an RGB8 image of {width}x{height} needs {expected} bytes, got {got}")]
+    BadBuffer {
+        width: u32,
+        height: u32,
+        expected: usize,
+        got: usize,
+    },
+    #[error("image is empty ({width}x{height})")]
+    Empty { width: u32, height: u32 },
+    #[error("feature maps differ: reference has {reference} values, live image {live}")]
+    Mismatch { reference: usize, live: usize },
+}
+
+/// How a model wants its input: resize the shorter side to `resize`, centre-crop `size`²,
+/// normalise each channel with ImageNet-style mean and std. Declared in the model manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Preprocess {
+    pub size: u32,
+    pub resize: u32,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+/// RGB8 (row-major) → normalised CHW f32 of `size`², bilinear resampling.
+pub fn preprocess_rgb8(
+    width: u32,
+    height: u32,
+    rgb: &[u8],
+    p: &Preprocess,
+) -> Result<Vec<f32>, VisionError> {
+    if width == 0 || height == 0 {
+        return Err(VisionError::Empty { width, height });
+    }
+    let expected = (width * height * 3) as usize;
+    if rgb.len() != expected {
+        return Err(VisionError::BadBuffer {
+            width,
+            height,
+            expected,
+            got: rgb.len(),
+        });
+    }
+    // Scale so the shorter side becomes `resize`, then crop the centre `size`² window.
+    let scale = p.resize as f32 / width.min(height) as f32;
+    let (sw, sh) = (width as f32 * scale, height as f32 * scale);
+    let (ox, oy) = ((sw - p.size as f32) / 2.0, (sh - p.size as f32) / 2.0);
+    let n = (p.size * p.size) as usize;
+    let mut out = vec![0f32; 3 * n];
+    let (w, h) = (width as usize, height as usize);
+    for y in 0..p.size as usize {
+        // Pixel centres of the output mapped back into the source image.
+        let sy = ((y as f32 + 0.5 + oy) / scale - 0.5).clamp(0.0, (h - 1) as f32);
+        let (y0, fy) = (sy.floor() as usize, sy.fract());
+        let y1 = (y0 + 1).min(h - 1);
+        for x in 0..p.size as usize {
+            let sx = ((x as f32 + 0.5 + ox) / scale - 0.5).clamp(0.0, (w - 1) as f32);
+            let (x0, fx) = (sx.floor() as usize, sx.fract());
+            let x1 = (x0 + 1).min(w - 1);
+            for c in 0..3 {
+                let at = |xx: usize, yy: usize| rgb[(yy * w + xx) * 3 + c] as f32;
+                let top = at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx;
+                let bottom = at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx;
+                let v = (top * (1.0 - fy) + bottom * fy) / 255.0;
+                out[c * n + y * p.size as usize + x] = (v - p.mean[c]) / p.std[c];
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Normalises each `dim`-long patch vector to unit length in place, so a cosine is a dot product.
+pub fn normalise_patches(features: &mut [f32], dim: usize) {
+    for patch in features.chunks_mut(dim) {
+        let norm = patch.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        for v in patch {
+            *v /= norm;
+        }
+    }
+}
+
+/// Per-patch cosine similarities between corresponding patches of two unit-normalised feature
+/// maps, summarised.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PatchSimilarity {
+    /// Mean over patches: the MILES similarity `sim`.
+    pub mean: f64,
+    pub min: f64,
+    /// 5th percentile over patches.
+    pub p05: f64,
+    /// Fraction of patches whose similarity is below the threshold.
+    pub fraction_below: f64,
+    pub threshold: f64,
+    pub patches: usize,
+}
+
+/// Compares patch i of the reference with patch i of the live image (both unit-normalised).
+pub fn patch_similarity(
+    reference: &[f32],
+    live: &[f32],
+    dim: usize,
+    threshold: f64,
+) -> Result<PatchSimilarity, VisionError> {
+    if reference.len() != live.len() || reference.is_empty() || !reference.len().is_multiple_of(dim)
+    {
+        return Err(VisionError::Mismatch {
+            reference: reference.len(),
+            live: live.len(),
+        });
+    }
+    let mut sims: Vec<f64> = reference
+        .chunks(dim)
+        .zip(live.chunks(dim))
+        .map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x * y) as f64).sum::<f64>())
+        .collect();
+    let patches = sims.len();
+    let mean = sims.iter().sum::<f64>() / patches as f64;
+    let below = sims.iter().filter(|s| **s < threshold).count();
+    sims.sort_by(f64::total_cmp);
+    let p05 = sims[((patches - 1) as f64 * 0.05).round() as usize];
+    Ok(PatchSimilarity {
+        mean,
+        min: sims[0],
+        p05,
+        fraction_below: below as f64 / patches as f64,
+        threshold,
+        patches,
+    })
+}
+
+/// MILES' rule (Algorithm 5): the scene is disturbed when the mean patch similarity is below θ.
+pub fn check_env_disturbance(sim: &PatchSimilarity) -> bool {
+    sim.mean < sim.threshold
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn imagenet(size: u32) -> Preprocess {
+        Preprocess {
+            size,
+            resize: size,
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+        }
+    }
+
+    #[test]
+    fn preprocessing_a_flat_image_gives_its_normalised_value() {
+        let rgb = vec![128u8; 64 * 64 * 3];
+        let out = preprocess_rgb8(64, 64, &rgb, &imagenet(224)).unwrap();
+        assert_eq!(out.len(), 3 * 224 * 224);
+        let expected_r = (128.0 / 255.0 - 0.485) / 0.229;
+        assert!((out[0] - expected_r).abs() < 1e-5);
+        let expected_b = (128.0 / 255.0 - 0.406) / 0.225;
+        assert!((out[2 * 224 * 224 + 1000] - expected_b).abs() < 1e-5);
+    }
+
+    #[test]
+    fn identity_resize_keeps_pixels() {
+        let mut rgb = vec![0u8; 4 * 4 * 3];
+        rgb[(2 * 4 + 1) * 3] = 255; // red pixel at (1, 2)
+        let p = Preprocess {
+            size: 4,
+            resize: 4,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+        };
+        let out = preprocess_rgb8(4, 4, &rgb, &p).unwrap();
+        assert!((out[2 * 4 + 1] - 1.0).abs() < 1e-6);
+        assert!(out[2 * 4 + 2].abs() < 1e-6);
+    }
+
+    #[test]
+    fn centre_crop_of_a_wide_image() {
+        // 8x4, left half black, right half white: the centre 4x4 crop straddles the edge.
+        let mut rgb = vec![0u8; 8 * 4 * 3];
+        for y in 0..4 {
+            for x in 4..8 {
+                for c in 0..3 {
+                    rgb[(y * 8 + x) * 3 + c] = 255;
+                }
+            }
+        }
+        let p = Preprocess {
+            size: 4,
+            resize: 4,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+        };
+        let out = preprocess_rgb8(8, 4, &rgb, &p).unwrap();
+        assert!(out[0] < 0.01 && out[3] > 0.99, "{:?}", &out[..4]);
+    }
+
+    #[test]
+    fn bad_buffers_are_errors() {
+        assert!(preprocess_rgb8(4, 4, &[0; 10], &imagenet(224)).is_err());
+        assert!(preprocess_rgb8(0, 4, &[], &imagenet(224)).is_err());
+    }
+
+    #[test]
+    fn similarity_statistics() {
+        let dim = 2;
+        let mut a = vec![1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0];
+        let mut b = vec![1.0, 0.0, 1.0, 0.0, 1.0, 1.0, -1.0, 0.0];
+        normalise_patches(&mut a, dim);
+        normalise_patches(&mut b, dim);
+        let s = patch_similarity(&a, &b, dim, 0.94).unwrap();
+        assert_eq!(s.patches, 4);
+        // Patch sims: 1, 0, 1, -1.
+        assert!((s.mean - 0.25).abs() < 1e-6);
+        assert!((s.min + 1.0).abs() < 1e-6);
+        assert!((s.fraction_below - 0.5).abs() < 1e-12);
+        assert!(check_env_disturbance(&s));
+        let same = patch_similarity(&a, &a, dim, 0.94).unwrap();
+        assert!((same.mean - 1.0).abs() < 1e-6 && !check_env_disturbance(&same));
+        assert!(patch_similarity(&a, &b[..6], dim, 0.94).is_err());
+    }
+}
