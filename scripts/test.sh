@@ -7,6 +7,7 @@ cd "$(dirname "$0")/.."
 log="$(mktemp)"
 trap 'rm -f "$log"' EXIT
 bash scripts/fetch-models.sh   # ONNX Runtime + the DINO model, for the perception tests
+"$(bash scripts/python-env.sh)" scripts/make_test_policy.py   # a small ONNX policy in the registry
 cargo test --workspace --locked 2>&1 | tee "$log"
 rust_passed=$(awk '/^test result: ok\./ { s += $4 } END { print s + 0 }' "$log")
 

@@ -3,6 +3,7 @@
 //! The library half of miles: domain types of a robot that learns manipulation from one
 //! demonstration, and the algorithms of MILES and Self-Replay written over traits, free of I/O.
 //!
+//! - [`action`]: MILES' 7-value relative action and its min-max normalisation.
 //! - [`se3`]: rigid-transform helpers (relative poses, pose errors, sampling within a range).
 //! - [`robot`]: what a robot reports (state, observations, images) and what it accepts.
 //! - [`validate`]: checks for numbers that arrive from clients (NaN, non-unit quaternions,
@@ -11,6 +12,7 @@
 //!
 //! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`.
 
+pub mod action;
 pub mod robot;
 pub mod se3;
 pub mod validate;

@@ -1,16 +1,20 @@
 //! # miles-perception
 //!
 //! Runs the learned models of miles through ONNX Runtime and serves them over gRPC
-//! (`miles.v1.Perception`). Today: MILES' environment-disturbance check with DINO ViT patch
-//! features and a cache of reference features.
+//! (`miles.v1.Perception`): MILES' environment-disturbance check with DINO ViT patch features
+//! (with a cache of reference features), and closed-loop policies with per-client state.
 //!
 //! - [`runtime`]: finding and loading the ONNX Runtime library (`load-dynamic`).
 //! - [`features`]: a patch-feature model described by a manifest (preprocessing, token output).
-//! - [`actor`]: the single owner of the ONNX sessions and the reference cache.
+//! - [`actor`]: the single owner of the DINO session and the reference cache.
+//! - [`policy`] / [`policy_actor`]: policy manifests, the versioned registry, sessions with
+//!   recurrent state, hot swap.
 //! - [`server`]: the tonic service: validation, image decoding, status codes.
 
 pub mod actor;
 pub mod features;
+pub mod policy;
+pub mod policy_actor;
 pub mod runtime;
 pub mod server;
 

@@ -44,7 +44,7 @@ fn main() -> Result<()> {
         ..Default::default()
     };
     let cancel = CancellationToken::new();
-    let (handle, library) = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;
+    let loaded = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async {
         let listener = tokio::net::TcpListener::bind(&cli.listen)
@@ -56,7 +56,7 @@ fn main() -> Result<()> {
             let _ = tokio::signal::ctrl_c().await;
             c2.cancel();
         });
-        serve(listener, handle, library, cancel).await?;
+        serve(listener, loaded, cancel).await?;
         Ok(())
     })
 }

@@ -40,3 +40,16 @@ pub fn init_environment(library: &Path) -> Result<Environment, PerceptionError> 
         .build()
         .map_err(|e| PerceptionError::Setup(format!("ONNX Runtime environment: {e}")))
 }
+
+/// The process-wide environment (ONNX Runtime allows one per process), created on first use from
+/// `library`; later calls return the same one whatever library they name.
+pub fn environment(library: &Path) -> Result<Environment, PerceptionError> {
+    static ENV: std::sync::Mutex<Option<Environment>> = std::sync::Mutex::new(None);
+    let mut guard = ENV.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(env) = guard.as_ref() {
+        return Ok(env.clone());
+    }
+    let env = init_environment(library)?;
+    *guard = Some(env.clone());
+    Ok(env)
+}

@@ -15,6 +15,7 @@ use tonic::{Request, Response, Status};
 
 use crate::actor::{PerceptionHandle, Reference, Rgb};
 use crate::features::FeatureModel;
+use crate::policy_actor::{ModelEntry, PolicyHandle};
 use crate::{PerceptionError, runtime};
 
 /// The MILES paper's similarity threshold θ.
@@ -30,6 +31,8 @@ pub struct PerceptionConfig {
     /// ONNX Runtime intra-op threads per session.
     pub threads: usize,
     pub max_cached_references: usize,
+    /// Most policy sessions kept at once (the least recently used is evicted beyond it).
+    pub max_sessions: usize,
 }
 
 impl Default for PerceptionConfig {
@@ -38,6 +41,7 @@ impl Default for PerceptionConfig {
             models: default_models_dir(),
             threads: 2,
             max_cached_references: 4096,
+            max_sessions: 1024,
         }
     }
 }
@@ -62,29 +66,47 @@ pub fn status(e: PerceptionError) -> Status {
     }
 }
 
-/// Loads the runtime and the feature model; fails with a message naming the fix.
+/// The loaded service: the feature-model actor, the policy actor, and where ONNX Runtime came from.
+#[derive(Clone)]
+pub struct Loaded {
+    pub features: PerceptionHandle,
+    pub policies: PolicyHandle,
+    pub library: PathBuf,
+}
+
+/// Loads the runtime and the feature model and starts the policy registry; fails with a message
+/// naming the fix.
 pub fn load(
     config: &PerceptionConfig,
     cancel: CancellationToken,
-) -> Result<(PerceptionHandle, PathBuf), PerceptionError> {
+) -> Result<Loaded, PerceptionError> {
     let library = runtime::find_library(&config.models)?;
-    let env = runtime::init_environment(&library)?;
+    let env = runtime::environment(&library)?;
     let manifest = config.models.join("dino").join("manifest.json");
     let model = FeatureModel::load(&env, &manifest, config.threads)?;
-    Ok((
-        PerceptionHandle::spawn(model, config.max_cached_references, cancel),
+    Ok(Loaded {
+        features: PerceptionHandle::spawn(model, config.max_cached_references, cancel),
+        policies: PolicyHandle::spawn(
+            env,
+            config.models.join("policies"),
+            config.threads,
+            config.max_sessions,
+        ),
         library,
-    ))
+    })
 }
 
 /// Serves `miles.v1.Perception` (+ health, reflection) on `listener` until `shutdown`.
 pub async fn serve(
     listener: TcpListener,
-    handle: PerceptionHandle,
-    library: PathBuf,
+    loaded: Loaded,
     shutdown: CancellationToken,
 ) -> Result<(), tonic::transport::Error> {
-    let svc = PerceptionService { handle, library };
+    let svc = PerceptionService {
+        handle: loaded.features,
+        policies: loaded.policies,
+        library: loaded.library,
+    };
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter
         .set_serving::<PerceptionServer<PerceptionService>>()
@@ -118,7 +140,17 @@ pub async fn serve(
 #[derive(Clone)]
 struct PerceptionService {
     handle: PerceptionHandle,
+    policies: PolicyHandle,
     library: PathBuf,
+}
+
+fn entry_to_pb(e: ModelEntry) -> v1::ModelEntry {
+    v1::ModelEntry {
+        name: e.name,
+        versions: e.versions,
+        active_version: e.active.unwrap_or(0),
+        description: e.description,
+    }
 }
 
 /// Decodes a wire image (RGB8 or PNG) into RGB8, with messages that say what is wrong.
@@ -304,5 +336,119 @@ impl Perception for PerceptionService {
             patches: s.patches as u32,
             elapsed_ms: c.elapsed_ms,
         }))
+    }
+
+    async fn list_models(
+        &self,
+        _: Request<v1::ListModelsRequest>,
+    ) -> Result<Response<v1::ListModelsResponse>, Status> {
+        let models = self.policies.list().await.map_err(status)?;
+        Ok(Response::new(v1::ListModelsResponse {
+            models: models.into_iter().map(entry_to_pb).collect(),
+        }))
+    }
+
+    async fn load_model(
+        &self,
+        req: Request<v1::LoadModelRequest>,
+    ) -> Result<Response<v1::ModelEntry>, Status> {
+        let r = req.into_inner();
+        let e = self
+            .policies
+            .load(r.name, r.version)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(entry_to_pb(e)))
+    }
+
+    async fn unload_model(
+        &self,
+        req: Request<v1::UnloadModelRequest>,
+    ) -> Result<Response<v1::UnloadModelResponse>, Status> {
+        let was_loaded = self
+            .policies
+            .unload(req.into_inner().name)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(v1::UnloadModelResponse { was_loaded }))
+    }
+
+    async fn create_session(
+        &self,
+        req: Request<v1::CreateSessionRequest>,
+    ) -> Result<Response<v1::PolicySession>, Status> {
+        let s = self
+            .policies
+            .create_session(req.into_inner().model)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(v1::PolicySession {
+            session_id: s.id,
+            model: s.model,
+            version: s.version,
+        }))
+    }
+
+    async fn act(&self, req: Request<v1::ActRequest>) -> Result<Response<v1::ActResponse>, Status> {
+        let r = req.into_inner();
+        let obs = r
+            .observation
+            .ok_or_else(|| Status::invalid_argument("observation is missing"))?;
+        let img = decode("observation.wrist_rgb", obs.wrist_rgb.as_ref())?;
+        let state = obs
+            .state
+            .ok_or_else(|| Status::invalid_argument("observation.state is missing"))?;
+        let w = state
+            .wrench
+            .as_ref()
+            .ok_or_else(|| Status::invalid_argument("observation.state.wrench is missing"))?;
+        let v = |x: Option<&v1::Vec3>, f: &str| -> Result<[f64; 3], Status> {
+            let x = x.ok_or_else(|| {
+                Status::invalid_argument(format!("observation.state.wrench.{f} is missing"))
+            })?;
+            miles::validate::vector3(&format!("observation.state.wrench.{f}"), [x.x, x.y, x.z])
+                .map(|v| [v.x, v.y, v.z])
+                .map_err(|e| Status::invalid_argument(e.to_string()))
+        };
+        let (f, t) = (
+            v(w.force.as_ref(), "force")?,
+            v(w.torque.as_ref(), "torque")?,
+        );
+        let wrench = [f[0], f[1], f[2], t[0], t[1], t[2]];
+        let out = self
+            .policies
+            .act(r.session_id, img, wrench)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(v1::ActResponse {
+            delta: Some(miles_proto::pose_to_pb(&out.delta)),
+            gripper: miles_proto::gripper_to_pb(out.gripper) as i32,
+            raw: out.raw,
+            step: out.step,
+            elapsed_ms: out.elapsed_ms,
+        }))
+    }
+
+    async fn reset_session(
+        &self,
+        req: Request<v1::SessionRequest>,
+    ) -> Result<Response<v1::ResetSessionResponse>, Status> {
+        self.policies
+            .reset(req.into_inner().session_id)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(v1::ResetSessionResponse {}))
+    }
+
+    async fn close_session(
+        &self,
+        req: Request<v1::SessionRequest>,
+    ) -> Result<Response<v1::CloseSessionResponse>, Status> {
+        let existed = self
+            .policies
+            .close(req.into_inner().session_id)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(v1::CloseSessionResponse { existed }))
     }
 }

@@ -1,8 +1,6 @@
 //! The real DINO model through ONNX Runtime on images rendered by the simulator. Needs
 //! `bash scripts/fetch-models.sh` (the README's test command runs it first).
 
-use std::sync::OnceLock;
-
 use miles::robot::ImageEncoding;
 use miles::vision::{check_env_disturbance, patch_similarity};
 use miles_perception::features::FeatureModel;
@@ -12,17 +10,11 @@ use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::tasks::TaskKind;
 use miles_robot_sim::world::RobotConfig;
 
-fn env() -> &'static ort::environment::Environment {
-    static ENV: OnceLock<ort::environment::Environment> = OnceLock::new();
-    ENV.get_or_init(|| {
-        let lib = runtime::find_library(&default_models_dir()).unwrap_or_else(|e| panic!("{e}"));
-        runtime::init_environment(&lib).unwrap_or_else(|e| panic!("{e}"))
-    })
-}
-
 fn model() -> FeatureModel {
+    let lib = runtime::find_library(&default_models_dir()).unwrap_or_else(|e| panic!("{e}"));
+    let env = runtime::environment(&lib).unwrap_or_else(|e| panic!("{e}"));
     let manifest = default_models_dir().join("dino").join("manifest.json");
-    FeatureModel::load(env(), &manifest, 2).unwrap_or_else(|e| panic!("{e}"))
+    FeatureModel::load(&env, &manifest, 2).unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn wrist(ep: &Episode) -> (u32, Vec<u8>) {

@@ -19,7 +19,7 @@ fn a_missing_library_says_how_to_install_it() {
 fn a_model_whose_checksum_does_not_match_is_refused() {
     let models = default_models_dir();
     let lib = runtime::find_library(&models).unwrap_or_else(|e| panic!("{e}"));
-    let env = runtime::init_environment(&lib).unwrap_or_else(|e| panic!("{e}"));
+    let env = runtime::environment(&lib).unwrap_or_else(|e| panic!("{e}"));
     let dir = std::env::temp_dir().join(format!("miles-bad-model-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let text = std::fs::read_to_string(models.join("dino/manifest.json")).unwrap();

@@ -1,0 +1,288 @@
+//! Policies: ONNX models described by a manifest (input image size and normalisation, wrench
+//! input and scaling, recurrent state tensors, action output and its de-normalisation), a
+//! registry directory of versioned models, and per-client sessions that carry recurrent state.
+//!
+//! Registry layout: `<models>/policies/<name>/<version>/policy.json` (+ the ONNX file it names).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use miles::action::{ActionScaling, pose_from_action};
+use miles::robot::Gripper;
+use miles::se3::Pose;
+use miles::vision::{self, Preprocess};
+use ort::environment::Environment;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::{Session, SessionInputValue};
+use ort::value::Tensor;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::PerceptionError;
+use crate::actor::Rgb;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ImageInput {
+    pub input: String,
+    pub size: u32,
+    pub resize: u32,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct WrenchInput {
+    pub input: String,
+    /// The network sees (wrench − mean) / std, per component (fx fy fz tx ty tz).
+    pub mean: [f32; 6],
+    pub std: [f32; 6],
+}
+
+/// A recurrent state tensor: fed as `input`, read back from `output` after each step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StateTensor {
+    pub input: String,
+    pub output: String,
+    pub shape: Vec<usize>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ActionOutput {
+    pub output: String,
+    /// De-normalisation of the 7 outputs from [-1, 1].
+    pub min: [f64; 7],
+    pub max: [f64; 7],
+    pub gripper_threshold: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PolicyManifest {
+    pub name: String,
+    pub version: u32,
+    pub kind: String,
+    #[serde(default)]
+    pub description: String,
+    pub file: String,
+    pub sha256: String,
+    pub image: ImageInput,
+    pub wrench: WrenchInput,
+    #[serde(default)]
+    pub state: Vec<StateTensor>,
+    pub action: ActionOutput,
+}
+
+impl PolicyManifest {
+    pub fn read(path: &Path) -> Result<Self, PerceptionError> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            PerceptionError::NotFound(format!("cannot read {}: {e}", path.display()))
+        })?;
+        let m: Self = serde_json::from_str(&text).map_err(|e| {
+            PerceptionError::InvalidArgument(format!("bad policy manifest {}: {e}", path.display()))
+        })?;
+        if m.kind != "policy" {
+            return Err(PerceptionError::InvalidArgument(format!(
+                "{}: kind is {:?}, expected \"policy\"",
+                path.display(),
+                m.kind
+            )));
+        }
+        if m.wrench.std.iter().any(|s| *s <= 0.0) {
+            return Err(PerceptionError::InvalidArgument(format!(
+                "{}: wrench.std must be positive",
+                path.display()
+            )));
+        }
+        Ok(m)
+    }
+}
+
+/// What one policy step returns.
+#[derive(Debug, Clone)]
+pub struct PolicyOutput {
+    /// The network's 7 outputs, before de-normalisation.
+    pub raw: Vec<f32>,
+    pub delta: Pose,
+    pub gripper: Gripper,
+    pub elapsed_ms: f64,
+}
+
+/// A loaded policy.
+pub struct PolicyModel {
+    pub manifest: PolicyManifest,
+    session: Session,
+}
+
+impl PolicyModel {
+    pub fn load(
+        env: &Environment,
+        manifest_path: &Path,
+        threads: usize,
+    ) -> Result<Self, PerceptionError> {
+        let manifest = PolicyManifest::read(manifest_path)?;
+        let path = manifest_path
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join(&manifest.file);
+        let bytes = std::fs::read(&path).map_err(|e| {
+            PerceptionError::NotFound(format!("cannot read {}: {e}", path.display()))
+        })?;
+        let digest: String = Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        if digest != manifest.sha256 {
+            return Err(PerceptionError::InvalidArgument(format!(
+                "{}: SHA-256 {digest} does not match the manifest's {}",
+                path.display(),
+                manifest.sha256
+            )));
+        }
+        let session = Session::builder(env)?
+            .with_optimization_level(GraphOptimizationLevel::Level3)
+            .map_err(ort::Error::from)?
+            .with_intra_threads(threads)
+            .map_err(ort::Error::from)?
+            .commit_from_memory(&bytes)?;
+        let inputs: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
+        let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
+        let mut need_in = vec![
+            manifest.image.input.as_str(),
+            manifest.wrench.input.as_str(),
+        ];
+        need_in.extend(manifest.state.iter().map(|s| s.input.as_str()));
+        let mut need_out = vec![manifest.action.output.as_str()];
+        need_out.extend(manifest.state.iter().map(|s| s.output.as_str()));
+        for n in need_in {
+            if !inputs.contains(&n) {
+                return Err(PerceptionError::InvalidArgument(format!(
+                    "{}: the manifest names input {n:?}, the model has {inputs:?}",
+                    path.display()
+                )));
+            }
+        }
+        for n in need_out {
+            if !outputs.contains(&n) {
+                return Err(PerceptionError::InvalidArgument(format!(
+                    "{}: the manifest names output {n:?}, the model has {outputs:?}",
+                    path.display()
+                )));
+            }
+        }
+        Ok(Self { manifest, session })
+    }
+
+    /// Zeros for every recurrent state tensor.
+    pub fn initial_state(&self) -> Vec<Vec<f32>> {
+        self.manifest
+            .state
+            .iter()
+            .map(|s| vec![0.0; s.shape.iter().product()])
+            .collect()
+    }
+
+    /// One closed-loop step: image + wrench (+ state) → action; `state` is updated in place.
+    pub fn step(
+        &mut self,
+        image: &Rgb,
+        wrench: &[f64; 6],
+        state: &mut [Vec<f32>],
+    ) -> Result<PolicyOutput, PerceptionError> {
+        let m = &self.manifest;
+        let pre = Preprocess {
+            size: m.image.size,
+            resize: m.image.resize,
+            mean: m.image.mean,
+            std: m.image.std,
+        };
+        let pixels = vision::preprocess_rgb8(image.width, image.height, &image.data, &pre)?;
+        let s = m.image.size as usize;
+        let w: Vec<f32> = (0..6)
+            .map(|i| (wrench[i] as f32 - m.wrench.mean[i]) / m.wrench.std[i])
+            .collect();
+        let mut inputs: Vec<(std::borrow::Cow<'_, str>, SessionInputValue<'_>)> = vec![
+            (
+                m.image.input.as_str().into(),
+                Tensor::from_array(([1usize, 3, s, s], pixels.into_boxed_slice()))?.into(),
+            ),
+            (
+                m.wrench.input.as_str().into(),
+                Tensor::from_array(([1usize, 6], w.into_boxed_slice()))?.into(),
+            ),
+        ];
+        for (spec, value) in m.state.iter().zip(state.iter()) {
+            inputs.push((
+                spec.input.as_str().into(),
+                Tensor::from_array((spec.shape.clone(), value.clone().into_boxed_slice()))?.into(),
+            ));
+        }
+        let started = Instant::now();
+        let outputs = self.session.run(inputs)?;
+        let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+        let (_, raw) = outputs[m.action.output.as_str()].try_extract_tensor::<f32>()?;
+        if raw.len() != 7 {
+            return Err(PerceptionError::Runtime(format!(
+                "{}: action output has {} values, expected 7",
+                m.name,
+                raw.len()
+            )));
+        }
+        let raw = raw.to_vec();
+        for (spec, value) in m.state.iter().zip(state.iter_mut()) {
+            let (_, out) = outputs[spec.output.as_str()].try_extract_tensor::<f32>()?;
+            if out.len() != value.len() {
+                return Err(PerceptionError::Runtime(format!(
+                    "{}: state {:?} has {} values, the manifest says {}",
+                    m.name,
+                    spec.output,
+                    out.len(),
+                    value.len()
+                )));
+            }
+            value.copy_from_slice(out);
+        }
+        let scaling = ActionScaling {
+            min: m.action.min,
+            max: m.action.max,
+        };
+        let x: [f64; 7] = std::array::from_fn(|i| raw[i] as f64);
+        let (delta, gripper) =
+            pose_from_action(&scaling.denormalise(&x), m.action.gripper_threshold);
+        Ok(PolicyOutput {
+            raw,
+            delta,
+            gripper,
+            elapsed_ms,
+        })
+    }
+}
+
+/// The versions available in the registry for each policy name, sorted.
+pub fn scan_registry(root: &Path) -> Vec<(String, Vec<u32>)> {
+    let mut out = Vec::new();
+    let Ok(names) = std::fs::read_dir(root) else {
+        return out;
+    };
+    for name in names.flatten() {
+        let Ok(versions) = std::fs::read_dir(name.path()) else {
+            continue;
+        };
+        let mut vs: Vec<u32> = versions
+            .flatten()
+            .filter(|v| v.path().join("policy.json").is_file())
+            .filter_map(|v| v.file_name().to_str()?.parse().ok())
+            .collect();
+        if !vs.is_empty() {
+            vs.sort_unstable();
+            out.push((name.file_name().to_string_lossy().into_owned(), vs));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The manifest path of a policy version in the registry.
+pub fn manifest_path(root: &Path, name: &str, version: u32) -> PathBuf {
+    root.join(name)
+        .join(version.to_string())
+        .join("policy.json")
+}
