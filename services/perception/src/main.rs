@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use clap::Parser;
+use clap::{Parser, Subcommand};
 use miles_perception::server::{PerceptionConfig, default_models_dir, load, serve};
 use tokio_util::sync::CancellationToken;
 
@@ -25,10 +25,28 @@ struct Cli {
     /// Models directory (onnxruntime/ and dino/); default $MILES_MODELS or the workspace's .cache/models.
     #[arg(long)]
     models: Option<PathBuf>,
+    /// Feature model directory under the models directory: dino-int8 (default) or dino (fp32).
+    #[arg(long, default_value = "dino-int8")]
+    feature_model: String,
     /// ONNX Runtime intra-op threads.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    #[command(subcommand)]
+    command: Option<Command>,
 }
+
+#[derive(Subcommand)]
+enum Command {
+    /// Disturbance-check and Act latency/throughput over loopback gRPC.
+    Bench {
+        #[arg(long)]
+        quick: bool,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+mod bench;
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
@@ -41,8 +59,12 @@ fn main() -> Result<()> {
     let config = PerceptionConfig {
         models: cli.models.unwrap_or_else(default_models_dir),
         threads: cli.threads,
+        feature_model: cli.feature_model,
         ..Default::default()
     };
+    if let Some(Command::Bench { quick, json }) = cli.command {
+        return bench::run(config, quick, json);
+    }
     let cancel = CancellationToken::new();
     let loaded = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;
     let rt = tokio::runtime::Runtime::new()?;

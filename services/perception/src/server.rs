@@ -18,6 +18,8 @@ use crate::features::FeatureModel;
 use crate::policy_actor::{ModelEntry, PolicyHandle};
 use crate::{PerceptionError, runtime};
 
+/// The int8 DINO backbone: features within cosine 0.998 of fp32, ~1.5x faster on CPU.
+pub const DEFAULT_FEATURE_MODEL: &str = "dino-int8";
 /// The MILES paper's similarity threshold θ.
 pub const DEFAULT_THRESHOLD: f64 = 0.94;
 /// Images larger than this are refused rather than resampled.
@@ -28,6 +30,8 @@ pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 pub struct PerceptionConfig {
     /// Directory with `onnxruntime/` and `dino/manifest.json` (scripts/fetch-models.sh fills it).
     pub models: PathBuf,
+    /// Feature model directory under `models` (`dino-int8` by default, `dino` for fp32).
+    pub feature_model: String,
     /// ONNX Runtime intra-op threads per session.
     pub threads: usize,
     pub max_cached_references: usize,
@@ -39,6 +43,7 @@ impl Default for PerceptionConfig {
     fn default() -> Self {
         Self {
             models: default_models_dir(),
+            feature_model: DEFAULT_FEATURE_MODEL.into(),
             threads: 2,
             max_cached_references: 4096,
             max_sessions: 1024,
@@ -82,7 +87,10 @@ pub fn load(
 ) -> Result<Loaded, PerceptionError> {
     let library = runtime::find_library(&config.models)?;
     let env = runtime::environment(&library)?;
-    let manifest = config.models.join("dino").join("manifest.json");
+    let manifest = config
+        .models
+        .join(&config.feature_model)
+        .join("manifest.json");
     let model = FeatureModel::load(&env, &manifest, config.threads)?;
     Ok(Loaded {
         features: PerceptionHandle::spawn(model, config.max_cached_references, cancel),

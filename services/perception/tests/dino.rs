@@ -10,10 +10,10 @@ use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::tasks::TaskKind;
 use miles_robot_sim::world::RobotConfig;
 
-fn model() -> FeatureModel {
+fn model_named(name: &str) -> FeatureModel {
     let lib = runtime::find_library(&default_models_dir()).unwrap_or_else(|e| panic!("{e}"));
     let env = runtime::environment(&lib).unwrap_or_else(|e| panic!("{e}"));
-    let manifest = default_models_dir().join("dino").join("manifest.json");
+    let manifest = default_models_dir().join(name).join("manifest.json");
     FeatureModel::load(&env, &manifest, 2).unwrap_or_else(|e| panic!("{e}"))
 }
 
@@ -36,6 +36,10 @@ fn reset(task: TaskKind, seed: u64, v: Variation) -> Episode {
     Episode::reset(task, seed, v, RobotConfig::default())
 }
 
+fn model() -> FeatureModel {
+    model_named(miles_perception::server::DEFAULT_FEATURE_MODEL)
+}
+
 #[test]
 fn the_same_image_scores_one() {
     let mut m = model();
@@ -48,8 +52,26 @@ fn the_same_image_scores_one() {
 }
 
 #[test]
+fn int8_features_match_fp32() {
+    let ep = reset(TaskKind::OpenLid, 2, Variation::default());
+    let img = wrist(&ep);
+    let (a, _) = model_named("dino").extract(img.0, img.0, &img.1).unwrap();
+    let (b, _) = model_named("dino-int8")
+        .extract(img.0, img.0, &img.1)
+        .unwrap();
+    let s = patch_similarity(&a, &b, 384, 0.94).unwrap();
+    assert!(s.mean > 0.99 && s.min > 0.95, "{s:?}");
+}
+
+#[test]
 fn lighting_changes_stay_above_threshold_and_disturbances_fall_below() {
-    let mut m = model();
+    for name in ["dino", "dino-int8"] {
+        check_separation(name);
+    }
+}
+
+fn check_separation(name: &str) {
+    let mut m = model_named(name);
     for (task, seed) in [
         (TaskKind::UsbInsertion, 3u64),
         (TaskKind::PickAndPlace, 5),
@@ -90,7 +112,7 @@ fn lighting_changes_stay_above_threshold_and_disturbances_fall_below() {
         moved.world.run_for(0.5);
         let s_moved = sim(&mut m, &a, &wrist(&moved));
         println!(
-            "{task:?}: lighting {:.3} (min {:.3}), bottle knocked {:.3} ({:.0}% below), moved {:.3} (p05 {:.3})",
+            "{name} {task:?}: lighting {:.3} (min {:.3}), bottle knocked {:.3} ({:.0}% below), moved {:.3} (p05 {:.3})",
             s_light.mean,
             s_light.min,
             s_knock.mean,

@@ -1,0 +1,170 @@
+//! `miles-perception bench`: disturbance-check latency with a cached reference at 224², policy
+//! `Act` latency for the compact CNN-LSTM test policy at 64², and throughput with concurrent
+//! clients — all over loopback gRPC against this process's own server.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use miles_proto::v1::{self, perception_client::PerceptionClient};
+use tokio_util::sync::CancellationToken;
+
+use miles_perception::server::{PerceptionConfig, load, serve};
+
+fn pct(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// A deterministic textured test image (content does not change a ViT's cost).
+fn image(size: u32, seed: u32) -> v1::Image {
+    let mut x = seed.wrapping_mul(2654435761).wrapping_add(1);
+    let data = (0..size * size * 3)
+        .map(|i| {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            ((i / 3 % size) as u8).wrapping_add((x % 64) as u8)
+        })
+        .collect();
+    v1::Image {
+        width: size,
+        height: size,
+        encoding: v1::ImageEncoding::Rgb8 as i32,
+        data,
+    }
+}
+
+fn observation(size: u32) -> v1::Observation {
+    v1::Observation {
+        state: Some(v1::RobotState {
+            wrench: Some(v1::Wrench {
+                force: Some(v1::Vec3 {
+                    x: 0.5,
+                    y: -1.0,
+                    z: 3.0,
+                }),
+                torque: Some(v1::Vec3 {
+                    x: 0.01,
+                    y: 0.0,
+                    z: -0.02,
+                }),
+            }),
+            ..Default::default()
+        }),
+        wrist_rgb: Some(image(size, 7)),
+    }
+}
+
+pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Result<()> {
+    let loaded = load(&config, CancellationToken::new()).map_err(anyhow::Error::msg)?;
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let cancel = CancellationToken::new();
+        let server = tokio::spawn(serve(listener, loaded, cancel.clone()));
+        let mut c = PerceptionClient::connect(format!("http://{addr}")).await?;
+        let mut report = serde_json::Map::new();
+        println!("miles-perception bench ({} intra-op threads)", config.threads);
+
+        c.set_reference(v1::SetReferenceRequest { id: "ref".into(), image: Some(image(224, 1)) }).await?;
+        let req = || v1::CheckDisturbanceRequest {
+            reference: Some(v1::check_disturbance_request::Reference::ReferenceId("ref".into())),
+            image: Some(image(224, 2)),
+            threshold: 0.0,
+        };
+        for _ in 0..3 {
+            c.check_disturbance(req()).await?;
+        }
+        let n = if quick { 10 } else { 60 };
+        let (mut wall, mut model) = (Vec::new(), Vec::new());
+        for _ in 0..n {
+            let t = Instant::now();
+            let r = c.check_disturbance(req()).await?.into_inner();
+            wall.push(t.elapsed().as_secs_f64() * 1e3);
+            model.push(r.elapsed_ms);
+        }
+        wall.sort_by(f64::total_cmp);
+        model.sort_by(f64::total_cmp);
+        println!(
+            "\nCheckDisturbance, cached reference, 224² RGB8: p50 {:.1} ms, p99 {:.1} ms (model p50 {:.1} ms)",
+            pct(&wall, 0.5),
+            pct(&wall, 0.99),
+            pct(&model, 0.5)
+        );
+        report.insert("check_224_ms".into(), serde_json::json!({"p50": pct(&wall, 0.5), "p99": pct(&wall, 0.99), "model_p50": pct(&model, 0.5)}));
+
+        let clients = 4;
+        let t = Instant::now();
+        let mut tasks = Vec::new();
+        for _ in 0..clients {
+            let mut cc = c.clone();
+            let reqs: Vec<_> = (0..n / 2).map(|_| req()).collect();
+            tasks.push(tokio::spawn(async move {
+                for r in reqs {
+                    cc.check_disturbance(r).await?;
+                }
+                Ok::<_, tonic::Status>(())
+            }));
+        }
+        for task in tasks {
+            task.await??;
+        }
+        let rate = (clients * (n / 2)) as f64 / t.elapsed().as_secs_f64();
+        println!("  throughput with {clients} concurrent clients: {rate:.1} checks/s");
+        report.insert("check_224_throughput_per_s".into(), rate.into());
+
+        let models = c.list_models(v1::ListModelsRequest {}).await?.into_inner().models;
+        if models.iter().any(|m| m.name == "test-compact") {
+            c.load_model(v1::LoadModelRequest { name: "test-compact".into(), version: 1 }).await?;
+            let s = c.create_session(v1::CreateSessionRequest { model: "test-compact".into() }).await?.into_inner();
+            let act = |id: u64| v1::ActRequest { session_id: id, observation: Some(observation(64)) };
+            for _ in 0..10 {
+                c.act(act(s.session_id)).await?;
+            }
+            let n = if quick { 100 } else { 1000 };
+            let (mut wall, mut model) = (Vec::new(), Vec::new());
+            for _ in 0..n {
+                let t = Instant::now();
+                let r = c.act(act(s.session_id)).await?.into_inner();
+                wall.push(t.elapsed().as_secs_f64() * 1e3);
+                model.push(r.elapsed_ms);
+            }
+            wall.sort_by(f64::total_cmp);
+            model.sort_by(f64::total_cmp);
+            println!(
+                "\nAct, compact CNN-LSTM (test-compact), 64² RGB8: p50 {:.2} ms, p99 {:.2} ms (model p50 {:.2} ms)",
+                pct(&wall, 0.5),
+                pct(&wall, 0.99),
+                pct(&model, 0.5)
+            );
+            report.insert("act_64_ms".into(), serde_json::json!({"p50": pct(&wall, 0.5), "p99": pct(&wall, 0.99), "model_p50": pct(&model, 0.5)}));
+            let t = Instant::now();
+            let mut tasks = Vec::new();
+            for _ in 0..clients {
+                let mut cc = c.clone();
+                let id = cc.create_session(v1::CreateSessionRequest { model: "test-compact".into() }).await?.into_inner().session_id;
+                tasks.push(tokio::spawn(async move {
+                    for _ in 0..n / 4 {
+                        cc.act(act(id)).await?;
+                    }
+                    Ok::<_, tonic::Status>(())
+                }));
+            }
+            for task in tasks {
+                task.await??;
+            }
+            let rate = (clients * (n / 4)) as f64 / t.elapsed().as_secs_f64();
+            println!("  throughput with {clients} concurrent sessions: {rate:.0} actions/s");
+            report.insert("act_64_throughput_per_s".into(), rate.into());
+        } else {
+            println!("\n(no test-compact policy in the registry: run scripts/make_test_policy.py for the Act numbers)");
+        }
+        cancel.cancel();
+        let _ = server.await;
+        if let Some(path) = json {
+            std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+        }
+        Ok(())
+    })
+}
