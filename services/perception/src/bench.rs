@@ -115,9 +115,9 @@ pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Resu
         report.insert("check_224_throughput_per_s".into(), rate.into());
 
         let models = c.list_models(v1::ListModelsRequest {}).await?.into_inner().models;
-        if models.iter().any(|m| m.name == "test-compact") {
-            c.load_model(v1::LoadModelRequest { name: "test-compact".into(), version: 1 }).await?;
-            let s = c.create_session(v1::CreateSessionRequest { model: "test-compact".into() }).await?.into_inner();
+        if let Some(policy) = ["bench-compact", "test-compact"].into_iter().find(|n| models.iter().any(|m| m.name == *n)) {
+            c.load_model(v1::LoadModelRequest { name: policy.into(), version: 0 }).await?;
+            let s = c.create_session(v1::CreateSessionRequest { model: policy.into() }).await?.into_inner();
             let act = |id: u64| v1::ActRequest { session_id: id, observation: Some(observation(64)) };
             for _ in 0..10 {
                 c.act(act(s.session_id)).await?;
@@ -133,7 +133,7 @@ pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Resu
             wall.sort_by(f64::total_cmp);
             model.sort_by(f64::total_cmp);
             println!(
-                "\nAct, compact CNN-LSTM (test-compact), 64² RGB8: p50 {:.2} ms, p99 {:.2} ms (model p50 {:.2} ms)",
+                "\nAct, compact CNN-LSTM ({policy}), 64² RGB8: p50 {:.2} ms, p99 {:.2} ms (model p50 {:.2} ms)",
                 pct(&wall, 0.5),
                 pct(&wall, 0.99),
                 pct(&model, 0.5)
@@ -143,7 +143,7 @@ pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Resu
             let mut tasks = Vec::new();
             for _ in 0..clients {
                 let mut cc = c.clone();
-                let id = cc.create_session(v1::CreateSessionRequest { model: "test-compact".into() }).await?.into_inner().session_id;
+                let id = cc.create_session(v1::CreateSessionRequest { model: policy.into() }).await?.into_inner().session_id;
                 tasks.push(tokio::spawn(async move {
                     for _ in 0..n / 4 {
                         cc.act(act(id)).await?;
@@ -158,7 +158,7 @@ pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Resu
             println!("  throughput with {clients} concurrent sessions: {rate:.0} actions/s");
             report.insert("act_64_throughput_per_s".into(), rate.into());
         } else {
-            println!("\n(no test-compact policy in the registry: run scripts/make_test_policy.py for the Act numbers)");
+            println!("\n(no bench-compact policy in the registry: run scripts/make_test_policy.py for the Act numbers)");
         }
         cancel.cancel();
         let _ = server.await;
