@@ -14,6 +14,8 @@ pub mod v1 {
         tonic::include_file_descriptor_set!("miles_v1_descriptor");
 }
 
+pub mod server;
+
 use miles::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
 use miles::se3::Pose;
 use miles::validate::{self, ValidationError};

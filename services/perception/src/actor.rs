@@ -42,7 +42,18 @@ pub struct Info {
     pub max_cached: usize,
 }
 
-type Reply<T> = oneshot::Sender<Result<T, PerceptionError>>;
+pub(crate) type Reply<T> = oneshot::Sender<Result<T, PerceptionError>>;
+
+/// Sends an actor a request built around a reply channel and awaits the answer.
+pub(crate) async fn ask<R, T>(
+    tx: &mpsc::Sender<R>,
+    make: impl FnOnce(Reply<T>) -> R,
+) -> Result<T, PerceptionError> {
+    let (reply, rx) = oneshot::channel();
+    tx.send(make(reply))
+        .map_err(|_| PerceptionError::Unavailable)?;
+    rx.await.map_err(|_| PerceptionError::Unavailable)?
+}
 
 enum Request {
     Info(Reply<Info>),
@@ -76,11 +87,7 @@ impl PerceptionHandle {
     }
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, PerceptionError> {
-        let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(make(reply))
-            .map_err(|_| PerceptionError::Unavailable)?;
-        rx.await.map_err(|_| PerceptionError::Unavailable)?
+        ask(&self.tx, make).await
     }
 
     pub async fn info(&self) -> Result<Info, PerceptionError> {

@@ -8,13 +8,11 @@ use std::time::Instant;
 use miles::vision::{self, Preprocess};
 use ort::environment::Environment;
 use ort::session::Session;
-use ort::session::builder::GraphOptimizationLevel;
 use ort::value::Tensor;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::PerceptionError;
-use crate::runtime::FETCH_HINT;
+use crate::runtime::{self, FETCH_HINT, ModelFileError};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ManifestInput {
@@ -89,16 +87,6 @@ pub struct FeatureModel {
     session: Session,
 }
 
-fn sha256_file(path: &Path) -> Result<String, PerceptionError> {
-    let bytes = std::fs::read(path).map_err(|e| {
-        PerceptionError::Setup(format!("cannot read {}: {e}; {FETCH_HINT}", path.display()))
-    })?;
-    Ok(Sha256::digest(&bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
-}
-
 impl FeatureModel {
     /// Loads the model a manifest describes, checking its SHA-256 first.
     pub fn load(
@@ -109,20 +97,12 @@ impl FeatureModel {
         let manifest = FeatureManifest::read(manifest_path)?;
         let dir = manifest_path.parent().unwrap_or(Path::new("."));
         let path = dir.join(&manifest.file);
-        let digest = sha256_file(&path)?;
-        if digest != manifest.sha256 {
-            return Err(PerceptionError::Setup(format!(
-                "{}: SHA-256 {digest} does not match the manifest's {}; {FETCH_HINT}",
-                path.display(),
-                manifest.sha256
-            )));
-        }
-        let session = Session::builder(env)?
-            .with_optimization_level(GraphOptimizationLevel::Level3)
-            .map_err(ort::Error::from)?
-            .with_intra_threads(threads)
-            .map_err(ort::Error::from)?
-            .commit_from_file(&path)?;
+        let bytes = runtime::read_checked(&path, &manifest.sha256).map_err(|e| match e {
+            ModelFileError::Unreadable(m) | ModelFileError::ChecksumMismatch(m) => {
+                PerceptionError::Setup(format!("{m}; {FETCH_HINT}"))
+            }
+        })?;
+        let session = runtime::session(env, &bytes, threads)?;
         if !session
             .inputs()
             .iter()

@@ -12,14 +12,13 @@ use miles::robot::Gripper;
 use miles::se3::Pose;
 use miles::vision::{self, Preprocess};
 use ort::environment::Environment;
-use ort::session::builder::GraphOptimizationLevel;
 use ort::session::{Session, SessionInputValue};
 use ort::value::Tensor;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::PerceptionError;
 use crate::actor::Rgb;
+use crate::runtime::{self, ModelFileError};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ImageInput {
@@ -123,26 +122,11 @@ impl PolicyModel {
             .parent()
             .unwrap_or(Path::new("."))
             .join(&manifest.file);
-        let bytes = std::fs::read(&path).map_err(|e| {
-            PerceptionError::NotFound(format!("cannot read {}: {e}", path.display()))
+        let bytes = runtime::read_checked(&path, &manifest.sha256).map_err(|e| match e {
+            ModelFileError::Unreadable(m) => PerceptionError::NotFound(m),
+            ModelFileError::ChecksumMismatch(m) => PerceptionError::InvalidArgument(m),
         })?;
-        let digest: String = Sha256::digest(&bytes)
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect();
-        if digest != manifest.sha256 {
-            return Err(PerceptionError::InvalidArgument(format!(
-                "{}: SHA-256 {digest} does not match the manifest's {}",
-                path.display(),
-                manifest.sha256
-            )));
-        }
-        let session = Session::builder(env)?
-            .with_optimization_level(GraphOptimizationLevel::Level3)
-            .map_err(ort::Error::from)?
-            .with_intra_threads(threads)
-            .map_err(ort::Error::from)?
-            .commit_from_memory(&bytes)?;
+        let session = runtime::session(env, &bytes, threads)?;
         let inputs: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
         let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
         let mut need_in = vec![

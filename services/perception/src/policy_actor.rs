@@ -9,10 +9,9 @@ use std::sync::mpsc;
 use miles::robot::Gripper;
 use miles::se3::Pose;
 use ort::environment::Environment;
-use tokio::sync::oneshot;
 
 use crate::PerceptionError;
-use crate::actor::Rgb;
+use crate::actor::{Reply, Rgb, ask};
 use crate::policy::{PolicyModel, PolicyOutput, manifest_path, scan_registry};
 
 #[derive(Debug, Clone)]
@@ -40,8 +39,6 @@ pub struct ActOutput {
     /// Steps taken by this session since it was created or reset.
     pub step: u64,
 }
-
-type Reply<T> = oneshot::Sender<Result<T, PerceptionError>>;
 
 enum Request {
     List(Reply<Vec<ModelEntry>>),
@@ -81,11 +78,7 @@ impl PolicyHandle {
     }
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, PerceptionError> {
-        let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(make(reply))
-            .map_err(|_| PerceptionError::Unavailable)?;
-        rx.await.map_err(|_| PerceptionError::Unavailable)?
+        ask(&self.tx, make).await
     }
 
     pub async fn list(&self) -> Result<Vec<ModelEntry>, PerceptionError> {

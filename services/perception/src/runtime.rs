@@ -53,3 +53,43 @@ pub fn environment(library: &Path) -> Result<Environment, PerceptionError> {
     *guard = Some(env.clone());
     Ok(env)
 }
+
+/// Why a model file could not be used.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ModelFileError {
+    Unreadable(String),
+    ChecksumMismatch(String),
+}
+
+/// Reads a model file and checks it against the SHA-256 its manifest records.
+pub fn read_checked(path: &Path, sha256: &str) -> Result<Vec<u8>, ModelFileError> {
+    use sha2::{Digest, Sha256};
+    let bytes = std::fs::read(path)
+        .map_err(|e| ModelFileError::Unreadable(format!("cannot read {}: {e}", path.display())))?;
+    let digest: String = Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    if digest != sha256 {
+        return Err(ModelFileError::ChecksumMismatch(format!(
+            "{}: SHA-256 {digest} does not match the manifest's {sha256}",
+            path.display()
+        )));
+    }
+    Ok(bytes)
+}
+
+/// An ONNX Runtime session on model bytes: full graph optimisation, `threads` intra-op threads.
+pub fn session(
+    env: &Environment,
+    model: &[u8],
+    threads: usize,
+) -> Result<ort::session::Session, PerceptionError> {
+    use ort::session::builder::GraphOptimizationLevel;
+    Ok(ort::session::Session::builder(env)?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(ort::Error::from)?
+        .with_intra_threads(threads)
+        .map_err(ort::Error::from)?
+        .commit_from_memory(model)?)
+}

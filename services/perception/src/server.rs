@@ -8,8 +8,6 @@ use miles_proto::v1::{
     perception_server::{Perception, PerceptionServer},
 };
 use tokio::net::TcpListener;
-use tokio_stream::StreamExt;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
@@ -119,29 +117,20 @@ pub async fn serve(
     reporter
         .set_serving::<PerceptionServer<PerceptionService>>()
         .await;
-    let reflection = || {
-        tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(v1::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-    };
-    let v1r = reflection().build_v1().expect("valid descriptors");
-    let v1a = reflection().build_v1alpha().expect("valid descriptors");
-    let incoming = TcpListenerStream::new(listener).map(|c| {
-        let c = c?;
-        c.set_nodelay(true)?;
-        Ok::<_, std::io::Error>(c)
-    });
     tracing::info!("miles-perception serving");
     tonic::transport::Server::builder()
         .add_service(health)
-        .add_service(v1r)
-        .add_service(v1a)
+        .add_service(miles_proto::server::reflection_v1())
+        .add_service(miles_proto::server::reflection_v1alpha())
         .add_service(
             PerceptionServer::new(svc)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )
-        .serve_with_incoming_shutdown(incoming, shutdown.cancelled_owned())
+        .serve_with_incoming_shutdown(
+            miles_proto::server::incoming_nodelay(listener),
+            shutdown.cancelled_owned(),
+        )
         .await
 }
 

@@ -17,7 +17,7 @@ use miles_proto::{
     state_to_pb,
 };
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
@@ -85,21 +85,11 @@ pub async fn serve(
         .set_serving::<RobotControlServer<SimService>>()
         .await;
     reporter.set_serving::<SimControlServer<SimService>>().await;
-    let reflection_v1 = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .expect("the contract's descriptor set is valid");
-    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1alpha()
-        .expect("the contract's descriptor set is valid");
     tracing::info!(addr = ?listener.local_addr().ok(), "miles-sim listening");
     tonic::transport::Server::builder()
         .add_service(health)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
+        .add_service(miles_proto::server::reflection_v1())
+        .add_service(miles_proto::server::reflection_v1alpha())
         .add_service(
             RobotControlServer::new(svc.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -110,18 +100,11 @@ pub async fn serve(
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )
-        .serve_with_incoming_shutdown(incoming(listener), shutdown.cancelled_owned())
+        .serve_with_incoming_shutdown(
+            miles_proto::server::incoming_nodelay(listener),
+            shutdown.cancelled_owned(),
+        )
         .await
-}
-
-/// Accepted connections with Nagle's algorithm off: small replies must not wait for an ACK
-/// (with it on, a Capture round trip costs ~40 ms of delayed-ACK stall).
-fn incoming(listener: TcpListener) -> impl Stream<Item = std::io::Result<tokio::net::TcpStream>> {
-    TcpListenerStream::new(listener).map(|conn| {
-        let conn = conn?;
-        conn.set_nodelay(true)?;
-        Ok(conn)
-    })
 }
 
 #[derive(Clone)]
