@@ -9,5 +9,5 @@ task="${1:-usb_insertion}"
 seed="${2:-0}"
 cargo build --release --locked -p miles-robot-sim
 py="$(bash scripts/python-env.sh)"
-bash scripts/with-sim.sh target/release/miles-sim \
+bash scripts/with-service.sh MILES_SIM_ADDR target/release/miles-sim -- \
   bash -c '"$0" examples/python/client.py --addr "$MILES_SIM_ADDR" --out out --demo --task "$1" --seed "$2"' "$py" "$task" "$seed"

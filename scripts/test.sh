@@ -13,10 +13,14 @@ rust_passed=$(awk '/^test result: ok\./ { s += $4 } END { print s + 0 }' "$log")
 
 py="$(bash scripts/python-env.sh)"
 out="$(mktemp -d)"
-bash scripts/with-sim.sh target/debug/miles-sim \
+bash scripts/with-service.sh MILES_SIM_ADDR target/debug/miles-sim -- \
   bash -c '"$0" examples/python/client.py --addr "$MILES_SIM_ADDR" --out "$1" --demo --task plug_in_socket --seed 4' "$py" "$out"
 test -s "$out/wrist.png" && head -c 8 "$out/wrist.png" | od -An -c | grep -q 'P   N   G'
 test -s "$out/overview.png"
 rm -rf "$out"
 echo "python client against a live miles-sim: ok"
-echo "$((rust_passed + 1)) passed, 0 failed"
+bash scripts/with-service.sh MILES_SIM_ADDR target/debug/miles-sim --task pick_and_place -- \
+  bash scripts/with-service.sh MILES_PERCEPTION_ADDR target/debug/miles-perception -- \
+  bash -c '"$0" examples/python/perception_client.py --robot "$MILES_SIM_ADDR" --perception "$MILES_PERCEPTION_ADDR"' "$py"
+echo "python perception client against live miles-sim + miles-perception: ok"
+echo "$((rust_passed + 2)) passed, 0 failed"
