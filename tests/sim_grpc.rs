@@ -28,10 +28,14 @@ impl Drop for Sim {
 }
 
 async fn start() -> Sim {
+    start_with(ServerConfig::default()).await
+}
+
+async fn start_with(config: ServerConfig) -> Sim {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let cancel = CancellationToken::new();
-    tokio::spawn(serve(listener, ServerConfig::default(), cancel.clone()));
+    tokio::spawn(serve(listener, config, cancel.clone()));
     let channel = Channel::from_shared(format!("http://{addr}"))
         .unwrap()
         .connect()
@@ -625,4 +629,56 @@ async fn overview_image() {
     assert_eq!((im.width, im.height), (320, 240));
     assert_eq!(im.encoding, v1::ImageEncoding::Png as i32);
     assert_eq!(&im.data[..4], b"\x89PNG");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn realtime_mode_paces_motions_to_the_wall_clock() {
+    let mut s = start_with(ServerConfig {
+        realtime: true,
+        ..Default::default()
+    })
+    .await;
+    reset(&mut s, "open_lid", 3).await;
+    let st = s
+        .robot
+        .get_state(v1::GetStateRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let target = ee_pose(&st) * pose_from_xyz_rotvec([0.0, 0.03, 0.0], [0.0; 3]);
+    let t = std::time::Instant::now();
+    let r = move_to(&mut s, target, 0.1).await;
+    let wall = t.elapsed().as_secs_f64();
+    assert!(r.settled, "{r:?}");
+    assert!(r.duration_s > 0.4, "{r:?}");
+    assert!(
+        wall >= 0.9 * r.duration_s,
+        "robot time {:.2} s took {wall:.2} s of wall time",
+        r.duration_s
+    );
+    // Captures are still answered while a paced motion runs.
+    let far = target * pose_from_xyz_rotvec([0.0, -0.03, 0.0], [0.0; 3]);
+    let mut robot2 = s.robot.clone();
+    let moving = tokio::spawn(async move {
+        robot2
+            .move_to(v1::MoveToRequest {
+                target: Some(pose_to_pb(&far)),
+                max_linear_speed: 0.05,
+                ..Default::default()
+            })
+            .await
+    });
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let t = std::time::Instant::now();
+    s.robot
+        .capture(v1::CaptureRequest {
+            image: img(64, v1::ImageEncoding::Rgb8),
+        })
+        .await
+        .unwrap();
+    assert!(
+        t.elapsed() < Duration::from_millis(200),
+        "capture waited for the motion"
+    );
+    assert!(moving.await.unwrap().unwrap().into_inner().settled);
 }

@@ -17,7 +17,7 @@ use crate::demo::{DemoFrame, DemoRun};
 use crate::episode::{Episode, GroundTruth, Variation};
 use crate::motion::{Motion, MotionResult, MoveSpec};
 use crate::tasks::{TaskInfo, TaskKind};
-use crate::world::RobotConfig;
+use crate::world::{DT, RobotConfig};
 
 /// Physics steps between two looks at the request queue while something is moving (≈ 33 ms of
 /// robot time, well under a millisecond of wall time).
@@ -107,10 +107,13 @@ pub struct SimHandle {
 
 impl SimHandle {
     /// Starts the actor on its own thread with an initial episode.
+    /// With `realtime`, motions are paced so that robot time advances no faster than wall time
+    /// (for clients written against a real arm's timing); otherwise they run as fast as the CPU allows.
     pub fn spawn(
         config: RobotConfig,
         task: TaskKind,
         seed: u64,
+        realtime: bool,
         cancel: CancellationToken,
     ) -> Self {
         let (tx, rx) = mpsc::channel();
@@ -121,6 +124,8 @@ impl SimHandle {
             episode,
             activity: None,
             subscribers: Vec::new(),
+            realtime,
+            pace: None,
             cancel,
         };
         std::thread::Builder::new()
@@ -292,6 +297,9 @@ struct SimActor {
     episode: Episode,
     activity: Option<Activity>,
     subscribers: Vec<Subscriber>,
+    realtime: bool,
+    /// Wall clock and robot time when the current activity started (real-time pacing).
+    pace: Option<(Instant, f64)>,
     cancel: CancellationToken,
 }
 
@@ -311,6 +319,10 @@ impl SimActor {
                         Err(mpsc::TryRecvError::Disconnected) => return,
                     }
                 }
+                // Real time: the batch about to run may not end before the wall clock does.
+                if self.realtime && !self.wait_for_wall_clock(STEPS_PER_POLL as f64 * DT) {
+                    return;
+                }
                 for _ in 0..STEPS_PER_POLL {
                     if self.activity.is_none() {
                         break;
@@ -319,6 +331,7 @@ impl SimActor {
                     self.feed_subscribers(false);
                 }
             } else {
+                self.pace = None;
                 let wait = self.idle_wait();
                 match self.rx.recv_timeout(wait) {
                     Ok(req) => self.handle(req),
@@ -329,6 +342,22 @@ impl SimActor {
             }
         }
         debug!("simulator actor stopped");
+    }
+
+    /// Real-time pacing: waits (still serving requests) until the wall clock has reached the
+    /// robot time `ahead` seconds from now. Returns false when every handle is gone.
+    fn wait_for_wall_clock(&mut self, ahead: f64) -> bool {
+        let t = self.episode.world.time_s;
+        let (wall0, robot0) = *self.pace.get_or_insert((Instant::now(), t));
+        let due = wall0 + Duration::from_secs_f64((t + ahead - robot0).max(0.0));
+        while let Some(wait) = due.checked_duration_since(Instant::now()) {
+            match self.rx.recv_timeout(wait) {
+                Ok(req) => self.handle(req),
+                Err(mpsc::RecvTimeoutError::Timeout) => break,
+                Err(mpsc::RecvTimeoutError::Disconnected) => return false,
+            }
+        }
+        true
     }
 
     fn busy(&self) -> Option<SimError> {

@@ -37,6 +37,9 @@ struct Cli {
     task: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Pace motions to wall-clock time, like a real arm (default: as fast as the CPU allows).
+    #[arg(long)]
+    realtime: bool,
     /// JSON file overriding the robot's gains, limits and workspace (fields of `RobotConfig`;
     /// `miles-sim print-config` shows the defaults).
     #[arg(long)]
@@ -136,6 +139,7 @@ fn main() -> Result<()> {
                     robot,
                     task: task(&cli.task)?,
                     seed: cli.seed,
+                    realtime: cli.realtime,
                 };
                 serve(listener, cfg, cancel).await?;
                 Ok(())

@@ -38,6 +38,8 @@ pub struct ServerConfig {
     pub robot: RobotConfig,
     pub task: TaskKind,
     pub seed: u64,
+    /// Pace motions to wall-clock time instead of running as fast as possible.
+    pub realtime: bool,
 }
 
 impl Default for ServerConfig {
@@ -46,6 +48,7 @@ impl Default for ServerConfig {
             robot: RobotConfig::default(),
             task: TaskKind::UsbInsertion,
             seed: 0,
+            realtime: false,
         }
     }
 }
@@ -74,6 +77,7 @@ pub async fn serve(
         config.robot.clone(),
         config.task,
         config.seed,
+        config.realtime,
         shutdown.clone(),
     );
     let svc = SimService {
