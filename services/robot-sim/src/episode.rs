@@ -4,7 +4,7 @@
 use std::cell::RefCell;
 
 use miles::robot::{Gripper, Image, ImageEncoding, Observation};
-use miles::se3::{self, Pose};
+use miles::se3::Pose;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -156,11 +156,6 @@ impl Episode {
             disturbance: reasons.join("; "),
             objects,
         }
-    }
-
-    /// Error between the current pose and the demonstration start (for tests and the harness).
-    pub fn distance_from_start(&self) -> se3::PoseError {
-        se3::pose_error(&self.world.tcp_pose(), &self.scene.start)
     }
 }
 

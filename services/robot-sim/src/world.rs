@@ -718,7 +718,7 @@ impl SimWorld {
                     self.release();
                 }
                 if self.robot.gripper.width < cfg_max {
-                    self.set_width((self.robot.gripper.width + dw).min(cfg_max));
+                    self.set_gripper_width((self.robot.gripper.width + dw).min(cfg_max));
                 }
             }
             Gripper::Close => {
@@ -729,17 +729,13 @@ impl SimWorld {
                     self.grasp(obj);
                     return;
                 }
-                self.set_width((self.robot.gripper.width - dw).max(0.0));
+                self.set_gripper_width((self.robot.gripper.width - dw).max(0.0));
             }
         }
     }
 
     /// Places the fingers at an opening (resets, and the gripper's own motion).
     pub fn set_gripper_width(&mut self, width: f64) {
-        self.set_width(width);
-    }
-
-    fn set_width(&mut self, width: f64) {
         self.robot.gripper.width = width;
         for (i, side) in [1.0, -1.0].into_iter().enumerate() {
             let c = &mut self.phys.colliders[self.robot.fingers[i]];

@@ -356,11 +356,6 @@ pub fn add_distractors(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, around: &Pose
     }
 }
 
-/// Depth of a point below a reference height (positive = below).
-pub fn depth_below(point_z: f64, reference_z: f64) -> f64 {
-    reference_z - point_z
-}
-
 /// Rotation of `body` relative to `base` about the base's z axis, radians in (-π, π].
 pub fn relative_yaw(base: &Pose, body: &Pose) -> f64 {
     let r = base.rotation.inverse() * body.rotation;
