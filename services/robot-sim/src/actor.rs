@@ -49,6 +49,14 @@ pub struct ActionReply {
     pub observation: Option<Observation>,
 }
 
+/// The reply to a reset: the task, where the robot starts, and the scene's object names.
+#[derive(Debug, Clone)]
+pub struct ResetReply {
+    pub info: TaskInfo,
+    pub state: RobotState,
+    pub objects: Vec<String>,
+}
+
 /// An image the caller wants: square size and encoding.
 #[derive(Debug, Clone, Copy)]
 pub struct ImageSpec {
@@ -83,7 +91,7 @@ enum Request {
         task: TaskKind,
         seed: u64,
         variation: Variation,
-        reply: Reply<Result<(TaskInfo, RobotState), SimError>>,
+        reply: Reply<Result<ResetReply, SimError>>,
     },
     Demonstrate {
         record_hz: f64,
@@ -201,7 +209,7 @@ impl SimHandle {
         task: TaskKind,
         seed: u64,
         variation: Variation,
-    ) -> Result<(TaskInfo, RobotState), SimError> {
+    ) -> Result<ResetReply, SimError> {
         self.call(|reply| Request::Reset {
             task,
             seed,
@@ -437,7 +445,11 @@ impl SimActor {
                 self.interrupt();
                 self.episode = Episode::reset(task, seed, variation, self.config.clone());
                 info!(task = task.info().name, seed, "reset");
-                let _ = reply.send(Ok((task.info(), self.episode.world.robot_state())));
+                let _ = reply.send(Ok(ResetReply {
+                    info: task.info(),
+                    state: self.episode.world.robot_state(),
+                    objects: self.episode.object_names(),
+                }));
             }
             Request::Demonstrate {
                 record_hz,

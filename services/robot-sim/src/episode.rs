@@ -117,6 +117,16 @@ impl Episode {
         camera::encode(width, height, camera::render(&self.world, &cam), encoding)
     }
 
+    /// Names of the scene's objects that ground truth reports (everything but the table).
+    pub fn object_names(&self) -> Vec<String> {
+        self.world
+            .objects
+            .iter()
+            .filter(|o| o.name != "table")
+            .map(|o| o.name.clone())
+            .collect()
+    }
+
     pub fn evaluate(&self) -> Evaluation {
         self.task.evaluate(&self.scene, &self.world)
     }

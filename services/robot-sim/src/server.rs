@@ -141,9 +141,7 @@ fn outcome_to_pb(o: Outcome) -> v1::MotionOutcome {
     }
 }
 
-fn task_info_to_pb(t: &TaskInfo, kind: TaskKind) -> v1::TaskInfo {
-    // Object names come from a scene built once for seed 0.
-    let ep = crate::episode::Episode::reset(kind, 0, Variation::default(), RobotConfig::default());
+fn task_info_to_pb(t: &TaskInfo, objects: Vec<String>) -> v1::TaskInfo {
     v1::TaskInfo {
         name: t.name.into(),
         description: t.description.into(),
@@ -152,13 +150,7 @@ fn task_info_to_pb(t: &TaskInfo, kind: TaskKind) -> v1::TaskInfo {
         object_position_range_m: t.object_position_range_m,
         object_yaw_range_rad: t.object_yaw_range_rad,
         starts_grasped: t.starts_grasped,
-        objects: ep
-            .world
-            .objects
-            .iter()
-            .filter(|o| o.name != "table")
-            .map(|o| o.name.clone())
-            .collect(),
+        objects,
     }
 }
 
@@ -387,7 +379,16 @@ impl SimControl for SimService {
         let tasks = tokio::task::spawn_blocking(|| {
             ALL_TASKS
                 .iter()
-                .map(|t| task_info_to_pb(&t.info(), *t))
+                .map(|t| {
+                    // Object names of the task's scene as built for seed 0.
+                    let ep = crate::episode::Episode::reset(
+                        *t,
+                        0,
+                        Variation::default(),
+                        RobotConfig::default(),
+                    );
+                    task_info_to_pb(&t.info(), ep.object_names())
+                })
                 .collect()
         })
         .await
@@ -402,17 +403,14 @@ impl SimControl for SimService {
         let r = req.get_ref();
         let task = parse_task(&r.task)?;
         let variation = variation_from_pb(r.variation.as_ref())?;
-        let (info, state) = self
+        let reset = self
             .sim
             .reset(task, r.seed, variation)
             .await
             .map_err(status)?;
-        let info = tokio::task::spawn_blocking(move || task_info_to_pb(&info, task))
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?;
         Ok(Response::new(v1::ResetResponse {
-            task: Some(info),
-            state: Some(state_to_pb(&state)),
+            task: Some(task_info_to_pb(&reset.info, reset.objects)),
+            state: Some(state_to_pb(&reset.state)),
         }))
     }
 
