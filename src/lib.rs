@@ -13,8 +13,11 @@
 //! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`.
 
 pub mod action;
+pub mod dataset;
+pub mod manifest;
 pub mod robot;
 pub mod se3;
+pub mod store;
 pub mod validate;
 pub mod vision;
 

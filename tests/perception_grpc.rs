@@ -263,7 +263,7 @@ impl Direct {
         let dir = default_models_dir()
             .join("policies/test-compact")
             .join(version.to_string());
-        let manifest = PolicyManifest::read(&dir.join("policy.json")).unwrap();
+        let manifest = miles_perception::policy::read_manifest(&dir.join("policy.json")).unwrap();
         let lib = miles_perception::runtime::find_library(&default_models_dir()).unwrap();
         let env = miles_perception::runtime::environment(&lib).unwrap();
         let session = ort::session::Session::builder(&env)

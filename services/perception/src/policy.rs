@@ -14,85 +14,34 @@ use miles::vision::{self, Preprocess};
 use ort::environment::Environment;
 use ort::session::{Session, SessionInputValue};
 use ort::value::Tensor;
-use serde::{Deserialize, Serialize};
 
 use crate::PerceptionError;
 use crate::actor::Rgb;
 use crate::runtime::{self, ModelFileError};
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ImageInput {
-    pub input: String,
-    pub size: u32,
-    pub resize: u32,
-    pub mean: [f32; 3],
-    pub std: [f32; 3],
-}
+pub use miles::manifest::{ActionOutput, ImageInput, PolicyManifest, StateTensor, WrenchInput};
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct WrenchInput {
-    pub input: String,
-    /// The network sees (wrench − mean) / std, per component (fx fy fz tx ty tz).
-    pub mean: [f32; 6],
-    pub std: [f32; 6],
-}
-
-/// A recurrent state tensor: fed as `input`, read back from `output` after each step.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct StateTensor {
-    pub input: String,
-    pub output: String,
-    pub shape: Vec<usize>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ActionOutput {
-    pub output: String,
-    /// De-normalisation of the 7 outputs from [-1, 1].
-    pub min: [f64; 7],
-    pub max: [f64; 7],
-    pub gripper_threshold: f64,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct PolicyManifest {
-    pub name: String,
-    pub version: u32,
-    pub kind: String,
-    #[serde(default)]
-    pub description: String,
-    pub file: String,
-    pub sha256: String,
-    pub image: ImageInput,
-    pub wrench: WrenchInput,
-    #[serde(default)]
-    pub state: Vec<StateTensor>,
-    pub action: ActionOutput,
-}
-
-impl PolicyManifest {
-    pub fn read(path: &Path) -> Result<Self, PerceptionError> {
-        let text = std::fs::read_to_string(path).map_err(|e| {
-            PerceptionError::NotFound(format!("cannot read {}: {e}", path.display()))
-        })?;
-        let m: Self = serde_json::from_str(&text).map_err(|e| {
-            PerceptionError::InvalidArgument(format!("bad policy manifest {}: {e}", path.display()))
-        })?;
-        if m.kind != "policy" {
-            return Err(PerceptionError::InvalidArgument(format!(
-                "{}: kind is {:?}, expected \"policy\"",
-                path.display(),
-                m.kind
-            )));
-        }
-        if m.wrench.std.iter().any(|s| *s <= 0.0) {
-            return Err(PerceptionError::InvalidArgument(format!(
-                "{}: wrench.std must be positive",
-                path.display()
-            )));
-        }
-        Ok(m)
+/// Reads and checks a policy manifest.
+pub fn read_manifest(path: &Path) -> Result<PolicyManifest, PerceptionError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| PerceptionError::NotFound(format!("cannot read {}: {e}", path.display())))?;
+    let m: PolicyManifest = serde_json::from_str(&text).map_err(|e| {
+        PerceptionError::InvalidArgument(format!("bad policy manifest {}: {e}", path.display()))
+    })?;
+    if m.kind != "policy" {
+        return Err(PerceptionError::InvalidArgument(format!(
+            "{}: kind is {:?}, expected \"policy\"",
+            path.display(),
+            m.kind
+        )));
     }
+    if m.wrench.std.iter().any(|s| *s <= 0.0) {
+        return Err(PerceptionError::InvalidArgument(format!(
+            "{}: wrench.std must be positive",
+            path.display()
+        )));
+    }
+    Ok(m)
 }
 
 /// What one policy step returns.
@@ -117,7 +66,7 @@ impl PolicyModel {
         manifest_path: &Path,
         threads: usize,
     ) -> Result<Self, PerceptionError> {
-        let manifest = PolicyManifest::read(manifest_path)?;
+        let manifest = read_manifest(manifest_path)?;
         let path = manifest_path
             .parent()
             .unwrap_or(Path::new("."))

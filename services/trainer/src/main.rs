@@ -1,0 +1,251 @@
+//! `miles-trainer`: train a policy from a dataset directory as a batch job (this machine or
+//! another one), or measure training throughput.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use miles_trainer::nets::Architecture;
+use miles_trainer::train::{self, Progress, TrainConfig};
+use tokio_util::sync::CancellationToken;
+
+#[derive(Parser)]
+#[command(
+    name = "miles-trainer",
+    about = "Train MILES / Self-Replay policies and export them to ONNX"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a BC policy on a dataset and register it under <models>/policies/<name>/<version>.
+    Train(TrainArgs),
+    /// Training throughput (frames/s) of both networks on synthetic data.
+    Bench {
+        #[arg(long, default_value_t = 64)]
+        image_size: u32,
+        #[arg(long, default_value_t = 6)]
+        steps: usize,
+        #[arg(long, value_enum)]
+        architecture: Option<Architecture>,
+    },
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Dataset directory (LeRobot layout, see miles::store).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// A JSON file with any TrainConfig fields; flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    models: Option<PathBuf>,
+    #[arg(long)]
+    name: Option<String>,
+    #[arg(long, value_enum)]
+    architecture: Option<Architecture>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long)]
+    seq_len: Option<usize>,
+    #[arg(long)]
+    steps_per_epoch: Option<usize>,
+    #[arg(long)]
+    learning_rate: Option<f64>,
+    #[arg(long)]
+    image_size: Option<u32>,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+    #[arg(long)]
+    no_augment: bool,
+    /// Progress as JSON lines on stdout instead of a progress bar.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Train(a) => train_cmd(a),
+        Command::Bench {
+            image_size,
+            steps,
+            architecture,
+        } => {
+            let archs = match architecture {
+                Some(a) => vec![a],
+                None => vec![Architecture::Compact, Architecture::MilesResnet18],
+            };
+            for a in archs {
+                let r = miles_trainer::bench::throughput(a, image_size, steps)?;
+                println!(
+                    "{:<15} {}²  batch {}×{}  {:>8.1} frames/s  ({:.3} s/step, {} params)",
+                    a.name(),
+                    image_size,
+                    r.batch,
+                    r.seq,
+                    r.frames_per_s,
+                    r.seconds_per_step,
+                    r.parameters
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+fn train_cmd(a: TrainArgs) -> Result<()> {
+    let mut cfg: TrainConfig = match &a.config {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => TrainConfig::default(),
+    };
+    cfg.dataset = a.dataset;
+    if let Some(v) = a.models {
+        cfg.models = v;
+    }
+    if let Some(v) = a.name {
+        cfg.name = v;
+    }
+    if let Some(v) = a.architecture {
+        cfg.architecture = v;
+    }
+    if let Some(v) = a.epochs {
+        cfg.epochs = v;
+    }
+    if let Some(v) = a.batch_size {
+        cfg.batch_size = v;
+    }
+    if let Some(v) = a.seq_len {
+        cfg.seq_len = v;
+    }
+    if let Some(v) = a.steps_per_epoch {
+        cfg.steps_per_epoch = v;
+    }
+    if let Some(v) = a.learning_rate {
+        cfg.learning_rate = v;
+    }
+    if let Some(v) = a.image_size {
+        cfg.image_size = v;
+    }
+    if let Some(v) = a.seed {
+        cfg.seed = v;
+    }
+    if let Some(v) = a.work_dir {
+        cfg.work_dir = v;
+    }
+    if a.no_augment {
+        cfg.augment.enabled = false;
+    }
+    let cancel = CancellationToken::new();
+    {
+        let c = cancel.clone();
+        // Ctrl-C stops at the next step; the last epoch's checkpoint stays for a resume.
+        let _ = ctrlc_thread(move || c.cancel());
+    }
+    let json = a.json;
+    let started = Instant::now();
+    let mut steps_per_epoch = 1;
+    let mut epochs = cfg.epochs;
+    let mut last_line = String::new();
+    let report = train::run(&cfg, &cancel, |p| {
+        if json {
+            println!(
+                "{}",
+                serde_json::to_string(&p).expect("progress serialises")
+            );
+            return;
+        }
+        match &p {
+            Progress::Started {
+                episodes,
+                frames,
+                validation_episodes,
+                steps_per_epoch: s,
+                epochs: e,
+                resumed_from_epoch,
+                parameters,
+            } => {
+                steps_per_epoch = *s;
+                epochs = *e;
+                eprintln!(
+                    "training {} on {episodes} episodes ({frames} frames, {validation_episodes} held out), {parameters} parameters, {e} epochs × {s} steps{}",
+                    cfg.architecture.name(),
+                    if *resumed_from_epoch > 0 {
+                        format!(", resuming after epoch {resumed_from_epoch}")
+                    } else {
+                        String::new()
+                    }
+                );
+            }
+            Progress::Step { epoch, step, loss } => {
+                let done = (epoch - 1) * steps_per_epoch + step + 1;
+                let total = epochs * steps_per_epoch;
+                let frac = done as f64 / total as f64;
+                let bar: String = (0..30)
+                    .map(|i| if (i as f64) < frac * 30.0 { '#' } else { '-' })
+                    .collect();
+                let el = started.elapsed().as_secs_f64();
+                let eta = el / frac.max(1e-9) * (1.0 - frac);
+                last_line = format!(
+                    "\r[{bar}] epoch {epoch}/{epochs} step {}/{steps_per_epoch} loss {loss:.4} ETA {eta:.0}s ",
+                    step + 1
+                );
+                eprint!("{last_line}");
+                let _ = std::io::stderr().flush();
+            }
+            Progress::Epoch {
+                epoch,
+                train_loss,
+                validation_loss,
+                frames_per_s,
+                ..
+            } => {
+                eprintln!(
+                    "\repoch {epoch}/{epochs}: train {train_loss:.5}{}  {frames_per_s:.0} frames/s{}",
+                    validation_loss.map_or(String::new(), |v| format!("  validation {v:.5}")),
+                    " ".repeat(last_line.len().saturating_sub(40))
+                );
+            }
+            Progress::Checkpoint { .. } => {}
+            Progress::Finished { version, dir } => {
+                eprintln!("registered version {version} in {}", dir.display());
+            }
+        }
+    })?;
+    if !json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}
+
+/// Runs `f` on SIGINT/SIGTERM (a tiny signal thread; the trainer has no async runtime).
+fn ctrlc_thread(f: impl FnOnce() + Send + 'static) -> std::io::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    std::thread::spawn(move || {
+        rt.block_on(async {
+            let _ = tokio::signal::ctrl_c().await;
+        });
+        f();
+    });
+    Ok(())
+}

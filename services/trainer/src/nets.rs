@@ -1,0 +1,445 @@
+//! The networks, in burn: the MILES behavioural-cloning policy (an image encoder — ResNet-18 as
+//! in the paper, or a compact CNN for CPUs — plus a force-torque MLP into an LSTM and action
+//! heads) and Self-Replay's deep spatial autoencoder with its heads.
+//!
+//! Every module here has a twin in [`crate::export`] that writes the same computation as ONNX
+//! nodes; the export test holds the two to 1e-4.
+
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::prelude::*;
+use burn::tensor::activation::{relu, sigmoid, softmax, tanh};
+use serde::{Deserialize, Serialize};
+
+/// Which image encoder the policy uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Architecture {
+    /// The paper's: ResNet-18 (1000-d output), force MLP (100-d), LSTM 1000.
+    MilesResnet18,
+    /// The same interface with a four-layer CNN, sized for CPU training in minutes.
+    Compact,
+}
+
+impl Architecture {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::MilesResnet18 => "miles-resnet18",
+            Self::Compact => "compact",
+        }
+    }
+}
+
+/// Sizes of the BC policy.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PolicyConfig {
+    pub architecture: Architecture,
+    pub image_size: usize,
+    pub image_features: usize,
+    pub wrench_features: usize,
+    pub hidden: usize,
+}
+
+impl PolicyConfig {
+    pub fn new(architecture: Architecture, image_size: usize) -> Self {
+        match architecture {
+            Architecture::MilesResnet18 => Self {
+                architecture,
+                image_size,
+                image_features: 1000,
+                wrench_features: 100,
+                hidden: 1000,
+            },
+            Architecture::Compact => Self {
+                architecture,
+                image_size,
+                image_features: 128,
+                wrench_features: 100,
+                hidden: 128,
+            },
+        }
+    }
+}
+
+fn conv(
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    bias: bool,
+    d: &Device,
+) -> Conv2d {
+    Conv2dConfig::new([cin, cout], [k, k])
+        .with_stride([stride, stride])
+        .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+        .with_bias(bias)
+        .init(d)
+}
+
+/// Conv → batch norm → ReLU.
+#[derive(Module, Debug)]
+pub struct ConvBn {
+    pub conv: Conv2d,
+    pub bn: BatchNorm,
+}
+
+impl ConvBn {
+    fn new(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, d: &Device) -> Self {
+        Self {
+            conv: conv(cin, cout, k, stride, pad, false, d),
+            bn: BatchNormConfig::new(cout).init(d),
+        }
+    }
+
+    /// Without the ReLU (ResNet adds the shortcut first).
+    pub fn forward_linear(&self, x: Tensor<4>) -> Tensor<4> {
+        self.bn.forward(self.conv.forward(x))
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        relu(self.forward_linear(x))
+    }
+}
+
+/// Four stride-2 conv layers, global average pool, a linear layer.
+#[derive(Module, Debug)]
+pub struct CompactCnn {
+    pub layers: Vec<ConvBn>,
+    pub fc: Linear,
+}
+
+impl CompactCnn {
+    pub fn new(out: usize, d: &Device) -> Self {
+        // (in, out, kernel, stride, padding): a 4×4/4 patchify stem, then two 3×3/2 convs.
+        let spec = [(3, 32, 4, 4, 0), (32, 64, 3, 2, 1), (64, 64, 3, 2, 1)];
+        Self {
+            layers: spec
+                .iter()
+                .map(|&(i, o, k, s, p)| ConvBn::new(i, o, k, s, p, d))
+                .collect(),
+            fc: LinearConfig::new(64 * 4, out).init(d),
+        }
+    }
+
+    pub fn forward(&self, mut x: Tensor<4>) -> Tensor<2> {
+        for l in &self.layers {
+            x = l.forward(x);
+        }
+        // 2×2 average pooling of the last map keeps coarse layout (where things are), which a
+        // global average would throw away; flatten 64 × 2 × 2.
+        let [b, c, h, w] = x.dims();
+        let x = x
+            .reshape([b, c, 2, h / 2, 2, w / 2])
+            .mean_dim(5)
+            .mean_dim(3);
+        relu(self.fc.forward(x.reshape([b, c * 4])))
+    }
+}
+
+pub fn max_pool() -> MaxPool2d {
+    MaxPool2dConfig::new([3, 3])
+        .with_strides([2, 2])
+        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+        .init()
+}
+
+#[derive(Module, Debug)]
+pub struct BasicBlock {
+    pub a: ConvBn,
+    pub b: ConvBn,
+    pub down: Option<ConvBn>,
+}
+
+impl BasicBlock {
+    fn new(cin: usize, cout: usize, stride: usize, d: &Device) -> Self {
+        Self {
+            a: ConvBn::new(cin, cout, 3, stride, 1, d),
+            b: ConvBn::new(cout, cout, 3, 1, 1, d),
+            down: (stride != 1 || cin != cout).then(|| ConvBn::new(cin, cout, 1, stride, 0, d)),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let shortcut = match &self.down {
+            Some(d) => d.forward_linear(x.clone()),
+            None => x.clone(),
+        };
+        relu(self.b.forward_linear(self.a.forward(x)) + shortcut)
+    }
+}
+
+/// ResNet-18 (He et al.), as torchvision builds it, with its 1000-d output layer.
+#[derive(Module, Debug)]
+pub struct ResNet18 {
+    pub stem: ConvBn,
+    pub blocks: Vec<BasicBlock>,
+    pub fc: Linear,
+}
+
+impl ResNet18 {
+    pub fn new(out: usize, d: &Device) -> Self {
+        let mut blocks = Vec::new();
+        let mut cin = 64;
+        for (i, cout) in [64, 128, 256, 512].into_iter().enumerate() {
+            let stride = if i == 0 { 1 } else { 2 };
+            blocks.push(BasicBlock::new(cin, cout, stride, d));
+            blocks.push(BasicBlock::new(cout, cout, 1, d));
+            cin = cout;
+        }
+        Self {
+            stem: ConvBn::new(3, 64, 7, 2, 3, d),
+            blocks,
+            fc: LinearConfig::new(512, out).init(d),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        let mut x = max_pool().forward(self.stem.forward(x));
+        for b in &self.blocks {
+            x = b.forward(x);
+        }
+        let [bsz, c, _, _] = x.dims();
+        let x = x.mean_dim(3).mean_dim(2).reshape([bsz, c]);
+        relu(self.fc.forward(x))
+    }
+}
+
+/// Force-torque → 100-d embedding.
+#[derive(Module, Debug)]
+pub struct WrenchMlp {
+    pub l1: Linear,
+    pub l2: Linear,
+}
+
+impl WrenchMlp {
+    fn new(out: usize, d: &Device) -> Self {
+        Self {
+            l1: LinearConfig::new(6, 64).init(d),
+            l2: LinearConfig::new(64, out).init(d),
+        }
+    }
+
+    pub fn forward(&self, w: Tensor<2>) -> Tensor<2> {
+        relu(self.l2.forward(relu(self.l1.forward(w))))
+    }
+}
+
+/// An LSTM with its four gates packed in one matrix, PyTorch's order (i, f, g, o): the input
+/// projection of a whole sequence is one matmul, and the export reorders the chunks to ONNX's
+/// (i, o, f, c).
+#[derive(Module, Debug)]
+pub struct PackedLstm {
+    /// x → 4H (with the input bias).
+    pub wx: Linear,
+    /// h → 4H (with the recurrent bias).
+    pub wh: Linear,
+    pub hidden: usize,
+}
+
+impl PackedLstm {
+    fn new(input: usize, hidden: usize, d: &Device) -> Self {
+        Self {
+            wx: LinearConfig::new(input, 4 * hidden).init(d),
+            wh: LinearConfig::new(hidden, 4 * hidden).init(d),
+            hidden,
+        }
+    }
+
+    /// `x`: [batch, seq, input] → hidden states [batch, seq, H] and the final (h, c).
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        state: Option<(Tensor<2>, Tensor<2>)>,
+    ) -> (Tensor<3>, (Tensor<2>, Tensor<2>)) {
+        let [b, t, _] = x.dims();
+        let h4 = 4 * self.hidden;
+        let device = x.device();
+        let zx = self.wx.forward(x); // [b, t, 4H]
+        let (mut h, mut c) = state.unwrap_or_else(|| {
+            (
+                Tensor::zeros([b, self.hidden], &device),
+                Tensor::zeros([b, self.hidden], &device),
+            )
+        });
+        let mut outs = Vec::with_capacity(t);
+        for step in 0..t {
+            let z = zx.clone().narrow(1, step, 1).reshape([b, h4]) + self.wh.forward(h);
+            let g = z.chunk(4, 1);
+            let i = sigmoid(g[0].clone());
+            let f = sigmoid(g[1].clone());
+            let cand = tanh(g[2].clone());
+            let o = sigmoid(g[3].clone());
+            c = f * c + i * cand;
+            h = o * tanh(c.clone());
+            outs.push(h.clone().unsqueeze_dim(1));
+        }
+        (Tensor::cat(outs, 1), (h, c))
+    }
+}
+
+/// The MILES policy: image encoder + force MLP → LSTM → 7 outputs (translation, rotation,
+/// gripper), each in the [-1, 1] normalised action space.
+#[derive(Module, Debug)]
+pub struct BcPolicy {
+    pub compact: Option<CompactCnn>,
+    pub resnet: Option<ResNet18>,
+    pub wrench: WrenchMlp,
+    pub lstm: PackedLstm,
+    pub translation: Linear,
+    pub rotation: Linear,
+    pub gripper: Linear,
+}
+
+impl BcPolicy {
+    pub fn new(cfg: &PolicyConfig, d: &Device) -> Self {
+        let (compact, resnet) = match cfg.architecture {
+            Architecture::Compact => (Some(CompactCnn::new(cfg.image_features, d)), None),
+            Architecture::MilesResnet18 => (None, Some(ResNet18::new(cfg.image_features, d))),
+        };
+        Self {
+            compact,
+            resnet,
+            wrench: WrenchMlp::new(cfg.wrench_features, d),
+            lstm: PackedLstm::new(cfg.image_features + cfg.wrench_features, cfg.hidden, d),
+            translation: LinearConfig::new(cfg.hidden, 3).init(d),
+            rotation: LinearConfig::new(cfg.hidden, 3).init(d),
+            gripper: LinearConfig::new(cfg.hidden, 1).init(d),
+        }
+    }
+
+    pub fn encode_image(&self, x: Tensor<4>) -> Tensor<2> {
+        match (&self.compact, &self.resnet) {
+            (Some(c), _) => c.forward(x),
+            (_, Some(r)) => r.forward(x),
+            _ => unreachable!("a policy has one image encoder"),
+        }
+    }
+
+    /// `images`: [batch, seq, 3, S, S] (normalised), `wrench`: [batch, seq, 6] (standardised)
+    /// → actions [batch, seq, 7] and the final LSTM state.
+    pub fn forward(
+        &self,
+        images: Tensor<5>,
+        wrench: Tensor<3>,
+        state: Option<(Tensor<2>, Tensor<2>)>,
+    ) -> (Tensor<3>, (Tensor<2>, Tensor<2>)) {
+        let [b, t, ch, h, w] = images.dims();
+        let img = self.encode_image(images.reshape([b * t, ch, h, w]));
+        let wr = self.wrench.forward(wrench.reshape([b * t, 6]));
+        let feat = Tensor::cat(vec![img, wr], 1);
+        let f = feat.dims()[1];
+        let (hs, state) = self.lstm.forward(feat.reshape([b, t, f]), state);
+        let hs = hs.reshape([b * t, self.lstm.hidden]);
+        let out = Tensor::cat(
+            vec![
+                self.translation.forward(hs.clone()),
+                self.rotation.forward(hs.clone()),
+                self.gripper.forward(hs),
+            ],
+            1,
+        );
+        (out.reshape([b, t, 7]), state)
+    }
+}
+
+/// Sizes of Self-Replay's keypoint network.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct DsaeConfig {
+    pub image_size: usize,
+    pub keypoints: usize,
+    pub stages: usize,
+    /// The side of the grayscale image the decoder reconstructs.
+    pub recon_size: usize,
+}
+
+impl Default for DsaeConfig {
+    fn default() -> Self {
+        Self {
+            image_size: 64,
+            keypoints: 8,
+            stages: 2,
+            recon_size: 16,
+        }
+    }
+}
+
+/// Deep spatial autoencoder (Finn et al. 2016), as Self-Replay uses it: three convs, a spatial
+/// soft-argmax per channel → K (x, y) keypoints; a linear decoder reconstructs a small grayscale
+/// image from them; MLP heads read the keypoints for the reaching action, the stage and
+/// "bottleneck reached".
+#[derive(Module, Debug)]
+pub struct Dsae {
+    pub c1: ConvBn,
+    pub c2: ConvBn,
+    pub c3: Conv2d,
+    pub decoder: Linear,
+    pub action1: Linear,
+    pub action2: Linear,
+    pub stage: Linear,
+    pub reached: Linear,
+    pub keypoints: usize,
+    pub recon_size: usize,
+}
+
+/// What the keypoint network produces for a batch.
+pub struct DsaeOutput {
+    /// [b, 2K] in [-1, 1] (x then y per keypoint).
+    pub keypoints: Tensor<2>,
+    /// [b, recon²] grayscale in [0, 1] (before clamping).
+    pub reconstruction: Tensor<2>,
+    /// [b, 7] normalised reaching action.
+    pub action: Tensor<2>,
+    /// [b, stages] logits.
+    pub stage_logits: Tensor<2>,
+    /// [b, 1] logit.
+    pub reached_logit: Tensor<2>,
+}
+
+impl Dsae {
+    pub fn new(cfg: &DsaeConfig, d: &Device) -> Self {
+        let k = cfg.keypoints;
+        Self {
+            c1: ConvBn::new(3, 32, 5, 2, 2, d),
+            c2: ConvBn::new(32, 32, 3, 1, 1, d),
+            c3: conv(32, k, 3, 1, 1, true, d),
+            decoder: LinearConfig::new(2 * k, cfg.recon_size * cfg.recon_size).init(d),
+            action1: LinearConfig::new(2 * k, 64).init(d),
+            action2: LinearConfig::new(64, 7).init(d),
+            stage: LinearConfig::new(2 * k, cfg.stages).init(d),
+            reached: LinearConfig::new(2 * k, 1).init(d),
+            keypoints: k,
+            recon_size: cfg.recon_size,
+        }
+    }
+
+    /// The coordinate grid of an `n × n` map, in [-1, 1] (pixel centres).
+    pub fn grid(n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| -1.0 + (2 * i + 1) as f32 / n as f32)
+            .collect()
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> DsaeOutput {
+        let f = self.c3.forward(self.c2.forward(self.c1.forward(x)));
+        let [b, k, h, w] = f.dims();
+        let p = softmax(f.reshape([b, k, h * w]), 2);
+        let device = p.device();
+        let xs: Vec<f32> = (0..h * w).map(|i| Self::grid(w)[i % w]).collect();
+        let ys: Vec<f32> = (0..h * w).map(|i| Self::grid(h)[i / w]).collect();
+        let coords =
+            Tensor::<2>::from_data(TensorData::new([xs, ys].concat(), [2, h * w]), &device)
+                .transpose(); // [hw, 2]
+        // [b, k, hw] × [hw, 2] → [b, k, 2] → x…, y… per keypoint.
+        let kp = p.matmul(coords.unsqueeze_dim::<3>(0).repeat_dim(0, b));
+        let kp = kp.swap_dims(1, 2).reshape([b, 2 * k]);
+        DsaeOutput {
+            reconstruction: self.decoder.forward(kp.clone()),
+            action: self.action2.forward(relu(self.action1.forward(kp.clone()))),
+            stage_logits: self.stage.forward(kp.clone()),
+            reached_logit: self.reached.forward(kp.clone()),
+            keypoints: kp,
+        }
+    }
+}

@@ -1,0 +1,357 @@
+//! The trainer against the real things around it: simulator demonstrations as data, ONNX
+//! Runtime (through the perception service's own loading path) as the judge of the export.
+
+use std::path::PathBuf;
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use miles::dataset::{EpisodeKind, episode_from_observations};
+use miles::store::DatasetStore;
+use miles_perception::actor::Rgb;
+use miles_perception::policy::PolicyModel;
+use miles_perception::runtime;
+use miles_robot_sim::demo::run_demonstration;
+use miles_robot_sim::episode::{Episode as SimEpisode, Variation};
+use miles_robot_sim::tasks::TaskKind;
+use miles_robot_sim::world::RobotConfig;
+use miles_trainer::TrainError;
+use miles_trainer::data::{self, Batch};
+use miles_trainer::export;
+use miles_trainer::nets::{Architecture, BcPolicy, Dsae, DsaeConfig, PolicyConfig};
+use miles_trainer::train::{self, Progress, TrainConfig, masked_mse, to_tensors};
+use ort::value::Tensor as OrtTensor;
+use rand::{Rng, SeedableRng};
+use tokio_util::sync::CancellationToken;
+
+fn models() -> PathBuf {
+    std::env::var_os("MILES_MODELS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.cache/models"))
+}
+
+fn env() -> ort::environment::Environment {
+    let lib = runtime::find_library(&models()).expect("run scripts/fetch-models.sh");
+    runtime::environment(&lib).expect("ONNX Runtime")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("miles-trainer-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn random_batch(b: usize, t: usize, size: usize, seed: u64) -> Batch {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let n = b * t;
+    Batch {
+        b,
+        t,
+        images: (0..n * 3 * size * size)
+            .map(|_| rng.random_range(-2.0..2.0))
+            .collect(),
+        wrench: (0..n * 6).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        action: (0..n * 7).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        mask: vec![1.0; n],
+    }
+}
+
+/// A policy whose weights and batch-norm statistics have moved away from their initial values.
+fn trained_a_little(arch: Architecture, size: usize) -> BcPolicy {
+    let device = Device::default().autodiff();
+    device.seed(7);
+    let mut model = BcPolicy::new(&PolicyConfig::new(arch, size), &device);
+    let mut optim = AdamWConfig::new().init();
+    for s in 0..2 {
+        let b = random_batch(2, 3, size, s);
+        let (images, wrench, action, mask) = to_tensors(&b, size, &device);
+        let (pred, _) = model.forward(images, wrench, None);
+        let loss = masked_mse(pred, action, mask);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(1e-2, model, grads);
+    }
+    model.valid()
+}
+
+/// burn's forward over a 3-frame sequence vs the exported model stepped three times by the
+/// perception service's PolicyModel (its preprocessing, its state handling).
+fn check_policy_export(arch: Architecture) {
+    let size = 64usize;
+    let model = trained_a_little(arch, size);
+    let device = Device::default();
+    let dir = tmp(arch.name());
+    let onnx = export::export_policy(&model, size);
+    let norm = data::Normalisation {
+        wrench_mean: [0.5, -0.2, 1.0, 0.0, 0.01, -0.02],
+        wrench_std: [2.0, 2.0, 3.0, 0.1, 0.1, 0.2],
+        action: miles::action::ActionScaling {
+            min: [-0.01; 7],
+            max: [0.01; 7],
+        },
+    };
+    let hidden = model.lstm.hidden;
+    let manifest = serde_json::json!({
+        "name": "t", "version": 1, "kind": "policy", "file": "policy.onnx",
+        "sha256": train::hex(&<sha2::Sha256 as sha2::Digest>::digest(&onnx)),
+        "image": {"input": "image", "size": size, "resize": size, "mean": data::IMAGE_MEAN, "std": data::IMAGE_STD},
+        "wrench": {"input": "wrench", "mean": norm.wrench_mean, "std": norm.wrench_std},
+        "state": [{"input": "h_in", "output": "h_out", "shape": [1, 1, hidden]},
+                  {"input": "c_in", "output": "c_out", "shape": [1, 1, hidden]}],
+        "action": {"output": "action", "min": norm.action.min, "max": norm.action.max, "gripper_threshold": 0.5}
+    });
+    std::fs::write(dir.join("policy.onnx"), &onnx).unwrap();
+    std::fs::write(dir.join("policy.json"), manifest.to_string()).unwrap();
+    let mut served = PolicyModel::load(&env(), &dir.join("policy.json"), 1).unwrap();
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let pre = data::preprocess(size as u32);
+    let mut images = Vec::new();
+    let mut wrenches = Vec::new();
+    let mut raw_images = Vec::new();
+    let mut raw_wrenches = Vec::new();
+    for _ in 0..3 {
+        // A wrist image of another size, as a camera gives it: the service resizes it.
+        let rgb: Vec<u8> = (0..96 * 80 * 3).map(|_| rng.random()).collect();
+        images.extend(miles::vision::preprocess_rgb8(96, 80, &rgb, &pre).unwrap());
+        raw_images.push(rgb);
+        let w: [f64; 6] = std::array::from_fn(|_| rng.random_range(-5.0..5.0));
+        wrenches.extend((0..6).map(|i| (w[i] as f32 - norm.wrench_mean[i]) / norm.wrench_std[i]));
+        raw_wrenches.push(w);
+    }
+    let (expected, _) = model.forward(
+        Tensor::<5>::from_data(TensorData::new(images, [1, 3, 3, size, size]), &device),
+        Tensor::<3>::from_data(TensorData::new(wrenches, [1, 3, 6]), &device),
+        None,
+    );
+    let expected: Vec<f32> = expected.into_data().convert::<f32>().try_to_vec().unwrap();
+    let mut state = served.initial_state();
+    let mut worst = 0f32;
+    for t in 0..3 {
+        let img = Rgb {
+            width: 96,
+            height: 80,
+            data: raw_images[t].clone(),
+        };
+        let out = served.step(&img, &raw_wrenches[t], &mut state).unwrap();
+        for k in 0..7 {
+            worst = worst.max((out.raw[k] - expected[t * 7 + k]).abs());
+        }
+    }
+    assert!(
+        worst <= 1e-4,
+        "{}: max |burn − ONNX Runtime| = {worst}",
+        arch.name()
+    );
+    // Not trivially equal: the outputs move from step to step.
+    assert!((expected[0] - expected[14]).abs() > 1e-6);
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn compact_policy_export_equals_burn_through_onnx_runtime() {
+    check_policy_export(Architecture::Compact);
+}
+
+#[test]
+fn resnet18_policy_export_equals_burn_through_onnx_runtime() {
+    check_policy_export(Architecture::MilesResnet18);
+}
+
+#[test]
+fn keypoint_network_export_equals_burn_through_onnx_runtime() {
+    let cfg = DsaeConfig {
+        stages: 3,
+        ..Default::default()
+    };
+    let device = Device::default();
+    device.seed(5);
+    let model = Dsae::new(&cfg, &device);
+    let onnx = export::export_dsae(&model, 64, cfg.stages);
+    let b = random_batch(2, 1, 64, 9);
+    let x = Tensor::<4>::from_data(TensorData::new(b.images.clone(), [2, 3, 64, 64]), &device);
+    let out = model.forward(x);
+    let mut session = runtime::session(&env(), &onnx, 1).unwrap();
+    let input = OrtTensor::from_array(([2usize, 3, 64, 64], b.images.into_boxed_slice())).unwrap();
+    let outputs = session.run(ort::inputs!["image" => input]).unwrap();
+    for (name, t) in [
+        ("keypoints", out.keypoints),
+        ("action", out.action),
+        ("stage_logits", out.stage_logits),
+        ("reached_logit", out.reached_logit),
+        ("reconstruction", out.reconstruction),
+    ] {
+        let expected: Vec<f32> = t.into_data().convert::<f32>().try_to_vec().unwrap();
+        let (_, got) = outputs[name].try_extract_tensor::<f32>().unwrap();
+        assert_eq!(got.len(), expected.len(), "{name}");
+        let worst = got
+            .iter()
+            .zip(&expected)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst <= 1e-4, "{name}: max |burn − ONNX Runtime| = {worst}");
+    }
+}
+
+/// A dataset of real simulator demonstrations (wrist camera 64², wrench, actions from poses).
+fn demo_dataset(root: &std::path::Path, seeds: std::ops::Range<u64>) {
+    let mut store = DatasetStore::open(root).unwrap();
+    for seed in seeds {
+        let mut ep = SimEpisode::reset(
+            TaskKind::UsbInsertion,
+            seed,
+            Variation::default(),
+            RobotConfig::default(),
+        );
+        let frames = run_demonstration(&mut ep, 10.0, 64).unwrap();
+        let obs: Vec<_> = frames.into_iter().map(|f| f.observation).collect();
+        let e =
+            episode_from_observations(&obs, EpisodeKind::Demo, "usb_insertion", None, 10.0, &[])
+                .unwrap();
+        store.append(&e).unwrap();
+    }
+}
+
+#[test]
+fn training_registers_a_policy_the_perception_service_loads_and_resumes_after_a_crash() {
+    let root = tmp("job");
+    let dataset = root.join("dataset");
+    demo_dataset(&dataset, 1..5);
+    let cfg = TrainConfig {
+        dataset: dataset.clone(),
+        models: root.join("models"),
+        name: "usb".into(),
+        epochs: 3,
+        steps_per_epoch: 4,
+        batch_size: 4,
+        seq_len: 6,
+        seed: 11,
+        ..Default::default()
+    };
+
+    // First attempt: stopped after the first epoch's checkpoint (as a crash or Ctrl-C would).
+    let cancel = CancellationToken::new();
+    let c2 = cancel.clone();
+    let err = train::run(&cfg, &cancel, |p| {
+        if let Progress::Checkpoint { epoch: 1, .. } = p {
+            c2.cancel();
+        }
+    })
+    .unwrap_err();
+    assert!(matches!(err, TrainError::Cancelled), "{err}");
+    assert!(cfg.work_dir().join("state.json").is_file());
+
+    // Second attempt picks up after epoch 1.
+    let mut epochs_run = Vec::new();
+    let report = train::run(&cfg, &CancellationToken::new(), |p| {
+        if let Progress::Epoch { epoch, .. } = p {
+            epochs_run.push(epoch);
+        }
+    })
+    .unwrap();
+    assert_eq!(report.resumed_from_epoch, 1);
+    assert_eq!(epochs_run, vec![2, 3]);
+    assert_eq!(report.train_loss.len(), 3);
+    assert!(report.train_loss.iter().all(|l| l.is_finite()));
+    assert!(
+        report.train_loss[2] < report.train_loss[0],
+        "loss did not fall: {:?}",
+        report.train_loss
+    );
+    assert_eq!(
+        report.validation_loss.iter().flatten().count(),
+        3,
+        "one of 4 episodes held out"
+    );
+    assert_eq!(report.version, 1);
+    for f in [
+        "policy.onnx",
+        "policy.json",
+        "report.json",
+        "loss.png",
+        "weights.bpk",
+    ] {
+        assert!(report.dir.join(f).is_file(), "{f} missing");
+    }
+    assert!(
+        !cfg.work_dir().join("state.json").exists(),
+        "a finished job is not resumable"
+    );
+
+    // The perception service's loader accepts it and a step gives a finite action.
+    let mut served = PolicyModel::load(&env(), &report.dir.join("policy.json"), 1).unwrap();
+    let ds = DatasetStore::open(&dataset).unwrap();
+    let ep = ds.read(0).unwrap();
+    let mut state = served.initial_state();
+    let f = &ep.frames[0];
+    let out = served
+        .step(
+            &Rgb {
+                width: 64,
+                height: 64,
+                data: f.rgb.clone(),
+            },
+            &f.wrench.map(|v| v as f64),
+            &mut state,
+        )
+        .unwrap();
+    assert!(out.raw.iter().all(|v| v.is_finite()));
+
+    // A second job registers the next version.
+    let again = TrainConfig {
+        epochs: 1,
+        steps_per_epoch: 1,
+        ..cfg.clone()
+    };
+    let r2 = train::run(&again, &CancellationToken::new(), |_| {}).unwrap();
+    assert_eq!(r2.version, 2);
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn bad_datasets_fail_fast_with_a_clear_message() {
+    let root = tmp("bad");
+    let run = |dataset: PathBuf| {
+        let cfg = TrainConfig {
+            dataset,
+            models: root.join("models"),
+            ..Default::default()
+        };
+        train::run(&cfg, &CancellationToken::new(), |_| {})
+            .unwrap_err()
+            .to_string()
+    };
+    let e = run(root.join("nowhere"));
+    assert!(e.contains("not a dataset"), "{e}");
+    // An empty dataset.
+    DatasetStore::open(root.join("empty")).unwrap();
+    let e = run(root.join("empty"));
+    assert!(e.contains("no frames"), "{e}");
+    // NaN actions.
+    let mut store = DatasetStore::open(root.join("nan")).unwrap();
+    let mut ep = miles::dataset::Episode {
+        index: 0,
+        kind: EpisodeKind::Demo,
+        task: "t".into(),
+        waypoint: None,
+        width: 16,
+        height: 16,
+        fps: 10.0,
+        frames: vec![
+            miles::dataset::Frame {
+                rgb: vec![9; 16 * 16 * 3],
+                wrench: [0.0; 6],
+                ee_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                action: [0.0; 7],
+                stage: 0,
+                reached: false,
+            };
+            3
+        ],
+    };
+    ep.frames[2].action[1] = f32::NAN;
+    store.append(&ep).unwrap();
+    let e = run(root.join("nan"));
+    assert!(e.contains("action is not finite"), "{e}");
+    std::fs::remove_dir_all(root).unwrap();
+}

@@ -1,0 +1,56 @@
+//! Model manifests: the JSON beside every ONNX policy that says how to feed it (image size and
+//! normalisation, wrench standardisation, recurrent state tensors) and how to read its action
+//! (de-normalisation constants, gripper threshold). The trainer writes them; the perception
+//! service reads them. Format documented in `models/README.md`.
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ImageInput {
+    pub input: String,
+    pub size: u32,
+    pub resize: u32,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct WrenchInput {
+    pub input: String,
+    /// The network sees (wrench − mean) / std, per component (fx fy fz tx ty tz).
+    pub mean: [f32; 6],
+    pub std: [f32; 6],
+}
+
+/// A recurrent state tensor: fed as `input`, read back from `output` after each step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StateTensor {
+    pub input: String,
+    pub output: String,
+    pub shape: Vec<usize>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ActionOutput {
+    pub output: String,
+    /// De-normalisation of the 7 outputs from [-1, 1].
+    pub min: [f64; 7],
+    pub max: [f64; 7],
+    pub gripper_threshold: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PolicyManifest {
+    pub name: String,
+    pub version: u32,
+    pub kind: String,
+    #[serde(default)]
+    pub description: String,
+    pub file: String,
+    pub sha256: String,
+    pub image: ImageInput,
+    pub wrench: WrenchInput,
+    #[serde(default)]
+    pub state: Vec<StateTensor>,
+    pub action: ActionOutput,
+}
