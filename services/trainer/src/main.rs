@@ -24,7 +24,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Train a BC policy on a dataset and register it under <models>/policies/<name>/<version>.
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Training throughput (frames/s) of both networks on synthetic data.
     Bench {
         #[arg(long, default_value_t = 64)]
@@ -81,7 +81,7 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::Train(a) => train_cmd(a),
+        Command::Train(a) => train_cmd(*a),
         Command::Bench {
             image_size,
             steps,

@@ -98,7 +98,7 @@ impl TrainConfig {
                 self.name
             ));
         }
-        if !(16..=256).contains(&self.image_size) || self.image_size % 16 != 0 {
+        if !(16..=256).contains(&self.image_size) || !self.image_size.is_multiple_of(16) {
             return bad(format!(
                 "image_size {} must be a multiple of 16 in 16..=256",
                 self.image_size
