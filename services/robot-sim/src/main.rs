@@ -78,6 +78,15 @@ enum Command {
         task: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Append the recorded demonstrations (10 Hz) to this dataset directory (miles::store).
+        #[arg(long)]
+        dataset: Option<std::path::PathBuf>,
+        /// How many demonstrations, on seeds seed, seed+1, …
+        #[arg(long, default_value_t = 1)]
+        episodes: u64,
+        /// Wrist image size recorded.
+        #[arg(long, default_value_t = 128)]
+        size: u32,
     },
     /// Print the default robot configuration (gains, limits, workspace) as JSON.
     PrintConfig,
@@ -178,36 +187,62 @@ fn main() -> Result<()> {
             println!("wrote {} and {}", out.display(), wrist_path.display());
             Ok(())
         }
-        Some(Command::Demo { task: t, seed }) => {
-            let mut ep = Episode::reset(
-                task(&t)?,
-                seed,
-                Variation::default(),
-                RobotConfig::default(),
-            );
-            let started = std::time::Instant::now();
-            let frames = run_demonstration(&mut ep, 10.0, 128).map_err(anyhow::Error::msg)?;
-            let gt = ep.ground_truth();
-            let stage_starts: Vec<usize> = frames
-                .iter()
-                .enumerate()
-                .filter(|(_, f)| f.stage_start)
-                .map(|(i, _)| i)
-                .collect();
-            let summary = serde_json::json!({
-                "task": t,
-                "seed": seed,
-                "frames": frames.len(),
-                "stage_starts": stage_starts,
-                "robot_time_s": ep.world.time_s,
-                "wall_time_s": started.elapsed().as_secs_f64(),
-                "success": gt.evaluation.success,
-                "progress": gt.evaluation.progress,
-                "disturbed": gt.disturbed,
-                "disturbance": gt.disturbance,
-                "peak_force_n": frames.iter().map(|f| f.observation.state.wrench.force_norm()).fold(0.0, f64::max),
-            });
-            println!("{}", serde_json::to_string_pretty(&summary)?);
+        Some(Command::Demo {
+            task: t,
+            seed: first_seed,
+            dataset,
+            episodes,
+            size,
+        }) => {
+            let mut store = match &dataset {
+                Some(d) => Some(miles::store::DatasetStore::open(d)?),
+                None => None,
+            };
+            for seed in first_seed..first_seed + episodes.max(1) {
+                let mut ep = Episode::reset(
+                    task(&t)?,
+                    seed,
+                    Variation::default(),
+                    RobotConfig::default(),
+                );
+                let started = std::time::Instant::now();
+                let frames = run_demonstration(&mut ep, 10.0, size).map_err(anyhow::Error::msg)?;
+                let gt = ep.ground_truth();
+                let stage_starts: Vec<usize> = frames
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, f)| f.stage_start)
+                    .map(|(i, _)| i)
+                    .collect();
+                let summary = serde_json::json!({
+                    "task": t,
+                    "seed": seed,
+                    "frames": frames.len(),
+                    "stage_starts": stage_starts,
+                    "robot_time_s": ep.world.time_s,
+                    "wall_time_s": started.elapsed().as_secs_f64(),
+                    "success": gt.evaluation.success,
+                    "progress": gt.evaluation.progress,
+                    "disturbed": gt.disturbed,
+                    "disturbance": gt.disturbance,
+                    "peak_force_n": frames.iter().map(|f| f.observation.state.wrench.force_norm()).fold(0.0, f64::max),
+                });
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+                if let Some(store) = store.as_mut() {
+                    let stages: Vec<u32> = frames.iter().map(|f| f.stage).collect();
+                    let obs: Vec<_> = frames.into_iter().map(|f| f.observation).collect();
+                    let e = miles::dataset::episode_from_observations(
+                        &obs,
+                        miles::dataset::EpisodeKind::Demo,
+                        &t,
+                        None,
+                        10.0,
+                        &stages,
+                    )
+                    .map_err(anyhow::Error::msg)?;
+                    store.append(&e)?;
+                }
+            }
             Ok(())
         }
         Some(Command::PrintConfig) => {
