@@ -7,7 +7,6 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
-use rand::{Rng, SeedableRng};
 
 use crate::TrainError;
 use crate::nets::{Architecture, BcPolicy, PolicyConfig};
@@ -28,18 +27,8 @@ pub fn throughput(arch: Architecture, size: u32, steps: usize) -> Result<Through
     device.seed(0);
     let mut model = BcPolicy::new(&PolicyConfig::new(arch, size), &device);
     let mut optim = AdamWConfig::new().init();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let n = batch * seq;
-    let b = crate::data::Batch {
-        b: batch,
-        t: seq,
-        images: (0..n * 3 * size * size)
-            .map(|_| rng.random_range(-2.0..2.0))
-            .collect(),
-        wrench: (0..n * 6).map(|_| rng.random_range(-1.0..1.0)).collect(),
-        action: (0..n * 7).map(|_| rng.random_range(-1.0..1.0)).collect(),
-        mask: vec![1.0; n],
-    };
+    let b = crate::data::Batch::random(batch, seq, size, 0);
     let mut step = |model: BcPolicy| {
         let (images, wrench, action, mask) = to_tensors(&b, size, &device);
         let (pred, _) = model.forward(images, wrench, None);

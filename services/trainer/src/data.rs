@@ -145,6 +145,24 @@ pub struct Batch {
     pub mask: Vec<f32>,
 }
 
+impl Batch {
+    /// Uniform noise of the right shapes (benchmarks, export tests).
+    pub fn random(b: usize, t: usize, size: usize, seed: u64) -> Self {
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
+        let n = b * t;
+        Self {
+            b,
+            t,
+            images: (0..n * 3 * size * size)
+                .map(|_| rng.random_range(-2.0..2.0))
+                .collect(),
+            wrench: (0..n * 6).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            action: (0..n * 7).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            mask: vec![1.0; n],
+        }
+    }
+}
+
 /// Draws `b` windows of `t` frames, episodes weighted by length; a window runs off the end of a
 /// short episode by repeating its last frame with mask 0.
 pub fn sample_batch(

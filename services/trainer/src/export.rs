@@ -139,6 +139,17 @@ impl Graph {
         self.g.input.push(value_info(name, dims));
     }
 
+    /// The image input every network here takes: [B, 3, size, size].
+    pub fn image_input(&mut self, size: usize) {
+        let d = [
+            Dim::Batch,
+            Dim::Fixed(3),
+            Dim::Fixed(size),
+            Dim::Fixed(size),
+        ];
+        self.input(names::IMAGE, &d);
+    }
+
     pub fn into_model(self, producer: &str) -> ModelProto {
         let mut m = ModelProto::new();
         m.ir_version = 8;
@@ -380,15 +391,7 @@ pub fn export_policy(model: &BcPolicy, image_size: usize) -> Vec<u8> {
     use names::*;
     let mut g = Graph::new("miles_bc_policy");
     let hs = model.lstm.hidden;
-    g.input(
-        IMAGE,
-        &[
-            Dim::Batch,
-            Dim::Fixed(3),
-            Dim::Fixed(image_size),
-            Dim::Fixed(image_size),
-        ],
-    );
+    g.image_input(image_size);
     g.input(WRENCH, &[Dim::Batch, Dim::Fixed(6)]);
     g.input(H_IN, &[Dim::Fixed(1), Dim::Batch, Dim::Fixed(hs)]);
     g.input(C_IN, &[Dim::Fixed(1), Dim::Batch, Dim::Fixed(hs)]);
@@ -420,15 +423,7 @@ pub fn export_policy(model: &BcPolicy, image_size: usize) -> Vec<u8> {
 pub fn export_dsae(model: &Dsae, image_size: usize, stages: usize) -> Vec<u8> {
     use names::*;
     let mut g = Graph::new("miles_self_replay_dsae");
-    g.input(
-        IMAGE,
-        &[
-            Dim::Batch,
-            Dim::Fixed(3),
-            Dim::Fixed(image_size),
-            Dim::Fixed(image_size),
-        ],
-    );
+    g.image_input(image_size);
     let y = g.conv_bn(&model.c1, IMAGE, true);
     let y = g.conv_bn(&model.c2, &y, true);
     let f = g.conv(&model.c3, &y);

@@ -43,18 +43,7 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn random_batch(b: usize, t: usize, size: usize, seed: u64) -> Batch {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let n = b * t;
-    Batch {
-        b,
-        t,
-        images: (0..n * 3 * size * size)
-            .map(|_| rng.random_range(-2.0..2.0))
-            .collect(),
-        wrench: (0..n * 6).map(|_| rng.random_range(-1.0..1.0)).collect(),
-        action: (0..n * 7).map(|_| rng.random_range(-1.0..1.0)).collect(),
-        mask: vec![1.0; n],
-    }
+    Batch::random(b, t, size, seed)
 }
 
 /// A policy whose weights and batch-norm statistics have moved away from their initial values.
