@@ -13,7 +13,9 @@
 //! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`.
 
 pub mod action;
+pub mod collection;
 pub mod dataset;
+pub mod interfaces;
 pub mod manifest;
 pub mod robot;
 pub mod se3;
