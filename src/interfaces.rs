@@ -81,3 +81,15 @@ pub trait Perception: Send {
         live: &Image,
     ) -> impl Future<Output = Result<PatchSimilarity, InterfaceError>> + Send;
 }
+
+/// A closed-loop policy (the perception service's `Act` sessions, or anything else).
+pub trait Policy: Send {
+    /// Starts a new episode (clears recurrent state).
+    fn reset(&mut self) -> impl Future<Output = Result<(), InterfaceError>> + Send;
+
+    /// The next relative end-effector action and gripper command for an observation.
+    fn act(
+        &mut self,
+        observation: &Observation,
+    ) -> impl Future<Output = Result<(Pose, Gripper), InterfaceError>> + Send;
+}

@@ -15,6 +15,7 @@
 pub mod action;
 pub mod collection;
 pub mod dataset;
+pub mod deployment;
 pub mod interfaces;
 pub mod manifest;
 pub mod robot;

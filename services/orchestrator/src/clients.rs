@@ -1,0 +1,334 @@
+//! The library's [`Robot`], [`Perception`] and [`Policy`] traits over gRPC: `RobotControl`
+//! (the simulator or a real arm's driver) and `Perception`. Plus [`SimEnv`], the simulator-only
+//! `SimControl` calls the pipeline uses as the human (scene resets, the demonstrator) and the
+//! evaluation harness uses as the judge — never the learner.
+
+use miles::interfaces::{InterfaceError, MotionOutcome, MoveResult, Perception, Policy, Robot};
+use miles::robot::{Gripper, Image, Observation};
+use miles::se3::Pose;
+use miles::vision::PatchSimilarity;
+use miles_proto::v1::{
+    self, perception_client::PerceptionClient, robot_control_client::RobotControlClient,
+    sim_control_client::SimControlClient,
+};
+use miles_proto::{
+    gripper_from_pb, gripper_to_pb, image_to_pb, observation_from_pb, observation_to_pb,
+    pose_from_pb, pose_to_pb, state_from_pb,
+};
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+
+const BIG: usize = 64 * 1024 * 1024;
+
+fn status(s: tonic::Status) -> InterfaceError {
+    match s.code() {
+        tonic::Code::Unavailable | tonic::Code::DeadlineExceeded | tonic::Code::Cancelled => {
+            InterfaceError::Unavailable(s.message().to_string())
+        }
+        tonic::Code::InvalidArgument
+        | tonic::Code::FailedPrecondition
+        | tonic::Code::NotFound
+        | tonic::Code::OutOfRange => InterfaceError::Rejected(s.message().to_string()),
+        _ => InterfaceError::Other(format!("{:?}: {}", s.code(), s.message())),
+    }
+}
+
+fn invalid(e: impl std::fmt::Display) -> InterfaceError {
+    InterfaceError::Other(format!("bad reply: {e}"))
+}
+
+pub async fn connect(addr: &str) -> Result<Channel, tonic::transport::Error> {
+    let uri = if addr.starts_with("http") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    };
+    Channel::from_shared(uri)
+        .expect("valid address")
+        .tcp_nodelay(true)
+        .connect()
+        .await
+}
+
+fn image_request(size: u32) -> Option<v1::ImageRequest> {
+    Some(v1::ImageRequest {
+        size,
+        encoding: v1::ImageEncoding::Rgb8 as i32,
+    })
+}
+
+fn outcome(raw: i32) -> MotionOutcome {
+    match v1::MotionOutcome::try_from(raw).unwrap_or(v1::MotionOutcome::Unspecified) {
+        v1::MotionOutcome::Settled => MotionOutcome::Settled,
+        v1::MotionOutcome::Stalled => MotionOutcome::Stalled,
+        v1::MotionOutcome::Timeout => MotionOutcome::Timeout,
+        v1::MotionOutcome::ForceLimit => MotionOutcome::ForceLimit,
+        v1::MotionOutcome::WorkspaceLimit => MotionOutcome::WorkspaceLimit,
+        v1::MotionOutcome::Stopped => MotionOutcome::Stopped,
+        v1::MotionOutcome::PeriodElapsed | v1::MotionOutcome::Unspecified => {
+            MotionOutcome::PeriodElapsed
+        }
+    }
+}
+
+/// A robot behind `RobotControl`.
+#[derive(Clone)]
+pub struct GrpcRobot {
+    client: RobotControlClient<Channel>,
+    image_size: u32,
+}
+
+impl GrpcRobot {
+    pub fn new(channel: Channel, image_size: u32) -> Self {
+        Self {
+            client: RobotControlClient::new(channel).max_decoding_message_size(BIG),
+            image_size,
+        }
+    }
+}
+
+impl Robot for GrpcRobot {
+    async fn observe(&mut self) -> Result<Observation, InterfaceError> {
+        let o = self
+            .client
+            .capture(v1::CaptureRequest {
+                image: image_request(self.image_size),
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        observation_from_pb(&o).map_err(invalid)
+    }
+
+    async fn move_to(
+        &mut self,
+        target: Pose,
+        gripper: Gripper,
+        speed: f64,
+    ) -> Result<MoveResult, InterfaceError> {
+        let r = self
+            .client
+            .move_to(v1::MoveToRequest {
+                target: Some(pose_to_pb(&target)),
+                gripper: gripper_to_pb(gripper) as i32,
+                max_linear_speed: speed,
+                timeout_s: 20.0,
+                ..Default::default()
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        let state = state_from_pb(r.state.as_ref().ok_or_else(|| invalid("no state"))?)
+            .map_err(invalid)?;
+        Ok(MoveResult {
+            outcome: outcome(r.outcome),
+            pose: state.ee_pose,
+            peak_force_n: r.peak_force_n,
+        })
+    }
+
+    async fn apply_action(
+        &mut self,
+        delta: Pose,
+        gripper: Gripper,
+        duration_s: f64,
+    ) -> Result<(MoveResult, Observation), InterfaceError> {
+        let r = self
+            .client
+            .apply_action(v1::ApplyActionRequest {
+                delta: Some(pose_to_pb(&delta)),
+                gripper: gripper_to_pb(gripper) as i32,
+                duration_s,
+                observe: image_request(self.image_size),
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        let o = observation_from_pb(r.observation.as_ref().ok_or_else(|| invalid("no observation"))?)
+            .map_err(invalid)?;
+        Ok((
+            MoveResult {
+                outcome: outcome(r.outcome),
+                pose: o.state.ee_pose,
+                peak_force_n: r.peak_force_n,
+            },
+            o,
+        ))
+    }
+}
+
+/// The perception service's DINO references and checks.
+#[derive(Clone)]
+pub struct GrpcPerception {
+    client: PerceptionClient<Channel>,
+}
+
+impl GrpcPerception {
+    pub fn new(channel: Channel) -> Self {
+        Self {
+            client: PerceptionClient::new(channel).max_decoding_message_size(BIG),
+        }
+    }
+
+    pub fn client(&self) -> PerceptionClient<Channel> {
+        self.client.clone()
+    }
+}
+
+impl Perception for GrpcPerception {
+    async fn set_reference(&mut self, id: &str, image: &Image) -> Result<(), InterfaceError> {
+        self.client
+            .set_reference(v1::SetReferenceRequest {
+                id: id.into(),
+                image: Some(image_to_pb(image)),
+            })
+            .await
+            .map_err(status)?;
+        Ok(())
+    }
+
+    async fn similarity(&mut self, id: &str, live: &Image) -> Result<PatchSimilarity, InterfaceError> {
+        let r = self
+            .client
+            .check_disturbance(v1::CheckDisturbanceRequest {
+                reference: Some(v1::check_disturbance_request::Reference::ReferenceId(id.into())),
+                image: Some(image_to_pb(live)),
+                threshold: 0.94,
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        Ok(PatchSimilarity {
+            mean: r.mean_similarity,
+            min: r.min_similarity,
+            p05: r.p05_similarity,
+            fraction_below: r.fraction_below_threshold,
+            threshold: 0.94,
+            patches: 0,
+        })
+    }
+}
+
+/// A policy session in the perception service.
+pub struct GrpcPolicy {
+    client: PerceptionClient<Channel>,
+    model: String,
+    session: Option<u64>,
+}
+
+impl GrpcPolicy {
+    pub fn new(perception: &GrpcPerception, model: &str) -> Self {
+        Self {
+            client: perception.client(),
+            model: model.into(),
+            session: None,
+        }
+    }
+}
+
+impl Policy for GrpcPolicy {
+    async fn reset(&mut self) -> Result<(), InterfaceError> {
+        if let Some(id) = self.session.take() {
+            let _ = self
+                .client
+                .close_session(v1::SessionRequest { session_id: id })
+                .await;
+        }
+        let s = self
+            .client
+            .create_session(v1::CreateSessionRequest {
+                model: self.model.clone(),
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        self.session = Some(s.session_id);
+        Ok(())
+    }
+
+    async fn act(&mut self, observation: &Observation) -> Result<(Pose, Gripper), InterfaceError> {
+        let id = self
+            .session
+            .ok_or_else(|| InterfaceError::Rejected("act before reset".into()))?;
+        let r = self
+            .client
+            .act(v1::ActRequest {
+                session_id: id,
+                observation: Some(observation_to_pb(observation)),
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        let delta = pose_from_pb("delta", r.delta.as_ref()).map_err(invalid)?;
+        let g = gripper_from_pb("gripper", r.gripper)
+            .map_err(invalid)?
+            .unwrap_or(Gripper::Open);
+        Ok((delta, g))
+    }
+}
+
+/// Simulator-only: scene resets, the scripted demonstrator, ground truth.
+#[derive(Clone)]
+pub struct SimEnv {
+    client: SimControlClient<Channel>,
+}
+
+pub struct GroundTruth {
+    pub success: bool,
+    pub disturbed: bool,
+    pub progress: f64,
+}
+
+impl SimEnv {
+    pub fn new(channel: Channel) -> Self {
+        Self {
+            client: SimControlClient::new(channel).max_decoding_message_size(BIG),
+        }
+    }
+
+    pub async fn reset(&mut self, task: &str, seed: u64) -> Result<(), InterfaceError> {
+        self.client
+            .reset(v1::ResetRequest {
+                task: task.into(),
+                seed,
+                variation: None,
+            })
+            .await
+            .map_err(status)?;
+        Ok(())
+    }
+
+    /// Runs the scripted demonstrator (the "human") and returns its frames at `hz`.
+    pub async fn demonstrate(&mut self, hz: f64, size: u32) -> Result<Vec<Observation>, InterfaceError> {
+        let mut stream = self
+            .client
+            .run_demonstrator(v1::RunDemonstratorRequest {
+                record_hz: hz,
+                image: image_request(size),
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        let mut frames = Vec::new();
+        while let Some(f) = stream.next().await {
+            let f = f.map_err(status)?;
+            let o = f.observation.as_ref().ok_or_else(|| invalid("no observation"))?;
+            frames.push(observation_from_pb(o).map_err(invalid)?);
+        }
+        Ok(frames)
+    }
+
+    pub async fn ground_truth(&mut self) -> Result<GroundTruth, InterfaceError> {
+        let g = self
+            .client
+            .get_ground_truth(v1::GetGroundTruthRequest {})
+            .await
+            .map_err(status)?
+            .into_inner();
+        Ok(GroundTruth {
+            success: g.success,
+            disturbed: g.disturbed,
+            progress: g.progress,
+        })
+    }
+}
