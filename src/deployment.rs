@@ -90,7 +90,12 @@ pub async fn deploy<R: Robot, P: Policy>(
     let converged = still >= cfg.identity_steps;
     let mut replayed = 0;
     if aborted.is_none() && r + 1 < demo.len() {
-        let here = robot.observe().await.map_err(CollectError::Robot)?.state.ee_pose;
+        let here = robot
+            .observe()
+            .await
+            .map_err(CollectError::Robot)?
+            .state
+            .ee_pose;
         let outcome = replay_demo_actions(robot, demo, r, here, cfg.replay_speed).await?;
         replayed = outcome.0;
         aborted = outcome.1;
@@ -124,7 +129,10 @@ pub async fn replay_demo_actions<R: Robot>(
             .map_err(CollectError::Robot)?;
         replayed += 1;
         if out.outcome == MotionOutcome::ForceLimit {
-            return Ok((replayed, Some(format!("force limit during replay at waypoint {}", t + 1))));
+            return Ok((
+                replayed,
+                Some(format!("force limit during replay at waypoint {}", t + 1)),
+            ));
         }
     }
     Ok((replayed, None))

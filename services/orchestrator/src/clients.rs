@@ -118,8 +118,8 @@ impl Robot for GrpcRobot {
             .await
             .map_err(status)?
             .into_inner();
-        let state = state_from_pb(r.state.as_ref().ok_or_else(|| invalid("no state"))?)
-            .map_err(invalid)?;
+        let state =
+            state_from_pb(r.state.as_ref().ok_or_else(|| invalid("no state"))?).map_err(invalid)?;
         Ok(MoveResult {
             outcome: outcome(r.outcome),
             pose: state.ee_pose,
@@ -144,8 +144,12 @@ impl Robot for GrpcRobot {
             .await
             .map_err(status)?
             .into_inner();
-        let o = observation_from_pb(r.observation.as_ref().ok_or_else(|| invalid("no observation"))?)
-            .map_err(invalid)?;
+        let o = observation_from_pb(
+            r.observation
+                .as_ref()
+                .ok_or_else(|| invalid("no observation"))?,
+        )
+        .map_err(invalid)?;
         Ok((
             MoveResult {
                 outcome: outcome(r.outcome),
@@ -187,11 +191,17 @@ impl Perception for GrpcPerception {
         Ok(())
     }
 
-    async fn similarity(&mut self, id: &str, live: &Image) -> Result<PatchSimilarity, InterfaceError> {
+    async fn similarity(
+        &mut self,
+        id: &str,
+        live: &Image,
+    ) -> Result<PatchSimilarity, InterfaceError> {
         let r = self
             .client
             .check_disturbance(v1::CheckDisturbanceRequest {
-                reference: Some(v1::check_disturbance_request::Reference::ReferenceId(id.into())),
+                reference: Some(v1::check_disturbance_request::Reference::ReferenceId(
+                    id.into(),
+                )),
                 image: Some(image_to_pb(live)),
                 threshold: 0.94,
             })
@@ -260,6 +270,15 @@ impl Policy for GrpcPolicy {
             .map_err(status)?
             .into_inner();
         let delta = pose_from_pb("delta", r.delta.as_ref()).map_err(invalid)?;
+        tracing::trace!(
+            step = r.step,
+            dx_mm = delta.translation.x * 1e3,
+            dy_mm = delta.translation.y * 1e3,
+            dz_mm = delta.translation.z * 1e3,
+            rot_deg = delta.rotation.angle().to_degrees(),
+            z = observation.state.ee_pose.translation.z,
+            "act"
+        );
         let g = gripper_from_pb("gripper", r.gripper)
             .map_err(invalid)?
             .unwrap_or(Gripper::Open);
@@ -299,7 +318,11 @@ impl SimEnv {
     }
 
     /// Runs the scripted demonstrator (the "human") and returns its frames at `hz`.
-    pub async fn demonstrate(&mut self, hz: f64, size: u32) -> Result<Vec<Observation>, InterfaceError> {
+    pub async fn demonstrate(
+        &mut self,
+        hz: f64,
+        size: u32,
+    ) -> Result<Vec<Observation>, InterfaceError> {
         let mut stream = self
             .client
             .run_demonstrator(v1::RunDemonstratorRequest {
@@ -312,7 +335,10 @@ impl SimEnv {
         let mut frames = Vec::new();
         while let Some(f) = stream.next().await {
             let f = f.map_err(status)?;
-            let o = f.observation.as_ref().ok_or_else(|| invalid("no observation"))?;
+            let o = f
+                .observation
+                .as_ref()
+                .ok_or_else(|| invalid("no observation"))?;
             frames.push(observation_from_pb(o).map_err(invalid)?);
         }
         Ok(frames)

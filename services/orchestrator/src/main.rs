@@ -8,7 +8,10 @@ use miles_orchestrator::clients::{GrpcPerception, GrpcRobot, SimEnv, connect};
 use miles_orchestrator::pipeline::{self, PipelineConfig};
 
 #[derive(Parser)]
-#[command(name = "miles-orchestrator", about = "Sequence MILES: demo, collection, training, deployment")]
+#[command(
+    name = "miles-orchestrator",
+    about = "Sequence MILES: demo, collection, training, deployment"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -56,8 +59,7 @@ enum Command {
 async fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
         .init();

@@ -265,7 +265,9 @@ pub async fn run(
     let mut aug_store = fresh_store(&cfg.data_dir.join("augmentations"))?;
     let mut log = |e: &CollectionEvent| match e {
         CollectionEvent::Waypoint { k, n } => tracing::info!("waypoint {k}/{n}"),
-        CollectionEvent::Kept { .. } => tracing::debug!("{}", serde_json::to_string(e).unwrap_or_default()),
+        CollectionEvent::Kept { .. } => {
+            tracing::debug!("{}", serde_json::to_string(e).unwrap_or_default())
+        }
         _ => tracing::info!("{}", serde_json::to_string(e).unwrap_or_default()),
     };
     let mut sink = StoreSink {
@@ -324,12 +326,16 @@ pub async fn run(
     for (label, m) in methods {
         let (mut ok, mut steps, mut wall, mut hz) = (0, 0, 0.0, 0.0);
         for &seed in &cfg.eval_seeds {
-            let (s, st, w, h) = episode(cfg, &mut robot, &mut sim, &perception, &demo, m, seed).await?;
+            let (s, st, w, h) =
+                episode(cfg, &mut robot, &mut sim, &perception, &demo, m, seed).await?;
             ok += s as usize;
             steps += st;
             wall += w;
             hz += h;
-            tracing::info!("{label} seed {seed}: {}", if s { "success" } else { "failure" });
+            tracing::info!(
+                "{label} seed {seed}: {}",
+                if s { "success" } else { "failure" }
+            );
         }
         let n = cfg.eval_seeds.len();
         results.push(MethodResult {
@@ -366,7 +372,11 @@ pub fn markdown(r: &PipelineReport) -> String {
         r.collection.kept,
         r.collection.unreachable,
         r.collection.r,
-        if r.collection.disturbed { " (disturbance)" } else { "" },
+        if r.collection.disturbed {
+            " (disturbance)"
+        } else {
+            ""
+        },
         r.collection_wall_s,
         r.collection_robot_s,
         r.fused_episodes,
@@ -395,7 +405,10 @@ mod tests {
     #[test]
     fn wilson_interval_matches_the_textbook() {
         let (lo, hi) = super::wilson(8, 10);
-        assert!((lo - 0.490).abs() < 0.002 && (hi - 0.943).abs() < 0.002, "{lo} {hi}");
+        assert!(
+            (lo - 0.490).abs() < 0.002 && (hi - 0.943).abs() < 0.002,
+            "{lo} {hi}"
+        );
         assert_eq!(super::wilson(0, 0), (0.0, 1.0));
     }
 }
