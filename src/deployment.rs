@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::collection::{CollectError, Demonstration};
-use crate::interfaces::{MotionOutcome, Policy, Robot};
+use crate::interfaces::{InterfaceError, MotionOutcome, Policy, Robot};
 use crate::se3::is_identity;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -73,10 +73,15 @@ pub async fn deploy<R: Robot, P: Policy>(
         } else {
             still = 0;
         }
-        let (out, next) = robot
-            .apply_action(a, g, cfg.control_period_s)
-            .await
-            .map_err(CollectError::Robot)?;
+        let (out, next) = match robot.apply_action(a, g, cfg.control_period_s).await {
+            Ok(r) => r,
+            // The arm refused the step (out of its workspace, too large): the episode ends.
+            Err(InterfaceError::Rejected(m)) => {
+                aborted = Some(format!("action refused after {steps} steps: {m}"));
+                break;
+            }
+            Err(e) => return Err(CollectError::Robot(e)),
+        };
         if matches!(
             out.outcome,
             MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
@@ -123,10 +128,16 @@ pub async fn replay_demo_actions<R: Robot>(
     let mut replayed = 0;
     for t in from..demo.len().saturating_sub(1) {
         target *= demo.action(t);
-        let out = robot
-            .move_to(target, demo.grippers[t + 1], speed)
-            .await
-            .map_err(CollectError::Robot)?;
+        let out = match robot.move_to(target, demo.grippers[t + 1], speed).await {
+            Ok(out) => out,
+            Err(InterfaceError::Rejected(m)) => {
+                return Ok((
+                    replayed,
+                    Some(format!("replay refused at waypoint {}: {m}", t + 1)),
+                ));
+            }
+            Err(e) => return Err(CollectError::Robot(e)),
+        };
         replayed += 1;
         if out.outcome == MotionOutcome::ForceLimit {
             return Ok((

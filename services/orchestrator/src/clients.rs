@@ -295,6 +295,8 @@ pub struct SimEnv {
 pub struct GroundTruth {
     pub success: bool,
     pub disturbed: bool,
+    /// What the simulator saw disturbed (object and how far it moved), empty when intact.
+    pub disturbance: String,
     pub progress: f64,
 }
 
@@ -354,6 +356,7 @@ impl SimEnv {
         Ok(GroundTruth {
             success: g.success,
             disturbed: g.disturbed,
+            disturbance: g.disturbance,
             progress: g.progress,
         })
     }

@@ -50,7 +50,9 @@ impl Default for PipelineConfig {
             demo_seed: 0,
             data_dir: PathBuf::from("data/run"),
             models_dir: PathBuf::from(".cache/models"),
-            image_size: 64,
+            // Recorded wrist images; the DINO check sees them at this size (64² upscaled to 224
+            // raised false alarms near contact), the policy's manifest resizes to its own.
+            image_size: 128,
             collection: CollectionConfig::default(),
             deploy: DeployConfig::default(),
             trainer: PathBuf::from("miles-trainer"),
@@ -71,6 +73,8 @@ pub struct MethodResult {
     pub mean_policy_steps: f64,
     pub mean_wall_s: f64,
     pub mean_loop_hz: f64,
+    /// The task's ground-truth progress in [0, 1] at the end (evaluation only), averaged.
+    pub mean_progress: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -80,6 +84,9 @@ pub struct PipelineReport {
     pub collection: CollectionOutcome,
     pub collection_wall_s: f64,
     pub collection_robot_s: f64,
+    /// Evaluation-side only (SimControl ground truth, never seen by the algorithm): was the
+    /// scene really disturbed when collection ended? Tells a true stop from a false alarm.
+    pub ground_truth_disturbed_after_collection: bool,
     pub fused_episodes: usize,
     pub fused_frames: u64,
     pub train_wall_s: f64,
@@ -146,8 +153,6 @@ async fn train(cfg: &PipelineConfig, dataset: &Path, name: &str) -> anyhow::Resu
         .arg(&cfg.models_dir)
         .arg("--name")
         .arg(name)
-        .arg("--image-size")
-        .arg(cfg.image_size.to_string())
         .arg("--work-dir")
         .arg(cfg.data_dir.join("checkpoints").join(name))
         .arg("--json")
@@ -204,7 +209,7 @@ async fn episode(
     demo: &Demonstration,
     method: Method<'_>,
     seed: u64,
-) -> anyhow::Result<(bool, usize, f64, f64)> {
+) -> anyhow::Result<(bool, usize, f64, f64, f64)> {
     sim.reset(&cfg.task, seed).await?;
     let start = robot.observe().await?.state.ee_pose;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
@@ -233,7 +238,20 @@ async fn episode(
     };
     let wall = t0.elapsed().as_secs_f64();
     let gt = sim.ground_truth().await?;
-    Ok((gt.success, steps, wall, hz))
+    Ok((gt.success, steps, wall, hz, gt.progress))
+}
+
+/// Whether an error means a service went away (worth stopping for) rather than one episode
+/// going wrong.
+fn connection_lost(e: &anyhow::Error) -> bool {
+    use miles::interfaces::InterfaceError::Unavailable;
+    matches!(
+        e.downcast_ref::<CollectError>(),
+        Some(CollectError::Robot(Unavailable(_)) | CollectError::Perception(Unavailable(_)))
+    ) || matches!(
+        e.downcast_ref::<miles::interfaces::InterfaceError>(),
+        Some(Unavailable(_))
+    )
 }
 
 pub async fn run(
@@ -292,7 +310,15 @@ pub async fn run(
     let kept = std::mem::take(&mut sink.kept);
     let collection_wall_s = t_collect.elapsed().as_secs_f64();
     let collection_robot_s = robot.observe().await?.state.time_s - robot_t0;
-    tracing::info!(?outcome, collection_wall_s, "collection done");
+    let gt = sim.ground_truth().await?;
+    let gt_disturbed = gt.disturbed;
+    tracing::info!(
+        ?outcome,
+        collection_wall_s,
+        gt_disturbed,
+        gt.disturbance,
+        "collection done"
+    );
 
     // 3. Fusion, and the demo-only dataset for the baseline.
     let fused = fuse_augmentations_with_demo(&kept, outcome.r, &demo, fps)?;
@@ -324,14 +350,23 @@ pub async fn run(
     }
     let mut results = Vec::new();
     for (label, m) in methods {
-        let (mut ok, mut steps, mut wall, mut hz) = (0, 0, 0.0, 0.0);
+        let (mut ok, mut steps, mut wall, mut hz, mut progress) = (0, 0, 0.0, 0.0, 0.0);
         for &seed in &cfg.eval_seeds {
-            let (s, st, w, h) =
-                episode(cfg, &mut robot, &mut sim, &perception, &demo, m, seed).await?;
+            let (s, st, w, h, p) =
+                match episode(cfg, &mut robot, &mut sim, &perception, &demo, m, seed).await {
+                    Ok(r) => r,
+                    // A lost connection ends the evaluation; anything else fails the episode.
+                    Err(e) if !connection_lost(&e) => {
+                        tracing::warn!("{label} seed {seed}: episode failed: {e}");
+                        (false, 0, 0.0, 0.0, 0.0)
+                    }
+                    Err(e) => return Err(e),
+                };
             ok += s as usize;
             steps += st;
             wall += w;
             hz += h;
+            progress += p;
             tracing::info!(
                 "{label} seed {seed}: {}",
                 if s { "success" } else { "failure" }
@@ -347,6 +382,7 @@ pub async fn run(
             mean_policy_steps: steps as f64 / n.max(1) as f64,
             mean_wall_s: wall / n.max(1) as f64,
             mean_loop_hz: hz / n.max(1) as f64,
+            mean_progress: progress / n.max(1) as f64,
         });
     }
     Ok(PipelineReport {
@@ -355,6 +391,7 @@ pub async fn run(
         collection: outcome,
         collection_wall_s,
         collection_robot_s,
+        ground_truth_disturbed_after_collection: gt_disturbed,
         fused_episodes: fused.len(),
         fused_frames,
         train_wall_s,
@@ -366,7 +403,7 @@ pub async fn run(
 /// The result table as markdown.
 pub fn markdown(r: &PipelineReport) -> String {
     let mut s = format!(
-        "task `{}`: {} waypoints, collection kept {} / unreachable {}, R = {}{} ({:.0} s wall, {:.0} s robot time), fused {} episodes / {} frames, training {:.0} s\n\n| method | success | 95% CI | mean steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|\n",
+        "task `{}`: {} waypoints, collection kept {} / unreachable {}, R = {}{}{} ({:.0} s wall, {:.0} s robot time), fused {} episodes / {} frames, training {:.0} s\n\n| method | success | 95% CI | progress | mean steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|\n",
         r.task,
         r.demo_waypoints,
         r.collection.kept,
@@ -377,6 +414,14 @@ pub fn markdown(r: &PipelineReport) -> String {
         } else {
             ""
         },
+        match (
+            r.collection.disturbed,
+            r.ground_truth_disturbed_after_collection,
+        ) {
+            (true, false) => " — a false alarm: the simulator says the scene was intact",
+            (false, true) => " — missed: the simulator says the scene was disturbed",
+            _ => "",
+        },
         r.collection_wall_s,
         r.collection_robot_s,
         r.fused_episodes,
@@ -385,13 +430,14 @@ pub fn markdown(r: &PipelineReport) -> String {
     );
     for m in &r.methods {
         s.push_str(&format!(
-            "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.1} | {:.2} | {:.1} |\n",
+            "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {:.1} | {:.2} | {:.1} |\n",
             m.method,
             m.successes,
             m.episodes,
             m.rate * 100.0,
             m.wilson95.0 * 100.0,
             m.wilson95.1 * 100.0,
+            m.mean_progress,
             m.mean_policy_steps,
             m.mean_wall_s,
             m.mean_loop_hz
