@@ -23,7 +23,7 @@ pub enum InterfaceError {
 }
 
 /// How a motion ended (mirrors `miles.v1.MotionOutcome`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum MotionOutcome {
     Settled,
     Stalled,

@@ -16,6 +16,7 @@ pub mod v1 {
 
 pub mod server;
 
+use miles::interfaces::MotionOutcome;
 use miles::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
 use miles::se3::Pose;
 use miles::validate::{self, ValidationError};
@@ -87,6 +88,35 @@ pub fn gripper_from_pb(field: &str, raw: i32) -> Result<Option<Gripper>, Validat
             "{field} = {raw} is not a GripperCommand (0 unspecified, 1 open, 2 close)"
         ))),
     }
+}
+
+pub fn motion_outcome_to_pb(o: MotionOutcome) -> v1::MotionOutcome {
+    match o {
+        MotionOutcome::Settled => v1::MotionOutcome::Settled,
+        MotionOutcome::Stalled => v1::MotionOutcome::Stalled,
+        MotionOutcome::Timeout => v1::MotionOutcome::Timeout,
+        MotionOutcome::ForceLimit => v1::MotionOutcome::ForceLimit,
+        MotionOutcome::WorkspaceLimit => v1::MotionOutcome::WorkspaceLimit,
+        MotionOutcome::Stopped => v1::MotionOutcome::Stopped,
+        MotionOutcome::PeriodElapsed => v1::MotionOutcome::PeriodElapsed,
+    }
+}
+
+pub fn motion_outcome_from_pb(field: &str, raw: i32) -> Result<MotionOutcome, ValidationError> {
+    Ok(match v1::MotionOutcome::try_from(raw) {
+        Ok(v1::MotionOutcome::Settled) => MotionOutcome::Settled,
+        Ok(v1::MotionOutcome::Stalled) => MotionOutcome::Stalled,
+        Ok(v1::MotionOutcome::Timeout) => MotionOutcome::Timeout,
+        Ok(v1::MotionOutcome::ForceLimit) => MotionOutcome::ForceLimit,
+        Ok(v1::MotionOutcome::WorkspaceLimit) => MotionOutcome::WorkspaceLimit,
+        Ok(v1::MotionOutcome::Stopped) => MotionOutcome::Stopped,
+        Ok(v1::MotionOutcome::PeriodElapsed) => MotionOutcome::PeriodElapsed,
+        Ok(v1::MotionOutcome::Unspecified) | Err(_) => {
+            return Err(ValidationError::Other(format!(
+                "{field} = {raw} is not a motion outcome"
+            )));
+        }
+    })
 }
 
 pub fn wrench_to_pb(w: &Wrench) -> v1::Wrench {

@@ -3,7 +3,7 @@
 //! `SimControl` calls the pipeline uses as the human (scene resets, the demonstrator) and the
 //! evaluation harness uses as the judge — never the learner.
 
-use miles::interfaces::{InterfaceError, MotionOutcome, MoveResult, Perception, Policy, Robot};
+use miles::interfaces::{InterfaceError, MoveResult, Perception, Policy, Robot};
 use miles::robot::{Gripper, Image, Observation};
 use miles::se3::Pose;
 use miles::vision::PatchSimilarity;
@@ -12,8 +12,8 @@ use miles_proto::v1::{
     sim_control_client::SimControlClient,
 };
 use miles_proto::{
-    gripper_from_pb, gripper_to_pb, image_to_pb, observation_from_pb, observation_to_pb,
-    pose_from_pb, pose_to_pb, state_from_pb,
+    gripper_from_pb, gripper_to_pb, image_to_pb, motion_outcome_from_pb, observation_from_pb,
+    observation_to_pb, pose_from_pb, pose_to_pb, state_from_pb,
 };
 use tokio_stream::StreamExt;
 use tonic::transport::Channel;
@@ -55,20 +55,6 @@ fn image_request(size: u32) -> Option<v1::ImageRequest> {
         size,
         encoding: v1::ImageEncoding::Rgb8 as i32,
     })
-}
-
-fn outcome(raw: i32) -> MotionOutcome {
-    match v1::MotionOutcome::try_from(raw).unwrap_or(v1::MotionOutcome::Unspecified) {
-        v1::MotionOutcome::Settled => MotionOutcome::Settled,
-        v1::MotionOutcome::Stalled => MotionOutcome::Stalled,
-        v1::MotionOutcome::Timeout => MotionOutcome::Timeout,
-        v1::MotionOutcome::ForceLimit => MotionOutcome::ForceLimit,
-        v1::MotionOutcome::WorkspaceLimit => MotionOutcome::WorkspaceLimit,
-        v1::MotionOutcome::Stopped => MotionOutcome::Stopped,
-        v1::MotionOutcome::PeriodElapsed | v1::MotionOutcome::Unspecified => {
-            MotionOutcome::PeriodElapsed
-        }
-    }
 }
 
 /// A robot behind `RobotControl`.
@@ -121,7 +107,7 @@ impl Robot for GrpcRobot {
         let state =
             state_from_pb(r.state.as_ref().ok_or_else(|| invalid("no state"))?).map_err(invalid)?;
         Ok(MoveResult {
-            outcome: outcome(r.outcome),
+            outcome: motion_outcome_from_pb("outcome", r.outcome).map_err(invalid)?,
             pose: state.ee_pose,
             peak_force_n: r.peak_force_n,
         })
@@ -152,7 +138,7 @@ impl Robot for GrpcRobot {
         .map_err(invalid)?;
         Ok((
             MoveResult {
-                outcome: outcome(r.outcome),
+                outcome: motion_outcome_from_pb("outcome", r.outcome).map_err(invalid)?,
                 pose: o.state.ee_pose,
                 peak_force_n: r.peak_force_n,
             },

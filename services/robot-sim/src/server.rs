@@ -129,18 +129,6 @@ fn image_spec(req: Option<&v1::ImageRequest>) -> Result<ImageSpec, Status> {
     Ok(ImageSpec { size, encoding })
 }
 
-fn outcome_to_pb(o: Outcome) -> v1::MotionOutcome {
-    match o {
-        Outcome::Settled => v1::MotionOutcome::Settled,
-        Outcome::Stalled => v1::MotionOutcome::Stalled,
-        Outcome::Timeout => v1::MotionOutcome::Timeout,
-        Outcome::ForceLimit => v1::MotionOutcome::ForceLimit,
-        Outcome::WorkspaceLimit => v1::MotionOutcome::WorkspaceLimit,
-        Outcome::Stopped => v1::MotionOutcome::Stopped,
-        Outcome::PeriodElapsed => v1::MotionOutcome::PeriodElapsed,
-    }
-}
-
 fn task_info_to_pb(t: &TaskInfo, objects: Vec<String>) -> v1::TaskInfo {
     v1::TaskInfo {
         name: t.name.into(),
@@ -289,7 +277,7 @@ impl RobotControl for SimService {
             .map_err(status)?;
         Ok(Response::new(v1::ApplyActionResponse {
             state: Some(state_to_pb(&reply.state)),
-            outcome: outcome_to_pb(reply.result.outcome) as i32,
+            outcome: miles_proto::motion_outcome_to_pb(reply.result.outcome) as i32,
             peak_force_n: reply.result.peak_force_n,
             peak_torque_nm: reply.result.peak_torque_nm,
             observation: reply.observation.as_ref().map(observation_to_pb),
@@ -329,7 +317,7 @@ fn move_response(m: &MotionResult, s: &miles::RobotState) -> v1::MoveToResponse 
     v1::MoveToResponse {
         state: Some(state_to_pb(s)),
         settled: m.settled && m.outcome == Outcome::Settled,
-        outcome: outcome_to_pb(m.outcome) as i32,
+        outcome: miles_proto::motion_outcome_to_pb(m.outcome) as i32,
         peak_force_n: m.peak_force_n,
         peak_torque_nm: m.peak_torque_nm,
         position_error_m: m.position_error_m,

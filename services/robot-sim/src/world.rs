@@ -215,16 +215,8 @@ pub fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>, up: &Vector3<f64>) -> 
 }
 
 /// Why a motion ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Outcome {
-    Settled,
-    Stalled,
-    Timeout,
-    ForceLimit,
-    WorkspaceLimit,
-    Stopped,
-    PeriodElapsed,
-}
+/// How a motion ended: the library's type, so the simulator and the algorithms share it.
+pub use miles::interfaces::MotionOutcome as Outcome;
 
 /// The gripper and what it holds.
 #[derive(Debug, Clone)]
