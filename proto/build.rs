@@ -14,6 +14,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "miles/v1/robot_control.proto",
         "miles/v1/sim_control.proto",
         "miles/v1/perception.proto",
+        "miles/v1/orchestrator.proto",
     ];
     for p in &protos {
         println!("cargo:rerun-if-changed={p}");

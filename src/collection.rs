@@ -438,25 +438,27 @@ pub async fn collect_augmentations<R: Robot, P: Perception>(
 
 /// Algorithm 6: each augmentation trajectory τ_k followed by the demonstration segment from
 /// w_k to w_R, as one training episode (actions from consecutive poses; the last is identity).
-pub fn fuse_augmentations_with_demo(
-    trajectories: &[AugmentationTrajectory],
+/// Trajectories come as (waypoint k, observations of τ_k): what collection just kept, or what
+/// the augmentation store gives back after a resumed collection.
+pub fn fuse_augmentations_with_demo<'a>(
+    trajectories: impl IntoIterator<Item = (usize, &'a [Observation])>,
     r: usize,
     demo: &Demonstration,
     fps: f32,
 ) -> Result<Vec<Episode>, CollectError> {
-    let mut out = Vec::with_capacity(trajectories.len() + 1);
-    for t in trajectories {
-        if t.waypoint > r {
+    let mut out = Vec::new();
+    for (waypoint, observations) in trajectories {
+        if waypoint > r {
             continue;
         }
-        let mut obs = t.observations.clone();
-        obs.extend(demo.observations[t.waypoint + 1..=r].iter().cloned());
+        let mut obs = observations.to_vec();
+        obs.extend(demo.observations[waypoint + 1..=r].iter().cloned());
         out.push(
             episode_from_observations(
                 &obs,
                 EpisodeKind::Augmentation,
                 &demo.task,
-                Some(t.waypoint as u32),
+                Some(waypoint as u32),
                 fps,
                 &[],
             )
@@ -739,7 +741,13 @@ mod tests {
                     .all(|o| o.state.gripper == d.grippers[t.waypoint])
             );
         }
-        let fused = fuse_augmentations_with_demo(&kept, out.r, &d, 10.0).unwrap();
+        let fused = fuse_augmentations_with_demo(
+            kept.iter().map(|t| (t.waypoint, t.observations.as_slice())),
+            out.r,
+            &d,
+            10.0,
+        )
+        .unwrap();
         assert_eq!(fused.len(), 16);
         for (e, t) in fused.iter().zip(&kept) {
             // τ_k then the demo from w_{k+1} to w_R; the last action is "stay".
@@ -786,7 +794,13 @@ mod tests {
         assert!(events.iter().any(
             |e| matches!(e, CollectionEvent::Disturbed { similarity: Some(s), .. } if *s < 0.94)
         ));
-        let fused = fuse_augmentations_with_demo(&kept, out.r, &d, 10.0).unwrap();
+        let fused = fuse_augmentations_with_demo(
+            kept.iter().map(|t| (t.waypoint, t.observations.as_slice())),
+            out.r,
+            &d,
+            10.0,
+        )
+        .unwrap();
         assert!(fused.iter().all(|e| e.frames.len() >= 2));
     }
 

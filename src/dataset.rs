@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::action::action_from_pose;
-use crate::robot::{ImageEncoding, Observation};
+use crate::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
 use crate::se3::relative_pose;
 
 /// What produced an episode; the learners weigh or filter by it.
@@ -231,6 +231,52 @@ pub fn episode_from_observations(
     })
 }
 
+/// The inverse of [`episode_from_observations`], for what was stored: observations with the
+/// frames' poses, images and wrenches (f32 precision). What a frame does not keep comes back
+/// as a stand-in: velocities zero, time `i / fps`, and the gripper of frame i from the action
+/// of frame i − 1 (frame 0 takes its own action's), which is how the actions were made.
+pub fn observations_from_episode(e: &Episode) -> Vec<Observation> {
+    use nalgebra::{Quaternion, Translation3, UnitQuaternion, Vector3};
+    let gripper = |a: f32| {
+        if a >= 0.5 {
+            Gripper::Close
+        } else {
+            Gripper::Open
+        }
+    };
+    e.frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let p = f.ee_pose.map(f64::from);
+            let q = UnitQuaternion::from_quaternion(Quaternion::new(p[6], p[3], p[4], p[5]));
+            let w = f.wrench.map(f64::from);
+            let g = gripper(e.frames[i.saturating_sub(1)].action[6]);
+            Observation {
+                state: RobotState {
+                    ee_pose: crate::se3::Pose::from_parts(Translation3::new(p[0], p[1], p[2]), q),
+                    linear_velocity: Vector3::zeros(),
+                    angular_velocity: Vector3::zeros(),
+                    gripper_width: 0.0,
+                    gripper: g,
+                    wrench: Wrench {
+                        force: Vector3::new(w[0], w[1], w[2]),
+                        torque: Vector3::new(w[3], w[4], w[5]),
+                    },
+                    time_s: i as f64 / f64::from(e.fps.max(1e-3)),
+                    safety_stop: false,
+                },
+                wrist_rgb: Image {
+                    width: e.width,
+                    height: e.height,
+                    encoding: ImageEncoding::Rgb8,
+                    data: f.rgb.clone(),
+                },
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 pub(crate) fn test_episode(index: u64, frames: usize, size: u32) -> Episode {
     Episode {
@@ -289,5 +335,59 @@ mod tests {
         assert_eq!(s.std, vec![1.0, 0.0]);
         assert_eq!(s.min, vec![1.0, 10.0]);
         assert_eq!(s.max, vec![3.0, 10.0]);
+    }
+    #[test]
+    fn stored_episodes_come_back_as_the_observations_they_were_made_from() {
+        use nalgebra::{Translation3, UnitQuaternion};
+        let obs: Vec<Observation> = (0..4)
+            .map(|i| {
+                let t = i as f64;
+                Observation {
+                    state: RobotState {
+                        ee_pose: crate::se3::Pose::from_parts(
+                            Translation3::new(0.4 + 0.01 * t, 0.02 * t, 0.2 - 0.005 * t),
+                            UnitQuaternion::from_euler_angles(3.1, 0.02 * t, -0.01 * t),
+                        ),
+                        linear_velocity: nalgebra::Vector3::zeros(),
+                        angular_velocity: nalgebra::Vector3::zeros(),
+                        gripper_width: 0.0,
+                        gripper: if i >= 2 {
+                            Gripper::Close
+                        } else {
+                            Gripper::Open
+                        },
+                        wrench: Wrench::default(),
+                        time_s: 0.1 * t,
+                        safety_stop: false,
+                    },
+                    wrist_rgb: Image {
+                        width: 2,
+                        height: 1,
+                        encoding: ImageEncoding::Rgb8,
+                        data: vec![i as u8; 6],
+                    },
+                }
+            })
+            .collect();
+        let e = episode_from_observations(&obs, EpisodeKind::Demo, "t", None, 10.0, &[]).unwrap();
+        let back = observations_from_episode(&e);
+        let again =
+            episode_from_observations(&back, EpisodeKind::Demo, "t", None, 10.0, &[]).unwrap();
+        for (a, b) in e.frames.iter().zip(&again.frames) {
+            assert_eq!(a.rgb, b.rgb);
+            for c in 0..7 {
+                assert!(
+                    (a.action[c] - b.action[c]).abs() < 1e-5,
+                    "{:?} vs {:?}",
+                    a.action,
+                    b.action
+                );
+            }
+        }
+        let grippers: Vec<_> = back.iter().map(|o| o.state.gripper).collect();
+        assert_eq!(
+            grippers,
+            obs.iter().map(|o| o.state.gripper).collect::<Vec<_>>()
+        );
     }
 }

@@ -50,6 +50,21 @@ pub async fn connect(addr: &str) -> Result<Channel, tonic::transport::Error> {
         .await
 }
 
+/// A channel that connects on first use and reconnects after the server comes back: what a
+/// daemon wants for services that may start after it or restart under it.
+pub fn connect_lazy(addr: &str) -> Channel {
+    let uri = if addr.starts_with("http") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    };
+    Channel::from_shared(uri)
+        .expect("valid address")
+        .tcp_nodelay(true)
+        .connect_timeout(std::time::Duration::from_secs(5))
+        .connect_lazy()
+}
+
 fn image_request(size: u32) -> Option<v1::ImageRequest> {
     Some(v1::ImageRequest {
         size,
@@ -70,6 +85,14 @@ impl GrpcRobot {
             client: RobotControlClient::new(channel).max_decoding_message_size(BIG),
             image_size,
         }
+    }
+}
+
+impl GrpcRobot {
+    /// `RobotControl.Stop`: halts any motion (what cancelling a job does to the arm).
+    pub async fn stop(&mut self) -> Result<(), InterfaceError> {
+        self.client.stop(v1::StopRequest {}).await.map_err(status)?;
+        Ok(())
     }
 }
 
@@ -162,6 +185,30 @@ impl GrpcPerception {
 
     pub fn client(&self) -> PerceptionClient<Channel> {
         self.client.clone()
+    }
+}
+
+impl GrpcPerception {
+    /// The full disturbance check against a cached reference, at any threshold (calibration
+    /// sweeps several).
+    pub async fn check(
+        &self,
+        reference_id: &str,
+        live: &Image,
+        threshold: f64,
+    ) -> Result<v1::DisturbanceCheck, InterfaceError> {
+        Ok(self
+            .client()
+            .check_disturbance(v1::CheckDisturbanceRequest {
+                reference: Some(v1::check_disturbance_request::Reference::ReferenceId(
+                    reference_id.into(),
+                )),
+                image: Some(image_to_pb(live)),
+                threshold,
+            })
+            .await
+            .map_err(status)?
+            .into_inner())
     }
 }
 
@@ -284,6 +331,8 @@ pub struct GroundTruth {
     /// What the simulator saw disturbed (object and how far it moved), empty when intact.
     pub disturbance: String,
     pub progress: f64,
+    /// Every object's pose (name, pose).
+    pub objects: Vec<(String, Pose)>,
 }
 
 impl SimEnv {
@@ -293,12 +342,17 @@ impl SimEnv {
         }
     }
 
-    pub async fn reset(&mut self, task: &str, seed: u64) -> Result<(), InterfaceError> {
+    pub async fn reset(
+        &mut self,
+        task: &str,
+        seed: u64,
+        variation: Option<v1::Variation>,
+    ) -> Result<(), InterfaceError> {
         self.client
             .reset(v1::ResetRequest {
                 task: task.into(),
                 seed,
-                variation: None,
+                variation,
             })
             .await
             .map_err(status)?;
@@ -344,6 +398,12 @@ impl SimEnv {
             disturbed: g.disturbed,
             disturbance: g.disturbance,
             progress: g.progress,
+            objects: g
+                .objects
+                .iter()
+                .map(|o| Ok((o.name.clone(), pose_from_pb("pose", o.pose.as_ref())?)))
+                .collect::<Result<_, miles::ValidationError>>()
+                .map_err(invalid)?,
         })
     }
 }

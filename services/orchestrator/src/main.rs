@@ -1,58 +1,82 @@
-//! `miles-orchestrator pipeline`: the MILES pipeline against running services.
+//! `miles-orchestrator`: the job daemon (`miles.v1.Orchestrator`), and `config`, which prints
+//! the job configuration with its defaults (what `config_json` overrides).
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use miles_orchestrator::clients::{GrpcPerception, GrpcRobot, SimEnv, connect};
-use miles_orchestrator::pipeline::{self, PipelineConfig};
+use miles_orchestrator::stages::JobConfig;
+use miles_orchestrator::{DaemonConfig, serve};
+use tokio_util::sync::CancellationToken;
 
 #[derive(Parser)]
 #[command(
     name = "miles-orchestrator",
-    about = "Sequence MILES: demo, collection, training, deployment"
+    about = "The miles job daemon: demonstration, MILES collection, training, deployment and evaluation as jobs"
 )]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
+    #[command(flatten)]
+    serve: ServeArgs,
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    #[arg(long, default_value = "127.0.0.1:50053")]
+    listen: String,
+    /// The RobotControl (+ SimControl for the simulator) server.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    robot: String,
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    perception: String,
+    /// Runs, job records and calibration.
+    #[arg(long, default_value = "data")]
+    data: PathBuf,
+    /// The perception service's models directory (trained policies are registered there).
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// The trainer binary (default: miles-trainer next to this binary, else on PATH).
+    #[arg(long)]
+    trainer: Option<PathBuf>,
+    /// A JSON file with job-config defaults (any subset of `miles-orchestrator config`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Do not restart the jobs a previous daemon left queued or running (mark them failed).
+    #[arg(long)]
+    no_resume: bool,
 }
 
 #[derive(Subcommand)]
 enum Command {
-    /// Demo → collection → training → evaluation on held-out seeds, against running services.
-    Pipeline {
-        #[arg(long, default_value = "127.0.0.1:50051")]
-        robot: String,
-        #[arg(long, default_value = "127.0.0.1:50052")]
-        perception: String,
-        /// A JSON file with any PipelineConfig fields; flags override it.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long)]
-        task: Option<String>,
-        #[arg(long)]
-        data_dir: Option<PathBuf>,
-        #[arg(long)]
-        models: Option<PathBuf>,
-        #[arg(long)]
-        trainer: Option<PathBuf>,
-        /// Z, augmentation trajectories per waypoint.
-        #[arg(long)]
-        trajectories: Option<usize>,
-        #[arg(long)]
-        max_waypoints: Option<usize>,
-        /// Evaluation episodes (seeds 10000, 10001, …).
-        #[arg(long)]
-        episodes: Option<u64>,
-        /// Extra arguments for `miles-trainer train`, e.g. "--epochs 10".
-        #[arg(long, allow_hyphen_values = true)]
-        train_args: Option<String>,
-        #[arg(long)]
-        no_baselines: bool,
-        /// Write the report as JSON here (the markdown table goes to stdout).
-        #[arg(long)]
-        json: Option<PathBuf>,
-    },
+    /// Serve (the default).
+    Serve,
+    /// Print the job configuration with every default, as JSON.
+    Config,
+}
+
+fn defaults(args: &ServeArgs) -> Result<JobConfig> {
+    let mut base = serde_json::to_value(JobConfig::default())?;
+    if let Some(p) = &args.config {
+        let o: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?;
+        miles_orchestrator::registry::merge(&mut base, &o);
+    }
+    let mut cfg: JobConfig = serde_json::from_value(base)?;
+    if let Some(m) = &args.models {
+        cfg.models_dir = m.clone();
+    }
+    cfg.trainer = match &args.trainer {
+        Some(t) => t.clone(),
+        None => std::env::current_exe()
+            .ok()
+            .and_then(|e| e.parent().map(|d| d.join("miles-trainer")))
+            .filter(|p| p.is_file())
+            .unwrap_or(cfg.trainer),
+    };
+    Ok(cfg)
 }
 
 #[tokio::main]
@@ -63,66 +87,34 @@ async fn main() -> Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
-        Command::Pipeline {
-            robot,
-            perception,
-            config,
-            task,
-            data_dir,
-            models,
-            trainer,
-            trajectories,
-            max_waypoints,
-            episodes,
-            train_args,
-            no_baselines,
-            json,
-        } => {
-            let mut cfg: PipelineConfig = match config {
-                Some(p) => serde_json::from_str(&std::fs::read_to_string(p)?)?,
-                None => PipelineConfig::default(),
+    let cli = Cli::parse();
+    let args = cli.serve;
+    match cli.command.unwrap_or(Command::Serve) {
+        Command::Config => {
+            println!("{}", serde_json::to_string_pretty(&defaults(&args)?)?);
+            Ok(())
+        }
+        Command::Serve => {
+            let cfg = DaemonConfig {
+                data_root: args.data.clone(),
+                robot_addr: args.robot.clone(),
+                perception_addr: args.perception.clone(),
+                defaults: defaults(&args)?,
+                resume: !args.no_resume,
             };
-            if let Some(v) = task {
-                cfg.task = v;
-            }
-            if let Some(v) = data_dir {
-                cfg.data_dir = v;
-            }
-            if let Some(v) = models {
-                cfg.models_dir = v;
-            }
-            if let Some(v) = trainer {
-                cfg.trainer = v;
-            }
-            if let Some(v) = trajectories {
-                cfg.collection.trajectories_per_waypoint = v;
-            }
-            if let Some(v) = max_waypoints {
-                cfg.collection.max_waypoints = v;
-            }
-            if let Some(n) = episodes {
-                cfg.eval_seeds = (10000..10000 + n).collect();
-            }
-            if let Some(a) = train_args {
-                cfg.train_args = a.split_whitespace().map(String::from).collect();
-            }
-            if no_baselines {
-                cfg.baselines = false;
-            }
-            let rc = connect(&robot).await?;
-            let pc = connect(&perception).await?;
-            let report = pipeline::run(
-                &cfg,
-                GrpcRobot::new(rc.clone(), cfg.image_size),
-                GrpcPerception::new(pc),
-                SimEnv::new(rc),
-            )
-            .await?;
-            println!("{}", pipeline::markdown(&report));
-            if let Some(p) = json {
-                std::fs::write(p, serde_json::to_string_pretty(&report)?)?;
-            }
+            std::fs::create_dir_all(&cfg.data_root)?;
+            let listener = tokio::net::TcpListener::bind(&args.listen)
+                .await
+                .with_context(|| format!("binding {}", args.listen))?;
+            println!("miles-orchestrator listening on {}", listener.local_addr()?);
+            let shutdown = CancellationToken::new();
+            let s = shutdown.clone();
+            tokio::spawn(async move {
+                let _ = tokio::signal::ctrl_c().await;
+                tracing::info!("shutting down; running jobs resume on the next start");
+                s.cancel();
+            });
+            serve(listener, cfg, shutdown).await?;
             Ok(())
         }
     }

@@ -1,0 +1,653 @@
+//! `miles`: the user's command line. Talks to the orchestrator daemon (`start`, `watch`,
+//! `cancel`, `list`, `get`, and the shortcuts `train`, `eval`, `calibrate`), and `miles run`,
+//! which starts the simulator, the perception service and the daemon on loopback and runs the
+//! whole MILES pipeline on one task, printing the result table.
+
+use std::io::{BufRead, IsTerminal, Write};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use miles_orchestrator::clients::connect;
+use miles_proto::v1::{self, orchestrator_client::OrchestratorClient};
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+
+#[derive(Parser)]
+#[command(
+    name = "miles",
+    about = "Teach a robot a task from one demonstration (MILES)"
+)]
+struct Cli {
+    /// The orchestrator daemon.
+    #[arg(
+        long,
+        env = "MILES_ADDR",
+        default_value = "127.0.0.1:50053",
+        global = true
+    )]
+    addr: String,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(clap::Args, Clone, Default)]
+struct JobArgs {
+    #[arg(long)]
+    task: Option<String>,
+    /// The run directory name under <data>/runs (default: the task).
+    #[arg(long)]
+    run: Option<String>,
+    /// Job config overrides as a JSON object, e.g. '{"collection":{"trajectories_per_waypoint":5}}'.
+    #[arg(long)]
+    config: Option<String>,
+    /// One override, dotted path = JSON value (repeatable), e.g. --set collection.theta=0.9.
+    #[arg(long = "set", value_name = "PATH=VALUE")]
+    set: Vec<String>,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Start the simulator, perception and orchestrator on loopback and run the MILES
+    /// pipeline (demo → collection → training → evaluation) on one task.
+    Run {
+        #[command(flatten)]
+        job: JobArgs,
+        /// Evaluation episodes per method (held-out seeds 10000, 10001, …).
+        #[arg(long, default_value_t = 10)]
+        episodes: u64,
+        /// Z, augmentation trajectories per waypoint.
+        #[arg(long)]
+        trajectories: Option<usize>,
+        /// Training epochs of each policy.
+        #[arg(long, default_value_t = 30)]
+        epochs: u32,
+        /// Where the daemon keeps runs and jobs.
+        #[arg(long, default_value = "out/miles-run")]
+        data: PathBuf,
+        /// Models directory (ONNX Runtime, DINO; policies get registered here).
+        #[arg(long, env = "MILES_MODELS", default_value = ".cache/models")]
+        models: PathBuf,
+        /// Directory of the service binaries (default: this binary's).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+    },
+    /// Start a job: pipeline, demo, collect, train, evaluate or calibrate.
+    Start {
+        kind: String,
+        #[command(flatten)]
+        job: JobArgs,
+        /// Follow its progress until it ends.
+        #[arg(long)]
+        watch: bool,
+    },
+    /// Follow a job's progress until it ends.
+    Watch { id: String },
+    /// Cancel a job (the arm is stopped; the trainer's last checkpoint stays).
+    Cancel { id: String },
+    /// Jobs, newest first.
+    List,
+    /// One job, with its configuration and result.
+    Get {
+        id: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Train the run's MILES policy (and the demo-only baseline) and watch.
+    Train {
+        #[command(flatten)]
+        job: JobArgs,
+        #[arg(long)]
+        epochs: Option<u32>,
+    },
+    /// Evaluate on held-out seeds against the baselines and watch; prints the table, writes a
+    /// PNG plot.
+    Eval {
+        #[command(flatten)]
+        job: JobArgs,
+        /// The MILES policy to deploy (default <task>-miles).
+        #[arg(long)]
+        policy: Option<String>,
+        #[arg(long)]
+        episodes: Option<u64>,
+        /// Seeds A..B (B exclusive); default 10000 + episodes.
+        #[arg(long)]
+        seeds: Option<String>,
+        /// Comma-separated methods: miles, replay, bc-demo.
+        #[arg(long)]
+        methods: Option<String>,
+        /// Scene variation, e.g. lighting=0.5,camera_noise=0.02,distractors=2,shadows=true.
+        #[arg(long)]
+        variation: Option<String>,
+    },
+    /// Calibrate the disturbance threshold θ against the simulator's ground truth.
+    Calibrate {
+        #[command(flatten)]
+        job: JobArgs,
+        /// Comma-separated tasks (default: usb_insertion, open_lid, plug_in_socket, pick_and_place).
+        #[arg(long)]
+        tasks: Option<String>,
+        #[arg(long)]
+        seeds_per_task: Option<u64>,
+        #[arg(long)]
+        checks: Option<usize>,
+    },
+}
+
+fn kind(name: &str) -> Result<v1::JobKind> {
+    Ok(match name {
+        "pipeline" => v1::JobKind::Pipeline,
+        "demo" => v1::JobKind::Demo,
+        "collect" => v1::JobKind::Collect,
+        "train" => v1::JobKind::Train,
+        "evaluate" | "eval" => v1::JobKind::Evaluate,
+        "calibrate" => v1::JobKind::Calibrate,
+        _ => {
+            bail!("unknown job kind {name:?}: pipeline, demo, collect, train, evaluate, calibrate")
+        }
+    })
+}
+
+/// `--config` and `--set` as one JSON object.
+fn overrides(job: &JobArgs, mut extra: serde_json::Value) -> Result<serde_json::Value> {
+    let mut o = match &job.config {
+        Some(c) => serde_json::from_str(c).context("--config is not a JSON object")?,
+        None => serde_json::json!({}),
+    };
+    miles_orchestrator::registry::merge(&mut o, &std::mem::take(&mut extra));
+    for s in &job.set {
+        let (path, value) = s
+            .split_once('=')
+            .with_context(|| format!("--set {s}: expected PATH=VALUE"))?;
+        let value: serde_json::Value =
+            serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.into()));
+        let mut patch = value;
+        for key in path.rsplit('.') {
+            patch = serde_json::json!({ key: patch });
+        }
+        miles_orchestrator::registry::merge(&mut o, &patch);
+    }
+    Ok(o)
+}
+
+async fn client(addr: &str) -> Result<OrchestratorClient<Channel>> {
+    let ch = connect(addr).await.with_context(|| {
+        format!("no orchestrator at {addr} (start miles-orchestrator, or use `miles run`)")
+    })?;
+    Ok(OrchestratorClient::new(ch).max_decoding_message_size(64 << 20))
+}
+
+async fn start(
+    c: &mut OrchestratorClient<Channel>,
+    kind: v1::JobKind,
+    job: &JobArgs,
+    extra: serde_json::Value,
+) -> Result<v1::Job> {
+    let j = c
+        .start_job(v1::StartJobRequest {
+            kind: kind as i32,
+            task: job.task.clone().unwrap_or_default(),
+            run: job.run.clone().unwrap_or_default(),
+            config_json: overrides(job, extra)?.to_string(),
+        })
+        .await
+        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .into_inner();
+    eprintln!(
+        "started {} ({} on {}, run {})",
+        j.id,
+        kind.as_str_name(),
+        j.task,
+        j.run
+    );
+    Ok(j)
+}
+
+fn state_name(s: i32) -> &'static str {
+    match v1::JobState::try_from(s) {
+        Ok(v1::JobState::Queued) => "queued",
+        Ok(v1::JobState::Running) => "running",
+        Ok(v1::JobState::Succeeded) => "succeeded",
+        Ok(v1::JobState::Failed) => "failed",
+        Ok(v1::JobState::Cancelled) => "cancelled",
+        _ => "?",
+    }
+}
+
+/// Streams a job's events: a progress bar for counted steps on a terminal, lines otherwise.
+/// Returns the finished job.
+async fn watch(c: &mut OrchestratorClient<Channel>, id: &str) -> Result<v1::Job> {
+    let tty = std::io::stderr().is_terminal();
+    let mut stream = c
+        .watch_job(v1::WatchJobRequest {
+            id: id.into(),
+            from_seq: 0,
+        })
+        .await
+        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .into_inner();
+    let mut bar = false;
+    while let Some(e) = stream.next().await {
+        let e = e.map_err(|s| anyhow::anyhow!("watch: {}", s.message()))?;
+        let counted = e.total > 0 && matches!(e.kind.as_str(), "epoch" | "episode" | "check");
+        if tty && (counted || e.kind == "kept") {
+            let (cur, tot) = (e.current as usize, e.total.max(1) as usize);
+            let filled = if counted { 24 * cur.min(tot) / tot } else { 0 };
+            eprint!(
+                "\r\x1b[2K[{:9}] {}{} {}",
+                e.stage,
+                "█".repeat(filled),
+                "░".repeat(if counted { 24 - filled } else { 0 }),
+                e.message
+            );
+            bar = true;
+            continue;
+        }
+        if bar {
+            eprintln!();
+            bar = false;
+        }
+        if e.kind != "kept" {
+            eprintln!("[{:9}] {}", e.stage, e.message);
+        }
+    }
+    if bar {
+        eprintln!();
+    }
+    Ok(c.get_job(v1::GetJobRequest { id: id.into() })
+        .await
+        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .into_inner())
+}
+
+/// Prints the result's markdown; fails unless the job succeeded.
+fn finish(j: &v1::Job) -> Result<serde_json::Value> {
+    let result: serde_json::Value = serde_json::from_str(&j.result_json).unwrap_or_default();
+    if let Some(md) = result["markdown"].as_str() {
+        println!("{md}");
+    }
+    if let Some(p) = result["plot"].as_str() {
+        println!("plot: {p}");
+    }
+    match v1::JobState::try_from(j.state) {
+        Ok(v1::JobState::Succeeded) => Ok(result),
+        _ => bail!("job {} {}: {}", j.id, state_name(j.state), j.error),
+    }
+}
+
+/// A child service on a free loopback port; killed on drop.
+struct Service {
+    child: Child,
+    addr: String,
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn_service(bin: &std::path::Path, args: &[&str], log: &std::path::Path) -> Result<Service> {
+    let mut child = Command::new(bin)
+        .args(args)
+        .args(["--listen", "127.0.0.1:0"])
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(log)?)
+        .spawn()
+        .with_context(|| format!("starting {}", bin.display()))?;
+    let stdout = child.stdout.take().expect("piped");
+    let mut lines = std::io::BufReader::new(stdout).lines();
+    let t0 = Instant::now();
+    loop {
+        match lines.next() {
+            Some(Ok(l)) => {
+                if let Some((_, addr)) = l.split_once(" listening on ") {
+                    let addr = addr.trim().to_string();
+                    // Keep draining its stdout so it never blocks on a full pipe.
+                    std::thread::spawn(move || for _ in lines {});
+                    return Ok(Service { child, addr });
+                }
+            }
+            _ => {
+                let _ = child.kill();
+                bail!(
+                    "{} exited before listening; see {}",
+                    bin.display(),
+                    log.display()
+                );
+            }
+        }
+        if t0.elapsed() > Duration::from_secs(120) {
+            bail!("{} did not start in 2 min", bin.display());
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn run(
+    job: JobArgs,
+    episodes: u64,
+    trajectories: Option<usize>,
+    epochs: u32,
+    data: PathBuf,
+    models: PathBuf,
+    bin_dir: Option<PathBuf>,
+) -> Result<()> {
+    let t0 = Instant::now();
+    let bin_dir = match bin_dir {
+        Some(d) => d,
+        None => std::env::current_exe()?
+            .parent()
+            .context("binary directory")?
+            .to_path_buf(),
+    };
+    let bin = |n: &str| -> Result<PathBuf> {
+        let p = bin_dir.join(n);
+        anyhow::ensure!(
+            p.is_file(),
+            "{} missing: build the workspace (cargo build) first",
+            p.display()
+        );
+        Ok(p)
+    };
+    anyhow::ensure!(
+        models.join("dino-int8").is_dir() && models.join("onnxruntime").is_dir(),
+        "{} lacks the ONNX Runtime library or the DINO model: run scripts/fetch-models.sh",
+        models.display()
+    );
+    std::fs::create_dir_all(&data)?;
+    let models_s = models.to_string_lossy().to_string();
+    let data_s = data.to_string_lossy().to_string();
+    let sim = spawn_service(&bin("miles-sim")?, &[], &data.join("miles-sim.log"))?;
+    let perception = spawn_service(
+        &bin("miles-perception")?,
+        &["--models", &models_s],
+        &data.join("miles-perception.log"),
+    )?;
+    let trainer = bin("miles-trainer")?;
+    let daemon = spawn_service(
+        &bin("miles-orchestrator")?,
+        &[
+            "--robot",
+            &sim.addr,
+            "--perception",
+            &perception.addr,
+            "--data",
+            &data_s,
+            "--models",
+            &models_s,
+            "--trainer",
+            &trainer.to_string_lossy(),
+            "--no-resume",
+        ],
+        &data.join("miles-orchestrator.log"),
+    )?;
+    eprintln!(
+        "services up in {:.1} s: simulator {}, perception {}, orchestrator {} (logs in {})",
+        t0.elapsed().as_secs_f64(),
+        sim.addr,
+        perception.addr,
+        daemon.addr,
+        data.display()
+    );
+    let mut c = client(&daemon.addr).await?;
+    let mut extra = serde_json::json!({
+        "evaluation": {"seeds": (10000..10000 + episodes).collect::<Vec<_>>()},
+        "train_args": ["--epochs", epochs.to_string()],
+    });
+    if let Some(z) = trajectories {
+        extra["collection"] = serde_json::json!({ "trajectories_per_waypoint": z });
+    }
+    let j = start(&mut c, v1::JobKind::Pipeline, &job, extra).await?;
+    let j = watch(&mut c, &j.id).await?;
+    let result = finish(&j)?;
+    let out = data.join("runs").join(&j.run).join("pipeline.json");
+    std::fs::write(&out, serde_json::to_vec_pretty(&result)?)?;
+    println!(
+        "\n`miles run` took {:.0} s end to end; report in {}",
+        t0.elapsed().as_secs_f64(),
+        out.display()
+    );
+    drop((daemon, perception, sim));
+    Ok(())
+}
+
+fn parse_variation(s: &str) -> Result<serde_json::Value> {
+    let mut v = serde_json::json!({});
+    for kv in s.split(',').filter(|s| !s.is_empty()) {
+        let (k, val) = kv
+            .split_once('=')
+            .with_context(|| format!("--variation {kv}: expected key=value"))?;
+        anyhow::ensure!(
+            [
+                "lighting",
+                "camera_noise",
+                "distractors",
+                "shadows",
+                "wrench_noise"
+            ]
+            .contains(&k),
+            "--variation: unknown key {k} (lighting, camera_noise, distractors, shadows, wrench_noise)"
+        );
+        v[k] = serde_json::from_str(val).with_context(|| format!("--variation {kv}"))?;
+    }
+    Ok(v)
+}
+
+fn parse_seeds(s: &str) -> Result<Vec<u64>> {
+    let (a, b) = s
+        .split_once("..")
+        .with_context(|| format!("--seeds {s}: expected A..B"))?;
+    let (a, b): (u64, u64) = (a.parse()?, b.parse()?);
+    anyhow::ensure!(a < b, "--seeds {s}: empty range");
+    Ok((a..b).collect())
+}
+
+#[tokio::main]
+async fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Cmd::Run {
+            job,
+            episodes,
+            trajectories,
+            epochs,
+            data,
+            models,
+            bin_dir,
+        } => run(job, episodes, trajectories, epochs, data, models, bin_dir).await,
+        Cmd::Start {
+            kind: k,
+            job,
+            watch: w,
+        } => {
+            let mut c = client(&cli.addr).await?;
+            let j = start(&mut c, kind(&k)?, &job, serde_json::json!({})).await?;
+            if w {
+                finish(&watch(&mut c, &j.id).await?)?;
+            } else {
+                println!("{}", j.id);
+            }
+            Ok(())
+        }
+        Cmd::Watch { id } => {
+            let mut c = client(&cli.addr).await?;
+            finish(&watch(&mut c, &id).await?).map(|_| ())
+        }
+        Cmd::Cancel { id } => {
+            let mut c = client(&cli.addr).await?;
+            let j = c
+                .cancel_job(v1::CancelJobRequest { id: id.clone() })
+                .await
+                .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+                .into_inner();
+            println!("{}: {} (cancel requested)", j.id, state_name(j.state));
+            Ok(())
+        }
+        Cmd::List => {
+            let mut c = client(&cli.addr).await?;
+            let jobs = c
+                .list_jobs(v1::ListJobsRequest { states: vec![] })
+                .await
+                .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+                .into_inner()
+                .jobs;
+            println!(
+                "{:16} {:10} {:16} {:10} {:>9}  message",
+                "id", "state", "task", "stage", "progress"
+            );
+            for j in jobs {
+                println!(
+                    "{:16} {:10} {:16} {:10} {:>4}/{:<4}  {}",
+                    j.id,
+                    state_name(j.state),
+                    j.task,
+                    j.stage,
+                    j.progress_current,
+                    j.progress_total,
+                    j.message
+                );
+            }
+            Ok(())
+        }
+        Cmd::Get { id, json } => {
+            let mut c = client(&cli.addr).await?;
+            let j = c
+                .get_job(v1::GetJobRequest { id })
+                .await
+                .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+                .into_inner();
+            if json {
+                let v = serde_json::json!({
+                    "id": j.id, "state": state_name(j.state), "task": j.task, "run": j.run,
+                    "stage": j.stage, "message": j.message, "error": j.error, "resumes": j.resumes,
+                    "config": serde_json::from_str::<serde_json::Value>(&j.config_json).unwrap_or_default(),
+                    "result": serde_json::from_str::<serde_json::Value>(&j.result_json).unwrap_or_default(),
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "{} {} on {} (run {}), stage {} {}/{}: {}{}",
+                    j.id,
+                    state_name(j.state),
+                    j.task,
+                    j.run,
+                    j.stage,
+                    j.progress_current,
+                    j.progress_total,
+                    j.message,
+                    if j.error.is_empty() {
+                        String::new()
+                    } else {
+                        format!("\nerror: {}", j.error)
+                    }
+                );
+                let _ = finish(&j);
+            }
+            Ok(())
+        }
+        Cmd::Train { job, epochs } => {
+            let mut c = client(&cli.addr).await?;
+            let extra = match epochs {
+                Some(e) => serde_json::json!({"train_args": ["--epochs", e.to_string()]}),
+                None => serde_json::json!({}),
+            };
+            let j = start(&mut c, v1::JobKind::Train, &job, extra).await?;
+            let j = watch(&mut c, &j.id).await?;
+            let r = finish(&j)?;
+            for p in r["policies"].as_array().into_iter().flatten() {
+                println!(
+                    "registered {} v{} ({:.0} s)",
+                    p["name"].as_str().unwrap_or(""),
+                    p["version"],
+                    p["wall_s"].as_f64().unwrap_or(0.0)
+                );
+            }
+            Ok(())
+        }
+        Cmd::Eval {
+            job,
+            policy,
+            episodes,
+            seeds,
+            methods,
+            variation,
+        } => {
+            let mut c = client(&cli.addr).await?;
+            let mut e = serde_json::json!({});
+            if let Some(p) = policy {
+                e["policy"] = p.into();
+            }
+            match (seeds, episodes) {
+                (Some(s), n) => {
+                    let mut s = parse_seeds(&s)?;
+                    if let Some(n) = n {
+                        s.truncate(n as usize);
+                    }
+                    e["seeds"] = serde_json::json!(s);
+                }
+                (None, Some(n)) => {
+                    e["seeds"] = serde_json::json!((10000..10000 + n).collect::<Vec<_>>())
+                }
+                (None, None) => {}
+            }
+            if let Some(m) = methods {
+                e["methods"] = serde_json::json!(m.split(',').collect::<Vec<_>>());
+            }
+            if let Some(v) = variation {
+                e["variation"] = parse_variation(&v)?;
+            }
+            let j = start(
+                &mut c,
+                v1::JobKind::Evaluate,
+                &job,
+                serde_json::json!({"evaluation": e}),
+            )
+            .await?;
+            let j = watch(&mut c, &j.id).await?;
+            finish(&j).map(|_| ())
+        }
+        Cmd::Calibrate {
+            job,
+            tasks,
+            seeds_per_task,
+            checks,
+        } => {
+            let mut c = client(&cli.addr).await?;
+            let mut e = serde_json::json!({});
+            if let Some(t) = tasks {
+                e["tasks"] = serde_json::json!(t.split(',').collect::<Vec<_>>());
+            }
+            if let Some(s) = seeds_per_task {
+                e["seeds_per_task"] = s.into();
+            }
+            if let Some(n) = checks {
+                e["checks"] = n.into();
+            }
+            let j = start(
+                &mut c,
+                v1::JobKind::Calibrate,
+                &job,
+                serde_json::json!({"calibration": e}),
+            )
+            .await?;
+            let j = watch(&mut c, &j.id).await?;
+            let r = finish(&j)?;
+            println!(
+                "calibrated θ = {:.3} (jobs use it with --set use_calibrated_theta=true)",
+                r["theta"].as_f64().unwrap_or(f64::NAN)
+            );
+            let _ = std::io::stdout().flush();
+            Ok(())
+        }
+    }
+}

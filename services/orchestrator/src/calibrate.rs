@@ -1,0 +1,438 @@
+//! θ calibration of MILES' disturbance check (seed B.2.3, automated): collection-style motions
+//! in simulated scenes whose ground truth is known, every check scored by the perception
+//! service, and the rule that separates disturbed from undisturbed best.
+//!
+//! Two passes per task and seed, each against references recorded along the demonstration:
+//! - the same scene, following the demonstration with an out-and-back motion (within the
+//!   collection range) before each checked waypoint — undisturbed unless the simulator says a
+//!   motion knocked something;
+//! - a re-placed scene (another seed: objects shifted up to ±3 cm / ±15°), checked at the
+//!   waypoints before the first grasp — disturbed when the simulator's object poses moved by
+//!   more than 5 mm or 3° against the reference scene.
+//!
+//! Labels come from `SimControl` only; this is evaluation tooling, never part of collection.
+
+use std::collections::HashMap;
+
+use miles::collection::Demonstration;
+use miles::interfaces::{Perception, Robot};
+use miles::se3::{pose_error, sample_pose_within};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::JobError;
+use crate::events::Reporter;
+use crate::stages::{JobConfig, Services};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CalibrationConfig {
+    pub tasks: Vec<String>,
+    /// Scenes per task (seeds from 20000: never a demo or evaluation seed).
+    pub seeds_per_task: u64,
+    /// Checked waypoints per pass.
+    pub checks: usize,
+    /// Cuts of the fraction rule: "disturbed when more than f of the patches are below c".
+    pub patch_cuts: Vec<f64>,
+    /// Waypoints the demonstrations are subsampled to.
+    pub max_waypoints: usize,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        Self {
+            tasks: vec![
+                "usb_insertion".into(),
+                "open_lid".into(),
+                "plug_in_socket".into(),
+                "pick_and_place".into(),
+            ],
+            seeds_per_task: 1,
+            checks: 6,
+            patch_cuts: vec![0.5, 0.6, 0.7, 0.8],
+            max_waypoints: 40,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sample {
+    pub task: String,
+    pub seed: u64,
+    pub waypoint: usize,
+    /// The re-placed-scene pass.
+    pub replaced: bool,
+    /// The label: the scene differs from the reference (ground truth).
+    pub disturbed: bool,
+    pub why: String,
+    pub mean_similarity: f64,
+    /// (cut, fraction of patches below it).
+    pub fractions: Vec<(f64, f64)>,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Confusion {
+    /// Disturbed and flagged.
+    pub tp: usize,
+    /// Undisturbed but flagged: a false alarm (stops collection early).
+    pub fp: usize,
+    pub tn: usize,
+    /// Disturbed but missed: training data from a changed scene.
+    pub fn_: usize,
+}
+
+impl Confusion {
+    fn of(samples: &[Sample], flag: impl Fn(&Sample) -> bool) -> Self {
+        let mut c = Self::default();
+        for s in samples {
+            match (s.disturbed, flag(s)) {
+                (true, true) => c.tp += 1,
+                (false, true) => c.fp += 1,
+                (false, false) => c.tn += 1,
+                (true, false) => c.fn_ += 1,
+            }
+        }
+        c
+    }
+    /// Mean of the true-positive and true-negative rates (the classes are unbalanced).
+    pub fn balanced_accuracy(&self) -> f64 {
+        let tpr = self.tp as f64 / (self.tp + self.fn_).max(1) as f64;
+        let tnr = self.tn as f64 / (self.tn + self.fp).max(1) as f64;
+        (tpr + tnr) / 2.0
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rule {
+    /// `mean < threshold`, or `fraction(patches < cut) > threshold`.
+    pub rule: String,
+    pub cut: Option<f64>,
+    pub threshold: f64,
+    pub confusion: Confusion,
+    pub balanced_accuracy: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationReport {
+    pub samples: Vec<Sample>,
+    pub positives: usize,
+    pub negatives: usize,
+    /// The paper's rule at its θ = 0.94.
+    pub paper_rule: Rule,
+    /// The mean rule at the best θ (what `use_calibrated_theta` applies).
+    pub mean_rule: Rule,
+    /// The best fraction rule over the configured cuts.
+    pub fraction_rule: Option<Rule>,
+    pub best: String,
+}
+
+/// The best threshold for "score below t is disturbed" (or above, with `above`): midpoints
+/// between consecutive distinct scores, highest balanced accuracy, ties to the widest margin.
+fn best_threshold(
+    samples: &[Sample],
+    score: impl Fn(&Sample) -> f64,
+    above: bool,
+) -> (f64, Confusion) {
+    let mut v: Vec<f64> = samples.iter().map(&score).collect();
+    v.sort_by(f64::total_cmp);
+    v.dedup();
+    let mut candidates: Vec<f64> = v.windows(2).map(|w| (w[0] + w[1]) / 2.0).collect();
+    if let (Some(lo), Some(hi)) = (v.first(), v.last()) {
+        candidates.push(lo - 1e-6);
+        candidates.push(hi + 1e-6);
+    }
+    let flag = |t: f64, s: &Sample| if above { score(s) > t } else { score(s) < t };
+    let mut best = (f64::NAN, Confusion::default(), -1.0);
+    for t in candidates {
+        let c = Confusion::of(samples, |s| flag(t, s));
+        let b = c.balanced_accuracy();
+        if b > best.2 + 1e-12 {
+            best = (t, c, b);
+        }
+    }
+    (best.0, best.1)
+}
+
+/// Scores the samples: the paper's rule, the best mean θ, the best fraction rule.
+pub fn analyse(samples: Vec<Sample>, cuts: &[f64]) -> CalibrationReport {
+    let positives = samples.iter().filter(|s| s.disturbed).count();
+    let rule = |rule: &str, cut, threshold, confusion: Confusion| Rule {
+        rule: rule.into(),
+        cut,
+        threshold,
+        balanced_accuracy: confusion.balanced_accuracy(),
+        confusion,
+    };
+    let paper = Confusion::of(&samples, |s| s.mean_similarity < 0.94);
+    let (t, c) = best_threshold(&samples, |s| s.mean_similarity, false);
+    let mean_rule = rule("mean < threshold", None, t, c);
+    let fraction_rule = cuts
+        .iter()
+        .enumerate()
+        .map(|(i, &cut)| {
+            let (t, c) =
+                best_threshold(&samples, |s| s.fractions.get(i).map_or(0.0, |f| f.1), true);
+            rule("fraction of patches below cut > threshold", Some(cut), t, c)
+        })
+        .max_by(|a, b| a.balanced_accuracy.total_cmp(&b.balanced_accuracy));
+    let best = match &fraction_rule {
+        Some(f) if f.balanced_accuracy > mean_rule.balanced_accuracy + 1e-9 => format!(
+            "fraction of patches below {} > {:.3}",
+            f.cut.unwrap_or(0.0),
+            f.threshold
+        ),
+        _ => format!("mean similarity < {:.3}", mean_rule.threshold),
+    };
+    CalibrationReport {
+        positives,
+        negatives: samples.len() - positives,
+        paper_rule: rule("mean < threshold", None, 0.94, paper),
+        mean_rule,
+        fraction_rule,
+        best,
+        samples,
+    }
+}
+
+async fn score(
+    svc: &Services,
+    reference: &str,
+    image: &miles::robot::Image,
+    cuts: &[f64],
+) -> Result<(f64, Vec<(f64, f64)>), JobError> {
+    let mut mean = f64::NAN;
+    let mut fractions = vec![];
+    for &cut in cuts {
+        let c = svc.perception.check(reference, image, cut).await?;
+        mean = c.mean_similarity;
+        fractions.push((cut, c.fraction_below_threshold));
+    }
+    if cuts.is_empty() {
+        mean = svc
+            .perception
+            .check(reference, image, 0.94)
+            .await?
+            .mean_similarity;
+    }
+    Ok((mean, fractions))
+}
+
+fn object_shift(
+    a: &[(String, miles::se3::Pose)],
+    b: &[(String, miles::se3::Pose)],
+) -> (f64, f64, String) {
+    let b: HashMap<&str, &miles::se3::Pose> = b.iter().map(|(n, p)| (n.as_str(), p)).collect();
+    let mut worst = (0.0, 0.0, String::new());
+    for (name, pa) in a {
+        if let Some(pb) = b.get(name.as_str()) {
+            let e = pose_error(pa, pb);
+            if e.translation_m > worst.0 || e.rotation_rad > worst.1 {
+                worst = (
+                    worst.0.max(e.translation_m),
+                    worst.1.max(e.rotation_rad),
+                    name.clone(),
+                );
+            }
+        }
+    }
+    worst
+}
+
+/// Runs the calibration (both passes over every configured task and seed) and analyses it.
+pub async fn calibrate(
+    cfg: &JobConfig,
+    svc: &mut Services,
+    rep: &Reporter,
+) -> Result<CalibrationReport, JobError> {
+    let cc = &cfg.calibration;
+    let mut samples = vec![];
+    let total = cc.tasks.len() * cc.seeds_per_task as usize * cc.checks * 2;
+    for task in &cc.tasks {
+        for i in 0..cc.seeds_per_task {
+            let seed = 20000 + i;
+            svc.sim.reset(task, seed, None).await?;
+            let reference_objects = svc.sim.ground_truth().await?.objects;
+            let frames = svc
+                .sim
+                .demonstrate(cfg.collection.record_hz, cfg.image_size)
+                .await?;
+            let demo = Demonstration::from_observations(task, frames, cc.max_waypoints);
+            let n = demo.len();
+            let checked: Vec<usize> = (0..cc.checks.min(n))
+                .map(|j| 1 + j * (n - 2) / cc.checks.max(1))
+                .collect();
+            let pre_grasp = (1..n)
+                .find(|&k| demo.grippers[k] != demo.grippers[0])
+                .unwrap_or(n);
+            for &k in &checked {
+                svc.perception
+                    .set_reference(&format!("calib-{k}"), &demo.observations[k].wrist_rgb)
+                    .await?;
+            }
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            for replaced in [false, true] {
+                let scene = if replaced { seed + 500_000 } else { seed };
+                svc.sim.reset(task, scene, None).await?;
+                let (dt, dr, which) =
+                    object_shift(&reference_objects, &svc.sim.ground_truth().await?.objects);
+                let ks: Vec<usize> = if replaced {
+                    // Before the first grasp the demo has moved nothing, so the reset's
+                    // placement is what the reference saw.
+                    (0..cc.checks.min(pre_grasp.saturating_sub(1)).max(1))
+                        .map(|j| 1 + j * (pre_grasp.max(2) - 2) / cc.checks.max(1))
+                        .collect()
+                } else {
+                    checked.clone()
+                };
+                let last = *ks.iter().max().unwrap_or(&0);
+                for k in 0..=last.min(n - 1) {
+                    let w = demo.waypoints[k];
+                    if ks.contains(&k) {
+                        let out = sample_pose_within(&w, &cfg.collection.range, &mut rng);
+                        svc.robot
+                            .move_to(out, demo.grippers[k], cfg.collection.move_speed)
+                            .await?;
+                    }
+                    svc.robot
+                        .move_to(w, demo.grippers[k], cfg.collection.move_speed)
+                        .await?;
+                    if !ks.contains(&k) {
+                        continue;
+                    }
+                    let o = svc.robot.observe().await?;
+                    let gt = svc.sim.ground_truth().await?;
+                    let (disturbed, why) = if replaced && (dt > 0.005 || dr > 3f64.to_radians()) {
+                        (
+                            true,
+                            format!(
+                                "re-placed scene: {which} moved {:.1} mm / {:.1}°",
+                                dt * 1e3,
+                                dr.to_degrees()
+                            ),
+                        )
+                    } else if gt.disturbed {
+                        (true, gt.disturbance.clone())
+                    } else {
+                        (false, String::new())
+                    };
+                    let (mean, fractions) =
+                        score(svc, &format!("calib-{k}"), &o.wrist_rgb, &cc.patch_cuts).await?;
+                    let s = Sample {
+                        task: task.clone(),
+                        seed: scene,
+                        waypoint: k,
+                        replaced,
+                        disturbed,
+                        why,
+                        mean_similarity: mean,
+                        fractions,
+                    };
+                    rep.emit(
+                        "check",
+                        format!(
+                            "{task} scene {scene} waypoint {k}: similarity {mean:.3}, {}",
+                            if disturbed { "disturbed" } else { "intact" }
+                        ),
+                        (samples.len() + 1, total),
+                        serde_json::to_value(&s)?,
+                    );
+                    samples.push(s);
+                }
+            }
+        }
+    }
+    let report = analyse(samples, &cc.patch_cuts);
+    rep.emit(
+        "calibrated",
+        format!(
+            "{} checks ({} disturbed): best rule {}; paper's θ = 0.94 balanced accuracy {:.2}, calibrated θ = {:.3} {:.2}",
+            report.samples.len(),
+            report.positives,
+            report.best,
+            report.paper_rule.balanced_accuracy,
+            report.mean_rule.threshold,
+            report.mean_rule.balanced_accuracy
+        ),
+        (total, total),
+        serde_json::Value::Null,
+    );
+    Ok(report)
+}
+
+/// The report as markdown: confusion matrices of the paper's rule and the calibrated ones.
+pub fn markdown(r: &CalibrationReport) -> String {
+    let mut s = format!(
+        "{} checks: {} disturbed, {} intact. Best rule: **{}**\n\n| rule | TP | FP (false alarm) | TN | FN (missed) | balanced accuracy |\n|---|---|---|---|---|---|\n",
+        r.samples.len(),
+        r.positives,
+        r.negatives,
+        r.best
+    );
+    let mut row = |name: String, x: &Rule| {
+        let c = x.confusion;
+        s.push_str(&format!(
+            "| {name} | {} | {} | {} | {} | {:.3} |\n",
+            c.tp, c.fp, c.tn, c.fn_, x.balanced_accuracy
+        ));
+    };
+    row("paper: mean < 0.94".into(), &r.paper_rule);
+    row(format!("mean < {:.3}", r.mean_rule.threshold), &r.mean_rule);
+    if let Some(f) = &r.fraction_rule {
+        row(
+            format!(
+                "fraction below {} > {:.3}",
+                f.cut.unwrap_or(0.0),
+                f.threshold
+            ),
+            f,
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(disturbed: bool, mean: f64, fraction: f64) -> Sample {
+        Sample {
+            task: "t".into(),
+            seed: 0,
+            waypoint: 0,
+            replaced: disturbed,
+            disturbed,
+            why: String::new(),
+            mean_similarity: mean,
+            fractions: vec![(0.6, fraction)],
+        }
+    }
+
+    #[test]
+    fn the_threshold_that_separates_the_classes_is_found() {
+        // Intact scenes at 0.93–0.97 (0.94 would raise one false alarm), disturbed at 0.80–0.90.
+        let mut s = vec![];
+        for m in [0.93, 0.95, 0.96, 0.97] {
+            s.push(sample(false, m, 0.01));
+        }
+        for m in [0.80, 0.85, 0.90] {
+            s.push(sample(true, m, 0.2));
+        }
+        let r = analyse(s, &[0.6]);
+        assert_eq!(r.paper_rule.confusion.fp, 1);
+        assert!(r.mean_rule.threshold > 0.90 && r.mean_rule.threshold < 0.93);
+        assert_eq!(
+            r.mean_rule.confusion,
+            Confusion {
+                tp: 3,
+                fp: 0,
+                tn: 4,
+                fn_: 0
+            }
+        );
+        assert_eq!(r.mean_rule.balanced_accuracy, 1.0);
+        let f = r.fraction_rule.unwrap();
+        assert!(f.threshold > 0.01 && f.threshold < 0.2, "{f:?}");
+        assert!(r.best.starts_with("mean"), "{}", r.best);
+    }
+}

@@ -1,0 +1,78 @@
+//! What a running job tells the world: progress events, sent to the job registry (which stores
+//! and streams them) and logged through `tracing`.
+
+use serde::{Deserialize, Serialize};
+use tokio::sync::mpsc;
+
+/// One progress event of a job (the registry adds sequence number, time and job state).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Event {
+    pub stage: String,
+    /// started, waypoint, kept, unreachable, returned, disturbed, epoch, registered, episode,
+    /// reconnecting, resumed, stage_done, result, log.
+    pub kind: String,
+    pub message: String,
+    pub current: u32,
+    pub total: u32,
+    #[serde(default)]
+    pub detail: serde_json::Value,
+}
+
+/// Cheap to clone; a stage gets one with its name set. Without a channel it only logs, which is
+/// what the one-shot `pipeline` command uses.
+#[derive(Debug, Clone)]
+pub struct Reporter {
+    tx: Option<mpsc::UnboundedSender<Event>>,
+    stage: String,
+}
+
+impl Reporter {
+    pub fn new(tx: mpsc::UnboundedSender<Event>) -> Self {
+        Self {
+            tx: Some(tx),
+            stage: String::new(),
+        }
+    }
+
+    pub fn log_only() -> Self {
+        Self {
+            tx: None,
+            stage: String::new(),
+        }
+    }
+
+    pub fn stage(&self, stage: &str) -> Self {
+        Self {
+            tx: self.tx.clone(),
+            stage: stage.into(),
+        }
+    }
+
+    pub fn emit(
+        &self,
+        kind: &str,
+        message: impl Into<String>,
+        (current, total): (usize, usize),
+        detail: serde_json::Value,
+    ) {
+        let message = message.into();
+        match kind {
+            "kept" | "episode_step" => tracing::debug!(stage = %self.stage, "{message}"),
+            _ => tracing::info!(stage = %self.stage, "{message}"),
+        }
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(Event {
+                stage: self.stage.clone(),
+                kind: kind.into(),
+                message,
+                current: current as u32,
+                total: total as u32,
+                detail,
+            });
+        }
+    }
+
+    pub fn log(&self, message: impl Into<String>) {
+        self.emit("log", message, (0, 0), serde_json::Value::Null);
+    }
+}

@@ -1,0 +1,418 @@
+//! The orchestrator daemon end to end over loopback gRPC, kept small: a real simulator, the
+//! real DINO model on ONNX Runtime in the perception service, real training jobs of the
+//! `miles-trainer` binary. A pipeline job from demonstration to evaluation watched through
+//! `WatchJob`; bad requests; cancelling; a collection that survives a daemon restart and a
+//! simulator restart under it.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use miles::store::DatasetStore;
+use miles_orchestrator::clients::connect;
+use miles_orchestrator::stages::JobConfig;
+use miles_orchestrator::{DaemonConfig, serve};
+use miles_perception::PerceptionConfig;
+use miles_proto::v1::{self, orchestrator_client::OrchestratorClient};
+use miles_robot_sim::ServerConfig;
+use tokio_stream::StreamExt;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::Channel;
+
+fn real_models() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.cache/models")
+}
+
+/// The trainer binary cargo built for this workspace (target/<profile>/miles-trainer).
+fn trainer() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let bin = exe
+        .parent()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .join("miles-trainer");
+    assert!(
+        bin.is_file(),
+        "build the workspace first: {} missing",
+        bin.display()
+    );
+    bin
+}
+
+/// A temp root with a models directory of its own (test policies stay out of the real
+/// registry) sharing the ONNX Runtime library and the DINO model.
+fn root(name: &str) -> (PathBuf, PathBuf) {
+    let root = std::env::temp_dir().join(format!("miles-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let models = root.join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    for d in ["onnxruntime", "dino-int8"] {
+        std::os::unix::fs::symlink(real_models().join(d), models.join(d)).unwrap();
+    }
+    (root, models)
+}
+
+async fn start_sim(addr: &str, cancel: CancellationToken) -> SocketAddr {
+    let l = tokio::net::TcpListener::bind(addr).await.unwrap();
+    let a = l.local_addr().unwrap();
+    tokio::spawn(miles_robot_sim::serve(l, ServerConfig::default(), cancel));
+    a
+}
+
+async fn start_perception(models: &Path, cancel: CancellationToken) -> SocketAddr {
+    let pc = PerceptionConfig {
+        models: models.into(),
+        ..Default::default()
+    };
+    let loaded = miles_perception::server::load(&pc, cancel.clone()).unwrap();
+    let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let a = l.local_addr().unwrap();
+    tokio::spawn(miles_perception::serve(l, loaded, cancel));
+    a
+}
+
+/// Small jobs: 6 waypoints, one trajectory each, two tiny epochs, one evaluation seed.
+fn small_defaults(models: &Path) -> JobConfig {
+    let mut cfg = JobConfig {
+        models_dir: models.into(),
+        trainer: trainer(),
+        train_args: "--epochs 2 --steps-per-epoch 2 --batch-size 4"
+            .split(' ')
+            .map(String::from)
+            .collect(),
+        ..Default::default()
+    };
+    cfg.collection.trajectories_per_waypoint = 1;
+    cfg.collection.max_waypoints = 6;
+    cfg.deploy.max_steps = 20;
+    cfg.evaluation.seeds = vec![10000];
+    cfg.reconnect.initial_backoff_s = 0.2;
+    cfg
+}
+
+async fn start_daemon(
+    data: &Path,
+    robot: SocketAddr,
+    perception: SocketAddr,
+    defaults: JobConfig,
+    cancel: CancellationToken,
+) -> OrchestratorClient<Channel> {
+    let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let a = l.local_addr().unwrap();
+    tokio::spawn(serve(
+        l,
+        DaemonConfig {
+            data_root: data.into(),
+            robot_addr: robot.to_string(),
+            perception_addr: perception.to_string(),
+            defaults,
+            resume: true,
+        },
+        cancel,
+    ));
+    OrchestratorClient::new(connect(&a.to_string()).await.unwrap())
+}
+
+async fn start_job(
+    c: &mut OrchestratorClient<Channel>,
+    kind: v1::JobKind,
+    config: serde_json::Value,
+) -> Result<v1::Job, tonic::Status> {
+    c.start_job(v1::StartJobRequest {
+        kind: kind as i32,
+        task: String::new(),
+        run: String::new(),
+        config_json: config.to_string(),
+    })
+    .await
+    .map(|r| r.into_inner())
+}
+
+/// Watches until the job ends (or until `stop` says so); returns the events seen.
+async fn watch_until(
+    c: &mut OrchestratorClient<Channel>,
+    id: &str,
+    mut stop: impl FnMut(&v1::JobEvent) -> bool,
+) -> Vec<v1::JobEvent> {
+    let mut s = c
+        .watch_job(v1::WatchJobRequest {
+            id: id.into(),
+            from_seq: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut events = vec![];
+    while let Some(e) = tokio::time::timeout(Duration::from_secs(600), s.next())
+        .await
+        .expect("a job event within 10 minutes")
+    {
+        let e = e.unwrap();
+        let done = stop(&e);
+        events.push(e);
+        if done {
+            break;
+        }
+    }
+    events
+}
+
+async fn get(c: &mut OrchestratorClient<Channel>, id: &str) -> v1::Job {
+    c.get_job(v1::GetJobRequest { id: id.into() })
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refused() {
+    let (root, models) = root("daemon");
+    let cancel = CancellationToken::new();
+    let sim = start_sim("127.0.0.1:0", cancel.clone()).await;
+    let perception = start_perception(&models, cancel.clone()).await;
+    let data = root.join("data");
+    let mut c = start_daemon(
+        &data,
+        sim,
+        perception,
+        small_defaults(&models),
+        cancel.clone(),
+    )
+    .await;
+
+    // Bad requests: a clear status, nothing started.
+    let e = start_job(&mut c, v1::JobKind::Unspecified, serde_json::json!({}))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    let e = c
+        .start_job(v1::StartJobRequest {
+            kind: v1::JobKind::Collect as i32,
+            config_json: "{not json".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    let e = start_job(
+        &mut c,
+        v1::JobKind::Pipeline,
+        serde_json::json!({"collection": {"theta": "high"}}),
+    )
+    .await
+    .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("theta"), "{}", e.message());
+    let e = start_job(&mut c, v1::JobKind::Train, serde_json::json!({}))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("collect"), "{}", e.message());
+    let e = c
+        .get_job(v1::GetJobRequest { id: "nope".into() })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound);
+
+    // The pipeline, watched from start to end.
+    let job = start_job(&mut c, v1::JobKind::Pipeline, serde_json::json!({}))
+        .await
+        .unwrap();
+    assert_eq!(job.task, "usb_insertion");
+    assert_eq!(job.run, "usb_insertion");
+    let events = watch_until(&mut c, &job.id, |_| false).await;
+    let last = events.last().unwrap();
+    let done = get(&mut c, &job.id).await;
+    assert_eq!(
+        done.state,
+        v1::JobState::Succeeded as i32,
+        "{}: {}",
+        done.error,
+        last.message
+    );
+    assert_eq!(last.state, v1::JobState::Succeeded as i32);
+    // Sequence numbers are 1, 2, 3, … and every stage spoke.
+    assert!(
+        events
+            .iter()
+            .enumerate()
+            .all(|(i, e)| e.seq == i as u64 + 1)
+    );
+    for kind in ["waypoint", "kept", "epoch", "registered", "episode"] {
+        assert!(events.iter().any(|e| e.kind == kind), "no {kind} event");
+    }
+    let stages: Vec<&str> = events.iter().map(|e| e.stage.as_str()).collect();
+    for s in ["demo", "collect", "train", "evaluate"] {
+        assert!(stages.contains(&s), "{s} missing from {stages:?}");
+    }
+    let result: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let kept = result["collection"]["outcome"]["kept"].as_u64().unwrap();
+    assert!(kept >= 1, "{result}");
+    let methods: Vec<&str> = result["evaluation"]["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(methods, ["miles", "replay", "bc-demo"]);
+    assert!(result["markdown"].as_str().unwrap().contains("| miles |"));
+    // On disk: the run's data, the evaluation files, the job's record and events.
+    let run = data.join("runs/usb_insertion");
+    assert_eq!(
+        DatasetStore::open(run.join("augmentations"))
+            .unwrap()
+            .episodes()
+            .len() as u64,
+        kept
+    );
+    assert_eq!(
+        DatasetStore::open(run.join("dataset"))
+            .unwrap()
+            .episodes()
+            .len() as u64,
+        kept + 1
+    );
+    for f in [
+        "evaluation.json",
+        "evaluation.md",
+        "evaluation.png",
+        "collection.json",
+    ] {
+        assert!(run.join(f).is_file(), "{f}");
+    }
+    let png = std::fs::read(run.join("evaluation.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    for name in ["usb_insertion-miles", "usb_insertion-bc-demo"] {
+        assert!(
+            models
+                .join("policies")
+                .join(name)
+                .join("1/policy.onnx")
+                .is_file()
+        );
+    }
+    let lines = std::fs::read_to_string(data.join("jobs").join(&job.id).join("events.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(lines, events.len());
+
+    // Watching a finished job replays its history and ends.
+    let again = watch_until(&mut c, &job.id, |_| false).await;
+    assert_eq!(again.len(), events.len());
+
+    // A train job on the same run now passes the precondition; cancel it while it trains.
+    let train = start_job(
+        &mut c,
+        v1::JobKind::Train,
+        serde_json::json!({"train_args": ["--epochs", "50", "--steps-per-epoch", "2", "--batch-size", "4"]}),
+    )
+    .await
+    .unwrap();
+    watch_until(&mut c, &train.id, |e| e.kind == "epoch").await;
+    c.cancel_job(v1::CancelJobRequest {
+        id: train.id.clone(),
+    })
+    .await
+    .unwrap();
+    let tail = watch_until(&mut c, &train.id, |_| false).await;
+    assert_eq!(
+        tail.last().unwrap().state,
+        v1::JobState::Cancelled as i32,
+        "{:?}",
+        tail.last()
+    );
+    let list = c
+        .list_jobs(v1::ListJobsRequest {
+            states: vec![v1::JobState::Cancelled as i32],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    assert_eq!(list.len(), 1);
+    assert_eq!(list[0].id, train.id);
+    cancel.cancel();
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn collection_resumes_after_a_daemon_restart_and_a_simulator_restart() {
+    let (root, models) = root("resume");
+    let services = CancellationToken::new();
+    let sim_cancel = services.child_token();
+    let sim = start_sim("127.0.0.1:0", sim_cancel.clone()).await;
+    let perception = start_perception(&models, services.clone()).await;
+    let data = root.join("data");
+    let mut defaults = small_defaults(&models);
+    defaults.collection.trajectories_per_waypoint = 2;
+
+    let daemon1 = CancellationToken::new();
+    let mut c = start_daemon(&data, sim, perception, defaults.clone(), daemon1.clone()).await;
+    let demo = start_job(&mut c, v1::JobKind::Demo, serde_json::json!({}))
+        .await
+        .unwrap();
+    watch_until(&mut c, &demo.id, |_| false).await;
+    assert_eq!(
+        get(&mut c, &demo.id).await.state,
+        v1::JobState::Succeeded as i32
+    );
+    let job = start_job(&mut c, v1::JobKind::Collect, serde_json::json!({}))
+        .await
+        .unwrap();
+    // Stop the daemon while it collects at waypoint 2.
+    watch_until(&mut c, &job.id, |e| e.kind == "waypoint" && e.current == 2).await;
+    daemon1.cancel();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let progress: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(data.join("runs/usb_insertion/collection-progress.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(progress["next_waypoint"], 2);
+
+    // A new daemon on the same data directory picks the job up where it stopped; meanwhile
+    // the simulator goes away and comes back on the same port.
+    let daemon2 = CancellationToken::new();
+    let mut c = start_daemon(&data, sim, perception, defaults, daemon2.clone()).await;
+    let mut restarted = false;
+    let events = watch_until(&mut c, &job.id, |e| {
+        if !restarted && e.kind == "waypoint" && e.current == 3 {
+            restarted = true;
+            sim_cancel.cancel();
+            let token = services.child_token();
+            tokio::spawn(async move {
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                start_sim(&sim.to_string(), token).await;
+            });
+        }
+        false
+    })
+    .await;
+    let kinds: Vec<&str> = events.iter().map(|e| e.kind.as_str()).collect();
+    let done = get(&mut c, &job.id).await;
+    assert!(restarted);
+    // Resumed twice: after the daemon restart and after reconnecting to the simulator.
+    assert_eq!(
+        kinds.iter().filter(|k| **k == "resumed").count(),
+        2,
+        "{kinds:?}"
+    );
+    assert!(kinds.contains(&"reconnecting"), "{kinds:?}");
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    assert_eq!(done.resumes, 1);
+    let result: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let kept = result["collection"]["outcome"]["kept"].as_u64().unwrap();
+    let aug = DatasetStore::open(data.join("runs/usb_insertion/augmentations")).unwrap();
+    assert_eq!(aug.episodes().len() as u64, kept);
+    let waypoints: std::collections::BTreeSet<u32> =
+        aug.episodes().iter().filter_map(|e| e.waypoint).collect();
+    // Trajectories from before the daemon restart and from after the simulator restart.
+    assert!(
+        waypoints.contains(&0) && waypoints.iter().any(|&k| k >= 3),
+        "{waypoints:?}"
+    );
+    daemon2.cancel();
+    services.cancel();
+    let _ = std::fs::remove_dir_all(&root);
+}
