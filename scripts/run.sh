@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# The project's main command (README): build the services, start the simulator on loopback and
-# drive it end to end from a gRPC client in another language: read state, capture the wrist
-# camera, reset the default task, run its demonstrator and report the ground-truth outcome.
-# Images land in out/.
+# The project's main command (README): builds the services, fetches the ONNX Runtime library and
+# the DINO model, and runs `miles run`: the simulator, the perception service and the
+# orchestrator daemon on loopback, and the whole MILES pipeline on the default task
+# (usb_insertion) — demonstration, self-supervised collection, training of the MILES policy and
+# the demo-only baseline, evaluation on held-out seeds against open-loop replay. Prints the
+# result table; everything (runs, job logs, service logs, evaluation.png) lands in out/miles-run.
+# Arguments go to `miles run`, e.g. `bash scripts/run.sh --task open_lid --episodes 20`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-task="${1:-usb_insertion}"
-seed="${2:-0}"
-cargo build --release --locked -p miles-robot-sim
-py="$(bash scripts/python-env.sh)"
-bash scripts/with-service.sh MILES_SIM_ADDR target/release/miles-sim -- \
-  bash -c '"$0" examples/python/client.py --addr "$MILES_SIM_ADDR" --out out --demo --task "$1" --seed "$2"' "$py" "$task" "$seed"
+bash scripts/fetch-models.sh
+# The dev profile optimises every dependency (Cargo.toml), so one build serves run and test.
+cargo build --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator
+exec target/debug/miles run --models .cache/models "$@"

@@ -1,0 +1,63 @@
+# miles on Kubernetes: one pod with the simulator, perception and the orchestrator (they share
+# the models volume and talk over localhost), a PVC for models + data, a Service for clients.
+#   docker build -f deploy/compose/Dockerfile -t <registry>/miles:latest . && docker push ...
+#   kubectl apply -f deploy/k8s/miles.yaml
+#   kubectl port-forward svc/miles 50053 & miles start pipeline --watch
+# With a real arm: drop the sim container and point --robot at the arm's RobotControl driver.
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata: { name: miles-state }
+spec:
+  accessModes: [ReadWriteOnce]
+  resources: { requests: { storage: 20Gi } }
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata: { name: miles }
+spec:
+  replicas: 1            # one orchestrator owns the robot: never scale this up
+  strategy: { type: Recreate }
+  selector: { matchLabels: { app: miles } }
+  template:
+    metadata: { labels: { app: miles } }
+    spec:
+      terminationGracePeriodSeconds: 20
+      initContainers:
+        - name: models
+          image: miles:latest
+          command: ["sh", "-c", "mkdir -p /state/models /state/data && cp -rn /var/lib/miles/models/. /state/models/"]
+          volumeMounts: [{ name: state, mountPath: /state }]
+      containers:
+        - name: sim
+          image: miles:latest
+          args: ["miles-sim", "--listen", "0.0.0.0:50051"]
+          readinessProbe: { grpc: { port: 50051 } }
+          resources: { requests: { cpu: "1" } }
+        - name: perception
+          image: miles:latest
+          args: ["miles-perception", "--listen", "0.0.0.0:50052", "--models", "/state/models"]
+          readinessProbe: { grpc: { port: 50052 } }
+          volumeMounts: [{ name: state, mountPath: /state }]
+          resources: { requests: { cpu: "1", memory: 1Gi } }
+        - name: orchestrator
+          image: miles:latest
+          args: ["miles-orchestrator", "--listen", "0.0.0.0:50053",
+                 "--robot", "127.0.0.1:50051", "--perception", "127.0.0.1:50052",
+                 "--data", "/state/data", "--models", "/state/models",
+                 "--trainer", "/usr/local/bin/miles-trainer"]
+          readinessProbe: { grpc: { port: 50053 } }
+          volumeMounts: [{ name: state, mountPath: /state }]
+          resources: { requests: { cpu: "2", memory: 2Gi } }
+      volumes:
+        - name: state
+          persistentVolumeClaim: { claimName: miles-state }
+---
+apiVersion: v1
+kind: Service
+metadata: { name: miles }
+spec:
+  selector: { app: miles }
+  ports:
+    - { name: robot, port: 50051 }
+    - { name: perception, port: 50052 }
+    - { name: orchestrator, port: 50053 }
