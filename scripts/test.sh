@@ -23,4 +23,8 @@ bash scripts/with-service.sh MILES_SIM_ADDR target/debug/miles-sim --task pick_a
   bash scripts/with-service.sh MILES_PERCEPTION_ADDR target/debug/miles-perception -- \
   bash -c '"$0" examples/python/perception_client.py --robot "$MILES_SIM_ADDR" --perception "$MILES_PERCEPTION_ADDR"' "$py"
 echo "python perception client against live miles-sim + miles-perception: ok"
-echo "$((rust_passed + 2)) passed, 0 failed"
+data="$(mktemp -d)"
+bash scripts/with-service.sh MILES_SIM_ADDR target/debug/miles-sim -- bash scripts/orchestrator-client-check.sh "$py" "$data"
+rm -rf "$data"
+echo "python orchestrator client (a demo job, watched) against live miles-orchestrator + miles-sim: ok"
+echo "$((rust_passed + 3)) passed, 0 failed"

@@ -48,14 +48,23 @@ pub struct DeployOutcome {
     pub loop_hz: f64,
 }
 
-/// Algorithm 8.
-pub async fn deploy<R: Robot, P: Policy>(
+/// The closed-loop phase of Algorithm 8.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyPhase {
+    pub steps: usize,
+    /// The policy predicted the identity for `identity_steps` steps in a row.
+    pub converged: bool,
+    pub aborted: Option<String>,
+    pub loop_hz: f64,
+}
+
+/// Algorithm 8, first half: run the policy closed loop from a fresh recurrent state until it
+/// predicts the identity `identity_steps` times in a row (or `max_steps`, or the arm refuses).
+pub async fn run_policy_until_identity<R: Robot, P: Policy>(
     robot: &mut R,
     policy: &mut P,
-    demo: &Demonstration,
-    r: usize,
     cfg: &DeployConfig,
-) -> Result<DeployOutcome, CollectError> {
+) -> Result<PolicyPhase, CollectError> {
     policy.reset().await.map_err(CollectError::Perception)?;
     let started = std::time::Instant::now();
     let mut o = robot.observe().await.map_err(CollectError::Robot)?;
@@ -91,8 +100,25 @@ pub async fn deploy<R: Robot, P: Policy>(
         }
         o = next;
     }
-    let loop_hz = steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
-    let converged = still >= cfg.identity_steps;
+    Ok(PolicyPhase {
+        steps,
+        converged: still >= cfg.identity_steps,
+        aborted,
+        loop_hz: steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
+    })
+}
+
+/// Algorithm 8: the policy until it predicts the identity, then — when collection stopped
+/// at R < N − 1 — the demonstration's remaining actions replayed from where the policy stopped.
+pub async fn deploy<R: Robot, P: Policy>(
+    robot: &mut R,
+    policy: &mut P,
+    demo: &Demonstration,
+    r: usize,
+    cfg: &DeployConfig,
+) -> Result<DeployOutcome, CollectError> {
+    let phase = run_policy_until_identity(robot, policy, cfg).await?;
+    let mut aborted = phase.aborted;
     let mut replayed = 0;
     if aborted.is_none() && r + 1 < demo.len() {
         let here = robot
@@ -106,11 +132,11 @@ pub async fn deploy<R: Robot, P: Policy>(
         aborted = outcome.1;
     }
     Ok(DeployOutcome {
-        policy_steps: steps,
-        converged,
+        policy_steps: phase.steps,
+        converged: phase.converged,
         replayed,
         aborted,
-        loop_hz,
+        loop_hz: phase.loop_hz,
     })
 }
 
@@ -147,4 +173,197 @@ pub async fn replay_demo_actions<R: Robot>(
         }
     }
     Ok((replayed, None))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::future::Future;
+    use std::pin::pin;
+    use std::task::{Context, Poll, Waker};
+
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+    use super::*;
+    use crate::interfaces::MoveResult;
+    use crate::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
+    use crate::se3::{Pose, pose_error};
+
+    fn block_on<F: Future>(f: F) -> F::Output {
+        let mut f = pin!(f);
+        let mut cx = Context::from_waker(Waker::noop());
+        loop {
+            if let Poll::Ready(v) = f.as_mut().poll(&mut cx) {
+                return v;
+            }
+        }
+    }
+
+    fn pose(x: f64, y: f64, z: f64) -> Pose {
+        Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
+    }
+
+    /// A kinematic arm that goes exactly where it is told and logs its move targets.
+    struct Arm {
+        pose: Pose,
+        moves: Vec<Pose>,
+    }
+
+    impl Arm {
+        fn obs(&self) -> Observation {
+            Observation {
+                state: RobotState {
+                    ee_pose: self.pose,
+                    linear_velocity: Vector3::zeros(),
+                    angular_velocity: Vector3::zeros(),
+                    gripper_width: 0.0,
+                    gripper: Gripper::Open,
+                    wrench: Wrench::default(),
+                    time_s: 0.0,
+                    safety_stop: false,
+                },
+                wrist_rgb: Image {
+                    width: 1,
+                    height: 1,
+                    encoding: ImageEncoding::Rgb8,
+                    data: vec![0; 3],
+                },
+            }
+        }
+        fn done(&self) -> MoveResult {
+            MoveResult {
+                outcome: MotionOutcome::Settled,
+                pose: self.pose,
+                peak_force_n: 0.0,
+            }
+        }
+    }
+
+    impl Robot for Arm {
+        async fn observe(&mut self) -> Result<Observation, InterfaceError> {
+            Ok(self.obs())
+        }
+        async fn move_to(
+            &mut self,
+            target: Pose,
+            _g: Gripper,
+            _speed: f64,
+        ) -> Result<MoveResult, InterfaceError> {
+            self.pose = target;
+            self.moves.push(target);
+            Ok(self.done())
+        }
+        async fn apply_action(
+            &mut self,
+            delta: Pose,
+            _g: Gripper,
+            _duration_s: f64,
+        ) -> Result<(MoveResult, Observation), InterfaceError> {
+            self.pose *= delta;
+            Ok((self.done(), self.obs()))
+        }
+    }
+
+    /// Servoes toward `target` in steps of at most 4 mm (a perfectly learnt MILES policy);
+    /// with `drift`, never predicts the identity.
+    struct Servo {
+        target: Pose,
+        drift: bool,
+        resets: usize,
+    }
+
+    impl Policy for Servo {
+        async fn reset(&mut self) -> Result<(), InterfaceError> {
+            self.resets += 1;
+            Ok(())
+        }
+        async fn act(&mut self, o: &Observation) -> Result<(Pose, Gripper), InterfaceError> {
+            if self.drift {
+                return Ok((pose(0.002, 0.0, 0.0), Gripper::Open));
+            }
+            let d = o.state.ee_pose.inverse() * self.target;
+            let t = d.translation.vector;
+            let step = if t.norm() > 0.004 {
+                t * (0.004 / t.norm())
+            } else {
+                t
+            };
+            Ok((pose(step.x, step.y, step.z), Gripper::Open))
+        }
+    }
+
+    fn demo() -> Demonstration {
+        let poses: Vec<Pose> = (0..5).map(|k| pose(0.01 * k as f64, 0.0, 0.2)).collect();
+        let arm = Arm {
+            pose: poses[0],
+            moves: vec![],
+        };
+        Demonstration {
+            task: "t".into(),
+            grippers: vec![Gripper::Open; poses.len()],
+            observations: poses
+                .iter()
+                .map(|p| {
+                    let mut o = arm.obs();
+                    o.state.ee_pose = *p;
+                    o
+                })
+                .collect(),
+            waypoints: poses,
+        }
+    }
+
+    #[test]
+    fn the_policy_runs_until_it_predicts_identity_then_the_demo_is_replayed_from_there() {
+        let d = demo();
+        // The scene moved by 1 cm in y: the policy servoes to w_2 as it is in this scene.
+        let target = pose(0.02, 0.01, 0.2);
+        let mut arm = Arm {
+            pose: pose(-0.01, 0.03, 0.23),
+            moves: vec![],
+        };
+        let mut policy = Servo {
+            target,
+            drift: false,
+            resets: 0,
+        };
+        let cfg = DeployConfig::default();
+        let out = block_on(deploy(&mut arm, &mut policy, &d, 2, &cfg)).unwrap();
+        assert!(out.converged);
+        assert_eq!(policy.resets, 1);
+        assert!(
+            out.policy_steps >= cfg.identity_steps && out.policy_steps < 40,
+            "{out:?}"
+        );
+        // a_2, a_3 replayed relative to the stop pose: w_3 and w_4 shifted by the scene's 1 cm.
+        assert_eq!(out.replayed, 2);
+        assert_eq!(arm.moves.len(), 2);
+        for (m, k) in arm.moves.iter().zip([3, 4]) {
+            let mut expected = d.waypoints[k];
+            expected.translation.vector.y += 0.01;
+            assert!(pose_error(m, &expected).translation_m < 1e-6, "{m:?}");
+        }
+        assert!(out.aborted.is_none());
+    }
+
+    #[test]
+    fn a_policy_that_never_settles_stops_at_the_step_limit() {
+        let d = demo();
+        let mut arm = Arm {
+            pose: d.waypoints[0],
+            moves: vec![],
+        };
+        let mut policy = Servo {
+            target: d.waypoints[0],
+            drift: true,
+            resets: 0,
+        };
+        let cfg = DeployConfig {
+            max_steps: 30,
+            ..Default::default()
+        };
+        let phase = block_on(run_policy_until_identity(&mut arm, &mut policy, &cfg)).unwrap();
+        assert_eq!(phase.steps, 30);
+        assert!(!phase.converged);
+        assert!((arm.pose.translation.x - 0.06).abs() < 1e-9);
+    }
 }

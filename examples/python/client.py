@@ -31,12 +31,12 @@ from miles.v1 import (  # noqa: E402
 MAX_MSG = 32 * 1024 * 1024
 
 
-def wait_healthy(channel, timeout_s=30.0):
+def wait_healthy(channel, timeout_s=30.0, service="miles.v1.RobotControl"):
     stub = health_pb2_grpc.HealthStub(channel)
     deadline = time.time() + timeout_s
     while True:
         try:
-            r = stub.Check(health_pb2.HealthCheckRequest(service="miles.v1.RobotControl"), timeout=2)
+            r = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=2)
             if r.status == health_pb2.HealthCheckResponse.SERVING:
                 return
         except grpc.RpcError:

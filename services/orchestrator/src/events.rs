@@ -1,8 +1,9 @@
 //! What a running job tells the world: progress events, sent to the job registry (which stores
 //! and streams them) and logged through `tracing`.
 
+use std::sync::Arc;
+
 use serde::{Deserialize, Serialize};
-use tokio::sync::mpsc;
 
 /// One progress event of a job (the registry adds sequence number, time and job state).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -18,18 +19,18 @@ pub struct Event {
     pub detail: serde_json::Value,
 }
 
-/// Cheap to clone; a stage gets one with its name set. Without a channel it only logs, which is
-/// what the one-shot `pipeline` command uses.
-#[derive(Debug, Clone)]
+/// Cheap to clone; a stage gets one with its name set. Without a sink it only logs.
+#[derive(Clone)]
 pub struct Reporter {
-    tx: Option<mpsc::UnboundedSender<Event>>,
+    tx: Option<Arc<dyn Fn(Event) + Send + Sync>>,
     stage: String,
 }
 
 impl Reporter {
-    pub fn new(tx: mpsc::UnboundedSender<Event>) -> Self {
+    /// Events go to `sink` (a job's: the registry), in the order they are emitted.
+    pub fn new(sink: impl Fn(Event) + Send + Sync + 'static) -> Self {
         Self {
-            tx: Some(tx),
+            tx: Some(Arc::new(sink)),
             stage: String::new(),
         }
     }
@@ -61,7 +62,7 @@ impl Reporter {
             _ => tracing::info!(stage = %self.stage, "{message}"),
         }
         if let Some(tx) = &self.tx {
-            let _ = tx.send(Event {
+            tx(Event {
                 stage: self.stage.clone(),
                 kind: kind.into(),
                 message,

@@ -1,11 +1,10 @@
 //! One task per job: takes the robot from its owner when the job needs it, runs the job's
-//! stages, forwards their events to the registry and reports how it ended. Cancellation drops
+//! stages, sends their events to the registry and reports how it ended. Cancellation drops
 //! the running stage (its in-flight RPCs are cancelled, the trainer process killed) and then
 //! stops the arm.
 
 use std::path::PathBuf;
 
-use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use crate::calibrate;
@@ -33,16 +32,10 @@ pub struct JobCtx {
 
 /// Runs the job to its end and reports it to the registry.
 pub async fn run(ctx: JobCtx, registry: RegistryHandle) {
-    let (tx, mut rx) = mpsc::unbounded_channel();
-    let forward = {
+    let rep = {
         let (registry, id) = (registry.clone(), ctx.id.clone());
-        tokio::spawn(async move {
-            while let Some(e) = rx.recv().await {
-                registry.event(&id, e);
-            }
-        })
+        Reporter::new(move |e| registry.event(&id, e))
     };
-    let rep = Reporter::new(tx);
     let cancel = ctx.cancel.clone();
     let robot = ctx.robot.clone();
     let result = tokio::select! {
@@ -64,8 +57,6 @@ pub async fn run(ctx: JobCtx, registry: RegistryHandle) {
             }
         }
     }
-    drop(rep);
-    let _ = forward.await;
     registry.update(&ctx.id, Update::Finished(result));
 }
 

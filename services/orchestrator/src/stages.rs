@@ -12,7 +12,7 @@ use miles::collection::{
     CollectionSink, Demonstration, collect_augmentations, fuse_augmentations_with_demo,
 };
 use miles::dataset::{EpisodeKind, episode_from_observations, observations_from_episode};
-use miles::deployment::{DeployConfig, deploy, replay_demo_actions};
+use miles::deployment::{DeployConfig, replay_demo_actions, run_policy_until_identity};
 use miles::interfaces::{InterfaceError, Robot};
 use miles::se3::sample_pose_within;
 use miles::store::{DatasetStore, write_atomic};
@@ -180,6 +180,10 @@ impl RunDir {
     pub fn checkpoints(&self) -> PathBuf {
         self.0.join("checkpoints")
     }
+    /// Simulator-only: object poses at the end of the demonstration, for the judge.
+    pub fn demo_ground_truth(&self) -> PathBuf {
+        self.0.join("demo-ground-truth.json")
+    }
     pub fn collection_progress(&self) -> PathBuf {
         self.0.join("collection-progress.json")
     }
@@ -241,6 +245,10 @@ pub async fn record_demo(
         .sim
         .demonstrate(cfg.collection.record_hz, cfg.image_size)
         .await?;
+    // The judge's record of the solved scene (never read by the learner): evaluation compares
+    // where the task object ends up relative to the fixture with this.
+    let gt = svc.sim.ground_truth().await?;
+    write_json(&run.demo_ground_truth(), &gt.objects)?;
     let fps = cfg.collection.record_hz as f32;
     let episode = episode_from_observations(&frames, EpisodeKind::Demo, &cfg.task, None, fps, &[])
         .map_err(JobError::Failed)?;
@@ -754,6 +762,15 @@ pub struct MethodResult {
     pub mean_loop_hz: f64,
     /// The task's ground-truth progress in [0, 1] at the end (evaluation only), averaged.
     pub mean_progress: f64,
+    /// Evaluation only: how far the task object ended from where the demonstration left it,
+    /// relative to the fixture (first two scene objects), mm and degrees; mean and median.
+    pub mean_object_error_mm: f64,
+    pub median_object_error_mm: f64,
+    pub mean_object_error_deg: f64,
+    /// Evaluation only: where the policy stopped against w_R, relative to the fixture
+    /// (medians; NaN for replay).
+    pub median_stop_error_mm: f64,
+    pub median_stop_error_deg: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -812,6 +829,32 @@ struct EpisodeResult {
     wall_s: f64,
     loop_hz: f64,
     progress: f64,
+    object_error: Option<(f64, f64)>,
+    stop_error: Option<(f64, f64)>,
+}
+
+/// Where the policy stopped relative to the fixture (objects[0]) against where w_R was
+/// relative to it in the demonstration, mm and degrees: how precisely it reached the demo.
+fn stop_error_vs_demo(
+    demo_objects: &[(String, miles::se3::Pose)],
+    objects: &[(String, miles::se3::Pose)],
+    w_r: &miles::se3::Pose,
+    here: &miles::se3::Pose,
+) -> Option<(f64, f64)> {
+    let now = objects.first()?.1.inverse() * here;
+    let then = demo_objects.first()?.1.inverse() * w_r;
+    let e = miles::se3::pose_error(&now, &then);
+    Some((e.translation_m * 1e3, e.rotation_rad.to_degrees()))
+}
+
+/// objects[1] relative to objects[0] now vs at the end of the demonstration.
+fn object_error(
+    demo: &[(String, miles::se3::Pose)],
+    now: &[(String, miles::se3::Pose)],
+) -> Option<(f64, f64)> {
+    let rel = |o: &[(String, miles::se3::Pose)]| Some(o.first()?.1.inverse() * o.get(1)?.1);
+    let e = miles::se3::pose_error(&rel(now)?, &rel(demo)?);
+    Some((e.translation_m * 1e3, e.rotation_rad.to_degrees()))
 }
 
 /// One evaluation episode: reset (new object placement), start perturbed within the
@@ -820,6 +863,7 @@ async fn episode(
     cfg: &JobConfig,
     svc: &mut Services,
     demo: &Demonstration,
+    demo_objects: &[(String, miles::se3::Pose)],
     method: Method<'_>,
     seed: u64,
 ) -> Result<EpisodeResult, JobError> {
@@ -840,22 +884,31 @@ async fn episode(
         Method::BcDemo(model) => Some((model, demo.len() - 1)),
         Method::Replay => None,
     };
-    let (steps, loop_hz) = match policy_run {
+    let (mut steps, mut loop_hz, mut stop_error) = (0, 0.0, None);
+    match policy_run {
+        // Algorithm 8 in its two phases, so that the judge can look in between.
         Some((model, r)) => {
             let mut policy = GrpcPolicy::new(&svc.perception, model);
-            let out = deploy(robot, &mut policy, demo, r, &cfg.deploy)
+            let phase = run_policy_until_identity(robot, &mut policy, &cfg.deploy)
                 .await
                 .map_err(JobError::from)?;
-            (out.policy_steps, out.loop_hz)
+            (steps, loop_hz) = (phase.steps, phase.loop_hz);
+            let here = robot.observe().await?.state.ee_pose;
+            let objects = svc.sim.ground_truth().await?.objects;
+            stop_error = stop_error_vs_demo(demo_objects, &objects, &demo.waypoints[r], &here);
+            if phase.aborted.is_none() && r + 1 < demo.len() {
+                replay_demo_actions(&mut svc.robot, demo, r, here, cfg.deploy.replay_speed)
+                    .await
+                    .map_err(JobError::from)?;
+            }
         }
         None => {
             let here = robot.observe().await?.state.ee_pose;
             replay_demo_actions(robot, demo, 0, here, cfg.deploy.replay_speed)
                 .await
                 .map_err(JobError::from)?;
-            (0, 0.0)
         }
-    };
+    }
     let wall_s = t0.elapsed().as_secs_f64();
     let gt = svc.sim.ground_truth().await?;
     Ok(EpisodeResult {
@@ -864,6 +917,8 @@ async fn episode(
         wall_s,
         loop_hz,
         progress: gt.progress,
+        object_error: object_error(demo_objects, &gt.objects),
+        stop_error,
     })
 }
 
@@ -887,6 +942,8 @@ pub async fn evaluate(
         }
         None => demo.len() - 1,
     };
+    let demo_objects: Vec<(String, miles::se3::Pose)> =
+        read_json(&run.demo_ground_truth())?.unwrap_or_default();
     let (miles_name, bc_name) = (cfg.miles_policy(), cfg.bc_policy());
     let mut methods = vec![];
     for m in &cfg.evaluation.methods {
@@ -912,8 +969,9 @@ pub async fn evaluate(
     let mut results = Vec::new();
     for (mi, (label, m)) in methods.into_iter().enumerate() {
         let (mut ok, mut steps, mut wall, mut hz, mut progress) = (0, 0, 0.0, 0.0, 0.0);
+        let (mut errors, mut stops) = (vec![], vec![]);
         for (si, &seed) in seeds.iter().enumerate() {
-            let e = match episode(cfg, svc, &demo, m, seed).await {
+            let e = match episode(cfg, svc, &demo, &demo_objects, m, seed).await {
                 Ok(e) => e,
                 // A lost connection ends the evaluation; anything else fails the episode.
                 Err(e @ (JobError::Unavailable(_) | JobError::Cancelled)) => return Err(e),
@@ -925,9 +983,13 @@ pub async fn evaluate(
                         wall_s: 0.0,
                         loop_hz: 0.0,
                         progress: 0.0,
+                        object_error: None,
+                        stop_error: None,
                     }
                 }
             };
+            errors.extend(e.object_error);
+            stops.extend(e.stop_error);
             ok += e.success as usize;
             steps += e.steps;
             wall += e.wall_s;
@@ -936,14 +998,20 @@ pub async fn evaluate(
             rep.emit(
                 "episode",
                 format!(
-                    "{label} seed {seed}: {} (progress {:.2}, {} policy steps)",
+                    "{label} seed {seed}: {} (progress {:.2}, {} policy steps{})",
                     if e.success { "success" } else { "failure" },
                     e.progress,
-                    e.steps
+                    e.steps,
+                    e.stop_error.map_or(String::new(), |(mm, deg)| format!(
+                        ", policy stopped {mm:.1} mm / {deg:.1}° from w_R"
+                    )) + &e.object_error.map_or(String::new(), |(mm, deg)| format!(
+                        ", object {mm:.1} mm / {deg:.1}° from the demo's"
+                    ))
                 ),
                 (mi * seeds.len() + si + 1, total),
                 serde_json::json!({"method": label, "seed": seed, "success": e.success,
-                    "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s}),
+                    "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
+                    "object_error": e.object_error, "stop_error": e.stop_error}),
             );
         }
         let n = seeds.len().max(1);
@@ -957,6 +1025,11 @@ pub async fn evaluate(
             mean_wall_s: wall / n as f64,
             mean_loop_hz: hz / n as f64,
             mean_progress: progress / n as f64,
+            mean_object_error_mm: mean(errors.iter().map(|e| e.0)),
+            median_object_error_mm: median(errors.iter().map(|e| e.0)),
+            mean_object_error_deg: mean(errors.iter().map(|e| e.1)),
+            median_stop_error_mm: median(stops.iter().map(|e| e.0)),
+            median_stop_error_deg: median(stops.iter().map(|e| e.1)),
         });
     }
     let report = EvaluationReport {
@@ -974,10 +1047,29 @@ pub async fn evaluate(
     Ok(report)
 }
 
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = v.collect();
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
+fn median(v: impl Iterator<Item = f64>) -> f64 {
+    let mut v: Vec<f64> = v.collect();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
+}
+
 /// The evaluation table as markdown.
 pub fn evaluation_markdown(r: &EvaluationReport) -> String {
     let mut s = format!(
-        "task `{}`, {} held-out seeds ({}–{}), R = {} of {} waypoints{}\n\n| method | success | 95% CI | progress | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|\n",
+        "task `{}`, {} held-out seeds ({}–{}), R = {} of {} waypoints{}\n\n| method | success | 95% CI | progress | policy stop vs w_R mm (median) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|\n",
         r.task,
         r.seeds.len(),
         r.seeds.first().copied().unwrap_or(0),
@@ -992,7 +1084,7 @@ pub fn evaluation_markdown(r: &EvaluationReport) -> String {
     );
     for m in &r.methods {
         s.push_str(&format!(
-            "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {:.1} | {:.2} | {:.1} |\n",
+            "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} |\n",
             m.method,
             m.successes,
             m.episodes,
@@ -1000,6 +1092,8 @@ pub fn evaluation_markdown(r: &EvaluationReport) -> String {
             m.wilson95.0 * 100.0,
             m.wilson95.1 * 100.0,
             m.mean_progress,
+            m.median_stop_error_mm,
+            m.median_object_error_mm,
             m.mean_policy_steps,
             m.mean_wall_s,
             m.mean_loop_hz
