@@ -79,10 +79,30 @@ pub struct Demonstration {
 }
 
 impl Demonstration {
-    /// From recorded frames: subsampled evenly to at most `max_waypoints`, keeping the first
-    /// and last frame and every frame where the gripper changes.
+    /// From recorded frames: frames where the arm stands still (within 0.3 mm and 0.2° of the
+    /// last frame kept, same gripper state) dropped, then subsampled evenly to at most
+    /// `max_waypoints`, keeping the first frame and every frame where the gripper changes.
+    ///
+    /// Why drop the still frames: a demonstrator that waits (for the gripper to close, say)
+    /// records identity actions in the middle of the task, and deployment reads a policy that
+    /// predicts the identity as "done" — it would stop where the demonstration paused.
     pub fn from_observations(task: &str, frames: Vec<Observation>, max_waypoints: usize) -> Self {
-        let n = frames.len();
+        let mut moving: Vec<usize> = vec![];
+        for i in 0..frames.len() {
+            let keep = match moving.last() {
+                None => true,
+                Some(&j) => {
+                    let e = pose_error(&frames[j].state.ee_pose, &frames[i].state.ee_pose);
+                    frames[i].state.gripper != frames[j].state.gripper
+                        || e.translation_m > 3e-4
+                        || e.rotation_rad > 0.2f64.to_radians()
+                }
+            };
+            if keep {
+                moving.push(i);
+            }
+        }
+        let n = moving.len();
         let mut keep: Vec<usize> = if n <= max_waypoints.max(2) {
             (0..n).collect()
         } else {
@@ -90,13 +110,14 @@ impl Demonstration {
             (0..m).map(|i| i * (n - 1) / (m - 1)).collect()
         };
         for i in 1..n {
-            if frames[i].state.gripper != frames[i - 1].state.gripper {
+            if frames[moving[i]].state.gripper != frames[moving[i - 1]].state.gripper {
                 keep.push(i);
                 keep.push(i - 1);
             }
         }
         keep.sort_unstable();
         keep.dedup();
+        let keep: Vec<usize> = keep.into_iter().map(|i| moving[i]).collect();
         let observations: Vec<Observation> = keep.into_iter().map(|i| frames[i].clone()).collect();
         Self {
             task: task.into(),
@@ -841,5 +862,55 @@ mod tests {
         let change = d.grippers.windows(2).position(|g| g[0] != g[1]).unwrap();
         assert!((d.waypoints[change + 1].translation.x - 0.151).abs() < 1e-9);
         assert!((d.waypoints[change].translation.x - 0.150).abs() < 1e-9);
+    }
+
+    #[test]
+    fn pauses_in_the_demonstration_do_not_become_waypoints() {
+        // Approach (10 frames), stand still while the gripper closes (8 frames, the command
+        // changing at the 3rd), lift (10 frames), then stand still at the end (5 frames).
+        let mut arm = FakeArm::new();
+        let mut frames = vec![];
+        let mut push = |arm: &mut FakeArm, z: f64, g: Gripper| {
+            arm.pose = pose(0.0, 0.0, z);
+            arm.gripper = g;
+            frames.push(arm.obs());
+        };
+        for i in 0..10 {
+            push(&mut arm, 0.3 - 0.005 * i as f64, Gripper::Open);
+        }
+        for i in 0..8 {
+            let g = if i >= 2 {
+                Gripper::Close
+            } else {
+                Gripper::Open
+            };
+            push(&mut arm, 0.255 + 1e-5 * i as f64, g);
+        }
+        for i in 1..=10 {
+            push(&mut arm, 0.255 + 0.005 * i as f64, Gripper::Close);
+        }
+        for _ in 0..5 {
+            push(&mut arm, 0.305, Gripper::Close);
+        }
+        let d = Demonstration::from_observations("t", frames, 100);
+        // 10 approach + the gripper change + 10 lift: no two consecutive waypoints share a pose
+        // and a gripper state, so no demo action in the middle is the identity.
+        assert_eq!(
+            d.len(),
+            21,
+            "{:?}",
+            d.waypoints
+                .iter()
+                .map(|w| w.translation.z)
+                .collect::<Vec<_>>()
+        );
+        for k in 0..d.len() - 1 {
+            let still = pose_error(&d.waypoints[k], &d.waypoints[k + 1]).translation_m < 3e-4;
+            assert!(!still || d.grippers[k] != d.grippers[k + 1], "waypoint {k}");
+        }
+        assert_eq!(
+            d.grippers.iter().filter(|g| **g == Gripper::Close).count(),
+            11
+        );
     }
 }

@@ -59,7 +59,8 @@ pub struct PolicyPhase {
 }
 
 /// Algorithm 8, first half: run the policy closed loop from a fresh recurrent state until it
-/// predicts the identity `identity_steps` times in a row (or `max_steps`, or the arm refuses).
+/// predicts the identity — no motion beyond the thresholds and the gripper as it is —
+/// `identity_steps` times in a row (or `max_steps`, or the arm refuses).
 pub async fn run_policy_until_identity<R: Robot, P: Policy>(
     robot: &mut R,
     policy: &mut P,
@@ -74,7 +75,10 @@ pub async fn run_policy_until_identity<R: Robot, P: Policy>(
     while steps < cfg.max_steps {
         let (a, g) = policy.act(&o).await.map_err(CollectError::Perception)?;
         steps += 1;
-        if is_identity(&a, cfg.identity_per_axis_m, cfg.identity_rotation_rad) {
+        // Identity means the whole action: no motion and no gripper change.
+        if is_identity(&a, cfg.identity_per_axis_m, cfg.identity_rotation_rad)
+            && g == o.state.gripper
+        {
             still += 1;
             if still >= cfg.identity_steps {
                 break;

@@ -81,6 +81,10 @@ fn small_defaults(models: &Path) -> JobConfig {
             .split(' ')
             .map(String::from)
             .collect(),
+        baseline_train_args: "--epochs 1 --steps-per-epoch 2 --batch-size 4"
+            .split(' ')
+            .map(String::from)
+            .collect(),
         ..Default::default()
     };
     cfg.collection.trajectories_per_waypoint = 1;
@@ -301,6 +305,36 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
     // Watching a finished job replays its history and ends.
     let again = watch_until(&mut c, &job.id, |_| false).await;
     assert_eq!(again.len(), events.len());
+
+    // θ calibration, small: one task, two checks in the demo's scene and two in a re-placed one.
+    let cal = start_job(
+        &mut c,
+        v1::JobKind::Calibrate,
+        serde_json::json!({"calibration": {"tasks": ["usb_insertion"], "checks": 2, "patch_cuts": [0.6]}}),
+    )
+    .await
+    .unwrap();
+    let events = watch_until(&mut c, &cal.id, |_| false).await;
+    let cal = get(&mut c, &cal.id).await;
+    assert_eq!(cal.state, v1::JobState::Succeeded as i32, "{}", cal.error);
+    assert_eq!(events.iter().filter(|e| e.kind == "check").count(), 4);
+    let r: serde_json::Value = serde_json::from_str(&cal.result_json).unwrap();
+    assert_eq!(
+        r["positives"].as_u64().unwrap() + r["negatives"].as_u64().unwrap(),
+        4
+    );
+    assert!(
+        r["positives"].as_u64().unwrap() >= 2,
+        "the re-placed scene is disturbed: {r}"
+    );
+    assert!(r["theta"].as_f64().unwrap() > 0.0);
+    assert!(
+        r["markdown"]
+            .as_str()
+            .unwrap()
+            .contains("paper: mean < 0.94")
+    );
+    assert!(data.join("calibration.json").is_file());
 
     // A train job on the same run now passes the precondition; cancel it while it trains.
     let train = start_job(

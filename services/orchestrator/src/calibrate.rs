@@ -6,9 +6,11 @@
 //! - the same scene, following the demonstration with an out-and-back motion (within the
 //!   collection range) before each checked waypoint — undisturbed unless the simulator says a
 //!   motion knocked something;
-//! - a re-placed scene (another seed: objects shifted up to ±3 cm / ±15°), checked at the
-//!   waypoints before the first grasp — disturbed when the simulator's object poses moved by
-//!   more than 5 mm or 3° against the reference scene.
+//! - a re-placed scene (another seed: objects shifted up to ±3 cm / ±15°), the same motions —
+//!   disturbed when the simulator's object poses moved by more than 5 mm or 3° against the
+//!   reference scene.
+//!
+//! Both passes check waypoints before the demonstration's first contact (grasp or wrist force).
 //!
 //! Labels come from `SimControl` only; this is evaluation tooling, never part of collection.
 
@@ -258,13 +260,19 @@ pub async fn calibrate(
                 .demonstrate(cfg.collection.record_hz, cfg.image_size)
                 .await?;
             let demo = Demonstration::from_observations(task, frames, cc.max_waypoints);
-            let n = demo.len();
-            let checked: Vec<usize> = (0..cc.checks.min(n))
-                .map(|j| 1 + j * (n - 2) / cc.checks.max(1))
+            // Checks happen before the demonstration first touches anything (a grasp, or a
+            // force on the wrist): out-and-back motions from there cannot jam, and in a
+            // re-placed scene the reference and the live view differ only by the placement.
+            let contact = (1..demo.len())
+                .find(|&k| {
+                    demo.grippers[k] != demo.grippers[0]
+                        || demo.observations[k].state.wrench.force_norm() > 1.0
+                })
+                .unwrap_or(demo.len());
+            let span = contact.saturating_sub(1).max(1);
+            let checked: Vec<usize> = (0..cc.checks.min(span))
+                .map(|j| 1 + j * (span - 1) / cc.checks.max(1))
                 .collect();
-            let pre_grasp = (1..n)
-                .find(|&k| demo.grippers[k] != demo.grippers[0])
-                .unwrap_or(n);
             for &k in &checked {
                 svc.perception
                     .set_reference(&format!("calib-{k}"), &demo.observations[k].wrist_rgb)
@@ -276,17 +284,9 @@ pub async fn calibrate(
                 svc.sim.reset(task, scene, None).await?;
                 let (dt, dr, which) =
                     object_shift(&reference_objects, &svc.sim.ground_truth().await?.objects);
-                let ks: Vec<usize> = if replaced {
-                    // Before the first grasp the demo has moved nothing, so the reset's
-                    // placement is what the reference saw.
-                    (0..cc.checks.min(pre_grasp.saturating_sub(1)).max(1))
-                        .map(|j| 1 + j * (pre_grasp.max(2) - 2) / cc.checks.max(1))
-                        .collect()
-                } else {
-                    checked.clone()
-                };
+                let ks = checked.clone();
                 let last = *ks.iter().max().unwrap_or(&0);
-                for k in 0..=last.min(n - 1) {
+                for k in 0..=last {
                     let w = demo.waypoints[k];
                     if ks.contains(&k) {
                         let out = sample_pose_within(&w, &cfg.collection.range, &mut rng);

@@ -61,9 +61,9 @@ enum Cmd {
         /// Z, augmentation trajectories per waypoint.
         #[arg(long)]
         trajectories: Option<usize>,
-        /// Training epochs of each policy.
-        #[arg(long, default_value_t = 30)]
-        epochs: u32,
+        /// Training budget of the MILES policy in epochs of 50 steps (default: the daemon's, 30).
+        #[arg(long)]
+        epochs: Option<u32>,
         /// Where the daemon keeps runs and jobs.
         #[arg(long, default_value = "out/miles-run")]
         data: PathBuf,
@@ -99,6 +99,7 @@ enum Cmd {
     Train {
         #[command(flatten)]
         job: JobArgs,
+        /// Epochs of 50 steps for the MILES policy (default: the daemon's, 30).
         #[arg(long)]
         epochs: Option<u32>,
     },
@@ -331,7 +332,7 @@ async fn run(
     job: JobArgs,
     episodes: u64,
     trajectories: Option<usize>,
-    epochs: u32,
+    epochs: Option<u32>,
     data: PathBuf,
     models: PathBuf,
     bin_dir: Option<PathBuf>,
@@ -396,8 +397,11 @@ async fn run(
     let mut c = client(&daemon.addr).await?;
     let mut extra = serde_json::json!({
         "evaluation": {"seeds": (10000..10000 + episodes).collect::<Vec<_>>()},
-        "train_args": ["--epochs", epochs.to_string()],
     });
+    if let Some(e) = epochs {
+        extra["train_args"] =
+            serde_json::json!(["--epochs", e.to_string(), "--steps-per-epoch", "50"]);
+    }
     if let Some(z) = trajectories {
         extra["collection"] = serde_json::json!({ "trajectories_per_waypoint": z });
     }
@@ -558,7 +562,9 @@ async fn main() -> Result<()> {
         Cmd::Train { job, epochs } => {
             let mut c = client(&cli.addr).await?;
             let extra = match epochs {
-                Some(e) => serde_json::json!({"train_args": ["--epochs", e.to_string()]}),
+                Some(e) => {
+                    serde_json::json!({"train_args": ["--epochs", e.to_string(), "--steps-per-epoch", "50"]})
+                }
                 None => serde_json::json!({}),
             };
             let j = start(&mut c, v1::JobKind::Train, &job, extra).await?;
