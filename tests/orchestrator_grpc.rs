@@ -306,22 +306,25 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
     let again = watch_until(&mut c, &job.id, |_| false).await;
     assert_eq!(again.len(), events.len());
 
-    // θ calibration, small: one task, two checks in the demo's scene and two in a re-placed one.
+    // θ calibration, small: one task, collection over a 4-waypoint demonstration in its own
+    // scene, two checks in a re-placed one.
     let cal = start_job(
         &mut c,
         v1::JobKind::Calibrate,
-        serde_json::json!({"calibration": {"tasks": ["usb_insertion"], "checks": 2, "patch_cuts": [0.6]}}),
+        serde_json::json!({"calibration": {"tasks": ["usb_insertion"], "checks": 2,
+            "max_waypoints": 4, "patch_cuts": [0.6]}}),
     )
     .await
     .unwrap();
     let events = watch_until(&mut c, &cal.id, |_| false).await;
     let cal = get(&mut c, &cal.id).await;
     assert_eq!(cal.state, v1::JobState::Succeeded as i32, "{}", cal.error);
-    assert_eq!(events.iter().filter(|e| e.kind == "check").count(), 4);
+    let checks = events.iter().filter(|e| e.kind == "check").count() as u64;
+    assert!(checks >= 3, "{checks} checks");
     let r: serde_json::Value = serde_json::from_str(&cal.result_json).unwrap();
     assert_eq!(
         r["positives"].as_u64().unwrap() + r["negatives"].as_u64().unwrap(),
-        4
+        checks
     );
     assert!(
         r["positives"].as_u64().unwrap() >= 2,

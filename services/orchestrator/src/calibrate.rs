@@ -3,22 +3,25 @@
 //! service, and the rule that separates disturbed from undisturbed best.
 //!
 //! Two passes per task and seed, each against references recorded along the demonstration:
-//! - the same scene, following the demonstration with an out-and-back motion (within the
-//!   collection range) before each checked waypoint — undisturbed unless the simulator says a
-//!   motion knocked something;
-//! - a re-placed scene (another seed: objects shifted up to ±3 cm / ±15°), the same motions —
-//!   disturbed when the simulator's object poses moved by more than 5 mm or 3° against the
-//!   reference scene.
-//!
-//! Both passes check waypoints before the demonstration's first contact (grasp or wrist force).
+//! - the demo's scene, running MILES collection itself (Algorithms 1–5 with Z = 1 per waypoint
+//!   and a disturbance rule that never fires) through a perception wrapper that scores every
+//!   check and asks the simulator, right then, whether the scene is disturbed — so the checks
+//!   are exactly collection's, contact and grasps included;
+//! - a re-placed scene (another seed: objects shifted up to ±3 cm / ±15°), out-and-back motions
+//!   at waypoints before the demonstration's first contact (grasp or wrist force) — disturbed
+//!   when the simulator's object poses moved by more than 5 mm or 3° against the reference.
 //!
 //! Labels come from `SimControl` only; this is evaluation tooling, never part of collection.
 
 use std::collections::HashMap;
 
-use miles::collection::Demonstration;
-use miles::interfaces::{Perception, Robot};
+use miles::collection::{
+    AugmentationTrajectory, CollectError, CollectionEvent, CollectionSink, Demonstration,
+    collect_augmentations,
+};
+use miles::interfaces::{InterfaceError, Perception, Robot};
 use miles::se3::{pose_error, sample_pose_within};
+use miles::vision::PatchSimilarity;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -26,6 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::JobError;
 use crate::events::Reporter;
 use crate::stages::{JobConfig, Services};
+use miles::collection::CollectionConfig;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -33,7 +37,7 @@ pub struct CalibrationConfig {
     pub tasks: Vec<String>,
     /// Scenes per task (seeds from 20000: never a demo or evaluation seed).
     pub seeds_per_task: u64,
-    /// Checked waypoints per pass.
+    /// Checked waypoints in the re-placed scene.
     pub checks: usize,
     /// Cuts of the fraction rule: "disturbed when more than f of the patches are below c".
     pub patch_cuts: Vec<f64>,
@@ -197,6 +201,83 @@ pub fn analyse(samples: Vec<Sample>, cuts: &[f64]) -> CalibrationReport {
     }
 }
 
+/// The perception service for collection, recording every check with the simulator's verdict.
+struct Recorder<'a> {
+    svc: Services,
+    cuts: &'a [f64],
+    task: String,
+    seed: u64,
+    samples: Vec<Sample>,
+    rep: &'a Reporter,
+    total: usize,
+}
+
+impl Perception for Recorder<'_> {
+    async fn set_reference(
+        &mut self,
+        id: &str,
+        image: &miles::robot::Image,
+    ) -> Result<(), InterfaceError> {
+        self.svc.perception.set_reference(id, image).await
+    }
+
+    async fn similarity(
+        &mut self,
+        id: &str,
+        live: &miles::robot::Image,
+    ) -> Result<PatchSimilarity, InterfaceError> {
+        let (mean, fractions) = score(&self.svc, id, live, self.cuts)
+            .await
+            .map_err(|e| InterfaceError::Other(e.to_string()))?;
+        let gt = self.svc.sim.ground_truth().await?;
+        let waypoint = id
+            .rsplit('-')
+            .next()
+            .and_then(|k| k.parse().ok())
+            .unwrap_or(0);
+        let s = Sample {
+            task: self.task.clone(),
+            seed: self.seed,
+            waypoint,
+            replaced: false,
+            disturbed: gt.disturbed,
+            why: gt.disturbance,
+            mean_similarity: mean,
+            fractions,
+        };
+        self.rep.emit(
+            "check",
+            format!(
+                "{} scene {} waypoint {waypoint} (collection): similarity {mean:.3}, {}",
+                s.task,
+                s.seed,
+                if s.disturbed { "disturbed" } else { "intact" }
+            ),
+            (self.samples.len() + 1, self.total),
+            serde_json::to_value(&s).unwrap_or_default(),
+        );
+        self.samples.push(s);
+        Ok(PatchSimilarity {
+            mean,
+            min: mean,
+            p05: mean,
+            fraction_below: 0.0,
+            threshold: -1.0,
+            patches: 0,
+        })
+    }
+}
+
+/// Collection's events are not what calibration reports; kept trajectories are dropped.
+struct Discard;
+
+impl CollectionSink for Discard {
+    fn event(&mut self, _: CollectionEvent) {}
+    fn keep(&mut self, _: AugmentationTrajectory) -> Result<(), CollectError> {
+        Ok(())
+    }
+}
+
 async fn score(
     svc: &Services,
     reference: &str,
@@ -249,7 +330,7 @@ pub async fn calibrate(
 ) -> Result<CalibrationReport, JobError> {
     let cc = &cfg.calibration;
     let mut samples = vec![];
-    let total = cc.tasks.len() * cc.seeds_per_task as usize * cc.checks * 2;
+    let total = cc.tasks.len() * cc.seeds_per_task as usize * (cc.max_waypoints + cc.checks);
     for task in &cc.tasks {
         for i in 0..cc.seeds_per_task {
             let seed = 20000 + i;
@@ -260,9 +341,45 @@ pub async fn calibrate(
                 .demonstrate(cfg.collection.record_hz, cfg.image_size)
                 .await?;
             let demo = Demonstration::from_observations(task, frames, cc.max_waypoints);
-            // Checks happen before the demonstration first touches anything (a grasp, or a
-            // force on the wrist): out-and-back motions from there cannot jam, and in a
-            // re-placed scene the reference and the live view differ only by the placement.
+
+            // 1. Collection itself in the demo's scene, every check recorded with its label.
+            svc.sim.reset(task, seed, None).await?;
+            let mut recorder = Recorder {
+                svc: svc.clone(),
+                cuts: &cc.patch_cuts,
+                task: task.clone(),
+                seed,
+                samples: std::mem::take(&mut samples),
+                rep,
+                total,
+            };
+            let ccfg = CollectionConfig {
+                trajectories_per_waypoint: 1,
+                theta: -1.0,
+                ..cfg.collection.clone()
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            match collect_augmentations(
+                &mut svc.robot,
+                &mut recorder,
+                &demo,
+                &ccfg,
+                0,
+                &mut rng,
+                &mut Discard,
+            )
+            .await
+            {
+                Ok(_) => {}
+                Err(CollectError::Robot(InterfaceError::Unavailable(m))) => {
+                    return Err(JobError::Unavailable(m));
+                }
+                // The arm could not get back onto the demo: the checks so far still count.
+                Err(e) => rep.log(format!("{task} scene {seed}: collection ended early: {e}")),
+            }
+            samples = recorder.samples;
+
+            // 2. A re-placed scene, before the demonstration's first contact.
             let contact = (1..demo.len())
                 .find(|&k| {
                     demo.grippers[k] != demo.grippers[0]
@@ -278,67 +395,63 @@ pub async fn calibrate(
                     .set_reference(&format!("calib-{k}"), &demo.observations[k].wrist_rgb)
                     .await?;
             }
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            for replaced in [false, true] {
-                let scene = if replaced { seed + 500_000 } else { seed };
-                svc.sim.reset(task, scene, None).await?;
-                let (dt, dr, which) =
-                    object_shift(&reference_objects, &svc.sim.ground_truth().await?.objects);
-                let ks = checked.clone();
-                let last = *ks.iter().max().unwrap_or(&0);
-                for k in 0..=last {
-                    let w = demo.waypoints[k];
-                    if ks.contains(&k) {
-                        let out = sample_pose_within(&w, &cfg.collection.range, &mut rng);
-                        svc.robot
-                            .move_to(out, demo.grippers[k], cfg.collection.move_speed)
-                            .await?;
-                    }
+            let scene = seed + 500_000;
+            svc.sim.reset(task, scene, None).await?;
+            let (dt, dr, which) =
+                object_shift(&reference_objects, &svc.sim.ground_truth().await?.objects);
+            let last = *checked.iter().max().unwrap_or(&0);
+            for k in 0..=last {
+                let w = demo.waypoints[k];
+                if checked.contains(&k) {
+                    let out = sample_pose_within(&w, &cfg.collection.range, &mut rng);
                     svc.robot
-                        .move_to(w, demo.grippers[k], cfg.collection.move_speed)
+                        .move_to(out, demo.grippers[k], cfg.collection.move_speed)
                         .await?;
-                    if !ks.contains(&k) {
-                        continue;
-                    }
-                    let o = svc.robot.observe().await?;
-                    let gt = svc.sim.ground_truth().await?;
-                    let (disturbed, why) = if replaced && (dt > 0.005 || dr > 3f64.to_radians()) {
-                        (
-                            true,
-                            format!(
-                                "re-placed scene: {which} moved {:.1} mm / {:.1}°",
-                                dt * 1e3,
-                                dr.to_degrees()
-                            ),
-                        )
-                    } else if gt.disturbed {
-                        (true, gt.disturbance.clone())
-                    } else {
-                        (false, String::new())
-                    };
-                    let (mean, fractions) =
-                        score(svc, &format!("calib-{k}"), &o.wrist_rgb, &cc.patch_cuts).await?;
-                    let s = Sample {
-                        task: task.clone(),
-                        seed: scene,
-                        waypoint: k,
-                        replaced,
-                        disturbed,
-                        why,
-                        mean_similarity: mean,
-                        fractions,
-                    };
-                    rep.emit(
-                        "check",
-                        format!(
-                            "{task} scene {scene} waypoint {k}: similarity {mean:.3}, {}",
-                            if disturbed { "disturbed" } else { "intact" }
-                        ),
-                        (samples.len() + 1, total),
-                        serde_json::to_value(&s)?,
-                    );
-                    samples.push(s);
                 }
+                svc.robot
+                    .move_to(w, demo.grippers[k], cfg.collection.move_speed)
+                    .await?;
+                if !checked.contains(&k) {
+                    continue;
+                }
+                let o = svc.robot.observe().await?;
+                let gt = svc.sim.ground_truth().await?;
+                let (disturbed, why) = if dt > 0.005 || dr > 3f64.to_radians() {
+                    (
+                        true,
+                        format!(
+                            "re-placed scene: {which} moved {:.1} mm / {:.1}°",
+                            dt * 1e3,
+                            dr.to_degrees()
+                        ),
+                    )
+                } else if gt.disturbed {
+                    (true, gt.disturbance.clone())
+                } else {
+                    (false, String::new())
+                };
+                let (mean, fractions) =
+                    score(svc, &format!("calib-{k}"), &o.wrist_rgb, &cc.patch_cuts).await?;
+                let s = Sample {
+                    task: task.clone(),
+                    seed: scene,
+                    waypoint: k,
+                    replaced: true,
+                    disturbed,
+                    why,
+                    mean_similarity: mean,
+                    fractions,
+                };
+                rep.emit(
+                    "check",
+                    format!(
+                        "{task} scene {scene} waypoint {k} (re-placed): similarity {mean:.3}, {}",
+                        if disturbed { "disturbed" } else { "intact" }
+                    ),
+                    (samples.len() + 1, total),
+                    serde_json::to_value(&s)?,
+                );
+                samples.push(s);
             }
         }
     }
