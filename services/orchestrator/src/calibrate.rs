@@ -69,6 +69,11 @@ pub struct Sample {
     pub waypoint: usize,
     /// The re-placed-scene pass.
     pub replaced: bool,
+    /// At or after the demonstration's first contact: objects are meant to move by then, and
+    /// the simulator's flag only covers the fragile bottle, so the label is not trusted and
+    /// the check is reported apart from the confusion matrices.
+    #[serde(default)]
+    pub post_contact: bool,
     /// The label: the scene differs from the reference (ground truth).
     pub disturbed: bool,
     pub why: String,
@@ -131,6 +136,17 @@ pub struct CalibrationReport {
     /// The best fraction rule over the configured cuts.
     pub fraction_rule: Option<Rule>,
     pub best: String,
+    /// Checks after the first contact (not in the matrices): how many, and how many each rule
+    /// would flag — alarms the simulator's labels cannot confirm or refute.
+    pub post_contact_checks: usize,
+    pub post_contact_flagged: PostContactFlags,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PostContactFlags {
+    pub paper_rule: usize,
+    pub mean_rule: usize,
+    pub fraction_rule: usize,
 }
 
 /// The best threshold for "score below t is disturbed" (or above, with `above`): midpoints
@@ -161,7 +177,9 @@ fn best_threshold(
 }
 
 /// Scores the samples: the paper's rule, the best mean θ, the best fraction rule.
-pub fn analyse(samples: Vec<Sample>, cuts: &[f64]) -> CalibrationReport {
+pub fn analyse(all: Vec<Sample>, cuts: &[f64]) -> CalibrationReport {
+    let (later, samples): (Vec<Sample>, Vec<Sample>) =
+        all.iter().cloned().partition(|s| s.post_contact);
     let positives = samples.iter().filter(|s| s.disturbed).count();
     let rule = |rule: &str, cut, threshold, confusion: Confusion| Rule {
         rule: rule.into(),
@@ -190,6 +208,15 @@ pub fn analyse(samples: Vec<Sample>, cuts: &[f64]) -> CalibrationReport {
         ),
         _ => format!("mean similarity < {:.3}", mean_rule.threshold),
     };
+    let flagged = |f: &dyn Fn(&Sample) -> bool| later.iter().filter(|s| f(s)).count();
+    let post_contact_flagged = PostContactFlags {
+        paper_rule: flagged(&|s| s.mean_similarity < 0.94),
+        mean_rule: flagged(&|s| s.mean_similarity < mean_rule.threshold),
+        fraction_rule: fraction_rule.as_ref().map_or(0, |f| {
+            let i = cuts.iter().position(|c| Some(*c) == f.cut).unwrap_or(0);
+            flagged(&|s| s.fractions.get(i).is_some_and(|x| x.1 > f.threshold))
+        }),
+    };
     CalibrationReport {
         positives,
         negatives: samples.len() - positives,
@@ -197,13 +224,20 @@ pub fn analyse(samples: Vec<Sample>, cuts: &[f64]) -> CalibrationReport {
         mean_rule,
         fraction_rule,
         best,
-        samples,
+        post_contact_checks: later.len(),
+        post_contact_flagged,
+        samples: all,
     }
 }
 
 /// The perception service for collection, recording every check with the simulator's verdict.
 struct Recorder<'a> {
     svc: Services,
+    /// Object poses after the reset, and the demonstration's first contact waypoint.
+    reference_objects: Vec<(String, miles::se3::Pose)>,
+    /// The hand's pose when `reference_objects` were taken.
+    reference_ee: miles::se3::Pose,
+    contact: usize,
     cuts: &'a [f64],
     task: String,
     seed: u64,
@@ -235,13 +269,44 @@ impl Perception for Recorder<'_> {
             .next()
             .and_then(|k| k.parse().ok())
             .unwrap_or(0);
+        let post_contact = waypoint >= self.contact;
+        // An object that kept its pose relative to the hand is held (an insertion tool): it
+        // moves with the arm, which is no disturbance.
+        let ee = self.svc.robot.observe().await?.state.ee_pose;
+        let held: Vec<String> = self
+            .reference_objects
+            .iter()
+            .filter(|(name, p0)| {
+                gt.objects.iter().any(|(n, p)| {
+                    n == name && {
+                        let e =
+                            pose_error(&(self.reference_ee.inverse() * p0), &(ee.inverse() * p));
+                        e.translation_m < 0.002 && e.rotation_rad < 2f64.to_radians()
+                    }
+                })
+            })
+            .map(|(n, _)| n.clone())
+            .collect();
+        let (dt, dr, which) = object_shift(&self.reference_objects, &gt.objects, &held);
+        let (disturbed, why) = if gt.disturbed {
+            (true, gt.disturbance)
+        } else if !post_contact && (dt > 0.005 || dr > 3f64.to_radians()) {
+            // Before contact nothing may move; something did (pushed by a motion).
+            (
+                true,
+                format!("{which} moved {:.1} mm / {:.1}°", dt * 1e3, dr.to_degrees()),
+            )
+        } else {
+            (false, String::new())
+        };
         let s = Sample {
             task: self.task.clone(),
             seed: self.seed,
             waypoint,
             replaced: false,
-            disturbed: gt.disturbed,
-            why: gt.disturbance,
+            post_contact,
+            disturbed,
+            why,
             mean_similarity: mean,
             fractions,
         };
@@ -251,7 +316,11 @@ impl Perception for Recorder<'_> {
                 "{} scene {} waypoint {waypoint} (collection): similarity {mean:.3}, {}",
                 s.task,
                 s.seed,
-                if s.disturbed { "disturbed" } else { "intact" }
+                match (s.disturbed, s.post_contact) {
+                    (true, _) => "disturbed",
+                    (false, false) => "intact",
+                    (false, true) => "intact by the bottle flag (after contact)",
+                }
             ),
             (self.samples.len() + 1, self.total),
             serde_json::to_value(&s).unwrap_or_default(),
@@ -301,13 +370,19 @@ async fn score(
     Ok((mean, fractions))
 }
 
+/// The largest move of any object from `a` to `b` (metres, radians, which), leaving out the
+/// objects named in `skip`.
 fn object_shift(
     a: &[(String, miles::se3::Pose)],
     b: &[(String, miles::se3::Pose)],
+    skip: &[String],
 ) -> (f64, f64, String) {
     let b: HashMap<&str, &miles::se3::Pose> = b.iter().map(|(n, p)| (n.as_str(), p)).collect();
     let mut worst = (0.0, 0.0, String::new());
     for (name, pa) in a {
+        if skip.contains(name) {
+            continue;
+        }
         if let Some(pb) = b.get(name.as_str()) {
             let e = pose_error(pa, pb);
             if e.translation_m > worst.0 || e.rotation_rad > worst.1 {
@@ -342,10 +417,21 @@ pub async fn calibrate(
                 .await?;
             let demo = Demonstration::from_observations(task, frames, cc.max_waypoints);
 
+            let contact = (1..demo.len())
+                .find(|&k| {
+                    demo.grippers[k] != demo.grippers[0]
+                        || demo.observations[k].state.wrench.force_norm() > 1.0
+                })
+                .unwrap_or(demo.len());
+
             // 1. Collection itself in the demo's scene, every check recorded with its label.
             svc.sim.reset(task, seed, None).await?;
+            let reference_ee = svc.robot.observe().await?.state.ee_pose;
             let mut recorder = Recorder {
                 svc: svc.clone(),
+                reference_objects: reference_objects.clone(),
+                reference_ee,
+                contact,
                 cuts: &cc.patch_cuts,
                 task: task.clone(),
                 seed,
@@ -380,12 +466,6 @@ pub async fn calibrate(
             samples = recorder.samples;
 
             // 2. A re-placed scene, before the demonstration's first contact.
-            let contact = (1..demo.len())
-                .find(|&k| {
-                    demo.grippers[k] != demo.grippers[0]
-                        || demo.observations[k].state.wrench.force_norm() > 1.0
-                })
-                .unwrap_or(demo.len());
             let span = contact.saturating_sub(1).max(1);
             let checked: Vec<usize> = (0..cc.checks.min(span))
                 .map(|j| 1 + j * (span - 1) / cc.checks.max(1))
@@ -397,8 +477,11 @@ pub async fn calibrate(
             }
             let scene = seed + 500_000;
             svc.sim.reset(task, scene, None).await?;
-            let (dt, dr, which) =
-                object_shift(&reference_objects, &svc.sim.ground_truth().await?.objects);
+            let (dt, dr, which) = object_shift(
+                &reference_objects,
+                &svc.sim.ground_truth().await?.objects,
+                &[],
+            );
             let last = *checked.iter().max().unwrap_or(&0);
             for k in 0..=last {
                 let w = demo.waypoints[k];
@@ -437,6 +520,7 @@ pub async fn calibrate(
                     seed: scene,
                     waypoint: k,
                     replaced: true,
+                    post_contact: false,
                     disturbed,
                     why,
                     mean_similarity: mean,
@@ -476,8 +560,8 @@ pub async fn calibrate(
 /// The report as markdown: confusion matrices of the paper's rule and the calibrated ones.
 pub fn markdown(r: &CalibrationReport) -> String {
     let mut s = format!(
-        "{} checks: {} disturbed, {} intact. Best rule: **{}**\n\n| rule | TP | FP (false alarm) | TN | FN (missed) | balanced accuracy |\n|---|---|---|---|---|---|\n",
-        r.samples.len(),
+        "{} checks with trusted labels: {} disturbed, {} intact. Best rule: **{}**\n\n| rule | TP | FP (false alarm) | TN | FN (missed) | balanced accuracy |\n|---|---|---|---|---|---|\n",
+        r.positives + r.negatives,
         r.positives,
         r.negatives,
         r.best
@@ -501,6 +585,11 @@ pub fn markdown(r: &CalibrationReport) -> String {
             f,
         );
     }
+    let p = r.post_contact_flagged;
+    s.push_str(&format!(
+        "\n{} checks after the demonstration's first contact (labels not trusted, not above): flagged by the paper's rule {}, the mean rule {}, the fraction rule {}.\n",
+        r.post_contact_checks, p.paper_rule, p.mean_rule, p.fraction_rule
+    ));
     s
 }
 
@@ -514,6 +603,7 @@ mod tests {
             seed: 0,
             waypoint: 0,
             replaced: disturbed,
+            post_contact: false,
             disturbed,
             why: String::new(),
             mean_similarity: mean,
@@ -531,7 +621,15 @@ mod tests {
         for m in [0.80, 0.85, 0.90] {
             s.push(sample(true, m, 0.2));
         }
+        // After contact, a low similarity the bottle flag calls intact stays out of the matrices.
+        let mut held = sample(false, 0.5, 0.5);
+        held.post_contact = true;
+        s.push(held);
         let r = analyse(s, &[0.6]);
+        assert_eq!(r.post_contact_checks, 1);
+        assert_eq!(r.post_contact_flagged.paper_rule, 1);
+        assert_eq!(r.positives + r.negatives, 7);
+        assert_eq!(r.samples.len(), 8);
         assert_eq!(r.paper_rule.confusion.fp, 1);
         assert!(r.mean_rule.threshold > 0.90 && r.mean_rule.threshold < 0.93);
         assert_eq!(

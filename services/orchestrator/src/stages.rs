@@ -232,6 +232,15 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>, J
     }
 }
 
+/// Simulator-only object poses (name, pose) of the demonstration's scene, for the judge.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DemoGroundTruth {
+    /// After the reset, before the demonstration.
+    pub start: Vec<(String, miles::se3::Pose)>,
+    /// When the demonstration ended.
+    pub end: Vec<(String, miles::se3::Pose)>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DemoSummary {
     pub frames: usize,
@@ -252,14 +261,15 @@ pub async fn record_demo(
         cfg.task, cfg.demo_seed
     ));
     svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+    let start = svc.sim.ground_truth().await?.objects;
     let frames = svc
         .sim
         .demonstrate(cfg.collection.record_hz, cfg.image_size)
         .await?;
-    // The judge's record of the solved scene (never read by the learner): evaluation compares
-    // where the task object ends up relative to the fixture with this.
-    let gt = svc.sim.ground_truth().await?;
-    write_json(&run.demo_ground_truth(), &gt.objects)?;
+    // The judge's record of the scene before and after (never read by the learner):
+    // evaluation compares where the policy stopped and where the task object ended with it.
+    let end = svc.sim.ground_truth().await?.objects;
+    write_json(&run.demo_ground_truth(), &DemoGroundTruth { start, end })?;
     let fps = cfg.collection.record_hz as f32;
     let episode = episode_from_observations(&frames, EpisodeKind::Demo, &cfg.task, None, fps, &[])
         .map_err(JobError::Failed)?;
@@ -856,8 +866,9 @@ struct EpisodeResult {
     stop_error: Option<(f64, f64)>,
 }
 
-/// Where the policy stopped relative to the fixture (objects[0]) against where w_R was
-/// relative to it in the demonstration, mm and degrees: how precisely it reached the demo.
+/// Where the policy stopped relative to objects[0] as the episode's reset placed it, against
+/// w_R relative to objects[0] as the demonstration's reset placed it, mm and degrees: how
+/// precisely the policy reached the demonstration.
 fn stop_error_vs_demo(
     demo_objects: &[(String, miles::se3::Pose)],
     objects: &[(String, miles::se3::Pose)],
@@ -886,13 +897,14 @@ async fn episode(
     cfg: &JobConfig,
     svc: &mut Services,
     demo: &Demonstration,
-    demo_objects: &[(String, miles::se3::Pose)],
+    demo_objects: &DemoGroundTruth,
     method: Method<'_>,
     seed: u64,
 ) -> Result<EpisodeResult, JobError> {
     svc.sim
         .reset(&cfg.task, seed, cfg.evaluation.variation.to_pb())
         .await?;
+    let start_objects = svc.sim.ground_truth().await?.objects;
     let robot = &mut svc.robot;
     let start = robot.observe().await?.state.ee_pose;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
@@ -917,8 +929,12 @@ async fn episode(
                 .map_err(JobError::from)?;
             (steps, loop_hz) = (phase.steps, phase.loop_hz);
             let here = robot.observe().await?.state.ee_pose;
-            let objects = svc.sim.ground_truth().await?.objects;
-            stop_error = stop_error_vs_demo(demo_objects, &objects, &demo.waypoints[r], &here);
+            stop_error = stop_error_vs_demo(
+                &demo_objects.start,
+                &start_objects,
+                &demo.waypoints[r],
+                &here,
+            );
             if phase.aborted.is_none() && r + 1 < demo.len() {
                 replay_demo_actions(&mut svc.robot, demo, r, here, cfg.deploy.replay_speed)
                     .await
@@ -940,7 +956,7 @@ async fn episode(
         wall_s,
         loop_hz,
         progress: gt.progress,
-        object_error: object_error(demo_objects, &gt.objects),
+        object_error: object_error(&demo_objects.end, &gt.objects),
         stop_error,
     })
 }
@@ -965,8 +981,7 @@ pub async fn evaluate(
         }
         None => demo.len() - 1,
     };
-    let demo_objects: Vec<(String, miles::se3::Pose)> =
-        read_json(&run.demo_ground_truth())?.unwrap_or_default();
+    let demo_objects: DemoGroundTruth = read_json(&run.demo_ground_truth())?.unwrap_or_default();
     let (miles_name, bc_name) = (cfg.miles_policy(), cfg.bc_policy());
     let mut methods = vec![];
     for m in &cfg.evaluation.methods {
@@ -1138,8 +1153,10 @@ pub fn collection_markdown(c: &CollectionSummary) -> String {
             ""
         },
         match (c.outcome.disturbed, c.ground_truth_disturbed) {
-            (true, Some(false)) => " — a false alarm: the simulator says the scene was intact",
-            (false, Some(true)) => " — missed: the simulator says the scene was disturbed",
+            (true, Some(false)) => {
+                " — the simulator's bottle flag says intact (it does not cover the task's own objects)"
+            }
+            (false, Some(true)) => " — missed: the simulator says the bottle was disturbed",
             _ => "",
         },
         c.wall_s,
