@@ -8,6 +8,8 @@ log="$(mktemp)"
 trap 'rm -f "$log"' EXIT
 bash scripts/fetch-models.sh   # ONNX Runtime + the DINO model, for the perception tests
 "$(bash scripts/python-env.sh)" scripts/make_test_policy.py   # a small ONNX policy in the registry
+# Every binary first: the end-to-end tests run miles-trainer, the live checks below the services.
+cargo build --workspace --locked --bins
 cargo test --workspace --locked 2>&1 | tee "$log"
 rust_passed=$(awk '/^test result: ok\./ { s += $4 } END { print s + 0 }' "$log")
 
