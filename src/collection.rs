@@ -503,31 +503,12 @@ pub fn fuse_augmentations_with_demo<'a>(
 
 #[cfg(test)]
 mod tests {
-    use std::future::Future;
-    use std::pin::pin;
-    use std::task::{Context, Poll, Waker};
-
-    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
     use rand::SeedableRng;
 
     use super::*;
     use crate::interfaces::MoveResult;
     use crate::robot::{ImageEncoding, RobotState, Wrench};
-
-    /// The in-memory robot and perception are always ready, so polling once completes them.
-    fn block_on<F: Future>(f: F) -> F::Output {
-        let mut f = pin!(f);
-        let mut cx = Context::from_waker(Waker::noop());
-        loop {
-            if let Poll::Ready(v) = f.as_mut().poll(&mut cx) {
-                return v;
-            }
-        }
-    }
-
-    fn pose(x: f64, y: f64, z: f64) -> Pose {
-        Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
-    }
+    use crate::testing::{block_on, pose};
 
     /// A kinematic arm: reaches any target exactly, except `jam` (a waypoint it stops 3 mm short
     /// of unless it arrives from the previous demo waypoint), and trips the force limit when

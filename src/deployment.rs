@@ -181,30 +181,13 @@ pub async fn replay_demo_actions<R: Robot>(
 
 #[cfg(test)]
 mod tests {
-    use std::future::Future;
-    use std::pin::pin;
-    use std::task::{Context, Poll, Waker};
-
-    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+    use nalgebra::Vector3;
 
     use super::*;
     use crate::interfaces::MoveResult;
     use crate::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
     use crate::se3::{Pose, pose_error};
-
-    fn block_on<F: Future>(f: F) -> F::Output {
-        let mut f = pin!(f);
-        let mut cx = Context::from_waker(Waker::noop());
-        loop {
-            if let Poll::Ready(v) = f.as_mut().poll(&mut cx) {
-                return v;
-            }
-        }
-    }
-
-    fn pose(x: f64, y: f64, z: f64) -> Pose {
-        Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
-    }
+    use crate::testing::{block_on, pose};
 
     /// A kinematic arm that goes exactly where it is told and logs its move targets.
     struct Arm {

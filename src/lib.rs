@@ -21,6 +21,8 @@ pub mod manifest;
 pub mod robot;
 pub mod se3;
 pub mod store;
+#[cfg(test)]
+pub(crate) mod testing;
 pub mod validate;
 pub mod vision;
 

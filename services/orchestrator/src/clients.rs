@@ -37,7 +37,8 @@ fn invalid(e: impl std::fmt::Display) -> InterfaceError {
     InterfaceError::Other(format!("bad reply: {e}"))
 }
 
-pub async fn connect(addr: &str) -> Result<Channel, tonic::transport::Error> {
+/// `host:port` or a full URI, as an endpoint with Nagle off.
+fn endpoint(addr: &str) -> tonic::transport::Endpoint {
     let uri = if addr.starts_with("http") {
         addr.to_string()
     } else {
@@ -46,21 +47,16 @@ pub async fn connect(addr: &str) -> Result<Channel, tonic::transport::Error> {
     Channel::from_shared(uri)
         .expect("valid address")
         .tcp_nodelay(true)
-        .connect()
-        .await
+}
+
+pub async fn connect(addr: &str) -> Result<Channel, tonic::transport::Error> {
+    endpoint(addr).connect().await
 }
 
 /// A channel that connects on first use and reconnects after the server comes back: what a
 /// daemon wants for services that may start after it or restart under it.
 pub fn connect_lazy(addr: &str) -> Channel {
-    let uri = if addr.starts_with("http") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    };
-    Channel::from_shared(uri)
-        .expect("valid address")
-        .tcp_nodelay(true)
+    endpoint(addr)
         .connect_timeout(std::time::Duration::from_secs(5))
         .connect_lazy()
 }
