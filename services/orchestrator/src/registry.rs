@@ -252,6 +252,17 @@ impl Registry {
             {
                 self.next = self.next.max(n + 1);
             }
+            let mut record = record;
+            if let Some(last) = history.last() {
+                record.events = record.events.max(last.seq);
+                record.message = last.event.message.clone();
+                if !last.event.stage.is_empty() {
+                    record.stage = last.event.stage.clone();
+                }
+                if let Some(e) = history.iter().rev().find(|e| e.event.total > 0) {
+                    (record.current, record.total) = (e.event.current, e.event.total);
+                }
+            }
             if !record.state.terminal() {
                 resume.push(record.id.clone());
             }
@@ -311,9 +322,13 @@ impl Registry {
         };
         entry.history.push(stored.clone());
         let _ = entry.live.send(stored.clone());
-        let record = entry.record.clone();
+        // Progress lives in events.jsonl (appended); job.json (fsynced) is rewritten only when
+        // the state changes — reopening takes the progress fields from the last event.
+        let record = (stored.event.kind == "state").then(|| entry.record.clone());
         self.append_event(id, &stored);
-        self.persist(&record);
+        if let Some(record) = record {
+            self.persist(&record);
+        }
     }
 
     fn state_event(&mut self, id: &str, state: JobState, message: String) {
