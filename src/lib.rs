@@ -9,6 +9,8 @@
 //! - [`validate`]: checks for numbers that arrive from clients (NaN, non-unit quaternions,
 //!   out-of-workspace poses), shared by every service so they all answer alike.
 //! - [`vision`]: ViT input preprocessing and the patch-similarity disturbance statistics.
+//! - [`collection`], [`deployment`]: MILES (Algorithms 1–8); [`self_replay`]: Self-Replay
+//!   (stage segmentation, Algorithms 1–3).
 //!
 //! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`.
 
@@ -20,6 +22,7 @@ pub mod interfaces;
 pub mod manifest;
 pub mod robot;
 pub mod se3;
+pub mod self_replay;
 pub mod store;
 #[cfg(test)]
 pub(crate) mod testing;

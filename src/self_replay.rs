@@ -1,0 +1,847 @@
+//! Self-Replay (Johns et al., "Coarse-to-Fine Imitation Learning"; seed
+//! `self-replay-supplementary.txt`, Algorithms 1–3), over the same [`Robot`] trait as MILES.
+//!
+//! A multi-stage demonstration is cut into stages; each stage has a *bottleneck* pose (where
+//! its object interaction starts) and the interaction itself (the demo's motion from there).
+//! The robot teaches itself to reach every bottleneck: from random poses around it, it flies
+//! back to the bottleneck with the optimal action known from proprioception, recording
+//! (observation, action, stage, reached) — no human in the loop. At test time networks trained
+//! on that data recognise the stage, reach its bottleneck closed loop until they say "reached",
+//! and the demo's interaction is replayed from there.
+//!
+//! - [`segment_demonstration`]: stages from gripper events (default) or explicit marks.
+//! - [`self_replay`] (Algorithm 1): one stage's reaching data.
+//! - [`collect_stages`] (Algorithm 2): every stage in turn, replaying each interaction to get
+//!   the scene into the next stage.
+//! - [`solve_task`] (Algorithm 3): the test-time loop over [`StageNetworks`].
+
+use std::future::Future;
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::action::action_from_pose;
+use crate::dataset::{Episode, EpisodeKind, Frame};
+use crate::interfaces::{InterfaceError, MotionOutcome, Robot};
+use crate::robot::{Gripper, ImageEncoding, Observation};
+use crate::se3::{Pose, SamplingRange, interpolate, pose_error, relative_pose, sample_pose_within};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct SelfReplayConfig {
+    /// Segmentation: a stage's bottleneck is the last demo pose at least this far (m) before
+    /// the pose of its gripper event; its interaction ends once the arm has moved this far
+    /// (`retreat_m`) after the event.
+    pub approach_m: f64,
+    pub retreat_m: f64,
+    /// Where Self-Replay samples its start states around each bottleneck (the stage's
+    /// workspace region).
+    pub region: SamplingRange,
+    /// K, random start states per stage and re-training iteration.
+    pub samples_per_stage: usize,
+    /// The return flight: the optimal action toward the bottleneck, clipped to these per step.
+    pub max_step_m: f64,
+    pub max_step_rad: f64,
+    /// "Bottleneck reached": within this distance and angle (the classifier's label).
+    pub reached_m: f64,
+    pub reached_rad: f64,
+    /// Control period (s) of the return flight and of the test-time loop.
+    pub control_period_s: f64,
+    /// A return flight that has not arrived after this many steps is cut.
+    pub max_return_steps: usize,
+    /// Speed (m/s) of the free moves: to the sampled state, and replayed interactions.
+    pub move_speed: f64,
+    /// Test time: this many consecutive "reached" predictions start the interaction.
+    pub reached_steps: usize,
+    /// Test time: "reached" when the classifier's probability is at least this.
+    pub reached_probability: f64,
+    /// Test time: give up after this many control steps in all.
+    pub max_steps: usize,
+    pub seed: u64,
+}
+
+impl Default for SelfReplayConfig {
+    fn default() -> Self {
+        Self {
+            approach_m: 0.05,
+            retreat_m: 0.05,
+            region: SamplingRange {
+                translation_m: 0.05,
+                rotation_rad: 10f64.to_radians(),
+            },
+            samples_per_stage: 30,
+            max_step_m: 0.01,
+            max_step_rad: 3f64.to_radians(),
+            reached_m: 0.003,
+            reached_rad: 1.5f64.to_radians(),
+            control_period_s: 0.1,
+            max_return_steps: 60,
+            move_speed: 0.06,
+            reached_steps: 2,
+            reached_probability: 0.5,
+            max_steps: 400,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, Error)]
+pub enum SelfReplayError {
+    #[error("robot: {0}")]
+    Robot(#[from] InterfaceError),
+    #[error("{0}")]
+    Invalid(String),
+    #[error("the dataset sink refused an episode: {0}")]
+    Sink(String),
+}
+
+/// One stage of a task: its bottleneck and the demo's interaction from there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Stage {
+    pub index: u32,
+    /// The demo frame the bottleneck was taken from, and the one where the interaction ends.
+    pub bottleneck_frame: usize,
+    pub end_frame: usize,
+    pub bottleneck: Pose,
+    /// The gripper state while reaching this bottleneck (e.g. closed when carrying an object).
+    pub gripper: Gripper,
+    /// The interaction's poses, bottleneck first, with still frames dropped (gripper changes
+    /// kept), and the gripper at each.
+    pub interaction: Vec<(Pose, Gripper)>,
+}
+
+impl Stage {
+    /// The interaction as relative actions between its consecutive poses (what is replayed).
+    pub fn interaction_actions(&self) -> Vec<(Pose, Gripper)> {
+        self.interaction
+            .windows(2)
+            .map(|w| (relative_pose(&w[0].0, &w[1].0), w[1].1))
+            .collect()
+    }
+}
+
+fn distance(a: &Observation, b: &Observation) -> f64 {
+    pose_error(&a.state.ee_pose, &b.state.ee_pose).translation_m
+}
+
+/// Cuts a demonstration into stages. With `marks` (the frame index where each stage's
+/// interaction starts, as a user or a scripted demonstrator knows it), the bottlenecks are
+/// those frames; without, each gripper event makes a stage whose bottleneck is the last frame
+/// `approach_m` away from the event. A stage's interaction ends `retreat_m` after its (first)
+/// gripper event, or where the next stage starts; the last one ends with the demo.
+pub fn segment_demonstration(
+    frames: &[Observation],
+    marks: Option<&[usize]>,
+    cfg: &SelfReplayConfig,
+) -> Result<Vec<Stage>, SelfReplayError> {
+    if frames.len() < 2 {
+        return Err(SelfReplayError::Invalid(
+            "a demonstration needs at least two frames".into(),
+        ));
+    }
+    let events: Vec<usize> = (1..frames.len())
+        .filter(|&i| frames[i].state.gripper != frames[i - 1].state.gripper)
+        .collect();
+    let retreat_end = |event: usize, limit: usize| {
+        (event + 1..limit)
+            .find(|&j| distance(&frames[j], &frames[event]) >= cfg.retreat_m - 1e-9)
+            .unwrap_or(limit.saturating_sub(1).max(event))
+    };
+    let mut spans: Vec<(usize, usize)> = vec![];
+    match marks {
+        Some(marks) => {
+            if marks.is_empty() {
+                return Err(SelfReplayError::Invalid("no stage marks".into()));
+            }
+            if marks.windows(2).any(|w| w[0] >= w[1]) || marks[marks.len() - 1] >= frames.len() {
+                return Err(SelfReplayError::Invalid(format!(
+                    "stage marks {marks:?} must increase and lie within the {} frames",
+                    frames.len()
+                )));
+            }
+            for (n, &b) in marks.iter().enumerate() {
+                let next = marks.get(n + 1).copied();
+                let end = match next {
+                    None => frames.len() - 1,
+                    Some(next) => match events.iter().find(|&&e| e >= b && e < next) {
+                        Some(&e) => retreat_end(e, next + 1).min(next),
+                        None => next,
+                    },
+                };
+                spans.push((b, end));
+            }
+        }
+        None => {
+            if events.is_empty() {
+                return Err(SelfReplayError::Invalid(
+                    "the demonstration has no gripper event to cut stages at; give stage marks"
+                        .into(),
+                ));
+            }
+            let mut floor = 0;
+            for (n, &e) in events.iter().enumerate() {
+                let b = (floor..e)
+                    .rev()
+                    .find(|&j| distance(&frames[j], &frames[e]) >= cfg.approach_m - 1e-9)
+                    .unwrap_or(floor);
+                let end = match events.get(n + 1) {
+                    None => frames.len() - 1,
+                    Some(&next) => retreat_end(e, next),
+                };
+                spans.push((b, end));
+                floor = end;
+            }
+        }
+    }
+    Ok(spans
+        .into_iter()
+        .enumerate()
+        .map(|(n, (b, end))| {
+            let mut interaction: Vec<(Pose, Gripper)> = vec![];
+            for o in &frames[b..=end] {
+                let (p, g) = (o.state.ee_pose, o.state.gripper);
+                let keep = match interaction.last() {
+                    None => true,
+                    Some(&(lp, lg)) => {
+                        let e = pose_error(&lp, &p);
+                        g != lg || e.translation_m > 3e-4 || e.rotation_rad > 0.2f64.to_radians()
+                    }
+                };
+                if keep {
+                    interaction.push((p, g));
+                }
+            }
+            Stage {
+                index: n as u32,
+                bottleneck_frame: b,
+                end_frame: end,
+                bottleneck: frames[b].state.ee_pose,
+                gripper: frames[b].state.gripper,
+                interaction,
+            }
+        })
+        .collect())
+}
+
+/// "Sample a state in the robot workspace": a pose in the stage's region around its bottleneck.
+pub fn sample_state<R: Rng + ?Sized>(stage: &Stage, cfg: &SelfReplayConfig, rng: &mut R) -> Pose {
+    sample_pose_within(&stage.bottleneck, &cfg.region, rng)
+}
+
+/// "Compute the optimal action as s_bottleneck − s_t": the relative transform to the
+/// bottleneck, clipped to one control step (the same fraction of translation and rotation, so
+/// the flight is straight).
+pub fn compute_optimal_action(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> Pose {
+    let full = relative_pose(current, bottleneck);
+    let t = full.translation.vector.norm();
+    let r = full.rotation.angle();
+    let scale = (cfg.max_step_m / t.max(1e-12))
+        .min(cfg.max_step_rad / r.max(1e-12))
+        .min(1.0);
+    interpolate(&Pose::identity(), &full, scale)
+}
+
+/// True when `current` is at the bottleneck (the "reached" label).
+pub fn bottleneck_reached(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> bool {
+    let e = pose_error(current, bottleneck);
+    e.translation_m <= cfg.reached_m && e.rotation_rad <= cfg.reached_rad
+}
+
+/// One labelled frame of Self-Replay data.
+fn frame(o: &Observation, action: &Pose, gripper: Gripper, stage: u32, reached: bool) -> Frame {
+    let p = &o.state.ee_pose;
+    let t = p.translation.vector;
+    let q = p.rotation.quaternion();
+    Frame {
+        rgb: o.wrist_rgb.data.clone(),
+        wrench: o.state.wrench.to_array().map(|v| v as f32),
+        ee_pose: [t.x, t.y, t.z, q.i, q.j, q.k, q.w].map(|v| v as f32),
+        action: action_from_pose(action, gripper).map(|v| v as f32),
+        stage,
+        reached,
+    }
+}
+
+/// What a Self-Replay collection tells whoever watches it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum SelfReplayEvent {
+    StageStarted {
+        stage: u32,
+        of: u32,
+    },
+    Trajectory {
+        stage: u32,
+        sample: usize,
+        frames: usize,
+        reached: bool,
+    },
+    /// The arm could not get to the sampled state (force limit, workspace): skipped.
+    SampleRefused {
+        stage: u32,
+        sample: usize,
+        outcome: MotionOutcome,
+    },
+    InteractionReplayed {
+        stage: u32,
+        actions: usize,
+    },
+}
+
+/// Where collected episodes go (the orchestrator writes them to a dataset as they come).
+pub trait SelfReplaySink: Send {
+    fn event(&mut self, event: SelfReplayEvent);
+    fn keep(&mut self, episode: Episode) -> Result<(), SelfReplayError>;
+}
+
+/// Outcome of one stage's collection.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageCollection {
+    pub trajectories: usize,
+    pub reached: usize,
+    pub refused: usize,
+    pub frames: usize,
+}
+
+/// Algorithm 1 (Self-Replay) for one stage: K times, move to a random state around the
+/// bottleneck, then fly back to it with the optimal action, recording (o_t, a_t) with the
+/// stage and "reached" labels. The arm ends at the bottleneck.
+pub async fn self_replay<R: Robot, G: Rng + Send>(
+    robot: &mut R,
+    stage: &Stage,
+    task: &str,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+    sink: &mut impl SelfReplaySink,
+) -> Result<StageCollection, SelfReplayError> {
+    let mut out = StageCollection::default();
+    for sample in 0..cfg.samples_per_stage {
+        let s_r = sample_state(stage, cfg, rng);
+        let moved = robot.move_to(s_r, stage.gripper, cfg.move_speed).await?;
+        if !matches!(
+            moved.outcome,
+            MotionOutcome::Settled | MotionOutcome::Stalled | MotionOutcome::Timeout
+        ) {
+            out.refused += 1;
+            sink.event(SelfReplayEvent::SampleRefused {
+                stage: stage.index,
+                sample,
+                outcome: moved.outcome,
+            });
+            robot
+                .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+                .await?;
+            continue;
+        }
+        let mut frames = vec![];
+        let mut o = robot.observe().await?;
+        let mut reached = false;
+        for _ in 0..cfg.max_return_steps {
+            let s_t = o.state.ee_pose;
+            reached = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
+            let a_t = if reached {
+                Pose::identity()
+            } else {
+                compute_optimal_action(&s_t, &stage.bottleneck, cfg)
+            };
+            frames.push(frame(&o, &a_t, stage.gripper, stage.index, reached));
+            if reached {
+                break;
+            }
+            let (r, next) = robot
+                .apply_action(a_t, stage.gripper, cfg.control_period_s)
+                .await?;
+            o = next;
+            if matches!(
+                r.outcome,
+                MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
+            ) {
+                break;
+            }
+        }
+        out.trajectories += 1;
+        out.reached += usize::from(reached);
+        out.frames += frames.len();
+        sink.event(SelfReplayEvent::Trajectory {
+            stage: stage.index,
+            sample,
+            frames: frames.len(),
+            reached,
+        });
+        let first = &o.wrist_rgb;
+        if first.encoding != ImageEncoding::Rgb8 {
+            return Err(SelfReplayError::Invalid(
+                "Self-Replay records RGB8 wrist images".into(),
+            ));
+        }
+        sink.keep(Episode {
+            index: 0,
+            kind: EpisodeKind::SelfReplay,
+            task: task.into(),
+            waypoint: Some(stage.index),
+            width: first.width,
+            height: first.height,
+            fps: (1.0 / cfg.control_period_s) as f32,
+            frames,
+        })?;
+        if !reached {
+            robot
+                .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+                .await?;
+        }
+    }
+    Ok(out)
+}
+
+/// "Replicate object interaction": the stage's demo actions, replayed open loop from `start`
+/// (where the demo went relative to its bottleneck, the arm goes relative to `start`).
+/// Returns how many actions ran and why it stopped early, if it did.
+pub async fn replay_interaction<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    start: Pose,
+    speed: f64,
+) -> Result<(usize, Option<MotionOutcome>), SelfReplayError> {
+    let mut target = start;
+    let mut done = 0;
+    for (a, g) in stage.interaction_actions() {
+        target *= a;
+        let r = robot.move_to(target, g, speed).await?;
+        done += 1;
+        if matches!(
+            r.outcome,
+            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
+        ) {
+            return Ok((done, Some(r.outcome)));
+        }
+    }
+    Ok((done, None))
+}
+
+/// Algorithm 2: for each stage, collect its data through Self-Replay, go to its bottleneck,
+/// replicate the interaction, proceed to the next stage. The scene must be as the
+/// demonstration found it (one environment reset) and stays untouched by anyone else.
+pub async fn collect_stages<R: Robot, G: Rng + Send>(
+    robot: &mut R,
+    stages: &[Stage],
+    task: &str,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+    sink: &mut impl SelfReplaySink,
+) -> Result<Vec<StageCollection>, SelfReplayError> {
+    let mut out = vec![];
+    for stage in stages {
+        sink.event(SelfReplayEvent::StageStarted {
+            stage: stage.index,
+            of: stages.len() as u32,
+        });
+        robot
+            .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+            .await?;
+        out.push(self_replay(robot, stage, task, cfg, rng, sink).await?);
+        robot
+            .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+            .await?;
+        let (actions, _) =
+            replay_interaction(robot, stage, stage.bottleneck, cfg.move_speed).await?;
+        sink.event(SelfReplayEvent::InteractionReplayed {
+            stage: stage.index,
+            actions,
+        });
+    }
+    Ok(out)
+}
+
+/// What the networks say about one observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageInference {
+    /// Probability of each stage (η, the stage-recognition network).
+    pub stage_probabilities: Vec<f64>,
+    /// The reaching action of the recognised stage's policy (π_n), relative, EE frame.
+    pub action: Pose,
+    /// Probability that the bottleneck has been reached (ρ_n).
+    pub reached: f64,
+}
+
+impl StageInference {
+    pub fn stage(&self) -> usize {
+        self.stage_probabilities
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .map_or(0, |(i, _)| i)
+    }
+}
+
+/// The trained networks (stage recognition, per-stage reaching policy and "reached").
+pub trait StageNetworks: Send {
+    fn infer(
+        &mut self,
+        observation: &Observation,
+    ) -> impl Future<Output = Result<StageInference, InterfaceError>> + Send;
+}
+
+/// How the test-time loop ended.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SolveOutcome {
+    pub steps: usize,
+    /// The stages whose interaction was replayed, in order.
+    pub replayed: Vec<u32>,
+    /// The last stage's interaction was replayed (the task is believed complete).
+    pub completed: bool,
+    pub aborted: Option<String>,
+    /// Where each replayed interaction started (for diagnostics against the true bottleneck).
+    pub interaction_starts: Vec<Pose>,
+    pub loop_hz: f64,
+}
+
+/// Algorithm 3: while the task is not complete, recognise the stage, reach its bottleneck
+/// with that stage's policy until the classifier says "reached" (`reached_steps` times in a
+/// row), then replicate the stage's interaction. The last stage's interaction completes it.
+pub async fn solve_task<R: Robot, N: StageNetworks>(
+    robot: &mut R,
+    networks: &mut N,
+    stages: &[Stage],
+    cfg: &SelfReplayConfig,
+) -> Result<SolveOutcome, SelfReplayError> {
+    let started = std::time::Instant::now();
+    let mut out = SolveOutcome::default();
+    let mut o = robot.observe().await?;
+    let mut in_a_row = 0;
+    let mut policy_steps = 0;
+    while out.steps < cfg.max_steps {
+        let inf = networks.infer(&o).await?;
+        out.steps += 1;
+        let n = inf.stage().min(stages.len().saturating_sub(1));
+        let stage = &stages[n];
+        if inf.reached >= cfg.reached_probability {
+            in_a_row += 1;
+        } else {
+            in_a_row = 0;
+        }
+        if in_a_row >= cfg.reached_steps {
+            in_a_row = 0;
+            let here = o.state.ee_pose;
+            out.interaction_starts.push(here);
+            let (_, stopped) = replay_interaction(robot, stage, here, cfg.move_speed).await?;
+            out.replayed.push(stage.index);
+            if let Some(why) = stopped {
+                out.aborted = Some(format!("stage {n} interaction: {why:?}"));
+                break;
+            }
+            if n + 1 == stages.len() {
+                out.completed = true;
+                break;
+            }
+            o = robot.observe().await?;
+            continue;
+        }
+        policy_steps += 1;
+        let (r, next) = match robot
+            .apply_action(inf.action, stage.gripper, cfg.control_period_s)
+            .await
+        {
+            Ok(r) => r,
+            Err(InterfaceError::Rejected(m)) => {
+                out.aborted = Some(format!("action refused: {m}"));
+                break;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        if matches!(
+            r.outcome,
+            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
+        ) {
+            out.aborted = Some(format!("{:?} while reaching stage {n}", r.outcome));
+            break;
+        }
+        o = next;
+    }
+    out.loop_hz = policy_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Vector3;
+    use rand::SeedableRng;
+
+    use super::*;
+    use crate::interfaces::MoveResult;
+    use crate::robot::{Image, RobotState, Wrench};
+    use crate::testing::{block_on, pose};
+
+    /// A kinematic arm that reaches every target exactly; its "camera" encodes the position.
+    struct Arm {
+        pose: Pose,
+        gripper: Gripper,
+        moves: Vec<Pose>,
+    }
+
+    impl Arm {
+        fn new() -> Self {
+            Self {
+                pose: pose(0.0, 0.0, 0.3),
+                gripper: Gripper::Open,
+                moves: vec![],
+            }
+        }
+        fn obs(&self) -> Observation {
+            obs_at(self.pose, self.gripper)
+        }
+        fn go(&mut self, target: Pose, gripper: Gripper) -> MoveResult {
+            self.pose = target;
+            self.gripper = gripper;
+            self.moves.push(target);
+            MoveResult {
+                outcome: MotionOutcome::Settled,
+                pose: target,
+                peak_force_n: 0.0,
+            }
+        }
+    }
+
+    fn obs_at(p: Pose, gripper: Gripper) -> Observation {
+        Observation {
+            state: RobotState {
+                ee_pose: p,
+                linear_velocity: Vector3::zeros(),
+                angular_velocity: Vector3::zeros(),
+                gripper_width: 0.0,
+                gripper,
+                wrench: Wrench::default(),
+                time_s: 0.0,
+                safety_stop: false,
+            },
+            wrist_rgb: Image {
+                width: 1,
+                height: 1,
+                encoding: ImageEncoding::Rgb8,
+                data: vec![0; 3],
+            },
+        }
+    }
+
+    impl Robot for Arm {
+        async fn observe(&mut self) -> Result<Observation, InterfaceError> {
+            Ok(self.obs())
+        }
+        async fn move_to(
+            &mut self,
+            target: Pose,
+            gripper: Gripper,
+            _speed: f64,
+        ) -> Result<MoveResult, InterfaceError> {
+            Ok(self.go(target, gripper))
+        }
+        async fn apply_action(
+            &mut self,
+            delta: Pose,
+            gripper: Gripper,
+            _duration_s: f64,
+        ) -> Result<(MoveResult, Observation), InterfaceError> {
+            let r = self.go(self.pose * delta, gripper);
+            Ok((r, self.obs()))
+        }
+    }
+
+    #[derive(Default)]
+    struct Sink {
+        episodes: Vec<Episode>,
+        events: Vec<SelfReplayEvent>,
+    }
+
+    impl SelfReplaySink for Sink {
+        fn event(&mut self, event: SelfReplayEvent) {
+            self.events.push(event);
+        }
+        fn keep(&mut self, episode: Episode) -> Result<(), SelfReplayError> {
+            self.episodes.push(episode);
+            Ok(())
+        }
+    }
+
+    /// A pick-and-place demo: approach the cube from 12 cm, close, lift, carry to the tray,
+    /// descend, open, lift. 1 cm per frame.
+    fn demo() -> Vec<Observation> {
+        let mut frames = vec![];
+        let mut push = |p: Pose, g: Gripper| frames.push(obs_at(p, g));
+        for i in 0..=10 {
+            push(pose(0.0, 0.0, 0.12 - 0.01 * i as f64), Gripper::Open);
+        }
+        push(pose(0.0, 0.0, 0.02), Gripper::Close); // frame 11: grasp
+        push(pose(0.0, 0.0, 0.02), Gripper::Close); // a pause
+        for i in 1..=8 {
+            push(pose(0.0, 0.0, 0.02 + 0.01 * i as f64), Gripper::Close);
+        }
+        for i in 1..=10 {
+            push(pose(0.02 * i as f64, 0.0, 0.10), Gripper::Close);
+        }
+        for i in 1..=7 {
+            push(pose(0.2, 0.0, 0.10 - 0.01 * i as f64), Gripper::Close);
+        }
+        push(pose(0.2, 0.0, 0.03), Gripper::Open); // release
+        for i in 1..=6 {
+            push(pose(0.2, 0.0, 0.03 + 0.01 * i as f64), Gripper::Open);
+        }
+        frames
+    }
+
+    #[test]
+    fn stages_are_cut_at_gripper_events_with_bottlenecks_before_them() {
+        let frames = demo();
+        let stages = segment_demonstration(&frames, None, &SelfReplayConfig::default()).unwrap();
+        assert_eq!(stages.len(), 2);
+        // Stage 0: bottleneck 5 cm above the grasp (z = 0.07), interaction to 5 cm above it.
+        let s0 = &stages[0];
+        assert!((s0.bottleneck.translation.z - 0.07).abs() < 1e-9, "{s0:?}");
+        assert_eq!(s0.gripper, Gripper::Open);
+        let end0 = s0.interaction.last().unwrap().0;
+        assert!((end0.translation.z - 0.07).abs() < 1e-9);
+        // The pause is not in the interaction; the grasp is.
+        assert_eq!(
+            s0.interaction
+                .iter()
+                .filter(|(p, _)| (p.translation.z - 0.02).abs() < 1e-9)
+                .count(),
+            2
+        );
+        // Stage 1: carrying (gripper closed), bottleneck 5 cm above the release point; the
+        // carry in free space is not part of any interaction (the policy learns it).
+        let s1 = &stages[1];
+        assert_eq!(s1.gripper, Gripper::Close);
+        assert!((s1.bottleneck.translation.x - 0.2).abs() < 1e-9);
+        assert!((s1.bottleneck.translation.z - 0.08).abs() < 1e-9, "{s1:?}");
+        assert_eq!(s1.end_frame, frames.len() - 1);
+        assert!(s1.interaction.iter().any(|(_, g)| *g == Gripper::Open));
+    }
+
+    #[test]
+    fn explicit_marks_set_the_bottlenecks() {
+        let frames = demo();
+        let cfg = SelfReplayConfig::default();
+        let stages = segment_demonstration(&frames, Some(&[3, 25]), &cfg).unwrap();
+        assert_eq!(stages[0].bottleneck_frame, 3);
+        assert_eq!(stages[1].bottleneck_frame, 25);
+        assert!(stages[0].end_frame <= 25);
+        assert!(segment_demonstration(&frames, Some(&[5, 5]), &cfg).is_err());
+        assert!(segment_demonstration(&frames, Some(&[500]), &cfg).is_err());
+        let no_events: Vec<Observation> = frames.iter().take(8).cloned().collect();
+        assert!(segment_demonstration(&no_events, None, &cfg).is_err());
+    }
+
+    #[test]
+    fn the_optimal_action_is_clipped_and_straight() {
+        let cfg = SelfReplayConfig::default();
+        let a = compute_optimal_action(&pose(0.0, 0.0, 0.0), &pose(0.05, 0.0, 0.0), &cfg);
+        assert!((a.translation.x - cfg.max_step_m).abs() < 1e-12);
+        let b = compute_optimal_action(&pose(0.0, 0.0, 0.0), &pose(0.002, 0.001, 0.0), &cfg);
+        assert!((b.translation.vector - Vector3::new(0.002, 0.001, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn self_replay_flies_back_to_each_bottleneck_and_replays_interactions() {
+        let frames = demo();
+        let cfg = SelfReplayConfig {
+            samples_per_stage: 5,
+            ..SelfReplayConfig::default()
+        };
+        let stages = segment_demonstration(&frames, None, &cfg).unwrap();
+        let mut arm = Arm::new();
+        let mut sink = Sink::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let out = block_on(collect_stages(
+            &mut arm, &stages, "t", &cfg, &mut rng, &mut sink,
+        ))
+        .unwrap();
+        assert_eq!(out.len(), 2);
+        for (n, s) in out.iter().enumerate() {
+            assert_eq!(s.trajectories, 5);
+            assert_eq!(s.reached, 5, "stage {n}");
+        }
+        assert_eq!(sink.episodes.len(), 10);
+        for e in &sink.episodes {
+            let last = e.frames.last().unwrap();
+            assert!(last.reached);
+            assert!(e.frames[..e.frames.len() - 1].iter().all(|f| !f.reached));
+            assert!(e.frames.iter().all(|f| f.stage == e.waypoint.unwrap()));
+            // Every action moves at most one step.
+            for f in &e.frames {
+                let t = Vector3::new(f.action[0], f.action[1], f.action[2]).norm() as f64;
+                assert!(t <= cfg.max_step_m + 1e-6);
+            }
+        }
+        // Stage 1 is collected carrying the object.
+        assert!(
+            sink.episodes
+                .iter()
+                .filter(|e| e.waypoint == Some(1))
+                .all(|e| e.frames.iter().all(|f| f.action[6] == 1.0))
+        );
+        // The last interaction was replayed: the arm ends where the demo ends.
+        let end = frames.last().unwrap().state.ee_pose;
+        assert!(pose_error(&arm.pose, &end).translation_m < 1e-9);
+        assert_eq!(arm.gripper, Gripper::Open);
+    }
+
+    /// Networks that know the truth: the stage from the gripper, the action toward the
+    /// bottleneck, "reached" from the distance. Solving must then replay both interactions.
+    struct Oracle {
+        stages: Vec<Stage>,
+        cfg: SelfReplayConfig,
+    }
+
+    impl StageNetworks for Oracle {
+        async fn infer(&mut self, o: &Observation) -> Result<StageInference, InterfaceError> {
+            let n = usize::from(o.state.gripper == Gripper::Close);
+            let b = &self.stages[n].bottleneck;
+            let p = &o.state.ee_pose;
+            let mut probs = vec![0.0; self.stages.len()];
+            probs[n] = 1.0;
+            Ok(StageInference {
+                stage_probabilities: probs,
+                action: compute_optimal_action(p, b, &self.cfg),
+                reached: f64::from(u8::from(bottleneck_reached(p, b, &self.cfg))),
+            })
+        }
+    }
+
+    #[test]
+    fn solving_reaches_each_bottleneck_then_replays_its_interaction() {
+        let frames = demo();
+        let cfg = SelfReplayConfig::default();
+        let stages = segment_demonstration(&frames, None, &cfg).unwrap();
+        let mut arm = Arm::new();
+        arm.pose = pose(0.03, -0.02, 0.1);
+        let mut nets = Oracle {
+            stages: stages.clone(),
+            cfg: cfg.clone(),
+        };
+        let out = block_on(solve_task(&mut arm, &mut nets, &stages, &cfg)).unwrap();
+        assert!(out.completed, "{out:?}");
+        assert_eq!(out.replayed, vec![0, 1]);
+        assert!(out.aborted.is_none());
+        for (start, stage) in out.interaction_starts.iter().zip(&stages) {
+            assert!(bottleneck_reached(start, &stage.bottleneck, &cfg));
+        }
+        // A network that never says "reached" runs out of steps without replaying anything.
+        struct Never;
+        impl StageNetworks for Never {
+            async fn infer(&mut self, _: &Observation) -> Result<StageInference, InterfaceError> {
+                Ok(StageInference {
+                    stage_probabilities: vec![1.0, 0.0],
+                    action: Pose::identity(),
+                    reached: 0.0,
+                })
+            }
+        }
+        let cfg2 = SelfReplayConfig {
+            max_steps: 20,
+            ..cfg
+        };
+        let out = block_on(solve_task(&mut arm, &mut Never, &stages, &cfg2)).unwrap();
+        assert!(!out.completed);
+        assert_eq!(out.steps, 20);
+        assert!(out.replayed.is_empty());
+    }
+}
