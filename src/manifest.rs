@@ -1,7 +1,8 @@
 //! Model manifests: the JSON beside every ONNX policy that says how to feed it (image size and
 //! normalisation, wrench standardisation, recurrent state tensors) and how to read its action
 //! (de-normalisation constants, gripper threshold). The trainer writes them; the perception
-//! service reads them. Format documented in `models/README.md`.
+//! service reads them. Kinds: `"policy"` (MILES' BC policy) and `"self_replay"` (the keypoint
+//! network: reaching action + stage + reached). Format documented in `models/README.md`.
 
 use serde::{Deserialize, Serialize};
 
@@ -49,8 +50,27 @@ pub struct PolicyManifest {
     pub file: String,
     pub sha256: String,
     pub image: ImageInput,
-    pub wrench: WrenchInput,
+    /// Absent for networks that see only the image (Self-Replay's keypoint network).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wrench: Option<WrenchInput>,
     #[serde(default)]
     pub state: Vec<StateTensor>,
     pub action: ActionOutput,
+    /// Self-Replay's extra outputs (kind `"self_replay"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub self_replay: Option<SelfReplayOutputs>,
+}
+
+/// The outputs of a Self-Replay keypoint network beside its reaching action: keypoints
+/// [1, 2K] (x…, y… in [-1, 1]), stage logits [1, stages], "bottleneck reached" logit [1, 1],
+/// and the autoencoder's grayscale reconstruction [1, recon²].
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SelfReplayOutputs {
+    pub keypoints: String,
+    pub stage: String,
+    pub reached: String,
+    pub reconstruction: String,
+    pub stages: u32,
+    pub keypoint_count: u32,
+    pub recon_size: u32,
 }

@@ -35,8 +35,9 @@ pub struct SelfReplayConfig {
     /// (`retreat_m`) after the event.
     pub approach_m: f64,
     pub retreat_m: f64,
-    /// Where Self-Replay samples its start states around each bottleneck (the stage's
-    /// workspace region).
+    /// Where Self-Replay samples its start states (the stage's workspace region): around a
+    /// random pose of the demo's approach to the bottleneck (from where the previous stage's
+    /// interaction ended, or the demo's start), within this range.
     pub region: SamplingRange,
     /// K, random start states per stage and re-training iteration.
     pub samples_per_stage: usize,
@@ -68,9 +69,9 @@ impl Default for SelfReplayConfig {
             retreat_m: 0.05,
             region: SamplingRange {
                 translation_m: 0.05,
-                rotation_rad: 10f64.to_radians(),
+                rotation_rad: 15f64.to_radians(),
             },
-            samples_per_stage: 30,
+            samples_per_stage: 150,
             max_step_m: 0.01,
             max_step_rad: 3f64.to_radians(),
             reached_m: 0.003,
@@ -104,6 +105,9 @@ pub struct Stage {
     pub bottleneck_frame: usize,
     pub end_frame: usize,
     pub bottleneck: Pose,
+    /// The demo's free-space approach to the bottleneck (what the reaching policy replaces):
+    /// poses from the previous stage's end (or the demo's start) to the bottleneck.
+    pub approach: Vec<Pose>,
     /// The gripper state while reaching this bottleneck (e.g. closed when carrying an object).
     pub gripper: Gripper,
     /// The interaction's poses, bottleneck first, with still frames dropped (gripper changes
@@ -194,10 +198,14 @@ pub fn segment_demonstration(
             }
         }
     }
+    let starts: Vec<usize> = std::iter::once(0)
+        .chain(spans.iter().map(|s| s.1))
+        .collect();
     Ok(spans
         .into_iter()
         .enumerate()
         .map(|(n, (b, end))| {
+            let from = starts[n].min(b);
             let mut interaction: Vec<(Pose, Gripper)> = vec![];
             for o in &frames[b..=end] {
                 let (p, g) = (o.state.ee_pose, o.state.gripper);
@@ -217,6 +225,7 @@ pub fn segment_demonstration(
                 bottleneck_frame: b,
                 end_frame: end,
                 bottleneck: frames[b].state.ee_pose,
+                approach: frames[from..=b].iter().map(|o| o.state.ee_pose).collect(),
                 gripper: frames[b].state.gripper,
                 interaction,
             }
@@ -224,9 +233,16 @@ pub fn segment_demonstration(
         .collect())
 }
 
-/// "Sample a state in the robot workspace": a pose in the stage's region around its bottleneck.
+/// "Sample a state in the robot workspace": a pose within the region around a random pose of
+/// the stage's approach — so the data covers wherever the previous stage (or the start) leaves
+/// the arm, not only the bottleneck's neighbourhood.
 pub fn sample_state<R: Rng + ?Sized>(stage: &Stage, cfg: &SelfReplayConfig, rng: &mut R) -> Pose {
-    sample_pose_within(&stage.bottleneck, &cfg.region, rng)
+    let around = if stage.approach.is_empty() {
+        stage.bottleneck
+    } else {
+        stage.approach[rng.random_range(0..stage.approach.len())]
+    };
+    sample_pose_within(&around, &cfg.region, rng)
 }
 
 /// "Compute the optimal action as s_bottleneck − s_t": the relative transform to the
@@ -695,6 +711,9 @@ mod tests {
         // Stage 0: bottleneck 5 cm above the grasp (z = 0.07), interaction to 5 cm above it.
         let s0 = &stages[0];
         assert!((s0.bottleneck.translation.z - 0.07).abs() < 1e-9, "{s0:?}");
+        // Its approach: from the demo's start down to the bottleneck.
+        assert!((s0.approach[0].translation.z - 0.12).abs() < 1e-9);
+        assert_eq!(s0.approach.last(), Some(&s0.bottleneck));
         assert_eq!(s0.gripper, Gripper::Open);
         let end0 = s0.interaction.last().unwrap().0;
         assert!((end0.translation.z - 0.07).abs() < 1e-9);
@@ -712,6 +731,13 @@ mod tests {
         assert_eq!(s1.gripper, Gripper::Close);
         assert!((s1.bottleneck.translation.x - 0.2).abs() < 1e-9);
         assert!((s1.bottleneck.translation.z - 0.08).abs() < 1e-9, "{s1:?}");
+        // Its approach starts where stage 0's interaction ended (the carry is in it).
+        assert_eq!(s1.approach[0], end0);
+        assert!(
+            s1.approach
+                .iter()
+                .any(|p| (p.translation.x - 0.1).abs() < 1e-9)
+        );
         assert_eq!(s1.end_frame, frames.len() - 1);
         assert!(s1.interaction.iter().any(|(_, g)| *g == Gripper::Open));
     }

@@ -296,7 +296,10 @@ impl Direct {
         .unwrap();
         let w = o.state.wrench.to_array();
         let wn: Vec<f32> = (0..6)
-            .map(|i| (w[i] as f32 - m.wrench.mean[i]) / m.wrench.std[i])
+            .map(|i| {
+                (w[i] as f32 - m.wrench.as_ref().unwrap().mean[i])
+                    / m.wrench.as_ref().unwrap().std[i]
+            })
             .collect();
         let shape = m.state[0].shape.clone();
         let t = |shape: Vec<usize>, v: Vec<f32>| {

@@ -6,6 +6,7 @@
 use miles::interfaces::{InterfaceError, MoveResult, Perception, Policy, Robot};
 use miles::robot::{Gripper, Image, Observation};
 use miles::se3::Pose;
+use miles::self_replay::{StageInference, StageNetworks};
 use miles::vision::PatchSimilarity;
 use miles_proto::v1::{
     self, perception_client::PerceptionClient, robot_control_client::RobotControlClient,
@@ -312,6 +313,63 @@ impl Policy for GrpcPolicy {
             .map_err(invalid)?
             .unwrap_or(Gripper::Open);
         Ok((delta, g))
+    }
+}
+
+/// Self-Replay's networks (stage recognition, reaching, reached) in a perception session of a
+/// `"self_replay"` model.
+pub struct GrpcStageNetworks {
+    client: PerceptionClient<Channel>,
+    session: u64,
+}
+
+impl GrpcStageNetworks {
+    pub async fn new(perception: &GrpcPerception, model: &str) -> Result<Self, InterfaceError> {
+        let mut client = perception.client();
+        let s = client
+            .create_session(v1::CreateSessionRequest {
+                model: model.into(),
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        Ok(Self {
+            client,
+            session: s.session_id,
+        })
+    }
+
+    pub async fn close(mut self) {
+        let _ = self
+            .client
+            .close_session(v1::SessionRequest {
+                session_id: self.session,
+            })
+            .await;
+    }
+}
+
+impl StageNetworks for GrpcStageNetworks {
+    async fn infer(&mut self, observation: &Observation) -> Result<StageInference, InterfaceError> {
+        let r = self
+            .client
+            .act(v1::ActRequest {
+                session_id: self.session,
+                observation: Some(observation_to_pb(observation)),
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        if r.stage_probabilities.is_empty() {
+            return Err(InterfaceError::Rejected(
+                "the model is not a Self-Replay network (no stage output)".into(),
+            ));
+        }
+        Ok(StageInference {
+            stage_probabilities: r.stage_probabilities.iter().map(|p| *p as f64).collect(),
+            action: pose_from_pb("delta", r.delta.as_ref()).map_err(invalid)?,
+            reached: r.reached_probability.unwrap_or(0.0) as f64,
+        })
     }
 }
 

@@ -47,6 +47,15 @@ impl From<CollectError> for JobError {
     }
 }
 
+impl From<miles::self_replay::SelfReplayError> for JobError {
+    fn from(e: miles::self_replay::SelfReplayError) -> Self {
+        match e {
+            miles::self_replay::SelfReplayError::Robot(e) => e.into(),
+            other => Self::Failed(other.to_string()),
+        }
+    }
+}
+
 impl From<StoreError> for JobError {
     fn from(e: StoreError) -> Self {
         Self::Failed(format!("data store: {e}"))

@@ -13,6 +13,7 @@ use crate::error::JobError;
 use crate::events::Reporter;
 use crate::registry::{JobKind, RegistryHandle, Update};
 use crate::robot_owner::RobotHandle;
+use crate::self_replay;
 use crate::stages::{self, JobConfig, RunDir};
 
 pub struct JobCtx {
@@ -129,6 +130,36 @@ async fn run_stages(
                 "positives": r.positives,
                 "negatives": r.negatives,
                 "markdown": md,
+            }))
+        }
+        JobKind::SelfReplay => {
+            let t0 = std::time::Instant::now();
+            let mut svc = lease.as_ref().expect("leased").services.clone();
+            if !done("demo") {
+                stages::record_demo(cfg, run, &mut svc, &rep.stage("demo")).await?;
+                stage_done("demo");
+            }
+            let collection = if done("collect") {
+                serde_json::Value::Null
+            } else {
+                let c = self_replay::collect(cfg, run, &mut svc, &rep.stage("collect")).await?;
+                stage_done("collect");
+                serde_json::to_value(c)?
+            };
+            drop(lease.take());
+            let network = self_replay::train(cfg, run, &rep.stage("train")).await?;
+            stage_done("train");
+            rep.log("waiting for the robot");
+            let lease = ctx.robot.acquire(&ctx.id).await?;
+            let mut svc = lease.services.clone();
+            let e = self_replay::evaluate(cfg, run, &mut svc, &rep.stage("evaluate")).await?;
+            Ok(serde_json::json!({
+                "collection": collection,
+                "network": network,
+                "keypoints_png": self_replay::keypoint_figure(&cfg.models_dir, &network),
+                "evaluation": e,
+                "markdown": self_replay::markdown(&e),
+                "wall_s": t0.elapsed().as_secs_f64(),
             }))
         }
         JobKind::Pipeline => {

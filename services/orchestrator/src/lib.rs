@@ -8,6 +8,8 @@
 //! - [`robot_owner`]: the actor that owns the robot connection and leases it to one job at a time.
 //! - [`jobs`]: one task per job, running its stages.
 //! - [`stages`]: demo, collection (resumable), training, evaluation; [`calibrate`]: θ calibration.
+//! - [`self_replay`]: the Self-Replay job's stages (segmentation, collection, keypoint network,
+//!   evaluation with and without distractors).
 //! - [`clients`]: the library's Robot / Perception / Policy traits over gRPC, and the
 //!   simulator-only SimControl calls (demonstrator, resets, ground truth for evaluation).
 
@@ -19,6 +21,7 @@ pub mod jobs;
 pub mod plot;
 pub mod registry;
 pub mod robot_owner;
+pub mod self_replay;
 pub mod server;
 pub mod stages;
 

@@ -28,6 +28,7 @@ pub enum JobKind {
     Train,
     Evaluate,
     Calibrate,
+    SelfReplay,
 }
 
 impl JobKind {
@@ -39,6 +40,7 @@ impl JobKind {
             Self::Train => "train",
             Self::Evaluate => "evaluate",
             Self::Calibrate => "calibrate",
+            Self::SelfReplay => "self_replay",
         }
     }
 }
@@ -372,7 +374,10 @@ impl Registry {
             return Err(JobError::Invalid("no task".into()));
         }
         if config.evaluation.seeds.is_empty()
-            && matches!(kind, JobKind::Evaluate | JobKind::Pipeline)
+            && matches!(
+                kind,
+                JobKind::Evaluate | JobKind::Pipeline | JobKind::SelfReplay
+            )
         {
             return Err(JobError::Invalid("evaluation.seeds is empty".into()));
         }

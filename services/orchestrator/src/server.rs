@@ -38,6 +38,7 @@ pub fn kind_from_pb(k: i32) -> Result<JobKind, Status> {
         Ok(v1::JobKind::Train) => JobKind::Train,
         Ok(v1::JobKind::Evaluate) => JobKind::Evaluate,
         Ok(v1::JobKind::Calibrate) => JobKind::Calibrate,
+        Ok(v1::JobKind::SelfReplay) => JobKind::SelfReplay,
         _ => {
             return Err(Status::invalid_argument(format!(
                 "kind = {k}: one of PIPELINE, DEMO, COLLECT, TRAIN, EVALUATE, CALIBRATE"
@@ -54,6 +55,7 @@ fn kind_to_pb(k: JobKind) -> v1::JobKind {
         JobKind::Train => v1::JobKind::Train,
         JobKind::Evaluate => v1::JobKind::Evaluate,
         JobKind::Calibrate => v1::JobKind::Calibrate,
+        JobKind::SelfReplay => v1::JobKind::SelfReplay,
     }
 }
 

@@ -26,6 +26,7 @@ use crate::calibrate::CalibrationConfig;
 use crate::clients::{GrpcPerception, GrpcPolicy, GrpcRobot, SimEnv};
 use crate::error::JobError;
 use crate::events::Reporter;
+use crate::self_replay::SelfReplayJobConfig;
 
 /// The connections a stage drives. The robot part is handed out by the robot owner, one job
 /// at a time.
@@ -63,6 +64,8 @@ pub struct JobConfig {
     pub evaluation: EvalConfig,
     pub calibration: CalibrationConfig,
     pub reconnect: ReconnectConfig,
+    /// Self-Replay jobs: the algorithm's parameters, training and evaluation.
+    pub self_replay: SelfReplayJobConfig,
 }
 
 impl Default for JobConfig {
@@ -85,6 +88,7 @@ impl Default for JobConfig {
             evaluation: EvalConfig::default(),
             calibration: CalibrationConfig::default(),
             reconnect: ReconnectConfig::default(),
+            self_replay: SelfReplayJobConfig::default(),
         }
     }
 }
@@ -144,7 +148,7 @@ pub struct Variation {
 }
 
 impl Variation {
-    fn to_pb(self) -> Option<v1::Variation> {
+    pub(crate) fn to_pb(self) -> Option<v1::Variation> {
         (self != Self::default()).then_some(v1::Variation {
             lighting: self.lighting,
             camera_noise: self.camera_noise,
@@ -219,12 +223,14 @@ fn fresh_store(dir: &Path) -> Result<DatasetStore, JobError> {
     Ok(DatasetStore::open(dir)?)
 }
 
-fn write_json(path: &Path, v: &impl Serialize) -> Result<(), JobError> {
+pub(crate) fn write_json(path: &Path, v: &impl Serialize) -> Result<(), JobError> {
     write_atomic(path, &serde_json::to_vec_pretty(v)?)?;
     Ok(())
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>, JobError> {
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+) -> Result<Option<T>, JobError> {
     match std::fs::read(path) {
         Ok(b) => Ok(Some(serde_json::from_slice(&b)?)),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
@@ -642,29 +648,32 @@ pub struct TrainingSummary {
     pub wall_s: f64,
 }
 
-/// Runs `miles-trainer train --json` as a batch job (progress events parsed from its stdout)
-/// and returns the registered version. Dropping the future kills the trainer; its last epoch
-/// checkpoint stays and the next run with the same config resumes from it.
-async fn train_one(
+/// Runs `miles-trainer <subcommand> --json` as a batch job (progress events parsed from its
+/// stdout) and returns the registered version. Dropping the future kills the trainer; a
+/// policy's last epoch checkpoint (in `work_dir`) stays and the next run with the same config
+/// resumes from it.
+pub(crate) async fn run_trainer(
     cfg: &JobConfig,
+    subcommand: &str,
     args: &[String],
     dataset: &Path,
-    work_dir: &Path,
+    work_dir: Option<&Path>,
     name: &str,
     rep: &Reporter,
 ) -> Result<RegisteredPolicy, JobError> {
     let t0 = Instant::now();
     let mut cmd = tokio::process::Command::new(&cfg.trainer);
-    cmd.arg("train")
+    cmd.arg(subcommand)
         .arg("--dataset")
         .arg(dataset)
         .arg("--models")
         .arg(&cfg.models_dir)
         .arg("--name")
-        .arg(name)
-        .arg("--work-dir")
-        .arg(work_dir)
-        .arg("--json")
+        .arg(name);
+    if let Some(w) = work_dir {
+        cmd.arg("--work-dir").arg(w);
+    }
+    cmd.arg("--json")
         .args(args)
         .kill_on_drop(true)
         .stdout(std::process::Stdio::piped())
@@ -751,11 +760,12 @@ pub async fn train_policies(
     let mut policies = vec![];
     let miles = format!("{}-miles", cfg.task);
     policies.push(
-        train_one(
+        run_trainer(
             cfg,
+            "train",
             &cfg.train_args,
             &run.dataset(),
-            &run.checkpoints().join(&miles),
+            Some(&run.checkpoints().join(&miles)),
             &miles,
             rep,
         )
@@ -764,11 +774,12 @@ pub async fn train_policies(
     if cfg.wants("bc-demo") {
         let bc = cfg.bc_policy();
         policies.push(
-            train_one(
+            run_trainer(
                 cfg,
+                "train",
                 &cfg.baseline_train_args,
                 &run.demo(),
-                &run.checkpoints().join(&bc),
+                Some(&run.checkpoints().join(&bc)),
                 &bc,
                 rep,
             )
@@ -831,7 +842,7 @@ pub fn wilson(successes: usize, n: usize) -> (f64, f64) {
     ((c - h).max(0.0), (c + h).min(1.0))
 }
 
-async fn load_model(p: &GrpcPerception, name: &str) -> Result<(), JobError> {
+pub(crate) async fn load_model(p: &GrpcPerception, name: &str) -> Result<(), JobError> {
     p.client()
         .load_model(v1::LoadModelRequest {
             name: name.into(),

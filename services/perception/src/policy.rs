@@ -28,14 +28,31 @@ pub fn read_manifest(path: &Path) -> Result<PolicyManifest, PerceptionError> {
     let m: PolicyManifest = serde_json::from_str(&text).map_err(|e| {
         PerceptionError::InvalidArgument(format!("bad policy manifest {}: {e}", path.display()))
     })?;
-    if m.kind != "policy" {
-        return Err(PerceptionError::InvalidArgument(format!(
-            "{}: kind is {:?}, expected \"policy\"",
-            path.display(),
-            m.kind
-        )));
+    match (m.kind.as_str(), &m.wrench, &m.self_replay) {
+        ("policy", Some(_), None) | ("self_replay", _, Some(_)) => {}
+        ("policy", _, _) => {
+            return Err(PerceptionError::InvalidArgument(format!(
+                "{}: a \"policy\" needs a wrench input and no self_replay outputs",
+                path.display()
+            )));
+        }
+        ("self_replay", _, None) => {
+            return Err(PerceptionError::InvalidArgument(format!(
+                "{}: a \"self_replay\" model needs its self_replay outputs",
+                path.display()
+            )));
+        }
+        (kind, _, _) => {
+            return Err(PerceptionError::InvalidArgument(format!(
+                "{}: kind is {kind:?}, expected \"policy\" or \"self_replay\"",
+                path.display()
+            )));
+        }
     }
-    if m.wrench.std.iter().any(|s| *s <= 0.0) {
+    if m.wrench
+        .as_ref()
+        .is_some_and(|w| w.std.iter().any(|s| *s <= 0.0))
+    {
         return Err(PerceptionError::InvalidArgument(format!(
             "{}: wrench.std must be positive",
             path.display()
@@ -52,6 +69,10 @@ pub struct PolicyOutput {
     pub delta: Pose,
     pub gripper: Gripper,
     pub elapsed_ms: f64,
+    /// Self-Replay models only: stage probabilities, P(bottleneck reached), keypoints.
+    pub stage_probabilities: Vec<f32>,
+    pub reached_probability: Option<f32>,
+    pub keypoints: Vec<f32>,
 }
 
 /// A loaded policy.
@@ -78,13 +99,14 @@ impl PolicyModel {
         let session = runtime::session(env, &bytes, threads)?;
         let inputs: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
         let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-        let mut need_in = vec![
-            manifest.image.input.as_str(),
-            manifest.wrench.input.as_str(),
-        ];
+        let mut need_in = vec![manifest.image.input.as_str()];
+        need_in.extend(manifest.wrench.iter().map(|w| w.input.as_str()));
         need_in.extend(manifest.state.iter().map(|s| s.input.as_str()));
         let mut need_out = vec![manifest.action.output.as_str()];
         need_out.extend(manifest.state.iter().map(|s| s.output.as_str()));
+        if let Some(k) = &manifest.self_replay {
+            need_out.extend([k.keypoints.as_str(), k.stage.as_str(), k.reached.as_str()]);
+        }
         for n in need_in {
             if !inputs.contains(&n) {
                 return Err(PerceptionError::InvalidArgument(format!(
@@ -129,19 +151,19 @@ impl PolicyModel {
         };
         let pixels = vision::preprocess_rgb8(image.width, image.height, &image.data, &pre)?;
         let s = m.image.size as usize;
-        let w: Vec<f32> = (0..6)
-            .map(|i| (wrench[i] as f32 - m.wrench.mean[i]) / m.wrench.std[i])
-            .collect();
-        let mut inputs: Vec<(std::borrow::Cow<'_, str>, SessionInputValue<'_>)> = vec![
-            (
-                m.image.input.as_str().into(),
-                Tensor::from_array(([1usize, 3, s, s], pixels.into_boxed_slice()))?.into(),
-            ),
-            (
-                m.wrench.input.as_str().into(),
+        let mut inputs: Vec<(std::borrow::Cow<'_, str>, SessionInputValue<'_>)> = vec![(
+            m.image.input.as_str().into(),
+            Tensor::from_array(([1usize, 3, s, s], pixels.into_boxed_slice()))?.into(),
+        )];
+        if let Some(wi) = &m.wrench {
+            let w: Vec<f32> = (0..6)
+                .map(|i| (wrench[i] as f32 - wi.mean[i]) / wi.std[i])
+                .collect();
+            inputs.push((
+                wi.input.as_str().into(),
                 Tensor::from_array(([1usize, 6], w.into_boxed_slice()))?.into(),
-            ),
-        ];
+            ));
+        }
         for (spec, value) in m.state.iter().zip(state.iter()) {
             inputs.push((
                 spec.input.as_str().into(),
@@ -173,6 +195,19 @@ impl PolicyModel {
             }
             value.copy_from_slice(out);
         }
+        let (mut stage_probabilities, mut reached_probability, mut keypoints) =
+            (vec![], None, vec![]);
+        if let Some(k) = &m.self_replay {
+            let (_, logits) = outputs[k.stage.as_str()].try_extract_tensor::<f32>()?;
+            let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let e: Vec<f32> = logits.iter().map(|l| (l - top).exp()).collect();
+            let z: f32 = e.iter().sum();
+            stage_probabilities = e.iter().map(|v| v / z).collect();
+            let (_, r) = outputs[k.reached.as_str()].try_extract_tensor::<f32>()?;
+            reached_probability = r.first().map(|l| 1.0 / (1.0 + (-l).exp()));
+            let (_, kp) = outputs[k.keypoints.as_str()].try_extract_tensor::<f32>()?;
+            keypoints = kp.to_vec();
+        }
         let scaling = ActionScaling {
             min: m.action.min,
             max: m.action.max,
@@ -185,6 +220,9 @@ impl PolicyModel {
             delta,
             gripper,
             elapsed_ms,
+            stage_probabilities,
+            reached_probability,
+            keypoints,
         })
     }
 }

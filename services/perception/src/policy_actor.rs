@@ -38,6 +38,10 @@ pub struct ActOutput {
     pub elapsed_ms: f64,
     /// Steps taken by this session since it was created or reset.
     pub step: u64,
+    /// Self-Replay models only (empty / `None` for MILES policies).
+    pub stage_probabilities: Vec<f32>,
+    pub reached_probability: Option<f32>,
+    pub keypoints: Vec<f32>,
 }
 
 enum Request {
@@ -306,6 +310,9 @@ impl PolicyActor {
             delta,
             gripper,
             elapsed_ms,
+            stage_probabilities,
+            reached_probability,
+            keypoints,
         } = model.step(img, wrench, &mut s.state)?;
         s.step += 1;
         s.last_used = self.clock;
@@ -315,6 +322,9 @@ impl PolicyActor {
             raw,
             elapsed_ms,
             step: s.step,
+            stage_probabilities,
+            reached_probability,
+            keypoints,
         })
     }
 }

@@ -423,6 +423,9 @@ impl Perception for PerceptionService {
             raw: out.raw,
             step: out.step,
             elapsed_ms: out.elapsed_ms,
+            stage_probabilities: out.stage_probabilities,
+            reached_probability: out.reached_probability,
+            keypoints: out.keypoints,
         }))
     }
 

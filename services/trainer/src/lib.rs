@@ -11,6 +11,7 @@
 pub mod bench;
 pub mod data;
 pub mod export;
+pub mod keypoints;
 pub mod nets;
 pub mod report;
 pub mod train;

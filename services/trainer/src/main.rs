@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use miles_trainer::keypoints::{self, KeypointTrainConfig};
 use miles_trainer::nets::Architecture;
 use miles_trainer::train::{self, Progress, TrainConfig};
 use tokio_util::sync::CancellationToken;
@@ -25,6 +26,9 @@ struct Cli {
 enum Command {
     /// Train a BC policy on a dataset and register it under <models>/policies/<name>/<version>.
     Train(Box<TrainArgs>),
+    /// Train Self-Replay's keypoint network (DSAE + reaching, stage and reached heads) on a
+    /// Self-Replay dataset and register it like a policy (manifest kind "self_replay").
+    TrainKeypoints(Box<KeypointArgs>),
     /// Training throughput (frames/s) of both networks on synthetic data.
     Bench {
         #[arg(long, default_value_t = 64)]
@@ -73,6 +77,29 @@ struct TrainArgs {
     json: bool,
 }
 
+#[derive(clap::Args)]
+struct KeypointArgs {
+    #[arg(long)]
+    dataset: PathBuf,
+    /// A JSON file with any KeypointTrainConfig fields; flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    models: Option<PathBuf>,
+    #[arg(long)]
+    name: Option<String>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    steps_per_epoch: Option<usize>,
+    #[arg(long)]
+    keypoints: Option<usize>,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    json: bool,
+}
+
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -82,6 +109,7 @@ fn main() -> Result<()> {
         .init();
     match Cli::parse().command {
         Command::Train(a) => train_cmd(*a),
+        Command::TrainKeypoints(a) => keypoints_cmd(*a),
         Command::Bench {
             image_size,
             steps,
@@ -161,11 +189,59 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
         let _ = ctrlc_thread(move || c.cancel());
     }
     let json = a.json;
+    let report = train::run(&cfg, &cancel, printer(json, cfg.architecture.name()))?;
+    if !json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}
+
+fn keypoints_cmd(a: KeypointArgs) -> Result<()> {
+    let mut cfg: KeypointTrainConfig = match &a.config {
+        Some(p) => serde_json::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => KeypointTrainConfig::default(),
+    };
+    cfg.dataset = a.dataset;
+    if let Some(v) = a.models {
+        cfg.models = v;
+    }
+    if let Some(v) = a.name {
+        cfg.name = v;
+    }
+    if let Some(v) = a.epochs {
+        cfg.epochs = v;
+    }
+    if let Some(v) = a.steps_per_epoch {
+        cfg.steps_per_epoch = v;
+    }
+    if let Some(v) = a.keypoints {
+        cfg.keypoints = v;
+    }
+    if let Some(v) = a.seed {
+        cfg.seed = v;
+    }
+    let cancel = CancellationToken::new();
+    {
+        let c = cancel.clone();
+        let _ = ctrlc_thread(move || c.cancel());
+    }
+    let report = keypoints::run(&cfg, &cancel, printer(a.json, "dsae"))?;
+    if !a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}
+
+/// Progress as JSON lines on stdout (`json`), or a progress bar and epoch lines on stderr.
+fn printer(json: bool, network: &str) -> impl FnMut(Progress) + '_ {
     let started = Instant::now();
     let mut steps_per_epoch = 1;
-    let mut epochs = cfg.epochs;
+    let mut epochs = 1;
     let mut last_line = String::new();
-    let report = train::run(&cfg, &cancel, |p| {
+    move |p| {
         if json {
             println!(
                 "{}",
@@ -187,7 +263,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 epochs = *e;
                 eprintln!(
                     "training {} on {episodes} episodes ({frames} frames, {validation_episodes} held out), {parameters} parameters, {e} epochs × {s} steps{}",
-                    cfg.architecture.name(),
+                    network,
                     if *resumed_from_epoch > 0 {
                         format!(", resuming after epoch {resumed_from_epoch}")
                     } else {
@@ -229,11 +305,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
                 eprintln!("registered version {version} in {}", dir.display());
             }
         }
-    })?;
-    if !json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
     }
-    Ok(())
 }
 
 /// Runs `f` on SIGINT/SIGTERM (a tiny signal thread; the trainer has no async runtime).

@@ -468,22 +468,7 @@ pub fn run(
     };
     let (_, component_mse) = evaluate(&inference, &eval_eps, cfg, &device.clone().inner());
     let onnx = export::export_policy(&inference, size);
-    let version = if cfg.version == 0 {
-        next_version(&cfg.models, &cfg.name)
-    } else {
-        cfg.version
-    };
-    let dir = cfg
-        .models
-        .join("policies")
-        .join(&cfg.name)
-        .join(version.to_string());
-    if dir.exists() {
-        return Err(TrainError::BadInput(format!(
-            "{} already exists",
-            dir.display()
-        )));
-    }
+    let (version, dir) = version_dir(&cfg.models, &cfg.name, cfg.version)?;
     let report = TrainReport {
         name: cfg.name.clone(),
         version,
@@ -522,11 +507,11 @@ pub fn run(
             mean: data::IMAGE_MEAN,
             std: data::IMAGE_STD,
         },
-        wrench: manifest::WrenchInput {
+        wrench: Some(manifest::WrenchInput {
             input: names::WRENCH.into(),
             mean: norm.wrench_mean,
             std: norm.wrench_std,
-        },
+        }),
         state: vec![
             manifest::StateTensor {
                 input: names::H_IN.into(),
@@ -545,41 +530,27 @@ pub fn run(
             max: norm.action.max,
             gripper_threshold: 0.5,
         },
+        self_replay: None,
     };
-    // Build the version directory beside its final place and rename it in, so the perception
-    // service never sees a half-registered model.
-    let staging = dir.with_file_name(format!(".{version}.staging"));
-    let _ = std::fs::remove_dir_all(&staging);
-    std::fs::create_dir_all(&staging)
-        .map_err(|e| TrainError::Io(format!("{}: {e}", staging.display())))?;
-    write_atomic(&staging.join("policy.onnx"), &onnx)?;
-    write_atomic(
-        &staging.join("policy.json"),
-        serde_json::to_string_pretty(&m)
-            .expect("manifest")
-            .as_bytes(),
+    let manifest_json = serde_json::to_string_pretty(&m).expect("manifest");
+    let report_json = serde_json::to_string_pretty(&report).expect("report");
+    let config_json = serde_json::to_string_pretty(cfg).expect("config");
+    let loss_png = report::loss_plot(&report.train_loss, &report.validation_loss);
+    register(
+        &dir,
+        &[
+            ("policy.onnx", &onnx),
+            ("policy.json", manifest_json.as_bytes()),
+            ("report.json", report_json.as_bytes()),
+            ("config.json", config_json.as_bytes()),
+            ("loss.png", &loss_png),
+        ],
+        |staging| {
+            inference
+                .save_file(staging.join("weights.bpk"))
+                .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
+        },
     )?;
-    write_atomic(
-        &staging.join("report.json"),
-        serde_json::to_string_pretty(&report)
-            .expect("report")
-            .as_bytes(),
-    )?;
-    write_atomic(
-        &staging.join("config.json"),
-        serde_json::to_string_pretty(cfg)
-            .expect("config")
-            .as_bytes(),
-    )?;
-    write_atomic(
-        &staging.join("loss.png"),
-        &report::loss_plot(&report.train_loss, &report.validation_loss),
-    )?;
-    inference
-        .save_file(staging.join("weights.bpk"))
-        .map_err(|e| TrainError::Io(format!("weights: {e:?}")))?;
-    std::fs::rename(&staging, &dir)
-        .map_err(|e| TrainError::Io(format!("{}: {e}", dir.display())))?;
     // The job is done: its checkpoint is no longer a resume point.
     let _ = std::fs::remove_file(&state_path);
     on_progress(Progress::Finished {
@@ -587,6 +558,48 @@ pub fn run(
         dir: dir.clone(),
     });
     Ok(report)
+}
+
+/// The version a job registers (`0` = one past the newest) and its directory, which must not
+/// exist yet.
+pub(crate) fn version_dir(
+    models: &Path,
+    name: &str,
+    version: u32,
+) -> Result<(u32, PathBuf), TrainError> {
+    let version = if version == 0 {
+        next_version(models, name)
+    } else {
+        version
+    };
+    let dir = models.join("policies").join(name).join(version.to_string());
+    if dir.exists() {
+        return Err(TrainError::BadInput(format!(
+            "{} already exists",
+            dir.display()
+        )));
+    }
+    Ok((version, dir))
+}
+
+/// Registers a model version: its files (and whatever `extra` writes) go into a staging
+/// directory beside `dir`, renamed in at the end, so the perception service never sees a
+/// half-registered model.
+pub(crate) fn register(
+    dir: &Path,
+    files: &[(&str, &[u8])],
+    extra: impl FnOnce(&Path) -> Result<(), TrainError>,
+) -> Result<(), TrainError> {
+    let name = dir.file_name().unwrap_or_default().to_string_lossy();
+    let staging = dir.with_file_name(format!(".{name}.staging"));
+    let _ = std::fs::remove_dir_all(&staging);
+    std::fs::create_dir_all(&staging)
+        .map_err(|e| TrainError::Io(format!("{}: {e}", staging.display())))?;
+    for (file, bytes) in files {
+        write_atomic(&staging.join(file), bytes)?;
+    }
+    extra(&staging)?;
+    std::fs::rename(&staging, dir).map_err(|e| TrainError::Io(format!("{}: {e}", dir.display())))
 }
 
 pub fn hex(bytes: &[u8]) -> String {

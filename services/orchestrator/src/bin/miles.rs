@@ -74,7 +74,7 @@ enum Cmd {
         #[arg(long)]
         bin_dir: Option<PathBuf>,
     },
-    /// Start a job: pipeline, demo, collect, train, evaluate or calibrate.
+    /// Start a job: pipeline, demo, collect, train, evaluate, calibrate or self-replay.
     Start {
         kind: String,
         #[command(flatten)]
@@ -145,8 +145,11 @@ fn kind(name: &str) -> Result<v1::JobKind> {
         "train" => v1::JobKind::Train,
         "evaluate" | "eval" => v1::JobKind::Evaluate,
         "calibrate" => v1::JobKind::Calibrate,
+        "self-replay" | "self_replay" => v1::JobKind::SelfReplay,
         _ => {
-            bail!("unknown job kind {name:?}: pipeline, demo, collect, train, evaluate, calibrate")
+            bail!(
+                "unknown job kind {name:?}: pipeline, demo, collect, train, evaluate, calibrate, self-replay"
+            )
         }
     })
 }

@@ -1,0 +1,404 @@
+//! The Self-Replay job's stages (the library's `miles::self_replay` against the services): cut
+//! the run's demonstration into stages, collect each stage's reaching data by Self-Replay in
+//! the demonstration's scene, train the keypoint network with the trainer, and evaluate
+//! Algorithm 3 on held-out seeds — with and without distractor objects — against open-loop
+//! replay of the demonstration.
+//!
+//! Run layout (beside MILES' files): `self-replay/stages.json`, `self-replay/dataset/`
+//! (LeRobot layout, `stage` and `reached` columns), `self-replay/collection.json`,
+//! `self-replay/training.json`, `self-replay/evaluation.{json,md}`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use miles::dataset::{Episode, observations_from_episode};
+use miles::deployment::replay_demo_actions;
+use miles::interfaces::Robot;
+use miles::se3::sample_pose_within;
+use miles::self_replay::{
+    SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
+    collect_stages, segment_demonstration, solve_task,
+};
+use miles::store::DatasetStore;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::clients::GrpcStageNetworks;
+use crate::error::JobError;
+use crate::events::Reporter;
+use crate::stages::{
+    JobConfig, RegisteredPolicy, RunDir, Services, Variation, has_episodes, load_demo, load_model,
+    read_json, run_trainer, wilson, write_json,
+};
+
+/// The Self-Replay part of a job's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SelfReplayJobConfig {
+    pub algorithm: SelfReplayConfig,
+    /// Extra arguments of `miles-trainer train-keypoints`.
+    pub train_args: Vec<String>,
+    /// Distractor objects in the second evaluation condition (0 = no second condition).
+    pub distractors: u32,
+}
+
+impl Default for SelfReplayJobConfig {
+    fn default() -> Self {
+        Self {
+            algorithm: SelfReplayConfig::default(),
+            train_args: ["--epochs", "15", "--steps-per-epoch", "60"]
+                .map(String::from)
+                .to_vec(),
+            distractors: 3,
+        }
+    }
+}
+
+impl RunDir {
+    pub fn self_replay(&self) -> PathBuf {
+        self.0.join("self-replay")
+    }
+    pub fn self_replay_dataset(&self) -> PathBuf {
+        self.self_replay().join("dataset")
+    }
+}
+
+/// The run's demonstration as Self-Replay reads it: every recorded frame, in order.
+fn demo_frames(run: &RunDir) -> Result<Vec<miles::Observation>, JobError> {
+    if !has_episodes(&run.demo()) {
+        return Err(JobError::Precondition(format!(
+            "no demonstration in {}: run a demo job for this run first",
+            run.demo().display()
+        )));
+    }
+    let store = DatasetStore::open(&run.demo())?;
+    let e = store
+        .read_all()?
+        .into_iter()
+        .next()
+        .ok_or_else(|| JobError::Precondition("the demo dataset is empty".into()))?;
+    Ok(observations_from_episode(&e))
+}
+
+pub fn stages_of(cfg: &JobConfig, run: &RunDir) -> Result<Vec<Stage>, JobError> {
+    let frames = demo_frames(run)?;
+    segment_demonstration(&frames, None, &cfg.self_replay.algorithm)
+        .map_err(|e| JobError::Invalid(format!("segmentation: {e}")))
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SelfReplayCollection {
+    pub stages: usize,
+    pub per_stage: Vec<StageCollection>,
+    pub episodes: usize,
+    pub frames: usize,
+    pub wall_s: f64,
+}
+
+struct Sink<'a> {
+    store: DatasetStore,
+    rep: &'a Reporter,
+    stages: usize,
+}
+
+impl SelfReplaySink for Sink<'_> {
+    fn event(&mut self, event: SelfReplayEvent) {
+        let (kind, message, progress) = match &event {
+            SelfReplayEvent::StageStarted { stage, of } => (
+                "stage",
+                format!("stage {}/{of}", stage + 1),
+                (*stage as usize, *of as usize),
+            ),
+            SelfReplayEvent::Trajectory {
+                stage,
+                sample,
+                frames,
+                reached,
+            } => (
+                "trajectory",
+                format!(
+                    "stage {stage} sample {sample}: {frames} frames{}",
+                    if *reached {
+                        ""
+                    } else {
+                        ", bottleneck not reached"
+                    }
+                ),
+                (*stage as usize, self.stages),
+            ),
+            SelfReplayEvent::SampleRefused {
+                stage,
+                sample,
+                outcome,
+            } => (
+                "refused",
+                format!("stage {stage} sample {sample}: {outcome:?}"),
+                (*stage as usize, self.stages),
+            ),
+            SelfReplayEvent::InteractionReplayed { stage, actions } => (
+                "interaction",
+                format!("stage {stage}: interaction replayed ({actions} actions)"),
+                (*stage as usize + 1, self.stages),
+            ),
+        };
+        self.rep.emit(
+            kind,
+            message,
+            progress,
+            serde_json::to_value(&event).unwrap_or_default(),
+        );
+    }
+    fn keep(&mut self, episode: Episode) -> Result<(), SelfReplayError> {
+        self.store
+            .append(&episode)
+            .map(|_| ())
+            .map_err(|e| SelfReplayError::Sink(e.to_string()))
+    }
+}
+
+/// Algorithm 2 in the demonstration's scene (one reset, as a human would do once): every
+/// stage's Self-Replay data into `<run>/self-replay/dataset`.
+pub async fn collect(
+    cfg: &JobConfig,
+    run: &RunDir,
+    svc: &mut Services,
+    rep: &Reporter,
+) -> Result<SelfReplayCollection, JobError> {
+    let t0 = Instant::now();
+    let stages = stages_of(cfg, run)?;
+    std::fs::create_dir_all(run.self_replay())?;
+    write_json(&run.self_replay().join("stages.json"), &stages)?;
+    rep.log(format!(
+        "{} stages; bottlenecks at demo frames {:?}",
+        stages.len(),
+        stages
+            .iter()
+            .map(|s| s.bottleneck_frame)
+            .collect::<Vec<_>>()
+    ));
+    svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+    let dir = run.self_replay_dataset();
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut sink = Sink {
+        store: DatasetStore::open(&dir)?,
+        rep,
+        stages: stages.len(),
+    };
+    let a = &cfg.self_replay.algorithm;
+    let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
+    let per_stage =
+        collect_stages(&mut svc.robot, &stages, &cfg.task, a, &mut rng, &mut sink).await?;
+    let s = SelfReplayCollection {
+        stages: stages.len(),
+        episodes: per_stage.iter().map(|s| s.trajectories).sum(),
+        frames: per_stage.iter().map(|s| s.frames).sum(),
+        per_stage,
+        wall_s: t0.elapsed().as_secs_f64(),
+    };
+    write_json(&run.self_replay().join("collection.json"), &s)?;
+    Ok(s)
+}
+
+pub fn network_name(cfg: &JobConfig) -> String {
+    format!("{}-self-replay", cfg.task)
+}
+
+/// The keypoint network on the Self-Replay dataset (`miles-trainer train-keypoints`).
+pub async fn train(
+    cfg: &JobConfig,
+    run: &RunDir,
+    rep: &Reporter,
+) -> Result<RegisteredPolicy, JobError> {
+    let dataset = run.self_replay_dataset();
+    if !has_episodes(&dataset) {
+        return Err(JobError::Precondition(format!(
+            "no Self-Replay dataset in {}: run the collection first",
+            dataset.display()
+        )));
+    }
+    let name = network_name(cfg);
+    let r = run_trainer(
+        cfg,
+        "train-keypoints",
+        &cfg.self_replay.train_args,
+        &dataset,
+        None,
+        &name,
+        rep,
+    )
+    .await?;
+    write_json(&run.self_replay().join("training.json"), &r)?;
+    Ok(r)
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ConditionResult {
+    pub method: String,
+    pub distractors: u32,
+    pub episodes: usize,
+    pub successes: usize,
+    pub rate: f64,
+    pub wilson95: (f64, f64),
+    pub mean_progress: f64,
+    /// Self-Replay only: episodes whose every stage interaction was replayed.
+    pub completed: usize,
+    pub mean_steps: f64,
+    pub mean_loop_hz: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SelfReplayEvaluation {
+    pub task: String,
+    pub seeds: Vec<u64>,
+    pub stages: usize,
+    pub results: Vec<ConditionResult>,
+    pub wall_s: f64,
+}
+
+/// Algorithm 3 on held-out seeds, without and with distractors, against open-loop replay.
+pub async fn evaluate(
+    cfg: &JobConfig,
+    run: &RunDir,
+    svc: &mut Services,
+    rep: &Reporter,
+) -> Result<SelfReplayEvaluation, JobError> {
+    let t0 = Instant::now();
+    let stages: Vec<Stage> = match read_json(&run.self_replay().join("stages.json"))? {
+        Some(s) => s,
+        None => stages_of(cfg, run)?,
+    };
+    let demo = load_demo(cfg, run)?;
+    let name = network_name(cfg);
+    load_model(&svc.perception, &name).await?;
+    let base = cfg.evaluation.variation;
+    let mut conditions = vec![base];
+    if cfg.self_replay.distractors > 0 {
+        conditions.push(Variation {
+            distractors: cfg.self_replay.distractors,
+            ..base
+        });
+    }
+    let seeds = &cfg.evaluation.seeds;
+    let total = conditions.len() * seeds.len() * 2;
+    let mut done = 0;
+    let mut results = vec![];
+    for variation in &conditions {
+        for method in ["self-replay", "replay"] {
+            let mut r = ConditionResult {
+                method: method.into(),
+                distractors: variation.distractors,
+                episodes: 0,
+                successes: 0,
+                rate: 0.0,
+                wilson95: (0.0, 1.0),
+                mean_progress: 0.0,
+                completed: 0,
+                mean_steps: 0.0,
+                mean_loop_hz: 0.0,
+            };
+            for &seed in seeds {
+                svc.sim.reset(&cfg.task, seed, variation.to_pb()).await?;
+                let start = svc.robot.observe().await?.state.ee_pose;
+                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+                let perturbed = sample_pose_within(&start, &cfg.collection.range, &mut rng);
+                svc.robot
+                    .move_to(perturbed, demo.grippers[0], cfg.collection.move_speed)
+                    .await?;
+                if method == "self-replay" {
+                    let mut nets = GrpcStageNetworks::new(&svc.perception, &name).await?;
+                    let out = solve_task(
+                        &mut svc.robot,
+                        &mut nets,
+                        &stages,
+                        &cfg.self_replay.algorithm,
+                    )
+                    .await?;
+                    nets.close().await;
+                    r.completed += usize::from(out.completed);
+                    r.mean_steps += out.steps as f64;
+                    r.mean_loop_hz += out.loop_hz;
+                } else {
+                    let here = svc.robot.observe().await?.state.ee_pose;
+                    replay_demo_actions(&mut svc.robot, &demo, 0, here, cfg.deploy.replay_speed)
+                        .await
+                        .map_err(JobError::from)?;
+                }
+                let gt = svc.sim.ground_truth().await?;
+                r.episodes += 1;
+                r.successes += usize::from(gt.success);
+                r.mean_progress += gt.progress;
+                done += 1;
+                rep.emit(
+                    "episode",
+                    format!(
+                        "{method} (distractors {}) seed {seed}: {}",
+                        variation.distractors,
+                        if gt.success { "success" } else { "failure" }
+                    ),
+                    (done, total),
+                    serde_json::json!({"method": method, "seed": seed, "success": gt.success,
+                        "distractors": variation.distractors, "progress": gt.progress}),
+                );
+            }
+            let n = r.episodes.max(1) as f64;
+            r.rate = r.successes as f64 / n;
+            r.wilson95 = wilson(r.successes, r.episodes);
+            r.mean_progress /= n;
+            r.mean_steps /= n;
+            r.mean_loop_hz /= n;
+            results.push(r);
+        }
+    }
+    let e = SelfReplayEvaluation {
+        task: cfg.task.clone(),
+        seeds: seeds.clone(),
+        stages: stages.len(),
+        results,
+        wall_s: t0.elapsed().as_secs_f64(),
+    };
+    write_json(&run.self_replay().join("evaluation.json"), &e)?;
+    std::fs::write(run.self_replay().join("evaluation.md"), markdown(&e))?;
+    Ok(e)
+}
+
+pub fn markdown(e: &SelfReplayEvaluation) -> String {
+    let mut s = format!(
+        "task `{}` ({} stages), {} held-out seeds ({}–{})\n\n| method | distractors | success | 95% CI | progress | all stages replayed | mean steps | loop Hz |\n|---|---|---|---|---|---|---|---|\n",
+        e.task,
+        e.stages,
+        e.seeds.len(),
+        e.seeds.first().unwrap_or(&0),
+        e.seeds.last().unwrap_or(&0)
+    );
+    for r in &e.results {
+        s += &format!(
+            "| {} | {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {} | {:.1} | {:.1} |\n",
+            r.method,
+            r.distractors,
+            r.successes,
+            r.episodes,
+            r.rate * 100.0,
+            r.wilson95.0 * 100.0,
+            r.wilson95.1 * 100.0,
+            r.mean_progress,
+            if r.method == "replay" {
+                "-".to_string()
+            } else {
+                r.completed.to_string()
+            },
+            r.mean_steps,
+            r.mean_loop_hz
+        );
+    }
+    s
+}
+
+/// The keypoint figure of the registered network (written by the trainer).
+pub fn keypoint_figure(models: &Path, r: &RegisteredPolicy) -> PathBuf {
+    models
+        .join("policies")
+        .join(&r.name)
+        .join(r.version.to_string())
+        .join("keypoints.png")
+}
