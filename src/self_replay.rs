@@ -55,8 +55,10 @@ pub struct SelfReplayConfig {
     pub move_speed: f64,
     /// Test time: this many consecutive "reached" predictions start the interaction.
     pub reached_steps: usize,
-    /// Test time: "reached" when the classifier's probability is at least this.
+    /// Test time: "reached" when the classifier's probability is at least this and the
+    /// reaching action is at most `reached_max_action_m` long.
     pub reached_probability: f64,
+    pub reached_max_action_m: f64,
     /// Test time: give up after this many control steps in all.
     pub max_steps: usize,
     pub seed: u64,
@@ -81,6 +83,7 @@ impl Default for SelfReplayConfig {
             move_speed: 0.06,
             reached_steps: 2,
             reached_probability: 0.5,
+            reached_max_action_m: 0.004,
             max_steps: 400,
             seed: 0,
         }
@@ -317,11 +320,132 @@ pub struct StageCollection {
     pub reached: usize,
     pub refused: usize,
     pub frames: usize,
+    /// Active Self-Replay only: where the current networks, driving from the sampled state,
+    /// stopped at the bottleneck (`network_reached`), said "reached" too far from it
+    /// (`network_false_reached`), or never said it (`network_lost`).
+    pub network_reached: usize,
+    pub network_false_reached: usize,
+    pub network_lost: usize,
+}
+
+/// The return flight: from the observation `o`, the optimal action toward the bottleneck until
+/// it is reached (or `max_return_steps`), every step recorded. True when it got there.
+async fn fly_back<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+    mut o: Observation,
+    frames: &mut Vec<Frame>,
+) -> Result<bool, SelfReplayError> {
+    for _ in 0..cfg.max_return_steps {
+        let s_t = o.state.ee_pose;
+        let reached = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
+        let a_t = if reached {
+            Pose::identity()
+        } else {
+            compute_optimal_action(&s_t, &stage.bottleneck, cfg)
+        };
+        frames.push(frame(&o, &a_t, stage.gripper, stage.index, reached));
+        if reached {
+            return Ok(true);
+        }
+        let (r, next) = robot
+            .apply_action(a_t, stage.gripper, cfg.control_period_s)
+            .await?;
+        o = next;
+        if matches!(
+            r.outcome,
+            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
+        ) {
+            break;
+        }
+    }
+    Ok(false)
+}
+
+/// Moves to a sampled state; false (and back to the bottleneck) when the arm refuses.
+async fn go_to_sample<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+    s_r: Pose,
+    sample: usize,
+    out: &mut StageCollection,
+    sink: &mut impl SelfReplaySink,
+) -> Result<bool, SelfReplayError> {
+    let moved = robot.move_to(s_r, stage.gripper, cfg.move_speed).await?;
+    if matches!(
+        moved.outcome,
+        MotionOutcome::Settled | MotionOutcome::Stalled | MotionOutcome::Timeout
+    ) {
+        return Ok(true);
+    }
+    out.refused += 1;
+    sink.event(SelfReplayEvent::SampleRefused {
+        stage: stage.index,
+        sample,
+        outcome: moved.outcome,
+    });
+    robot
+        .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+        .await?;
+    Ok(false)
+}
+
+/// Hands a recorded trajectory to the sink, and gets the arm to the bottleneck if the flight
+/// did not.
+#[allow(clippy::too_many_arguments)]
+async fn keep_trajectory<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    task: &str,
+    cfg: &SelfReplayConfig,
+    sample: usize,
+    frames: Vec<Frame>,
+    reached: bool,
+    size: (u32, u32),
+    out: &mut StageCollection,
+    sink: &mut impl SelfReplaySink,
+) -> Result<(), SelfReplayError> {
+    out.trajectories += 1;
+    out.reached += usize::from(reached);
+    out.frames += frames.len();
+    sink.event(SelfReplayEvent::Trajectory {
+        stage: stage.index,
+        sample,
+        frames: frames.len(),
+        reached,
+    });
+    sink.keep(Episode {
+        index: 0,
+        kind: EpisodeKind::SelfReplay,
+        task: task.into(),
+        waypoint: Some(stage.index),
+        width: size.0,
+        height: size.1,
+        fps: (1.0 / cfg.control_period_s) as f32,
+        frames,
+    })?;
+    if !reached {
+        robot
+            .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+            .await?;
+    }
+    Ok(())
+}
+
+fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
+    if o.wrist_rgb.encoding != ImageEncoding::Rgb8 {
+        return Err(SelfReplayError::Invalid(
+            "Self-Replay records RGB8 wrist images".into(),
+        ));
+    }
+    Ok((o.wrist_rgb.width, o.wrist_rgb.height))
 }
 
 /// Algorithm 1 (Self-Replay) for one stage: K times, move to a random state around the
-/// bottleneck, then fly back to it with the optimal action, recording (o_t, a_t) with the
-/// stage and "reached" labels. The arm ends at the bottleneck.
+/// stage's approach, then fly back to the bottleneck with the optimal action, recording
+/// (o_t, a_t) with the stage and "reached" labels. The arm ends at the bottleneck.
 pub async fn self_replay<R: Robot, G: Rng + Send>(
     robot: &mut R,
     stage: &Stage,
@@ -333,39 +457,62 @@ pub async fn self_replay<R: Robot, G: Rng + Send>(
     let mut out = StageCollection::default();
     for sample in 0..cfg.samples_per_stage {
         let s_r = sample_state(stage, cfg, rng);
-        let moved = robot.move_to(s_r, stage.gripper, cfg.move_speed).await?;
-        if !matches!(
-            moved.outcome,
-            MotionOutcome::Settled | MotionOutcome::Stalled | MotionOutcome::Timeout
-        ) {
-            out.refused += 1;
-            sink.event(SelfReplayEvent::SampleRefused {
-                stage: stage.index,
-                sample,
-                outcome: moved.outcome,
-            });
-            robot
-                .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
-                .await?;
+        if !go_to_sample(robot, stage, cfg, s_r, sample, &mut out, sink).await? {
             continue;
         }
+        let o = robot.observe().await?;
+        let size = image_size(&o)?;
         let mut frames = vec![];
+        let reached = fly_back(robot, stage, cfg, o, &mut frames).await?;
+        keep_trajectory(
+            robot, stage, task, cfg, sample, frames, reached, size, &mut out, sink,
+        )
+        .await?;
+    }
+    Ok(out)
+}
+
+/// Active Self-Replay for one stage (a re-training iteration): from random states the current
+/// networks drive, and every state they visit is recorded with the optimal action there (the
+/// robot knows its pose and the bottleneck's); where they stop short — "reached" said too far
+/// from the bottleneck, or never said — the optimal flight from there is recorded too. So the
+/// new data lies where the networks go, and most of it where they fail.
+pub async fn active_self_replay<R: Robot, N: StageNetworks, G: Rng + Send>(
+    robot: &mut R,
+    networks: &mut N,
+    stage: &Stage,
+    task: &str,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+    sink: &mut impl SelfReplaySink,
+) -> Result<StageCollection, SelfReplayError> {
+    let mut out = StageCollection::default();
+    for sample in 0..cfg.samples_per_stage {
+        let s_r = sample_state(stage, cfg, rng);
+        if !go_to_sample(robot, stage, cfg, s_r, sample, &mut out, sink).await? {
+            continue;
+        }
         let mut o = robot.observe().await?;
-        let mut reached = false;
+        let size = image_size(&o)?;
+        let mut frames = vec![];
+        let mut said_reached = false;
         for _ in 0..cfg.max_return_steps {
             let s_t = o.state.ee_pose;
-            reached = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
-            let a_t = if reached {
+            let truly = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
+            let optimal = if truly {
                 Pose::identity()
             } else {
                 compute_optimal_action(&s_t, &stage.bottleneck, cfg)
             };
-            frames.push(frame(&o, &a_t, stage.gripper, stage.index, reached));
-            if reached {
+            let inf = networks.infer(&o).await?;
+            // Every visited state, labelled with the truth — a false "reached" included.
+            frames.push(frame(&o, &optimal, stage.gripper, stage.index, truly));
+            if says_reached(&inf, cfg) {
+                said_reached = true;
                 break;
             }
             let (r, next) = robot
-                .apply_action(a_t, stage.gripper, cfg.control_period_s)
+                .apply_action(inf.action, stage.gripper, cfg.control_period_s)
                 .await?;
             o = next;
             if matches!(
@@ -375,63 +522,58 @@ pub async fn self_replay<R: Robot, G: Rng + Send>(
                 break;
             }
         }
-        out.trajectories += 1;
-        out.reached += usize::from(reached);
-        out.frames += frames.len();
-        sink.event(SelfReplayEvent::Trajectory {
-            stage: stage.index,
-            sample,
-            frames: frames.len(),
-            reached,
-        });
-        let first = &o.wrist_rgb;
-        if first.encoding != ImageEncoding::Rgb8 {
-            return Err(SelfReplayError::Invalid(
-                "Self-Replay records RGB8 wrist images".into(),
-            ));
+        let there = bottleneck_reached(&o.state.ee_pose, &stage.bottleneck, cfg);
+        match (said_reached, there) {
+            (true, true) => out.network_reached += 1,
+            (true, false) => out.network_false_reached += 1,
+            (false, _) => out.network_lost += 1,
         }
-        sink.keep(Episode {
-            index: 0,
-            kind: EpisodeKind::SelfReplay,
-            task: task.into(),
-            waypoint: Some(stage.index),
-            width: first.width,
-            height: first.height,
-            fps: (1.0 / cfg.control_period_s) as f32,
-            frames,
-        })?;
-        if !reached {
-            robot
-                .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
-                .await?;
-        }
+        // The flight records the state the networks stopped in again, as its first frame.
+        frames.pop();
+        let reached = fly_back(robot, stage, cfg, o, &mut frames).await?;
+        keep_trajectory(
+            robot, stage, task, cfg, sample, frames, reached, size, &mut out, sink,
+        )
+        .await?;
     }
     Ok(out)
 }
 
 /// "Replicate object interaction": the stage's demo actions, replayed open loop from `start`
 /// (where the demo went relative to its bottleneck, the arm goes relative to `start`).
-/// Returns how many actions ran and why it stopped early, if it did.
+/// Returns how many actions ran and why it stopped early, if it did (a safety stop, or a
+/// target the arm refuses — below the table, say, when replayed from a bad start).
 pub async fn replay_interaction<R: Robot>(
     robot: &mut R,
     stage: &Stage,
     start: Pose,
     speed: f64,
-) -> Result<(usize, Option<MotionOutcome>), SelfReplayError> {
+) -> Result<(usize, Option<String>), SelfReplayError> {
     let mut target = start;
     let mut done = 0;
     for (a, g) in stage.interaction_actions() {
         target *= a;
-        let r = robot.move_to(target, g, speed).await?;
+        let r = match robot.move_to(target, g, speed).await {
+            Ok(r) => r,
+            Err(InterfaceError::Rejected(m)) => return Ok((done, Some(format!("refused: {m}")))),
+            Err(e) => return Err(e.into()),
+        };
         done += 1;
         if matches!(
             r.outcome,
             MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
         ) {
-            return Ok((done, Some(r.outcome)));
+            return Ok((done, Some(format!("{:?}", r.outcome))));
         }
     }
     Ok((done, None))
+}
+
+/// The networks' verdict "bottleneck reached": the classifier says so and the reaching policy
+/// agrees (its action is nearly still — the optimal action shrinks only near the bottleneck).
+pub fn says_reached(inf: &StageInference, cfg: &SelfReplayConfig) -> bool {
+    inf.reached >= cfg.reached_probability
+        && inf.action.translation.vector.norm() <= cfg.reached_max_action_m
 }
 
 /// Algorithm 2: for each stage, collect its data through Self-Replay, go to its bottleneck,
@@ -439,6 +581,41 @@ pub async fn replay_interaction<R: Robot>(
 /// demonstration found it (one environment reset) and stays untouched by anyone else.
 pub async fn collect_stages<R: Robot, G: Rng + Send>(
     robot: &mut R,
+    stages: &[Stage],
+    task: &str,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+    sink: &mut impl SelfReplaySink,
+) -> Result<Vec<StageCollection>, SelfReplayError> {
+    collect_stages_with::<R, NoNetworks, G>(robot, None, stages, task, cfg, rng, sink).await
+}
+
+/// Algorithm 2 with Active Self-Replay's collection ([`active_self_replay`]) per stage: one
+/// re-training iteration's data, gathered where the current networks go.
+pub async fn collect_stages_active<R: Robot, N: StageNetworks, G: Rng + Send>(
+    robot: &mut R,
+    networks: &mut N,
+    stages: &[Stage],
+    task: &str,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+    sink: &mut impl SelfReplaySink,
+) -> Result<Vec<StageCollection>, SelfReplayError> {
+    collect_stages_with(robot, Some(networks), stages, task, cfg, rng, sink).await
+}
+
+/// No networks: plain Self-Replay.
+enum NoNetworks {}
+
+impl StageNetworks for NoNetworks {
+    async fn infer(&mut self, _: &Observation) -> Result<StageInference, InterfaceError> {
+        match *self {}
+    }
+}
+
+async fn collect_stages_with<R: Robot, N: StageNetworks, G: Rng + Send>(
+    robot: &mut R,
+    mut networks: Option<&mut N>,
     stages: &[Stage],
     task: &str,
     cfg: &SelfReplayConfig,
@@ -454,7 +631,10 @@ pub async fn collect_stages<R: Robot, G: Rng + Send>(
         robot
             .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
             .await?;
-        out.push(self_replay(robot, stage, task, cfg, rng, sink).await?);
+        out.push(match networks.as_deref_mut() {
+            None => self_replay(robot, stage, task, cfg, rng, sink).await?,
+            Some(n) => active_self_replay(robot, n, stage, task, cfg, rng, sink).await?,
+        });
         robot
             .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
             .await?;
@@ -530,7 +710,7 @@ pub async fn solve_task<R: Robot, N: StageNetworks>(
         out.steps += 1;
         let n = inf.stage().min(stages.len().saturating_sub(1));
         let stage = &stages[n];
-        if inf.reached >= cfg.reached_probability {
+        if says_reached(&inf, cfg) {
             in_a_row += 1;
         } else {
             in_a_row = 0;
@@ -542,7 +722,7 @@ pub async fn solve_task<R: Robot, N: StageNetworks>(
             let (_, stopped) = replay_interaction(robot, stage, here, cfg.move_speed).await?;
             out.replayed.push(stage.index);
             if let Some(why) = stopped {
-                out.aborted = Some(format!("stage {n} interaction: {why:?}"));
+                out.aborted = Some(format!("stage {n} interaction: {why}"));
                 break;
             }
             if n + 1 == stages.len() {
@@ -830,6 +1010,58 @@ mod tests {
                 reached: f64::from(u8::from(bottleneck_reached(p, b, &self.cfg))),
             })
         }
+    }
+
+    #[test]
+    fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures() {
+        let frames = demo();
+        let cfg = SelfReplayConfig {
+            samples_per_stage: 3,
+            ..SelfReplayConfig::default()
+        };
+        let stages = segment_demonstration(&frames, None, &cfg).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        // Perfect networks: every flight is theirs and ends at the bottleneck.
+        let mut arm = Arm::new();
+        let mut sink = Sink::default();
+        let mut oracle = Oracle {
+            stages: stages.clone(),
+            cfg: cfg.clone(),
+        };
+        let out = block_on(collect_stages_active(
+            &mut arm,
+            &mut oracle,
+            &stages,
+            "t",
+            &cfg,
+            &mut rng,
+            &mut sink,
+        ))
+        .unwrap();
+        assert!(out.iter().all(|s| s.network_reached == 3 && s.reached == 3));
+        // Networks that stand still and say "reached" at once: each sample is a false
+        // "reached", corrected by the optimal flight from where they stopped.
+        struct Liar;
+        impl StageNetworks for Liar {
+            async fn infer(&mut self, _: &Observation) -> Result<StageInference, InterfaceError> {
+                Ok(StageInference {
+                    stage_probabilities: vec![1.0, 0.0],
+                    action: Pose::identity(),
+                    reached: 1.0,
+                })
+            }
+        }
+        let mut sink = Sink::default();
+        let out = block_on(collect_stages_active(
+            &mut arm, &mut Liar, &stages, "t", &cfg, &mut rng, &mut sink,
+        ))
+        .unwrap();
+        assert!(out.iter().all(|s| s.network_false_reached == 3), "{out:?}");
+        assert!(
+            sink.episodes
+                .iter()
+                .all(|e| e.frames.last().unwrap().reached)
+        );
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! real DINO model on ONNX Runtime in the perception service, real training jobs of the
 //! `miles-trainer` binary. A pipeline job from demonstration to evaluation watched through
 //! `WatchJob`; bad requests; cancelling; a collection that survives a daemon restart and a
-//! simulator restart under it.
+//! simulator restart under it; a small Self-Replay job on a two-stage task.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -451,5 +451,125 @@ async fn collection_resumes_after_a_daemon_restart_and_a_simulator_restart() {
     );
     daemon2.cancel();
     services.cancel();
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distractors() {
+    let (root, models) = root("self-replay");
+    let cancel = CancellationToken::new();
+    let sim = start_sim("127.0.0.1:0", cancel.clone()).await;
+    let perception = start_perception(&models, cancel.clone()).await;
+    let data = root.join("data");
+    let mut cfg = small_defaults(&models);
+    cfg.self_replay.algorithm.samples_per_stage = 4;
+    cfg.self_replay.algorithm.max_steps = 30;
+    cfg.self_replay.distractors = 1;
+    cfg.self_replay.active_iterations = 1;
+    cfg.self_replay.train_args = "--epochs 1 --steps-per-epoch 3 --batch-size 8"
+        .split(' ')
+        .map(String::from)
+        .collect();
+    let mut c = start_daemon(&data, sim, perception, cfg, cancel.clone()).await;
+
+    // A task without gripper events cannot be cut into stages: the job says so.
+    let job = c
+        .start_job(v1::StartJobRequest {
+            kind: v1::JobKind::SelfReplay as i32,
+            task: "usb_insertion".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    watch_until(&mut c, &job.id, |_| false).await;
+    let failed = get(&mut c, &job.id).await;
+    assert_eq!(failed.state, v1::JobState::Failed as i32);
+    assert!(failed.error.contains("gripper event"), "{}", failed.error);
+
+    let job = c
+        .start_job(v1::StartJobRequest {
+            kind: v1::JobKind::SelfReplay as i32,
+            task: "pick_and_place".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let events = watch_until(&mut c, &job.id, |_| false).await;
+    let done = get(&mut c, &job.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    for kind in [
+        "stage",
+        "trajectory",
+        "interaction",
+        "epoch",
+        "registered",
+        "episode",
+    ] {
+        assert!(events.iter().any(|e| e.kind == kind), "no {kind} event");
+    }
+    // Two stages cut at the grasp and the release; 4 labelled reaching trajectories each.
+    let run = data.join("runs/pick_and_place/self-replay");
+    let stages: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("stages.json")).unwrap()).unwrap();
+    assert_eq!(stages.as_array().unwrap().len(), 2);
+    let episodes = DatasetStore::open(run.join("dataset"))
+        .unwrap()
+        .read_all()
+        .unwrap();
+    // Self-Replay's 4 per stage, then Active Self-Replay's 4 per stage driven by the network.
+    assert_eq!(episodes.len(), 16);
+    let active: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("collection-1.json")).unwrap()).unwrap();
+    for s in active["per_stage"].as_array().unwrap() {
+        let driven = ["network_reached", "network_false_reached", "network_lost"]
+            .iter()
+            .map(|k| s[k].as_u64().unwrap())
+            .sum::<u64>();
+        assert_eq!(driven + s["refused"].as_u64().unwrap(), 4, "{s}");
+    }
+    for e in &episodes {
+        let stage = e.waypoint.unwrap();
+        assert!(e.frames.iter().all(|f| f.stage == stage));
+        assert!(
+            e.frames.last().unwrap().reached,
+            "a flight ends at its bottleneck"
+        );
+    }
+    assert_eq!(episodes.iter().filter(|e| e.waypoint == Some(1)).count(), 8);
+    // The network is registered with its keypoint picture; evaluation ran both methods in
+    // both conditions.
+    let dir = models.join("policies/pick_and_place-self-replay/2");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(manifest["kind"], "self_replay");
+    let (_, w, h) =
+        miles::store::decode_png(&std::fs::read(dir.join("keypoints.png")).unwrap()).unwrap();
+    assert!(w > 0 && h > 0);
+    let result: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let rows: Vec<(String, u64, u64)> = result["evaluation"]["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["method"].as_str().unwrap().to_string(),
+                r["distractors"].as_u64().unwrap(),
+                r["episodes"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        rows,
+        [
+            ("self-replay".to_string(), 0, 1),
+            ("replay".to_string(), 0, 1),
+            ("self-replay".to_string(), 1, 1),
+            ("replay".to_string(), 1, 1),
+        ]
+    );
+    assert!(run.join("evaluation.md").is_file());
+    cancel.cancel();
     let _ = std::fs::remove_dir_all(&root);
 }

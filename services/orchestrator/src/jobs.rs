@@ -105,6 +105,14 @@ async fn run_stages(
         )?),
         JobKind::Evaluate => {
             let mut svc = lease.as_ref().expect("leased").services.clone();
+            // Self-Replay's evaluation (its own methods and conditions) when asked for.
+            if cfg.evaluation.methods.iter().any(|m| m == "self-replay") {
+                let e = self_replay::evaluate(cfg, run, &mut svc, &rep.stage("evaluate")).await?;
+                return Ok(serde_json::json!({
+                    "evaluation": e,
+                    "markdown": self_replay::markdown(&e),
+                }));
+            }
             let e = stages::evaluate(cfg, run, &mut svc, &rep.stage("evaluate")).await?;
             Ok(serde_json::json!({
                 "evaluation": e,
@@ -134,27 +142,44 @@ async fn run_stages(
         }
         JobKind::SelfReplay => {
             let t0 = std::time::Instant::now();
-            let mut svc = lease.as_ref().expect("leased").services.clone();
             if !done("demo") {
+                let mut svc = lease.as_ref().expect("leased").services.clone();
                 stages::record_demo(cfg, run, &mut svc, &rep.stage("demo")).await?;
                 stage_done("demo");
             }
-            let collection = if done("collect") {
-                serde_json::Value::Null
-            } else {
-                let c = self_replay::collect(cfg, run, &mut svc, &rep.stage("collect")).await?;
-                stage_done("collect");
-                serde_json::to_value(c)?
-            };
-            drop(lease.take());
-            let network = self_replay::train(cfg, run, &rep.stage("train")).await?;
-            stage_done("train");
+            let mut collections = vec![];
+            let mut network = None;
+            // Self-Replay, then Active Self-Replay's re-training iterations.
+            for it in 0..=cfg.self_replay.active_iterations {
+                let (collect, train) = (format!("collect-{it}"), format!("train-{it}"));
+                if !done(&collect) {
+                    let held = match lease.take() {
+                        Some(l) => l,
+                        None => {
+                            rep.log("waiting for the robot");
+                            ctx.robot.acquire(&ctx.id).await?
+                        }
+                    };
+                    let mut svc = held.services.clone();
+                    collections.push(
+                        self_replay::collect(cfg, run, &mut svc, &rep.stage("collect"), it).await?,
+                    );
+                    stage_done(&collect);
+                }
+                // Training does not move the arm: let other jobs have it meanwhile.
+                drop(lease.take());
+                if !done(&train) || it == cfg.self_replay.active_iterations {
+                    network = Some(self_replay::train(cfg, run, &rep.stage("train")).await?);
+                    stage_done(&train);
+                }
+            }
+            let network = network.expect("the last iteration trains");
             rep.log("waiting for the robot");
             let lease = ctx.robot.acquire(&ctx.id).await?;
             let mut svc = lease.services.clone();
             let e = self_replay::evaluate(cfg, run, &mut svc, &rep.stage("evaluate")).await?;
             Ok(serde_json::json!({
-                "collection": collection,
+                "collections": collections,
                 "network": network,
                 "keypoints_png": self_replay::keypoint_figure(&cfg.models_dir, &network),
                 "evaluation": e,

@@ -5,7 +5,7 @@
 //! replay of the demonstration.
 //!
 //! Run layout (beside MILES' files): `self-replay/stages.json`, `self-replay/dataset/`
-//! (LeRobot layout, `stage` and `reached` columns), `self-replay/collection.json`,
+//! (LeRobot layout, `stage` and `reached` columns), `self-replay/collection-<iteration>.json`,
 //! `self-replay/training.json`, `self-replay/evaluation.{json,md}`.
 
 use std::path::{Path, PathBuf};
@@ -14,10 +14,10 @@ use std::time::Instant;
 use miles::dataset::{Episode, observations_from_episode};
 use miles::deployment::replay_demo_actions;
 use miles::interfaces::Robot;
-use miles::se3::sample_pose_within;
+use miles::se3::{Pose, pose_error, sample_pose_within};
 use miles::self_replay::{
     SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
-    collect_stages, segment_demonstration, solve_task,
+    collect_stages, collect_stages_active, segment_demonstration, solve_task,
 };
 use miles::store::DatasetStore;
 use rand::SeedableRng;
@@ -28,8 +28,8 @@ use crate::clients::GrpcStageNetworks;
 use crate::error::JobError;
 use crate::events::Reporter;
 use crate::stages::{
-    JobConfig, RegisteredPolicy, RunDir, Services, Variation, has_episodes, load_demo, load_model,
-    read_json, run_trainer, wilson, write_json,
+    DemoGroundTruth, JobConfig, RegisteredPolicy, RunDir, Services, Variation, has_episodes,
+    load_demo, load_model, read_json, run_trainer, wilson, write_json,
 };
 
 /// The Self-Replay part of a job's configuration.
@@ -39,8 +39,15 @@ pub struct SelfReplayJobConfig {
     pub algorithm: SelfReplayConfig,
     /// Extra arguments of `miles-trainer train-keypoints`.
     pub train_args: Vec<String>,
+    /// Active Self-Replay: re-training iterations after the first network, each collecting
+    /// where the current networks go (and fail) in the demonstration's scene, then retraining
+    /// on everything.
+    pub active_iterations: u32,
     /// Distractor objects in the second evaluation condition (0 = no second condition).
     pub distractors: u32,
+    /// Demo frame indices where each stage's interaction starts, for users who know better
+    /// than the gripper events (empty = cut at gripper events).
+    pub stage_marks: Vec<usize>,
 }
 
 impl Default for SelfReplayJobConfig {
@@ -50,7 +57,9 @@ impl Default for SelfReplayJobConfig {
             train_args: ["--epochs", "15", "--steps-per-epoch", "60"]
                 .map(String::from)
                 .to_vec(),
+            active_iterations: 1,
             distractors: 3,
+            stage_marks: vec![],
         }
     }
 }
@@ -83,8 +92,13 @@ fn demo_frames(run: &RunDir) -> Result<Vec<miles::Observation>, JobError> {
 
 pub fn stages_of(cfg: &JobConfig, run: &RunDir) -> Result<Vec<Stage>, JobError> {
     let frames = demo_frames(run)?;
-    segment_demonstration(&frames, None, &cfg.self_replay.algorithm)
-        .map_err(|e| JobError::Invalid(format!("segmentation: {e}")))
+    let marks = &cfg.self_replay.stage_marks;
+    segment_demonstration(
+        &frames,
+        (!marks.is_empty()).then_some(marks.as_slice()),
+        &cfg.self_replay.algorithm,
+    )
+    .map_err(|e| JobError::Invalid(format!("segmentation: {e}")))
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -158,37 +172,63 @@ impl SelfReplaySink for Sink<'_> {
 }
 
 /// Algorithm 2 in the demonstration's scene (one reset, as a human would do once): every
-/// stage's Self-Replay data into `<run>/self-replay/dataset`.
+/// stage's Self-Replay data into `<run>/self-replay/dataset`. With `iteration` > 0 (Active
+/// Self-Replay), the current network drives and the new data is appended.
 pub async fn collect(
     cfg: &JobConfig,
     run: &RunDir,
     svc: &mut Services,
     rep: &Reporter,
+    iteration: u32,
 ) -> Result<SelfReplayCollection, JobError> {
     let t0 = Instant::now();
-    let stages = stages_of(cfg, run)?;
-    std::fs::create_dir_all(run.self_replay())?;
-    write_json(&run.self_replay().join("stages.json"), &stages)?;
-    rep.log(format!(
-        "{} stages; bottlenecks at demo frames {:?}",
-        stages.len(),
+    let stages = if iteration == 0 {
+        let stages = stages_of(cfg, run)?;
+        std::fs::create_dir_all(run.self_replay())?;
+        write_json(&run.self_replay().join("stages.json"), &stages)?;
+        rep.log(format!(
+            "{} stages; bottlenecks at demo frames {:?}",
+            stages.len(),
+            stages
+                .iter()
+                .map(|s| s.bottleneck_frame)
+                .collect::<Vec<_>>()
+        ));
         stages
-            .iter()
-            .map(|s| s.bottleneck_frame)
-            .collect::<Vec<_>>()
-    ));
+    } else {
+        saved_stages(cfg, run)?
+    };
     svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
     let dir = run.self_replay_dataset();
-    let _ = std::fs::remove_dir_all(&dir);
+    if iteration == 0 {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
     let mut sink = Sink {
         store: DatasetStore::open(&dir)?,
         rep,
         stages: stages.len(),
     };
     let a = &cfg.self_replay.algorithm;
-    let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
-    let per_stage =
-        collect_stages(&mut svc.robot, &stages, &cfg.task, a, &mut rng, &mut sink).await?;
+    let mut rng = ChaCha8Rng::seed_from_u64(a.seed.wrapping_add(u64::from(iteration) << 32));
+    let per_stage = if iteration == 0 {
+        collect_stages(&mut svc.robot, &stages, &cfg.task, a, &mut rng, &mut sink).await?
+    } else {
+        let name = network_name(cfg);
+        load_model(&svc.perception, &name).await?;
+        let mut nets = GrpcStageNetworks::new(&svc.perception, &name).await?;
+        let r = collect_stages_active(
+            &mut svc.robot,
+            &mut nets,
+            &stages,
+            &cfg.task,
+            a,
+            &mut rng,
+            &mut sink,
+        )
+        .await;
+        nets.close().await;
+        r?
+    };
     let s = SelfReplayCollection {
         stages: stages.len(),
         episodes: per_stage.iter().map(|s| s.trajectories).sum(),
@@ -196,8 +236,20 @@ pub async fn collect(
         per_stage,
         wall_s: t0.elapsed().as_secs_f64(),
     };
-    write_json(&run.self_replay().join("collection.json"), &s)?;
+    write_json(
+        &run.self_replay()
+            .join(format!("collection-{iteration}.json")),
+        &s,
+    )?;
     Ok(s)
+}
+
+/// The stages the run's collection used (or, before any, the demonstration's).
+fn saved_stages(cfg: &JobConfig, run: &RunDir) -> Result<Vec<Stage>, JobError> {
+    match read_json(&run.self_replay().join("stages.json"))? {
+        Some(s) => Ok(s),
+        None => stages_of(cfg, run),
+    }
 }
 
 pub fn network_name(cfg: &JobConfig) -> String {
@@ -245,6 +297,11 @@ pub struct ConditionResult {
     pub completed: usize,
     pub mean_steps: f64,
     pub mean_loop_hz: f64,
+    /// Evaluation only (the judge): per stage, the median distance (mm) between where its
+    /// interaction was started and its bottleneck, both relative to the object they match best.
+    pub median_bottleneck_error_mm: Vec<f64>,
+    /// Why episodes ended without completing (abort reasons, "step budget").
+    pub failures: Vec<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -264,11 +321,11 @@ pub async fn evaluate(
     rep: &Reporter,
 ) -> Result<SelfReplayEvaluation, JobError> {
     let t0 = Instant::now();
-    let stages: Vec<Stage> = match read_json(&run.self_replay().join("stages.json"))? {
-        Some(s) => s,
-        None => stages_of(cfg, run)?,
-    };
+    let stages = saved_stages(cfg, run)?;
     let demo = load_demo(cfg, run)?;
+    let demo_objects = read_json::<DemoGroundTruth>(&run.demo_ground_truth())?
+        .unwrap_or_default()
+        .start;
     let name = network_name(cfg);
     load_model(&svc.perception, &name).await?;
     let base = cfg.evaluation.variation;
@@ -296,9 +353,13 @@ pub async fn evaluate(
                 completed: 0,
                 mean_steps: 0.0,
                 mean_loop_hz: 0.0,
+                median_bottleneck_error_mm: vec![],
+                failures: vec![],
             };
+            let mut errors: Vec<Vec<f64>> = vec![vec![]; stages.len()];
             for &seed in seeds {
                 svc.sim.reset(&cfg.task, seed, variation.to_pb()).await?;
+                let objects = svc.sim.ground_truth().await?.objects;
                 let start = svc.robot.observe().await?.state.ee_pose;
                 let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
                 let perturbed = sample_pose_within(&start, &cfg.collection.range, &mut rng);
@@ -315,6 +376,23 @@ pub async fn evaluate(
                     )
                     .await?;
                     nets.close().await;
+                    for (n, here) in out.replayed.iter().zip(&out.interaction_starts) {
+                        if let Some(e) = bottleneck_error(
+                            &demo_objects,
+                            &objects,
+                            &stages[*n as usize].bottleneck,
+                            here,
+                        ) {
+                            errors[*n as usize].push(e);
+                        }
+                    }
+                    if !out.completed {
+                        r.failures.push(
+                            out.aborted
+                                .clone()
+                                .unwrap_or_else(|| format!("step budget ({} steps)", out.steps)),
+                        );
+                    }
                     r.completed += usize::from(out.completed);
                     r.mean_steps += out.steps as f64;
                     r.mean_loop_hz += out.loop_hz;
@@ -347,6 +425,7 @@ pub async fn evaluate(
             r.mean_progress /= n;
             r.mean_steps /= n;
             r.mean_loop_hz /= n;
+            r.median_bottleneck_error_mm = errors.into_iter().map(median).collect();
             results.push(r);
         }
     }
@@ -362,9 +441,36 @@ pub async fn evaluate(
     Ok(e)
 }
 
+/// The judge's view of a reached bottleneck: `here` against `bottleneck`, each relative to
+/// the same scene object (at this episode's reset and at the demonstration's), for the object
+/// that explains it best — the one the stage interacts with. Millimetres.
+fn bottleneck_error(
+    demo_objects: &[(String, Pose)],
+    objects: &[(String, Pose)],
+    bottleneck: &Pose,
+    here: &Pose,
+) -> Option<f64> {
+    demo_objects
+        .iter()
+        .filter_map(|(name, then)| {
+            let now = &objects.iter().find(|(n, _)| n == name)?.1;
+            let e = pose_error(&(now.inverse() * here), &(then.inverse() * bottleneck));
+            Some(e.translation_m * 1e3)
+        })
+        .min_by(f64::total_cmp)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
 pub fn markdown(e: &SelfReplayEvaluation) -> String {
     let mut s = format!(
-        "task `{}` ({} stages), {} held-out seeds ({}–{})\n\n| method | distractors | success | 95% CI | progress | all stages replayed | mean steps | loop Hz |\n|---|---|---|---|---|---|---|---|\n",
+        "task `{}` ({} stages), {} held-out seeds ({}–{})\n\n| method | distractors | success | 95% CI | progress | all stages replayed | bottleneck error mm (median per stage) | mean steps | loop Hz |\n|---|---|---|---|---|---|---|---|---|\n",
         e.task,
         e.stages,
         e.seeds.len(),
@@ -373,7 +479,7 @@ pub fn markdown(e: &SelfReplayEvaluation) -> String {
     );
     for r in &e.results {
         s += &format!(
-            "| {} | {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {} | {:.1} | {:.1} |\n",
+            "| {} | {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {} | {} | {:.1} | {:.1} |\n",
             r.method,
             r.distractors,
             r.successes,
@@ -387,6 +493,11 @@ pub fn markdown(e: &SelfReplayEvaluation) -> String {
             } else {
                 r.completed.to_string()
             },
+            r.median_bottleneck_error_mm
+                .iter()
+                .map(|v| format!("{v:.1}"))
+                .collect::<Vec<_>>()
+                .join(" / "),
             r.mean_steps,
             r.mean_loop_hz
         );

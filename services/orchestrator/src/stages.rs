@@ -117,7 +117,9 @@ impl JobConfig {
 pub struct EvalConfig {
     /// Held-out evaluation seeds (≥ 10000 by the evaluation protocol; collection uses the demo's).
     pub seeds: Vec<u64>,
-    /// Any of `miles`, `replay` (open-loop demo replay), `bc-demo` (BC on the demo alone).
+    /// Any of `miles`, `replay` (open-loop demo replay), `bc-demo` (BC on the demo alone); or
+    /// `self-replay`, which evaluates the run's Self-Replay network (against replay, with and
+    /// without distractors) instead.
     pub methods: Vec<String>,
     /// The MILES policy to deploy (default `<task>-miles`).
     pub policy: Option<String>,
@@ -1008,7 +1010,7 @@ pub async fn evaluate(
             "replay" => ("replay", Method::Replay),
             other => {
                 return Err(JobError::Invalid(format!(
-                    "unknown method {other:?}: miles, replay or bc-demo"
+                    "unknown method {other:?}: miles, replay or bc-demo (or self-replay alone, for a Self-Replay run)"
                 )));
             }
         });

@@ -447,8 +447,12 @@ pub fn export_dsae(model: &Dsae, image_size: usize, stages: usize) -> Vec<u8> {
     let a = g.linear(&model.action1, &kp);
     let a = g.relu(&a);
     let action = g.linear(&model.action2, &a);
-    let stage = g.linear(&model.stage, &kp);
-    let reached = g.linear(&model.reached, &kp);
+    let st = g.linear(&model.stage1, &kp);
+    let st = g.relu(&st);
+    let stage = g.linear(&model.stage, &st);
+    let re = g.linear(&model.reached1, &kp);
+    let re = g.relu(&re);
+    let reached = g.linear(&model.reached, &re);
     g.output(&kp, KEYPOINTS, &[Dim::Batch, Dim::Fixed(2 * k)]);
     g.output(&action, ACTION, &[Dim::Batch, Dim::Fixed(7)]);
     g.output(&stage, STAGE, &[Dim::Batch, Dim::Fixed(stages)]);

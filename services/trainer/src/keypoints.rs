@@ -497,6 +497,66 @@ pub fn run(
     Ok(report)
 }
 
+/// Training throughput of the keypoint network (frames/s and s/step for one AdamW step on a
+/// batch of synthetic frames, the step [`run`] takes).
+pub fn throughput(
+    dcfg: &DsaeConfig,
+    batch_size: usize,
+    steps: usize,
+) -> Result<crate::bench::Throughput, TrainError> {
+    let device = Device::default().autodiff();
+    device.seed(0);
+    let cfg = KeypointTrainConfig {
+        image_size: dcfg.image_size as u32,
+        keypoints: dcfg.keypoints,
+        recon_size: dcfg.recon_size,
+        ..Default::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let size = dcfg.image_size;
+    let samples: Vec<Sample> = (0..batch_size)
+        .map(|i| {
+            let image: Vec<f32> = (0..3 * size * size)
+                .map(|_| rng.random_range(-2.0..2.0))
+                .collect();
+            Sample {
+                target: gray_target(&image, size, dcfg.recon_size),
+                image,
+                action: [0.1; 7],
+                stage: i % dcfg.stages,
+                reached: i % 5 == 0,
+            }
+        })
+        .collect();
+    let refs: Vec<&Sample> = samples.iter().collect();
+    let mut model = Dsae::new(dcfg, &device);
+    let mut optim = AdamWConfig::new().init();
+    let mut step = |model: Dsae| {
+        let l = loss(
+            &model,
+            batch(&refs, &cfg, dcfg.stages, &device),
+            &cfg.weights,
+            4.0,
+        );
+        let _ = l.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(l.backward(), &model);
+        optim.step(1e-3, model, grads)
+    };
+    model = step(model);
+    let t0 = Instant::now();
+    for _ in 0..steps.max(1) {
+        model = step(model);
+    }
+    let dt = t0.elapsed().as_secs_f64() / steps.max(1) as f64;
+    Ok(crate::bench::Throughput {
+        batch: batch_size,
+        seq: 1,
+        frames_per_s: batch_size as f64 / dt,
+        seconds_per_step: dt,
+        parameters: model.num_params(),
+    })
+}
+
 /// The seed's Figure 8 for up to four held-out frames, one row each: the input image, the
 /// network's reconstruction, and the image with its keypoints (one colour per keypoint).
 fn keypoint_figure(

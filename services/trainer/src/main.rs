@@ -29,7 +29,8 @@ enum Command {
     /// Train Self-Replay's keypoint network (DSAE + reaching, stage and reached heads) on a
     /// Self-Replay dataset and register it like a policy (manifest kind "self_replay").
     TrainKeypoints(Box<KeypointArgs>),
-    /// Training throughput (frames/s) of both networks on synthetic data.
+    /// Training throughput (frames/s) of the BC networks and the Self-Replay keypoint network
+    /// on synthetic data.
     Bench {
         #[arg(long, default_value_t = 64)]
         image_size: u32,
@@ -93,6 +94,8 @@ struct KeypointArgs {
     #[arg(long)]
     steps_per_epoch: Option<usize>,
     #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long)]
     keypoints: Option<usize>,
     #[arg(long)]
     seed: Option<u64>,
@@ -132,6 +135,21 @@ fn main() -> Result<()> {
                     r.parameters
                 );
             }
+            let d = miles_trainer::nets::DsaeConfig {
+                keypoints: 16,
+                ..Default::default()
+            };
+            let r = keypoints::throughput(&d, 32, steps)?;
+            println!(
+                "{:<15} {}²  batch {}      {:>8.1} frames/s  ({:.3} s/step, {} params, {} keypoints)",
+                "self-replay-dsae",
+                d.image_size,
+                r.batch,
+                r.frames_per_s,
+                r.seconds_per_step,
+                r.parameters,
+                d.keypoints
+            );
             Ok(())
         }
     }
@@ -216,6 +234,9 @@ fn keypoints_cmd(a: KeypointArgs) -> Result<()> {
     }
     if let Some(v) = a.steps_per_epoch {
         cfg.steps_per_epoch = v;
+    }
+    if let Some(v) = a.batch_size {
+        cfg.batch_size = v;
     }
     if let Some(v) = a.keypoints {
         cfg.keypoints = v;

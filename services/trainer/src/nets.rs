@@ -367,8 +367,8 @@ impl Default for DsaeConfig {
 
 /// Deep spatial autoencoder (Finn et al. 2016), as Self-Replay uses it: three convs, a spatial
 /// soft-argmax per channel → K (x, y) keypoints; a linear decoder reconstructs a small grayscale
-/// image from them; MLP heads read the keypoints for the reaching action, the stage and
-/// "bottleneck reached".
+/// image from them; MLP heads (one hidden layer of 64) read the keypoints for the reaching
+/// action, the stage and "bottleneck reached".
 #[derive(Module, Debug)]
 pub struct Dsae {
     pub c1: ConvBn,
@@ -377,7 +377,9 @@ pub struct Dsae {
     pub decoder: Linear,
     pub action1: Linear,
     pub action2: Linear,
+    pub stage1: Linear,
     pub stage: Linear,
+    pub reached1: Linear,
     pub reached: Linear,
     pub keypoints: usize,
     pub recon_size: usize,
@@ -407,8 +409,10 @@ impl Dsae {
             decoder: LinearConfig::new(2 * k, cfg.recon_size * cfg.recon_size).init(d),
             action1: LinearConfig::new(2 * k, 64).init(d),
             action2: LinearConfig::new(64, 7).init(d),
-            stage: LinearConfig::new(2 * k, cfg.stages).init(d),
-            reached: LinearConfig::new(2 * k, 1).init(d),
+            stage1: LinearConfig::new(2 * k, 64).init(d),
+            stage: LinearConfig::new(64, cfg.stages).init(d),
+            reached1: LinearConfig::new(2 * k, 64).init(d),
+            reached: LinearConfig::new(64, 1).init(d),
             keypoints: k,
             recon_size: cfg.recon_size,
         }
@@ -437,8 +441,10 @@ impl Dsae {
         DsaeOutput {
             reconstruction: self.decoder.forward(kp.clone()),
             action: self.action2.forward(relu(self.action1.forward(kp.clone()))),
-            stage_logits: self.stage.forward(kp.clone()),
-            reached_logit: self.reached.forward(kp.clone()),
+            stage_logits: self.stage.forward(relu(self.stage1.forward(kp.clone()))),
+            reached_logit: self
+                .reached
+                .forward(relu(self.reached1.forward(kp.clone()))),
             keypoints: kp,
         }
     }
