@@ -54,7 +54,8 @@ impl Default for SelfReplayJobConfig {
     fn default() -> Self {
         Self {
             algorithm: SelfReplayConfig::default(),
-            train_args: ["--epochs", "15", "--steps-per-epoch", "60"]
+            // 1800 AdamW steps of 32 frames (~3.5 min on 2 CPU cores).
+            train_args: ["--epochs", "30", "--steps-per-epoch", "60"]
                 .map(String::from)
                 .to_vec(),
             active_iterations: 1,
@@ -366,6 +367,8 @@ pub async fn evaluate(
                 svc.robot
                     .move_to(perturbed, demo.grippers[0], cfg.collection.move_speed)
                     .await?;
+                let mut attempts: Vec<(u32, f64)> = vec![];
+                let mut why = None;
                 if method == "self-replay" {
                     let mut nets = GrpcStageNetworks::new(&svc.perception, &name).await?;
                     let out = solve_task(
@@ -384,14 +387,16 @@ pub async fn evaluate(
                             here,
                         ) {
                             errors[*n as usize].push(e);
+                            attempts.push((*n, e));
                         }
                     }
                     if !out.completed {
-                        r.failures.push(
-                            out.aborted
-                                .clone()
-                                .unwrap_or_else(|| format!("step budget ({} steps)", out.steps)),
-                        );
+                        let w = out
+                            .aborted
+                            .clone()
+                            .unwrap_or_else(|| format!("step budget ({} steps)", out.steps));
+                        r.failures.push(w.clone());
+                        why = Some(w);
                     }
                     r.completed += usize::from(out.completed);
                     r.mean_steps += out.steps as f64;
@@ -410,13 +415,19 @@ pub async fn evaluate(
                 rep.emit(
                     "episode",
                     format!(
-                        "{method} (distractors {}) seed {seed}: {}",
+                        "{method} (distractors {}) seed {seed}: {}{}{}",
                         variation.distractors,
-                        if gt.success { "success" } else { "failure" }
+                        if gt.success { "success" } else { "failure" },
+                        attempts
+                            .iter()
+                            .map(|(n, e)| format!(", stage {n} from {e:.1} mm"))
+                            .collect::<String>(),
+                        why.as_ref().map_or(String::new(), |w| format!(" ({w})"))
                     ),
                     (done, total),
                     serde_json::json!({"method": method, "seed": seed, "success": gt.success,
-                        "distractors": variation.distractors, "progress": gt.progress}),
+                        "distractors": variation.distractors, "progress": gt.progress,
+                        "interactions": attempts, "ended": why}),
                 );
             }
             let n = r.episodes.max(1) as f64;

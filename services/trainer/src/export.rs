@@ -428,7 +428,7 @@ pub fn export_dsae(model: &Dsae, image_size: usize, stages: usize) -> Vec<u8> {
     let y = g.conv_bn(&model.c2, &y, true);
     let f = g.conv(&model.c3, &y);
     let k = model.keypoints;
-    let side = image_size / 2;
+    let side = image_size / 4;
     let hw = side * side;
     let shape = g.ints("shape", &[0, k as i64, hw as i64]);
     let flat = g.op("Reshape", &[&f, &shape], vec![]);

@@ -403,8 +403,10 @@ impl Dsae {
     pub fn new(cfg: &DsaeConfig, d: &Device) -> Self {
         let k = cfg.keypoints;
         Self {
-            c1: ConvBn::new(3, 32, 5, 2, 2, d),
-            c2: ConvBn::new(32, 32, 3, 1, 1, d),
+            // 64² → 32² → 16²: keypoints are soft-argmax positions, finer than the map's cells,
+            // and the 16² map trains 3× faster than a 32² one on the CPU.
+            c1: ConvBn::new(3, 32, 4, 2, 1, d),
+            c2: ConvBn::new(32, 32, 3, 2, 1, d),
             c3: conv(32, k, 3, 1, 1, true, d),
             decoder: LinearConfig::new(2 * k, cfg.recon_size * cfg.recon_size).init(d),
             action1: LinearConfig::new(2 * k, 64).init(d),

@@ -116,7 +116,7 @@ enum Cmd {
         /// Seeds A..B (B exclusive); default 10000 + episodes.
         #[arg(long)]
         seeds: Option<String>,
-        /// Comma-separated methods: miles, replay, bc-demo.
+        /// Comma-separated methods: miles, replay, bc-demo; or self-replay (a Self-Replay run).
         #[arg(long)]
         methods: Option<String>,
         /// Scene variation, e.g. lighting=0.5,camera_noise=0.02,distractors=2,shadows=true.
