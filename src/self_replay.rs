@@ -349,9 +349,14 @@ async fn fly_back<R: Robot>(
         if reached {
             return Ok(true);
         }
-        let (r, next) = robot
+        let (r, next) = match robot
             .apply_action(a_t, stage.gripper, cfg.control_period_s)
-            .await?;
+            .await
+        {
+            Ok(r) => r,
+            Err(InterfaceError::Rejected(_)) => break,
+            Err(e) => return Err(e.into()),
+        };
         o = next;
         if matches!(
             r.outcome,
@@ -373,9 +378,15 @@ async fn go_to_sample<R: Robot>(
     out: &mut StageCollection,
     sink: &mut impl SelfReplaySink,
 ) -> Result<bool, SelfReplayError> {
-    let moved = robot.move_to(s_r, stage.gripper, cfg.move_speed).await?;
+    // A state outside the arm's workspace (below the table, say) is refused like one the arm
+    // cannot reach.
+    let outcome = match robot.move_to(s_r, stage.gripper, cfg.move_speed).await {
+        Ok(moved) => moved.outcome,
+        Err(InterfaceError::Rejected(_)) => MotionOutcome::WorkspaceLimit,
+        Err(e) => return Err(e.into()),
+    };
     if matches!(
-        moved.outcome,
+        outcome,
         MotionOutcome::Settled | MotionOutcome::Stalled | MotionOutcome::Timeout
     ) {
         return Ok(true);
@@ -384,7 +395,7 @@ async fn go_to_sample<R: Robot>(
     sink.event(SelfReplayEvent::SampleRefused {
         stage: stage.index,
         sample,
-        outcome: moved.outcome,
+        outcome,
     });
     robot
         .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
@@ -511,9 +522,15 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, G: Rng + Send>(
                 said_reached = true;
                 break;
             }
-            let (r, next) = robot
+            // The networks may steer out of the workspace: their drive ends there.
+            let (r, next) = match robot
                 .apply_action(inf.action, stage.gripper, cfg.control_period_s)
-                .await?;
+                .await
+            {
+                Ok(r) => r,
+                Err(InterfaceError::Rejected(_)) => break,
+                Err(e) => return Err(e.into()),
+            };
             o = next;
             if matches!(
                 r.outcome,

@@ -364,7 +364,10 @@ impl Registry {
                 "config_json must be a JSON object".into(),
             ));
         }
-        merge(&mut base, &overrides);
+        // No config_json (null) means no overrides: the daemon's defaults as they are.
+        if !overrides.is_null() {
+            merge(&mut base, &overrides);
+        }
         if !task.is_empty() {
             base["task"] = task.into();
         }
