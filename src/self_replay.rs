@@ -17,6 +17,7 @@
 
 use std::future::Future;
 
+use nalgebra::{UnitQuaternion, Vector3};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -39,6 +40,10 @@ pub struct SelfReplayConfig {
     /// random pose of the demo's approach to the bottleneck (from where the previous stage's
     /// interaction ended, or the demo's start), within this range.
     pub region: SamplingRange,
+    /// Plus a rotation about the world's vertical, uniform in ±`yaw_rad`: objects on a table
+    /// turn about it (±15° in the task suite), while large tilts are neither needed nor seen
+    /// well from a wrist camera.
+    pub yaw_rad: f64,
     /// K, random start states per stage and re-training iteration.
     pub samples_per_stage: usize,
     /// The return flight: the optimal action toward the bottleneck, clipped to these per step.
@@ -71,8 +76,9 @@ impl Default for SelfReplayConfig {
             retreat_m: 0.05,
             region: SamplingRange {
                 translation_m: 0.05,
-                rotation_rad: 15f64.to_radians(),
+                rotation_rad: 4f64.to_radians(),
             },
+            yaw_rad: 15f64.to_radians(),
             samples_per_stage: 150,
             max_step_m: 0.01,
             max_step_rad: 3f64.to_radians(),
@@ -245,7 +251,12 @@ pub fn sample_state<R: Rng + ?Sized>(stage: &Stage, cfg: &SelfReplayConfig, rng:
     } else {
         stage.approach[rng.random_range(0..stage.approach.len())]
     };
-    sample_pose_within(&around, &cfg.region, rng)
+    let mut p = sample_pose_within(&around, &cfg.region, rng);
+    if cfg.yaw_rad > 0.0 {
+        let yaw = rng.random_range(-cfg.yaw_rad..=cfg.yaw_rad);
+        p.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * p.rotation;
+    }
+    p
 }
 
 /// "Compute the optimal action as s_bottleneck − s_t": the relative transform to the
@@ -294,6 +305,16 @@ pub enum SelfReplayEvent {
         sample: usize,
         frames: usize,
         reached: bool,
+    },
+    /// Active Self-Replay: where the networks' drive from a sampled state ended, and how far
+    /// that was from the bottleneck (the robot knows both poses).
+    NetworkStopped {
+        stage: u32,
+        sample: usize,
+        steps: usize,
+        said_reached: bool,
+        error_mm: f64,
+        error_deg: f64,
     },
     /// The arm could not get to the sampled state (force limit, workspace): skipped.
     SampleRefused {
@@ -507,7 +528,9 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, G: Rng + Send>(
         let size = image_size(&o)?;
         let mut frames = vec![];
         let mut said_reached = false;
+        let mut steps = 0;
         for _ in 0..cfg.max_return_steps {
+            steps += 1;
             let s_t = o.state.ee_pose;
             let truly = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
             let optimal = if truly {
@@ -540,6 +563,15 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, G: Rng + Send>(
             }
         }
         let there = bottleneck_reached(&o.state.ee_pose, &stage.bottleneck, cfg);
+        let e = pose_error(&o.state.ee_pose, &stage.bottleneck);
+        sink.event(SelfReplayEvent::NetworkStopped {
+            stage: stage.index,
+            sample,
+            steps,
+            said_reached,
+            error_mm: e.translation_mm(),
+            error_deg: e.rotation_deg(),
+        });
         match (said_reached, there) {
             (true, true) => out.network_reached += 1,
             (true, false) => out.network_false_reached += 1,
@@ -776,7 +808,6 @@ pub async fn solve_task<R: Robot, N: StageNetworks>(
 
 #[cfg(test)]
 mod tests {
-    use nalgebra::Vector3;
     use rand::SeedableRng;
 
     use super::*;

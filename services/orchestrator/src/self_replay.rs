@@ -142,6 +142,25 @@ impl SelfReplaySink for Sink<'_> {
                 ),
                 (*stage as usize, self.stages),
             ),
+            SelfReplayEvent::NetworkStopped {
+                stage,
+                sample,
+                steps,
+                said_reached,
+                error_mm,
+                error_deg,
+            } => (
+                "network",
+                format!(
+                    "stage {stage} sample {sample}: the network {} after {steps} steps, {error_mm:.1} mm / {error_deg:.1}° from the bottleneck",
+                    if *said_reached {
+                        "said reached"
+                    } else {
+                        "did not arrive"
+                    }
+                ),
+                (*stage as usize, self.stages),
+            ),
             SelfReplayEvent::SampleRefused {
                 stage,
                 sample,

@@ -315,7 +315,11 @@ pub fn run(
         return Err(TrainError::BadInput("no training frames".into()));
     }
     let positives = train.iter().filter(|s| s.reached).count().max(1);
-    let pos_weight = ((train.len() - positives) as f32 / positives as f32).clamp(1.0, 20.0);
+    // Partly balanced: the full ratio (~15 on Self-Replay data) made "reached" fire far from
+    // the bottleneck; its square root keeps recall without that.
+    let pos_weight = ((train.len() - positives) as f32 / positives as f32)
+        .sqrt()
+        .clamp(1.0, 5.0);
     let steps_per_epoch = if cfg.steps_per_epoch > 0 {
         cfg.steps_per_epoch
     } else {
