@@ -49,7 +49,11 @@ pub struct SelfReplayConfig {
     /// The return flight: the optimal action toward the bottleneck, clipped to these per step.
     pub max_step_m: f64,
     pub max_step_rad: f64,
-    /// "Bottleneck reached": within this distance and angle (the classifier's label).
+    /// The flight ends at the bottleneck within this distance and angle.
+    pub arrive_m: f64,
+    pub arrive_rad: f64,
+    /// "Bottleneck reached": within this distance and angle (the classifier's label) — looser
+    /// than the arrival, as loose as the interaction tolerates (a grasp does not need 1°).
     pub reached_m: f64,
     pub reached_rad: f64,
     /// Control period (s) of the return flight and of the test-time loop.
@@ -61,9 +65,11 @@ pub struct SelfReplayConfig {
     /// Test time: this many consecutive "reached" predictions start the interaction.
     pub reached_steps: usize,
     /// Test time: "reached" when the classifier's probability is at least this and the
-    /// reaching action is at most `reached_max_action_m` long.
+    /// reaching action is at most `reached_max_action_m` long and turns at most
+    /// `reached_max_action_rad`.
     pub reached_probability: f64,
     pub reached_max_action_m: f64,
+    pub reached_max_action_rad: f64,
     /// Test time: give up after this many control steps in all.
     pub max_steps: usize,
     pub seed: u64,
@@ -82,14 +88,17 @@ impl Default for SelfReplayConfig {
             samples_per_stage: 150,
             max_step_m: 0.01,
             max_step_rad: 3f64.to_radians(),
-            reached_m: 0.003,
-            reached_rad: 1.5f64.to_radians(),
+            arrive_m: 0.002,
+            arrive_rad: 1f64.to_radians(),
+            reached_m: 0.005,
+            reached_rad: 4f64.to_radians(),
             control_period_s: 0.1,
             max_return_steps: 60,
             move_speed: 0.06,
             reached_steps: 2,
             reached_probability: 0.5,
             reached_max_action_m: 0.004,
+            reached_max_action_rad: 2f64.to_radians(),
             max_steps: 400,
             seed: 0,
         }
@@ -272,7 +281,14 @@ pub fn compute_optimal_action(current: &Pose, bottleneck: &Pose, cfg: &SelfRepla
     interpolate(&Pose::identity(), &full, scale)
 }
 
-/// True when `current` is at the bottleneck (the "reached" label).
+/// True when the flight has arrived at the bottleneck.
+pub fn arrived(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> bool {
+    let e = pose_error(current, bottleneck);
+    e.translation_m <= cfg.arrive_m && e.rotation_rad <= cfg.arrive_rad
+}
+
+/// True when `current` is near enough the bottleneck to start the interaction (the "reached"
+/// label).
 pub fn bottleneck_reached(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> bool {
     let e = pose_error(current, bottleneck);
     e.translation_m <= cfg.reached_m && e.rotation_rad <= cfg.reached_rad
@@ -361,13 +377,14 @@ async fn fly_back<R: Robot>(
     for _ in 0..cfg.max_return_steps {
         let s_t = o.state.ee_pose;
         let reached = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
-        let a_t = if reached {
+        let there = arrived(&s_t, &stage.bottleneck, cfg);
+        let a_t = if there {
             Pose::identity()
         } else {
             compute_optimal_action(&s_t, &stage.bottleneck, cfg)
         };
         frames.push(frame(&o, &a_t, stage.gripper, stage.index, reached));
-        if reached {
+        if there {
             return Ok(true);
         }
         let (r, next) = match robot
@@ -533,7 +550,7 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, G: Rng + Send>(
             steps += 1;
             let s_t = o.state.ee_pose;
             let truly = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
-            let optimal = if truly {
+            let optimal = if arrived(&s_t, &stage.bottleneck, cfg) {
                 Pose::identity()
             } else {
                 compute_optimal_action(&s_t, &stage.bottleneck, cfg)
@@ -623,6 +640,7 @@ pub async fn replay_interaction<R: Robot>(
 pub fn says_reached(inf: &StageInference, cfg: &SelfReplayConfig) -> bool {
     inf.reached >= cfg.reached_probability
         && inf.action.translation.vector.norm() <= cfg.reached_max_action_m
+        && inf.action.rotation.angle() <= cfg.reached_max_action_rad
 }
 
 /// Algorithm 2: for each stage, collect its data through Self-Replay, go to its bottleneck,
@@ -1017,7 +1035,9 @@ mod tests {
         for e in &sink.episodes {
             let last = e.frames.last().unwrap();
             assert!(last.reached);
-            assert!(e.frames[..e.frames.len() - 1].iter().all(|f| !f.reached));
+            // Once near enough, it stays so: the labels switch once, to true.
+            let first = e.frames.iter().position(|f| f.reached).unwrap();
+            assert!(e.frames[first..].iter().all(|f| f.reached));
             assert!(e.frames.iter().all(|f| f.stage == e.waypoint.unwrap()));
             // Every action moves at most one step.
             for f in &e.frames {

@@ -91,7 +91,10 @@ async fn main() -> Result<()> {
     let args = cli.serve;
     match cli.command.unwrap_or(Command::Serve) {
         Command::Config => {
-            println!("{}", serde_json::to_string_pretty(&defaults(&args)?)?);
+            // A closed pipe (`| head`) is not an error worth a panic.
+            use std::io::Write;
+            let text = serde_json::to_string_pretty(&defaults(&args)?)?;
+            let _ = writeln!(std::io::stdout(), "{text}");
             Ok(())
         }
         Command::Serve => {
