@@ -446,8 +446,6 @@ pub fn export_dsae(model: &Dsae, image_size: usize, stages: usize) -> Vec<u8> {
     let recon = g.linear(&model.decoder, &kp);
     let a = g.linear(&model.action1, &kp);
     let a = g.relu(&a);
-    let a = g.linear(&model.action_hidden, &a);
-    let a = g.relu(&a);
     let action = g.linear(&model.action2, &a);
     let st = g.linear(&model.stage1, &kp);
     let st = g.relu(&st);

@@ -367,8 +367,8 @@ impl Default for DsaeConfig {
 
 /// Deep spatial autoencoder (Finn et al. 2016), as Self-Replay uses it: three convs, a spatial
 /// soft-argmax per channel → K (x, y) keypoints; a linear decoder reconstructs a small grayscale
-/// image from them; MLP heads read the keypoints for the reaching action (two hidden layers
-/// of 128), the stage and "bottleneck reached" (one of 64).
+/// image from them; MLP heads (one hidden layer of 64) read the keypoints for the reaching
+/// action, the stage and "bottleneck reached".
 #[derive(Module, Debug)]
 pub struct Dsae {
     pub c1: ConvBn,
@@ -376,7 +376,6 @@ pub struct Dsae {
     pub c3: Conv2d,
     pub decoder: Linear,
     pub action1: Linear,
-    pub action_hidden: Linear,
     pub action2: Linear,
     pub stage1: Linear,
     pub stage: Linear,
@@ -410,10 +409,9 @@ impl Dsae {
             c2: ConvBn::new(32, 32, 3, 2, 1, d),
             c3: conv(32, k, 3, 1, 1, true, d),
             decoder: LinearConfig::new(2 * k, cfg.recon_size * cfg.recon_size).init(d),
-            // The reaching policy is the precise one: two hidden layers of 128.
-            action1: LinearConfig::new(2 * k, 128).init(d),
-            action_hidden: LinearConfig::new(128, 128).init(d),
-            action2: LinearConfig::new(128, 7).init(d),
+            // Two hidden layers of 128 reached no better than one of 64 on pick_and_place.
+            action1: LinearConfig::new(2 * k, 64).init(d),
+            action2: LinearConfig::new(64, 7).init(d),
             stage1: LinearConfig::new(2 * k, 64).init(d),
             stage: LinearConfig::new(64, cfg.stages).init(d),
             reached1: LinearConfig::new(2 * k, 64).init(d),
@@ -445,10 +443,7 @@ impl Dsae {
         let kp = kp.swap_dims(1, 2).reshape([b, 2 * k]);
         DsaeOutput {
             reconstruction: self.decoder.forward(kp.clone()),
-            action: self.action2.forward(relu(
-                self.action_hidden
-                    .forward(relu(self.action1.forward(kp.clone()))),
-            )),
+            action: self.action2.forward(relu(self.action1.forward(kp.clone()))),
             stage_logits: self.stage.forward(relu(self.stage1.forward(kp.clone()))),
             reached_logit: self
                 .reached
