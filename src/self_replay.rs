@@ -389,23 +389,38 @@ async fn fly_back<R: Robot>(
         if there {
             return Ok(true);
         }
-        let (r, next) = match robot
-            .apply_action(a_t, stage.gripper, cfg.control_period_s)
-            .await
-        {
-            Ok(r) => r,
-            Err(InterfaceError::Rejected(_)) => break,
-            Err(e) => return Err(e.into()),
-        };
-        o = next;
-        if matches!(
-            r.outcome,
-            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
-        ) {
-            break;
+        match control_step(robot, a_t, stage.gripper, cfg).await? {
+            Some(next) => o = next,
+            None => break,
         }
     }
     Ok(false)
+}
+
+/// One control step of a flight; `None` when the flight must end there (the arm refused the
+/// target — out of its workspace — or stopped on a safety limit).
+async fn control_step<R: Robot>(
+    robot: &mut R,
+    action: Pose,
+    gripper: Gripper,
+    cfg: &SelfReplayConfig,
+) -> Result<Option<Observation>, SelfReplayError> {
+    match robot
+        .apply_action(action, gripper, cfg.control_period_s)
+        .await
+    {
+        Ok((r, _))
+            if matches!(
+                r.outcome,
+                MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
+            ) =>
+        {
+            Ok(None)
+        }
+        Ok((_, next)) => Ok(Some(next)),
+        Err(InterfaceError::Rejected(_)) => Ok(None),
+        Err(e) => Err(e.into()),
+    }
 }
 
 /// Moves to a sampled state; false (and back to the bottleneck) when the arm refuses.
@@ -565,20 +580,9 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, G: Rng + Send>(
                 break;
             }
             // The networks may steer out of the workspace: their drive ends there.
-            let (r, next) = match robot
-                .apply_action(inf.action, stage.gripper, cfg.control_period_s)
-                .await
-            {
-                Ok(r) => r,
-                Err(InterfaceError::Rejected(_)) => break,
-                Err(e) => return Err(e.into()),
-            };
-            o = next;
-            if matches!(
-                r.outcome,
-                MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
-            ) {
-                break;
+            match control_step(robot, inf.action, stage.gripper, cfg).await? {
+                Some(next) => o = next,
+                None => break,
             }
         }
         let there = bottleneck_reached(&o.state.ee_pose, &stage.bottleneck, cfg);
