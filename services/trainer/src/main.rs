@@ -156,13 +156,7 @@ fn main() -> Result<()> {
 }
 
 fn train_cmd(a: TrainArgs) -> Result<()> {
-    let mut cfg: TrainConfig = match &a.config {
-        Some(p) => serde_json::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("parsing {}", p.display()))?,
-        None => TrainConfig::default(),
-    };
+    let mut cfg: TrainConfig = config_file(a.config.as_deref())?;
     cfg.dataset = a.dataset;
     if let Some(v) = a.models {
         cfg.models = v;
@@ -215,13 +209,7 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
 }
 
 fn keypoints_cmd(a: KeypointArgs) -> Result<()> {
-    let mut cfg: KeypointTrainConfig = match &a.config {
-        Some(p) => serde_json::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("parsing {}", p.display()))?,
-        None => KeypointTrainConfig::default(),
-    };
+    let mut cfg: KeypointTrainConfig = config_file(a.config.as_deref())?;
     cfg.dataset = a.dataset;
     if let Some(v) = a.models {
         cfg.models = v;
@@ -327,6 +315,17 @@ fn printer(json: bool, network: &str) -> impl FnMut(Progress) + '_ {
             }
         }
     }
+}
+
+/// A job config from a JSON file (any subset of its fields), or the defaults without one.
+fn config_file<T: serde::de::DeserializeOwned + Default>(
+    path: Option<&std::path::Path>,
+) -> Result<T> {
+    let Some(p) = path else {
+        return Ok(T::default());
+    };
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
 }
 
 /// Runs `f` on SIGINT/SIGTERM (a tiny signal thread; the trainer has no async runtime).
