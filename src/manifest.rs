@@ -73,9 +73,4 @@ pub struct SelfReplayOutputs {
     pub stages: u32,
     pub keypoint_count: u32,
     pub recon_size: u32,
-    /// The "reached" probability from which the network reads "reached": the trainer picks
-    /// the one with the best balanced accuracy on held-out frames (its loss up-weights the
-    /// rare positives, which moves the probabilities off 0.5). Absent: 0.5.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub reached_threshold: Option<f32>,
 }

@@ -66,9 +66,8 @@ pub struct SelfReplayConfig {
     pub reached_steps: usize,
     /// Test time: "reached" when the classifier's probability is at least this and the
     /// reaching action is at most `reached_max_action_m` long and turns at most
-    /// `reached_max_action_rad`. `None`: the network's own threshold (the one its trainer
-    /// found best on held-out frames, [`StageInference::reached_threshold`]), else 0.5.
-    pub reached_probability: Option<f64>,
+    /// `reached_max_action_rad`.
+    pub reached_probability: f64,
     pub reached_max_action_m: f64,
     pub reached_max_action_rad: f64,
     /// Test time: give up after this many control steps in all.
@@ -99,7 +98,7 @@ impl Default for SelfReplayConfig {
             max_return_steps: 60,
             move_speed: 0.06,
             reached_steps: 2,
-            reached_probability: None,
+            reached_probability: 0.5,
             reached_max_action_m: 0.004,
             reached_max_action_rad: std::f64::consts::PI,
             max_steps: 400,
@@ -645,11 +644,7 @@ pub async fn replay_interaction<R: Robot>(
 /// The networks' verdict "bottleneck reached": the classifier says so and the reaching policy
 /// agrees (its action is nearly still — the optimal action shrinks only near the bottleneck).
 pub fn says_reached(inf: &StageInference, cfg: &SelfReplayConfig) -> bool {
-    let threshold = cfg
-        .reached_probability
-        .or(inf.reached_threshold)
-        .unwrap_or(0.5);
-    inf.reached >= threshold
+    inf.reached >= cfg.reached_probability
         && inf.action.translation.vector.norm() <= cfg.reached_max_action_m
         && inf.action.rotation.angle() <= cfg.reached_max_action_rad
 }
@@ -735,9 +730,6 @@ pub struct StageInference {
     pub action: Pose,
     /// Probability that the bottleneck has been reached (ρ_n).
     pub reached: f64,
-    /// The probability from which the network's trainer reads "reached" (chosen on held-out
-    /// frames, since a loss that up-weights the rare positives shifts the probabilities).
-    pub reached_threshold: Option<f64>,
 }
 
 impl StageInference {
@@ -1003,25 +995,6 @@ mod tests {
     }
 
     #[test]
-    fn reached_is_read_from_the_configured_then_the_networks_threshold() {
-        let mut inf = StageInference {
-            stage_probabilities: vec![1.0],
-            action: Pose::identity(),
-            reached: 0.3,
-            reached_threshold: None,
-        };
-        let mut cfg = SelfReplayConfig::default();
-        assert!(!says_reached(&inf, &cfg), "0.5 without a threshold");
-        inf.reached_threshold = Some(0.25);
-        assert!(says_reached(&inf, &cfg), "the network's own threshold");
-        cfg.reached_probability = Some(0.4);
-        assert!(!says_reached(&inf, &cfg), "the job's setting wins");
-        cfg.reached_probability = None;
-        inf.action = Pose::translation(0.01, 0.0, 0.0);
-        assert!(!says_reached(&inf, &cfg), "a long reaching action is not 'reached'");
-    }
-
-    #[test]
     fn explicit_marks_set_the_bottlenecks() {
         let frames = demo();
         let cfg = SelfReplayConfig::default();
@@ -1109,7 +1082,6 @@ mod tests {
                 stage_probabilities: probs,
                 action: compute_optimal_action(p, b, &self.cfg),
                 reached: f64::from(u8::from(bottleneck_reached(p, b, &self.cfg))),
-                reached_threshold: None,
             })
         }
     }
@@ -1150,7 +1122,6 @@ mod tests {
                     stage_probabilities: vec![1.0, 0.0],
                     action: Pose::identity(),
                     reached: 1.0,
-                    reached_threshold: None,
                 })
             }
         }
@@ -1193,7 +1164,6 @@ mod tests {
                     stage_probabilities: vec![1.0, 0.0],
                     action: Pose::identity(),
                     reached: 0.0,
-                    reached_threshold: None,
                 })
             }
         }

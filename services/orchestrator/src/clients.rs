@@ -369,7 +369,6 @@ impl StageNetworks for GrpcStageNetworks {
             stage_probabilities: r.stage_probabilities.iter().map(|p| *p as f64).collect(),
             action: pose_from_pb("delta", r.delta.as_ref()).map_err(invalid)?,
             reached: r.reached_probability.unwrap_or(0.0) as f64,
-            reached_threshold: r.reached_threshold.map(f64::from),
         })
     }
 }

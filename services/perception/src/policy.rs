@@ -72,8 +72,6 @@ pub struct PolicyOutput {
     /// Self-Replay models only: stage probabilities, P(bottleneck reached), keypoints.
     pub stage_probabilities: Vec<f32>,
     pub reached_probability: Option<f32>,
-    /// The probability from which the model's trainer reads "reached" (0.5 if it chose none).
-    pub reached_threshold: Option<f32>,
     pub keypoints: Vec<f32>,
 }
 
@@ -199,10 +197,6 @@ impl PolicyModel {
         }
         let (mut stage_probabilities, mut reached_probability, mut keypoints) =
             (vec![], None, vec![]);
-        let reached_threshold = m
-            .self_replay
-            .as_ref()
-            .map(|k| k.reached_threshold.unwrap_or(0.5));
         if let Some(k) = &m.self_replay {
             let (_, logits) = outputs[k.stage.as_str()].try_extract_tensor::<f32>()?;
             let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -228,7 +222,6 @@ impl PolicyModel {
             elapsed_ms,
             stage_probabilities,
             reached_probability,
-            reached_threshold,
             keypoints,
         })
     }

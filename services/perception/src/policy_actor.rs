@@ -41,7 +41,6 @@ pub struct ActOutput {
     /// Self-Replay models only (empty / `None` for MILES policies).
     pub stage_probabilities: Vec<f32>,
     pub reached_probability: Option<f32>,
-    pub reached_threshold: Option<f32>,
     pub keypoints: Vec<f32>,
 }
 
@@ -313,7 +312,6 @@ impl PolicyActor {
             elapsed_ms,
             stage_probabilities,
             reached_probability,
-            reached_threshold,
             keypoints,
         } = model.step(img, wrench, &mut s.state)?;
         s.step += 1;
@@ -326,7 +324,6 @@ impl PolicyActor {
             step: s.step,
             stage_probabilities,
             reached_probability,
-            reached_threshold,
             keypoints,
         })
     }

@@ -425,7 +425,6 @@ impl Perception for PerceptionService {
             elapsed_ms: out.elapsed_ms,
             stage_probabilities: out.stage_probabilities,
             reached_probability: out.reached_probability,
-            reached_threshold: out.reached_threshold,
             keypoints: out.keypoints,
         }))
     }

@@ -83,15 +83,8 @@ pub struct KeypointMetrics {
     /// Normalised units, mean over the 6 motion components.
     pub action_mse: f64,
     pub stage_accuracy: f64,
-    /// Mean of the accuracy on reached and on not-reached frames, at `reached_threshold`.
+    /// Mean of the accuracy on reached and on not-reached frames.
     pub reached_balanced_accuracy: f64,
-    /// The same at probability 0.5.
-    #[serde(default)]
-    pub reached_balanced_accuracy_at_half: f64,
-    /// The probability (on a 0.05 grid) with the best balanced accuracy on these frames; the
-    /// manifest carries it so the test-time loop reads "reached" from it.
-    #[serde(default)]
-    pub reached_threshold: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -198,9 +191,7 @@ fn metrics(
         frames: samples.len(),
         ..Default::default()
     };
-    let mut stage_ok = 0;
-    // (probability, label) of every frame, for the "reached" threshold.
-    let mut said: Vec<(f32, bool)> = Vec::with_capacity(samples.len());
+    let (mut stage_ok, mut pos, mut pos_ok, mut neg, mut neg_ok) = (0, 0, 0, 0, 0);
     for chunk in samples.chunks(64) {
         let b = batch(chunk, cfg, stages, &device);
         let out = model.forward(b.images);
@@ -228,32 +219,20 @@ fn metrics(
                 .max_by(|a, b| l[*a].total_cmp(&l[*b]))
                 .unwrap_or(0);
             stage_ok += usize::from(best == x.stage);
-            said.push((1.0 / (1.0 + (-reached[i]).exp()), x.reached));
+            let said = reached[i] > 0.0;
+            if x.reached {
+                pos += 1;
+                pos_ok += usize::from(said);
+            } else {
+                neg += 1;
+                neg_ok += usize::from(!said);
+            }
         }
     }
     let n = samples.len().max(1) as f64;
     m.reconstruction_mse /= n;
     m.action_mse /= n;
     m.stage_accuracy = stage_ok as f64 / n;
-    m.reached_balanced_accuracy_at_half = balanced_accuracy(&said, 0.5);
-    (m.reached_threshold, m.reached_balanced_accuracy) = best_threshold(&said);
-    m
-}
-
-/// Mean of the accuracy on positive and on negative frames when "reached" is read from
-/// `p ≥ threshold`.
-fn balanced_accuracy(said: &[(f32, bool)], threshold: f64) -> f64 {
-    let (mut pos, mut pos_ok, mut neg, mut neg_ok) = (0usize, 0usize, 0usize, 0usize);
-    for &(p, y) in said {
-        let yes = f64::from(p) >= threshold;
-        if y {
-            pos += 1;
-            pos_ok += usize::from(yes);
-        } else {
-            neg += 1;
-            neg_ok += usize::from(!yes);
-        }
-    }
     let rate = |ok: usize, all: usize| {
         if all == 0 {
             1.0
@@ -261,16 +240,8 @@ fn balanced_accuracy(said: &[(f32, bool)], threshold: f64) -> f64 {
             ok as f64 / all as f64
         }
     };
-    0.5 * (rate(pos_ok, pos) + rate(neg_ok, neg))
-}
-
-/// The threshold on 0.05, 0.10, …, 0.95 with the best balanced accuracy (ties: the higher,
-/// the more cautious "reached"), and that accuracy.
-fn best_threshold(said: &[(f32, bool)]) -> (f64, f64) {
-    (1..=19)
-        .map(|k| f64::from(k) / 20.0)
-        .map(|t| (t, balanced_accuracy(said, t)))
-        .fold((0.5, f64::MIN), |best, c| if c.1 >= best.1 { c } else { best })
+    m.reached_balanced_accuracy = 0.5 * (rate(pos_ok, pos) + rate(neg_ok, neg));
+    m
 }
 
 /// Trains, exports and registers Self-Replay's keypoint network.
@@ -500,7 +471,6 @@ pub fn run(
             stages: stages as u32,
             keypoint_count: cfg.keypoints as u32,
             recon_size: cfg.recon_size as u32,
-            reached_threshold: Some(report.validation.reached_threshold as f32),
         }),
     };
     let picture = keypoint_figure(&inference, &held, cfg, stages);
@@ -681,21 +651,6 @@ fn hue_rgb(h: f32) -> [u8; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_reached_threshold_separates_shifted_probabilities() {
-        // Positives at 0.2–0.3, negatives at 0.0–0.1: 0.5 calls every frame "not reached".
-        let said: Vec<(f32, bool)> = (0..20)
-            .map(|i| (0.2 + 0.005 * i as f32, true))
-            .chain((0..60).map(|i| (0.1 * i as f32 / 60.0, false)))
-            .collect();
-        assert_eq!(balanced_accuracy(&said, 0.5), 0.5);
-        let (t, ba) = best_threshold(&said);
-        assert!((0.1..=0.2).contains(&t), "threshold {t}");
-        assert_eq!(ba, 1.0);
-        // Ties go to the higher threshold.
-        assert_eq!(best_threshold(&[(0.92, true), (0.01, false)]).0, 0.9);
-    }
 
     #[test]
     fn the_reconstruction_target_is_the_gray_image_downsampled() {
