@@ -73,4 +73,11 @@ pub struct SelfReplayOutputs {
     pub stages: u32,
     pub keypoint_count: u32,
     pub recon_size: u32,
+    /// Channels of the reconstruction (1 grayscale, 3 RGB; channel-major).
+    #[serde(default = "one")]
+    pub recon_channels: u32,
+}
+
+fn one() -> u32 {
+    1
 }

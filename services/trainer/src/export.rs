@@ -419,7 +419,7 @@ pub fn export_policy(model: &BcPolicy, image_size: usize) -> Vec<u8> {
 }
 
 /// The keypoint network: image [B,3,S,S] → keypoints [B,2K], reaching action [B,7], stage
-/// logits [B,stages], reached logit [B,1], reconstruction [B,r²].
+/// logits [B,stages], reached logit [B,1], reconstruction [B,channels·r²].
 pub fn export_dsae(model: &Dsae, image_size: usize, stages: usize) -> Vec<u8> {
     use names::*;
     let mut g = Graph::new("miles_self_replay_dsae");
@@ -458,7 +458,11 @@ pub fn export_dsae(model: &Dsae, image_size: usize, stages: usize) -> Vec<u8> {
     g.output(&stage, STAGE, &[Dim::Batch, Dim::Fixed(stages)]);
     g.output(&reached, REACHED, &[Dim::Batch, Dim::Fixed(1)]);
     let r = model.recon_size;
-    g.output(&recon, RECONSTRUCTION, &[Dim::Batch, Dim::Fixed(r * r)]);
+    g.output(
+        &recon,
+        RECONSTRUCTION,
+        &[Dim::Batch, Dim::Fixed(model.recon_channels * r * r)],
+    );
     g.into_model("miles-trainer")
         .write_to_bytes()
         .expect("ONNX model serialises")

@@ -36,6 +36,8 @@ pub struct KeypointTrainConfig {
     pub image_size: u32,
     pub keypoints: usize,
     pub recon_size: usize,
+    /// 1: reconstruct grayscale; 3: RGB (colour tells a red cube from brown wood).
+    pub recon_channels: usize,
     /// 0 = one more than the largest stage label in the dataset.
     pub stages: usize,
     pub epochs: usize,
@@ -61,6 +63,7 @@ impl Default for KeypointTrainConfig {
             image_size: 64,
             keypoints: 16,
             recon_size: 16,
+            recon_channels: 1,
             stages: 0,
             epochs: 20,
             batch_size: 32,
@@ -106,24 +109,26 @@ pub struct KeypointReport {
 /// One frame ready for the network.
 struct Sample {
     image: Vec<f32>,
-    /// Grayscale target in [0, 1], recon_size².
+    /// Reconstruction target in [0, 1], recon_channels · recon_size², channel-major.
     target: Vec<f32>,
     action: [f32; 7],
     stage: usize,
     reached: bool,
 }
 
-/// The reconstruction target: the (un-normalised) input averaged to gray and down to r × r.
-fn gray_target(image: &[f32], size: usize, r: usize) -> Vec<f32> {
+/// The reconstruction target: the (un-normalised) input averaged down to r × r, and to gray
+/// when `channels` is 1 (else RGB, channel-major).
+fn recon_target(image: &[f32], size: usize, r: usize, channels: usize) -> Vec<f32> {
     let f = size / r;
-    let mut out = vec![0f32; r * r];
-    for y in 0..size {
-        for x in 0..size {
-            let mut g = 0.0;
-            for c in 0..3 {
-                g += image[c * size * size + y * size + x] * IMAGE_STD[c] + IMAGE_MEAN[c];
+    let mut out = vec![0f32; channels * r * r];
+    let share = if channels == 1 { 3.0 } else { 1.0 } * (f * f) as f32;
+    for c in 0..3 {
+        let o = if channels == 1 { 0 } else { c * r * r };
+        for y in 0..size {
+            for x in 0..size {
+                let v = image[c * size * size + y * size + x] * IMAGE_STD[c] + IMAGE_MEAN[c];
+                out[o + (y / f) * r + x / f] += v / share;
             }
-            out[(y / f) * r + x / f] += g / 3.0 / (f * f) as f32;
         }
     }
     out
@@ -151,7 +156,7 @@ fn batch(samples: &[&Sample], cfg: &KeypointTrainConfig, stages: usize, device: 
             device,
         ),
         targets: Tensor::from_data(
-            TensorData::new(cat(&|x| x.target.clone()), [b, r * r]),
+            TensorData::new(cat(&|x| x.target.clone()), [b, cfg.recon_channels * r * r]),
             device,
         ),
         actions: Tensor::from_data(TensorData::new(cat(&|x| x.action.to_vec()), [b, 7]), device),
@@ -202,7 +207,7 @@ fn metrics(
         let action = v(out.action);
         let logits = v(out.stage_logits);
         let reached = v(out.reached_logit);
-        let rr = cfg.recon_size * cfg.recon_size;
+        let rr = cfg.recon_channels * cfg.recon_size * cfg.recon_size;
         for (i, x) in chunk.iter().enumerate() {
             m.reconstruction_mse += recon[i * rr..(i + 1) * rr]
                 .iter()
@@ -262,6 +267,12 @@ pub fn run(
             cfg.recon_size
         )));
     }
+    if cfg.recon_channels != 1 && cfg.recon_channels != 3 {
+        return Err(TrainError::BadInput(format!(
+            "recon_channels must be 1 (grayscale) or 3 (RGB), not {}",
+            cfg.recon_channels
+        )));
+    }
     if cfg.keypoints == 0 || cfg.epochs == 0 || cfg.batch_size == 0 {
         return Err(TrainError::BadInput(
             "keypoints, epochs and batch_size must be positive".into(),
@@ -298,7 +309,7 @@ pub fn run(
                 )));
             }
             let s = Sample {
-                target: gray_target(&image, size, cfg.recon_size),
+                target: recon_target(&image, size, cfg.recon_size, cfg.recon_channels),
                 image,
                 action: std::array::from_fn(|k| e.action[t * 7 + k]),
                 stage,
@@ -333,6 +344,7 @@ pub fn run(
         keypoints: cfg.keypoints,
         stages,
         recon_size: cfg.recon_size,
+        recon_channels: cfg.recon_channels,
     };
     let mut model = Dsae::new(&dcfg, &device);
     let mut optim = AdamWConfig::new()
@@ -471,6 +483,7 @@ pub fn run(
             stages: stages as u32,
             keypoint_count: cfg.keypoints as u32,
             recon_size: cfg.recon_size as u32,
+            recon_channels: cfg.recon_channels as u32,
         }),
     };
     let picture = keypoint_figure(&inference, &held, cfg, stages);
@@ -514,6 +527,7 @@ pub fn throughput(
         image_size: dcfg.image_size as u32,
         keypoints: dcfg.keypoints,
         recon_size: dcfg.recon_size,
+        recon_channels: dcfg.recon_channels,
         ..Default::default()
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -524,7 +538,7 @@ pub fn throughput(
                 .map(|_| rng.random_range(-2.0..2.0))
                 .collect();
             Sample {
-                target: gray_target(&image, size, dcfg.recon_size),
+                target: recon_target(&image, size, dcfg.recon_size, dcfg.recon_channels),
                 image,
                 action: [0.1; 7],
                 stage: i % dcfg.stages,
@@ -594,7 +608,7 @@ fn keypoint_figure(
         .try_to_vec()
         .expect("f32");
     let k = cfg.keypoints;
-    let r = cfg.recon_size;
+    let (r, ch) = (cfg.recon_size, cfg.recon_channels);
     let mut put = |x: usize, y: usize, c: [u8; 3]| {
         if x < w && y < h {
             img[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
@@ -613,9 +627,13 @@ fn keypoint_figure(
                 let c = rgb(x / scale, y / scale);
                 put(4 + x, y0 + y, c);
                 put(4 + 2 * (cell + 4) + x, y0 + y, c);
-                let g = recon[row * r * r + (y * r / cell) * r + x * r / cell];
-                let g = (g.clamp(0.0, 1.0) * 255.0) as u8;
-                put(4 + cell + 4 + x, y0 + y, [g, g, g]);
+                let at = (y * r / cell) * r + x * r / cell;
+                let base = row * ch * r * r;
+                let rc: [u8; 3] = std::array::from_fn(|c| {
+                    let v = recon[base + (c % ch) * r * r + at];
+                    (v.clamp(0.0, 1.0) * 255.0) as u8
+                });
+                put(4 + cell + 4 + x, y0 + y, rc);
             }
         }
         for j in 0..k {
@@ -653,21 +671,31 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_reconstruction_target_is_the_gray_image_downsampled() {
+    fn the_reconstruction_target_is_the_image_downsampled_in_gray_or_colour() {
         let size = 8;
-        // A normalised image whose un-normalised value is 1.0 on the left half, 0.0 on the right.
+        // Un-normalised: red channel 1.0 on the left half, green 1.0 everywhere, blue 0.
         let mut img = vec![0f32; 3 * size * size];
         for c in 0..3 {
             for y in 0..size {
                 for x in 0..size {
-                    let v: f32 = if x < size / 2 { 1.0 } else { 0.0 };
+                    let v: f32 = match c {
+                        0 if x < size / 2 => 1.0,
+                        1 => 1.0,
+                        _ => 0.0,
+                    };
                     img[c * size * size + y * size + x] = (v - IMAGE_MEAN[c]) / IMAGE_STD[c];
                 }
             }
         }
-        let t = gray_target(&img, size, 2);
-        assert!((t[0] - 1.0).abs() < 1e-5 && t[1].abs() < 1e-5, "{t:?}");
-        assert!((t[2] - 1.0).abs() < 1e-5 && t[3].abs() < 1e-5);
+        let g = recon_target(&img, size, 2, 1);
+        assert_eq!(g.len(), 4);
+        assert!((g[0] - 2.0 / 3.0).abs() < 1e-5 && (g[1] - 1.0 / 3.0).abs() < 1e-5, "{g:?}");
+        let rgb = recon_target(&img, size, 2, 3);
+        assert_eq!(rgb.len(), 12);
+        // Red: left 1, right 0; green: 1; blue: 0 (channel-major, rows of 2).
+        assert!((rgb[0] - 1.0).abs() < 1e-5 && rgb[1].abs() < 1e-5, "{rgb:?}");
+        assert!(rgb[4..8].iter().all(|v| (v - 1.0).abs() < 1e-5));
+        assert!(rgb[8..].iter().all(|v| v.abs() < 1e-5));
     }
 
     #[test]

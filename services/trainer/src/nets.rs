@@ -350,8 +350,10 @@ pub struct DsaeConfig {
     pub image_size: usize,
     pub keypoints: usize,
     pub stages: usize,
-    /// The side of the grayscale image the decoder reconstructs.
+    /// The side of the image the decoder reconstructs.
     pub recon_size: usize,
+    /// Its channels: 1 (grayscale) or 3 (RGB, what the seed's "L2 loss in image space" says).
+    pub recon_channels: usize,
 }
 
 impl Default for DsaeConfig {
@@ -361,6 +363,7 @@ impl Default for DsaeConfig {
             keypoints: 8,
             stages: 2,
             recon_size: 16,
+            recon_channels: 1,
         }
     }
 }
@@ -383,13 +386,14 @@ pub struct Dsae {
     pub reached: Linear,
     pub keypoints: usize,
     pub recon_size: usize,
+    pub recon_channels: usize,
 }
 
 /// What the keypoint network produces for a batch.
 pub struct DsaeOutput {
     /// [b, 2K] in [-1, 1] (x then y per keypoint).
     pub keypoints: Tensor<2>,
-    /// [b, recon²] grayscale in [0, 1] (before clamping).
+    /// [b, channels·recon²] in [0, 1] (before clamping), channel-major.
     pub reconstruction: Tensor<2>,
     /// [b, 7] normalised reaching action.
     pub action: Tensor<2>,
@@ -408,7 +412,11 @@ impl Dsae {
             c1: ConvBn::new(3, 32, 4, 2, 1, d),
             c2: ConvBn::new(32, 32, 3, 2, 1, d),
             c3: conv(32, k, 3, 1, 1, true, d),
-            decoder: LinearConfig::new(2 * k, cfg.recon_size * cfg.recon_size).init(d),
+            decoder: LinearConfig::new(
+                2 * k,
+                cfg.recon_channels * cfg.recon_size * cfg.recon_size,
+            )
+            .init(d),
             // Two hidden layers of 128 reached no better than one of 64 on pick_and_place.
             action1: LinearConfig::new(2 * k, 64).init(d),
             action2: LinearConfig::new(64, 7).init(d),
@@ -418,6 +426,7 @@ impl Dsae {
             reached: LinearConfig::new(64, 1).init(d),
             keypoints: k,
             recon_size: cfg.recon_size,
+            recon_channels: cfg.recon_channels,
         }
     }
 

@@ -149,8 +149,10 @@ fn resnet18_policy_export_equals_burn_through_onnx_runtime() {
 
 #[test]
 fn keypoint_network_export_equals_burn_through_onnx_runtime() {
+    // RGB reconstruction, so the export's [B, 3·r²] output is checked too.
     let cfg = DsaeConfig {
         stages: 3,
+        recon_channels: 3,
         ..Default::default()
     };
     let device = Device::default();
