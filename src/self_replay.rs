@@ -66,7 +66,9 @@ pub struct SelfReplayConfig {
     pub reached_steps: usize,
     /// Test time: "reached" when the classifier's probability is at least this and the
     /// reaching action is at most `reached_max_action_m` long and turns at most
-    /// `reached_max_action_rad`.
+    /// `reached_max_action_rad`. 0.4, not 0.5: the loss up-weights the rare "reached" frames, yet
+    /// in scenes the network has not seen P(reached) runs lower; on validation seeds
+    /// (11000–11019, pick_and_place) 0.2–0.4 solved 10–11 of 20 and 0.5 solved 6.
     pub reached_probability: f64,
     pub reached_max_action_m: f64,
     pub reached_max_action_rad: f64,
@@ -98,7 +100,7 @@ impl Default for SelfReplayConfig {
             max_return_steps: 60,
             move_speed: 0.06,
             reached_steps: 2,
-            reached_probability: 0.5,
+            reached_probability: 0.4,
             reached_max_action_m: 0.004,
             reached_max_action_rad: std::f64::consts::PI,
             max_steps: 400,
