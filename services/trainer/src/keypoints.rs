@@ -689,11 +689,17 @@ mod tests {
         }
         let g = recon_target(&img, size, 2, 1);
         assert_eq!(g.len(), 4);
-        assert!((g[0] - 2.0 / 3.0).abs() < 1e-5 && (g[1] - 1.0 / 3.0).abs() < 1e-5, "{g:?}");
+        assert!(
+            (g[0] - 2.0 / 3.0).abs() < 1e-5 && (g[1] - 1.0 / 3.0).abs() < 1e-5,
+            "{g:?}"
+        );
         let rgb = recon_target(&img, size, 2, 3);
         assert_eq!(rgb.len(), 12);
         // Red: left 1, right 0; green: 1; blue: 0 (channel-major, rows of 2).
-        assert!((rgb[0] - 1.0).abs() < 1e-5 && rgb[1].abs() < 1e-5, "{rgb:?}");
+        assert!(
+            (rgb[0] - 1.0).abs() < 1e-5 && rgb[1].abs() < 1e-5,
+            "{rgb:?}"
+        );
         assert!(rgb[4..8].iter().all(|v| (v - 1.0).abs() < 1e-5));
         assert!(rgb[8..].iter().all(|v| v.abs() < 1e-5));
     }

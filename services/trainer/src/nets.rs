@@ -412,11 +412,8 @@ impl Dsae {
             c1: ConvBn::new(3, 32, 4, 2, 1, d),
             c2: ConvBn::new(32, 32, 3, 2, 1, d),
             c3: conv(32, k, 3, 1, 1, true, d),
-            decoder: LinearConfig::new(
-                2 * k,
-                cfg.recon_channels * cfg.recon_size * cfg.recon_size,
-            )
-            .init(d),
+            decoder: LinearConfig::new(2 * k, cfg.recon_channels * cfg.recon_size * cfg.recon_size)
+                .init(d),
             // Two hidden layers of 128 reached no better than one of 64 on pick_and_place.
             action1: LinearConfig::new(2 * k, 64).init(d),
             action2: LinearConfig::new(64, 7).init(d),
