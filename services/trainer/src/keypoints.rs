@@ -36,7 +36,8 @@ pub struct KeypointTrainConfig {
     pub image_size: u32,
     pub keypoints: usize,
     pub recon_size: usize,
-    /// 1: reconstruct grayscale; 3: RGB (colour tells a red cube from brown wood).
+    /// 1: reconstruct grayscale (default); 3: RGB — measured worse on pick_and_place (0/20
+    /// validation episodes against 10/20), kept for tasks where colour is what matters.
     pub recon_channels: usize,
     /// 0 = one more than the largest stage label in the dataset.
     pub stages: usize,
