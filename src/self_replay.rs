@@ -82,7 +82,7 @@ impl Default for SelfReplayConfig {
         Self {
             approach_m: 0.05,
             retreat_m: 0.05,
-            // The best of the settings tried on pick_and_place (see ARCHITECTURE.md): 15° about
+            // The best of the settings tried on pick_and_place (see the README): 15° about
             // a random axis, no separate yaw; arrival = "reached" = 3 mm / 1.5°.
             region: SamplingRange {
                 translation_m: 0.05,

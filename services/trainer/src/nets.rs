@@ -370,7 +370,7 @@ impl Default for DsaeConfig {
 
 /// Deep spatial autoencoder (Finn et al. 2016), as Self-Replay uses it: three convs, a spatial
 /// soft-argmax per channel → K (x, y) keypoints; a linear decoder reconstructs a small grayscale
-/// image from them; MLP heads (one hidden layer of 64) read the keypoints for the reaching
+/// (or RGB) image from them; MLP heads (one hidden layer of 64) read the keypoints for the reaching
 /// action, the stage and "bottleneck reached".
 #[derive(Module, Debug)]
 pub struct Dsae {
