@@ -12,7 +12,10 @@
 //! - [`segment_demonstration`]: stages from gripper events (default) or explicit marks.
 //! - [`self_replay`] (Algorithm 1): one stage's reaching data.
 //! - [`collect_stages`] (Algorithm 2): every stage in turn, replaying each interaction to get
-//!   the scene into the next stage.
+//!   the scene into the next stage. Collection happens in one scene with no reset, so each
+//!   flight ends with MILES' disturbance check at the bottleneck
+//!   ([`check_env_disturbance`]): once the robot has moved an object, the rest of the round
+//!   would teach the wrong scene, so the round stops there.
 //! - [`solve_task`] (Algorithm 3): the test-time loop over [`StageNetworks`].
 
 use std::future::Future;
@@ -24,7 +27,7 @@ use thiserror::Error;
 
 use crate::action::action_from_pose;
 use crate::dataset::{Episode, EpisodeKind, Frame};
-use crate::interfaces::{InterfaceError, MotionOutcome, Robot};
+use crate::interfaces::{InterfaceError, MotionOutcome, Perception, Robot};
 use crate::robot::{Gripper, ImageEncoding, Observation};
 use crate::se3::{Pose, SamplingRange, interpolate, pose_error, relative_pose, sample_pose_within};
 
@@ -74,6 +77,11 @@ pub struct SelfReplayConfig {
     pub reached_max_action_rad: f64,
     /// Test time: give up after this many control steps in all.
     pub max_steps: usize,
+    /// Collection: the scene counts as disturbed when the DINO mean patch similarity of the
+    /// wrist image at the bottleneck, after a flight, to the one taken there when the stage
+    /// started is below this (MILES' θ); 0 turns the check off. Active Self-Replay's
+    /// network-driven flights can push the object, and collection has no reset.
+    pub theta: f64,
     pub seed: u64,
 }
 
@@ -104,6 +112,7 @@ impl Default for SelfReplayConfig {
             reached_max_action_m: 0.004,
             reached_max_action_rad: std::f64::consts::PI,
             max_steps: 400,
+            theta: 0.94,
             seed: 0,
         }
     }
@@ -117,6 +126,8 @@ pub enum SelfReplayError {
     Invalid(String),
     #[error("the dataset sink refused an episode: {0}")]
     Sink(String),
+    #[error("perception: {0}")]
+    Perception(InterfaceError),
 }
 
 /// One stage of a task: its bottleneck and the demo's interaction from there.
@@ -346,6 +357,13 @@ pub enum SelfReplayEvent {
         stage: u32,
         actions: usize,
     },
+    /// Back at the bottleneck the scene no longer looks as when the stage started: this
+    /// flight is dropped and the round stops (later stages would start from a wrong scene).
+    Disturbed {
+        stage: u32,
+        sample: usize,
+        similarity: f64,
+    },
 }
 
 /// Where collected episodes go (the orchestrator writes them to a dataset as they come).
@@ -367,6 +385,10 @@ pub struct StageCollection {
     pub network_reached: usize,
     pub network_false_reached: usize,
     pub network_lost: usize,
+    /// The sample after whose flight the disturbance check fired (that flight was dropped),
+    /// and the similarity it measured.
+    #[serde(default)]
+    pub disturbed: Option<(usize, f64)>,
 }
 
 /// The return flight: from the observation `o`, the optimal action toward the bottleneck until
@@ -463,6 +485,70 @@ async fn go_to_sample<R: Robot>(
 /// Hands a recorded trajectory to the sink, and gets the arm to the bottleneck if the flight
 /// did not.
 #[allow(clippy::too_many_arguments)]
+/// The perception reference for a stage's scene: the wrist image at its bottleneck when the
+/// stage's collection starts.
+pub fn reference_id(stage: &Stage) -> String {
+    format!("self-replay-bottleneck-{}", stage.index)
+}
+
+/// Takes the stage's reference image at the bottleneck (the arm is there).
+pub async fn set_bottleneck_reference<R: Robot, P: Perception>(
+    robot: &mut R,
+    perception: &mut P,
+    stage: &Stage,
+) -> Result<(), SelfReplayError> {
+    let o = robot.observe().await?;
+    perception
+        .set_reference(&reference_id(stage), &o.wrist_rgb)
+        .await
+        .map_err(SelfReplayError::Perception)
+}
+
+/// MILES' Algorithm 5 at the bottleneck: settle there, and compare the wrist image with the
+/// stage's reference. True (with the mean patch similarity) when the scene was disturbed.
+pub async fn check_env_disturbance<R: Robot, P: Perception>(
+    robot: &mut R,
+    perception: &mut P,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+) -> Result<(bool, f64), SelfReplayError> {
+    robot
+        .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+        .await?;
+    let o = robot.observe().await?;
+    let mut sim = perception
+        .similarity(&reference_id(stage), &o.wrist_rgb)
+        .await
+        .map_err(SelfReplayError::Perception)?;
+    sim.threshold = cfg.theta;
+    Ok((crate::vision::check_env_disturbance(&sim), sim.mean))
+}
+
+/// The check after a flight (when `theta` > 0); on a disturbance records it and says stop.
+async fn disturbed_after<R: Robot, P: Perception>(
+    robot: &mut R,
+    perception: &mut P,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+    sample: usize,
+    out: &mut StageCollection,
+    sink: &mut impl SelfReplaySink,
+) -> Result<bool, SelfReplayError> {
+    if cfg.theta <= 0.0 {
+        return Ok(false);
+    }
+    let (disturbed, similarity) = check_env_disturbance(robot, perception, stage, cfg).await?;
+    if disturbed {
+        out.disturbed = Some((sample, similarity));
+        sink.event(SelfReplayEvent::Disturbed {
+            stage: stage.index,
+            sample,
+            similarity,
+        });
+    }
+    Ok(disturbed)
+}
+
 async fn keep_trajectory<R: Robot>(
     robot: &mut R,
     stage: &Stage,
@@ -514,8 +600,9 @@ fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
 /// Algorithm 1 (Self-Replay) for one stage: K times, move to a random state around the
 /// stage's approach, then fly back to the bottleneck with the optimal action, recording
 /// (o_t, a_t) with the stage and "reached" labels. The arm ends at the bottleneck.
-pub async fn self_replay<R: Robot, G: Rng + Send>(
+pub async fn self_replay<R: Robot, P: Perception, G: Rng + Send>(
     robot: &mut R,
+    perception: &mut P,
     stage: &Stage,
     task: &str,
     cfg: &SelfReplayConfig,
@@ -532,6 +619,9 @@ pub async fn self_replay<R: Robot, G: Rng + Send>(
         let size = image_size(&o)?;
         let mut frames = vec![];
         let reached = fly_back(robot, stage, cfg, o, &mut frames).await?;
+        if disturbed_after(robot, perception, stage, cfg, sample, &mut out, sink).await? {
+            break;
+        }
         keep_trajectory(
             robot, stage, task, cfg, sample, frames, reached, size, &mut out, sink,
         )
@@ -545,9 +635,11 @@ pub async fn self_replay<R: Robot, G: Rng + Send>(
 /// robot knows its pose and the bottleneck's); where they stop short — "reached" said too far
 /// from the bottleneck, or never said — the optimal flight from there is recorded too. So the
 /// new data lies where the networks go, and most of it where they fail.
-pub async fn active_self_replay<R: Robot, N: StageNetworks, G: Rng + Send>(
+#[allow(clippy::too_many_arguments)]
+pub async fn active_self_replay<R: Robot, N: StageNetworks, P: Perception, G: Rng + Send>(
     robot: &mut R,
     networks: &mut N,
+    perception: &mut P,
     stage: &Stage,
     task: &str,
     cfg: &SelfReplayConfig,
@@ -605,6 +697,9 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, G: Rng + Send>(
         // The flight records the state the networks stopped in again, as its first frame.
         frames.pop();
         let reached = fly_back(robot, stage, cfg, o, &mut frames).await?;
+        if disturbed_after(robot, perception, stage, cfg, sample, &mut out, sink).await? {
+            break;
+        }
         keep_trajectory(
             robot, stage, task, cfg, sample, frames, reached, size, &mut out, sink,
         )
@@ -654,29 +749,51 @@ pub fn says_reached(inf: &StageInference, cfg: &SelfReplayConfig) -> bool {
 /// Algorithm 2: for each stage, collect its data through Self-Replay, go to its bottleneck,
 /// replicate the interaction, proceed to the next stage. The scene must be as the
 /// demonstration found it (one environment reset) and stays untouched by anyone else.
-pub async fn collect_stages<R: Robot, G: Rng + Send>(
+/// Stages before `from_stage` are not collected, only passed through (bottleneck,
+/// interaction): after a reset, collection picks up where a disturbance stopped it.
+#[allow(clippy::too_many_arguments)]
+pub async fn collect_stages<R: Robot, P: Perception, G: Rng + Send>(
     robot: &mut R,
+    perception: &mut P,
     stages: &[Stage],
+    from_stage: usize,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
     sink: &mut impl SelfReplaySink,
 ) -> Result<Vec<StageCollection>, SelfReplayError> {
-    collect_stages_with::<R, NoNetworks, G>(robot, None, stages, task, cfg, rng, sink).await
+    collect_stages_with::<R, NoNetworks, P, G>(
+        robot, None, perception, stages, from_stage, task, cfg, rng, sink,
+    )
+    .await
 }
 
 /// Algorithm 2 with Active Self-Replay's collection ([`active_self_replay`]) per stage: one
 /// re-training iteration's data, gathered where the current networks go.
-pub async fn collect_stages_active<R: Robot, N: StageNetworks, G: Rng + Send>(
+#[allow(clippy::too_many_arguments)]
+pub async fn collect_stages_active<R: Robot, N: StageNetworks, P: Perception, G: Rng + Send>(
     robot: &mut R,
     networks: &mut N,
+    perception: &mut P,
     stages: &[Stage],
+    from_stage: usize,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
     sink: &mut impl SelfReplaySink,
 ) -> Result<Vec<StageCollection>, SelfReplayError> {
-    collect_stages_with(robot, Some(networks), stages, task, cfg, rng, sink).await
+    collect_stages_with(
+        robot,
+        Some(networks),
+        perception,
+        stages,
+        from_stage,
+        task,
+        cfg,
+        rng,
+        sink,
+    )
+    .await
 }
 
 /// No networks: plain Self-Replay.
@@ -688,17 +805,33 @@ impl StageNetworks for NoNetworks {
     }
 }
 
-async fn collect_stages_with<R: Robot, N: StageNetworks, G: Rng + Send>(
+#[allow(clippy::too_many_arguments)]
+async fn collect_stages_with<R: Robot, N: StageNetworks, P: Perception, G: Rng + Send>(
     robot: &mut R,
     mut networks: Option<&mut N>,
+    perception: &mut P,
     stages: &[Stage],
+    from_stage: usize,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
     sink: &mut impl SelfReplaySink,
 ) -> Result<Vec<StageCollection>, SelfReplayError> {
     let mut out = vec![];
-    for stage in stages {
+    // Stages before `from_stage` (collected before a reset) only bring the scene to the first
+    // stage to collect: their bottleneck, their interaction.
+    for stage in &stages[..from_stage.min(stages.len())] {
+        robot
+            .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+            .await?;
+        let (actions, _) =
+            replay_interaction(robot, stage, stage.bottleneck, cfg.move_speed).await?;
+        sink.event(SelfReplayEvent::InteractionReplayed {
+            stage: stage.index,
+            actions,
+        });
+    }
+    for stage in stages.iter().skip(from_stage) {
         sink.event(SelfReplayEvent::StageStarted {
             stage: stage.index,
             of: stages.len() as u32,
@@ -706,10 +839,22 @@ async fn collect_stages_with<R: Robot, N: StageNetworks, G: Rng + Send>(
         robot
             .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
             .await?;
-        out.push(match networks.as_deref_mut() {
-            None => self_replay(robot, stage, task, cfg, rng, sink).await?,
-            Some(n) => active_self_replay(robot, n, stage, task, cfg, rng, sink).await?,
-        });
+        if cfg.theta > 0.0 {
+            set_bottleneck_reference(robot, perception, stage).await?;
+        }
+        let c = match networks.as_deref_mut() {
+            None => self_replay(robot, perception, stage, task, cfg, rng, sink).await?,
+            Some(n) => {
+                active_self_replay(robot, n, perception, stage, task, cfg, rng, sink).await?
+            }
+        };
+        let disturbed = c.disturbed.is_some();
+        out.push(c);
+        if disturbed {
+            // The object may have moved: the interaction and the later stages would start
+            // from a scene the demonstration never showed.
+            break;
+        }
         robot
             .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
             .await?;
@@ -921,6 +1066,53 @@ mod tests {
         events: Vec<SelfReplayEvent>,
     }
 
+    /// "DINO" over a scene that looks as it did for `undisturbed` checks, then as if knocked.
+    struct Dino {
+        references: usize,
+        checks: usize,
+        undisturbed: usize,
+    }
+
+    impl Dino {
+        fn calm() -> Self {
+            Self::knocked_after(usize::MAX)
+        }
+        fn knocked_after(undisturbed: usize) -> Self {
+            Self {
+                references: 0,
+                checks: 0,
+                undisturbed,
+            }
+        }
+    }
+
+    impl Perception for Dino {
+        async fn set_reference(&mut self, _: &str, _: &Image) -> Result<(), InterfaceError> {
+            self.references += 1;
+            Ok(())
+        }
+        async fn similarity(
+            &mut self,
+            _: &str,
+            _: &Image,
+        ) -> Result<crate::vision::PatchSimilarity, InterfaceError> {
+            self.checks += 1;
+            let mean = if self.checks > self.undisturbed {
+                0.5
+            } else {
+                1.0
+            };
+            Ok(crate::vision::PatchSimilarity {
+                mean,
+                min: mean,
+                p05: mean,
+                fraction_below: 0.0,
+                threshold: 0.94,
+                patches: 1,
+            })
+        }
+    }
+
     impl SelfReplaySink for Sink {
         fn event(&mut self, event: SelfReplayEvent) {
             self.events.push(event);
@@ -1030,11 +1222,14 @@ mod tests {
         let mut arm = Arm::new();
         let mut sink = Sink::default();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut dino = Dino::calm();
         let out = block_on(collect_stages(
-            &mut arm, &stages, "t", &cfg, &mut rng, &mut sink,
+            &mut arm, &mut dino, &stages, 0, "t", &cfg, &mut rng, &mut sink,
         ))
         .unwrap();
         assert_eq!(out.len(), 2);
+        // A reference per stage, a check after every flight.
+        assert_eq!((dino.references, dino.checks), (2, 10));
         for (n, s) in out.iter().enumerate() {
             assert_eq!(s.trajectories, 5);
             assert_eq!(s.reached, 5, "stage {n}");
@@ -1107,7 +1302,9 @@ mod tests {
         let out = block_on(collect_stages_active(
             &mut arm,
             &mut oracle,
+            &mut Dino::calm(),
             &stages,
+            0,
             "t",
             &cfg,
             &mut rng,
@@ -1129,7 +1326,15 @@ mod tests {
         }
         let mut sink = Sink::default();
         let out = block_on(collect_stages_active(
-            &mut arm, &mut Liar, &stages, "t", &cfg, &mut rng, &mut sink,
+            &mut arm,
+            &mut Liar,
+            &mut Dino::calm(),
+            &stages,
+            0,
+            "t",
+            &cfg,
+            &mut rng,
+            &mut sink,
         ))
         .unwrap();
         assert!(out.iter().all(|s| s.network_false_reached == 3), "{out:?}");
@@ -1138,6 +1343,84 @@ mod tests {
                 .iter()
                 .all(|e| e.frames.last().unwrap().reached)
         );
+    }
+
+    #[test]
+    fn a_disturbed_scene_drops_that_flight_and_stops_the_round() {
+        let frames = demo();
+        let cfg = SelfReplayConfig {
+            samples_per_stage: 5,
+            ..SelfReplayConfig::default()
+        };
+        let stages = segment_demonstration(&frames, None, &cfg).unwrap();
+        let mut arm = Arm::new();
+        let mut sink = Sink::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        // The third flight of stage 0 knocks the object.
+        let mut dino = Dino::knocked_after(2);
+        let out = block_on(collect_stages(
+            &mut arm, &mut dino, &stages, 0, "t", &cfg, &mut rng, &mut sink,
+        ))
+        .unwrap();
+        assert_eq!(out.len(), 1, "no stage after the disturbance: {out:?}");
+        assert_eq!(out[0].trajectories, 2);
+        assert_eq!(out[0].disturbed, Some((2, 0.5)));
+        assert_eq!(sink.episodes.len(), 2);
+        assert!(sink.events.iter().any(|e| matches!(
+            e,
+            SelfReplayEvent::Disturbed {
+                stage: 0,
+                sample: 2,
+                ..
+            }
+        )));
+        // Its interaction is not replayed from a scene the demonstration never showed.
+        assert!(
+            !sink
+                .events
+                .iter()
+                .any(|e| matches!(e, SelfReplayEvent::InteractionReplayed { .. }))
+        );
+        // After a reset, collection goes on from the next stage: stage 0's interaction is
+        // replayed to get there, only stage 1 is collected.
+        let mut arm = Arm::new();
+        let mut sink = Sink::default();
+        let out = block_on(collect_stages(
+            &mut arm,
+            &mut Dino::calm(),
+            &stages,
+            1,
+            "t",
+            &cfg,
+            &mut rng,
+            &mut sink,
+        ))
+        .unwrap();
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].trajectories, 5);
+        assert!(sink.episodes.iter().all(|e| e.waypoint == Some(1)));
+        assert!(
+            sink.episodes
+                .iter()
+                .all(|e| e.frames.iter().all(|f| f.action[6] == 1.0)),
+            "stage 1 is collected carrying the object"
+        );
+        // θ = 0: no check at all.
+        let cfg = SelfReplayConfig { theta: 0.0, ..cfg };
+        let mut dino = Dino::knocked_after(0);
+        let out = block_on(collect_stages(
+            &mut Arm::new(),
+            &mut dino,
+            &stages,
+            0,
+            "t",
+            &cfg,
+            &mut rng,
+            &mut Sink::default(),
+        ))
+        .unwrap();
+        assert_eq!(out.len(), 2);
+        assert_eq!((dino.references, dino.checks), (0, 0));
     }
 
     #[test]

@@ -518,16 +518,30 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
         .unwrap()
         .read_all()
         .unwrap();
-    // Self-Replay's 4 per stage, then Active Self-Replay's 4 per stage driven by the network.
-    assert_eq!(episodes.len(), 16);
-    let active: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(run.join("collection-1.json")).unwrap()).unwrap();
-    for s in active["per_stage"].as_array().unwrap() {
+    // Self-Replay's 4 per stage (its straight flights leave the scene as it was), then Active
+    // Self-Replay's 4 per stage driven by the network — fewer where the disturbance check
+    // stopped a stage (that flight dropped, the scene reset, the next stage collected).
+    let round = |i: u32| -> serde_json::Value {
+        let f = run.join(format!("collection-{i}.json"));
+        serde_json::from_slice(&std::fs::read(f).unwrap()).unwrap()
+    };
+    let first = round(0);
+    assert_eq!(first["episodes"], 8, "{first}");
+    assert_eq!(first["disturbances"].as_array().unwrap().len(), 0);
+    let active = round(1);
+    let kept = active["episodes"].as_u64().unwrap();
+    assert_eq!(episodes.len() as u64, 8 + kept);
+    let per_stage = active["per_stage"].as_array().unwrap();
+    assert_eq!(per_stage.len(), 2, "every stage is collected: {active}");
+    for s in per_stage {
         let driven = ["network_reached", "network_false_reached", "network_lost"]
             .iter()
             .map(|k| s[k].as_u64().unwrap())
             .sum::<u64>();
-        assert_eq!(driven + s["refused"].as_u64().unwrap(), 4, "{s}");
+        let tried = s["disturbed"]
+            .as_array()
+            .map_or(4, |d| d[0].as_u64().unwrap() + 1);
+        assert_eq!(driven + s["refused"].as_u64().unwrap(), tried, "{s}");
     }
     for e in &episodes {
         let stage = e.waypoint.unwrap();
@@ -537,7 +551,10 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
             "a flight ends at its bottleneck"
         );
     }
-    assert_eq!(episodes.iter().filter(|e| e.waypoint == Some(1)).count(), 8);
+    assert_eq!(
+        episodes.iter().filter(|e| e.waypoint == Some(1)).count() as u64,
+        4 + per_stage[1]["trajectories"].as_u64().unwrap()
+    );
     // The network is registered with its keypoint picture; evaluation ran both methods in
     // both conditions.
     let dir = models.join("policies/pick_and_place-self-replay/2");

@@ -109,6 +109,135 @@ pub struct SelfReplayCollection {
     pub episodes: usize,
     pub frames: usize,
     pub wall_s: f64,
+    /// Evaluation-side only (SimControl ground truth, never seen by the algorithm): did the
+    /// round's interaction replays leave the task solved, as the demonstration did? False
+    /// after a round that pushed an object before its interaction. None when the round
+    /// stopped on a disturbance, or against a robot without the simulator's API.
+    #[serde(default)]
+    pub ground_truth_solved: Option<bool>,
+    /// Every disturbance that stopped collection, each followed by a reset of the scene to the
+    /// demonstration's (the operator's job; SimControl's in simulation).
+    #[serde(default)]
+    pub disturbances: Vec<DisturbanceStop>,
+}
+
+/// Where the disturbance check stopped collection, and what had really moved.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DisturbanceStop {
+    pub stage: usize,
+    pub sample: usize,
+    pub similarity: f64,
+    /// Evaluation-side only (never shown to the algorithm): the objects that had moved more
+    /// than 2 mm since the scene was last reset (name, mm); empty for a false alarm.
+    pub ground_truth_moved_mm: Vec<(String, f64)>,
+}
+
+/// Algorithm 2 (plain, or Active with `networks`), and after a disturbance the scene put back
+/// as the demonstration found it, collection going on from the next stage (the stages before
+/// it are passed through by replaying their interactions).
+async fn collect_with_resets(
+    cfg: &JobConfig,
+    svc: &mut Services,
+    stages: &[Stage],
+    mut networks: Option<GrpcStageNetworks>,
+    rng: &mut ChaCha8Rng,
+    sink: &mut Sink<'_>,
+    rep: &Reporter,
+) -> Result<(Vec<StageCollection>, Vec<DisturbanceStop>), JobError> {
+    let a = &cfg.self_replay.algorithm;
+    let mut per_stage: Vec<StageCollection> = vec![];
+    let mut stops = vec![];
+    let mut before = svc.sim.ground_truth().await.ok().map(|g| g.objects);
+    let result = loop {
+        let from = per_stage.len();
+        let r = match networks.as_mut() {
+            None => {
+                collect_stages(
+                    &mut svc.robot,
+                    &mut svc.perception,
+                    stages,
+                    from,
+                    &cfg.task,
+                    a,
+                    rng,
+                    sink,
+                )
+                .await
+            }
+            Some(n) => {
+                collect_stages_active(
+                    &mut svc.robot,
+                    n,
+                    &mut svc.perception,
+                    stages,
+                    from,
+                    &cfg.task,
+                    a,
+                    rng,
+                    sink,
+                )
+                .await
+            }
+        };
+        let r = match r {
+            Ok(r) => r,
+            Err(e) => break Err(JobError::from(e)),
+        };
+        per_stage.extend(r);
+        let Some((sample, similarity)) = per_stage.last().and_then(|s| s.disturbed) else {
+            break Ok(());
+        };
+        let moved = match (&before, svc.sim.ground_truth().await) {
+            (Some(b), Ok(now)) => moved_objects(b, &now.objects),
+            _ => vec![],
+        };
+        rep.log(format!(
+            "stage {} stopped on a disturbance; the simulator (judge only) says moved: {}",
+            per_stage.len() - 1,
+            if moved.is_empty() {
+                "nothing (a false alarm)".to_string()
+            } else {
+                moved
+                    .iter()
+                    .map(|(n, mm)| format!("{n} {mm:.1} mm"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            }
+        ));
+        stops.push(DisturbanceStop {
+            stage: per_stage.len() - 1,
+            sample,
+            similarity,
+            ground_truth_moved_mm: moved,
+        });
+        if per_stage.len() >= stages.len() {
+            break Ok(());
+        }
+        // The operator puts the objects back (in simulation: the demonstration's scene).
+        if let Err(e) = svc.sim.reset(&cfg.task, cfg.demo_seed, None).await {
+            break Err(e.into());
+        }
+        before = svc.sim.ground_truth().await.ok().map(|g| g.objects);
+    };
+    if let Some(n) = networks {
+        n.close().await;
+    }
+    result.map(|()| (per_stage, stops))
+}
+
+/// Objects (by name) that moved more than 2 mm between two ground-truth snapshots.
+fn moved_objects(
+    before: &[(String, miles::se3::Pose)],
+    now: &[(String, miles::se3::Pose)],
+) -> Vec<(String, f64)> {
+    before
+        .iter()
+        .filter_map(|(name, then)| {
+            let (_, p) = now.iter().find(|(n, _)| n == name)?;
+            let mm = (p.translation.vector - then.translation.vector).norm() * 1e3;
+            (mm > 2.0).then(|| (name.clone(), mm))
+        })
+        .collect()
 }
 
 struct Sink<'a> {
@@ -175,6 +304,18 @@ impl SelfReplaySink for Sink<'_> {
                 format!("stage {stage}: interaction replayed ({actions} actions)"),
                 (*stage as usize + 1, self.stages),
             ),
+            SelfReplayEvent::Disturbed {
+                stage,
+                sample,
+                similarity,
+            } => (
+                "disturbed",
+                format!(
+                    "stage {stage} sample {sample}: scene disturbed at the bottleneck \
+                     (similarity {similarity:.3}): flight dropped, this round stops"
+                ),
+                (*stage as usize, self.stages),
+            ),
         };
         self.rep.emit(
             kind,
@@ -230,31 +371,35 @@ pub async fn collect(
     };
     let a = &cfg.self_replay.algorithm;
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed.wrapping_add(u64::from(iteration) << 32));
-    let per_stage = if iteration == 0 {
-        collect_stages(&mut svc.robot, &stages, &cfg.task, a, &mut rng, &mut sink).await?
+    let networks = if iteration == 0 {
+        None
     } else {
         let name = network_name(cfg);
         load_model(&svc.perception, &name).await?;
-        let mut nets = GrpcStageNetworks::new(&svc.perception, &name).await?;
-        let r = collect_stages_active(
-            &mut svc.robot,
-            &mut nets,
-            &stages,
-            &cfg.task,
-            a,
-            &mut rng,
-            &mut sink,
-        )
-        .await;
-        nets.close().await;
-        r?
+        Some(GrpcStageNetworks::new(&svc.perception, &name).await?)
     };
+    let r = collect_with_resets(cfg, svc, &stages, networks, &mut rng, &mut sink, rep).await;
+    let (per_stage, disturbances) = r?;
+    // Evaluation-side: did the round end with the task solved, as the demonstration did?
+    let last_stopped = per_stage.last().is_some_and(|s| s.disturbed.is_some());
+    let ground_truth_solved = match svc.sim.ground_truth().await {
+        Ok(g) if !last_stopped => Some(g.success),
+        _ => None,
+    };
+    if ground_truth_solved == Some(false) {
+        rep.log(format!(
+            "collection round {iteration}: the simulator says the task is not solved after \
+             the interaction replays (an object moved during collection, unseen by the check)"
+        ));
+    }
     let s = SelfReplayCollection {
         stages: stages.len(),
         episodes: per_stage.iter().map(|s| s.trajectories).sum(),
         frames: per_stage.iter().map(|s| s.frames).sum(),
         per_stage,
         wall_s: t0.elapsed().as_secs_f64(),
+        ground_truth_solved,
+        disturbances,
     };
     write_json(
         &run.self_replay()

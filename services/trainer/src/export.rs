@@ -181,6 +181,45 @@ impl Graph {
         self.op("Relu", &[x], vec![])
     }
 
+    /// `Dsae`'s heads: one two-layer MLP, or one per stage with the output of the stage whose
+    /// logit is largest (one-hot of the argmax × the stacked outputs, summed over stages).
+    pub fn stage_heads(&mut self, l1: &[Linear], l2: &[Linear], x: &str, stage: &str) -> String {
+        let outs: Vec<String> = l1
+            .iter()
+            .zip(l2)
+            .map(|(a, b)| {
+                let h = self.linear(a, x);
+                let h = self.relu(&h);
+                self.linear(b, &h)
+            })
+            .collect();
+        if outs.len() == 1 {
+            return outs[0].clone();
+        }
+        let axes1 = self.ints("axes1", &[1]);
+        let axes2 = self.ints("axes2", &[2]);
+        let stacked: Vec<String> = outs
+            .iter()
+            .map(|o| self.op("Unsqueeze", &[o, &axes1], vec![]))
+            .collect();
+        let refs: Vec<&str> = stacked.iter().map(String::as_str).collect();
+        let all = self.op("Concat", &refs, vec![int_attr("axis", 1)]); // [B, S, n]
+        let best = self.op(
+            "ReduceMax",
+            &[stage],
+            vec![ints_attr("axes", &[1]), int_attr("keepdims", 1)],
+        );
+        let is_best = self.op("Equal", &[stage, &best], vec![]);
+        let onehot = self.op("Cast", &[&is_best], vec![int_attr("to", FLOAT as i64)]);
+        let onehot = self.op("Unsqueeze", &[&onehot, &axes2], vec![]); // [B, S, 1]
+        let picked = self.op("Mul", &[&all, &onehot], vec![]);
+        self.op(
+            "ReduceSum",
+            &[&picked, &axes1],
+            vec![int_attr("keepdims", 0)],
+        )
+    }
+
     pub fn conv(&mut self, c: &Conv2d, x: &str) -> String {
         let dims = c.weight.val().dims();
         let w = self.initializer("conv_w", &dims, values(c.weight.val()));
@@ -444,15 +483,11 @@ pub fn export_dsae(model: &Dsae, image_size: usize, stages: usize) -> Vec<u8> {
     let kp = g.op("Transpose", &[&kp], vec![ints_attr("perm", &[0, 2, 1])]);
     let kp = g.op("Flatten", &[&kp], vec![int_attr("axis", 1)]); // [B, 2K]
     let recon = g.linear(&model.decoder, &kp);
-    let a = g.linear(&model.action1, &kp);
-    let a = g.relu(&a);
-    let action = g.linear(&model.action2, &a);
     let st = g.linear(&model.stage1, &kp);
     let st = g.relu(&st);
     let stage = g.linear(&model.stage, &st);
-    let re = g.linear(&model.reached1, &kp);
-    let re = g.relu(&re);
-    let reached = g.linear(&model.reached, &re);
+    let action = g.stage_heads(&model.action1, &model.action2, &kp, &stage);
+    let reached = g.stage_heads(&model.reached1, &model.reached, &kp, &stage);
     g.output(&kp, KEYPOINTS, &[Dim::Batch, Dim::Fixed(2 * k)]);
     g.output(&action, ACTION, &[Dim::Batch, Dim::Fixed(7)]);
     g.output(&stage, STAGE, &[Dim::Batch, Dim::Fixed(stages)]);

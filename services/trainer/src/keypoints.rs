@@ -39,6 +39,11 @@ pub struct KeypointTrainConfig {
     /// 1: reconstruct grayscale (default); 3: RGB — measured worse on pick_and_place (0/20
     /// validation episodes against 10/20), kept for tasks where colour is what matters.
     pub recon_channels: usize,
+    /// A reaching head and a "reached" head per stage, picked by the stage (the seed's network
+    /// per stage). Off by default: on pick_and_place it solved 0 of 20 validation episodes
+    /// against 10/20 for the shared heads (the in-scene stops at stage 0 grew from ~10–13 mm
+    /// to ~16 mm, and test-time bottleneck errors from ~23 to ~51 mm).
+    pub per_stage_heads: bool,
     /// 0 = one more than the largest stage label in the dataset.
     pub stages: usize,
     pub epochs: usize,
@@ -65,6 +70,7 @@ impl Default for KeypointTrainConfig {
             keypoints: 16,
             recon_size: 16,
             recon_channels: 1,
+            per_stage_heads: false,
             stages: 0,
             epochs: 20,
             batch_size: 32,
@@ -171,7 +177,8 @@ fn batch(samples: &[&Sample], cfg: &KeypointTrainConfig, stages: usize, device: 
 
 /// The weighted sum of the four losses; `pos_weight` balances the rare "reached" frames.
 fn loss(model: &Dsae, b: Batch, w: &[f32; 4], pos_weight: f32) -> Tensor<1> {
-    let out = model.forward(b.images);
+    // Each stage's heads learn from that stage's frames only.
+    let out = model.forward_with_stage(b.images, Some(b.stage_onehot.clone()));
     let recon = (out.reconstruction - b.targets).square().mean();
     let action = (out.action - b.actions).square().mean();
     let stage = (log_softmax(out.stage_logits, 1) * b.stage_onehot)
@@ -346,6 +353,7 @@ pub fn run(
         stages,
         recon_size: cfg.recon_size,
         recon_channels: cfg.recon_channels,
+        per_stage_heads: cfg.per_stage_heads,
     };
     let mut model = Dsae::new(&dcfg, &device);
     let mut optim = AdamWConfig::new()

@@ -354,6 +354,10 @@ pub struct DsaeConfig {
     pub recon_size: usize,
     /// Its channels: 1 (grayscale) or 3 (RGB, what the seed's "L2 loss in image space" says).
     pub recon_channels: usize,
+    /// One reaching head and one "reached" head per stage (the seed trains a network per
+    /// stage), chosen by the stage — the label in training, the stage head's argmax at test
+    /// time; `false` (the default) shares one of each across the stages.
+    pub per_stage_heads: bool,
 }
 
 impl Default for DsaeConfig {
@@ -364,6 +368,7 @@ impl Default for DsaeConfig {
             stages: 2,
             recon_size: 16,
             recon_channels: 1,
+            per_stage_heads: false,
         }
     }
 }
@@ -371,19 +376,21 @@ impl Default for DsaeConfig {
 /// Deep spatial autoencoder (Finn et al. 2016), as Self-Replay uses it: three convs, a spatial
 /// soft-argmax per channel → K (x, y) keypoints; a linear decoder reconstructs a small grayscale
 /// (or RGB) image from them; MLP heads (one hidden layer of 64) read the keypoints for the reaching
-/// action, the stage and "bottleneck reached".
+/// action, the stage and "bottleneck reached". With per-stage heads the action and "reached"
+/// MLPs exist once per stage and the stage picks which one answers.
 #[derive(Module, Debug)]
 pub struct Dsae {
     pub c1: ConvBn,
     pub c2: ConvBn,
     pub c3: Conv2d,
     pub decoder: Linear,
-    pub action1: Linear,
-    pub action2: Linear,
+    /// One per stage, or one shared (`per_stage_heads: false`).
+    pub action1: Vec<Linear>,
+    pub action2: Vec<Linear>,
     pub stage1: Linear,
     pub stage: Linear,
-    pub reached1: Linear,
-    pub reached: Linear,
+    pub reached1: Vec<Linear>,
+    pub reached: Vec<Linear>,
     pub keypoints: usize,
     pub recon_size: usize,
     pub recon_channels: usize,
@@ -406,6 +413,8 @@ pub struct DsaeOutput {
 impl Dsae {
     pub fn new(cfg: &DsaeConfig, d: &Device) -> Self {
         let k = cfg.keypoints;
+        let n = if cfg.per_stage_heads { cfg.stages } else { 1 };
+        let heads = |c: LinearConfig| (0..n).map(|_| c.init(d)).collect::<Vec<_>>();
         Self {
             // 64² → 32² → 16²: keypoints are soft-argmax positions, finer than the map's cells,
             // and the 16² map trains 3× faster than a 32² one on the CPU.
@@ -415,12 +424,12 @@ impl Dsae {
             decoder: LinearConfig::new(2 * k, cfg.recon_channels * cfg.recon_size * cfg.recon_size)
                 .init(d),
             // Two hidden layers of 128 reached no better than one of 64 on pick_and_place.
-            action1: LinearConfig::new(2 * k, 64).init(d),
-            action2: LinearConfig::new(64, 7).init(d),
+            action1: heads(LinearConfig::new(2 * k, 64)),
+            action2: heads(LinearConfig::new(64, 7)),
             stage1: LinearConfig::new(2 * k, 64).init(d),
             stage: LinearConfig::new(64, cfg.stages).init(d),
-            reached1: LinearConfig::new(2 * k, 64).init(d),
-            reached: LinearConfig::new(64, 1).init(d),
+            reached1: heads(LinearConfig::new(2 * k, 64)),
+            reached: heads(LinearConfig::new(64, 1)),
             keypoints: k,
             recon_size: cfg.recon_size,
             recon_channels: cfg.recon_channels,
@@ -434,7 +443,15 @@ impl Dsae {
             .collect()
     }
 
+    /// The outputs, the per-stage heads chosen by the stage head's argmax (as the ONNX export
+    /// does).
     pub fn forward(&self, x: Tensor<4>) -> DsaeOutput {
+        self.forward_with_stage(x, None)
+    }
+
+    /// The outputs, the per-stage heads chosen by `stage_onehot` ([b, stages]; training passes
+    /// the labels) or, without it, by the stage head's argmax.
+    pub fn forward_with_stage(&self, x: Tensor<4>, stage_onehot: Option<Tensor<2>>) -> DsaeOutput {
         let f = self.c3.forward(self.c2.forward(self.c1.forward(x)));
         let [b, k, h, w] = f.dims();
         let p = softmax(f.reshape([b, k, h * w]), 2);
@@ -447,14 +464,68 @@ impl Dsae {
         // [b, k, hw] × [hw, 2] → [b, k, 2] → x…, y… per keypoint.
         let kp = p.matmul(coords.unsqueeze_dim::<3>(0).repeat_dim(0, b));
         let kp = kp.swap_dims(1, 2).reshape([b, 2 * k]);
+        let stage_logits = self.stage.forward(relu(self.stage1.forward(kp.clone())));
+        let pick = match (self.action1.len(), stage_onehot) {
+            (1, _) => None,
+            (_, Some(onehot)) => Some(onehot),
+            (_, None) => Some(argmax_onehot(&stage_logits)),
+        };
+        let action = select(
+            self.action1
+                .iter()
+                .zip(&self.action2)
+                .map(|(l1, l2)| l2.forward(relu(l1.forward(kp.clone()))))
+                .collect(),
+            pick.clone(),
+        );
+        let reached_logit = select(
+            self.reached1
+                .iter()
+                .zip(&self.reached)
+                .map(|(l1, l2)| l2.forward(relu(l1.forward(kp.clone()))))
+                .collect(),
+            pick,
+        );
         DsaeOutput {
             reconstruction: self.decoder.forward(kp.clone()),
-            action: self.action2.forward(relu(self.action1.forward(kp.clone()))),
-            stage_logits: self.stage.forward(relu(self.stage1.forward(kp.clone()))),
-            reached_logit: self
-                .reached
-                .forward(relu(self.reached1.forward(kp.clone()))),
+            action,
+            stage_logits,
+            reached_logit,
             keypoints: kp,
+        }
+    }
+}
+
+/// One row per sample: 1 at the largest logit, 0 elsewhere (computed on the host: it is not
+/// differentiated, and it keeps ties and NaN handling explicit).
+fn argmax_onehot(logits: &Tensor<2>) -> Tensor<2> {
+    let [b, s] = logits.dims();
+    let v: Vec<f32> = logits
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec()
+        .expect("f32 logits");
+    let mut onehot = vec![0f32; b * s];
+    for (i, row) in v.chunks(s).enumerate() {
+        let best = (0..s)
+            .max_by(|a, c| row[*a].total_cmp(&row[*c]))
+            .unwrap_or(0);
+        onehot[i * s + best] = 1.0;
+    }
+    Tensor::from_data(TensorData::new(onehot, [b, s]), &logits.device())
+}
+
+/// The one head's output, or the per-stage outputs ([b, n] each) weighted by `pick` ([b, S]).
+fn select(outputs: Vec<Tensor<2>>, pick: Option<Tensor<2>>) -> Tensor<2> {
+    match pick {
+        None => outputs.into_iter().next().expect("one head"),
+        Some(pick) => {
+            let [b, n] = outputs[0].dims();
+            let s = outputs.len();
+            // [b, S, n] · [b, S, 1] summed over S.
+            let all = Tensor::stack::<3>(outputs, 1);
+            (all * pick.reshape([b, s, 1])).sum_dim(1).reshape([b, n])
         }
     }
 }

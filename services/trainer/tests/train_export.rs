@@ -149,21 +149,64 @@ fn resnet18_policy_export_equals_burn_through_onnx_runtime() {
 
 #[test]
 fn keypoint_network_export_equals_burn_through_onnx_runtime() {
-    // RGB reconstruction, so the export's [B, 3·r²] output is checked too.
-    let cfg = DsaeConfig {
-        stages: 3,
-        recon_channels: 3,
-        ..Default::default()
-    };
+    // Per-stage heads (picked by the stage's argmax) with RGB reconstruction, so the export's
+    // [B, 3·r²] output is checked too; then shared heads with grayscale.
+    for (per_stage_heads, recon_channels) in [(true, 3), (false, 1)] {
+        check_keypoint_export(DsaeConfig {
+            stages: 3,
+            recon_channels,
+            per_stage_heads,
+            ..Default::default()
+        });
+    }
+}
+
+fn check_keypoint_export(cfg: DsaeConfig) {
     let device = Device::default();
     device.seed(5);
-    let model = Dsae::new(&cfg, &device);
+    let mut model = Dsae::new(&cfg, &device);
+    // Sharpen the stage head so random images pick different stages' heads.
+    for l in [&mut model.stage1, &mut model.stage] {
+        l.weight = burn::module::Param::from_tensor(l.weight.val() * 30.0);
+    }
     let onnx = export::export_dsae(&model, 64, cfg.stages);
-    let b = random_batch(2, 1, 64, 9);
-    let x = Tensor::<4>::from_data(TensorData::new(b.images.clone(), [2, 3, 64, 64]), &device);
+    // Eight images, each a bright square somewhere else, so the keypoints (and with the
+    // sharpened stage head, the argmax) differ and more than one stage's heads answer.
+    let n = 8;
+    let mut images = vec![-1f32; n * 3 * 64 * 64];
+    for i in 0..n {
+        let (x0, y0) = ((i * 7) % 48, (i * 13) % 48);
+        for c in 0..3 {
+            for y in y0..y0 + 16 {
+                for x in x0..x0 + 16 {
+                    images[((i * 3 + c) * 64 + y) * 64 + x] = 2.0;
+                }
+            }
+        }
+    }
+    let x = Tensor::<4>::from_data(TensorData::new(images.clone(), [n, 3, 64, 64]), &device);
     let out = model.forward(x);
+    let logits: Vec<f32> = out
+        .stage_logits
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec()
+        .unwrap();
+    let picked: std::collections::BTreeSet<usize> = logits
+        .chunks(cfg.stages)
+        .map(|l| {
+            (0..cfg.stages)
+                .max_by(|a, b| l[*a].total_cmp(&l[*b]))
+                .unwrap()
+        })
+        .collect();
+    assert!(
+        picked.len() >= 2,
+        "the batch exercises the stage choice: {picked:?}"
+    );
     let mut session = runtime::session(&env(), &onnx, 1).unwrap();
-    let input = OrtTensor::from_array(([2usize, 3, 64, 64], b.images.into_boxed_slice())).unwrap();
+    let input = OrtTensor::from_array(([n, 3, 64, 64], images.into_boxed_slice())).unwrap();
     let outputs = session.run(ort::inputs!["image" => input]).unwrap();
     for (name, t) in [
         ("keypoints", out.keypoints),
