@@ -482,9 +482,6 @@ async fn go_to_sample<R: Robot>(
     Ok(false)
 }
 
-/// Hands a recorded trajectory to the sink, and gets the arm to the bottleneck if the flight
-/// did not.
-#[allow(clippy::too_many_arguments)]
 /// The perception reference for a stage's scene: the wrist image at its bottleneck when the
 /// stage's collection starts.
 pub fn reference_id(stage: &Stage) -> String {
@@ -549,6 +546,9 @@ async fn disturbed_after<R: Robot, P: Perception>(
     Ok(disturbed)
 }
 
+/// Hands a recorded trajectory to the sink, and gets the arm to the bottleneck if the flight
+/// did not.
+#[allow(clippy::too_many_arguments)]
 async fn keep_trajectory<R: Robot>(
     robot: &mut R,
     stage: &Stage,
