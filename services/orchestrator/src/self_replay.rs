@@ -128,7 +128,8 @@ pub struct DisturbanceStop {
     pub sample: usize,
     pub similarity: f64,
     /// Evaluation-side only (never shown to the algorithm): the objects that had moved more
-    /// than 2 mm since the scene was last reset (name, mm); empty for a false alarm.
+    /// than 2 mm since the scene was last reset (name, mm); empty for a false alarm. An object
+    /// the arm holds by then (after an earlier stage's grasp) counts as moved too.
     pub ground_truth_moved_mm: Vec<(String, f64)>,
 }
 
