@@ -470,22 +470,8 @@ impl Dsae {
             (_, Some(onehot)) => Some(onehot),
             (_, None) => Some(argmax_onehot(&stage_logits)),
         };
-        let action = select(
-            self.action1
-                .iter()
-                .zip(&self.action2)
-                .map(|(l1, l2)| l2.forward(relu(l1.forward(kp.clone()))))
-                .collect(),
-            pick.clone(),
-        );
-        let reached_logit = select(
-            self.reached1
-                .iter()
-                .zip(&self.reached)
-                .map(|(l1, l2)| l2.forward(relu(l1.forward(kp.clone()))))
-                .collect(),
-            pick,
-        );
+        let action = select(heads(&self.action1, &self.action2, &kp), pick.clone());
+        let reached_logit = select(heads(&self.reached1, &self.reached, &kp), pick);
         DsaeOutput {
             reconstruction: self.decoder.forward(kp.clone()),
             action,
@@ -494,6 +480,14 @@ impl Dsae {
             keypoints: kp,
         }
     }
+}
+
+/// Every head's output: two linear layers with a ReLU between, one pair per head.
+fn heads(l1: &[Linear], l2: &[Linear], x: &Tensor<2>) -> Vec<Tensor<2>> {
+    l1.iter()
+        .zip(l2)
+        .map(|(a, b)| b.forward(relu(a.forward(x.clone()))))
+        .collect()
 }
 
 /// One row per sample: 1 at the largest logit, 0 elsewhere (computed on the host: it is not
