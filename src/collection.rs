@@ -635,14 +635,7 @@ mod tests {
                 .get(id)
                 .ok_or_else(|| InterfaceError::Rejected(format!("no reference {id}")))?;
             let mean = if r.data == live.data { 1.0 } else { 0.5 };
-            Ok(PatchSimilarity {
-                mean,
-                min: mean,
-                p05: mean,
-                fraction_below: 0.0,
-                threshold: 0.94,
-                patches: 1,
-            })
+            Ok(crate::testing::one_patch_similarity(mean))
         }
     }
 

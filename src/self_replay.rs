@@ -1102,14 +1102,7 @@ mod tests {
             } else {
                 1.0
             };
-            Ok(crate::vision::PatchSimilarity {
-                mean,
-                min: mean,
-                p05: mean,
-                fraction_below: 0.0,
-                threshold: 0.94,
-                patches: 1,
-            })
+            Ok(crate::testing::one_patch_similarity(mean))
         }
     }
 

@@ -23,3 +23,15 @@ pub fn block_on<F: Future>(f: F) -> F::Output {
 pub fn pose(x: f64, y: f64, z: f64) -> Pose {
     Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
 }
+
+/// What a fake "DINO" answers: one patch whose similarity is `mean`, against MILES' θ.
+pub fn one_patch_similarity(mean: f64) -> crate::vision::PatchSimilarity {
+    crate::vision::PatchSimilarity {
+        mean,
+        min: mean,
+        p05: mean,
+        fraction_below: 0.0,
+        threshold: 0.94,
+        patches: 1,
+    }
+}
