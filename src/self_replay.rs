@@ -20,7 +20,7 @@
 
 use std::future::Future;
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -29,7 +29,10 @@ use crate::action::action_from_pose;
 use crate::dataset::{Episode, EpisodeKind, Frame};
 use crate::interfaces::{InterfaceError, MotionOutcome, Perception, Robot};
 use crate::robot::{Gripper, ImageEncoding, Observation};
-use crate::se3::{Pose, SamplingRange, interpolate, pose_error, relative_pose, sample_pose_within};
+use crate::se3::{
+    Pose, SamplingRange, apply_relative, interpolate, is_identity, pose_error, relative_pose,
+    sample_pose_within,
+};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
@@ -77,6 +80,30 @@ pub struct SelfReplayConfig {
     pub reached_max_action_rad: f64,
     /// Test time: give up after this many control steps in all.
     pub max_steps: usize,
+    /// Test time: the reaching policy has come to rest — its action under
+    /// `converged_action_m` per axis and `converged_action_rad` for this many steps in a row —
+    /// counts as "reached" too (MILES' stop rule; 0 = off, the classifier alone). In scenes it
+    /// has not seen, the classifier's P(reached) can stay near 0 where the policy has settled
+    /// 5–25 mm from the bottleneck; the interaction from there often still works.
+    pub converged_steps: usize,
+    pub converged_action_m: f64,
+    pub converged_action_rad: f64,
+    /// Test time: take the reaching action's height from the demonstration instead of the
+    /// network — step toward the bottleneck's height in the robot's base frame (clipped to
+    /// `max_step_m`), keep the network's horizontal motion and rotation. Objects rest on a
+    /// fixed table, so a bottleneck's height carries over from the demo, while a monocular
+    /// wrist camera judges height worst: without this the network drove the arm 40–75 mm
+    /// below the bottleneck in scenes it had not seen.
+    pub height_from_demo: bool,
+    /// Collection, beyond the seed: after a stage whose interaction picks an object up, the
+    /// robot puts it down again this many times, each time moved within `relocation` (planar:
+    /// x, y and a turn about the vertical through the grasp point), and collects the stage once
+    /// more in each of those scenes before picking it up again. One demo scene ties the object
+    /// to the table, the tray and the room, so a network can reach the bottleneck from any of
+    /// them; scenes the robot makes itself (it knows where it put the object) untie them. 0 =
+    /// the seed's Algorithm 2.
+    pub relocations: usize,
+    pub relocation: SamplingRange,
     /// Collection: the scene counts as disturbed when the DINO mean patch similarity of the
     /// wrist image at the bottleneck, after a flight, to the one taken there when the stage
     /// started is below this (MILES' θ); 0 turns the check off. Active Self-Replay's
@@ -112,6 +139,15 @@ impl Default for SelfReplayConfig {
             reached_max_action_m: 0.004,
             reached_max_action_rad: std::f64::consts::PI,
             max_steps: 400,
+            converged_steps: 15,
+            converged_action_m: 0.001,
+            converged_action_rad: 0.5f64.to_radians(),
+            height_from_demo: true,
+            relocations: 0,
+            relocation: SamplingRange {
+                translation_m: 0.03,
+                rotation_rad: 15f64.to_radians(),
+            },
             theta: 0.94,
             seed: 0,
         }
@@ -357,6 +393,20 @@ pub enum SelfReplayEvent {
         stage: u32,
         actions: usize,
     },
+    /// `relocations`: the stage's object was put down moved by this much (mm, degrees about the
+    /// vertical) from where the demonstration had it, and the stage is collected there again.
+    Relocated {
+        stage: u32,
+        scene: usize,
+        offset_mm: f64,
+        yaw_deg: f64,
+    },
+    /// A relocation's move was refused or stopped: the round stops.
+    RelocationFailed {
+        stage: u32,
+        scene: usize,
+        why: String,
+    },
     /// Back at the bottleneck the scene no longer looks as when the stage started: this
     /// flight is dropped and the round stops (later stages would start from a wrong scene).
     Disturbed {
@@ -389,6 +439,33 @@ pub struct StageCollection {
     /// and the similarity it measured.
     #[serde(default)]
     pub disturbed: Option<(usize, f64)>,
+    /// Scenes made by putting the stage's object down elsewhere (`relocations`) and collected
+    /// (their counts are in the fields above), and why a relocation failed, if one did: the
+    /// scene is then unknown, and the round stops as after a disturbance.
+    #[serde(default)]
+    pub relocated_scenes: usize,
+    #[serde(default)]
+    pub relocation_failed: Option<String>,
+}
+
+impl StageCollection {
+    /// The round cannot go on in this scene (a disturbance, or a relocation that failed).
+    pub fn stopped(&self) -> bool {
+        self.disturbed.is_some() || self.relocation_failed.is_some()
+    }
+
+    /// Adds a relocated scene's collection to the stage's.
+    fn absorb(&mut self, more: StageCollection) {
+        self.trajectories += more.trajectories;
+        self.reached += more.reached;
+        self.refused += more.refused;
+        self.frames += more.frames;
+        self.network_reached += more.network_reached;
+        self.network_false_reached += more.network_false_reached;
+        self.network_lost += more.network_lost;
+        self.disturbed = self.disturbed.or(more.disturbed);
+        self.relocated_scenes += 1;
+    }
 }
 
 /// The return flight: from the observation `o`, the optimal action toward the bottleneck until
@@ -738,6 +815,36 @@ pub async fn replay_interaction<R: Robot>(
     Ok((done, None))
 }
 
+/// `height_from_demo`: the action with its vertical component replaced by a clipped step
+/// toward the bottleneck's height (world frame; the action itself is in the EE frame).
+pub fn hold_bottleneck_height(
+    current: &Pose,
+    action: &Pose,
+    bottleneck: &Pose,
+    cfg: &SelfReplayConfig,
+) -> Pose {
+    let mut target = apply_relative(current, action);
+    let dz = bottleneck.translation.z - current.translation.z;
+    target.translation.z = current.translation.z + dz.clamp(-cfg.max_step_m, cfg.max_step_m);
+    relative_pose(current, &target)
+}
+
+/// The test-time controller's reading of the networks at pose `at`: their inference, with the
+/// height taken from the demo when `height_from_demo` is on. (Active Self-Replay drives with
+/// the networks' own action: with the held height there too, one validation run solved 3/20
+/// against 14/20 — not told apart from run-to-run spread, so the measured setting stays.)
+pub fn controller_inference(
+    mut inf: StageInference,
+    at: &Pose,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+) -> StageInference {
+    if cfg.height_from_demo {
+        inf.action = hold_bottleneck_height(at, &inf.action, &stage.bottleneck, cfg);
+    }
+    inf
+}
+
 /// The networks' verdict "bottleneck reached": the classifier says so and the reaching policy
 /// agrees (its action is nearly still — the optimal action shrinks only near the bottleneck).
 pub fn says_reached(inf: &StageInference, cfg: &SelfReplayConfig) -> bool {
@@ -836,36 +943,218 @@ async fn collect_stages_with<R: Robot, N: StageNetworks, P: Perception, G: Rng +
             stage: stage.index,
             of: stages.len() as u32,
         });
-        robot
-            .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
-            .await?;
-        if cfg.theta > 0.0 {
-            set_bottleneck_reference(robot, perception, stage).await?;
+        let mut c = collect_stage_scene(
+            robot,
+            networks.as_deref_mut(),
+            perception,
+            stage,
+            task,
+            cfg,
+            rng,
+            sink,
+        )
+        .await?;
+        // The object may have moved: the interaction and the later stages would start from a
+        // scene the demonstration never showed.
+        if !c.stopped() {
+            replay_stage_interaction(robot, stage, cfg, sink).await?;
         }
-        let c = match networks.as_deref_mut() {
-            None => self_replay(robot, perception, stage, task, cfg, rng, sink).await?,
-            Some(n) => {
-                active_self_replay(robot, n, perception, stage, task, cfg, rng, sink).await?
-            }
-        };
-        let disturbed = c.disturbed.is_some();
+        // `relocations`: the object is in the gripper now; put it down elsewhere, collect the
+        // stage there, pick it up again.
+        if let Some(grasp) = picks_up(stage).filter(|_| !c.stopped()) {
+            collect_relocated_scenes(
+                robot,
+                networks.as_deref_mut(),
+                perception,
+                stage,
+                grasp,
+                &mut c,
+                task,
+                cfg,
+                rng,
+                sink,
+            )
+            .await?;
+        }
+        let stopped = c.stopped();
         out.push(c);
-        if disturbed {
-            // The object may have moved: the interaction and the later stages would start
-            // from a scene the demonstration never showed.
+        if stopped {
             break;
         }
-        robot
-            .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
-            .await?;
-        let (actions, _) =
-            replay_interaction(robot, stage, stage.bottleneck, cfg.move_speed).await?;
-        sink.event(SelfReplayEvent::InteractionReplayed {
-            stage: stage.index,
-            actions,
-        });
     }
     Ok(out)
+}
+
+/// `relocations` scenes of one stage whose object the robot holds after the interaction: each
+/// time put it down elsewhere ([`sample_relocation`], [`relocate_object`]), collect the stage
+/// there into `c`, pick it up again. Stops at a disturbance or a failed relocation.
+#[allow(clippy::too_many_arguments)]
+async fn collect_relocated_scenes<R: Robot, N: StageNetworks, P: Perception, G: Rng + Send>(
+    robot: &mut R,
+    mut networks: Option<&mut N>,
+    perception: &mut P,
+    stage: &Stage,
+    grasp: usize,
+    c: &mut StageCollection,
+    task: &str,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+    sink: &mut impl SelfReplaySink,
+) -> Result<(), SelfReplayError> {
+    for scene in 1..=cfg.relocations {
+        let (moved, offset_mm, yaw_deg) = sample_relocation(stage, grasp, cfg, rng);
+        if let Some(why) = relocate_object(robot, &moved, grasp, cfg).await? {
+            sink.event(SelfReplayEvent::RelocationFailed {
+                stage: stage.index,
+                scene,
+                why: why.clone(),
+            });
+            c.relocation_failed = Some(why);
+            break;
+        }
+        sink.event(SelfReplayEvent::Relocated {
+            stage: stage.index,
+            scene,
+            offset_mm,
+            yaw_deg,
+        });
+        let more = collect_stage_scene(
+            robot,
+            networks.as_deref_mut(),
+            perception,
+            &moved,
+            task,
+            cfg,
+            rng,
+            sink,
+        )
+        .await?;
+        c.absorb(more);
+        if c.stopped() {
+            break;
+        }
+        replay_stage_interaction(robot, &moved, cfg, sink).await?;
+    }
+    Ok(())
+}
+
+/// One stage's collection in the scene as it is: to the bottleneck, the reference image for
+/// the disturbance check, then Self-Replay (or Active Self-Replay with networks).
+#[allow(clippy::too_many_arguments)]
+async fn collect_stage_scene<R: Robot, N: StageNetworks, P: Perception, G: Rng + Send>(
+    robot: &mut R,
+    networks: Option<&mut N>,
+    perception: &mut P,
+    stage: &Stage,
+    task: &str,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+    sink: &mut impl SelfReplaySink,
+) -> Result<StageCollection, SelfReplayError> {
+    robot
+        .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+        .await?;
+    if cfg.theta > 0.0 {
+        set_bottleneck_reference(robot, perception, stage).await?;
+    }
+    match networks {
+        None => self_replay(robot, perception, stage, task, cfg, rng, sink).await,
+        Some(n) => active_self_replay(robot, n, perception, stage, task, cfg, rng, sink).await,
+    }
+}
+
+/// "Go to state s_n; execute actions a_n": to the bottleneck, the demo's interaction from it.
+async fn replay_stage_interaction<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+    sink: &mut impl SelfReplaySink,
+) -> Result<(), SelfReplayError> {
+    robot
+        .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+        .await?;
+    let (actions, _) = replay_interaction(robot, stage, stage.bottleneck, cfg.move_speed).await?;
+    sink.event(SelfReplayEvent::InteractionReplayed {
+        stage: stage.index,
+        actions,
+    });
+    Ok(())
+}
+
+/// The interaction picks something up: the stage is reached with the gripper open and its
+/// interaction ends with it closed. The index of the pose where it closes (the grasp).
+pub fn picks_up(stage: &Stage) -> Option<usize> {
+    let (_, last) = stage.interaction.last()?;
+    if stage.gripper != Gripper::Open || *last != Gripper::Close {
+        return None;
+    }
+    stage
+        .interaction
+        .iter()
+        .position(|(_, g)| *g == Gripper::Close)
+}
+
+/// The stage as it is once its object has been moved by `t` (a world-frame rigid motion):
+/// bottleneck, approach and interaction move with the object.
+pub fn relocated(stage: &Stage, t: &Pose) -> Stage {
+    Stage {
+        bottleneck: t * stage.bottleneck,
+        approach: stage.approach.iter().map(|p| t * p).collect(),
+        interaction: stage.interaction.iter().map(|(p, g)| (t * p, *g)).collect(),
+        ..stage.clone()
+    }
+}
+
+/// A place to put the object down: moved within `relocation` from where the demonstration had
+/// it — x, y on the table and a turn about the vertical through the grasp point. Returns the
+/// stage as that scene has it, with the offset (mm) and the turn (degrees).
+pub fn sample_relocation<G: Rng + ?Sized>(
+    stage: &Stage,
+    grasp: usize,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+) -> (Stage, f64, f64) {
+    let (m, r) = (cfg.relocation.translation_m, cfg.relocation.rotation_rad);
+    let g = stage.interaction[grasp].0.translation.vector;
+    let d = Vector3::new(rng.random_range(-m..=m), rng.random_range(-m..=m), 0.0);
+    let yaw = rng.random_range(-r..=r);
+    let t = Translation3::from(g + d)
+        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)
+        * Translation3::from(-g);
+    (relocated(stage, &t), d.norm() * 1e3, yaw.to_degrees())
+}
+
+/// Puts the held object down where `moved` has it: carried at the interaction's end height
+/// to above the new place, down the pick's retreat reversed, released at the grasp pose, and
+/// back up to the new bottleneck along the pick's approach reversed. `Some(why)` when a move
+/// was refused or stopped (the scene is then unknown).
+pub async fn relocate_object<R: Robot>(
+    robot: &mut R,
+    moved: &Stage,
+    grasp: usize,
+    cfg: &SelfReplayConfig,
+) -> Result<Option<String>, SelfReplayError> {
+    let path = &moved.interaction;
+    let down = path[grasp..]
+        .iter()
+        .rev()
+        .map(|(p, _)| (*p, Gripper::Close));
+    let release = std::iter::once((path[grasp].0, Gripper::Open));
+    let up = path[..grasp].iter().rev().map(|(p, _)| (*p, Gripper::Open));
+    for (pose, gripper) in down.chain(release).chain(up) {
+        let r = match robot.move_to(pose, gripper, cfg.move_speed).await {
+            Ok(r) => r,
+            Err(InterfaceError::Rejected(m)) => return Ok(Some(format!("refused: {m}"))),
+            Err(e) => return Err(e.into()),
+        };
+        if matches!(
+            r.outcome,
+            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
+        ) {
+            return Ok(Some(format!("{:?}", r.outcome)));
+        }
+    }
+    Ok(None)
 }
 
 /// What the networks say about one observation.
@@ -908,6 +1197,10 @@ pub struct SolveOutcome {
     pub aborted: Option<String>,
     /// Where each replayed interaction started (for diagnostics against the true bottleneck).
     pub interaction_starts: Vec<Pose>,
+    /// The stage recognised at the last step and where the arm was then: for a run that ran out
+    /// of steps, how far it got (diagnostics against the true bottleneck).
+    pub last_stage: Option<u32>,
+    pub final_pose: Option<Pose>,
     pub loop_hz: f64,
 }
 
@@ -924,19 +1217,42 @@ pub async fn solve_task<R: Robot, N: StageNetworks>(
     let mut out = SolveOutcome::default();
     let mut o = robot.observe().await?;
     let mut in_a_row = 0;
+    let mut still = 0;
     let mut policy_steps = 0;
     while out.steps < cfg.max_steps {
         let inf = networks.infer(&o).await?;
         out.steps += 1;
         let n = inf.stage().min(stages.len().saturating_sub(1));
         let stage = &stages[n];
+        let inf = controller_inference(inf, &o.state.ee_pose, stage, cfg);
+        tracing::debug!(
+            step = out.steps,
+            stage = n,
+            p_reached = inf.reached,
+            action_mm = inf.action.translation.vector.norm() * 1e3,
+            action_deg = inf.action.rotation.angle().to_degrees(),
+            "solve_task"
+        );
+        out.last_stage = Some(stage.index);
+        out.final_pose = Some(o.state.ee_pose);
         if says_reached(&inf, cfg) {
             in_a_row += 1;
         } else {
             in_a_row = 0;
         }
-        if in_a_row >= cfg.reached_steps {
+        if is_identity(
+            &inf.action,
+            cfg.converged_action_m,
+            cfg.converged_action_rad,
+        ) {
+            still += 1;
+        } else {
+            still = 0;
+        }
+        let converged = cfg.converged_steps > 0 && still >= cfg.converged_steps;
+        if in_a_row >= cfg.reached_steps || converged {
             in_a_row = 0;
+            still = 0;
             let here = o.state.ee_pose;
             out.interaction_starts.push(here);
             let (_, stopped) = replay_interaction(robot, stage, here, cfg.move_speed).await?;
@@ -972,6 +1288,7 @@ pub async fn solve_task<R: Robot, N: StageNetworks>(
             break;
         }
         o = next;
+        out.final_pose = Some(o.state.ee_pose);
     }
     out.loop_hz = policy_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
     Ok(out)
@@ -991,6 +1308,8 @@ mod tests {
         pose: Pose,
         gripper: Gripper,
         moves: Vec<Pose>,
+        /// Where the gripper was commanded open after being closed (a release).
+        releases: Vec<Pose>,
     }
 
     impl Arm {
@@ -999,12 +1318,16 @@ mod tests {
                 pose: pose(0.0, 0.0, 0.3),
                 gripper: Gripper::Open,
                 moves: vec![],
+                releases: vec![],
             }
         }
         fn obs(&self) -> Observation {
             obs_at(self.pose, self.gripper)
         }
         fn go(&mut self, target: Pose, gripper: Gripper) -> MoveResult {
+            if self.gripper == Gripper::Close && gripper == Gripper::Open {
+                self.releases.push(target);
+            }
             self.pose = target;
             self.gripper = gripper;
             self.moves.push(target);
@@ -1205,6 +1528,31 @@ mod tests {
     }
 
     #[test]
+    fn the_height_from_the_demo_replaces_the_networks_vertical_step_only() {
+        let cfg = SelfReplayConfig::default();
+        // The EE is turned upside down (as a gripper looking at the table is): the action's
+        // EE-frame z points down in the world.
+        let flipped = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        let here = Pose::from_parts(Translation3::new(0.4, 0.0, 0.05), flipped);
+        let action = Pose::from_parts(
+            Translation3::new(0.002, 0.0, 0.004),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.01),
+        );
+        let bottleneck = pose(0.5, 0.1, 0.09);
+        let held = hold_bottleneck_height(&here, &action, &bottleneck, &cfg);
+        let (before, after) = (here * action, here * held);
+        // Up by one clipped step toward 9 cm although the network said down by 4 mm.
+        assert!((after.translation.z - (0.05 + cfg.max_step_m)).abs() < 1e-12);
+        assert!((after.translation.x - before.translation.x).abs() < 1e-12);
+        assert!((after.translation.y - before.translation.y).abs() < 1e-12);
+        assert!(after.rotation.angle_to(&before.rotation) < 1e-12);
+        // At the bottleneck's height the vertical step vanishes.
+        let level = Pose::from_parts(Translation3::new(0.4, 0.0, 0.09), flipped);
+        let step = level * hold_bottleneck_height(&level, &action, &bottleneck, &cfg);
+        assert!((step.translation.z - 0.09).abs() < 1e-12);
+    }
+
+    #[test]
     fn self_replay_flies_back_to_each_bottleneck_and_replays_interactions() {
         let frames = demo();
         let cfg = SelfReplayConfig {
@@ -1252,6 +1600,72 @@ mod tests {
         let end = frames.last().unwrap().state.ee_pose;
         assert!(pose_error(&arm.pose, &end).translation_m < 1e-9);
         assert_eq!(arm.gripper, Gripper::Open);
+    }
+
+    #[test]
+    fn relocations_put_the_object_down_elsewhere_and_collect_the_stage_there_again() {
+        let frames = demo();
+        let cfg = SelfReplayConfig {
+            samples_per_stage: 3,
+            relocations: 2,
+            ..SelfReplayConfig::default()
+        };
+        let stages = segment_demonstration(&frames, None, &cfg).unwrap();
+        let grasp = picks_up(&stages[0]).expect("stage 0 picks the object up");
+        assert_eq!(picks_up(&stages[1]), None, "stage 1 releases it");
+        let mut arm = Arm::new();
+        let mut sink = Sink::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut dino = Dino::calm();
+        let out = block_on(collect_stages(
+            &mut arm, &mut dino, &stages, 0, "t", &cfg, &mut rng, &mut sink,
+        ))
+        .unwrap();
+        // Stage 0 in the demo's scene and two more; stage 1 (a release) once.
+        assert_eq!((out[0].relocated_scenes, out[0].trajectories), (2, 9));
+        assert_eq!((out[1].relocated_scenes, out[1].trajectories), (0, 3));
+        assert_eq!(dino.references, 4, "a reference image per scene");
+        // Each release put the object down at the grasp's height, moved within the range.
+        let demo_grasp = stages[0].interaction[grasp].0;
+        assert_eq!(arm.releases.len(), 3, "two relocations and the final place");
+        for r in &arm.releases[..2] {
+            assert!((r.translation.z - demo_grasp.translation.z).abs() < 1e-9);
+            let d = (r.translation.vector - demo_grasp.translation.vector).norm();
+            assert!(d > 1e-4 && d <= cfg.relocation.translation_m * 2f64.sqrt() + 1e-9);
+        }
+        // The stage-0 flights of each scene end on that scene's bottleneck: three of them, all
+        // at the demo's bottleneck height.
+        let mut ends: Vec<Pose> = vec![];
+        for e in sink.episodes.iter().filter(|e| e.waypoint == Some(0)) {
+            let end = e.frames.last().unwrap();
+            assert!(end.reached);
+            let p = pose(
+                f64::from(end.ee_pose[0]),
+                f64::from(end.ee_pose[1]),
+                f64::from(end.ee_pose[2]),
+            );
+            if !ends
+                .iter()
+                .any(|q| (q.translation.vector - p.translation.vector).norm() < 0.004)
+            {
+                ends.push(p);
+            }
+        }
+        assert_eq!(ends.len(), 3, "{ends:?}");
+        let height = stages[0].bottleneck.translation.z;
+        assert!(
+            ends.iter()
+                .all(|p| (p.translation.z - height).abs() < 0.004)
+        );
+        let relocated = sink
+            .events
+            .iter()
+            .filter(|e| matches!(e, SelfReplayEvent::Relocated { stage: 0, .. }))
+            .count();
+        assert_eq!(relocated, 2);
+        // The task still ends as the demo does.
+        let end = frames.last().unwrap().state.ee_pose;
+        assert!(pose_error(&arm.pose, &end).translation_m < 1e-9);
     }
 
     /// Networks that know the truth: the stage from the gripper, the action toward the
@@ -1447,11 +1861,25 @@ mod tests {
         }
         let cfg2 = SelfReplayConfig {
             max_steps: 20,
-            ..cfg
+            converged_steps: 0,
+            height_from_demo: false,
+            ..cfg.clone()
         };
         let out = block_on(solve_task(&mut arm, &mut Never, &stages, &cfg2)).unwrap();
         assert!(!out.completed);
         assert_eq!(out.steps, 20);
         assert!(out.replayed.is_empty());
+        // With the convergence rule, a policy at rest for `converged_steps` starts the
+        // interaction where it rests although the classifier never agrees.
+        let cfg3 = SelfReplayConfig {
+            max_steps: 20,
+            converged_steps: 15,
+            height_from_demo: false,
+            ..cfg
+        };
+        let resting = arm.pose;
+        let out = block_on(solve_task(&mut arm, &mut Never, &stages, &cfg3)).unwrap();
+        assert_eq!(out.replayed.first(), Some(&0), "{out:?}");
+        assert_eq!(out.interaction_starts[0], resting);
     }
 }

@@ -185,32 +185,40 @@ async fn collect_with_resets(
             Err(e) => break Err(JobError::from(e)),
         };
         per_stage.extend(r);
-        let Some((sample, similarity)) = per_stage.last().and_then(|s| s.disturbed) else {
+        let Some(last) = per_stage.last().filter(|s| s.stopped()) else {
             break Ok(());
         };
         let moved = match (&before, svc.sim.ground_truth().await) {
             (Some(b), Ok(now)) => moved_objects(b, &now.objects),
             _ => vec![],
         };
-        rep.log(format!(
-            "stage {} stopped on a disturbance; the simulator (judge only) says moved: {}",
-            per_stage.len() - 1,
-            if moved.is_empty() {
-                "nothing (a false alarm)".to_string()
-            } else {
-                moved
-                    .iter()
-                    .map(|(n, mm)| format!("{n} {mm:.1} mm"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
+        let moved_text = if moved.is_empty() {
+            "nothing (a false alarm)".to_string()
+        } else {
+            moved
+                .iter()
+                .map(|(n, mm)| format!("{n} {mm:.1} mm"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let stage = per_stage.len() - 1;
+        match (last.disturbed, &last.relocation_failed) {
+            (Some((sample, similarity)), _) => {
+                rep.log(format!(
+                    "stage {stage} stopped on a disturbance; the simulator (judge only) says moved: {moved_text}"
+                ));
+                stops.push(DisturbanceStop {
+                    stage,
+                    sample,
+                    similarity,
+                    ground_truth_moved_mm: moved,
+                });
             }
-        ));
-        stops.push(DisturbanceStop {
-            stage: per_stage.len() - 1,
-            sample,
-            similarity,
-            ground_truth_moved_mm: moved,
-        });
+            (None, why) => rep.log(format!(
+                "stage {stage} stopped: a relocation failed ({}); the scene is reset",
+                why.as_deref().unwrap_or("?")
+            )),
+        }
         if per_stage.len() >= stages.len() {
             break Ok(());
         }
@@ -317,6 +325,26 @@ impl SelfReplaySink for Sink<'_> {
                 ),
                 (*stage as usize, self.stages),
             ),
+            SelfReplayEvent::Relocated {
+                stage,
+                scene,
+                offset_mm,
+                yaw_deg,
+            } => (
+                "relocated",
+                format!(
+                    "stage {stage}: object put down {offset_mm:.1} mm / {yaw_deg:+.1}° from the \
+                     demonstration's place; collecting scene {scene} again"
+                ),
+                (*stage as usize, self.stages),
+            ),
+            SelfReplayEvent::RelocationFailed { stage, scene, why } => (
+                "relocation-failed",
+                format!(
+                    "stage {stage}: putting the object down for scene {scene} failed ({why}); this round stops"
+                ),
+                (*stage as usize, self.stages),
+            ),
         };
         self.rep.emit(
             kind,
@@ -382,7 +410,7 @@ pub async fn collect(
     let r = collect_with_resets(cfg, svc, &stages, networks, &mut rng, &mut sink, rep).await;
     let (per_stage, disturbances) = r?;
     // Evaluation-side: did the round end with the task solved, as the demonstration did?
-    let last_stopped = per_stage.last().is_some_and(|s| s.disturbed.is_some());
+    let last_stopped = per_stage.last().is_some_and(StageCollection::stopped);
     let ground_truth_solved = match svc.sim.ground_truth().await {
         Ok(g) if !last_stopped => Some(g.success),
         _ => None,
@@ -533,6 +561,9 @@ pub async fn evaluate(
                     .move_to(perturbed, demo.grippers[0], cfg.collection.move_speed)
                     .await?;
                 let mut attempts: Vec<(u32, f64)> = vec![];
+                // The same starts measured against the demo's bottleneck where it was in the
+                // world: a policy that reads the room rather than the object stops near it.
+                let mut world_mm: Vec<f64> = vec![];
                 let mut why = None;
                 if method == "self-replay" {
                     let mut nets = GrpcStageNetworks::new(&svc.perception, &name).await?;
@@ -553,13 +584,30 @@ pub async fn evaluate(
                         ) {
                             errors[*n as usize].push(e);
                             attempts.push((*n, e));
+                            world_mm.push(
+                                pose_error(here, &stages[*n as usize].bottleneck).translation_m
+                                    * 1e3,
+                            );
                         }
                     }
                     if !out.completed {
-                        let w = out
+                        let mut w = out
                             .aborted
                             .clone()
                             .unwrap_or_else(|| format!("step budget ({} steps)", out.steps));
+                        if let (Some(n), Some(at)) = (out.last_stage, out.final_pose) {
+                            let now = svc.sim.ground_truth().await?.objects;
+                            if let Some((mm, dz)) = bottleneck_offset(
+                                &demo_objects,
+                                &now,
+                                &stages[n as usize].bottleneck,
+                                &at,
+                            ) {
+                                w.push_str(&format!(
+                                    "; ended in stage {n}, {mm:.0} mm from its bottleneck ({dz:+.0} mm above)"
+                                ));
+                            }
+                        }
                         r.failures.push(w.clone());
                         why = Some(w);
                     }
@@ -592,7 +640,8 @@ pub async fn evaluate(
                     (done, total),
                     serde_json::json!({"method": method, "seed": seed, "success": gt.success,
                         "distractors": variation.distractors, "progress": gt.progress,
-                        "interactions": attempts, "ended": why}),
+                        "interactions": attempts, "interactions_world_mm": world_mm,
+                        "ended": why}),
                 );
             }
             let n = r.episodes.max(1) as f64;
@@ -626,14 +675,28 @@ fn bottleneck_error(
     bottleneck: &Pose,
     here: &Pose,
 ) -> Option<f64> {
+    bottleneck_offset(demo_objects, objects, bottleneck, here).map(|(mm, _)| mm)
+}
+
+/// Judge-only: how far `here` is from where the bottleneck would be in this scene (the demo's
+/// bottleneck carried along with the nearest-matching object), in mm, and how far above it
+/// (negative: below) in that object's frame.
+fn bottleneck_offset(
+    demo_objects: &[(String, Pose)],
+    objects: &[(String, Pose)],
+    bottleneck: &Pose,
+    here: &Pose,
+) -> Option<(f64, f64)> {
     demo_objects
         .iter()
         .filter_map(|(name, then)| {
             let now = &objects.iter().find(|(n, _)| n == name)?.1;
-            let e = pose_error(&(now.inverse() * here), &(then.inverse() * bottleneck));
-            Some(e.translation_m * 1e3)
+            let (at, want) = (now.inverse() * here, then.inverse() * bottleneck);
+            let e = pose_error(&at, &want);
+            let dz = at.translation.z - want.translation.z;
+            Some((e.translation_m * 1e3, dz * 1e3))
         })
-        .min_by(f64::total_cmp)
+        .min_by(|a, b| a.0.total_cmp(&b.0))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
