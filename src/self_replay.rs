@@ -98,10 +98,11 @@ pub struct SelfReplayConfig {
     /// Collection, beyond the seed: after a stage whose interaction picks an object up, the
     /// robot puts it down again this many times, each time moved within `relocation` (planar:
     /// x, y and a turn about the vertical through the grasp point), and collects the stage once
-    /// more in each of those scenes before picking it up again. One demo scene ties the object
-    /// to the table, the tray and the room, so a network can reach the bottleneck from any of
-    /// them; scenes the robot makes itself (it knows where it put the object) untie them. 0 =
-    /// the seed's Algorithm 2.
+    /// more in each of those scenes before picking it up again (`relocation.rotation_rad` is
+    /// the turn about the vertical). In one demo scene the object, the table, the tray and the
+    /// room keep one layout, so a network may servo on any of them; scenes the robot makes
+    /// itself (it knows where it put the object) break that tie. 0 = the seed's Algorithm 2;
+    /// off by default (one validation run with 2 was no better, see the README).
     pub relocations: usize,
     pub relocation: SamplingRange,
     /// Collection: the scene counts as disturbed when the DINO mean patch similarity of the
