@@ -163,13 +163,6 @@ fn keypoint_network_export_equals_burn_through_onnx_runtime() {
 
 fn check_keypoint_export(cfg: DsaeConfig) {
     let device = Device::default();
-    device.seed(5);
-    let mut model = Dsae::new(&cfg, &device);
-    // Sharpen the stage head so random images pick different stages' heads.
-    for l in [&mut model.stage1, &mut model.stage] {
-        l.weight = burn::module::Param::from_tensor(l.weight.val() * 30.0);
-    }
-    let onnx = export::export_dsae(&model, 64, cfg.stages);
     // Eight images, each a bright square somewhere else, so the keypoints (and with the
     // sharpened stage head, the argmax) differ and more than one stage's heads answer.
     let n = 8;
@@ -185,26 +178,36 @@ fn check_keypoint_export(cfg: DsaeConfig) {
         }
     }
     let x = Tensor::<4>::from_data(TensorData::new(images.clone(), [n, 3, 64, 64]), &device);
-    let out = model.forward(x);
-    let logits: Vec<f32> = out
-        .stage_logits
-        .clone()
-        .into_data()
-        .convert::<f32>()
-        .try_to_vec()
-        .unwrap();
-    let picked: std::collections::BTreeSet<usize> = logits
-        .chunks(cfg.stages)
-        .map(|l| {
-            (0..cfg.stages)
-                .max_by(|a, b| l[*a].total_cmp(&l[*b]))
-                .unwrap()
+    // The seed is the backend's, shared with the tests running beside this one, so the
+    // initialisation is not fixed: draw networks until one whose (sharpened) stage head
+    // picks at least two stages on the batch.
+    let (model, out) = (0..50)
+        .find_map(|attempt| {
+            device.seed(5 + attempt);
+            let mut model = Dsae::new(&cfg, &device);
+            for l in [&mut model.stage1, &mut model.stage] {
+                l.weight = burn::module::Param::from_tensor(l.weight.val() * 30.0);
+            }
+            let out = model.forward(x.clone());
+            let logits: Vec<f32> = out
+                .stage_logits
+                .clone()
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec()
+                .unwrap();
+            let picked: std::collections::BTreeSet<usize> = logits
+                .chunks(cfg.stages)
+                .map(|l| {
+                    (0..cfg.stages)
+                        .max_by(|a, b| l[*a].total_cmp(&l[*b]))
+                        .unwrap()
+                })
+                .collect();
+            (picked.len() >= 2).then_some((model, out))
         })
-        .collect();
-    assert!(
-        picked.len() >= 2,
-        "the batch exercises the stage choice: {picked:?}"
-    );
+        .expect("a network whose stage head picks two stages on the batch");
+    let onnx = export::export_dsae(&model, 64, cfg.stages);
     let mut session = runtime::session(&env(), &onnx, 1).unwrap();
     let input = OrtTensor::from_array(([n, 3, 64, 64], images.into_boxed_slice())).unwrap();
     let outputs = session.run(ort::inputs!["image" => input]).unwrap();
