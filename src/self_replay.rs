@@ -1553,6 +1553,23 @@ mod tests {
         assert!((step.translation.z - 0.09).abs() < 1e-12);
     }
 
+    /// Plain Self-Replay of every stage on the in-memory arm, the scene never disturbed.
+    fn collect_in_calm_scene(
+        stages: &[Stage],
+        cfg: &SelfReplayConfig,
+        seed: u64,
+    ) -> (Vec<StageCollection>, Arm, Sink, Dino) {
+        let mut arm = Arm::new();
+        let mut sink = Sink::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut dino = Dino::calm();
+        let out = block_on(collect_stages(
+            &mut arm, &mut dino, stages, 0, "t", cfg, &mut rng, &mut sink,
+        ))
+        .unwrap();
+        (out, arm, sink, dino)
+    }
+
     #[test]
     fn self_replay_flies_back_to_each_bottleneck_and_replays_interactions() {
         let frames = demo();
@@ -1561,14 +1578,7 @@ mod tests {
             ..SelfReplayConfig::default()
         };
         let stages = segment_demonstration(&frames, None, &cfg).unwrap();
-        let mut arm = Arm::new();
-        let mut sink = Sink::default();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let mut dino = Dino::calm();
-        let out = block_on(collect_stages(
-            &mut arm, &mut dino, &stages, 0, "t", &cfg, &mut rng, &mut sink,
-        ))
-        .unwrap();
+        let (out, arm, sink, dino) = collect_in_calm_scene(&stages, &cfg, 1);
         assert_eq!(out.len(), 2);
         // A reference per stage, a check after every flight.
         assert_eq!((dino.references, dino.checks), (2, 10));
@@ -1614,14 +1624,7 @@ mod tests {
         let stages = segment_demonstration(&frames, None, &cfg).unwrap();
         let grasp = picks_up(&stages[0]).expect("stage 0 picks the object up");
         assert_eq!(picks_up(&stages[1]), None, "stage 1 releases it");
-        let mut arm = Arm::new();
-        let mut sink = Sink::default();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let mut dino = Dino::calm();
-        let out = block_on(collect_stages(
-            &mut arm, &mut dino, &stages, 0, "t", &cfg, &mut rng, &mut sink,
-        ))
-        .unwrap();
+        let (out, arm, sink, dino) = collect_in_calm_scene(&stages, &cfg, 3);
         // Stage 0 in the demo's scene and two more; stage 1 (a release) once.
         assert_eq!((out[0].relocated_scenes, out[0].trajectories), (2, 9));
         assert_eq!((out[1].relocated_scenes, out[1].trajectories), (0, 3));
