@@ -786,6 +786,14 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, P: Perception, G: Rn
     Ok(out)
 }
 
+/// A scripted move (an interaction's, a relocation's) that ended like this must not go on.
+fn stops_interaction(outcome: MotionOutcome) -> bool {
+    matches!(
+        outcome,
+        MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
+    )
+}
+
 /// "Replicate object interaction": the stage's demo actions, replayed open loop from `start`
 /// (where the demo went relative to its bottleneck, the arm goes relative to `start`).
 /// Returns how many actions ran and why it stopped early, if it did (a safety stop, or a
@@ -806,10 +814,7 @@ pub async fn replay_interaction<R: Robot>(
             Err(e) => return Err(e.into()),
         };
         done += 1;
-        if matches!(
-            r.outcome,
-            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
-        ) {
+        if stops_interaction(r.outcome) {
             return Ok((done, Some(format!("{:?}", r.outcome))));
         }
     }
@@ -1148,10 +1153,7 @@ pub async fn relocate_object<R: Robot>(
             Err(InterfaceError::Rejected(m)) => return Ok(Some(format!("refused: {m}"))),
             Err(e) => return Err(e.into()),
         };
-        if matches!(
-            r.outcome,
-            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
-        ) {
+        if stops_interaction(r.outcome) {
             return Ok(Some(format!("{:?}", r.outcome)));
         }
     }
