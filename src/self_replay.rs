@@ -19,6 +19,7 @@
 //! - [`solve_task`] (Algorithm 3): the test-time loop over [`StageNetworks`].
 
 use std::future::Future;
+use std::ops::Range;
 
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
@@ -447,6 +448,10 @@ pub struct StageCollection {
     pub relocated_scenes: usize,
     #[serde(default)]
     pub relocation_failed: Option<String>,
+    /// How often the stage was stopped by a disturbance and its collection resumed after a
+    /// reset of the scene (the stop itself is in the collection's disturbance list).
+    #[serde(default)]
+    pub resumed: usize,
 }
 
 impl StageCollection {
@@ -457,6 +462,18 @@ impl StageCollection {
 
     /// Adds a relocated scene's collection to the stage's.
     fn absorb(&mut self, more: StageCollection) {
+        self.add(more);
+        self.relocated_scenes += 1;
+    }
+
+    /// Adds the rest of the stage, collected after a reset (see [`Resume`]), to what was
+    /// collected before it: the counts add up, and whether the stage stopped is the rest's.
+    pub fn resumed_with(&mut self, more: StageCollection) {
+        self.add(more);
+        self.resumed += 1;
+    }
+
+    fn add(&mut self, more: StageCollection) {
         self.trajectories += more.trajectories;
         self.reached += more.reached;
         self.refused += more.refused;
@@ -464,8 +481,10 @@ impl StageCollection {
         self.network_reached += more.network_reached;
         self.network_false_reached += more.network_false_reached;
         self.network_lost += more.network_lost;
-        self.disturbed = self.disturbed.or(more.disturbed);
-        self.relocated_scenes += 1;
+        self.disturbed = more.disturbed;
+        self.relocated_scenes += more.relocated_scenes;
+        self.relocation_failed = more.relocation_failed;
+        self.resumed += more.resumed;
     }
 }
 
@@ -678,17 +697,19 @@ fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
 /// Algorithm 1 (Self-Replay) for one stage: K times, move to a random state around the
 /// stage's approach, then fly back to the bottleneck with the optimal action, recording
 /// (o_t, a_t) with the stage and "reached" labels. The arm ends at the bottleneck.
+#[allow(clippy::too_many_arguments)]
 pub async fn self_replay<R: Robot, P: Perception, G: Rng + Send>(
     robot: &mut R,
     perception: &mut P,
     stage: &Stage,
+    samples: Range<usize>,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
     sink: &mut impl SelfReplaySink,
 ) -> Result<StageCollection, SelfReplayError> {
     let mut out = StageCollection::default();
-    for sample in 0..cfg.samples_per_stage {
+    for sample in samples {
         let s_r = sample_state(stage, cfg, rng);
         if !go_to_sample(robot, stage, cfg, s_r, sample, &mut out, sink).await? {
             continue;
@@ -719,13 +740,14 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, P: Perception, G: Rn
     networks: &mut N,
     perception: &mut P,
     stage: &Stage,
+    samples: Range<usize>,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
     sink: &mut impl SelfReplaySink,
 ) -> Result<StageCollection, SelfReplayError> {
     let mut out = StageCollection::default();
-    for sample in 0..cfg.samples_per_stage {
+    for sample in samples {
         let s_r = sample_state(stage, cfg, rng);
         if !go_to_sample(robot, stage, cfg, s_r, sample, &mut out, sink).await? {
             continue;
@@ -859,24 +881,41 @@ pub fn says_reached(inf: &StageInference, cfg: &SelfReplayConfig) -> bool {
         && inf.action.rotation.angle() <= cfg.reached_max_action_rad
 }
 
+/// Where a round of collection starts. After a disturbance the scene is reset to the
+/// demonstration's, and the round goes on from `stage`: the stages before it are passed
+/// through by replaying their interactions, and `stage` draws its samples from `sample` on
+/// (those before it were collected before the reset).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Resume {
+    pub stage: usize,
+    pub sample: usize,
+}
+
+impl Resume {
+    /// From the first sample of `stage`.
+    pub fn at_stage(stage: usize) -> Self {
+        Self { stage, sample: 0 }
+    }
+}
+
 /// Algorithm 2: for each stage, collect its data through Self-Replay, go to its bottleneck,
 /// replicate the interaction, proceed to the next stage. The scene must be as the
 /// demonstration found it (one environment reset) and stays untouched by anyone else.
-/// Stages before `from_stage` are not collected, only passed through (bottleneck,
+/// With `from` past the start, the stages before it are only passed through (bottleneck,
 /// interaction): after a reset, collection picks up where a disturbance stopped it.
 #[allow(clippy::too_many_arguments)]
 pub async fn collect_stages<R: Robot, P: Perception, G: Rng + Send>(
     robot: &mut R,
     perception: &mut P,
     stages: &[Stage],
-    from_stage: usize,
+    from: Resume,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
     sink: &mut impl SelfReplaySink,
 ) -> Result<Vec<StageCollection>, SelfReplayError> {
     collect_stages_with::<R, NoNetworks, P, G>(
-        robot, None, perception, stages, from_stage, task, cfg, rng, sink,
+        robot, None, perception, stages, from, task, cfg, rng, sink,
     )
     .await
 }
@@ -889,7 +928,7 @@ pub async fn collect_stages_active<R: Robot, N: StageNetworks, P: Perception, G:
     networks: &mut N,
     perception: &mut P,
     stages: &[Stage],
-    from_stage: usize,
+    from: Resume,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
@@ -900,7 +939,7 @@ pub async fn collect_stages_active<R: Robot, N: StageNetworks, P: Perception, G:
         Some(networks),
         perception,
         stages,
-        from_stage,
+        from,
         task,
         cfg,
         rng,
@@ -924,16 +963,16 @@ async fn collect_stages_with<R: Robot, N: StageNetworks, P: Perception, G: Rng +
     mut networks: Option<&mut N>,
     perception: &mut P,
     stages: &[Stage],
-    from_stage: usize,
+    from: Resume,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
     sink: &mut impl SelfReplaySink,
 ) -> Result<Vec<StageCollection>, SelfReplayError> {
     let mut out = vec![];
-    // Stages before `from_stage` (collected before a reset) only bring the scene to the first
+    // Stages before `from.stage` (collected before a reset) only bring the scene to the first
     // stage to collect: their bottleneck, their interaction.
-    for stage in &stages[..from_stage.min(stages.len())] {
+    for stage in &stages[..from.stage.min(stages.len())] {
         robot
             .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
             .await?;
@@ -944,16 +983,18 @@ async fn collect_stages_with<R: Robot, N: StageNetworks, P: Perception, G: Rng +
             actions,
         });
     }
-    for stage in stages.iter().skip(from_stage) {
+    for (i, stage) in stages.iter().enumerate().skip(from.stage) {
         sink.event(SelfReplayEvent::StageStarted {
             stage: stage.index,
             of: stages.len() as u32,
         });
+        let first = if i == from.stage { from.sample } else { 0 };
         let mut c = collect_stage_scene(
             robot,
             networks.as_deref_mut(),
             perception,
             stage,
+            first.min(cfg.samples_per_stage)..cfg.samples_per_stage,
             task,
             cfg,
             rng,
@@ -1029,6 +1070,7 @@ async fn collect_relocated_scenes<R: Robot, N: StageNetworks, P: Perception, G: 
             networks.as_deref_mut(),
             perception,
             &moved,
+            0..cfg.samples_per_stage,
             task,
             cfg,
             rng,
@@ -1052,6 +1094,7 @@ async fn collect_stage_scene<R: Robot, N: StageNetworks, P: Perception, G: Rng +
     networks: Option<&mut N>,
     perception: &mut P,
     stage: &Stage,
+    samples: Range<usize>,
     task: &str,
     cfg: &SelfReplayConfig,
     rng: &mut G,
@@ -1064,8 +1107,10 @@ async fn collect_stage_scene<R: Robot, N: StageNetworks, P: Perception, G: Rng +
         set_bottleneck_reference(robot, perception, stage).await?;
     }
     match networks {
-        None => self_replay(robot, perception, stage, task, cfg, rng, sink).await,
-        Some(n) => active_self_replay(robot, n, perception, stage, task, cfg, rng, sink).await,
+        None => self_replay(robot, perception, stage, samples, task, cfg, rng, sink).await,
+        Some(n) => {
+            active_self_replay(robot, n, perception, stage, samples, task, cfg, rng, sink).await
+        }
     }
 }
 
@@ -1566,7 +1611,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut dino = Dino::calm();
         let out = block_on(collect_stages(
-            &mut arm, &mut dino, stages, 0, "t", cfg, &mut rng, &mut sink,
+            &mut arm, &mut dino, stages, Resume::default(), "t", cfg, &mut rng, &mut sink,
         ))
         .unwrap();
         (out, arm, sink, dino)
@@ -1717,7 +1762,7 @@ mod tests {
             &mut oracle,
             &mut Dino::calm(),
             &stages,
-            0,
+            Resume::default(),
             "t",
             &cfg,
             &mut rng,
@@ -1743,7 +1788,7 @@ mod tests {
             &mut Liar,
             &mut Dino::calm(),
             &stages,
-            0,
+            Resume::default(),
             "t",
             &cfg,
             &mut rng,
@@ -1759,7 +1804,7 @@ mod tests {
     }
 
     #[test]
-    fn a_disturbed_scene_drops_that_flight_and_stops_the_round() {
+    fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
         let frames = demo();
         let cfg = SelfReplayConfig {
             samples_per_stage: 5,
@@ -1772,12 +1817,13 @@ mod tests {
         // The third flight of stage 0 knocks the object.
         let mut dino = Dino::knocked_after(2);
         let out = block_on(collect_stages(
-            &mut arm, &mut dino, &stages, 0, "t", &cfg, &mut rng, &mut sink,
+            &mut arm, &mut dino, &stages, Resume::default(), "t", &cfg, &mut rng, &mut sink,
         ))
         .unwrap();
         assert_eq!(out.len(), 1, "no stage after the disturbance: {out:?}");
         assert_eq!(out[0].trajectories, 2);
         assert_eq!(out[0].disturbed, Some((2, 0.5)));
+        let out_before_reset = out[0].clone();
         assert_eq!(sink.episodes.len(), 2);
         assert!(sink.events.iter().any(|e| matches!(
             e,
@@ -1802,7 +1848,7 @@ mod tests {
             &mut arm,
             &mut Dino::calm(),
             &stages,
-            1,
+            Resume::at_stage(1),
             "t",
             &cfg,
             &mut rng,
@@ -1818,6 +1864,41 @@ mod tests {
                 .all(|e| e.frames.iter().all(|f| f.action[6] == 1.0)),
             "stage 1 is collected carrying the object"
         );
+        // Or from the stopped stage's next sample: stage 0 draws samples 3 and 4 only (the
+        // rest of its K = 5), replays its interaction, and stage 1 is collected in full.
+        let mut sink = Sink::default();
+        let mut rest = block_on(collect_stages(
+            &mut Arm::new(),
+            &mut Dino::calm(),
+            &stages,
+            Resume {
+                stage: 0,
+                sample: 3,
+            },
+            "t",
+            &cfg,
+            &mut rng,
+            &mut sink,
+        ))
+        .unwrap();
+        assert_eq!(rest.len(), 2);
+        assert_eq!((rest[0].trajectories, rest[1].trajectories), (2, 5));
+        let samples: Vec<usize> = sink
+            .events
+            .iter()
+            .filter_map(|e| match e {
+                SelfReplayEvent::Trajectory {
+                    stage: 0, sample, ..
+                } => Some(*sample),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(samples, vec![3, 4]);
+        let mut stage0 = out_before_reset.clone();
+        stage0.resumed_with(rest.remove(0));
+        assert_eq!(stage0.trajectories, 4);
+        assert!(!stage0.stopped(), "the stage went on to its end: {stage0:?}");
+        assert_eq!(stage0.resumed, 1);
         // θ = 0: no check at all.
         let cfg = SelfReplayConfig { theta: 0.0, ..cfg };
         let mut dino = Dino::knocked_after(0);
@@ -1825,7 +1906,7 @@ mod tests {
             &mut Arm::new(),
             &mut dino,
             &stages,
-            0,
+            Resume::default(),
             "t",
             &cfg,
             &mut rng,

@@ -16,8 +16,8 @@ use miles::deployment::replay_demo_actions;
 use miles::interfaces::Robot;
 use miles::se3::{Pose, pose_error, sample_pose_within};
 use miles::self_replay::{
-    SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
-    collect_stages, collect_stages_active, segment_demonstration, solve_task,
+    Resume, SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage,
+    StageCollection, collect_stages, collect_stages_active, segment_demonstration, solve_task,
 };
 use miles::store::DatasetStore;
 use rand::SeedableRng;
@@ -48,6 +48,17 @@ pub struct SelfReplayJobConfig {
     /// Demo frame indices where each stage's interaction starts, for users who know better
     /// than the gripper events (empty = cut at gripper events).
     pub stage_marks: Vec<usize>,
+    /// After a disturbance stops a stage's collection the scene is reset, and the same stage
+    /// goes on from its next sample — at most this many times per stage and collection round;
+    /// after that, collection goes on from the next stage. A stage whose flights keep
+    /// disturbing the scene would otherwise be starved of data (stack_blocks' second pick
+    /// stopped after 7 and 12 of 150 flights).
+    #[serde(default = "default_resumes")]
+    pub resumes_per_stage: u32,
+}
+
+fn default_resumes() -> u32 {
+    3
 }
 
 impl Default for SelfReplayJobConfig {
@@ -61,6 +72,7 @@ impl Default for SelfReplayJobConfig {
             active_iterations: 1,
             distractors: 3,
             stage_marks: vec![],
+            resumes_per_stage: default_resumes(),
         }
     }
 }
@@ -134,8 +146,9 @@ pub struct DisturbanceStop {
 }
 
 /// Algorithm 2 (plain, or Active with `networks`), and after a disturbance the scene put back
-/// as the demonstration found it, collection going on from the next stage (the stages before
-/// it are passed through by replaying their interactions).
+/// as the demonstration found it, collection going on from the stopped stage's next sample
+/// (`resumes_per_stage` times, then from the next stage; the stages before are passed
+/// through by replaying their interactions).
 async fn collect_with_resets(
     cfg: &JobConfig,
     svc: &mut Services,
@@ -149,8 +162,9 @@ async fn collect_with_resets(
     let mut per_stage: Vec<StageCollection> = vec![];
     let mut stops = vec![];
     let mut before = svc.sim.ground_truth().await.ok().map(|g| g.objects);
+    let mut from = Resume::default();
+    let mut resumes = vec![0u32; stages.len()];
     let result = loop {
-        let from = per_stage.len();
         let r = match networks.as_mut() {
             None => {
                 collect_stages(
@@ -184,6 +198,19 @@ async fn collect_with_resets(
             Ok(r) => r,
             Err(e) => break Err(JobError::from(e)),
         };
+        // Where this part stopped: a disturbance in the stage's own scene (not in one of its
+        // relocated scenes) can be resumed from the next sample.
+        let resumable = r
+            .last()
+            .filter(|c| c.relocated_scenes == 0)
+            .and_then(|c| c.disturbed)
+            .map(|(sample, _)| sample + 1);
+        let mut r = r.into_iter();
+        if from.stage < per_stage.len()
+            && let Some(rest) = r.next()
+        {
+            per_stage[from.stage].resumed_with(rest);
+        }
         per_stage.extend(r);
         let Some(last) = per_stage.last().filter(|s| s.stopped()) else {
             break Ok(());
@@ -219,9 +246,18 @@ async fn collect_with_resets(
                 why.as_deref().unwrap_or("?")
             )),
         }
-        if per_stage.len() >= stages.len() {
-            break Ok(());
-        }
+        from = match resumable.filter(|_| resumes[stage] < cfg.self_replay.resumes_per_stage) {
+            Some(sample) => {
+                resumes[stage] += 1;
+                rep.log(format!(
+                    "stage {stage} resumes from sample {sample} after the reset ({} of at most {})",
+                    resumes[stage], cfg.self_replay.resumes_per_stage
+                ));
+                Resume { stage, sample }
+            }
+            None if stage + 1 < stages.len() => Resume::at_stage(stage + 1),
+            None => break Ok(()),
+        };
         // The operator puts the objects back (in simulation: the demonstration's scene).
         if let Err(e) = svc.sim.reset(&cfg.task, cfg.demo_seed, None).await {
             break Err(e.into());
