@@ -51,6 +51,12 @@ pub struct SelfReplayConfig {
     /// turn about it (±15° in the task suite), while large tilts are neither needed nor seen
     /// well from a wrist camera.
     pub yaw_rad: f64,
+    /// A sampled state is at most this far below the approach pose it is drawn around (its
+    /// height uniform in [−`region_below_m`, +`region.translation_m`]): the objects lie below
+    /// the demonstration's path, and a state beneath it puts the open fingers among them —
+    /// stack_blocks' second pick, sampled around the path that starts 5 cm above the stack it
+    /// has just built, knocked the top block off in its first flights.
+    pub region_below_m: f64,
     /// K, random start states per stage and re-training iteration.
     pub samples_per_stage: usize,
     /// The return flight: the optimal action toward the bottleneck, clipped to these per step.
@@ -126,6 +132,7 @@ impl Default for SelfReplayConfig {
                 rotation_rad: 15f64.to_radians(),
             },
             yaw_rad: 0.0,
+            region_below_m: 0.01,
             samples_per_stage: 150,
             max_step_m: 0.01,
             max_step_rad: 3f64.to_radians(),
@@ -314,6 +321,11 @@ pub fn sample_state<R: Rng + ?Sized>(stage: &Stage, cfg: &SelfReplayConfig, rng:
         stage.approach[rng.random_range(0..stage.approach.len())]
     };
     let mut p = sample_pose_within(&around, &cfg.region, rng);
+    let below = cfg.region_below_m.min(cfg.region.translation_m);
+    if below < cfg.region.translation_m {
+        p.translation.vector.z =
+            around.translation.vector.z + rng.random_range(-below..=cfg.region.translation_m);
+    }
     if cfg.yaw_rad > 0.0 {
         let yaw = rng.random_range(-cfg.yaw_rad..=cfg.yaw_rad);
         p.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * p.rotation;
@@ -1564,6 +1576,40 @@ mod tests {
         assert!(segment_demonstration(&frames, Some(&[500]), &cfg).is_err());
         let no_events: Vec<Observation> = frames.iter().take(8).cloned().collect();
         assert!(segment_demonstration(&no_events, None, &cfg).is_err());
+    }
+
+    #[test]
+    fn sampled_states_stay_above_the_approach_less_the_allowance() {
+        let frames = demo();
+        let cfg = SelfReplayConfig::default();
+        let stages = segment_demonstration(&frames, None, &cfg).unwrap();
+        let lowest = |s: &Stage| {
+            s.approach
+                .iter()
+                .map(|p| p.translation.vector.z)
+                .fold(f64::INFINITY, f64::min)
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for stage in &stages {
+            let z: Vec<f64> = (0..2000)
+                .map(|_| sample_state(stage, &cfg, &mut rng).translation.vector.z)
+                .collect();
+            let min = z.iter().copied().fold(f64::INFINITY, f64::min);
+            let max = z.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            assert!(min >= lowest(stage) - cfg.region_below_m - 1e-9, "{min}");
+            // Still the region's full reach upward, and down to the allowance.
+            assert!(min < lowest(stage) - 0.8 * cfg.region_below_m, "{min}");
+            assert!(max > lowest(stage) + 0.8 * cfg.region.translation_m, "{max}");
+        }
+        // The allowance at the region's size: the seed's symmetric region.
+        let cfg = SelfReplayConfig {
+            region_below_m: 1.0,
+            ..cfg
+        };
+        let min = (0..2000)
+            .map(|_| sample_state(&stages[0], &cfg, &mut rng).translation.vector.z)
+            .fold(f64::INFINITY, f64::min);
+        assert!(min < lowest(&stages[0]) - 0.8 * cfg.region.translation_m);
     }
 
     #[test]

@@ -23,8 +23,9 @@ use miles::store::DatasetStore;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use tokio::task::JoinHandle;
 
-use crate::clients::GrpcStageNetworks;
+use crate::clients::{GrpcStageNetworks, SimEnv};
 use crate::error::JobError;
 use crate::events::Reporter;
 use crate::stages::{
@@ -140,8 +141,7 @@ pub struct DisturbanceStop {
     pub sample: usize,
     pub similarity: f64,
     /// Evaluation-side only (never shown to the algorithm): the objects that had moved more
-    /// than 2 mm since the scene was last reset (name, mm); empty for a false alarm. An object
-    /// the arm holds by then (after an earlier stage's grasp) counts as moved too.
+    /// than 2 mm since the stage started collecting (name, mm); empty for a false alarm.
     pub ground_truth_moved_mm: Vec<(String, f64)>,
 }
 
@@ -161,7 +161,6 @@ async fn collect_with_resets(
     let a = &cfg.self_replay.algorithm;
     let mut per_stage: Vec<StageCollection> = vec![];
     let mut stops = vec![];
-    let mut before = svc.sim.ground_truth().await.ok().map(|g| g.objects);
     let mut from = Resume::default();
     let mut resumes = vec![0u32; stages.len()];
     let result = loop {
@@ -215,8 +214,8 @@ async fn collect_with_resets(
         let Some(last) = per_stage.last().filter(|s| s.stopped()) else {
             break Ok(());
         };
-        let moved = match (&before, svc.sim.ground_truth().await) {
-            (Some(b), Ok(now)) => moved_objects(b, &now.objects),
+        let moved = match (sink.stage_start_objects().await, svc.sim.ground_truth().await) {
+            (Some(b), Ok(now)) => moved_objects(&b, &now.objects),
             _ => vec![],
         };
         let moved_text = if moved.is_empty() {
@@ -262,7 +261,6 @@ async fn collect_with_resets(
         if let Err(e) = svc.sim.reset(&cfg.task, cfg.demo_seed, None).await {
             break Err(e.into());
         }
-        before = svc.sim.ground_truth().await.ok().map(|g| g.objects);
     };
     if let Some(n) = networks {
         n.close().await;
@@ -289,10 +287,28 @@ struct Sink<'a> {
     store: DatasetStore,
     rep: &'a Reporter,
     stages: usize,
+    /// Judge only (never shown to the algorithm): the simulator, asked for the object poses
+    /// each time a stage starts collecting, so a disturbance record says what moved since
+    /// then — not what the stages before it moved on purpose (a stacked block).
+    judge: SimEnv,
+    stage_start: Option<JoinHandle<Option<Vec<(String, Pose)>>>>,
+}
+
+impl Sink<'_> {
+    /// The objects' poses when the current stage started, if the simulator answered.
+    async fn stage_start_objects(&mut self) -> Option<Vec<(String, Pose)>> {
+        self.stage_start.take()?.await.ok().flatten()
+    }
 }
 
 impl SelfReplaySink for Sink<'_> {
     fn event(&mut self, event: SelfReplayEvent) {
+        if let SelfReplayEvent::StageStarted { .. } = event {
+            let mut sim = self.judge.clone();
+            self.stage_start = Some(tokio::spawn(async move {
+                sim.ground_truth().await.ok().map(|g| g.objects)
+            }));
+        }
         let (kind, message, progress) = match &event {
             SelfReplayEvent::StageStarted { stage, of } => (
                 "stage",
@@ -433,6 +449,8 @@ pub async fn collect(
         store: DatasetStore::open(&dir)?,
         rep,
         stages: stages.len(),
+        judge: svc.sim.clone(),
+        stage_start: None,
     };
     let a = &cfg.self_replay.algorithm;
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed.wrapping_add(u64::from(iteration) << 32));
