@@ -102,6 +102,12 @@ pub struct SelfReplayConfig {
     /// wrist camera judges height worst: without this the network drove the arm 40–75 mm
     /// below the bottleneck in scenes it had not seen.
     pub height_from_demo: bool,
+    /// Test time: the recognised stage is at most one past the furthest stage whose
+    /// interaction the robot has replayed — a stage's bottleneck comes after the previous
+    /// stage's interaction, and the robot knows which it has done — while going back stays
+    /// possible (a missed grasp). stack_blocks' two picks look alike from above, and the stage
+    /// head sent the arm to the second pick before the first. Off = the seed's plain argmax.
+    pub stages_in_order: bool,
     /// Collection, beyond the seed: after a stage whose interaction picks an object up, the
     /// robot puts it down again this many times, each time moved within `relocation` (planar:
     /// x, y and a turn about the vertical through the grasp point), and collects the stage once
@@ -152,6 +158,7 @@ impl Default for SelfReplayConfig {
             converged_action_m: 0.001,
             converged_action_rad: 0.5f64.to_radians(),
             height_from_demo: true,
+            stages_in_order: true,
             relocations: 0,
             relocation: SamplingRange {
                 translation_m: 0.03,
@@ -1230,8 +1237,14 @@ pub struct StageInference {
 
 impl StageInference {
     pub fn stage(&self) -> usize {
+        self.stage_at_most(usize::MAX)
+    }
+
+    /// The most probable stage among `0..=furthest`.
+    pub fn stage_at_most(&self, furthest: usize) -> usize {
         self.stage_probabilities
             .iter()
+            .take(furthest.saturating_add(1))
             .enumerate()
             .max_by(|a, b| a.1.total_cmp(b.1))
             .map_or(0, |(i, _)| i)
@@ -1282,7 +1295,14 @@ pub async fn solve_task<R: Robot, N: StageNetworks>(
     while out.steps < cfg.max_steps {
         let inf = networks.infer(&o).await?;
         out.steps += 1;
-        let n = inf.stage().min(stages.len().saturating_sub(1));
+        let furthest = if cfg.stages_in_order {
+            out.replayed.iter().max().map_or(0, |&s| s as usize + 1)
+        } else {
+            usize::MAX
+        };
+        let n = inf
+            .stage_at_most(furthest)
+            .min(stages.len().saturating_sub(1));
         let stage = &stages[n];
         let inf = controller_inference(inf, &o.state.ee_pose, stage, cfg);
         tracing::debug!(
@@ -1961,6 +1981,41 @@ mod tests {
         .unwrap();
         assert_eq!(out.len(), 2);
         assert_eq!((dino.references, dino.checks), (0, 0));
+    }
+
+    /// The oracle's action, but a stage head that always favours the last stage a little.
+    struct SkipsAhead(Oracle);
+
+    impl StageNetworks for SkipsAhead {
+        async fn infer(&mut self, o: &Observation) -> Result<StageInference, InterfaceError> {
+            let mut inf = self.0.infer(o).await?;
+            let k = inf.stage_probabilities.len();
+            inf.stage_probabilities = vec![0.4 / (k - 1) as f64; k];
+            inf.stage_probabilities[k - 1] = 0.6;
+            Ok(inf)
+        }
+    }
+
+    #[test]
+    fn the_recognised_stage_never_runs_ahead_of_the_interactions_replayed() {
+        let frames = demo();
+        let cfg = SelfReplayConfig::default();
+        let stages = segment_demonstration(&frames, None, &cfg).unwrap();
+        let oracle = || {
+            SkipsAhead(Oracle {
+                stages: stages.clone(),
+                cfg: cfg.clone(),
+            })
+        };
+        let out = block_on(solve_task(&mut Arm::new(), &mut oracle(), &stages, &cfg)).unwrap();
+        assert_eq!(out.replayed, vec![0, 1], "{out:?}");
+        // The seed's plain argmax goes straight to the last stage's interaction.
+        let plain = SelfReplayConfig {
+            stages_in_order: false,
+            ..cfg.clone()
+        };
+        let out = block_on(solve_task(&mut Arm::new(), &mut oracle(), &stages, &plain)).unwrap();
+        assert_eq!(out.replayed, vec![1], "{out:?}");
     }
 
     #[test]
