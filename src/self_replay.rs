@@ -1619,7 +1619,10 @@ mod tests {
             assert!(min >= lowest(stage) - cfg.region_below_m - 1e-9, "{min}");
             // Still the region's full reach upward, and down to the allowance.
             assert!(min < lowest(stage) - 0.8 * cfg.region_below_m, "{min}");
-            assert!(max > lowest(stage) + 0.8 * cfg.region.translation_m, "{max}");
+            assert!(
+                max > lowest(stage) + 0.8 * cfg.region.translation_m,
+                "{max}"
+            );
         }
         // The allowance at the region's size: the seed's symmetric region.
         let cfg = SelfReplayConfig {
@@ -1627,7 +1630,12 @@ mod tests {
             ..cfg
         };
         let min = (0..2000)
-            .map(|_| sample_state(&stages[0], &cfg, &mut rng).translation.vector.z)
+            .map(|_| {
+                sample_state(&stages[0], &cfg, &mut rng)
+                    .translation
+                    .vector
+                    .z
+            })
             .fold(f64::INFINITY, f64::min);
         assert!(min < lowest(&stages[0]) - 0.8 * cfg.region.translation_m);
     }
@@ -1677,7 +1685,14 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut dino = Dino::calm();
         let out = block_on(collect_stages(
-            &mut arm, &mut dino, stages, Resume::default(), "t", cfg, &mut rng, &mut sink,
+            &mut arm,
+            &mut dino,
+            stages,
+            Resume::default(),
+            "t",
+            cfg,
+            &mut rng,
+            &mut sink,
         ))
         .unwrap();
         (out, arm, sink, dino)
@@ -1883,7 +1898,14 @@ mod tests {
         // The third flight of stage 0 knocks the object.
         let mut dino = Dino::knocked_after(2);
         let out = block_on(collect_stages(
-            &mut arm, &mut dino, &stages, Resume::default(), "t", &cfg, &mut rng, &mut sink,
+            &mut arm,
+            &mut dino,
+            &stages,
+            Resume::default(),
+            "t",
+            &cfg,
+            &mut rng,
+            &mut sink,
         ))
         .unwrap();
         assert_eq!(out.len(), 1, "no stage after the disturbance: {out:?}");
@@ -1963,7 +1985,10 @@ mod tests {
         let mut stage0 = out_before_reset.clone();
         stage0.resumed_with(rest.remove(0));
         assert_eq!(stage0.trajectories, 4);
-        assert!(!stage0.stopped(), "the stage went on to its end: {stage0:?}");
+        assert!(
+            !stage0.stopped(),
+            "the stage went on to its end: {stage0:?}"
+        );
         assert_eq!(stage0.resumed, 1);
         // θ = 0: no check at all.
         let cfg = SelfReplayConfig { theta: 0.0, ..cfg };

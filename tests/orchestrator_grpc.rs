@@ -520,7 +520,8 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
         .unwrap();
     // Self-Replay's 4 per stage (its straight flights leave the scene as it was), then Active
     // Self-Replay's 4 per stage driven by the network — fewer where the disturbance check
-    // stopped a stage (that flight dropped, the scene reset, the next stage collected).
+    // stopped a stage (that flight dropped, the scene reset, the stage resumed from its next
+    // sample).
     let round = |i: u32| -> serde_json::Value {
         let f = run.join(format!("collection-{i}.json"));
         serde_json::from_slice(&std::fs::read(f).unwrap()).unwrap()

@@ -214,7 +214,10 @@ async fn collect_with_resets(
         let Some(last) = per_stage.last().filter(|s| s.stopped()) else {
             break Ok(());
         };
-        let moved = match (sink.stage_start_objects().await, svc.sim.ground_truth().await) {
+        let moved = match (
+            sink.stage_start_objects().await,
+            svc.sim.ground_truth().await,
+        ) {
             (Some(b), Ok(now)) => moved_objects(&b, &now.objects),
             _ => vec![],
         };
