@@ -294,12 +294,15 @@ struct Sink<'a> {
     /// each time a stage starts collecting, so a disturbance record says what moved since
     /// then — not what the stages before it moved on purpose (a stacked block).
     judge: SimEnv,
-    stage_start: Option<JoinHandle<Option<Vec<(String, Pose)>>>>,
+    stage_start: Option<JoinHandle<Option<Objects>>>,
 }
+
+/// The simulator's object poses, by name.
+type Objects = Vec<(String, Pose)>;
 
 impl Sink<'_> {
     /// The objects' poses when the current stage started, if the simulator answered.
-    async fn stage_start_objects(&mut self) -> Option<Vec<(String, Pose)>> {
+    async fn stage_start_objects(&mut self) -> Option<Objects> {
         self.stage_start.take()?.await.ok().flatten()
     }
 }
