@@ -713,9 +713,10 @@ fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
     Ok((o.wrist_rgb.width, o.wrist_rgb.height))
 }
 
-/// Algorithm 1 (Self-Replay) for one stage: K times, move to a random state around the
-/// stage's approach, then fly back to the bottleneck with the optimal action, recording
-/// (o_t, a_t) with the stage and "reached" labels. The arm ends at the bottleneck.
+/// Algorithm 1 (Self-Replay) for one stage: for each of the `samples` (K in all, the rest of
+/// them for a stage resumed after a reset), move to a random state around the stage's
+/// approach, then fly back to the bottleneck with the optimal action, recording (o_t, a_t)
+/// with the stage and "reached" labels. The arm ends at the bottleneck.
 #[allow(clippy::too_many_arguments)]
 pub async fn self_replay<R: Robot, P: Perception, G: Rng + Send>(
     robot: &mut R,
