@@ -17,6 +17,7 @@ pub const IMAGE_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGE_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct AugmentConfig {
     pub enabled: bool,
     /// Additive brightness, ± this fraction of full scale.
@@ -27,6 +28,12 @@ pub struct AugmentConfig {
     pub noise: f32,
     /// Random translation of the crop window, ± pixels.
     pub crop_px: usize,
+    /// Up to this many blobs of a random colour pasted on the input (0 = off): unseen objects
+    /// the network learns to look past when the reconstruction target stays clean (a denoising
+    /// autoencoder). Off for MILES' policy; the keypoint trainer turns it on.
+    pub patches: usize,
+    /// Chance that an image gets any blobs at all.
+    pub patch_probability: f32,
 }
 
 impl Default for AugmentConfig {
@@ -37,6 +44,8 @@ impl Default for AugmentConfig {
             contrast: 0.15,
             noise: 0.02,
             crop_px: 3,
+            patches: 0,
+            patch_probability: 0.5,
         }
     }
 }
@@ -241,7 +250,61 @@ pub fn augment(img: &[f32], size: usize, a: &AugmentConfig, rng: &mut impl Rng) 
             }
         }
     }
+    if a.patches > 0 && rng.random::<f32>() < a.patch_probability {
+        for _ in 0..rng.random_range(1..=a.patches) {
+            paste_blob(&mut out, size, rng);
+        }
+    }
     out
+}
+
+/// One opaque blob of a random saturated colour (an ellipse or a box, 1/16 to 1/4 of the
+/// image across, shaded top to bottom like a lit object), on a normalised CHW image.
+fn paste_blob(img: &mut [f32], size: usize, rng: &mut impl Rng) {
+    let n = size * size;
+    let s = size as f32;
+    let (rx, ry) = (
+        rng.random_range(s / 32.0..=s / 8.0),
+        rng.random_range(s / 32.0..=s / 8.0),
+    );
+    let (cx, cy) = (rng.random_range(0.0..s), rng.random_range(0.0..s));
+    let ellipse = rng.random::<bool>();
+    let rgb = hsv(
+        rng.random_range(0.0..1.0),
+        rng.random_range(0.5..1.0),
+        rng.random_range(0.3..1.0),
+    );
+    let (x0, x1) = (
+        (cx - rx).max(0.0) as usize,
+        ((cx + rx).ceil() as usize).min(size),
+    );
+    let (y0, y1) = (
+        (cy - ry).max(0.0) as usize,
+        ((cy + ry).ceil() as usize).min(size),
+    );
+    for y in y0..y1 {
+        let v = (y as f32 + 0.5 - cy) / ry;
+        let shade = 1.0 - 0.15 * v;
+        for x in x0..x1 {
+            let u = (x as f32 + 0.5 - cx) / rx;
+            if (ellipse && u * u + v * v > 1.0) || u.abs() > 1.0 || v.abs() > 1.0 {
+                continue;
+            }
+            for (ch, c) in rgb.iter().enumerate() {
+                let lit = (c * shade).clamp(0.0, 1.0);
+                img[ch * n + y * size + x] = (lit - IMAGE_MEAN[ch]) / IMAGE_STD[ch];
+            }
+        }
+    }
+}
+
+/// HSV (all in [0, 1]) to RGB.
+fn hsv(h: f32, s: f32, v: f32) -> [f32; 3] {
+    let k = |n: f32| {
+        let k = (n + h * 6.0) % 6.0;
+        v - v * s * k.min(4.0 - k).clamp(0.0, 1.0)
+    };
+    [k(5.0), k(3.0), k(1.0)]
 }
 
 #[cfg(test)]
@@ -318,5 +381,47 @@ mod tests {
         };
         let same = augment(&img, 8, &off, &mut rng);
         assert!(same.iter().zip(&img).all(|(a, b)| (a - b).abs() < 1e-5));
+    }
+
+    #[test]
+    fn blobs_cover_part_of_the_image_in_one_colour_each() {
+        let size = 32;
+        let n = size * size;
+        let img = vec![0f32; 3 * n];
+        let blobs = AugmentConfig {
+            brightness: 0.0,
+            contrast: 0.0,
+            noise: 0.0,
+            crop_px: 0,
+            patches: 1,
+            patch_probability: 1.0,
+            ..Default::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..20 {
+            let out = augment(&img, size, &blobs, &mut rng);
+            let covered: Vec<usize> = (0..n)
+                .filter(|&p| (0..3).any(|c| out[c * n + p].abs() > 1e-6))
+                .collect();
+            // At least a pixel, at most a quarter of the image across in each direction.
+            assert!(
+                !covered.is_empty() && covered.len() <= n / 16 + 2 * size,
+                "{}",
+                covered.len()
+            );
+            // Pixels outside the blob are untouched; inside, the colour is a valid one.
+            for &p in &covered {
+                for (c, (m, sd)) in IMAGE_MEAN.iter().zip(IMAGE_STD).enumerate() {
+                    let rgb = out[c * n + p] * sd + m;
+                    assert!((-1e-5..=1.0 + 1e-5).contains(&rgb), "{rgb}");
+                }
+            }
+        }
+        let never = AugmentConfig {
+            patch_probability: 0.0,
+            ..blobs
+        };
+        let out = augment(&img, size, &never, &mut rng);
+        assert!(out.iter().all(|v| v.abs() < 1e-6));
     }
 }

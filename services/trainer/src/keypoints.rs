@@ -53,6 +53,9 @@ pub struct KeypointTrainConfig {
     pub learning_rate: f64,
     pub weight_decay: f32,
     pub seed: u64,
+    /// Input augmentation; the reconstruction target stays clean. Up to 3 pasted blobs by
+    /// default: pick_and_place with 3 unseen distractors went from 7/20 to 16/20 on the
+    /// validation seeds (0 distractors: 15/20 → 17/20) — the keypoints leave the blobs alone.
     pub augment: AugmentConfig,
     /// Loss weights: reconstruction, reaching action, stage, reached.
     pub weights: [f32; 4],
@@ -78,7 +81,10 @@ impl Default for KeypointTrainConfig {
             learning_rate: 1e-3,
             weight_decay: 1e-4,
             seed: 0,
-            augment: AugmentConfig::default(),
+            augment: AugmentConfig {
+                patches: 3,
+                ..AugmentConfig::default()
+            },
             weights: [1.0, 1.0, 0.3, 0.3],
             validation_fraction: 0.1,
         }
