@@ -57,6 +57,11 @@ pub struct SelfReplayConfig {
     /// stack_blocks' second pick, sampled around the path that starts 5 cm above the stack it
     /// has just built, knocked the top block off in its first flights.
     pub region_below_m: f64,
+    /// Active Self-Replay: the networks' drive never goes below the lowest state sampling
+    /// draws (the stage's approach less `region_below_m`); a step that would is kept at that
+    /// height. Their drive is where the disturbances came from — on stack_blocks it pushed
+    /// into the stack it had built (6 stops in one Active round).
+    pub active_floor: bool,
     /// K, random start states per stage and re-training iteration.
     pub samples_per_stage: usize,
     /// The return flight: the optimal action toward the bottleneck, clipped to these per step.
@@ -139,6 +144,7 @@ impl Default for SelfReplayConfig {
             },
             yaw_rad: 0.0,
             region_below_m: 0.01,
+            active_floor: true,
             samples_per_stage: 150,
             max_step_m: 0.01,
             max_step_rad: 3f64.to_radians(),
@@ -338,6 +344,28 @@ pub fn sample_state<R: Rng + ?Sized>(stage: &Stage, cfg: &SelfReplayConfig, rng:
         p.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * p.rotation;
     }
     p
+}
+
+/// The lowest height `sample_state` draws for this stage: below it lie the objects.
+pub fn sampling_floor(stage: &Stage, cfg: &SelfReplayConfig) -> f64 {
+    let lowest = stage
+        .approach
+        .iter()
+        .chain(std::iter::once(&stage.bottleneck))
+        .map(|p| p.translation.vector.z)
+        .fold(f64::INFINITY, f64::min);
+    lowest - cfg.region_below_m.min(cfg.region.translation_m)
+}
+
+/// The action from `current`, its target raised to `floor` if it would end below it (and
+/// kept where it is if it is below already): horizontal motion and rotation unchanged.
+pub fn keep_above(current: &Pose, action: &Pose, floor: f64) -> Pose {
+    let mut target = apply_relative(current, action);
+    let floor = floor.min(current.translation.z);
+    if target.translation.z < floor {
+        target.translation.z = floor;
+    }
+    relative_pose(current, &target)
 }
 
 /// "Compute the optimal action as s_bottleneck − s_t": the relative transform to the
@@ -793,8 +821,13 @@ pub async fn active_self_replay<R: Robot, N: StageNetworks, P: Perception, G: Rn
                 said_reached = true;
                 break;
             }
+            let action = if cfg.active_floor {
+                keep_above(&s_t, &inf.action, sampling_floor(stage, cfg))
+            } else {
+                inf.action
+            };
             // The networks may steer out of the workspace: their drive ends there.
-            match control_step(robot, inf.action, stage.gripper, cfg).await? {
+            match control_step(robot, action, stage.gripper, cfg).await? {
                 Some(next) => o = next,
                 None => break,
             }
@@ -1883,6 +1916,71 @@ mod tests {
                 .iter()
                 .all(|e| e.frames.last().unwrap().reached)
         );
+    }
+
+    #[test]
+    fn the_active_drive_stays_above_the_sampling_floor() {
+        let frames = demo();
+        let stages = segment_demonstration(&frames, None, &SelfReplayConfig::default()).unwrap();
+        // Networks that dive 1 cm per step (in the world) and never say "reached".
+        struct Diver;
+        impl StageNetworks for Diver {
+            async fn infer(&mut self, o: &Observation) -> Result<StageInference, InterfaceError> {
+                let p = o.state.ee_pose;
+                let mut down = p;
+                down.translation.z -= 0.01;
+                Ok(StageInference {
+                    stage_probabilities: vec![1.0, 0.0],
+                    action: relative_pose(&p, &down),
+                    reached: 0.0,
+                })
+            }
+        }
+        let lowest_drive = |active_floor: bool| {
+            let cfg = SelfReplayConfig {
+                active_floor,
+                max_return_steps: 10,
+                ..SelfReplayConfig::default()
+            };
+            let mut arm = Arm::new();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+            let out = block_on(active_self_replay(
+                &mut arm,
+                &mut Diver,
+                &mut Dino::calm(),
+                &stages[0],
+                0..3,
+                "t",
+                &cfg,
+                &mut rng,
+                &mut Sink::default(),
+            ))
+            .unwrap();
+            assert_eq!(out.network_lost, 3, "{out:?}");
+            let z = arm.moves.iter().map(|p| p.translation.z);
+            (
+                z.fold(f64::INFINITY, f64::min),
+                sampling_floor(&stages[0], &cfg),
+            )
+        };
+        let (lowest, floor) = lowest_drive(true);
+        assert!((lowest - floor).abs() < 1e-9, "{lowest} vs floor {floor}");
+        let (lowest, floor) = lowest_drive(false);
+        assert!(lowest < floor - 0.02, "{lowest} vs floor {floor}");
+        // Below the floor already: no jump up, the horizontal step and the turn kept.
+        let at = pose(0.1, 0.2, 0.05);
+        let step = relative_pose(
+            &at,
+            &Pose::from_parts(
+                nalgebra::Translation3::new(0.105, 0.2, 0.03),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.02) * at.rotation,
+            ),
+        );
+        let to = apply_relative(&at, &keep_above(&at, &step, 0.1));
+        assert!(
+            (to.translation.z - 0.05).abs() < 1e-12 && (to.translation.x - 0.105).abs() < 1e-12
+        );
+        assert!((to.rotation.angle_to(&at.rotation) - 0.02).abs() < 1e-9);
     }
 
     #[test]
