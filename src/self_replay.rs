@@ -59,8 +59,10 @@ pub struct SelfReplayConfig {
     pub region_below_m: f64,
     /// Active Self-Replay: the networks' drive never goes below the lowest state sampling
     /// draws (the stage's approach less `region_below_m`); a step that would is kept at that
-    /// height. Their drive is where the disturbances came from — on stack_blocks it pushed
-    /// into the stack it had built (6 stops in one Active round).
+    /// height. Their drive is where the disturbances come from — on stack_blocks it pushes
+    /// into the stack it has built. Off by default: in one stack_blocks run it cut the Active
+    /// round's stops from 6 to 2, but the networks solved 3/20 and 1/20 validation episodes
+    /// (0 / 3 distractors) against 5/20 and 5/20 without it (one run each).
     pub active_floor: bool,
     /// K, random start states per stage and re-training iteration.
     pub samples_per_stage: usize,
@@ -144,7 +146,7 @@ impl Default for SelfReplayConfig {
             },
             yaw_rad: 0.0,
             region_below_m: 0.01,
-            active_floor: true,
+            active_floor: false,
             samples_per_stage: 150,
             max_step_m: 0.01,
             max_step_rad: 3f64.to_radians(),
