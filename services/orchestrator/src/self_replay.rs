@@ -625,6 +625,7 @@ pub async fn evaluate(
                 // world: a policy that reads the room rather than the object stops near it.
                 let mut world_mm: Vec<f64> = vec![];
                 let mut why = None;
+                let mut retries = 0;
                 if method == "self-replay" {
                     let mut nets = GrpcStageNetworks::new(&svc.perception, &name).await?;
                     let out = solve_task(
@@ -632,6 +633,7 @@ pub async fn evaluate(
                         &mut nets,
                         &stages,
                         &cfg.self_replay.algorithm,
+                        &mut rng,
                     )
                     .await?;
                     nets.close().await;
@@ -671,6 +673,7 @@ pub async fn evaluate(
                         r.failures.push(w.clone());
                         why = Some(w);
                     }
+                    retries = out.retries;
                     r.completed += usize::from(out.completed);
                     r.mean_steps += out.steps as f64;
                     r.mean_loop_hz += out.loop_hz;
@@ -701,7 +704,7 @@ pub async fn evaluate(
                     serde_json::json!({"method": method, "seed": seed, "success": gt.success,
                         "distractors": variation.distractors, "progress": gt.progress,
                         "interactions": attempts, "interactions_world_mm": world_mm,
-                        "ended": why}),
+                        "retries": retries, "ended": why}),
                 );
             }
             let n = r.episodes.max(1) as f64;
