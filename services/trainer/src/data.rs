@@ -1,7 +1,8 @@
 //! From stored episodes to training tensors: the same preprocessing the perception service
 //! applies at deployment (resize, centre crop, normalise), statistics for the manifest
 //! (wrench standardisation, action min/max), fixed-length windows for the LSTM, and image
-//! augmentation (MILES B.7: brightness, contrast, noise, random crops).
+//! augmentation (MILES B.7: brightness, contrast, noise, random crops; and, for the keypoint
+//! network, blobs of random colour pasted on — unseen objects to look past).
 
 use miles::action::ActionScaling;
 use miles::dataset::{Episode, Stats};
