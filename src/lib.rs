@@ -10,7 +10,8 @@
 //!   out-of-workspace poses), shared by every service so they all answer alike.
 //! - [`vision`]: ViT input preprocessing and the patch-similarity disturbance statistics.
 //! - [`collection`], [`deployment`]: MILES (Algorithms 1–8); [`self_replay`]: Self-Replay
-//!   (stage segmentation, Algorithms 1–3).
+//!   (stage segmentation, Algorithms 1–3); [`servo`]: fine alignment to a bottleneck by the
+//!   wrist image (beyond the seeds).
 //!
 //! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`.
 
@@ -23,6 +24,7 @@ pub mod manifest;
 pub mod robot;
 pub mod se3;
 pub mod self_replay;
+pub mod servo;
 pub mod store;
 #[cfg(test)]
 pub(crate) mod testing;

@@ -34,6 +34,7 @@ use crate::se3::{
     Pose, SamplingRange, apply_relative, interpolate, is_identity, pose_error, relative_pose,
     sample_pose_within,
 };
+use crate::servo::{ServoConfig, ServoError, ServoImage, ServoOutcome, align_to_reference};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
@@ -123,6 +124,13 @@ pub struct SelfReplayConfig {
     /// 17/20 (0 / 3 distractors) against 17/20 and 16/20 for one set of networks, no change
     /// for another that never missed a grasp there.
     pub retry_from_sample: bool,
+    /// Test time, beyond the seed: once "reached", servo the wrist image onto the
+    /// demonstration's image at the bottleneck ([`crate::servo::align_to_reference`], DOME's
+    /// fine alignment) before the interaction is replayed — the reach ends 5–15 mm off in
+    /// scenes the networks have not seen, and a stack tolerates about 12 mm in all. Needs the
+    /// bottleneck images (`solve_task`'s `references`); without them it does nothing.
+    pub fine_align: bool,
+    pub servo: ServoConfig,
     /// Collection, beyond the seed: after a stage whose interaction picks an object up, the
     /// robot puts it down again this many times, each time moved within `relocation` (planar:
     /// x, y and a turn about the vertical through the grasp point), and collects the stage once
@@ -176,6 +184,8 @@ impl Default for SelfReplayConfig {
             height_from_demo: true,
             stages_in_order: true,
             retry_from_sample: true,
+            fine_align: true,
+            servo: ServoConfig::default(),
             relocations: 0,
             relocation: SamplingRange {
                 translation_m: 0.03,
@@ -197,6 +207,8 @@ pub enum SelfReplayError {
     Sink(String),
     #[error("perception: {0}")]
     Perception(InterfaceError),
+    #[error("fine alignment: {0}")]
+    Servo(#[from] ServoError),
 }
 
 /// One stage of a task: its bottleneck and the demo's interaction from there.
@@ -1321,17 +1333,22 @@ pub struct SolveOutcome {
     pub final_pose: Option<Pose>,
     /// Moves to a fresh start state before a stage was tried again (`retry_from_sample`).
     pub retries: usize,
+    /// The fine alignment before each replayed interaction (`fine_align`), in order.
+    pub alignments: Vec<ServoOutcome>,
     pub loop_hz: f64,
 }
 
 /// Algorithm 3: while the task is not complete, recognise the stage, reach its bottleneck
 /// with that stage's policy until the classifier says "reached" (`reached_steps` times in a
 /// row), then replicate the stage's interaction. The last stage's interaction completes it.
-/// `rng` draws the fresh start states of retries (`retry_from_sample`).
+/// `rng` draws the fresh start states of retries (`retry_from_sample`); `references` are the
+/// demonstration's wrist images at the stages' bottlenecks, in stage order, for `fine_align`
+/// (empty: no alignment).
 pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
     robot: &mut R,
     networks: &mut N,
     stages: &[Stage],
+    references: &[ServoImage],
     cfg: &SelfReplayConfig,
     rng: &mut G,
 ) -> Result<SolveOutcome, SelfReplayError> {
@@ -1397,7 +1414,15 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
         if in_a_row >= cfg.reached_steps || converged {
             in_a_row = 0;
             still = 0;
-            let here = o.state.ee_pose;
+            let mut here = o.state.ee_pose;
+            if cfg.fine_align
+                && let Some(reference) = references.get(n)
+            {
+                let a = align_to_reference(robot, reference, stage.gripper, &cfg.servo).await?;
+                tracing::debug!(stage = n, ?a, "fine alignment");
+                out.alignments.push(a);
+                here = robot.observe().await?.state.ee_pose;
+            }
             out.interaction_starts.push(here);
             let (_, stopped) = replay_interaction(robot, stage, here, cfg.move_speed).await?;
             out.replayed.push(stage.index);
@@ -2173,7 +2198,15 @@ mod tests {
                 cfg: cfg.clone(),
             });
             let mut arm = Arm::new();
-            let out = block_on(solve_task(&mut arm, &mut nets, &stages, &cfg, &mut rng())).unwrap();
+            let out = block_on(solve_task(
+                &mut arm,
+                &mut nets,
+                &stages,
+                &[],
+                &cfg,
+                &mut rng(),
+            ))
+            .unwrap();
             (out, arm.moves)
         };
         let (out, _) = run(false);
@@ -2225,6 +2258,7 @@ mod tests {
             &mut Arm::new(),
             &mut oracle(),
             &stages,
+            &[],
             &cfg,
             &mut rng(),
         ))
@@ -2239,6 +2273,7 @@ mod tests {
             &mut Arm::new(),
             &mut oracle(),
             &stages,
+            &[],
             &plain,
             &mut rng(),
         ))
@@ -2257,7 +2292,15 @@ mod tests {
             stages: stages.clone(),
             cfg: cfg.clone(),
         };
-        let out = block_on(solve_task(&mut arm, &mut nets, &stages, &cfg, &mut rng())).unwrap();
+        let out = block_on(solve_task(
+            &mut arm,
+            &mut nets,
+            &stages,
+            &[],
+            &cfg,
+            &mut rng(),
+        ))
+        .unwrap();
         assert!(out.completed, "{out:?}");
         assert_eq!(out.replayed, vec![0, 1]);
         assert!(out.aborted.is_none());
@@ -2281,7 +2324,15 @@ mod tests {
             height_from_demo: false,
             ..cfg.clone()
         };
-        let out = block_on(solve_task(&mut arm, &mut Never, &stages, &cfg2, &mut rng())).unwrap();
+        let out = block_on(solve_task(
+            &mut arm,
+            &mut Never,
+            &stages,
+            &[],
+            &cfg2,
+            &mut rng(),
+        ))
+        .unwrap();
         assert!(!out.completed);
         assert_eq!(out.steps, 20);
         assert!(out.replayed.is_empty());
@@ -2294,7 +2345,15 @@ mod tests {
             ..cfg
         };
         let resting = arm.pose;
-        let out = block_on(solve_task(&mut arm, &mut Never, &stages, &cfg3, &mut rng())).unwrap();
+        let out = block_on(solve_task(
+            &mut arm,
+            &mut Never,
+            &stages,
+            &[],
+            &cfg3,
+            &mut rng(),
+        ))
+        .unwrap();
         assert_eq!(out.replayed.first(), Some(&0), "{out:?}");
         assert_eq!(out.interaction_starts[0], resting);
     }

@@ -50,7 +50,10 @@ impl From<CollectError> for JobError {
 impl From<miles::self_replay::SelfReplayError> for JobError {
     fn from(e: miles::self_replay::SelfReplayError) -> Self {
         match e {
-            miles::self_replay::SelfReplayError::Robot(e) => e.into(),
+            miles::self_replay::SelfReplayError::Robot(e)
+            | miles::self_replay::SelfReplayError::Servo(miles::servo::ServoError::Robot(e)) => {
+                e.into()
+            }
             other => Self::Failed(other.to_string()),
         }
     }

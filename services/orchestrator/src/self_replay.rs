@@ -19,6 +19,7 @@ use miles::self_replay::{
     Resume, SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage,
     StageCollection, collect_stages, collect_stages_active, segment_demonstration, solve_task,
 };
+use miles::servo::ServoImage;
 use miles::store::DatasetStore;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -498,6 +499,27 @@ pub async fn collect(
     Ok(s)
 }
 
+/// The demonstration's wrist image at every stage's bottleneck: the references of the
+/// test-time fine alignment (`fine_align`).
+fn bottleneck_images(stages: &[Stage], run: &RunDir) -> Result<Vec<ServoImage>, JobError> {
+    let frames = demo_frames(run)?;
+    stages
+        .iter()
+        .map(|s| {
+            let o = frames.get(s.bottleneck_frame).ok_or_else(|| {
+                JobError::Invalid(format!(
+                    "stage {}: bottleneck frame {} past the demonstration's {} frames",
+                    s.index,
+                    s.bottleneck_frame,
+                    frames.len()
+                ))
+            })?;
+            ServoImage::from_image(&o.wrist_rgb)
+                .map_err(|e| JobError::Invalid(format!("stage {} bottleneck image: {e}", s.index)))
+        })
+        .collect()
+}
+
 /// The stages the run's collection used (or, before any, the demonstration's).
 fn saved_stages(cfg: &JobConfig, run: &RunDir) -> Result<Vec<Stage>, JobError> {
     match read_json(&run.self_replay().join("stages.json"))? {
@@ -576,6 +598,7 @@ pub async fn evaluate(
 ) -> Result<SelfReplayEvaluation, JobError> {
     let t0 = Instant::now();
     let stages = saved_stages(cfg, run)?;
+    let references = bottleneck_images(&stages, run)?;
     let demo = load_demo(cfg, run)?;
     let demo_objects = read_json::<DemoGroundTruth>(&run.demo_ground_truth())?
         .unwrap_or_default()
@@ -626,12 +649,15 @@ pub async fn evaluate(
                 let mut world_mm: Vec<f64> = vec![];
                 let mut why = None;
                 let mut retries = 0;
+                // How far each fine alignment moved the hand (mm), and why any stopped early.
+                let mut aligned: Vec<(f64, Option<String>)> = vec![];
                 if method == "self-replay" {
                     let mut nets = GrpcStageNetworks::new(&svc.perception, &name).await?;
                     let out = solve_task(
                         &mut svc.robot,
                         &mut nets,
                         &stages,
+                        &references,
                         &cfg.self_replay.algorithm,
                         &mut rng,
                     )
@@ -674,6 +700,11 @@ pub async fn evaluate(
                         why = Some(w);
                     }
                     retries = out.retries;
+                    aligned = out
+                        .alignments
+                        .iter()
+                        .map(|a| ((a.moved_m * 1e4).round() / 10.0, a.stopped.clone()))
+                        .collect();
                     r.completed += usize::from(out.completed);
                     r.mean_steps += out.steps as f64;
                     r.mean_loop_hz += out.loop_hz;
@@ -704,7 +735,7 @@ pub async fn evaluate(
                     serde_json::json!({"method": method, "seed": seed, "success": gt.success,
                         "distractors": variation.distractors, "progress": gt.progress,
                         "interactions": attempts, "interactions_world_mm": world_mm,
-                        "retries": retries, "ended": why}),
+                        "retries": retries, "aligned": aligned, "ended": why}),
                 );
             }
             let n = r.episodes.max(1) as f64;

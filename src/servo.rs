@@ -1,0 +1,907 @@
+//! Fine alignment by the wrist image: the last few millimetres before a replayed interaction.
+//!
+//! Beyond the seeds. Self-Replay's reaching network ends its reach 5–15 mm from a bottleneck
+//! in scenes it has not seen, and stacking tolerates about 12 mm in all; DOME (Valassakis,
+//! Di Palo & Johns, 2022) closes that gap for one-shot imitation by servoing the wrist image
+//! onto the demonstration's image at the bottleneck. This module does that with nothing a real
+//! arm lacks: the reference image from the demonstration, the live wrist image and small
+//! known moves of the hand (uncalibrated visual servoing — the image Jacobian is measured, no
+//! camera intrinsics needed).
+//!
+//! - [`register`]: the image-plane similarity (shift, turn) that carries the reference onto
+//!   the live image, by colour zero-mean normalised cross-correlation over a pyramid.
+//! - [`static_mask`]: pixels that do not move when the hand does (fingers, a held object):
+//!   they would anchor the registration at zero and are left out.
+//! - [`ImageJacobian`]: image shift per hand motion (x, y, yaw in the tool frame), from the
+//!   calibration moves; [`ImageJacobian::correction`] inverts it.
+//! - [`align_to_reference`]: the servo loop over a [`Robot`].
+
+use nalgebra::{Matrix3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::interfaces::{InterfaceError, Robot};
+use crate::robot::{Gripper, Image, ImageEncoding};
+use crate::se3::Pose;
+
+#[derive(Debug, Error)]
+pub enum ServoError {
+    #[error("image: {0}")]
+    Image(String),
+    #[error("robot: {0}")]
+    Robot(#[from] InterfaceError),
+}
+
+/// An RGB image as floats in [0, 1], row-major, for registration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServoImage {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<f32>,
+}
+
+impl ServoImage {
+    pub fn from_image(img: &Image) -> Result<Self, ServoError> {
+        let (w, h) = (img.width as usize, img.height as usize);
+        let data = match img.encoding {
+            ImageEncoding::Rgb8 => img.data.clone(),
+            ImageEncoding::Png => decode_png(&img.data)?,
+        };
+        if w < 16 || h < 16 || data.len() != w * h * 3 {
+            return Err(ServoError::Image(format!(
+                "{w}x{h} image with {} bytes: need RGB8, at least 16x16",
+                data.len()
+            )));
+        }
+        Ok(Self {
+            width: w,
+            height: h,
+            rgb: data.iter().map(|&b| f32::from(b) / 255.0).collect(),
+        })
+    }
+
+    fn px(&self, x: usize, y: usize) -> [f32; 3] {
+        let i = (y * self.width + x) * 3;
+        [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]
+    }
+
+    /// Bilinear sample at a continuous pixel position (pixel centres at integers); `None`
+    /// outside the image.
+    fn sample(&self, x: f32, y: f32) -> Option<[f32; 3]> {
+        if x < 0.0 || y < 0.0 {
+            return None;
+        }
+        let (x0, y0) = (x as usize, y as usize);
+        if x0 + 1 >= self.width || y0 + 1 >= self.height {
+            return None;
+        }
+        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+        let (a, b) = (self.px(x0, y0), self.px(x0 + 1, y0));
+        let (c, d) = (self.px(x0, y0 + 1), self.px(x0 + 1, y0 + 1));
+        let mut out = [0.0; 3];
+        for k in 0..3 {
+            let top = a[k] + (b[k] - a[k]) * fx;
+            let bottom = c[k] + (d[k] - c[k]) * fx;
+            out[k] = top + (bottom - top) * fy;
+        }
+        Some(out)
+    }
+
+    /// 2×2 box downsampling.
+    fn half(&self) -> Self {
+        let (w, h) = (self.width / 2, self.height / 2);
+        let mut rgb = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let p = [
+                    self.px(2 * x, 2 * y),
+                    self.px(2 * x + 1, 2 * y),
+                    self.px(2 * x, 2 * y + 1),
+                    self.px(2 * x + 1, 2 * y + 1),
+                ];
+                for k in 0..3 {
+                    rgb.push((p[0][k] + p[1][k] + p[2][k] + p[3][k]) / 4.0);
+                }
+            }
+        }
+        Self {
+            width: w,
+            height: h,
+            rgb,
+        }
+    }
+}
+
+fn decode_png(bytes: &[u8]) -> Result<Vec<u8>, ServoError> {
+    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    let mut reader = decoder
+        .read_info()
+        .map_err(|e| ServoError::Image(e.to_string()))?;
+    let mut buf = vec![0; reader.output_buffer_size().unwrap_or(0)];
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| ServoError::Image(e.to_string()))?;
+    if info.color_type != png::ColorType::Rgb || info.bit_depth != png::BitDepth::Eight {
+        return Err(ServoError::Image("PNG is not 8-bit RGB".into()));
+    }
+    buf.truncate(info.buffer_size());
+    Ok(buf)
+}
+
+/// Where the reference's content lies in the live image: the reference pixel `x` is seen at
+/// `R(theta) (x − c) + c + (u, v)` (c the image centre, pixels of the full-size image).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ImageShift {
+    pub u: f64,
+    pub v: f64,
+    pub theta: f64,
+}
+
+impl ImageShift {
+    fn as_vector(&self) -> Vector3<f64> {
+        Vector3::new(self.u, self.v, self.theta)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Registration {
+    pub shift: ImageShift,
+    /// Colour zero-mean normalised cross-correlation at the shift, in [−1, 1].
+    pub score: f64,
+}
+
+/// How far [`register`] searches.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RegisterConfig {
+    /// Largest shift searched, as a fraction of the image width.
+    pub max_shift: f64,
+    pub max_rotation_rad: f64,
+    /// The coarsest pyramid level is about this wide (the exhaustive search runs there).
+    pub coarse_width: usize,
+    /// Reference pixels are weighted by a Gaussian about the image centre of this standard
+    /// deviation (fraction of the width; 0 = uniform): at a bottleneck the camera looks at the
+    /// object of the interaction, while the rest of the view (the table's grain, the other
+    /// objects) keeps the room's layout. On stack_blocks' first bottleneck (12 scenes, starts
+    /// 4–14 mm off) 0.3 left 0.8 mm (median) / 7.0 mm (worst) against 1.1 / 9.0 uniform.
+    pub centre_sigma: f64,
+}
+
+impl Default for RegisterConfig {
+    fn default() -> Self {
+        Self {
+            max_shift: 0.3,
+            max_rotation_rad: 12f64.to_radians(),
+            coarse_width: 32,
+            centre_sigma: 0.3,
+        }
+    }
+}
+
+/// One pyramid level of both images and the mask.
+struct Level {
+    reference: ServoImage,
+    current: ServoImage,
+    /// Per pixel of the level: used (not static in the camera).
+    mask: Vec<bool>,
+    /// Per reference pixel: its weight (0 where masked).
+    weights: Vec<f32>,
+    /// Full-size pixels per pixel of this level.
+    scale: f64,
+}
+
+fn score_at(l: &Level, s: &ImageShift) -> Option<f64> {
+    let (w, h) = (l.reference.width, l.reference.height);
+    let (cx, cy) = ((w as f32 - 1.0) / 2.0, (h as f32 - 1.0) / 2.0);
+    let (sin, cos) = (s.theta as f32).sin_cos();
+    let (u, v) = ((s.u / l.scale) as f32, (s.v / l.scale) as f32);
+    let mut n = 0usize;
+    let mut sw = 0f64;
+    let (mut sa, mut sb) = ([0f64; 3], [0f64; 3]);
+    let (mut saa, mut sbb, mut sab) = (0f64, 0f64, 0f64);
+    for y in 0..h {
+        for x in 0..w {
+            let wt = f64::from(l.weights[y * w + x]);
+            if wt <= 0.0 {
+                continue;
+            }
+            let (dx, dy) = (x as f32 - cx, y as f32 - cy);
+            let tx = cos * dx - sin * dy + cx + u;
+            let ty = sin * dx + cos * dy + cy + v;
+            let (ix, iy) = (tx.round(), ty.round());
+            if ix < 0.0 || iy < 0.0 || ix as usize >= w || iy as usize >= h {
+                continue;
+            }
+            if !l.mask[iy as usize * w + ix as usize] {
+                continue;
+            }
+            let Some(b) = l.current.sample(tx, ty) else {
+                continue;
+            };
+            let a = l.reference.px(x, y);
+            n += 1;
+            sw += wt;
+            for k in 0..3 {
+                let (a, b) = (f64::from(a[k]), f64::from(b[k]));
+                sa[k] += wt * a;
+                sb[k] += wt * b;
+                saa += wt * a * a;
+                sbb += wt * b * b;
+                sab += wt * a * b;
+            }
+        }
+    }
+    let used = l.weights.iter().filter(|&&m| m > 0.0).count();
+    if n < 16 || (n as f64) < 0.3 * used as f64 {
+        return None;
+    }
+    let nf = sw;
+    let (mut va, mut vb, mut cov) = (saa, sbb, sab);
+    for k in 0..3 {
+        va -= sa[k] * sa[k] / nf;
+        vb -= sb[k] * sb[k] / nf;
+        cov -= sa[k] * sb[k] / nf;
+    }
+    if va <= 1e-9 || vb <= 1e-9 {
+        return None;
+    }
+    Some(cov / (va * vb).sqrt())
+}
+
+fn half_weights(weights: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let (hw, hh) = (w / 2, h / 2);
+    let mut out = Vec::with_capacity(hw * hh);
+    for y in 0..hh {
+        for x in 0..hw {
+            let i = 2 * y * w + 2 * x;
+            out.push((weights[i] + weights[i + 1] + weights[i + w] + weights[i + w + 1]) / 4.0);
+        }
+    }
+    out
+}
+
+/// Reference pixel weights (see [`RegisterConfig::centre_sigma`]); 0 where `mask` is false.
+pub fn reference_weights(reference: &ServoImage, mask: &[bool], cfg: &RegisterConfig) -> Vec<f32> {
+    let (w, h) = (reference.width, reference.height);
+    let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+    let sigma = cfg.centre_sigma * w as f64;
+    (0..w * h)
+        .map(|i| {
+            if !mask[i] {
+                0.0
+            } else if sigma > 0.0 {
+                let (dx, dy) = ((i % w) as f64 - cx, (i / w) as f64 - cy);
+                (-(dx * dx + dy * dy) / (2.0 * sigma * sigma)).exp() as f32
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
+fn half_mask(mask: &[bool], w: usize, h: usize) -> Vec<bool> {
+    let (hw, hh) = (w / 2, h / 2);
+    let mut out = Vec::with_capacity(hw * hh);
+    for y in 0..hh {
+        for x in 0..hw {
+            out.push(
+                mask[2 * y * w + 2 * x]
+                    && mask[2 * y * w + 2 * x + 1]
+                    && mask[(2 * y + 1) * w + 2 * x]
+                    && mask[(2 * y + 1) * w + 2 * x + 1],
+            );
+        }
+    }
+    out
+}
+
+/// Hill-climbs the score from `start` in steps of `step_px` (full-size pixels) and `step_rad`.
+fn refine(l: &Level, start: Registration, step_px: f64, step_rad: f64) -> Registration {
+    let mut best = start;
+    for _ in 0..32 {
+        let mut moved = false;
+        for du in [-1.0, 0.0, 1.0] {
+            for dv in [-1.0, 0.0, 1.0] {
+                for dt in [-1.0, 0.0, 1.0] {
+                    if du == 0.0 && dv == 0.0 && dt == 0.0 {
+                        continue;
+                    }
+                    let s = ImageShift {
+                        u: best.shift.u + du * step_px,
+                        v: best.shift.v + dv * step_px,
+                        theta: best.shift.theta + dt * step_rad,
+                    };
+                    if let Some(score) = score_at(l, &s)
+                        && score > best.score + 1e-9
+                    {
+                        best = Registration { shift: s, score };
+                        moved = true;
+                    }
+                }
+            }
+        }
+        if !moved {
+            break;
+        }
+    }
+    best
+}
+
+/// The similarity that carries `reference` onto `current` (both the same size), over the
+/// pixels `mask` allows (`None`: all): an exhaustive search on the coarsest pyramid level, its
+/// three best candidates refined level by level down to half a pixel. `None` when nothing
+/// overlaps or an image is flat.
+pub fn register(
+    reference: &ServoImage,
+    current: &ServoImage,
+    mask: Option<&[bool]>,
+    cfg: &RegisterConfig,
+) -> Option<Registration> {
+    if reference.width != current.width || reference.height != current.height {
+        return None;
+    }
+    let full_mask = mask.map_or_else(
+        || vec![true; reference.width * reference.height],
+        <[bool]>::to_vec,
+    );
+    let weights = reference_weights(reference, &full_mask, cfg);
+    let mut levels = vec![Level {
+        reference: reference.clone(),
+        current: current.clone(),
+        mask: full_mask,
+        weights,
+        scale: 1.0,
+    }];
+    while levels.last().is_some_and(|l| {
+        l.reference.width / 2 >= cfg.coarse_width.max(8) && l.reference.height / 2 >= 8
+    }) {
+        let l = levels.last().expect("a level");
+        let next = Level {
+            mask: half_mask(&l.mask, l.reference.width, l.reference.height),
+            weights: half_weights(&l.weights, l.reference.width, l.reference.height),
+            reference: l.reference.half(),
+            current: l.current.half(),
+            scale: l.scale * 2.0,
+        };
+        levels.push(next);
+    }
+    let coarse = levels.last().expect("a level");
+    let radius = (coarse.reference.width as f64 / 2.0).max(1.0);
+    // One coarse pixel of arc at the image's edge.
+    let step_rad = 1.0 / radius;
+    let reach = (cfg.max_shift * coarse.reference.width as f64).ceil() as i64;
+    let turns = (cfg.max_rotation_rad / step_rad).ceil() as i64;
+    let mut found: Vec<Registration> = Vec::new();
+    for t in -turns..=turns {
+        for v in -reach..=reach {
+            for u in -reach..=reach {
+                let s = ImageShift {
+                    u: u as f64 * coarse.scale,
+                    v: v as f64 * coarse.scale,
+                    theta: t as f64 * step_rad,
+                };
+                if let Some(score) = score_at(coarse, &s) {
+                    found.push(Registration { shift: s, score });
+                }
+            }
+        }
+    }
+    found.sort_by(|a, b| b.score.total_cmp(&a.score));
+    // Three candidates at least a few coarse pixels apart.
+    let mut seeds: Vec<Registration> = Vec::new();
+    for r in found {
+        let apart = seeds.iter().all(|s| {
+            (s.shift.u - r.shift.u).abs() + (s.shift.v - r.shift.v).abs() > 2.5 * coarse.scale
+        });
+        if apart {
+            seeds.push(r);
+        }
+        if seeds.len() == 3 {
+            break;
+        }
+    }
+    let mut best: Option<Registration> = None;
+    for seed in seeds {
+        let mut r = seed;
+        for l in levels.iter().rev() {
+            r.score = score_at(l, &r.shift).unwrap_or(r.score);
+            let rad = (l.reference.width as f64 / 2.0).max(1.0);
+            r = refine(l, r, l.scale, 1.0 / rad);
+        }
+        let finest = &levels[0];
+        let rad = (finest.reference.width as f64 / 2.0).max(1.0);
+        r = refine(finest, r, 0.5, 0.5 / rad);
+        if best.is_none_or(|b| r.score > b.score) {
+            best = Some(r);
+        }
+    }
+    best
+}
+
+/// Pixels to use: all but the edges of the camera's own rig — fingers, a held object — which
+/// stay where they are in the image when the hand moves (`moved`: images taken after small
+/// moves from where `still` was); they would anchor the registration at zero. Flat pixels
+/// carry no shift either way and stay in; the rig's edges are masked one pixel around.
+pub fn static_mask(still: &ServoImage, moved: &[ServoImage]) -> Vec<bool> {
+    let (w, h) = (still.width, still.height);
+    let diff = |a: [f32; 3], b: [f32; 3]| (0..3).map(|k| (a[k] - b[k]).abs()).fold(0f32, f32::max);
+    let mut rig = vec![false; w * h];
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w.saturating_sub(1) {
+            let c = still.px(x, y);
+            let grad = [
+                still.px(x + 1, y),
+                still.px(x - 1, y),
+                still.px(x, y + 1),
+                still.px(x, y - 1),
+            ]
+            .iter()
+            .map(|n| diff(*n, c))
+            .fold(0f32, f32::max);
+            if grad < 0.04 {
+                continue;
+            }
+            let changed = moved
+                .iter()
+                .any(|m| m.width == w && m.height == h && diff(m.px(x, y), c) > 0.03);
+            rig[y * w + x] = !changed;
+        }
+    }
+    let mut mask = vec![true; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            if rig[y * w + x] {
+                for yy in y.saturating_sub(1)..(y + 2).min(h) {
+                    for xx in x.saturating_sub(1)..(x + 2).min(w) {
+                        mask[yy * w + xx] = false;
+                    }
+                }
+            }
+        }
+    }
+    mask
+}
+
+/// Image shift (u px, v px, theta rad) per hand motion (x m, y m, yaw rad in the tool frame),
+/// measured from the calibration moves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImageJacobian(pub Matrix3<f64>);
+
+impl ImageJacobian {
+    /// From the shifts seen after moving `step_m` along tool x, `step_m` along tool y and
+    /// `step_rad` about tool z (each from the same start). `None` if they do not span the
+    /// three motions (a flat view, or the image did not follow).
+    pub fn from_moves(
+        shifts: [ImageShift; 3],
+        step_m: f64,
+        step_rad: f64,
+    ) -> Option<ImageJacobian> {
+        let j = Matrix3::from_columns(&[
+            shifts[0].as_vector() / step_m,
+            shifts[1].as_vector() / step_m,
+            shifts[2].as_vector() / step_rad,
+        ]);
+        // Each motion must move the image: a column of under a pixel per centimetre is noise.
+        let columns_ok = (0..2).all(|c| j.column(c).fixed_rows::<2>(0).norm() * 0.01 > 1.0);
+        (columns_ok && j.try_inverse().is_some()).then_some(Self(j))
+    }
+
+    /// The tool-frame motion that cancels a shift: the hand moves so that the live image
+    /// slides back onto the reference.
+    pub fn correction(&self, shift: &ImageShift) -> Option<Pose> {
+        let q = self.0.try_inverse()? * -shift.as_vector();
+        Some(Pose::from_parts(
+            Translation3::new(q.x, q.y, 0.0),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), q.z),
+        ))
+    }
+}
+
+/// How the servo behaves.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ServoConfig {
+    /// Calibration moves: this far along tool x and y, and this turn about tool z.
+    pub calibration_step_m: f64,
+    pub calibration_step_rad: f64,
+    /// At most this many corrections.
+    pub iterations: usize,
+    /// Done when the next correction would be shorter than this (m) and turn less than
+    /// `tolerance_rad`.
+    pub tolerance_m: f64,
+    pub tolerance_rad: f64,
+    /// Also correct the turn about the tool axis. Off by default: the turn is what the image
+    /// tells least reliably — on a table the wood grain and the other objects turn with the
+    /// room, not with the object — and a grasp of a block or a placement on one needs its
+    /// position, not its last degrees (stack_blocks: on, the servo turned the hand 5–12° off).
+    pub turn: bool,
+    /// The fraction of each computed correction the hand makes.
+    pub gain: f64,
+    /// The servo never takes the hand further than this from where it started (m).
+    pub max_correction_m: f64,
+    pub max_correction_rad: f64,
+    /// A registration scoring under this is not trusted: the servo stops where it is.
+    pub min_score: f64,
+    pub speed: f64,
+    pub register: RegisterConfig,
+}
+
+impl Default for ServoConfig {
+    fn default() -> Self {
+        Self {
+            calibration_step_m: 0.01,
+            calibration_step_rad: 4f64.to_radians(),
+            iterations: 6,
+            tolerance_m: 0.0003,
+            tolerance_rad: 0.5f64.to_radians(),
+            turn: false,
+            gain: 0.9,
+            max_correction_m: 0.03,
+            max_correction_rad: 15f64.to_radians(),
+            min_score: 0.5,
+            speed: 0.05,
+            register: RegisterConfig::default(),
+        }
+    }
+}
+
+/// What the servo did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ServoOutcome {
+    pub corrections: usize,
+    /// The shift left at the end (pixels, rad) and its score; `None` if nothing registered.
+    pub residual: Option<ImageShift>,
+    pub score: Option<f64>,
+    /// The hand's motion from where the servo started to where it left it (m, rad).
+    pub moved_m: f64,
+    pub turned_rad: f64,
+    /// Why it stopped early, if it did.
+    pub stopped: Option<String>,
+}
+
+async fn look<R: Robot>(robot: &mut R) -> Result<(Pose, ServoImage), ServoError> {
+    let o = robot.observe().await?;
+    Ok((o.state.ee_pose, ServoImage::from_image(&o.wrist_rgb)?))
+}
+
+/// Measures the image Jacobian where the hand is: three small moves (tool x, y, yaw) and back,
+/// each image registered against the one taken before. Also returns the mask of pixels that
+/// did not move (the fingers, a held object). `None` if the moves were refused or the image
+/// did not follow them.
+pub async fn calibrate_image_jacobian<R: Robot>(
+    robot: &mut R,
+    gripper: Gripper,
+    cfg: &ServoConfig,
+) -> Result<Option<(ImageJacobian, Vec<bool>)>, ServoError> {
+    let (here, still) = look(robot).await?;
+    let (s, r) = (cfg.calibration_step_m, cfg.calibration_step_rad);
+    let moves = [
+        Pose::translation(s, 0.0, 0.0),
+        Pose::translation(0.0, s, 0.0),
+        Pose::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), r),
+        ),
+    ];
+    let mut images = Vec::new();
+    for m in moves {
+        match robot.move_to(here * m, gripper, cfg.speed).await {
+            Ok(_) => {}
+            Err(InterfaceError::Rejected(_)) => {
+                let _ = robot.move_to(here, gripper, cfg.speed).await;
+                return Ok(None);
+            }
+            Err(e) => return Err(e.into()),
+        }
+        let (_, img) = look(robot).await?;
+        images.push(img);
+    }
+    match robot.move_to(here, gripper, cfg.speed).await {
+        Ok(_) | Err(InterfaceError::Rejected(_)) => {}
+        Err(e) => return Err(e.into()),
+    }
+    let mask = static_mask(&still, &images);
+    let mut shifts = [ImageShift::default(); 3];
+    for (k, img) in images.iter().enumerate() {
+        match register(&still, img, Some(&mask), &cfg.register) {
+            Some(reg) => shifts[k] = reg.shift,
+            None => return Ok(None),
+        }
+    }
+    tracing::debug!(
+        ?shifts,
+        used = mask.iter().filter(|&&m| m).count(),
+        "image Jacobian calibration"
+    );
+    Ok(ImageJacobian::from_moves(shifts, s, r).map(|j| (j, mask)))
+}
+
+/// Servoes the hand until its wrist image matches `reference` (the demonstration's image at
+/// the bottleneck): calibrate the image Jacobian here, then register, correct, repeat, within
+/// `max_correction_m` of the start. Height and tilt are left as they are.
+pub async fn align_to_reference<R: Robot>(
+    robot: &mut R,
+    reference: &ServoImage,
+    gripper: Gripper,
+    cfg: &ServoConfig,
+) -> Result<ServoOutcome, ServoError> {
+    let mut out = ServoOutcome::default();
+    let Some((jac, mask)) = calibrate_image_jacobian(robot, gripper, cfg).await? else {
+        out.stopped = Some("calibration: the image did not follow the moves".into());
+        return Ok(out);
+    };
+    let (start, _) = look(robot).await?;
+    for _ in 0..=cfg.iterations {
+        let (here, img) = look(robot).await?;
+        out.moved_m = (here.translation.vector - start.translation.vector).norm();
+        out.turned_rad = start.rotation.angle_to(&here.rotation);
+        let Some(reg) = register(reference, &img, Some(&mask), &cfg.register) else {
+            out.stopped = Some("nothing registered".into());
+            break;
+        };
+        out.residual = Some(reg.shift);
+        out.score = Some(reg.score);
+        if reg.score < cfg.min_score {
+            out.stopped = Some(format!("registration score {:.2}", reg.score));
+            break;
+        }
+        let Some(mut full) = jac.correction(&reg.shift) else {
+            out.stopped = Some("singular Jacobian".into());
+            break;
+        };
+        if !cfg.turn {
+            full.rotation = UnitQuaternion::identity();
+        }
+        if full.translation.vector.norm() < cfg.tolerance_m
+            && full.rotation.angle() < cfg.tolerance_rad
+        {
+            break;
+        }
+        if out.corrections == cfg.iterations {
+            break;
+        }
+        let step = Pose::from_parts(
+            Translation3::from(full.translation.vector * cfg.gain),
+            UnitQuaternion::identity().slerp(&full.rotation, cfg.gain),
+        );
+        let target = here * step;
+        let away = (target.translation.vector - start.translation.vector).norm();
+        if away > cfg.max_correction_m
+            || start.rotation.angle_to(&target.rotation) > cfg.max_correction_rad
+        {
+            out.stopped = Some(format!("correction {:.1} mm past the limit", away * 1e3));
+            break;
+        }
+        match robot.move_to(target, gripper, cfg.speed).await {
+            Ok(_) => out.corrections += 1,
+            Err(InterfaceError::Rejected(m)) => {
+                out.stopped = Some(format!("move refused: {m}"));
+                break;
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::interfaces::{MotionOutcome, MoveResult};
+    use crate::robot::{Observation, RobotState, Wrench};
+    use crate::testing::{block_on, pose};
+
+    const SIZE: usize = 64;
+    /// Ground metres per pixel of the synthetic top-down camera.
+    const MM_PER_PX: f64 = 0.001;
+
+    /// A table seen from straight above: a smooth background, three coloured squares, and
+    /// (optionally) a dark "finger" fixed in the image.
+    fn scene_colour(x: f64, y: f64) -> [f64; 3] {
+        let squares = [
+            ((0.004, 0.002), 0.008, [0.9, 0.15, 0.1]),
+            ((-0.014, -0.01), 0.006, [0.1, 0.7, 0.2]),
+            ((0.016, -0.015), 0.005, [0.15, 0.2, 0.85]),
+        ];
+        for ((cx, cy), h, c) in squares {
+            if (x - cx).abs() < h && (y - cy).abs() < h {
+                return c;
+            }
+        }
+        let g = 0.5 + 0.08 * (90.0 * x).sin() * (70.0 * y).cos();
+        [g, g * 0.9, g * 0.7]
+    }
+
+    fn render(p: &Pose, finger: bool) -> Image {
+        let (sin, cos) = p.rotation.euler_angles().2.sin_cos();
+        let mut data = Vec::with_capacity(SIZE * SIZE * 3);
+        for py in 0..SIZE {
+            for px in 0..SIZE {
+                let c = if finger && (4..14).contains(&px) && py > 40 {
+                    [0.15, 0.15, 0.15]
+                } else {
+                    let (cx, cy) = (
+                        (px as f64 - 31.5) * MM_PER_PX,
+                        (py as f64 - 31.5) * MM_PER_PX,
+                    );
+                    let (wx, wy) = (
+                        p.translation.x + cos * cx - sin * cy,
+                        p.translation.y + sin * cx + cos * cy,
+                    );
+                    scene_colour(wx, wy)
+                };
+                data.extend(c.map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8));
+            }
+        }
+        Image {
+            width: SIZE as u32,
+            height: SIZE as u32,
+            encoding: ImageEncoding::Rgb8,
+            data,
+        }
+    }
+
+    /// A kinematic arm over that table; it refuses moves further than `reach` from the origin.
+    struct TopDownArm {
+        pose: Pose,
+        finger: bool,
+        moves: usize,
+    }
+
+    impl Robot for TopDownArm {
+        async fn observe(&mut self) -> Result<Observation, InterfaceError> {
+            Ok(Observation {
+                state: RobotState {
+                    ee_pose: self.pose,
+                    linear_velocity: Vector3::zeros(),
+                    angular_velocity: Vector3::zeros(),
+                    gripper_width: 0.08,
+                    gripper: Gripper::Open,
+                    wrench: Wrench::default(),
+                    time_s: 0.0,
+                    safety_stop: false,
+                },
+                wrist_rgb: render(&self.pose, self.finger),
+            })
+        }
+        async fn move_to(
+            &mut self,
+            target: Pose,
+            _: Gripper,
+            _: f64,
+        ) -> Result<MoveResult, InterfaceError> {
+            self.pose = target;
+            self.moves += 1;
+            Ok(MoveResult {
+                outcome: MotionOutcome::Settled,
+                pose: target,
+                peak_force_n: 0.0,
+            })
+        }
+        async fn apply_action(
+            &mut self,
+            _: Pose,
+            _: Gripper,
+            _: f64,
+        ) -> Result<(MoveResult, Observation), InterfaceError> {
+            Err(InterfaceError::Rejected("not used".into()))
+        }
+    }
+
+    fn at(x: f64, y: f64, yaw_deg: f64) -> Pose {
+        let mut p = pose(x, y, 0.1);
+        p.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_deg.to_radians());
+        p
+    }
+
+    fn img(p: &Pose, finger: bool) -> ServoImage {
+        ServoImage::from_image(&render(p, finger)).unwrap()
+    }
+
+    #[test]
+    fn registration_recovers_a_known_shift_and_turn() {
+        let reference = img(&at(0.0, 0.0, 0.0), false);
+        // The hand 6 mm along x and 3 mm along −y: the scene slides the opposite way.
+        let live = img(&at(0.006, -0.003, 0.0), false);
+        let r = register(&reference, &live, None, &RegisterConfig::default()).unwrap();
+        assert!((r.shift.u + 6.0).abs() < 0.6, "{r:?}");
+        assert!((r.shift.v - 3.0).abs() < 0.6, "{r:?}");
+        assert!(r.shift.theta.abs() < 1.5f64.to_radians(), "{r:?}");
+        assert!(r.score > 0.9, "{r:?}");
+        let turned = img(&at(0.0, 0.0, 5.0), false);
+        let r = register(&reference, &turned, None, &RegisterConfig::default()).unwrap();
+        assert!(
+            (r.shift.theta + 5f64.to_radians()).abs() < 1f64.to_radians(),
+            "{r:?}"
+        );
+        // Images of different sizes do not register.
+        let small = ServoImage {
+            width: 32,
+            height: 32,
+            rgb: vec![0.5; 32 * 32 * 3],
+        };
+        assert!(register(&reference, &small, None, &RegisterConfig::default()).is_none());
+    }
+
+    #[test]
+    fn the_static_mask_covers_what_moves_with_the_camera() {
+        let still = img(&at(0.0, 0.0, 0.0), true);
+        let moved = [
+            img(&at(0.005, 0.0, 0.0), true),
+            img(&at(0.0, 0.005, 0.0), true),
+        ];
+        let mask = static_mask(&still, &moved);
+        // The finger's edges (x = 4 and 13, below row 40) are masked, most of the scene not.
+        assert!(!mask[50 * SIZE + 13] && !mask[50 * SIZE + 4]);
+        let used = mask.iter().filter(|&&m| m).count();
+        assert!(used > SIZE * SIZE * 3 / 4, "{used}");
+    }
+
+    #[test]
+    fn the_servo_brings_the_hand_onto_the_reference_view() {
+        let goal = at(0.0, 0.0, 0.0);
+        let reference = img(&goal, true);
+        let mut arm = TopDownArm {
+            pose: at(0.007, -0.005, 4.0),
+            finger: true,
+            moves: 0,
+        };
+        let out = block_on(align_to_reference(
+            &mut arm,
+            &reference,
+            Gripper::Open,
+            &ServoConfig::default(),
+        ))
+        .unwrap();
+        let e = arm.pose.translation.vector - goal.translation.vector;
+        assert!(e.norm() < 0.001, "{:.2} mm off: {out:?}", e.norm() * 1e3);
+        assert!(out.corrections >= 1 && out.stopped.is_none(), "{out:?}");
+        assert!((out.moved_m - 0.0086).abs() < 0.0015, "{out:?}");
+        // The turn is left alone by default, and corrected when asked.
+        assert!(out.turned_rad < 1e-9, "{out:?}");
+        let mut arm = TopDownArm {
+            pose: at(0.007, -0.005, 4.0),
+            finger: true,
+            moves: 0,
+        };
+        let turning = ServoConfig {
+            turn: true,
+            ..ServoConfig::default()
+        };
+        let out = block_on(align_to_reference(
+            &mut arm,
+            &reference,
+            Gripper::Open,
+            &turning,
+        ))
+        .unwrap();
+        let e = arm.pose.translation.vector - goal.translation.vector;
+        assert!(e.norm() < 0.001, "{:.2} mm off: {out:?}", e.norm() * 1e3);
+        assert!(
+            goal.rotation.angle_to(&arm.pose.rotation) < 1f64.to_radians(),
+            "{out:?}"
+        );
+        // A correction past the limit is not made: the hand stays where the servo found it.
+        let mut far = TopDownArm {
+            pose: at(0.007, -0.005, 4.0),
+            finger: true,
+            moves: 0,
+        };
+        let tight = ServoConfig {
+            max_correction_m: 0.002,
+            ..ServoConfig::default()
+        };
+        let out = block_on(align_to_reference(
+            &mut far,
+            &reference,
+            Gripper::Open,
+            &tight,
+        ))
+        .unwrap();
+        assert_eq!(out.corrections, 0, "{out:?}");
+        assert!(out.stopped.is_some_and(|s| s.contains("limit")));
+        assert_eq!(far.pose, at(0.007, -0.005, 4.0));
+        // 3 calibration moves and the return.
+        assert_eq!(far.moves, 4);
+    }
+}
