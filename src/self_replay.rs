@@ -110,6 +110,12 @@ pub struct SelfReplayConfig {
     /// wrist camera judges height worst: without this the network drove the arm 40–75 mm
     /// below the bottleneck in scenes it had not seen.
     pub height_from_demo: bool,
+    /// With `height_from_demo`: the arm goes down toward the bottleneck's height only while
+    /// the network's horizontal motion is under this (m; 0 = always) — it comes in from above,
+    /// as the demonstration did. Stepping down at once took the open fingers across the stack
+    /// stack_blocks had just built on the way to its second pick (the demo's straight line
+    /// from above the stack stays over it), knocking the green block off.
+    pub descend_within_m: f64,
     /// Test time: the recognised stage is at most one past the furthest stage whose
     /// interaction the robot has replayed — a stage's bottleneck comes after the previous
     /// stage's interaction, and the robot knows which it has done — while going back stays
@@ -182,6 +188,7 @@ impl Default for SelfReplayConfig {
             converged_action_m: 0.001,
             converged_action_rad: 0.5f64.to_radians(),
             height_from_demo: true,
+            descend_within_m: 0.006,
             stages_in_order: true,
             retry_from_sample: true,
             fine_align: true,
@@ -920,7 +927,8 @@ pub async fn replay_interaction<R: Robot>(
 }
 
 /// `height_from_demo`: the action with its vertical component replaced by a clipped step
-/// toward the bottleneck's height (world frame; the action itself is in the EE frame).
+/// toward the bottleneck's height (world frame; the action itself is in the EE frame) — a
+/// step down only once the horizontal motion is under `descend_within_m`.
 pub fn hold_bottleneck_height(
     current: &Pose,
     action: &Pose,
@@ -928,9 +936,36 @@ pub fn hold_bottleneck_height(
     cfg: &SelfReplayConfig,
 ) -> Pose {
     let mut target = apply_relative(current, action);
-    let dz = bottleneck.translation.z - current.translation.z;
+    let mut dz = bottleneck.translation.z - current.translation.z;
+    let across = (target.translation.vector - current.translation.vector)
+        .xy()
+        .norm();
+    if dz < 0.0 && cfg.descend_within_m > 0.0 && across > cfg.descend_within_m {
+        dz = 0.0;
+    }
     target.translation.z = current.translation.z + dz.clamp(-cfg.max_step_m, cfg.max_step_m);
     relative_pose(current, &target)
+}
+
+/// `fine_align`: where the image servo starts — the hand's position and its turn about the
+/// tool axis, with the bottleneck's height and tilt. The image can only be matched to the
+/// demonstration's from the demonstration's viewpoint: the reach can leave the hand tilted a
+/// few degrees (its states were sampled tilted up to 15°), and from a camera 11 cm above the
+/// fingers 3° of tilt moves the view by about as much as a centimetre of offset, which the
+/// servo would then cancel with a real centimetre. Objects rest on a table, so the
+/// bottleneck's tilt and height carry over from the demonstration (as in `height_from_demo`).
+pub fn level_to_bottleneck(current: &Pose, bottleneck: &Pose) -> Pose {
+    let rel = (bottleneck.rotation.inverse() * current.rotation).to_rotation_matrix();
+    let m = rel.matrix();
+    let turn = m[(1, 0)].atan2(m[(0, 0)]);
+    Pose::from_parts(
+        Translation3::new(
+            current.translation.x,
+            current.translation.y,
+            bottleneck.translation.z,
+        ),
+        bottleneck.rotation * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn),
+    )
 }
 
 /// The test-time controller's reading of the networks at pose `at`: their inference, with the
@@ -1418,6 +1453,11 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
             if cfg.fine_align
                 && let Some(reference) = references.get(n)
             {
+                let level = level_to_bottleneck(&here, &stage.bottleneck);
+                match robot.move_to(level, stage.gripper, cfg.servo.speed).await {
+                    Ok(_) | Err(InterfaceError::Rejected(_)) => {}
+                    Err(e) => return Err(e.into()),
+                }
                 let a = align_to_reference(robot, reference, stage.gripper, &cfg.servo).await?;
                 tracing::debug!(stage = n, ?a, "fine alignment");
                 out.alignments.push(a);
@@ -1762,6 +1802,27 @@ mod tests {
         let level = Pose::from_parts(Translation3::new(0.4, 0.0, 0.09), flipped);
         let step = level * hold_bottleneck_height(&level, &action, &bottleneck, &cfg);
         assert!((step.translation.z - 0.09).abs() < 1e-12);
+        // Above the bottleneck it goes down only once the horizontal motion is small.
+        let high = Pose::from_parts(Translation3::new(0.4, 0.0, 0.14), flipped);
+        let far = Pose::from_parts(
+            Translation3::new(0.01, 0.0, 0.0),
+            UnitQuaternion::identity(),
+        );
+        let step = high * hold_bottleneck_height(&high, &far, &bottleneck, &cfg);
+        assert!((step.translation.z - 0.14).abs() < 1e-12);
+        assert!((step.translation.x - 0.41).abs() < 1e-12);
+        let near = Pose::from_parts(
+            Translation3::new(0.003, 0.0, 0.0),
+            UnitQuaternion::identity(),
+        );
+        let step = high * hold_bottleneck_height(&high, &near, &bottleneck, &cfg);
+        assert!((step.translation.z - (0.14 - cfg.max_step_m)).abs() < 1e-12);
+        let always = SelfReplayConfig {
+            descend_within_m: 0.0,
+            ..cfg.clone()
+        };
+        let step = high * hold_bottleneck_height(&high, &far, &bottleneck, &always);
+        assert!((step.translation.z - (0.14 - cfg.max_step_m)).abs() < 1e-12);
     }
 
     /// Plain Self-Replay of every stage on the in-memory arm, the scene never disturbed.
@@ -2279,6 +2340,22 @@ mod tests {
         ))
         .unwrap();
         assert_eq!(out.replayed, vec![1], "{out:?}");
+    }
+
+    #[test]
+    fn levelling_takes_the_bottlenecks_height_and_tilt_and_keeps_position_and_turn() {
+        let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        let bottleneck = Pose::from_parts(Translation3::new(0.5, 0.0, 0.1), down);
+        let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.2);
+        let tilt = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.05);
+        let current = Pose::from_parts(Translation3::new(0.51, 0.02, 0.13), down * turn * tilt);
+        let level = level_to_bottleneck(&current, &bottleneck);
+        assert!((level.translation.vector - Vector3::new(0.51, 0.02, 0.1)).norm() < 1e-12);
+        // Its tool axis is the bottleneck's; the turn about it is the current one.
+        let axis = |p: &Pose| p.rotation * Vector3::z();
+        assert!((axis(&level) - axis(&bottleneck)).norm() < 1e-9);
+        let rel = bottleneck.rotation.inverse() * level.rotation;
+        assert!((rel.angle() - 0.2).abs() < 2e-3, "{}", rel.angle());
     }
 
     #[test]
