@@ -6,6 +6,9 @@ use serde::{Deserialize, Serialize};
 use crate::collection::{CollectError, Demonstration};
 use crate::interfaces::{InterfaceError, MotionOutcome, Policy, Robot};
 use crate::se3::is_identity;
+use crate::servo::{
+    ServoConfig, ServoError, ServoImage, ServoOutcome, align_to_reference, level_to,
+};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
@@ -21,6 +24,12 @@ pub struct DeployConfig {
     pub max_steps: usize,
     /// Speed of the demo replay after convergence.
     pub replay_speed: f64,
+    /// Beyond the paper: before the replay from w_R, level the hand to w_R's height and tilt
+    /// and servo its wrist image onto the demonstration's image at w_R
+    /// ([`crate::servo::align_to_reference`]). Insertions need sub-millimetre precision at
+    /// w_R, and the policy comes to rest millimetres away. Off by default: not yet measured.
+    pub fine_align: bool,
+    pub servo: ServoConfig,
 }
 
 impl Default for DeployConfig {
@@ -32,6 +41,8 @@ impl Default for DeployConfig {
             identity_rotation_rad: 0.5f64.to_radians(),
             max_steps: 400,
             replay_speed: 0.05,
+            fine_align: false,
+            servo: ServoConfig::default(),
         }
     }
 }
@@ -46,6 +57,9 @@ pub struct DeployOutcome {
     pub aborted: Option<String>,
     /// Wall-clock rate of the control loop, steps per second.
     pub loop_hz: f64,
+    /// The fine alignment at w_R (`fine_align`), if it ran.
+    #[serde(default)]
+    pub alignment: Option<ServoOutcome>,
 }
 
 /// The closed-loop phase of Algorithm 8.
@@ -124,13 +138,23 @@ pub async fn deploy<R: Robot, P: Policy>(
     let phase = run_policy_until_identity(robot, policy, cfg).await?;
     let mut aborted = phase.aborted;
     let mut replayed = 0;
+    let mut alignment = None;
     if aborted.is_none() && r + 1 < demo.len() {
-        let here = robot
+        let mut here = robot
             .observe()
             .await
             .map_err(CollectError::Robot)?
             .state
             .ee_pose;
+        if cfg.fine_align {
+            alignment = Some(align_at_waypoint(robot, demo, r, cfg).await?);
+            here = robot
+                .observe()
+                .await
+                .map_err(CollectError::Robot)?
+                .state
+                .ee_pose;
+        }
         let outcome = replay_demo_actions(robot, demo, r, here, cfg.replay_speed).await?;
         replayed = outcome.0;
         aborted = outcome.1;
@@ -141,7 +165,40 @@ pub async fn deploy<R: Robot, P: Policy>(
         replayed,
         aborted,
         loop_hz: phase.loop_hz,
+        alignment,
     })
+}
+
+/// `fine_align`: levels the hand to w_r's height and tilt, then servoes its wrist image onto
+/// the demonstration's image at w_r.
+pub async fn align_at_waypoint<R: Robot>(
+    robot: &mut R,
+    demo: &Demonstration,
+    r: usize,
+    cfg: &DeployConfig,
+) -> Result<ServoOutcome, CollectError> {
+    let reference = ServoImage::from_image(&demo.observations[r].wrist_rgb)
+        .map_err(|e| CollectError::Invalid(format!("w_R's image: {e}")))?;
+    let g = demo.grippers[r];
+    let here = robot
+        .observe()
+        .await
+        .map_err(CollectError::Robot)?
+        .state
+        .ee_pose;
+    match robot
+        .move_to(level_to(&here, &demo.waypoints[r]), g, cfg.servo.speed)
+        .await
+    {
+        Ok(_) | Err(InterfaceError::Rejected(_)) => {}
+        Err(e) => return Err(CollectError::Robot(e)),
+    }
+    align_to_reference(robot, &reference, g, &cfg.servo)
+        .await
+        .map_err(|e| match e {
+            ServoError::Robot(e) => CollectError::Robot(e),
+            other => CollectError::Invalid(other.to_string()),
+        })
 }
 
 /// Replays the demonstration's relative actions a_from .. a_{N-2} starting at `start` (open

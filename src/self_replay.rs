@@ -34,7 +34,9 @@ use crate::se3::{
     Pose, SamplingRange, apply_relative, interpolate, is_identity, pose_error, relative_pose,
     sample_pose_within,
 };
-use crate::servo::{ServoConfig, ServoError, ServoImage, ServoOutcome, align_to_reference};
+use crate::servo::{
+    ServoConfig, ServoError, ServoImage, ServoOutcome, align_to_reference, level_to,
+};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
@@ -947,27 +949,6 @@ pub fn hold_bottleneck_height(
     relative_pose(current, &target)
 }
 
-/// `fine_align`: where the image servo starts — the hand's position and its turn about the
-/// tool axis, with the bottleneck's height and tilt. The image can only be matched to the
-/// demonstration's from the demonstration's viewpoint: the reach can leave the hand tilted a
-/// few degrees (its states were sampled tilted up to 15°), and from a camera 11 cm above the
-/// fingers 3° of tilt moves the view by about as much as a centimetre of offset, which the
-/// servo would then cancel with a real centimetre. Objects rest on a table, so the
-/// bottleneck's tilt and height carry over from the demonstration (as in `height_from_demo`).
-pub fn level_to_bottleneck(current: &Pose, bottleneck: &Pose) -> Pose {
-    let rel = (bottleneck.rotation.inverse() * current.rotation).to_rotation_matrix();
-    let m = rel.matrix();
-    let turn = m[(1, 0)].atan2(m[(0, 0)]);
-    Pose::from_parts(
-        Translation3::new(
-            current.translation.x,
-            current.translation.y,
-            bottleneck.translation.z,
-        ),
-        bottleneck.rotation * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn),
-    )
-}
-
 /// The test-time controller's reading of the networks at pose `at`: their inference, with the
 /// height taken from the demo when `height_from_demo` is on. (Active Self-Replay drives with
 /// the networks' own action: with the held height there too, one validation run solved 3/20
@@ -1453,7 +1434,7 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
             if cfg.fine_align
                 && let Some(reference) = references.get(n)
             {
-                let level = level_to_bottleneck(&here, &stage.bottleneck);
+                let level = level_to(&here, &stage.bottleneck);
                 match robot.move_to(level, stage.gripper, cfg.servo.speed).await {
                     Ok(_) | Err(InterfaceError::Rejected(_)) => {}
                     Err(e) => return Err(e.into()),
@@ -2349,7 +2330,7 @@ mod tests {
         let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.2);
         let tilt = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.05);
         let current = Pose::from_parts(Translation3::new(0.51, 0.02, 0.13), down * turn * tilt);
-        let level = level_to_bottleneck(&current, &bottleneck);
+        let level = crate::servo::level_to(&current, &bottleneck);
         assert!((level.translation.vector - Vector3::new(0.51, 0.02, 0.1)).norm() < 1e-12);
         // Its tool axis is the bottleneck's; the turn about it is the current one.
         let axis = |p: &Pose| p.rotation * Vector3::z();

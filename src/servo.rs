@@ -545,6 +545,27 @@ impl Default for ServoConfig {
     }
 }
 
+/// Where the image servo starts: the hand's position and its turn about the tool axis, with
+/// the height and tilt of the pose the reference image was taken at (a bottleneck). The image can only be matched to the
+/// demonstration's from the demonstration's viewpoint: the reach can leave the hand tilted a
+/// few degrees (its states were sampled tilted up to 15°), and from a camera 11 cm above the
+/// fingers 3° of tilt moves the view by about as much as a centimetre of offset, which the
+/// servo would then cancel with a real centimetre. Objects rest on a table, so the
+/// bottleneck's tilt and height carry over from the demonstration (as in `height_from_demo`).
+pub fn level_to(current: &Pose, bottleneck: &Pose) -> Pose {
+    let rel = (bottleneck.rotation.inverse() * current.rotation).to_rotation_matrix();
+    let m = rel.matrix();
+    let turn = m[(1, 0)].atan2(m[(0, 0)]);
+    Pose::from_parts(
+        Translation3::new(
+            current.translation.x,
+            current.translation.y,
+            bottleneck.translation.z,
+        ),
+        bottleneck.rotation * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn),
+    )
+}
+
 /// What the servo did.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ServoOutcome {

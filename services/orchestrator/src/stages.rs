@@ -12,7 +12,9 @@ use miles::collection::{
     CollectionSink, Demonstration, collect_augmentations, fuse_augmentations_with_demo,
 };
 use miles::dataset::{EpisodeKind, episode_from_observations, observations_from_episode};
-use miles::deployment::{DeployConfig, replay_demo_actions, run_policy_until_identity};
+use miles::deployment::{
+    DeployConfig, align_at_waypoint, replay_demo_actions, run_policy_until_identity,
+};
 use miles::interfaces::{InterfaceError, Robot};
 use miles::se3::sample_pose_within;
 use miles::store::{DatasetStore, write_atomic};
@@ -941,6 +943,12 @@ async fn episode(
                 .await
                 .map_err(JobError::from)?;
             (steps, loop_hz) = (phase.steps, phase.loop_hz);
+            if cfg.deploy.fine_align && phase.aborted.is_none() && r + 1 < demo.len() {
+                let a = align_at_waypoint(robot, demo, r, &cfg.deploy)
+                    .await
+                    .map_err(JobError::from)?;
+                tracing::debug!(?a, "fine alignment at w_R");
+            }
             let here = robot.observe().await?.state.ee_pose;
             stop_error = stop_error_vs_demo(
                 &demo_objects.start,

@@ -1,5 +1,13 @@
-//! Probe (ground truth, not product): how close does the image servo bring the hand to
-//! stack_blocks' first bottleneck from a perturbed start in scenes other than the reference's?
+//! Benchmark of the fine alignment (`miles::servo`), judged with the simulator's ground truth:
+//! the reference image is taken at a pick bottleneck of stack_blocks (seed 1); in 12 other
+//! scenes (seeds 30000–30011) the hand starts within ±12 mm / ±6° of that scene's true
+//! bottleneck and `align_to_reference` runs; printed: the horizontal error before and after,
+//! per scene and as median / worst, and the wall time per alignment.
+//!
+//! `cargo run --release -p miles-robot-sim --example servo_precision -- [block] [distractors]`
+//! (block: 1 green = stage 0, 2 red = stage 2's block without the stack; default 1, 0).
+//! Environment: `SIGMA`, `CALIB`, `GAIN` override the servo's centre weighting, calibration
+//! step and gain; `SERVO_DUMP=dir` writes the reference, true-bottleneck and final images.
 use miles::interfaces::{InterfaceError, MotionOutcome, MoveResult, Robot};
 use miles::robot::{Gripper, ImageEncoding, Observation};
 use miles::se3::Pose;
@@ -73,7 +81,7 @@ async fn main() {
         cfg.gain = v;
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-    let (mut before, mut after) = (vec![], vec![]);
+    let (mut before, mut after, mut secs) = (vec![], vec![], vec![]);
     for seed in 30000..30012u64 {
         let var = Variation {
             distractors,
@@ -105,7 +113,7 @@ async fn main() {
             .await
             .unwrap();
         let e1 = err(&arm.0.world.tcp_pose());
-        if std::env::var("DUMP").is_ok() {
+        if let Ok(dir) = std::env::var("SERVO_DUMP") {
             let bn_img = {
                 let mut e2 = Episode::reset(task, seed, var, RobotConfig::default());
                 motion::move_to(&mut e2.world, bn, 0.1);
@@ -113,17 +121,17 @@ async fn main() {
             };
             let fin = arm.0.capture(128, ImageEncoding::Rgb8).wrist_rgb;
             std::fs::write(
-                format!("/tmp/probe/{seed}_truebn.png"),
+                format!("{dir}/{seed}_truebn.png"),
                 miles_robot_sim::camera::encode_png(128, 128, &bn_img.data),
             )
             .unwrap();
             std::fs::write(
-                format!("/tmp/probe/{seed}_final.png"),
+                format!("{dir}/{seed}_final.png"),
                 miles_robot_sim::camera::encode_png(128, 128, &fin.data),
             )
             .unwrap();
             std::fs::write(
-                "/tmp/probe/ref.png",
+                format!("{dir}/ref.png"),
                 miles_robot_sim::camera::encode_png(
                     128,
                     128,
@@ -143,6 +151,7 @@ async fn main() {
             out.stopped,
             t.elapsed().as_secs_f64()
         );
+        secs.push(t.elapsed().as_secs_f64());
         before.push(e0.0);
         after.push(e1.0);
     }
