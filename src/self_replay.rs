@@ -1351,6 +1351,7 @@ pub struct SolveOutcome {
     pub retries: usize,
     /// The fine alignment before each replayed interaction (`fine_align`), in order.
     pub alignments: Vec<ServoOutcome>,
+    /// Reaching steps per second of the time spent in them (inference + motion).
     pub loop_hz: f64,
 }
 
@@ -1368,7 +1369,9 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
     cfg: &SelfReplayConfig,
     rng: &mut G,
 ) -> Result<SolveOutcome, SelfReplayError> {
-    let started = std::time::Instant::now();
+    // Time spent in reaching steps (inference + one control period), for the loop's rate:
+    // interactions and alignments are not control steps.
+    let mut in_loop = std::time::Duration::ZERO;
     let mut out = SolveOutcome::default();
     let mut o = robot.observe().await?;
     let mut in_a_row = 0;
@@ -1377,6 +1380,7 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
     // The stage whose interaction was replayed last, until the next stage is recognised.
     let mut just_replayed: Option<usize> = None;
     while out.steps < cfg.max_steps {
+        let step_started = std::time::Instant::now();
         let inf = networks.infer(&o).await?;
         out.steps += 1;
         let furthest = if cfg.stages_in_order {
@@ -1480,8 +1484,9 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
         }
         o = next;
         out.final_pose = Some(o.state.ee_pose);
+        in_loop += step_started.elapsed();
     }
-    out.loop_hz = policy_steps as f64 / started.elapsed().as_secs_f64().max(1e-9);
+    out.loop_hz = policy_steps as f64 / in_loop.as_secs_f64().max(1e-9);
     Ok(out)
 }
 

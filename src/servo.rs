@@ -20,7 +20,7 @@ use nalgebra::{Matrix3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::interfaces::{InterfaceError, Robot};
+use crate::interfaces::{InterfaceError, MotionOutcome, Robot};
 use crate::robot::{Gripper, Image, ImageEncoding};
 use crate::se3::Pose;
 
@@ -546,8 +546,8 @@ impl Default for ServoConfig {
 }
 
 /// Where the image servo starts: the hand's position and its turn about the tool axis, with
-/// the height and tilt of the pose the reference image was taken at (a bottleneck). The image can only be matched to the
-/// demonstration's from the demonstration's viewpoint: the reach can leave the hand tilted a
+/// the height and tilt of the pose the reference image was taken at (a bottleneck). The image
+/// can only be matched to the demonstration's from the demonstration's viewpoint: the reach can leave the hand tilted a
 /// few degrees (its states were sampled tilted up to 15°), and from a camera 11 cm above the
 /// fingers 3° of tilt moves the view by about as much as a centimetre of offset, which the
 /// servo would then cancel with a real centimetre. Objects rest on a table, so the
@@ -580,6 +580,15 @@ pub struct ServoOutcome {
     pub stopped: Option<String>,
 }
 
+/// A servo move that ended on a safety limit: the hand touched something (the servo works in
+/// free space above the interaction) or left the workspace.
+fn hit_something(outcome: MotionOutcome) -> bool {
+    matches!(
+        outcome,
+        MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
+    )
+}
+
 async fn look<R: Robot>(robot: &mut R) -> Result<(Pose, ServoImage), ServoError> {
     let o = robot.observe().await?;
     Ok((o.state.ee_pose, ServoImage::from_image(&o.wrist_rgb)?))
@@ -607,8 +616,8 @@ pub async fn calibrate_image_jacobian<R: Robot>(
     let mut images = Vec::new();
     for m in moves {
         match robot.move_to(here * m, gripper, cfg.speed).await {
-            Ok(_) => {}
-            Err(InterfaceError::Rejected(_)) => {
+            Ok(r) if !hit_something(r.outcome) => {}
+            Ok(_) | Err(InterfaceError::Rejected(_)) => {
                 let _ = robot.move_to(here, gripper, cfg.speed).await;
                 return Ok(None);
             }
@@ -694,6 +703,10 @@ pub async fn align_to_reference<R: Robot>(
             break;
         }
         match robot.move_to(target, gripper, cfg.speed).await {
+            Ok(r) if hit_something(r.outcome) => {
+                out.stopped = Some(format!("{:?}", r.outcome));
+                break;
+            }
             Ok(_) => out.corrections += 1,
             Err(InterfaceError::Rejected(m)) => {
                 out.stopped = Some(format!("move refused: {m}"));
@@ -708,13 +721,13 @@ pub async fn align_to_reference<R: Robot>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::interfaces::{MotionOutcome, MoveResult};
+    use crate::interfaces::MoveResult;
     use crate::robot::{Observation, RobotState, Wrench};
     use crate::testing::{block_on, pose};
 
     const SIZE: usize = 64;
     /// Ground metres per pixel of the synthetic top-down camera.
-    const MM_PER_PX: f64 = 0.001;
+    const M_PER_PX: f64 = 0.001;
 
     /// A table seen from straight above: a smooth background, three coloured squares, and
     /// (optionally) a dark "finger" fixed in the image.
@@ -741,10 +754,7 @@ mod tests {
                 let c = if finger && (4..14).contains(&px) && py > 40 {
                     [0.15, 0.15, 0.15]
                 } else {
-                    let (cx, cy) = (
-                        (px as f64 - 31.5) * MM_PER_PX,
-                        (py as f64 - 31.5) * MM_PER_PX,
-                    );
+                    let (cx, cy) = ((px as f64 - 31.5) * M_PER_PX, (py as f64 - 31.5) * M_PER_PX);
                     let (wx, wy) = (
                         p.translation.x + cos * cx - sin * cy,
                         p.translation.y + sin * cx + cos * cy,
