@@ -27,7 +27,9 @@ pub struct DeployConfig {
     /// Beyond the paper: before the replay from w_R, level the hand to w_R's height and tilt
     /// and servo its wrist image onto the demonstration's image at w_R
     /// ([`crate::servo::align_to_reference`]). Insertions need sub-millimetre precision at
-    /// w_R, and the policy comes to rest millimetres away. Off by default: not yet measured.
+    /// w_R, and the policy comes to rest millimetres away. Off by default: on usb_insertion
+    /// (`miles run`, 10 seeds) it took the stop from ~4 mm to 0.3–1.7 mm of w_R (0.5–1.5 mm
+    /// and under 1.2° with `servo.turn`), still short of the port's 0.4 mm: 1/10 against 0/10.
     pub fine_align: bool,
     pub servo: ServoConfig,
 }

@@ -99,9 +99,7 @@ impl ServoImage {
                     self.px(2 * x, 2 * y + 1),
                     self.px(2 * x + 1, 2 * y + 1),
                 ];
-                for k in 0..3 {
-                    rgb.push((p[0][k] + p[1][k] + p[2][k] + p[3][k]) / 4.0);
-                }
+                rgb.extend((0..3).map(|k| (p[0][k] + p[1][k] + p[2][k] + p[3][k]) / 4.0));
             }
         }
         Self {
