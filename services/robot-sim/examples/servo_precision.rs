@@ -157,8 +157,9 @@ async fn main() {
     }
     before.sort_by(f64::total_cmp);
     after.sort_by(f64::total_cmp);
+    let mean_s = secs.iter().sum::<f64>() / secs.len() as f64;
     println!(
-        "median before {:.1} mm, after {:.1} mm; max after {:.1}",
+        "median before {:.1} mm, after {:.1} mm; worst after {:.1} mm; {mean_s:.2} s per alignment",
         before[6], after[6], after[11]
     );
 }
