@@ -6,9 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::collection::{CollectError, Demonstration};
 use crate::interfaces::{InterfaceError, MotionOutcome, Policy, Robot};
 use crate::se3::is_identity;
-use crate::servo::{
-    ServoConfig, ServoError, ServoImage, ServoOutcome, align_to_reference, level_to,
-};
+use crate::servo::{ServoConfig, ServoError, ServoImage, ServoOutcome, level_and_align};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
@@ -181,26 +179,18 @@ pub async fn align_at_waypoint<R: Robot>(
 ) -> Result<ServoOutcome, CollectError> {
     let reference = ServoImage::from_image(&demo.observations[r].wrist_rgb)
         .map_err(|e| CollectError::Invalid(format!("w_R's image: {e}")))?;
-    let g = demo.grippers[r];
-    let here = robot
-        .observe()
-        .await
-        .map_err(CollectError::Robot)?
-        .state
-        .ee_pose;
-    match robot
-        .move_to(level_to(&here, &demo.waypoints[r]), g, cfg.servo.speed)
-        .await
-    {
-        Ok(_) | Err(InterfaceError::Rejected(_)) => {}
-        Err(e) => return Err(CollectError::Robot(e)),
-    }
-    align_to_reference(robot, &reference, g, &cfg.servo)
-        .await
-        .map_err(|e| match e {
-            ServoError::Robot(e) => CollectError::Robot(e),
-            other => CollectError::Invalid(other.to_string()),
-        })
+    level_and_align(
+        robot,
+        &reference,
+        &demo.waypoints[r],
+        demo.grippers[r],
+        &cfg.servo,
+    )
+    .await
+    .map_err(|e| match e {
+        ServoError::Robot(e) => CollectError::Robot(e),
+        other => CollectError::Invalid(other.to_string()),
+    })
 }
 
 /// Replays the demonstration's relative actions a_from .. a_{N-2} starting at `start` (open

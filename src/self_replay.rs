@@ -34,9 +34,7 @@ use crate::se3::{
     Pose, SamplingRange, apply_relative, interpolate, is_identity, pose_error, relative_pose,
     sample_pose_within,
 };
-use crate::servo::{
-    ServoConfig, ServoError, ServoImage, ServoOutcome, align_to_reference, level_to,
-};
+use crate::servo::{ServoConfig, ServoError, ServoImage, ServoOutcome, level_and_align};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
@@ -1438,12 +1436,14 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
             if cfg.fine_align
                 && let Some(reference) = references.get(n)
             {
-                let level = level_to(&here, &stage.bottleneck);
-                match robot.move_to(level, stage.gripper, cfg.servo.speed).await {
-                    Ok(_) | Err(InterfaceError::Rejected(_)) => {}
-                    Err(e) => return Err(e.into()),
-                }
-                let a = align_to_reference(robot, reference, stage.gripper, &cfg.servo).await?;
+                let a = level_and_align(
+                    robot,
+                    reference,
+                    &stage.bottleneck,
+                    stage.gripper,
+                    &cfg.servo,
+                )
+                .await?;
                 tracing::debug!(stage = n, ?a, "fine alignment");
                 out.alignments.push(a);
                 here = robot.observe().await?.state.ee_pose;

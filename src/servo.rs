@@ -644,6 +644,23 @@ pub async fn calibrate_image_jacobian<R: Robot>(
     Ok(ImageJacobian::from_moves(shifts, s, r).map(|j| (j, mask)))
 }
 
+/// [`level_to`] the pose `at` where `reference` was taken, then [`align_to_reference`]: the
+/// fine alignment as Self-Replay and MILES run it before a replay.
+pub async fn level_and_align<R: Robot>(
+    robot: &mut R,
+    reference: &ServoImage,
+    at: &Pose,
+    gripper: Gripper,
+    cfg: &ServoConfig,
+) -> Result<ServoOutcome, ServoError> {
+    let (here, _) = look(robot).await?;
+    match robot.move_to(level_to(&here, at), gripper, cfg.speed).await {
+        Ok(_) | Err(InterfaceError::Rejected(_)) => {}
+        Err(e) => return Err(e.into()),
+    }
+    align_to_reference(robot, reference, gripper, cfg).await
+}
+
 /// Servoes the hand until its wrist image matches `reference` (the demonstration's image at
 /// the bottleneck): calibrate the image Jacobian here, then register, correct, repeat, within
 /// `max_correction_m` of the start. Height and tilt are left as they are.
