@@ -4,8 +4,10 @@
 use serde::{Deserialize, Serialize};
 
 use crate::collection::{CollectError, Demonstration};
+use crate::contact::{ContactSearchConfig, SearchOutcome, check_blocked, search_for_opening};
 use crate::interfaces::{InterfaceError, MotionOutcome, Policy, Robot};
-use crate::se3::is_identity;
+use crate::robot::Gripper;
+use crate::se3::{Pose, is_identity};
 use crate::servo::{ServoConfig, ServoError, ServoImage, ServoOutcome, level_and_align};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -24,12 +26,15 @@ pub struct DeployConfig {
     pub replay_speed: f64,
     /// Beyond the paper: before the replay from w_R, level the hand to w_R's height and tilt
     /// and servo its wrist image onto the demonstration's image at w_R
-    /// ([`crate::servo::align_to_reference`]). Insertions need sub-millimetre precision at
-    /// w_R, and the policy comes to rest millimetres away. Off by default: on usb_insertion
-    /// (`miles run`, 10 seeds) it took the stop from ~4 mm to 0.3–1.7 mm of w_R (0.5–1.5 mm
-    /// and under 1.2° with `servo.turn`), still short of the port's 0.4 mm: 1/10 against 0/10.
+    /// ([`crate::servo::align_to_reference`]), unless the hand grasped something on the way
+    /// ([`may_align_at`]). Insertions need sub-millimetre precision at w_R, and the policy
+    /// comes to rest millimetres away: on usb_insertion the alignment takes the stop from
+    /// ~4 mm to under a millimetre of w_R, and the contact search finds the rest.
     pub fine_align: bool,
     pub servo: ServoConfig,
+    /// Beyond the paper: when a replayed step is blocked where the demonstration moved
+    /// freely, feel for the opening across the motion ([`crate::contact`]).
+    pub contact_search: ContactSearchConfig,
 }
 
 impl Default for DeployConfig {
@@ -41,8 +46,13 @@ impl Default for DeployConfig {
             identity_rotation_rad: 0.5f64.to_radians(),
             max_steps: 400,
             replay_speed: 0.05,
-            fine_align: false,
-            servo: ServoConfig::default(),
+            fine_align: true,
+            // An insertion needs the turn too (usb_insertion: 12 mm wide, 0.4 mm clearance).
+            servo: ServoConfig {
+                turn: true,
+                ..ServoConfig::default()
+            },
+            contact_search: ContactSearchConfig::default(),
         }
     }
 }
@@ -60,6 +70,9 @@ pub struct DeployOutcome {
     /// The fine alignment at w_R (`fine_align`), if it ran.
     #[serde(default)]
     pub alignment: Option<ServoOutcome>,
+    /// Contact searches during the replay.
+    #[serde(default)]
+    pub searches: Vec<SearchOutcome>,
 }
 
 /// The closed-loop phase of Algorithm 8.
@@ -127,7 +140,8 @@ pub async fn run_policy_until_identity<R: Robot, P: Policy>(
 }
 
 /// Algorithm 8: the policy until it predicts the identity, then — when collection stopped
-/// at R < N − 1 — the demonstration's remaining actions replayed from where the policy stopped.
+/// at R < N − 1 — the demonstration's remaining actions replayed from where the policy stopped
+/// ([`complete_from_waypoint`]).
 pub async fn deploy<R: Robot, P: Policy>(
     robot: &mut R,
     policy: &mut P,
@@ -136,36 +150,71 @@ pub async fn deploy<R: Robot, P: Policy>(
     cfg: &DeployConfig,
 ) -> Result<DeployOutcome, CollectError> {
     let phase = run_policy_until_identity(robot, policy, cfg).await?;
-    let mut aborted = phase.aborted;
-    let mut replayed = 0;
-    let mut alignment = None;
-    if aborted.is_none() && r + 1 < demo.len() {
-        let mut here = robot
-            .observe()
-            .await
-            .map_err(CollectError::Robot)?
-            .state
-            .ee_pose;
-        if cfg.fine_align {
-            alignment = Some(align_at_waypoint(robot, demo, r, cfg).await?);
-            here = robot
-                .observe()
-                .await
-                .map_err(CollectError::Robot)?
-                .state
-                .ee_pose;
-        }
-        let outcome = replay_demo_actions(robot, demo, r, here, cfg.replay_speed).await?;
-        replayed = outcome.0;
-        aborted = outcome.1;
-    }
-    Ok(DeployOutcome {
+    let mut out = DeployOutcome {
         policy_steps: phase.steps,
         converged: phase.converged,
-        replayed,
-        aborted,
+        replayed: 0,
+        aborted: phase.aborted,
         loop_hz: phase.loop_hz,
+        alignment: None,
+        searches: vec![],
+    };
+    if out.aborted.is_none() && r + 1 < demo.len() {
+        let done = complete_from_waypoint(robot, demo, r, cfg).await?;
+        out.alignment = done.alignment;
+        out.replayed = done.replay.replayed;
+        out.aborted = done.replay.aborted;
+        out.searches = done.replay.searches;
+    }
+    Ok(out)
+}
+
+/// What Algorithm 8 did after the policy stopped.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Completion {
+    /// The fine alignment at w_R, if it ran.
+    pub alignment: Option<ServoOutcome>,
+    /// Where the replay started (the policy's stop, or where the alignment left the hand).
+    pub start: Pose,
+    pub replay: ReplayOutcome,
+}
+
+/// Whether the fine alignment may move the hand at w_r: only if it holds nothing it picked
+/// up from the scene on the way (no gripper change before w_r). Its calibration moves the
+/// hand a centimetre and turns it 4°, which would drag a grasped lid on its hinge; a tool
+/// held from the start (the USB stick) moves with the hand and is fine.
+pub fn may_align_at(demo: &Demonstration, r: usize) -> bool {
+    demo.grippers
+        .get(..=r)
+        .is_some_and(|g| g.iter().all(|&x| x == g[0]))
+}
+
+/// Algorithm 8, second half: from where the policy stopped, optionally the fine alignment at
+/// w_R ([`align_at_waypoint`], when `fine_align` and [`may_align_at`]), then a_R .. a_{N−2}
+/// replayed ([`replay_demo_actions`], with the contact search).
+pub async fn complete_from_waypoint<R: Robot>(
+    robot: &mut R,
+    demo: &Demonstration,
+    r: usize,
+    cfg: &DeployConfig,
+) -> Result<Completion, CollectError> {
+    let alignment = if cfg.fine_align && may_align_at(demo, r) {
+        Some(align_at_waypoint(robot, demo, r, cfg).await?)
+    } else {
+        None
+    };
+    let start = robot
+        .observe()
+        .await
+        .map_err(CollectError::Robot)?
+        .state
+        .ee_pose;
+    let replay =
+        replay_demo_actions(robot, demo, r, start, cfg.replay_speed, &cfg.contact_search).await?;
+    Ok(Completion {
         alignment,
+        start,
+        replay,
     })
 }
 
@@ -193,39 +242,84 @@ pub async fn align_at_waypoint<R: Robot>(
     })
 }
 
+/// How a replay went.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ReplayOutcome {
+    /// Waypoints replayed.
+    pub replayed: usize,
+    /// Why it stopped early, if it did.
+    pub aborted: Option<String>,
+    /// The contact searches on the way, in order.
+    pub searches: Vec<SearchOutcome>,
+}
+
+fn shifted(p: &Pose, by: &nalgebra::Vector3<f64>) -> Pose {
+    let mut q = *p;
+    q.translation.vector += by;
+    q
+}
+
 /// Replays the demonstration's relative actions a_from .. a_{N-2} starting at `start` (open
-/// loop): where the demo went relative to w_from, the arm goes relative to `start`. Returns the
-/// number of waypoints replayed and why it stopped early, if it did.
+/// loop): where the demo went relative to w_from, the arm goes relative to `start`. A step
+/// blocked where the demonstration moved freely starts a contact search (`search`); the
+/// offset it finds carries over to the rest of the replay.
 pub async fn replay_demo_actions<R: Robot>(
     robot: &mut R,
     demo: &Demonstration,
     from: usize,
-    start: crate::se3::Pose,
+    start: Pose,
     speed: f64,
-) -> Result<(usize, Option<String>), CollectError> {
+    search: &ContactSearchConfig,
+) -> Result<ReplayOutcome, CollectError> {
     let mut target = start;
-    let mut replayed = 0;
+    let mut offset = nalgebra::Vector3::zeros();
+    let mut out = ReplayOutcome::default();
     for t in from..demo.len().saturating_sub(1) {
+        let previous = shifted(&target, &offset);
         target *= demo.action(t);
-        let out = match robot.move_to(target, demo.grippers[t + 1], speed).await {
-            Ok(out) => out,
-            Err(InterfaceError::Rejected(m)) => {
-                return Ok((
-                    replayed,
-                    Some(format!("replay refused at waypoint {}: {m}", t + 1)),
-                ));
+        let gripper: Gripper = demo.grippers[t + 1];
+        loop {
+            let goal = shifted(&target, &offset);
+            let res = match robot.move_to(goal, gripper, speed).await {
+                Ok(res) => res,
+                Err(InterfaceError::Rejected(m)) => {
+                    out.aborted = Some(format!("replay refused at waypoint {}: {m}", t + 1));
+                    return Ok(out);
+                }
+                Err(e) => return Err(CollectError::Robot(e)),
+            };
+            if res.outcome == MotionOutcome::ForceLimit {
+                out.replayed += 1;
+                out.aborted = Some(format!("force limit during replay at waypoint {}", t + 1));
+                return Ok(out);
             }
-            Err(e) => return Err(CollectError::Robot(e)),
-        };
-        replayed += 1;
-        if out.outcome == MotionOutcome::ForceLimit {
-            return Ok((
-                replayed,
-                Some(format!("force limit during replay at waypoint {}", t + 1)),
-            ));
+            let demo_force = demo.observations[t + 1].state.wrench.force_norm();
+            if out.searches.len() < search.max_searches
+                && check_blocked(&previous, &goal, &res.pose, demo_force, search)
+            {
+                let direction = goal.translation.vector - previous.translation.vector;
+                let s = search_for_opening(robot, &res.pose, &direction, gripper, t + 1, search)
+                    .await
+                    .map_err(CollectError::Robot)?;
+                let found = s.found;
+                out.searches.push(s);
+                if let Some(o) = found {
+                    // In the opening: the same step again, from there.
+                    offset += o;
+                    continue;
+                }
+                out.aborted = Some(format!(
+                    "blocked at waypoint {}: no opening within {:.1} mm",
+                    t + 1,
+                    search.radius_m * 1e3
+                ));
+                return Ok(out);
+            }
+            break;
         }
+        out.replayed += 1;
     }
-    Ok((replayed, None))
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -362,7 +456,11 @@ mod tests {
             drift: false,
             resets: 0,
         };
-        let cfg = DeployConfig::default();
+        // The paper's algorithm: no fine alignment.
+        let cfg = DeployConfig {
+            fine_align: false,
+            ..Default::default()
+        };
         let out = block_on(deploy(&mut arm, &mut policy, &d, 2, &cfg)).unwrap();
         assert!(out.converged);
         assert_eq!(policy.resets, 1);
@@ -401,5 +499,77 @@ mod tests {
         assert_eq!(phase.steps, 30);
         assert!(!phase.converged);
         assert!((arm.pose.translation.x - 0.06).abs() < 1e-9);
+    }
+
+    /// A demonstration that goes straight down 10 mm into a hole in a plate at z = 0.
+    fn insertion_demo() -> Demonstration {
+        let poses: Vec<Pose> = (0..6)
+            .map(|k| pose(0.0, 0.0, 0.004 - 0.002 * k as f64))
+            .collect();
+        let mut d = demo();
+        d.grippers = vec![Gripper::Close; poses.len()];
+        d.observations.truncate(1);
+        d.observations
+            .resize(poses.len(), d.observations[0].clone());
+        d.waypoints = poses;
+        d
+    }
+
+    #[test]
+    fn a_blocked_replay_feels_for_the_opening_and_carries_the_offset_on() {
+        let d = insertion_demo();
+        let mut arm = crate::testing::Plate {
+            pose: d.waypoints[0],
+            hole: (0.0009, 0.0004),
+            moves: 0,
+        };
+        let search = ContactSearchConfig::default();
+        let out = block_on(replay_demo_actions(
+            &mut arm,
+            &d,
+            0,
+            d.waypoints[0],
+            0.05,
+            &search,
+        ))
+        .unwrap();
+        assert_eq!(out.replayed, 5, "{out:?}");
+        assert!(out.aborted.is_none());
+        assert_eq!(out.searches.len(), 1);
+        assert_eq!(out.searches[0].waypoint, 3);
+        let t = arm.pose.translation.vector;
+        assert!(
+            (t.x - 0.0009).abs() < 4e-4 && (t.y - 0.0004).abs() < 4e-4,
+            "{t:?}"
+        );
+        assert!((t.z + 0.006).abs() < 1e-9);
+
+        // Open loop, the same replay ends on the plate.
+        let mut arm = crate::testing::Plate {
+            pose: d.waypoints[0],
+            hole: (0.0009, 0.0004),
+            moves: 0,
+        };
+        let off = ContactSearchConfig::off();
+        let out = block_on(replay_demo_actions(
+            &mut arm,
+            &d,
+            0,
+            d.waypoints[0],
+            0.05,
+            &off,
+        ))
+        .unwrap();
+        assert!(out.searches.is_empty());
+        assert_eq!(arm.pose.translation.z, 0.0);
+    }
+
+    #[test]
+    fn the_fine_alignment_never_drags_what_the_hand_grasped_on_the_way() {
+        let mut d = demo();
+        assert!(may_align_at(&d, 3));
+        d.grippers[2] = Gripper::Close;
+        assert!(may_align_at(&d, 1));
+        assert!(!may_align_at(&d, 3));
     }
 }

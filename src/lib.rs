@@ -17,6 +17,7 @@
 
 pub mod action;
 pub mod collection;
+pub mod contact;
 pub mod dataset;
 pub mod deployment;
 pub mod interfaces;

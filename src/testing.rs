@@ -6,6 +6,10 @@ use std::task::{Context, Poll, Waker};
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
+use nalgebra::Vector3;
+
+use crate::interfaces::{InterfaceError, MotionOutcome, MoveResult, Robot};
+use crate::robot::{Gripper, Observation, RobotState, Wrench};
 use crate::se3::Pose;
 
 /// The in-memory robots and perception of the tests are always ready, so polling completes them.
@@ -33,5 +37,65 @@ pub fn one_patch_similarity(mean: f64) -> crate::vision::PatchSimilarity {
         fraction_below: 0.0,
         threshold: 0.94,
         patches: 1,
+    }
+}
+
+/// A plate at z = 0 with a hole at (hx, hy), 0.4 mm of clearance each way, for a tool moving
+/// down: the arm stops on the plate unless it is within the clearance.
+pub struct Plate {
+    pub pose: Pose,
+    pub hole: (f64, f64),
+    pub moves: usize,
+}
+
+impl Robot for Plate {
+    async fn observe(&mut self) -> Result<Observation, InterfaceError> {
+        Ok(Observation {
+            state: RobotState {
+                ee_pose: self.pose,
+                linear_velocity: Vector3::zeros(),
+                angular_velocity: Vector3::zeros(),
+                gripper_width: 0.0,
+                gripper: Gripper::Close,
+                wrench: Wrench::default(),
+                time_s: 0.0,
+                safety_stop: false,
+            },
+            wrist_rgb: crate::robot::Image {
+                width: 1,
+                height: 1,
+                encoding: crate::robot::ImageEncoding::Rgb8,
+                data: vec![0; 3],
+            },
+        })
+    }
+    async fn move_to(
+        &mut self,
+        target: Pose,
+        _g: Gripper,
+        _s: f64,
+    ) -> Result<MoveResult, InterfaceError> {
+        self.moves += 1;
+        let t = target.translation.vector;
+        let inside = (t.x - self.hole.0).abs() < 0.0004 && (t.y - self.hole.1).abs() < 0.0004;
+        let z = if inside { t.z } else { t.z.max(0.0) };
+        self.pose = pose(t.x, t.y, z);
+        Ok(MoveResult {
+            outcome: if z == t.z {
+                MotionOutcome::Settled
+            } else {
+                MotionOutcome::Stalled
+            },
+            pose: self.pose,
+            peak_force_n: 0.0,
+        })
+    }
+    async fn apply_action(
+        &mut self,
+        _: Pose,
+        _: Gripper,
+        _: f64,
+    ) -> Result<(MoveResult, Observation), InterfaceError> {
+        Err(InterfaceError::Rejected("not used".into()))
     }
 }

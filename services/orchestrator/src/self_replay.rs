@@ -710,9 +710,17 @@ pub async fn evaluate(
                     r.mean_loop_hz += out.loop_hz;
                 } else {
                     let here = svc.robot.observe().await?.state.ee_pose;
-                    replay_demo_actions(&mut svc.robot, &demo, 0, here, cfg.deploy.replay_speed)
-                        .await
-                        .map_err(JobError::from)?;
+                    let off = miles::contact::ContactSearchConfig::off();
+                    replay_demo_actions(
+                        &mut svc.robot,
+                        &demo,
+                        0,
+                        here,
+                        cfg.deploy.replay_speed,
+                        &off,
+                    )
+                    .await
+                    .map_err(JobError::from)?;
                 }
                 let gt = svc.sim.ground_truth().await?;
                 r.episodes += 1;

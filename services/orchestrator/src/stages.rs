@@ -11,9 +11,10 @@ use miles::collection::{
     AugmentationTrajectory, CollectError, CollectionConfig, CollectionEvent, CollectionOutcome,
     CollectionSink, Demonstration, collect_augmentations, fuse_augmentations_with_demo,
 };
+use miles::contact::ContactSearchConfig;
 use miles::dataset::{EpisodeKind, episode_from_observations, observations_from_episode};
 use miles::deployment::{
-    DeployConfig, align_at_waypoint, replay_demo_actions, run_policy_until_identity,
+    DeployConfig, complete_from_waypoint, replay_demo_actions, run_policy_until_identity,
 };
 use miles::interfaces::{InterfaceError, Robot};
 use miles::se3::sample_pose_within;
@@ -819,6 +820,17 @@ pub struct MethodResult {
     /// (medians; NaN for replay).
     pub median_stop_error_mm: f64,
     pub median_stop_error_deg: f64,
+    /// Evaluation only: where the fine alignment left the hand against w_R (median, mm; NaN
+    /// when it did not run).
+    #[serde(default = "nan")]
+    pub median_aligned_error_mm: f64,
+    /// Contact-search probes per episode (mean).
+    #[serde(default)]
+    pub mean_probes: f64,
+}
+
+fn nan() -> f64 {
+    f64::NAN
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -879,6 +891,10 @@ struct EpisodeResult {
     progress: f64,
     object_error: Option<(f64, f64)>,
     stop_error: Option<(f64, f64)>,
+    /// Where the fine alignment left the hand against w_R (mm, degrees), if it ran.
+    aligned_error: Option<(f64, f64)>,
+    /// Contact-search probes during the replay (0: the replay was never blocked).
+    probes: usize,
 }
 
 /// Where the policy stopped relative to objects[0] as the episode's reset placed it, against
@@ -935,6 +951,7 @@ async fn episode(
         Method::Replay => None,
     };
     let (mut steps, mut loop_hz, mut stop_error) = (0, 0.0, None);
+    let (mut aligned_error, mut probes) = (None, 0);
     match policy_run {
         // Algorithm 8 in its two phases, so that the judge can look in between.
         Some((model, r)) => {
@@ -943,28 +960,32 @@ async fn episode(
                 .await
                 .map_err(JobError::from)?;
             (steps, loop_hz) = (phase.steps, phase.loop_hz);
-            if cfg.deploy.fine_align && phase.aborted.is_none() && r + 1 < demo.len() {
-                let a = align_at_waypoint(robot, demo, r, &cfg.deploy)
-                    .await
-                    .map_err(JobError::from)?;
-                tracing::debug!(?a, "fine alignment at w_R");
-            }
             let here = robot.observe().await?.state.ee_pose;
-            stop_error = stop_error_vs_demo(
-                &demo_objects.start,
-                &start_objects,
-                &demo.waypoints[r],
-                &here,
-            );
+            let against_w_r = |p: &miles::se3::Pose| {
+                stop_error_vs_demo(&demo_objects.start, &start_objects, &demo.waypoints[r], p)
+            };
+            stop_error = against_w_r(&here);
             if phase.aborted.is_none() && r + 1 < demo.len() {
-                replay_demo_actions(&mut svc.robot, demo, r, here, cfg.deploy.replay_speed)
+                let done = complete_from_waypoint(robot, demo, r, &cfg.deploy)
                     .await
                     .map_err(JobError::from)?;
+                tracing::debug!(
+                    alignment = ?done.alignment,
+                    searches = ?done.replay.searches,
+                    aborted = ?done.replay.aborted,
+                    "after the policy"
+                );
+                if done.alignment.is_some() {
+                    aligned_error = against_w_r(&done.start);
+                }
+                probes = done.replay.searches.iter().map(|s| s.probes).sum();
             }
         }
         None => {
             let here = robot.observe().await?.state.ee_pose;
-            replay_demo_actions(robot, demo, 0, here, cfg.deploy.replay_speed)
+            // The baseline stays open loop: no contact search.
+            let off = ContactSearchConfig::off();
+            replay_demo_actions(robot, demo, 0, here, cfg.deploy.replay_speed, &off)
                 .await
                 .map_err(JobError::from)?;
         }
@@ -979,6 +1000,8 @@ async fn episode(
         progress: gt.progress,
         object_error: object_error(&demo_objects.end, &gt.objects),
         stop_error,
+        aligned_error,
+        probes,
     })
 }
 
@@ -1028,7 +1051,8 @@ pub async fn evaluate(
     let mut results = Vec::new();
     for (mi, (label, m)) in methods.into_iter().enumerate() {
         let (mut ok, mut steps, mut wall, mut hz, mut progress) = (0, 0, 0.0, 0.0, 0.0);
-        let (mut errors, mut stops) = (vec![], vec![]);
+        let (mut errors, mut stops, mut aligned) = (vec![], vec![], vec![]);
+        let mut probes = 0;
         for (si, &seed) in seeds.iter().enumerate() {
             let e = match episode(cfg, svc, &demo, &demo_objects, m, seed).await {
                 Ok(e) => e,
@@ -1044,11 +1068,15 @@ pub async fn evaluate(
                         progress: 0.0,
                         object_error: None,
                         stop_error: None,
+                        aligned_error: None,
+                        probes: 0,
                     }
                 }
             };
             errors.extend(e.object_error);
             stops.extend(e.stop_error);
+            aligned.extend(e.aligned_error);
+            probes += e.probes;
             ok += e.success as usize;
             steps += e.steps;
             wall += e.wall_s;
@@ -1063,14 +1091,21 @@ pub async fn evaluate(
                     e.steps,
                     e.stop_error.map_or(String::new(), |(mm, deg)| format!(
                         ", policy stopped {mm:.1} mm / {deg:.1}° from w_R"
-                    )) + &e.object_error.map_or(String::new(), |(mm, deg)| format!(
+                    )) + &e.aligned_error.map_or(String::new(), |(mm, deg)| format!(
+                        ", aligned to {mm:.1} mm / {deg:.1}°"
+                    )) + &(if e.probes > 0 {
+                        format!(", {} contact probes", e.probes)
+                    } else {
+                        String::new()
+                    }) + &e.object_error.map_or(String::new(), |(mm, deg)| format!(
                         ", object {mm:.1} mm / {deg:.1}° from the demo's"
                     ))
                 ),
                 (mi * seeds.len() + si + 1, total),
                 serde_json::json!({"method": label, "seed": seed, "success": e.success,
                     "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
-                    "object_error": e.object_error, "stop_error": e.stop_error}),
+                    "object_error": e.object_error, "stop_error": e.stop_error,
+                    "aligned_error": e.aligned_error, "probes": e.probes}),
             );
         }
         let n = seeds.len().max(1);
@@ -1089,6 +1124,8 @@ pub async fn evaluate(
             mean_object_error_deg: mean(errors.iter().map(|e| e.1)),
             median_stop_error_mm: median(stops.iter().map(|e| e.0)),
             median_stop_error_deg: median(stops.iter().map(|e| e.1)),
+            median_aligned_error_mm: median(aligned.iter().map(|e| e.0)),
+            mean_probes: probes as f64 / n as f64,
         });
     }
     let report = EvaluationReport {
@@ -1128,7 +1165,7 @@ fn median(v: impl Iterator<Item = f64>) -> f64 {
 /// The evaluation table as markdown.
 pub fn evaluation_markdown(r: &EvaluationReport) -> String {
     let mut s = format!(
-        "task `{}`, {} held-out seeds ({}–{}), R = {} of {} waypoints{}\n\n| method | success | 95% CI | progress | policy stop vs w_R mm (median) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|\n",
+        "task `{}`, {} held-out seeds ({}–{}), R = {} of {} waypoints{}\n\n| method | success | 95% CI | progress | policy stop vs w_R mm (median) | aligned vs w_R mm (median) | contact probes (mean) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         r.task,
         r.seeds.len(),
         r.seeds.first().copied().unwrap_or(0),
@@ -1143,7 +1180,7 @@ pub fn evaluation_markdown(r: &EvaluationReport) -> String {
     );
     for m in &r.methods {
         s.push_str(&format!(
-            "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} |\n",
+            "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} |\n",
             m.method,
             m.successes,
             m.episodes,
@@ -1152,6 +1189,8 @@ pub fn evaluation_markdown(r: &EvaluationReport) -> String {
             m.wilson95.1 * 100.0,
             m.mean_progress,
             m.median_stop_error_mm,
+            m.median_aligned_error_mm,
+            m.mean_probes,
             m.median_object_error_mm,
             m.mean_policy_steps,
             m.mean_wall_s,
