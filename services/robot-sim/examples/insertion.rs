@@ -9,7 +9,7 @@
 //!
 //! `cargo run --release -p miles-robot-sim --example insertion -- [task] [R] [episodes]`
 //! (defaults usb_insertion, 10, 12). Environment: `OFF` (mm, default 5), `TURN` (°, default 3),
-//! `ALIGN=0` (no fine alignment), `SEARCH=0` (no contact search), `SERVO_TURN=1`.
+//! `ALIGN=0` (no fine alignment), `SEARCH=0` (no contact search), `SERVO_TURN=0` (position only).
 use miles::collection::Demonstration;
 use miles::deployment::{DeployConfig, complete_from_waypoint};
 use miles::interfaces::{InterfaceError, MoveResult, Robot};
@@ -84,7 +84,7 @@ async fn main() {
         ..DeployConfig::default()
     };
     cfg.contact_search.enabled = env_f("SEARCH", 1.0) != 0.0;
-    cfg.servo.turn = env_f("SERVO_TURN", 0.0) != 0.0;
+    cfg.servo.turn = env_f("SERVO_TURN", 1.0) != 0.0;
 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let (mut aligned_mm, mut wall, mut sim) = (vec![], vec![], vec![]);
