@@ -262,7 +262,8 @@ fn shifted(p: &Pose, by: &nalgebra::Vector3<f64>) -> Pose {
 /// Replays the demonstration's relative actions a_from .. a_{N-2} starting at `start` (open
 /// loop): where the demo went relative to w_from, the arm goes relative to `start`. A step
 /// blocked where the demonstration moved freely starts a contact search (`search`); the
-/// offset it finds carries over to the rest of the replay.
+/// offset it finds carries over to the rest of the replay. A search that finds nothing ends
+/// the searching, not the replay.
 pub async fn replay_demo_actions<R: Robot>(
     robot: &mut R,
     demo: &Demonstration,
@@ -274,6 +275,7 @@ pub async fn replay_demo_actions<R: Robot>(
     let mut target = start;
     let mut offset = nalgebra::Vector3::zeros();
     let mut out = ReplayOutcome::default();
+    let mut gave_up = false;
     for t in from..demo.len().saturating_sub(1) {
         let previous = shifted(&target, &offset);
         target *= demo.action(t);
@@ -294,7 +296,8 @@ pub async fn replay_demo_actions<R: Robot>(
                 return Ok(out);
             }
             let demo_force = demo.observations[t + 1].state.wrench.force_norm();
-            if out.searches.len() < search.max_searches
+            if !gave_up
+                && out.searches.len() < search.max_searches
                 && check_blocked(&previous, &goal, &res.pose, demo_force, search)
             {
                 let direction = goal.translation.vector - previous.translation.vector;
@@ -306,14 +309,12 @@ pub async fn replay_demo_actions<R: Robot>(
                 if let Some(o) = found {
                     // In the opening: the same step again, from there.
                     offset += o;
-                    continue;
+                } else {
+                    // Nothing nearby: no more searching in this replay, which goes on open
+                    // loop as the paper's does (a placement on a rim may still fall right).
+                    gave_up = true;
                 }
-                out.aborted = Some(format!(
-                    "blocked at waypoint {}: no opening within {:.1} mm",
-                    t + 1,
-                    search.radius_m * 1e3
-                ));
-                return Ok(out);
+                continue;
             }
             break;
         }
@@ -571,5 +572,31 @@ mod tests {
         d.grippers[2] = Gripper::Close;
         assert!(may_align_at(&d, 1));
         assert!(!may_align_at(&d, 3));
+    }
+
+    #[test]
+    fn a_search_that_finds_nothing_lets_the_replay_go_on_open_loop() {
+        let d = insertion_demo();
+        let mut arm = crate::testing::Plate {
+            pose: d.waypoints[0],
+            hole: (0.01, 0.0),
+            moves: 0,
+        };
+        let search = ContactSearchConfig::default();
+        let out = block_on(replay_demo_actions(
+            &mut arm,
+            &d,
+            0,
+            d.waypoints[0],
+            0.05,
+            &search,
+        ))
+        .unwrap();
+        // One search (at the first blocked step), none after it; every step replayed.
+        assert_eq!(out.searches.len(), 1, "{out:?}");
+        assert!(out.searches[0].found.is_none());
+        assert_eq!(out.replayed, 5);
+        assert!(out.aborted.is_none());
+        assert_eq!(arm.pose.translation.vector, nalgebra::Vector3::zeros());
     }
 }
