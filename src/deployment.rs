@@ -516,29 +516,37 @@ mod tests {
         d
     }
 
-    #[test]
-    fn a_blocked_replay_feels_for_the_opening_and_carries_the_offset_on() {
-        let d = insertion_demo();
+    /// The whole insertion demo replayed over a plate with a hole at `hole`; where it ended.
+    fn replay_over_plate(
+        d: &Demonstration,
+        hole: (f64, f64),
+        search: &ContactSearchConfig,
+    ) -> (ReplayOutcome, Pose) {
         let mut arm = crate::testing::Plate {
             pose: d.waypoints[0],
-            hole: (0.0009, 0.0004),
+            hole,
             moves: 0,
         };
-        let search = ContactSearchConfig::default();
         let out = block_on(replay_demo_actions(
             &mut arm,
-            &d,
+            d,
             0,
             d.waypoints[0],
             0.05,
-            &search,
-        ))
-        .unwrap();
+            search,
+        ));
+        (out.unwrap(), arm.pose)
+    }
+
+    #[test]
+    fn a_blocked_replay_feels_for_the_opening_and_carries_the_offset_on() {
+        let d = insertion_demo();
+        let (out, end) = replay_over_plate(&d, (0.0009, 0.0004), &ContactSearchConfig::default());
         assert_eq!(out.replayed, 5, "{out:?}");
         assert!(out.aborted.is_none());
         assert_eq!(out.searches.len(), 1);
         assert_eq!(out.searches[0].waypoint, 3);
-        let t = arm.pose.translation.vector;
+        let t = end.translation.vector;
         assert!(
             (t.x - 0.0009).abs() < 4e-4 && (t.y - 0.0004).abs() < 4e-4,
             "{t:?}"
@@ -546,23 +554,9 @@ mod tests {
         assert!((t.z + 0.006).abs() < 1e-9);
 
         // Open loop, the same replay ends on the plate.
-        let mut arm = crate::testing::Plate {
-            pose: d.waypoints[0],
-            hole: (0.0009, 0.0004),
-            moves: 0,
-        };
-        let off = ContactSearchConfig::off();
-        let out = block_on(replay_demo_actions(
-            &mut arm,
-            &d,
-            0,
-            d.waypoints[0],
-            0.05,
-            &off,
-        ))
-        .unwrap();
+        let (out, end) = replay_over_plate(&d, (0.0009, 0.0004), &ContactSearchConfig::off());
         assert!(out.searches.is_empty());
-        assert_eq!(arm.pose.translation.z, 0.0);
+        assert_eq!(end.translation.z, 0.0);
     }
 
     #[test]
@@ -577,26 +571,12 @@ mod tests {
     #[test]
     fn a_search_that_finds_nothing_lets_the_replay_go_on_open_loop() {
         let d = insertion_demo();
-        let mut arm = crate::testing::Plate {
-            pose: d.waypoints[0],
-            hole: (0.01, 0.0),
-            moves: 0,
-        };
-        let search = ContactSearchConfig::default();
-        let out = block_on(replay_demo_actions(
-            &mut arm,
-            &d,
-            0,
-            d.waypoints[0],
-            0.05,
-            &search,
-        ))
-        .unwrap();
+        let (out, end) = replay_over_plate(&d, (0.01, 0.0), &ContactSearchConfig::default());
         // One search (at the first blocked step), none after it; every step replayed.
         assert_eq!(out.searches.len(), 1, "{out:?}");
         assert!(out.searches[0].found.is_none());
         assert_eq!(out.replayed, 5);
         assert!(out.aborted.is_none());
-        assert_eq!(arm.pose.translation.vector, nalgebra::Vector3::zeros());
+        assert_eq!(end.translation.vector, nalgebra::Vector3::zeros());
     }
 }
