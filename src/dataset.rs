@@ -2,7 +2,7 @@
 //! action) frames, and the checks a trainer runs before it spends minutes on bad input.
 //!
 //! This is the reader interface between collection (the orchestrator writes episodes through
-//! [`crate::store`]) and training (the trainer reads them back). Pure data; no I/O here.
+//! the `miles-store` crate) and training (the trainer reads them back). Pure data; no I/O here.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -278,33 +278,9 @@ pub fn observations_from_episode(e: &Episode) -> Vec<Observation> {
 }
 
 #[cfg(test)]
-pub(crate) fn test_episode(index: u64, frames: usize, size: u32) -> Episode {
-    Episode {
-        index,
-        kind: EpisodeKind::Augmentation,
-        task: "t".into(),
-        waypoint: Some(3),
-        width: size,
-        height: size,
-        fps: 10.0,
-        frames: (0..frames)
-            .map(|i| Frame {
-                rgb: (0..size * size * 3)
-                    .map(|p| (p as usize * 7 + i * 13) as u8)
-                    .collect(),
-                wrench: [i as f32, 1.0, -2.0, 0.1, 0.2, 0.3],
-                ee_pose: [0.4, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
-                action: [0.001 * i as f32, 0.0, -0.002, 0.0, 0.01, 0.0, 1.0],
-                stage: 1,
-                reached: i + 1 == frames,
-            })
-            .collect(),
-    }
-}
-
-#[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::test_episode;
 
     #[test]
     fn validation_names_the_problem() {

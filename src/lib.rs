@@ -1,34 +1,38 @@
 //! # miles
 //!
 //! The library half of miles: domain types of a robot that learns manipulation from one
-//! demonstration, and the algorithms of MILES and Self-Replay written over traits, free of I/O.
+//! demonstration, and the algorithms of MILES and Self-Replay written over traits, free of I/O
+//! (no files, no network, no async runtime: the services bring those).
 //!
-//! - [`action`]: MILES' 7-value relative action and its min-max normalisation.
-//! - [`se3`]: rigid-transform helpers (relative poses, pose errors, sampling within a range).
-//! - [`robot`]: what a robot reports (state, observations, images) and what it accepts.
-//! - [`validate`]: checks for numbers that arrive from clients (NaN, non-unit quaternions,
-//!   out-of-workspace poses), shared by every service so they all answer alike.
-//! - [`vision`]: ViT input preprocessing and the patch-similarity disturbance statistics.
-//! - [`collection`], [`deployment`]: MILES (Algorithms 1–8); [`self_replay`]: Self-Replay
-//!   (stage segmentation, Algorithms 1–3); [`servo`]: fine alignment to a bottleneck by the
-//!   wrist image (beyond the seeds).
+//! - Domain: [`robot`] (what a robot reports and accepts), [`se3`] (rigid-transform helpers),
+//!   [`action`] (MILES' 7-value relative action), [`demonstration`] (the one demo as waypoints),
+//!   [`dataset`] (episodes and frames, the checks a trainer runs), [`manifest`] (what the
+//!   trainer writes and perception reads), [`progress`] (what the trainer reports while it
+//!   runs), [`validate`] (checks for numbers from clients,
+//!   shared by every service), [`codec`] (PNG in memory).
+//! - The traits the algorithms run over: [`interfaces`] (`Robot`, `Perception`, `Policy`).
+//! - [`miles`]: MILES (Algorithms 1–6 and 8); [`self_replay`]: Self-Replay (segmentation,
+//!   Algorithms 1–3); [`servo`]: fine alignment by the wrist image, used by both (beyond the
+//!   seeds); [`vision`]: ViT preprocessing, patch similarity, image registration.
+//! - [`testing`] (feature `testing`): the in-memory arm and helpers the tests share.
 //!
-//! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`.
+//! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`,
+//! the dataset on disk in `miles-store`.
 
 pub mod action;
-pub mod collection;
-pub mod contact;
+pub mod codec;
 pub mod dataset;
-pub mod deployment;
+pub mod demonstration;
 pub mod interfaces;
 pub mod manifest;
+pub mod miles;
+pub mod progress;
 pub mod robot;
 pub mod se3;
 pub mod self_replay;
 pub mod servo;
-pub mod store;
-#[cfg(test)]
-pub(crate) mod testing;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
 pub mod validate;
 pub mod vision;
 

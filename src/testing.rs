@@ -1,4 +1,6 @@
-//! Test helpers shared by the library's unit tests.
+//! Test helpers shared by the library's unit tests and, with the `testing` feature, by other
+//! crates' tests: a poll-to-completion executor for the in-memory robots, poses, a fake DINO
+//! answer, a plate with a hole, and a synthetic episode.
 
 use std::future::Future;
 use std::pin::pin;
@@ -97,5 +99,30 @@ impl Robot for Plate {
         _: f64,
     ) -> Result<(MoveResult, Observation), InterfaceError> {
         Err(InterfaceError::Rejected("not used".into()))
+    }
+}
+
+/// A synthetic episode: `frames` frames of `size`² RGB with a pattern that differs per frame.
+pub fn test_episode(index: u64, frames: usize, size: u32) -> crate::dataset::Episode {
+    crate::dataset::Episode {
+        index,
+        kind: crate::dataset::EpisodeKind::Augmentation,
+        task: "t".into(),
+        waypoint: Some(3),
+        width: size,
+        height: size,
+        fps: 10.0,
+        frames: (0..frames)
+            .map(|i| crate::dataset::Frame {
+                rgb: (0..size * size * 3)
+                    .map(|p| (p as usize * 7 + i * 13) as u8)
+                    .collect(),
+                wrench: [i as f32, 1.0, -2.0, 0.1, 0.2, 0.3],
+                ee_pose: [0.4, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
+                action: [0.001 * i as f32, 0.0, -0.002, 0.0, 0.01, 0.0, 1.0],
+                stage: 1,
+                reached: i + 1 == frames,
+            })
+            .collect(),
     }
 }

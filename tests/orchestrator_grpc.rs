@@ -8,13 +8,13 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use miles::store::DatasetStore;
 use miles_orchestrator::clients::connect;
-use miles_orchestrator::stages::JobConfig;
+use miles_orchestrator::config::JobConfig;
 use miles_orchestrator::{DaemonConfig, serve};
 use miles_perception::PerceptionConfig;
 use miles_proto::v1::{self, orchestrator_client::OrchestratorClient};
 use miles_robot_sim::ServerConfig;
+use miles_store::DatasetStore;
 use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::Channel;
@@ -563,7 +563,7 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
         serde_json::from_slice(&std::fs::read(dir.join("policy.json")).unwrap()).unwrap();
     assert_eq!(manifest["kind"], "self_replay");
     let (_, w, h) =
-        miles::store::decode_png(&std::fs::read(dir.join("keypoints.png")).unwrap()).unwrap();
+        miles::codec::decode_png(&std::fs::read(dir.join("keypoints.png")).unwrap()).unwrap();
     assert!(w > 0 && h > 0);
     let result: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
     let rows: Vec<(String, u64, u64)> = result["evaluation"]["results"]

@@ -1,9 +1,14 @@
-//! What every miles gRPC server does alike: accept connections with Nagle's algorithm off, and
-//! serve reflection for the whole contract (v1 and v1alpha, so older grpcurl builds work too).
+//! What every miles gRPC server does alike ([`serve`]): its own services, health (SERVING for
+//! each), reflection of exactly those services (v1 and v1alpha, so older grpcurl builds work
+//! too), connections with Nagle's algorithm off, and a graceful shutdown.
+
+use std::future::Future;
 
 use tokio::net::{TcpListener, TcpStream};
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::{Stream, StreamExt};
+use tonic::service::Routes;
+use tonic_health::ServingStatus;
 
 /// Accepted connections with `TCP_NODELAY`: small replies must not wait for a delayed ACK (with
 /// Nagle on, a 50 kB Capture round trip on loopback costs ~40 ms more).
@@ -15,26 +20,62 @@ pub fn incoming_nodelay(listener: TcpListener) -> impl Stream<Item = std::io::Re
     })
 }
 
-fn reflection_builder() -> tonic_reflection::server::Builder<'static> {
-    tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+/// The health service's own name, advertised beside a server's services.
+const HEALTH: &str = "grpc.health.v1.Health";
+
+/// Serves `services` (whose fully qualified names are `names`, e.g. `miles.v1.RobotControl`)
+/// on `listener` until `shutdown` completes, with health reporting each of them SERVING and
+/// reflection listing exactly them and health.
+pub async fn serve(
+    listener: TcpListener,
+    services: Routes,
+    names: &[&str],
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    let (reporter, health) = tonic_health::server::health_reporter();
+    for name in names {
+        reporter
+            .set_service_status(*name, ServingStatus::Serving)
+            .await;
+    }
+    tonic::transport::Server::builder()
+        .add_routes(services)
+        .add_service(health)
+        .add_service(reflection_v1(names))
+        .add_service(reflection_v1alpha(names))
+        .serve_with_incoming_shutdown(incoming_nodelay(listener), shutdown)
+        .await
 }
 
-/// gRPC server reflection over `miles.v1` and `grpc.health.v1`, protocol v1.
-pub fn reflection_v1() -> tonic_reflection::server::v1::ServerReflectionServer<
+fn reflection_builder(names: &[&str]) -> tonic_reflection::server::Builder<'static> {
+    let mut b = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .with_service_name(HEALTH);
+    for name in names {
+        b = b.with_service_name(*name);
+    }
+    b
+}
+
+/// gRPC server reflection listing `names` and health, protocol v1.
+pub fn reflection_v1(
+    names: &[&str],
+) -> tonic_reflection::server::v1::ServerReflectionServer<
     impl tonic_reflection::server::v1::ServerReflection,
 > {
-    reflection_builder()
+    reflection_builder(names)
         .build_v1()
         .expect("the contract's descriptor set is valid")
 }
 
 /// The same, protocol v1alpha (what grpcurl 1.8 speaks).
-pub fn reflection_v1alpha() -> tonic_reflection::server::v1alpha::ServerReflectionServer<
+pub fn reflection_v1alpha(
+    names: &[&str],
+) -> tonic_reflection::server::v1alpha::ServerReflectionServer<
     impl tonic_reflection::server::v1alpha::ServerReflection,
 > {
-    reflection_builder()
+    reflection_builder(names)
         .build_v1alpha()
         .expect("the contract's descriptor set is valid")
 }

@@ -19,6 +19,38 @@ use miles_proto::{
 use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
+use crate::error::JobError;
+
+/// The connections a stage drives. The robot part is handed out by the robot owner, one job
+/// at a time.
+#[derive(Clone)]
+pub struct Services {
+    pub robot: GrpcRobot,
+    /// Simulator-only: scene resets, the demonstrator as the human, the judge's ground truth.
+    pub sim: SimEnv,
+    pub perception: GrpcPerception,
+}
+
+/// Loads the newest version of a policy into the perception service (a missing policy is a
+/// precondition: train it first).
+pub async fn load_model(p: &GrpcPerception, name: &str) -> Result<(), JobError> {
+    p.client()
+        .load_model(v1::LoadModelRequest {
+            name: name.into(),
+            version: 0,
+        })
+        .await
+        .map_err(|s| match s.code() {
+            tonic::Code::NotFound => JobError::Precondition(format!(
+                "the perception service has no policy {name}: train it first ({})",
+                s.message()
+            )),
+            tonic::Code::Unavailable => JobError::Unavailable(s.message().into()),
+            _ => JobError::Failed(format!("loading {name}: {}", s.message())),
+        })?;
+    Ok(())
+}
+
 const BIG: usize = 64 * 1024 * 1024;
 
 fn status(s: tonic::Status) -> InterfaceError {

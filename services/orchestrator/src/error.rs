@@ -1,8 +1,8 @@
 //! One error type for jobs and the daemon, mapped to `tonic::Status` once, in `server.rs`.
 
-use miles::collection::CollectError;
 use miles::interfaces::InterfaceError;
-use miles::store::StoreError;
+use miles::miles::{CollectError, DeployError};
+use miles_store::StoreError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum JobError {
@@ -42,6 +42,17 @@ impl From<CollectError> for JobError {
     fn from(e: CollectError) -> Self {
         match e {
             CollectError::Robot(i) | CollectError::Perception(i) => i.into(),
+            other => Self::Failed(other.to_string()),
+        }
+    }
+}
+
+impl From<DeployError> for JobError {
+    fn from(e: DeployError) -> Self {
+        match e {
+            DeployError::Robot(i)
+            | DeployError::Policy(i)
+            | DeployError::Servo(miles::servo::ServoError::Robot(i)) => i.into(),
             other => Self::Failed(other.to_string()),
         }
     }

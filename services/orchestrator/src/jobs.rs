@@ -7,14 +7,54 @@ use std::path::PathBuf;
 
 use tokio_util::sync::CancellationToken;
 
-use crate::calibrate;
-use crate::clients::GrpcPerception;
+use serde::{Deserialize, Serialize};
+
+use crate::clients::{GrpcPerception, Services};
+use crate::config::JobConfig;
 use crate::error::JobError;
-use crate::events::Reporter;
-use crate::registry::{JobKind, RegistryHandle, Update};
-use crate::robot_owner::RobotHandle;
-use crate::self_replay;
-use crate::stages::{self, JobConfig, RunDir};
+use crate::events::{Event, Reporter};
+use crate::robot_owner::{Lease, RobotHandle};
+use crate::run_dir::RunDir;
+use crate::stages::{calibrate, collect, demo, evaluate, self_replay, train};
+
+/// Where a job task sends what happens to it (the registry, in the daemon).
+pub trait JobSink: Clone + Send + Sync + 'static {
+    fn event(&self, id: &str, event: Event);
+    fn update(&self, id: &str, update: Update);
+}
+
+/// Progress reports from job tasks to the registry.
+pub enum Update {
+    Running,
+    StageDone(String),
+    Finished(Result<serde_json::Value, JobError>),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobKind {
+    Pipeline,
+    Demo,
+    Collect,
+    Train,
+    Evaluate,
+    Calibrate,
+    SelfReplay,
+}
+
+impl JobKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pipeline => "pipeline",
+            Self::Demo => "demo",
+            Self::Collect => "collect",
+            Self::Train => "train",
+            Self::Evaluate => "evaluate",
+            Self::Calibrate => "calibrate",
+            Self::SelfReplay => "self_replay",
+        }
+    }
+}
 
 pub struct JobCtx {
     pub id: String,
@@ -32,7 +72,7 @@ pub struct JobCtx {
 }
 
 /// Runs the job to its end and reports it to the registry.
-pub async fn run(ctx: JobCtx, registry: RegistryHandle) {
+pub async fn run(ctx: JobCtx, registry: impl JobSink) {
     let rep = {
         let (registry, id) = (registry.clone(), ctx.id.clone());
         Reporter::new(move |e| registry.event(&id, e))
@@ -40,7 +80,7 @@ pub async fn run(ctx: JobCtx, registry: RegistryHandle) {
     let cancel = ctx.cancel.clone();
     let robot = ctx.robot.clone();
     let result = tokio::select! {
-        r = run_stages(&ctx, &registry, &rep) => r,
+        r = run_kind(&ctx, &registry, &rep) => r,
         _ = cancel.cancelled() => Err(JobError::Cancelled),
     };
     if matches!(result, Err(JobError::Cancelled)) && !ctx.shutdown.is_cancelled() {
@@ -61,178 +101,219 @@ pub async fn run(ctx: JobCtx, registry: RegistryHandle) {
     registry.update(&ctx.id, Update::Finished(result));
 }
 
-async fn run_stages(
+/// Takes the robot if the kind moves it, then runs the kind's stages.
+async fn run_kind(
     ctx: &JobCtx,
-    registry: &RegistryHandle,
+    sink: &impl JobSink,
     rep: &Reporter,
 ) -> Result<serde_json::Value, JobError> {
-    let (cfg, run) = (&ctx.cfg, &ctx.run);
-    std::fs::create_dir_all(&run.0)?;
-    let needs_robot = ctx.kind != JobKind::Train;
-    let mut lease = None;
-    if needs_robot {
+    std::fs::create_dir_all(&ctx.run.0)?;
+    let lease = if ctx.kind == JobKind::Train {
+        None
+    } else {
         rep.log("waiting for the robot");
-        lease = Some(ctx.robot.acquire(&ctx.id).await?);
-    }
-    registry.update(&ctx.id, Update::Running);
-    let done = |s: &str| ctx.stages_done.iter().any(|d| d == s);
-    let stage_done = |s: &str| registry.update(&ctx.id, Update::StageDone(s.into()));
+        Some(ctx.robot.acquire(&ctx.id).await?)
+    };
+    sink.update(&ctx.id, Update::Running);
+    let job = Job { ctx, sink, rep };
     match ctx.kind {
-        JobKind::Demo => {
-            let mut svc = lease.as_ref().expect("leased").services.clone();
-            Ok(serde_json::to_value(
-                stages::record_demo(cfg, run, &mut svc, &rep.stage("demo")).await?,
-            )?)
-        }
-        JobKind::Collect => {
-            let mut svc = lease.as_ref().expect("leased").services.clone();
-            let s = stages::collect(
-                cfg,
-                run,
-                &ctx.data_root,
-                &mut svc,
-                &rep.stage("collect"),
-                ctx.resume,
-            )
-            .await?;
-            Ok(serde_json::json!({
-                "collection": s,
-                "markdown": stages::collection_markdown(&s),
-            }))
-        }
-        JobKind::Train => Ok(serde_json::to_value(
-            stages::train_policies(cfg, run, &rep.stage("train")).await?,
-        )?),
-        JobKind::Evaluate => {
-            let mut svc = lease.as_ref().expect("leased").services.clone();
-            // Self-Replay's evaluation (its own methods and conditions) when asked for.
-            if cfg.evaluation.methods.iter().any(|m| m == "self-replay") {
-                let e = self_replay::evaluate(cfg, run, &mut svc, &rep.stage("evaluate")).await?;
-                return Ok(serde_json::json!({
-                    "evaluation": e,
-                    "markdown": self_replay::markdown(&e),
-                }));
-            }
-            let e = stages::evaluate(cfg, run, &mut svc, &rep.stage("evaluate")).await?;
-            Ok(serde_json::json!({
-                "evaluation": e,
-                "markdown": stages::evaluation_markdown(&e),
-                "plot": run.evaluation("png"),
-            }))
-        }
-        JobKind::Calibrate => {
-            let mut svc = lease.as_ref().expect("leased").services.clone();
-            let r = calibrate::calibrate(cfg, &mut svc, &rep.stage("calibrate")).await?;
-            let md = calibrate::markdown(&r);
-            miles::store::write_atomic(
-                &ctx.data_root.join("calibration.json"),
-                &serde_json::to_vec_pretty(&r)?,
-            )?;
-            std::fs::write(ctx.data_root.join("calibration.md"), &md)?;
-            Ok(serde_json::json!({
-                "theta": r.mean_rule.threshold,
-                "best": r.best,
-                "paper_rule": r.paper_rule,
-                "mean_rule": r.mean_rule,
-                "fraction_rule": r.fraction_rule,
-                "positives": r.positives,
-                "negatives": r.negatives,
-                "markdown": md,
-            }))
-        }
-        JobKind::SelfReplay => {
-            let t0 = std::time::Instant::now();
-            if !done("demo") {
-                let mut svc = lease.as_ref().expect("leased").services.clone();
-                stages::record_demo(cfg, run, &mut svc, &rep.stage("demo")).await?;
-                stage_done("demo");
-            }
-            let mut collections = vec![];
-            let mut network = None;
-            // Self-Replay, then Active Self-Replay's re-training iterations.
-            for it in 0..=cfg.self_replay.active_iterations {
-                let (collect, train) = (format!("collect-{it}"), format!("train-{it}"));
-                if !done(&collect) {
-                    let held = match lease.take() {
-                        Some(l) => l,
-                        None => {
-                            rep.log("waiting for the robot");
-                            ctx.robot.acquire(&ctx.id).await?
-                        }
-                    };
-                    let mut svc = held.services.clone();
-                    collections.push(
-                        self_replay::collect(cfg, run, &mut svc, &rep.stage("collect"), it).await?,
-                    );
-                    stage_done(&collect);
-                }
-                // Training does not move the arm: let other jobs have it meanwhile.
-                drop(lease.take());
-                if !done(&train) || it == cfg.self_replay.active_iterations {
-                    network = Some(self_replay::train(cfg, run, &rep.stage("train")).await?);
-                    stage_done(&train);
-                }
-            }
-            let network = network.expect("the last iteration trains");
-            rep.log("waiting for the robot");
-            let lease = ctx.robot.acquire(&ctx.id).await?;
-            let mut svc = lease.services.clone();
-            let e = self_replay::evaluate(cfg, run, &mut svc, &rep.stage("evaluate")).await?;
-            Ok(serde_json::json!({
-                "collections": collections,
-                "network": network,
-                "keypoints_png": self_replay::keypoint_figure(&cfg.models_dir, &network),
+        JobKind::Demo => job.demo(leased(lease)).await,
+        JobKind::Collect => job.collect(leased(lease)).await,
+        JobKind::Train => job.train().await,
+        JobKind::Evaluate => job.evaluate(leased(lease)).await,
+        JobKind::Calibrate => job.calibrate(leased(lease)).await,
+        JobKind::SelfReplay => job.self_replay(lease).await,
+        JobKind::Pipeline => job.pipeline(leased(lease)).await,
+    }
+}
+
+fn leased(lease: Option<Lease>) -> Lease {
+    lease.expect("every kind but train leases the robot")
+}
+
+/// One running job: its context, where its progress goes, and its reporter.
+struct Job<'a, S> {
+    ctx: &'a JobCtx,
+    sink: &'a S,
+    rep: &'a Reporter,
+}
+
+impl<S: JobSink> Job<'_, S> {
+    /// A stage finished in an earlier attempt of this job (resume skips it).
+    fn done(&self, stage: &str) -> bool {
+        self.ctx.stages_done.iter().any(|d| d == stage)
+    }
+
+    fn stage_done(&self, stage: &str) {
+        self.sink
+            .update(&self.ctx.id, Update::StageDone(stage.into()));
+    }
+
+    async fn reacquire(&self) -> Result<Lease, JobError> {
+        self.rep.log("waiting for the robot");
+        self.ctx.robot.acquire(&self.ctx.id).await
+    }
+
+    async fn demo(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
+        let mut svc = lease.services.clone();
+        let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
+        let d = demo::record_demo(cfg, run, &mut svc, &self.rep.stage("demo")).await?;
+        Ok(serde_json::to_value(d)?)
+    }
+
+    async fn collect(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
+        let mut svc = lease.services.clone();
+        let s = self.run_collection(&mut svc, self.ctx.resume).await?;
+        Ok(serde_json::json!({
+            "collection": s,
+            "markdown": collect::collection_markdown(&s),
+        }))
+    }
+
+    async fn run_collection(
+        &self,
+        svc: &mut Services,
+        resume: bool,
+    ) -> Result<collect::CollectionSummary, JobError> {
+        let ctx = self.ctx;
+        let rep = self.rep.stage("collect");
+        collect::collect(&ctx.cfg, &ctx.run, &ctx.data_root, svc, &rep, resume).await
+    }
+
+    async fn train(&self) -> Result<serde_json::Value, JobError> {
+        let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
+        let t = train::train_policies(cfg, run, &self.rep.stage("train")).await?;
+        Ok(serde_json::to_value(t)?)
+    }
+
+    async fn evaluate(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
+        let mut svc = lease.services.clone();
+        let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
+        let rep = self.rep.stage("evaluate");
+        // Self-Replay's evaluation (its own methods and conditions) when asked for.
+        if cfg.evaluation.methods.iter().any(|m| m == "self-replay") {
+            let e = self_replay::evaluate(cfg, run, &mut svc, &rep).await?;
+            return Ok(serde_json::json!({
                 "evaluation": e,
                 "markdown": self_replay::markdown(&e),
-                "wall_s": t0.elapsed().as_secs_f64(),
-            }))
+            }));
         }
-        JobKind::Pipeline => {
-            let t0 = std::time::Instant::now();
+        let e = evaluate::evaluate(cfg, run, &mut svc, &rep).await?;
+        Ok(serde_json::json!({
+            "evaluation": e,
+            "markdown": crate::report::evaluation_markdown(&e),
+            "plot": run.evaluation("png"),
+        }))
+    }
+
+    async fn calibrate(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
+        let mut svc = lease.services.clone();
+        let ctx = self.ctx;
+        let r = calibrate::calibrate(&ctx.cfg, &mut svc, &self.rep.stage("calibrate")).await?;
+        let md = calibrate::markdown(&r);
+        miles_store::write_atomic(
+            &ctx.data_root.join("calibration.json"),
+            &serde_json::to_vec_pretty(&r)?,
+        )?;
+        std::fs::write(ctx.data_root.join("calibration.md"), &md)?;
+        Ok(serde_json::json!({
+            "theta": r.mean_rule.threshold,
+            "best": r.best,
+            "paper_rule": r.paper_rule,
+            "mean_rule": r.mean_rule,
+            "fraction_rule": r.fraction_rule,
+            "positives": r.positives,
+            "negatives": r.negatives,
+            "markdown": md,
+        }))
+    }
+
+    /// Self-Replay: the demonstration, then per iteration collection (Self-Replay, then Active
+    /// Self-Replay's re-training rounds) and training, then the evaluation.
+    async fn self_replay(&self, mut lease: Option<Lease>) -> Result<serde_json::Value, JobError> {
+        let t0 = std::time::Instant::now();
+        let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
+        if !self.done("demo") {
             let mut svc = lease.as_ref().expect("leased").services.clone();
-            let demo = if done("demo") {
-                serde_json::Value::Null
-            } else {
-                let d = stages::record_demo(cfg, run, &mut svc, &rep.stage("demo")).await?;
-                stage_done("demo");
-                serde_json::to_value(d)?
-            };
-            let collection = stages::collect(
-                cfg,
-                run,
-                &ctx.data_root,
-                &mut svc,
-                &rep.stage("collect"),
-                ctx.resume && done("demo"),
-            )
-            .await?;
-            stage_done("collect");
+            demo::record_demo(cfg, run, &mut svc, &self.rep.stage("demo")).await?;
+            self.stage_done("demo");
+        }
+        let mut collections = vec![];
+        let mut network = None;
+        for it in 0..=cfg.self_replay.active_iterations {
+            let (collect, train) = (format!("collect-{it}"), format!("train-{it}"));
+            if !self.done(&collect) {
+                let held = match lease.take() {
+                    Some(l) => l,
+                    None => self.reacquire().await?,
+                };
+                let mut svc = held.services.clone();
+                let rep = self.rep.stage("collect");
+                collections.push(self_replay::collect(cfg, run, &mut svc, &rep, it).await?);
+                self.stage_done(&collect);
+            }
             // Training does not move the arm: let other jobs have it meanwhile.
             drop(lease.take());
-            let training = stages::train_policies(cfg, run, &rep.stage("train")).await?;
-            stage_done("train");
-            rep.log("waiting for the robot");
-            let lease = ctx.robot.acquire(&ctx.id).await?;
-            let mut svc = lease.services.clone();
-            let evaluation = stages::evaluate(cfg, run, &mut svc, &rep.stage("evaluate")).await?;
-            let markdown = format!(
-                "{}\n{}, training {:.0} s, total {:.0} s\n\n{}",
-                stages::collection_markdown(&collection),
-                evaluation_header(cfg),
-                training.wall_s,
-                t0.elapsed().as_secs_f64(),
-                stages::evaluation_markdown(&evaluation)
-            );
-            Ok(serde_json::json!({
-                "demo": demo,
-                "collection": collection,
-                "training": training,
-                "evaluation": evaluation,
-                "plot": run.evaluation("png"),
-                "markdown": markdown,
-                "wall_s": t0.elapsed().as_secs_f64(),
-            }))
+            if !self.done(&train) || it == cfg.self_replay.active_iterations {
+                network = Some(self_replay::train(cfg, run, &self.rep.stage("train")).await?);
+                self.stage_done(&train);
+            }
         }
+        let network = network.expect("the last iteration trains");
+        let lease = self.reacquire().await?;
+        let mut svc = lease.services.clone();
+        let e = self_replay::evaluate(cfg, run, &mut svc, &self.rep.stage("evaluate")).await?;
+        Ok(serde_json::json!({
+            "collections": collections,
+            "network": network,
+            "keypoints_png": self_replay::keypoint_figure(&cfg.models_dir, &network),
+            "evaluation": e,
+            "markdown": self_replay::markdown(&e),
+            "wall_s": t0.elapsed().as_secs_f64(),
+        }))
+    }
+
+    /// MILES end to end: demonstration, collection, training (the robot given back meanwhile),
+    /// evaluation.
+    async fn pipeline(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
+        let t0 = std::time::Instant::now();
+        let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
+        let mut svc = lease.services.clone();
+        let demo = if self.done("demo") {
+            serde_json::Value::Null
+        } else {
+            let d = demo::record_demo(cfg, run, &mut svc, &self.rep.stage("demo")).await?;
+            self.stage_done("demo");
+            serde_json::to_value(d)?
+        };
+        let resume = self.ctx.resume && self.done("demo");
+        let collection = self.run_collection(&mut svc, resume).await?;
+        self.stage_done("collect");
+        // Training does not move the arm: let other jobs have it meanwhile.
+        drop(lease);
+        let training = train::train_policies(cfg, run, &self.rep.stage("train")).await?;
+        self.stage_done("train");
+        let lease = self.reacquire().await?;
+        let mut svc = lease.services.clone();
+        let rep = self.rep.stage("evaluate");
+        let evaluation = evaluate::evaluate(cfg, run, &mut svc, &rep).await?;
+        let markdown = format!(
+            "{}\n{}, training {:.0} s, total {:.0} s\n\n{}",
+            collect::collection_markdown(&collection),
+            evaluation_header(cfg),
+            training.wall_s,
+            t0.elapsed().as_secs_f64(),
+            crate::report::evaluation_markdown(&evaluation)
+        );
+        Ok(serde_json::json!({
+            "demo": demo,
+            "collection": collection,
+            "training": training,
+            "evaluation": evaluation,
+            "plot": run.evaluation("png"),
+            "markdown": markdown,
+            "wall_s": t0.elapsed().as_secs_f64(),
+        }))
     }
 }
 

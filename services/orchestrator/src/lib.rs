@@ -1,28 +1,32 @@
-//! miles-orchestrator: the daemon that sequences MILES for a user. It drives any
+//! miles-orchestrator: the daemon that sequences MILES and Self-Replay for a user. It drives any
 //! `RobotControl` server (the simulator or a real arm) and the perception service through the
-//! library's algorithms (`miles::collection`, `miles::deployment`), stores data with
-//! `miles::store`, and runs the trainer as a batch job.
+//! library's algorithms (`miles::miles`, `miles::self_replay`), stores data with `miles-store`,
+//! and runs the trainer as a child process.
 //!
 //! - [`server`]: `miles.v1.Orchestrator` (jobs: start, watch, cancel, list) and [`server::serve`].
 //! - [`registry`]: the job registry actor (records, event history, persistence, resume).
 //! - [`robot_owner`]: the actor that owns the robot connection and leases it to one job at a time.
 //! - [`jobs`]: one task per job, running its stages.
-//! - [`stages`]: demo, collection (resumable), training, evaluation; [`calibrate`]: θ calibration.
-//! - [`self_replay`]: the Self-Replay job's stages (segmentation, collection, keypoint network,
-//!   evaluation with and without distractors).
+//! - [`stages`]: the work itself, one module per kind: demo, collection, training, evaluation,
+//!   Self-Replay, θ calibration.
+//! - [`config`]: every job parameter; [`run_dir`]: a run's files; [`report`]: statistics,
+//!   tables, the plot; [`judge`]: simulator ground truth, for evaluation only;
+//!   [`trainer_child`]: the trainer process.
 //! - [`clients`]: the library's Robot / Perception / Policy traits over gRPC, and the
-//!   simulator-only SimControl calls (demonstrator, resets, ground truth for evaluation).
+//!   simulator-only SimControl calls (demonstrator, resets, ground truth for the judge).
 
-pub mod calibrate;
 pub mod clients;
+pub mod config;
 pub mod error;
 pub mod events;
 pub mod jobs;
-pub mod plot;
+pub mod judge;
 pub mod registry;
+pub mod report;
 pub mod robot_owner;
-pub mod self_replay;
+pub mod run_dir;
 pub mod server;
 pub mod stages;
+pub mod trainer_child;
 
 pub use server::{DaemonConfig, serve};

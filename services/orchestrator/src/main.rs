@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use miles_orchestrator::stages::JobConfig;
+use miles_orchestrator::config::JobConfig;
 use miles_orchestrator::{DaemonConfig, serve};
 use tokio_util::sync::CancellationToken;
 

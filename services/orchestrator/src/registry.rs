@@ -13,37 +13,12 @@ use tokio::sync::{broadcast, mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
 use crate::clients::GrpcPerception;
+use crate::config::JobConfig;
 use crate::error::JobError;
 use crate::events::Event;
-use crate::jobs::{self, JobCtx};
+use crate::jobs::{self, JobCtx, JobKind, JobSink, Update};
 use crate::robot_owner::RobotHandle;
-use crate::stages::{JobConfig, RunDir};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum JobKind {
-    Pipeline,
-    Demo,
-    Collect,
-    Train,
-    Evaluate,
-    Calibrate,
-    SelfReplay,
-}
-
-impl JobKind {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Pipeline => "pipeline",
-            Self::Demo => "demo",
-            Self::Collect => "collect",
-            Self::Train => "train",
-            Self::Evaluate => "evaluate",
-            Self::Calibrate => "calibrate",
-            Self::SelfReplay => "self_replay",
-        }
-    }
-}
+use crate::run_dir::RunDir;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -109,13 +84,6 @@ pub struct Environment {
     pub defaults: JobConfig,
     pub robot: RobotHandle,
     pub perception: GrpcPerception,
-}
-
-/// Progress reports from job tasks to the registry.
-pub(crate) enum Update {
-    Running,
-    StageDone(String),
-    Finished(Result<serde_json::Value, JobError>),
 }
 
 enum Msg {
@@ -195,7 +163,7 @@ impl Registry {
         let r = std::fs::create_dir_all(&dir)
             .map_err(|e| e.to_string())
             .and_then(|_| {
-                miles::store::write_atomic(
+                miles_store::write_atomic(
                     &dir.join("job.json"),
                     &serde_json::to_vec_pretty(record).map_err(|e| e.to_string())?,
                 )
@@ -402,7 +370,7 @@ impl Registry {
             _ => None,
         };
         if let Some((job, path)) = needs
-            && !crate::stages::has_episodes(&path)
+            && !crate::run_dir::has_episodes(&path)
         {
             return Err(JobError::Precondition(format!(
                 "run {run:?} has no {} yet: run a {job} job for it first",
@@ -654,5 +622,14 @@ impl RegistryHandle {
             id: id.into(),
             update,
         });
+    }
+}
+
+impl JobSink for RegistryHandle {
+    fn event(&self, id: &str, event: Event) {
+        RegistryHandle::event(self, id, event);
+    }
+    fn update(&self, id: &str, update: Update) {
+        RegistryHandle::update(self, id, update);
     }
 }

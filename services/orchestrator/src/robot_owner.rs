@@ -7,8 +7,8 @@ use std::collections::VecDeque;
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
+use crate::clients::Services;
 use crate::error::JobError;
-use crate::stages::Services;
 
 enum Msg {
     Acquire {

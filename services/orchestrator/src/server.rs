@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 use std::pin::Pin;
+use tonic::server::NamedService;
+use tonic::service::Routes;
 
 use miles_proto::v1::{
     self, orchestrator_server::Orchestrator, orchestrator_server::OrchestratorServer,
@@ -12,10 +14,12 @@ use tokio_stream::Stream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
+use crate::clients::Services;
 use crate::clients::{GrpcPerception, GrpcRobot, SimEnv, connect_lazy};
-use crate::registry::{Environment, JobKind, JobRecord, JobState, RegistryHandle, StoredEvent};
+use crate::config::JobConfig;
+use crate::jobs::JobKind;
+use crate::registry::{Environment, JobRecord, JobState, RegistryHandle, StoredEvent};
 use crate::robot_owner::RobotHandle;
-use crate::stages::{JobConfig, Services};
 
 /// What the daemon needs to start.
 #[derive(Debug, Clone)]
@@ -258,19 +262,8 @@ pub async fn serve(
         cfg.resume,
         shutdown.clone(),
     );
-    let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_serving::<OrchestratorServer<OrchestratorService>>()
-        .await;
     tracing::info!(data = %cfg.data_root.display(), robot = cfg.robot_addr, perception = cfg.perception_addr, "miles-orchestrator serving");
-    tonic::transport::Server::builder()
-        .add_service(health)
-        .add_service(miles_proto::server::reflection_v1())
-        .add_service(miles_proto::server::reflection_v1alpha())
-        .add_service(OrchestratorServer::new(OrchestratorService { registry }))
-        .serve_with_incoming_shutdown(
-            miles_proto::server::incoming_nodelay(listener),
-            shutdown.cancelled_owned(),
-        )
-        .await
+    let services = Routes::new(OrchestratorServer::new(OrchestratorService { registry }));
+    let names = [OrchestratorServer::<OrchestratorService>::NAME];
+    miles_proto::server::serve(listener, services, &names, shutdown.cancelled_owned()).await
 }

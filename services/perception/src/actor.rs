@@ -197,7 +197,7 @@ impl PerceptionActor {
         };
         let similarity = vision::patch_similarity(reference, &live, dim, threshold)?;
         Ok(CheckResult {
-            disturbed: vision::check_env_disturbance(&similarity),
+            disturbed: similarity.disturbed(),
             similarity,
             elapsed_ms: ms,
         })

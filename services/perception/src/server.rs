@@ -2,6 +2,8 @@
 //! status codes in one place ([`status`]).
 
 use std::path::PathBuf;
+use tonic::server::NamedService;
+use tonic::service::Routes;
 
 use miles_proto::v1::{
     self,
@@ -113,25 +115,14 @@ pub async fn serve(
         policies: loaded.policies,
         library: loaded.library,
     };
-    let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_serving::<PerceptionServer<PerceptionService>>()
-        .await;
     tracing::info!("miles-perception serving");
-    tonic::transport::Server::builder()
-        .add_service(health)
-        .add_service(miles_proto::server::reflection_v1())
-        .add_service(miles_proto::server::reflection_v1alpha())
-        .add_service(
-            PerceptionServer::new(svc)
-                .max_decoding_message_size(MAX_MESSAGE_BYTES)
-                .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        )
-        .serve_with_incoming_shutdown(
-            miles_proto::server::incoming_nodelay(listener),
-            shutdown.cancelled_owned(),
-        )
-        .await
+    let services = Routes::new(
+        PerceptionServer::new(svc)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+    );
+    let names = [PerceptionServer::<PerceptionService>::NAME];
+    miles_proto::server::serve(listener, services, &names, shutdown.cancelled_owned()).await
 }
 
 #[derive(Clone)]

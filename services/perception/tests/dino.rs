@@ -2,7 +2,7 @@
 //! `bash scripts/fetch-models.sh` (the README's test command runs it first).
 
 use miles::robot::ImageEncoding;
-use miles::vision::{check_env_disturbance, patch_similarity};
+use miles::vision::patch_similarity;
 use miles_perception::features::FeatureModel;
 use miles_perception::runtime;
 use miles_perception::server::default_models_dir;
@@ -48,7 +48,7 @@ fn the_same_image_scores_one() {
     let a = wrist(&ep);
     let s = sim(&mut m, &a, &a);
     assert!((s.mean - 1.0).abs() < 1e-5, "{s:?}");
-    assert!(!check_env_disturbance(&s));
+    assert!(!s.disturbed());
 }
 
 #[test]
@@ -121,14 +121,8 @@ fn check_separation(name: &str) {
             s_moved.p05
         );
         // MILES' mean rule at θ = 0.94: lighting and sensor noise pass, a toppled bottle does not.
-        assert!(
-            !check_env_disturbance(&s_light),
-            "{task:?} lighting: {s_light:?}"
-        );
-        assert!(
-            check_env_disturbance(&s_knock),
-            "{task:?} knocked: {s_knock:?}"
-        );
+        assert!(!s_light.disturbed(), "{task:?} lighting: {s_light:?}");
+        assert!(s_knock.disturbed(), "{task:?} knocked: {s_knock:?}");
         // The per-patch statistics separate with a wide margin, also for a moved object that
         // covers little of the view (the USB port under the stick).
         assert!(s_light.min > 0.85, "{task:?} lighting: {s_light:?}");
@@ -142,7 +136,7 @@ fn check_separation(name: &str) {
         );
         if task == TaskKind::PickAndPlace {
             assert!(
-                check_env_disturbance(&s_moved),
+                s_moved.disturbed(),
                 "the moved cube fills the view: {s_moved:?}"
             );
         }

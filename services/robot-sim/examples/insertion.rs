@@ -1,5 +1,5 @@
 //! Benchmark of MILES' second half on an insertion — fine alignment at w_R, then the replay
-//! with the contact search (`miles::deployment::complete_from_waypoint`) — judged by the
+//! with the contact search (`miles::miles::complete_from_waypoint`) — judged by the
 //! simulator's ground truth, without a policy: the demonstration is recorded in the demo
 //! scene (seed 0, 10 Hz, 128²); in each held-out scene the hand starts at the true w_R (the
 //! demo's w_R carried over with the fixture) perturbed like a policy's stop (±`OFF` mm across,
@@ -10,9 +10,9 @@
 //! `cargo run --release -p miles-robot-sim --example insertion -- [task] [R] [episodes]`
 //! (defaults usb_insertion, 10, 12). Environment: `OFF` (mm, default 5), `TURN` (°, default 3),
 //! `ALIGN=0` (no fine alignment), `SEARCH=0` (no contact search), `SERVO_TURN=0` (position only).
-use miles::collection::Demonstration;
-use miles::deployment::{DeployConfig, complete_from_waypoint};
+use miles::demonstration::Demonstration;
 use miles::interfaces::{InterfaceError, MoveResult, Robot};
+use miles::miles::{DeployConfig, complete_from_waypoint};
 use miles::robot::{Gripper, ImageEncoding, Observation};
 use miles::se3::{Pose, pose_error};
 use miles_robot_sim::demo::run_demonstration;

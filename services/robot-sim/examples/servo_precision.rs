@@ -11,7 +11,8 @@
 use miles::interfaces::{InterfaceError, MotionOutcome, MoveResult, Robot};
 use miles::robot::{Gripper, ImageEncoding, Observation};
 use miles::se3::Pose;
-use miles::servo::{ServoConfig, ServoImage, align_to_reference};
+use miles::servo::{ServoConfig, align_to_reference};
+use miles::vision::ServoImage;
 use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::motion;
 use miles_robot_sim::tasks::{TaskKind, tcp_over};

@@ -195,7 +195,7 @@ fn main() -> Result<()> {
             size,
         }) => {
             let mut store = match &dataset {
-                Some(d) => Some(miles::store::DatasetStore::open(d)?),
+                Some(d) => Some(miles_store::DatasetStore::open(d)?),
                 None => None,
             };
             for seed in first_seed..first_seed + episodes.max(1) {

@@ -4,6 +4,8 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
+use tonic::server::NamedService;
+use tonic::service::Routes;
 
 use miles::robot::ImageEncoding;
 use miles::validate;
@@ -84,31 +86,22 @@ pub async fn serve(
         sim: handle,
         config: Arc::new(config.robot),
     };
-    let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_serving::<RobotControlServer<SimService>>()
-        .await;
-    reporter.set_serving::<SimControlServer<SimService>>().await;
     tracing::info!(addr = ?listener.local_addr().ok(), "miles-sim listening");
-    tonic::transport::Server::builder()
-        .add_service(health)
-        .add_service(miles_proto::server::reflection_v1())
-        .add_service(miles_proto::server::reflection_v1alpha())
-        .add_service(
-            RobotControlServer::new(svc.clone())
-                .max_decoding_message_size(MAX_MESSAGE_BYTES)
-                .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        )
-        .add_service(
-            SimControlServer::new(svc)
-                .max_decoding_message_size(MAX_MESSAGE_BYTES)
-                .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        )
-        .serve_with_incoming_shutdown(
-            miles_proto::server::incoming_nodelay(listener),
-            shutdown.cancelled_owned(),
-        )
-        .await
+    let services = Routes::new(
+        RobotControlServer::new(svc.clone())
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+    )
+    .add_service(
+        SimControlServer::new(svc)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+    );
+    let names = [
+        RobotControlServer::<SimService>::NAME,
+        SimControlServer::<SimService>::NAME,
+    ];
+    miles_proto::server::serve(listener, services, &names, shutdown.cancelled_owned()).await
 }
 
 #[derive(Clone)]

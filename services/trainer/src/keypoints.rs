@@ -22,7 +22,7 @@ use crate::TrainError;
 use crate::data::{self, AugmentConfig, IMAGE_MEAN, IMAGE_STD, Normalisation};
 use crate::export::{self, names};
 use crate::nets::{Dsae, DsaeConfig};
-use crate::train::{Progress, hex, load_episodes, register, version_dir};
+use crate::train::{Progress, VersionFiles, hex, load_episodes, version_dir};
 use miles::manifest::{self, PolicyManifest, SelfReplayOutputs};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -263,13 +263,143 @@ fn metrics(
     m
 }
 
-/// Trains, exports and registers Self-Replay's keypoint network.
+/// Trains, exports and registers Self-Replay's keypoint network: the frames (whole episodes
+/// held out for validation), the epochs, the export with its manifest and keypoint figure.
 pub fn run(
     cfg: &KeypointTrainConfig,
     cancel: &CancellationToken,
     mut on_progress: impl FnMut(Progress),
 ) -> Result<KeypointReport, TrainError> {
     let wall = Instant::now();
+    check(cfg)?;
+    let size = cfg.image_size as usize;
+    let episodes = load_episodes(&cfg.dataset)?;
+    let stages = if cfg.stages > 0 {
+        cfg.stages
+    } else {
+        episodes
+            .iter()
+            .flat_map(|e| e.frames.iter())
+            .map(|f| f.stage as usize + 1)
+            .max()
+            .unwrap_or(1)
+    };
+    let norm = Normalisation::from_episodes(&episodes);
+    let prepared = data::prepare(&episodes, &norm, cfg.image_size)?;
+    let (train, val) = samples(&prepared, cfg, stages)?;
+    let steps_per_epoch = if cfg.steps_per_epoch > 0 {
+        cfg.steps_per_epoch
+    } else {
+        train.len().div_ceil(cfg.batch_size).max(1)
+    };
+
+    let device = Device::default().autodiff();
+    device.seed(cfg.seed);
+    let dcfg = DsaeConfig {
+        image_size: size,
+        keypoints: cfg.keypoints,
+        stages,
+        recon_size: cfg.recon_size,
+        recon_channels: cfg.recon_channels,
+        per_stage_heads: cfg.per_stage_heads,
+    };
+    let mut model = Dsae::new(&dcfg, &device);
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(cfg.weight_decay)
+        .init();
+    let parameters = model.num_params();
+    on_progress(Progress::Started {
+        episodes: prepared.len(),
+        frames: train.len() + val.len(),
+        validation_episodes: val.len(),
+        steps_per_epoch,
+        epochs: cfg.epochs,
+        resumed_from_epoch: 0,
+        parameters,
+    });
+    let positives = train.iter().filter(|s| s.reached).count().max(1);
+    // Partly balanced: the full ratio (~15 on Self-Replay data) made "reached" fire far from
+    // the bottleneck; its square root keeps recall without that.
+    let pos_weight = ((train.len() - positives) as f32 / positives as f32)
+        .sqrt()
+        .clamp(1.0, 5.0);
+    let epoch_steps = EpochSteps {
+        cfg,
+        train: &train,
+        stages,
+        pos_weight,
+        device: &device,
+        cancel,
+    };
+    let mut train_loss = vec![];
+    let mut train_s = 0.0;
+    for epoch in 1..=cfg.epochs {
+        let t0 = Instant::now();
+        let sum;
+        (model, sum) =
+            epoch_steps.run(epoch, steps_per_epoch, model, &mut optim, &mut on_progress)?;
+        let dt = t0.elapsed().as_secs_f64();
+        train_s += dt;
+        let tl = sum / steps_per_epoch as f64;
+        train_loss.push(tl);
+        on_progress(Progress::Epoch {
+            epoch,
+            epochs: cfg.epochs,
+            train_loss: tl,
+            validation_loss: None,
+            frames_per_s: (steps_per_epoch * cfg.batch_size) as f64 / dt.max(1e-9),
+            eta_s: dt * (cfg.epochs - epoch) as f64,
+        });
+    }
+    let seen = cfg.epochs * steps_per_epoch * cfg.batch_size;
+    let inference = model.valid();
+    let held: Vec<&Sample> = if val.is_empty() {
+        train.iter().collect()
+    } else {
+        val.iter().collect()
+    };
+    let validation = metrics(&inference, &held, cfg, stages);
+    let onnx = export::export_dsae(&inference, size, stages);
+    let (version, dir) = version_dir(&cfg.models, &cfg.name, cfg.version)?;
+    let report = KeypointReport {
+        name: cfg.name.clone(),
+        version,
+        dir: dir.clone(),
+        episodes: prepared.len(),
+        frames: train.len() + val.len(),
+        stages,
+        parameters,
+        epochs: cfg.epochs,
+        train_loss,
+        validation,
+        frames_per_s: seen as f64 / train_s.max(1e-9),
+        wall_s: wall.elapsed().as_secs_f64(),
+    };
+    let manifest = keypoint_manifest(cfg, &report, &onnx, &norm);
+    let picture = keypoint_figure(&inference, &held, cfg, stages);
+    let loss_png = crate::report::loss_plot(&report.train_loss, &[]);
+    let version_files = VersionFiles {
+        onnx: &onnx,
+        manifest: &manifest,
+        report: &report,
+        config: cfg,
+        loss_png: &loss_png,
+        extra: &[("keypoints.png", &picture)],
+    };
+    version_files.register(&dir, |staging| {
+        inference
+            .save_file(staging.join("weights.bpk"))
+            .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
+    })?;
+    on_progress(Progress::Finished {
+        version,
+        dir: dir.clone(),
+    });
+    Ok(report)
+}
+
+/// The sizes and counts a keypoint network can be built with.
+fn check(cfg: &KeypointTrainConfig) -> Result<(), TrainError> {
     let size = cfg.image_size as usize;
     if size == 0
         || cfg.recon_size == 0
@@ -292,21 +422,18 @@ pub fn run(
             "keypoints, epochs and batch_size must be positive".into(),
         ));
     }
-    let episodes = load_episodes(&cfg.dataset)?;
-    let stages = if cfg.stages > 0 {
-        cfg.stages
-    } else {
-        episodes
-            .iter()
-            .flat_map(|e| e.frames.iter())
-            .map(|f| f.stage as usize + 1)
-            .max()
-            .unwrap_or(1)
-    };
-    let norm = Normalisation::from_episodes(&episodes);
-    let prepared = data::prepare(&episodes, &norm, cfg.image_size)?;
+    Ok(())
+}
+
+/// Every frame as a training sample with its reconstruction target; every k-th episode held
+/// out whole (validation frames are then unseen poses).
+fn samples(
+    prepared: &[data::PreparedEpisode],
+    cfg: &KeypointTrainConfig,
+    stages: usize,
+) -> Result<(Vec<Sample>, Vec<Sample>), TrainError> {
+    let size = cfg.image_size as usize;
     let px = 3 * size * size;
-    // Hold out every k-th episode (whole trajectories, so validation frames are unseen poses).
     let every = if cfg.validation_fraction > 0.0 && prepared.len() >= 4 {
         (1.0 / cfg.validation_fraction).round().max(2.0) as usize
     } else {
@@ -339,52 +466,36 @@ pub fn run(
     if train.is_empty() {
         return Err(TrainError::BadInput("no training frames".into()));
     }
-    let positives = train.iter().filter(|s| s.reached).count().max(1);
-    // Partly balanced: the full ratio (~15 on Self-Replay data) made "reached" fire far from
-    // the bottleneck; its square root keeps recall without that.
-    let pos_weight = ((train.len() - positives) as f32 / positives as f32)
-        .sqrt()
-        .clamp(1.0, 5.0);
-    let steps_per_epoch = if cfg.steps_per_epoch > 0 {
-        cfg.steps_per_epoch
-    } else {
-        train.len().div_ceil(cfg.batch_size).max(1)
-    };
+    Ok((train, val))
+}
 
-    let device = Device::default().autodiff();
-    device.seed(cfg.seed);
-    let dcfg = DsaeConfig {
-        image_size: size,
-        keypoints: cfg.keypoints,
-        stages,
-        recon_size: cfg.recon_size,
-        recon_channels: cfg.recon_channels,
-        per_stage_heads: cfg.per_stage_heads,
-    };
-    let mut model = Dsae::new(&dcfg, &device);
-    let mut optim = AdamWConfig::new()
-        .with_weight_decay(cfg.weight_decay)
-        .init();
-    let parameters = model.num_params();
-    on_progress(Progress::Started {
-        episodes: prepared.len(),
-        frames: train.len() + val.len(),
-        validation_episodes: val.len(),
-        steps_per_epoch,
-        epochs: cfg.epochs,
-        resumed_from_epoch: 0,
-        parameters,
-    });
-    let mut train_loss = vec![];
-    let mut seen = 0usize;
-    let mut train_s = 0.0;
-    for epoch in 1..=cfg.epochs {
+/// One epoch's AdamW steps on random augmented samples.
+struct EpochSteps<'a> {
+    cfg: &'a KeypointTrainConfig,
+    train: &'a [Sample],
+    stages: usize,
+    pos_weight: f32,
+    device: &'a Device,
+    cancel: &'a CancellationToken,
+}
+
+impl EpochSteps<'_> {
+    /// Runs `steps` steps of epoch `epoch`; returns the model and the sum of the losses.
+    fn run(
+        &self,
+        epoch: usize,
+        steps: usize,
+        mut model: Dsae,
+        optim: &mut burn::optim::ModuleOptimizer,
+        on_progress: &mut impl FnMut(Progress),
+    ) -> Result<(Dsae, f64), TrainError> {
+        let (cfg, train) = (self.cfg, self.train);
+        let size = cfg.image_size as usize;
         let mut rng =
             ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(7_919).wrapping_add(epoch as u64));
-        let t0 = Instant::now();
         let mut sum = 0.0;
-        for step in 0..steps_per_epoch {
-            if cancel.is_cancelled() {
+        for step in 0..steps {
+            if self.cancel.is_cancelled() {
                 return Err(TrainError::Cancelled);
             }
             // Augmented inputs, clean reconstruction targets: the keypoints must ignore the
@@ -408,9 +519,9 @@ pub fn run(
             let refs: Vec<&Sample> = picked.iter().collect();
             let l = loss(
                 &model,
-                batch(&refs, cfg, stages, &device),
+                batch(&refs, cfg, self.stages, self.device),
                 &cfg.weights,
-                pos_weight,
+                self.pos_weight,
             );
             let v = l.clone().into_scalar::<f32>() as f64;
             if !v.is_finite() {
@@ -419,62 +530,35 @@ pub fn run(
             let grads = GradientsParams::from_grads(l.backward(), &model);
             model = optim.step(cfg.learning_rate, model, grads);
             sum += v;
-            seen += cfg.batch_size;
             on_progress(Progress::Step {
                 epoch,
                 step,
                 loss: v,
             });
         }
-        let dt = t0.elapsed().as_secs_f64();
-        train_s += dt;
-        let tl = sum / steps_per_epoch as f64;
-        train_loss.push(tl);
-        on_progress(Progress::Epoch {
-            epoch,
-            epochs: cfg.epochs,
-            train_loss: tl,
-            validation_loss: None,
-            frames_per_s: (steps_per_epoch * cfg.batch_size) as f64 / dt.max(1e-9),
-            eta_s: dt * (cfg.epochs - epoch) as f64,
-        });
+        Ok((model, sum))
     }
-    let inference = model.valid();
-    let held: Vec<&Sample> = if val.is_empty() {
-        train.iter().collect()
-    } else {
-        val.iter().collect()
-    };
-    let validation = metrics(&inference, &held, cfg, stages);
-    let onnx = export::export_dsae(&inference, size, stages);
-    let (version, dir) = version_dir(&cfg.models, &cfg.name, cfg.version)?;
-    let report = KeypointReport {
+}
+
+/// The keypoint network's manifest (kind `self_replay`: action, stage, reached, keypoints and
+/// reconstruction outputs).
+fn keypoint_manifest(
+    cfg: &KeypointTrainConfig,
+    report: &KeypointReport,
+    onnx: &[u8],
+    norm: &Normalisation,
+) -> PolicyManifest {
+    let stages = report.stages;
+    PolicyManifest {
         name: cfg.name.clone(),
-        version,
-        dir: dir.clone(),
-        episodes: prepared.len(),
-        frames: train.len() + val.len(),
-        stages,
-        parameters,
-        epochs: cfg.epochs,
-        train_loss,
-        validation,
-        frames_per_s: seen as f64 / train_s.max(1e-9),
-        wall_s: wall.elapsed().as_secs_f64(),
-    };
-    let m = PolicyManifest {
-        name: cfg.name.clone(),
-        version,
+        version: report.version,
         kind: "self_replay".into(),
         description: format!(
             "Self-Replay keypoint network ({} keypoints, {stages} stages), {} episodes / {} frames, {} epochs",
-            cfg.keypoints,
-            prepared.len(),
-            report.frames,
-            cfg.epochs
+            cfg.keypoints, report.episodes, report.frames, cfg.epochs
         ),
         file: "policy.onnx".into(),
-        sha256: hex(&Sha256::digest(&onnx)),
+        sha256: hex(&Sha256::digest(onnx)),
         image: manifest::ImageInput {
             input: names::IMAGE.into(),
             size: cfg.image_size,
@@ -500,33 +584,7 @@ pub fn run(
             recon_size: cfg.recon_size as u32,
             recon_channels: cfg.recon_channels as u32,
         }),
-    };
-    let picture = keypoint_figure(&inference, &held, cfg, stages);
-    let manifest_json = serde_json::to_string_pretty(&m).expect("manifest");
-    let report_json = serde_json::to_string_pretty(&report).expect("report");
-    let config_json = serde_json::to_string_pretty(cfg).expect("config");
-    let loss_png = crate::report::loss_plot(&report.train_loss, &[]);
-    register(
-        &dir,
-        &[
-            ("policy.onnx", &onnx),
-            ("policy.json", manifest_json.as_bytes()),
-            ("report.json", report_json.as_bytes()),
-            ("config.json", config_json.as_bytes()),
-            ("loss.png", &loss_png),
-            ("keypoints.png", &picture),
-        ],
-        |staging| {
-            inference
-                .save_file(staging.join("weights.bpk"))
-                .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
-        },
-    )?;
-    on_progress(Progress::Finished {
-        version,
-        dir: dir.clone(),
-    });
-    Ok(report)
+    }
 }
 
 /// Training throughput of the keypoint network (frames/s and s/step for one AdamW step on a
@@ -607,7 +665,7 @@ fn keypoint_figure(
     let (w, h) = (3 * cell + 4 * 4, rows.len().max(1) * (cell + 4) + 4);
     let mut img = vec![255u8; w * h * 3];
     if rows.is_empty() {
-        return miles::store::encode_png(&img, w as u32, h as u32);
+        return miles::codec::encode_png(&img, w as u32, h as u32);
     }
     let out = model.forward(batch(&rows, cfg, stages, &Device::default()).images);
     let recon: Vec<f32> = out
@@ -669,7 +727,7 @@ fn keypoint_figure(
             }
         }
     }
-    miles::store::encode_png(&img, w as u32, h as u32)
+    miles::codec::encode_png(&img, w as u32, h as u32)
 }
 
 fn hue_rgb(h: f32) -> [u8; 3] {

@@ -24,7 +24,7 @@ pub enum TrainError {
     #[error("{0}")]
     BadInput(String),
     #[error("dataset: {0}")]
-    Store(#[from] miles::store::StoreError),
+    Store(#[from] miles_store::StoreError),
     #[error("{0}")]
     Io(String),
     #[error(

@@ -85,7 +85,7 @@ pub fn loss_plot(train: &[f64], validation: &[Option<f64>]) -> Vec<u8> {
     };
     curve(train.iter().map(|v| Some(*v)).collect(), [31, 119, 180]);
     curve(validation.to_vec(), [255, 127, 14]);
-    miles::store::encode_png(&img, W as u32, H as u32)
+    miles::codec::encode_png(&img, W as u32, H as u32)
 }
 
 #[cfg(test)]
@@ -96,7 +96,7 @@ mod tests {
             &[1.0, 0.5, 0.1, 0.05],
             &[Some(0.9), None, Some(0.2), Some(0.1)],
         );
-        let (rgb, w, h) = miles::store::decode_png(&png).unwrap();
+        let (rgb, w, h) = miles::codec::decode_png(&png).unwrap();
         assert_eq!((w, h), (640, 360));
         let has = |c: [u8; 3]| rgb.chunks(3).any(|p| p == c);
         assert!(has([31, 119, 180]) && has([255, 127, 14]));

@@ -9,7 +9,7 @@ use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use miles::dataset::{Episode, validate_episodes};
-use miles::store::{DatasetStore, write_atomic};
+use miles_store::{DatasetStore, write_atomic};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -117,41 +117,8 @@ impl TrainConfig {
     }
 }
 
-/// What a running job reports.
-#[derive(Debug, Clone, Serialize)]
-#[serde(tag = "event", rename_all = "snake_case")]
-pub enum Progress {
-    Started {
-        episodes: usize,
-        frames: usize,
-        validation_episodes: usize,
-        steps_per_epoch: usize,
-        epochs: usize,
-        resumed_from_epoch: usize,
-        parameters: usize,
-    },
-    Step {
-        epoch: usize,
-        step: usize,
-        loss: f64,
-    },
-    Epoch {
-        epoch: usize,
-        epochs: usize,
-        train_loss: f64,
-        validation_loss: Option<f64>,
-        frames_per_s: f64,
-        eta_s: f64,
-    },
-    Checkpoint {
-        epoch: usize,
-        path: PathBuf,
-    },
-    Finished {
-        version: u32,
-        dir: PathBuf,
-    },
-}
+/// What a running job reports (the library's type, shared with the orchestrator that reads it).
+pub use miles::progress::TrainingProgress as Progress;
 
 /// The outcome of a finished job.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -290,7 +257,8 @@ fn evaluate(
     (per.iter().sum::<f64>() / 7.0, per)
 }
 
-/// Runs a training job to completion (or cancellation), reporting progress to `on_progress`.
+/// Runs a training job to completion (or cancellation), reporting progress to `on_progress`:
+/// the data, the network (resumed from the job's last checkpoint), the epochs, the export.
 pub fn run(
     cfg: &TrainConfig,
     cancel: &CancellationToken,
@@ -301,19 +269,7 @@ pub fn run(
     let episodes = load_episodes(&cfg.dataset)?;
     let norm = Normalisation::from_episodes(&episodes);
     let prepared = data::prepare(&episodes, &norm, cfg.image_size)?;
-    let is_val = split(prepared.len(), cfg.validation_fraction);
-    let train: Vec<&PreparedEpisode> = prepared
-        .iter()
-        .zip(&is_val)
-        .filter(|(_, v)| !**v)
-        .map(|(e, _)| e)
-        .collect();
-    let val: Vec<&PreparedEpisode> = prepared
-        .iter()
-        .zip(&is_val)
-        .filter(|(_, v)| **v)
-        .map(|(e, _)| e)
-        .collect();
+    let (train, val) = split_episodes(&prepared, cfg.validation_fraction);
     let frames: usize = prepared.iter().map(|e| e.len).sum();
     let train_frames: usize = train.iter().map(|e| e.len).sum();
     let steps_per_epoch = if cfg.steps_per_epoch > 0 {
@@ -325,100 +281,46 @@ pub fn run(
     let device = Device::default().autodiff();
     device.seed(cfg.seed);
     let pcfg = PolicyConfig::new(cfg.architecture, cfg.image_size as usize);
-    let mut model = BcPolicy::new(&pcfg, &device);
-    let mut optim = AdamWConfig::new()
+    let model = BcPolicy::new(&pcfg, &device);
+    let optim = AdamWConfig::new()
         .with_weight_decay(cfg.weight_decay)
         .init();
-
-    // Resume from the last completed epoch of the same job.
     let work = cfg.work_dir();
     std::fs::create_dir_all(&work)
         .map_err(|e| TrainError::Io(format!("{}: {e}", work.display())))?;
-    let state_path = work.join("state.json");
-    let mut train_loss = Vec::new();
-    let mut validation_loss = Vec::new();
-    let mut first_epoch = 1;
-    let mut frames_seen = 0u64;
-    let mut train_seconds = 0f64;
-    if let Ok(text) = std::fs::read_to_string(&state_path) {
-        let st: CheckpointState = serde_json::from_str(&text)
-            .map_err(|e| TrainError::Io(format!("{}: {e}", state_path.display())))?;
-        if st.config == *cfg {
-            model = model
-                .try_load_file(work.join("model.bpk"))
-                .map_err(|e| TrainError::Io(format!("checkpoint model: {e:?}")))?;
-            let bytes = std::fs::read(work.join("optimizer.bin"))
-                .map_err(|e| TrainError::Io(format!("checkpoint optimizer: {e}")))?;
-            optim = optim
-                .from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-                .map_err(|e| TrainError::Io(format!("checkpoint optimizer: {e:?}")))?;
-            first_epoch = st.epoch + 1;
-            train_loss = st.train_loss;
-            validation_loss = st.validation_loss;
-            frames_seen = st.frames_seen;
-            train_seconds = st.train_seconds;
-            tracing::info!(epoch = st.epoch, "resuming from checkpoint");
-        } else {
-            tracing::warn!(
-                "checkpoint in {} is for another configuration; starting over",
-                work.display()
-            );
-        }
-    }
+    let (mut model, mut optim, mut history) = resume_from_checkpoint(cfg, &work, model, optim)?;
     let parameters = model.num_params();
+    let resumed_from_epoch = history.epoch;
     on_progress(Progress::Started {
         episodes: prepared.len(),
         frames,
         validation_episodes: val.len(),
         steps_per_epoch,
         epochs: cfg.epochs,
-        resumed_from_epoch: first_epoch - 1,
+        resumed_from_epoch,
         parameters,
     });
 
-    let size = cfg.image_size as usize;
-    for epoch in first_epoch..=cfg.epochs {
-        // One RNG stream per epoch, so a resumed job draws exactly what the uninterrupted one would.
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64));
+    for epoch in resumed_from_epoch + 1..=cfg.epochs {
         let t0 = Instant::now();
-        let mut loss_sum = 0.0;
-        for step in 0..steps_per_epoch {
-            if cancel.is_cancelled() {
-                return Err(TrainError::Cancelled);
-            }
-            let batch = data::sample_batch(
-                &train,
-                cfg.batch_size,
-                cfg.seq_len,
-                size,
-                &cfg.augment,
-                &mut rng,
-            );
-            let (images, wrench, action, mask) = to_tensors(&batch, size, &device);
-            let (pred, _) = model.forward(images, wrench, None);
-            let loss = masked_mse(pred, action, mask);
-            let l = loss.clone().into_scalar::<f32>() as f64;
-            if !l.is_finite() {
-                return Err(TrainError::Diverged { epoch, step });
-            }
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
-            model = optim.step(cfg.learning_rate, model, grads);
-            loss_sum += l;
-            frames_seen += (cfg.batch_size * cfg.seq_len) as u64;
-            on_progress(Progress::Step {
-                epoch,
-                step,
-                loss: l,
-            });
-        }
+        let epoch_steps = EpochSteps {
+            cfg,
+            train: &train,
+            device: &device,
+            cancel,
+        };
+        let loss_sum;
+        (model, loss_sum) =
+            epoch_steps.run(epoch, steps_per_epoch, model, &mut optim, &mut on_progress)?;
         let dt = t0.elapsed().as_secs_f64();
-        train_seconds += dt;
         let tl = loss_sum / steps_per_epoch as f64;
         let vl = (!val.is_empty())
             .then(|| evaluate(&model.valid(), &val, cfg, &device.clone().inner()).0);
-        train_loss.push(tl);
-        validation_loss.push(vl);
+        history.epoch = epoch;
+        history.train_loss.push(tl);
+        history.validation_loss.push(vl);
+        history.frames_seen += (steps_per_epoch * cfg.batch_size * cfg.seq_len) as u64;
+        history.train_seconds += dt;
         let fps = (steps_per_epoch * cfg.batch_size * cfg.seq_len) as f64 / dt.max(1e-9);
         on_progress(Progress::Epoch {
             epoch,
@@ -428,46 +330,17 @@ pub fn run(
             frames_per_s: fps,
             eta_s: dt * (cfg.epochs - epoch) as f64,
         });
-        // Checkpoint: weights and optimiser first, the state file that names the epoch last.
-        let tmp_model = work.join(".model.bpk.tmp");
-        model
-            .clone()
-            .save_file(&tmp_model)
-            .map_err(|e| TrainError::Io(format!("checkpoint: {e:?}")))?;
-        std::fs::rename(&tmp_model, work.join("model.bpk"))
-            .map_err(|e| TrainError::Io(e.to_string()))?;
-        let ob = optim
-            .clone()
-            .into_bytes()
-            .map_err(|e| TrainError::Io(format!("checkpoint: {e:?}")))?;
-        write_atomic(&work.join("optimizer.bin"), &ob)?;
-        let st = CheckpointState {
-            config: cfg.clone(),
-            epoch,
-            train_loss: train_loss.clone(),
-            validation_loss: validation_loss.clone(),
-            frames_seen,
-            train_seconds,
-        };
-        write_atomic(
-            &state_path,
-            serde_json::to_string_pretty(&st).expect("state").as_bytes(),
-        )?;
+        save_checkpoint(&work, &model, &optim, &history, cfg)?;
         on_progress(Progress::Checkpoint {
             epoch,
             path: work.clone(),
         });
     }
 
-    // Export and register.
     let inference = model.valid();
-    let eval_eps: Vec<&PreparedEpisode> = if val.is_empty() {
-        train.clone()
-    } else {
-        val.clone()
-    };
-    let (_, component_mse) = evaluate(&inference, &eval_eps, cfg, &device.clone().inner());
-    let onnx = export::export_policy(&inference, size);
+    let eval_eps = if val.is_empty() { &train } else { &val };
+    let (_, component_mse) = evaluate(&inference, eval_eps, cfg, &device.clone().inner());
+    let onnx = export::export_policy(&inference, cfg.image_size as usize);
     let (version, dir) = version_dir(&cfg.models, &cfg.name, cfg.version)?;
     let report = TrainReport {
         name: cfg.name.clone(),
@@ -478,28 +351,217 @@ pub fn run(
         frames,
         parameters,
         epochs: cfg.epochs,
-        train_loss,
-        validation_loss,
+        train_loss: history.train_loss,
+        validation_loss: history.validation_loss,
         final_component_mse: component_mse,
-        frames_per_s: frames_seen as f64 / train_seconds.max(1e-9),
+        frames_per_s: history.frames_seen as f64 / history.train_seconds.max(1e-9),
         wall_s: wall.elapsed().as_secs_f64(),
-        resumed_from_epoch: first_epoch - 1,
+        resumed_from_epoch,
         seed: cfg.seed,
     };
-    let m = PolicyManifest {
-        name: cfg.name.clone(),
+    let manifest = policy_manifest(cfg, &report, &onnx, &norm, pcfg.hidden);
+    let loss_png = report::loss_plot(&report.train_loss, &report.validation_loss);
+    let version_files = VersionFiles {
+        onnx: &onnx,
+        manifest: &manifest,
+        report: &report,
+        config: cfg,
+        loss_png: &loss_png,
+        extra: &[],
+    };
+    version_files.register(&dir, |staging| {
+        inference
+            .save_file(staging.join("weights.bpk"))
+            .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
+    })?;
+    // The job is done: its checkpoint is no longer a resume point.
+    let _ = std::fs::remove_file(work.join("state.json"));
+    on_progress(Progress::Finished {
         version,
+        dir: dir.clone(),
+    });
+    Ok(report)
+}
+
+/// Training and validation episodes (`validation_fraction` of them, evenly spaced).
+fn split_episodes(
+    prepared: &[PreparedEpisode],
+    fraction: f64,
+) -> (Vec<&PreparedEpisode>, Vec<&PreparedEpisode>) {
+    let is_val = split(prepared.len(), fraction);
+    let (val, train): (Vec<_>, Vec<_>) = prepared.iter().zip(&is_val).partition(|(_, v)| **v);
+    (
+        train.into_iter().map(|(e, _)| e).collect(),
+        val.into_iter().map(|(e, _)| e).collect(),
+    )
+}
+
+/// Where a job stands after its completed epochs: what the checkpoint's `state.json` holds.
+#[derive(Debug, Clone, Default)]
+struct History {
+    /// The last completed epoch (0 before the first).
+    epoch: usize,
+    train_loss: Vec<f64>,
+    validation_loss: Vec<Option<f64>>,
+    frames_seen: u64,
+    train_seconds: f64,
+}
+
+type Optimizer = burn::optim::ModuleOptimizer;
+
+/// Resumes from the last completed epoch of the same job (same config); a checkpoint of
+/// another configuration is ignored and the job starts over.
+fn resume_from_checkpoint(
+    cfg: &TrainConfig,
+    work: &Path,
+    model: BcPolicy,
+    optim: Optimizer,
+) -> Result<(BcPolicy, Optimizer, History), TrainError> {
+    let state_path = work.join("state.json");
+    let Ok(text) = std::fs::read_to_string(&state_path) else {
+        return Ok((model, optim, History::default()));
+    };
+    let st: CheckpointState = serde_json::from_str(&text)
+        .map_err(|e| TrainError::Io(format!("{}: {e}", state_path.display())))?;
+    if st.config != *cfg {
+        tracing::warn!(
+            "checkpoint in {} is for another configuration; starting over",
+            work.display()
+        );
+        return Ok((model, optim, History::default()));
+    }
+    let model = model
+        .try_load_file(work.join("model.bpk"))
+        .map_err(|e| TrainError::Io(format!("checkpoint model: {e:?}")))?;
+    let bytes = std::fs::read(work.join("optimizer.bin"))
+        .map_err(|e| TrainError::Io(format!("checkpoint optimizer: {e}")))?;
+    let optim = optim
+        .from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+        .map_err(|e| TrainError::Io(format!("checkpoint optimizer: {e:?}")))?;
+    tracing::info!(epoch = st.epoch, "resuming from checkpoint");
+    let history = History {
+        epoch: st.epoch,
+        train_loss: st.train_loss,
+        validation_loss: st.validation_loss,
+        frames_seen: st.frames_seen,
+        train_seconds: st.train_seconds,
+    };
+    Ok((model, optim, history))
+}
+
+/// One epoch's AdamW steps over random windows of the training episodes.
+struct EpochSteps<'a> {
+    cfg: &'a TrainConfig,
+    train: &'a [&'a PreparedEpisode],
+    device: &'a Device,
+    cancel: &'a CancellationToken,
+}
+
+impl EpochSteps<'_> {
+    /// Runs `steps` steps of epoch `epoch`; returns the model and the sum of the losses.
+    fn run(
+        &self,
+        epoch: usize,
+        steps: usize,
+        mut model: BcPolicy,
+        optim: &mut Optimizer,
+        on_progress: &mut impl FnMut(Progress),
+    ) -> Result<(BcPolicy, f64), TrainError> {
+        let cfg = self.cfg;
+        let size = cfg.image_size as usize;
+        // One RNG stream per epoch, so a resumed job draws exactly what the uninterrupted one would.
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64));
+        let mut loss_sum = 0.0;
+        for step in 0..steps {
+            if self.cancel.is_cancelled() {
+                return Err(TrainError::Cancelled);
+            }
+            let batch = data::sample_batch(
+                self.train,
+                cfg.batch_size,
+                cfg.seq_len,
+                size,
+                &cfg.augment,
+                &mut rng,
+            );
+            let (images, wrench, action, mask) = to_tensors(&batch, size, self.device);
+            let (pred, _) = model.forward(images, wrench, None);
+            let loss = masked_mse(pred, action, mask);
+            let l = loss.clone().into_scalar::<f32>() as f64;
+            if !l.is_finite() {
+                return Err(TrainError::Diverged { epoch, step });
+            }
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(cfg.learning_rate, model, grads);
+            loss_sum += l;
+            on_progress(Progress::Step {
+                epoch,
+                step,
+                loss: l,
+            });
+        }
+        Ok((model, loss_sum))
+    }
+}
+
+/// Checkpoint: weights and optimiser first, the state file that names the epoch last.
+fn save_checkpoint(
+    work: &Path,
+    model: &BcPolicy,
+    optim: &Optimizer,
+    history: &History,
+    cfg: &TrainConfig,
+) -> Result<(), TrainError> {
+    let tmp_model = work.join(".model.bpk.tmp");
+    model
+        .clone()
+        .save_file(&tmp_model)
+        .map_err(|e| TrainError::Io(format!("checkpoint: {e:?}")))?;
+    std::fs::rename(&tmp_model, work.join("model.bpk"))
+        .map_err(|e| TrainError::Io(e.to_string()))?;
+    let ob = optim
+        .clone()
+        .into_bytes()
+        .map_err(|e| TrainError::Io(format!("checkpoint: {e:?}")))?;
+    write_atomic(&work.join("optimizer.bin"), &ob)?;
+    let st = CheckpointState {
+        config: cfg.clone(),
+        epoch: history.epoch,
+        train_loss: history.train_loss.clone(),
+        validation_loss: history.validation_loss.clone(),
+        frames_seen: history.frames_seen,
+        train_seconds: history.train_seconds,
+    };
+    write_atomic(
+        &work.join("state.json"),
+        serde_json::to_string_pretty(&st).expect("state").as_bytes(),
+    )?;
+    Ok(())
+}
+
+/// The BC policy's manifest: how the perception service feeds and reads the exported graph.
+fn policy_manifest(
+    cfg: &TrainConfig,
+    report: &TrainReport,
+    onnx: &[u8],
+    norm: &Normalisation,
+    hidden: usize,
+) -> PolicyManifest {
+    PolicyManifest {
+        name: cfg.name.clone(),
+        version: report.version,
         kind: "policy".into(),
         description: format!(
             "MILES BC policy ({}), {} episodes / {} frames, {} epochs, seed {}",
             cfg.architecture.name(),
-            prepared.len(),
-            frames,
+            report.episodes,
+            report.frames,
             cfg.epochs,
             cfg.seed
         ),
         file: "policy.onnx".into(),
-        sha256: hex(&Sha256::digest(&onnx)),
+        sha256: hex(&Sha256::digest(onnx)),
         image: manifest::ImageInput {
             input: names::IMAGE.into(),
             size: cfg.image_size,
@@ -516,12 +578,12 @@ pub fn run(
             manifest::StateTensor {
                 input: names::H_IN.into(),
                 output: names::H_OUT.into(),
-                shape: vec![1, 1, pcfg.hidden],
+                shape: vec![1, 1, hidden],
             },
             manifest::StateTensor {
                 input: names::C_IN.into(),
                 output: names::C_OUT.into(),
-                shape: vec![1, 1, pcfg.hidden],
+                shape: vec![1, 1, hidden],
             },
         ],
         action: manifest::ActionOutput {
@@ -531,33 +593,41 @@ pub fn run(
             gripper_threshold: 0.5,
         },
         self_replay: None,
-    };
-    let manifest_json = serde_json::to_string_pretty(&m).expect("manifest");
-    let report_json = serde_json::to_string_pretty(&report).expect("report");
-    let config_json = serde_json::to_string_pretty(cfg).expect("config");
-    let loss_png = report::loss_plot(&report.train_loss, &report.validation_loss);
-    register(
-        &dir,
-        &[
-            ("policy.onnx", &onnx),
-            ("policy.json", manifest_json.as_bytes()),
-            ("report.json", report_json.as_bytes()),
-            ("config.json", config_json.as_bytes()),
-            ("loss.png", &loss_png),
-        ],
-        |staging| {
-            inference
-                .save_file(staging.join("weights.bpk"))
-                .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
-        },
-    )?;
-    // The job is done: its checkpoint is no longer a resume point.
-    let _ = std::fs::remove_file(&state_path);
-    on_progress(Progress::Finished {
-        version,
-        dir: dir.clone(),
-    });
-    Ok(report)
+    }
+}
+
+/// The files of a model version every training job registers — the ONNX graph, its manifest,
+/// the job's report and config, the loss plot — plus any `extra` of its own.
+pub(crate) struct VersionFiles<'a, R: Serialize, C: Serialize> {
+    pub onnx: &'a [u8],
+    pub manifest: &'a PolicyManifest,
+    pub report: &'a R,
+    pub config: &'a C,
+    pub loss_png: &'a [u8],
+    pub extra: &'a [(&'a str, &'a [u8])],
+}
+
+impl<R: Serialize, C: Serialize> VersionFiles<'_, R, C> {
+    /// Registers them as the version `dir` ([`register`]), with the burn weights that
+    /// `save_weights` writes into the staging directory.
+    pub(crate) fn register(
+        &self,
+        dir: &Path,
+        save_weights: impl FnOnce(&Path) -> Result<(), TrainError>,
+    ) -> Result<(), TrainError> {
+        let manifest = serde_json::to_string_pretty(self.manifest).expect("manifest");
+        let report = serde_json::to_string_pretty(self.report).expect("report");
+        let config = serde_json::to_string_pretty(self.config).expect("config");
+        let mut files: Vec<(&str, &[u8])> = vec![
+            ("policy.onnx", self.onnx),
+            ("policy.json", manifest.as_bytes()),
+            ("report.json", report.as_bytes()),
+            ("config.json", config.as_bytes()),
+            ("loss.png", self.loss_png),
+        ];
+        files.extend_from_slice(self.extra);
+        register(dir, &files, save_weights)
+    }
 }
 
 /// The version a job registers (`0` = one past the newest) and its directory, which must not

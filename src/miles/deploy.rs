@@ -1,14 +1,27 @@
-//! MILES deployment (Algorithm 8): run the closed-loop policy until it keeps predicting the
-//! identity, then, if a disturbance stopped collection at R < N, replay the rest of the demo.
+//! MILES deployment (MILES Algorithm 8): run the closed-loop policy until it keeps predicting
+//! the identity, then, if a disturbance stopped collection at R < N, complete the task from
+//! w_R ([`super::replay`]).
 
 use serde::{Deserialize, Serialize};
+use thiserror::Error;
 
-use crate::collection::{CollectError, Demonstration};
-use crate::contact::{ContactSearchConfig, SearchOutcome, check_blocked, search_for_opening};
+use super::contact::{ContactSearchConfig, SearchOutcome};
+use super::replay::complete_from_waypoint;
+use crate::demonstration::Demonstration;
 use crate::interfaces::{InterfaceError, MotionOutcome, Policy, Robot};
-use crate::robot::Gripper;
-use crate::se3::{Pose, is_identity};
-use crate::servo::{ServoConfig, ServoError, ServoImage, ServoOutcome, level_and_align};
+use crate::se3::is_identity;
+use crate::servo::{ServoConfig, ServoError, ServoOutcome};
+
+/// Why a deployment could not go on (a safety stop or a refused step is an outcome, not this).
+#[derive(Debug, Error)]
+pub enum DeployError {
+    #[error("robot: {0}")]
+    Robot(InterfaceError),
+    #[error("policy: {0}")]
+    Policy(InterfaceError),
+    #[error("fine alignment at w_R: {0}")]
+    Servo(ServoError),
+}
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
@@ -33,7 +46,7 @@ pub struct DeployConfig {
     pub fine_align: bool,
     pub servo: ServoConfig,
     /// Beyond the paper: when a replayed step is blocked where the demonstration moved
-    /// freely, feel for the opening across the motion ([`crate::contact`]).
+    /// freely, feel for the opening across the motion ([`super::contact`]).
     pub contact_search: ContactSearchConfig,
 }
 
@@ -92,15 +105,15 @@ pub async fn run_policy_until_identity<R: Robot, P: Policy>(
     robot: &mut R,
     policy: &mut P,
     cfg: &DeployConfig,
-) -> Result<PolicyPhase, CollectError> {
-    policy.reset().await.map_err(CollectError::Perception)?;
+) -> Result<PolicyPhase, DeployError> {
+    policy.reset().await.map_err(DeployError::Policy)?;
     let started = std::time::Instant::now();
-    let mut o = robot.observe().await.map_err(CollectError::Robot)?;
+    let mut o = robot.observe().await.map_err(DeployError::Robot)?;
     let mut still = 0;
     let mut steps = 0;
     let mut aborted = None;
     while steps < cfg.max_steps {
-        let (a, g) = policy.act(&o).await.map_err(CollectError::Perception)?;
+        let (a, g) = policy.act(&o).await.map_err(DeployError::Policy)?;
         steps += 1;
         // Identity means the whole action: no motion and no gripper change.
         if is_identity(&a, cfg.identity_per_axis_m, cfg.identity_rotation_rad)
@@ -120,7 +133,7 @@ pub async fn run_policy_until_identity<R: Robot, P: Policy>(
                 aborted = Some(format!("action refused after {steps} steps: {m}"));
                 break;
             }
-            Err(e) => return Err(CollectError::Robot(e)),
+            Err(e) => return Err(DeployError::Robot(e)),
         };
         if matches!(
             out.outcome,
@@ -148,7 +161,7 @@ pub async fn deploy<R: Robot, P: Policy>(
     demo: &Demonstration,
     r: usize,
     cfg: &DeployConfig,
-) -> Result<DeployOutcome, CollectError> {
+) -> Result<DeployOutcome, DeployError> {
     let phase = run_policy_until_identity(robot, policy, cfg).await?;
     let mut out = DeployOutcome {
         policy_steps: phase.steps,
@@ -169,166 +182,13 @@ pub async fn deploy<R: Robot, P: Policy>(
     Ok(out)
 }
 
-/// What Algorithm 8 did after the policy stopped.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Completion {
-    /// The fine alignment at w_R, if it ran.
-    pub alignment: Option<ServoOutcome>,
-    /// Where the replay started (the policy's stop, or where the alignment left the hand).
-    pub start: Pose,
-    pub replay: ReplayOutcome,
-}
-
-/// Whether the fine alignment may move the hand at w_r: only if it holds nothing it picked
-/// up from the scene on the way (no gripper change before w_r). Its calibration moves the
-/// hand a centimetre and turns it 4°, which would drag a grasped lid on its hinge; a tool
-/// held from the start (the USB stick) moves with the hand and is fine.
-pub fn may_align_at(demo: &Demonstration, r: usize) -> bool {
-    demo.grippers
-        .get(..=r)
-        .is_some_and(|g| g.iter().all(|&x| x == g[0]))
-}
-
-/// Algorithm 8, second half: from where the policy stopped, optionally the fine alignment at
-/// w_R ([`align_at_waypoint`], when `fine_align` and [`may_align_at`]), then a_R .. a_{N−2}
-/// replayed ([`replay_demo_actions`], with the contact search).
-pub async fn complete_from_waypoint<R: Robot>(
-    robot: &mut R,
-    demo: &Demonstration,
-    r: usize,
-    cfg: &DeployConfig,
-) -> Result<Completion, CollectError> {
-    let alignment = if cfg.fine_align && may_align_at(demo, r) {
-        Some(align_at_waypoint(robot, demo, r, cfg).await?)
-    } else {
-        None
-    };
-    let start = robot
-        .observe()
-        .await
-        .map_err(CollectError::Robot)?
-        .state
-        .ee_pose;
-    let replay =
-        replay_demo_actions(robot, demo, r, start, cfg.replay_speed, &cfg.contact_search).await?;
-    Ok(Completion {
-        alignment,
-        start,
-        replay,
-    })
-}
-
-/// `fine_align`: levels the hand to w_r's height and tilt, then servoes its wrist image onto
-/// the demonstration's image at w_r.
-pub async fn align_at_waypoint<R: Robot>(
-    robot: &mut R,
-    demo: &Demonstration,
-    r: usize,
-    cfg: &DeployConfig,
-) -> Result<ServoOutcome, CollectError> {
-    let reference = ServoImage::from_image(&demo.observations[r].wrist_rgb)
-        .map_err(|e| CollectError::Invalid(format!("w_R's image: {e}")))?;
-    level_and_align(
-        robot,
-        &reference,
-        &demo.waypoints[r],
-        demo.grippers[r],
-        &cfg.servo,
-    )
-    .await
-    .map_err(|e| match e {
-        ServoError::Robot(e) => CollectError::Robot(e),
-        other => CollectError::Invalid(other.to_string()),
-    })
-}
-
-/// How a replay went.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct ReplayOutcome {
-    /// Waypoints replayed.
-    pub replayed: usize,
-    /// Why it stopped early, if it did.
-    pub aborted: Option<String>,
-    /// The contact searches on the way, in order.
-    pub searches: Vec<SearchOutcome>,
-}
-
-fn shifted(p: &Pose, by: &nalgebra::Vector3<f64>) -> Pose {
-    let mut q = *p;
-    q.translation.vector += by;
-    q
-}
-
-/// Replays the demonstration's relative actions a_from .. a_{N-2} starting at `start` (open
-/// loop): where the demo went relative to w_from, the arm goes relative to `start`. A step
-/// blocked where the demonstration moved freely starts a contact search (`search`); the
-/// offset it finds carries over to the rest of the replay. A search that finds nothing ends
-/// the searching, not the replay.
-pub async fn replay_demo_actions<R: Robot>(
-    robot: &mut R,
-    demo: &Demonstration,
-    from: usize,
-    start: Pose,
-    speed: f64,
-    search: &ContactSearchConfig,
-) -> Result<ReplayOutcome, CollectError> {
-    let mut target = start;
-    let mut offset = nalgebra::Vector3::zeros();
-    let mut out = ReplayOutcome::default();
-    let mut gave_up = false;
-    for t in from..demo.len().saturating_sub(1) {
-        let previous = shifted(&target, &offset);
-        target *= demo.action(t);
-        let gripper: Gripper = demo.grippers[t + 1];
-        loop {
-            let goal = shifted(&target, &offset);
-            let res = match robot.move_to(goal, gripper, speed).await {
-                Ok(res) => res,
-                Err(InterfaceError::Rejected(m)) => {
-                    out.aborted = Some(format!("replay refused at waypoint {}: {m}", t + 1));
-                    return Ok(out);
-                }
-                Err(e) => return Err(CollectError::Robot(e)),
-            };
-            if res.outcome == MotionOutcome::ForceLimit {
-                out.replayed += 1;
-                out.aborted = Some(format!("force limit during replay at waypoint {}", t + 1));
-                return Ok(out);
-            }
-            let demo_force = demo.observations[t + 1].state.wrench.force_norm();
-            if !gave_up
-                && out.searches.len() < search.max_searches
-                && check_blocked(&previous, &goal, &res.pose, demo_force, search)
-            {
-                let direction = goal.translation.vector - previous.translation.vector;
-                let s = search_for_opening(robot, &res.pose, &direction, gripper, t + 1, search)
-                    .await
-                    .map_err(CollectError::Robot)?;
-                let found = s.found;
-                out.searches.push(s);
-                if let Some(o) = found {
-                    // In the opening: the same step again, from there.
-                    offset += o;
-                } else {
-                    // Nothing nearby: no more searching in this replay, which goes on open
-                    // loop as the paper's does (a placement on a rim may still fall right).
-                    gave_up = true;
-                }
-                continue;
-            }
-            break;
-        }
-        out.replayed += 1;
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use nalgebra::Vector3;
 
     use super::*;
     use crate::interfaces::MoveResult;
+    use crate::miles::replay::{ReplayOutcome, may_align_at, replay_demo_actions};
     use crate::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
     use crate::se3::{Pose, pose_error};
     use crate::testing::{block_on, pose};

@@ -12,81 +12,30 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use miles::dataset::{Episode, observations_from_episode};
-use miles::deployment::replay_demo_actions;
 use miles::interfaces::Robot;
+use miles::miles::replay_demo_actions;
 use miles::se3::{Pose, pose_error, sample_pose_within};
 use miles::self_replay::{
-    Resume, SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage,
-    StageCollection, collect_stages, collect_stages_active, segment_demonstration, solve_task,
+    Resume, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
+    collect_stages, collect_stages_active, segment_demonstration, solve_task,
 };
-use miles::servo::ServoImage;
-use miles::store::DatasetStore;
+use miles::vision::ServoImage;
+use miles_store::DatasetStore;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tokio::task::JoinHandle;
 
+use super::demo::load_demo;
 use crate::clients::{GrpcStageNetworks, SimEnv};
+use crate::clients::{Services, load_model};
+use crate::config::{JobConfig, Variation};
 use crate::error::JobError;
 use crate::events::Reporter;
-use crate::stages::{
-    DemoGroundTruth, JobConfig, RegisteredPolicy, RunDir, Services, Variation, has_episodes,
-    load_demo, load_model, read_json, run_trainer, wilson, write_json,
-};
-
-/// The Self-Replay part of a job's configuration.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct SelfReplayJobConfig {
-    pub algorithm: SelfReplayConfig,
-    /// Extra arguments of `miles-trainer train-keypoints`.
-    pub train_args: Vec<String>,
-    /// Active Self-Replay: re-training iterations after the first network, each collecting
-    /// where the current networks go (and fail) in the demonstration's scene, then retraining
-    /// on everything.
-    pub active_iterations: u32,
-    /// Distractor objects in the second evaluation condition (0 = no second condition).
-    pub distractors: u32,
-    /// Demo frame indices where each stage's interaction starts, for users who know better
-    /// than the gripper events (empty = cut at gripper events).
-    pub stage_marks: Vec<usize>,
-    /// After a disturbance stops a stage's collection the scene is reset, and the same stage
-    /// goes on from its next sample — at most this many times per stage and collection round;
-    /// after that, collection goes on from the next stage. A stage whose flights keep
-    /// disturbing the scene would otherwise be starved of data (stack_blocks' second pick
-    /// stopped after 7 and 12 of 150 flights).
-    #[serde(default = "default_resumes")]
-    pub resumes_per_stage: u32,
-}
-
-fn default_resumes() -> u32 {
-    3
-}
-
-impl Default for SelfReplayJobConfig {
-    fn default() -> Self {
-        Self {
-            algorithm: SelfReplayConfig::default(),
-            // 1800 AdamW steps of 32 frames (~3.5 min on 2 CPU cores).
-            train_args: ["--epochs", "30", "--steps-per-epoch", "60"]
-                .map(String::from)
-                .to_vec(),
-            active_iterations: 1,
-            distractors: 3,
-            stage_marks: vec![],
-            resumes_per_stage: default_resumes(),
-        }
-    }
-}
-
-impl RunDir {
-    pub fn self_replay(&self) -> PathBuf {
-        self.0.join("self-replay")
-    }
-    pub fn self_replay_dataset(&self) -> PathBuf {
-        self.self_replay().join("dataset")
-    }
-}
+use crate::judge::{DemoGroundTruth, bottleneck_error, bottleneck_offset};
+use crate::report::wilson;
+use crate::run_dir::{RunDir, has_episodes, read_json, write_json};
+use crate::trainer_child::{RegisteredPolicy, run_trainer};
 
 /// The run's demonstration as Self-Replay reads it: every recorded frame, in order.
 fn demo_frames(run: &RunDir) -> Result<Vec<miles::Observation>, JobError> {
@@ -710,7 +659,7 @@ pub async fn evaluate(
                     r.mean_loop_hz += out.loop_hz;
                 } else {
                     let here = svc.robot.observe().await?.state.ee_pose;
-                    let off = miles::contact::ContactSearchConfig::off();
+                    let off = miles::miles::ContactSearchConfig::off();
                     replay_demo_actions(
                         &mut svc.robot,
                         &demo,
@@ -766,39 +715,6 @@ pub async fn evaluate(
     write_json(&run.self_replay().join("evaluation.json"), &e)?;
     std::fs::write(run.self_replay().join("evaluation.md"), markdown(&e))?;
     Ok(e)
-}
-
-/// The judge's view of a reached bottleneck: `here` against `bottleneck`, each relative to
-/// the same scene object (at this episode's reset and at the demonstration's), for the object
-/// that explains it best — the one the stage interacts with. Millimetres.
-fn bottleneck_error(
-    demo_objects: &[(String, Pose)],
-    objects: &[(String, Pose)],
-    bottleneck: &Pose,
-    here: &Pose,
-) -> Option<f64> {
-    bottleneck_offset(demo_objects, objects, bottleneck, here).map(|(mm, _)| mm)
-}
-
-/// Judge-only: how far `here` is from where the bottleneck would be in this scene (the demo's
-/// bottleneck carried along with the nearest-matching object), in mm, and how far above it
-/// (negative: below) in that object's frame.
-fn bottleneck_offset(
-    demo_objects: &[(String, Pose)],
-    objects: &[(String, Pose)],
-    bottleneck: &Pose,
-    here: &Pose,
-) -> Option<(f64, f64)> {
-    demo_objects
-        .iter()
-        .filter_map(|(name, then)| {
-            let now = &objects.iter().find(|(n, _)| n == name)?.1;
-            let (at, want) = (now.inverse() * here, then.inverse() * bottleneck);
-            let e = pose_error(&at, &want);
-            let dz = at.translation.z - want.translation.z;
-            Some((e.translation_m * 1e3, dz * 1e3))
-        })
-        .min_by(|a, b| a.0.total_cmp(&b.0))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

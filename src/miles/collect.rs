@@ -1,17 +1,18 @@
-//! MILES' self-supervised data collection (seed `miles-supplementary.txt`, Algorithms 1–6),
-//! written over the [`Robot`] and [`Perception`] traits so it reads like the pseudocode and runs
-//! unchanged against the simulator, a real arm, or the in-memory robot of the tests.
+//! MILES' self-supervised data collection (seed `miles-supplementary.txt`, MILES Algorithms
+//! 1–5), written over the [`Robot`] and [`Perception`] traits so it reads like the pseudocode
+//! and runs unchanged against the simulator, a real arm, or the in-memory robot of the tests.
+//! Algorithm 6 (fusing the trajectories with the demonstration) is [`super::fuse`].
 
 use nalgebra::Vector3;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::dataset::{Episode, EpisodeKind, episode_from_observations};
+use crate::demonstration::Demonstration;
 use crate::interfaces::{InterfaceError, MotionOutcome, Perception, Robot};
-use crate::robot::{Gripper, Image, Observation};
+use crate::robot::{Image, Observation};
 use crate::se3::{self, Pose, SamplingRange, pose_error, relative_pose, sample_pose_within};
-use crate::vision::{self, PatchSimilarity};
+use crate::vision::PatchSimilarity;
 
 /// Every parameter of collection, with the paper's defaults (official code values in comments).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -66,85 +67,6 @@ pub enum CollectError {
     Invalid(String),
     #[error("the arm could not get back onto the demonstration at waypoint {k}: {outcome:?}")]
     Lost { k: usize, outcome: MotionOutcome },
-}
-
-/// The single demonstration as collection uses it: waypoints w_0..w_{N-1} (EE poses), the
-/// gripper state at each, and the observation o_k recorded there.
-#[derive(Debug, Clone)]
-pub struct Demonstration {
-    pub task: String,
-    pub waypoints: Vec<Pose>,
-    pub grippers: Vec<Gripper>,
-    pub observations: Vec<Observation>,
-}
-
-impl Demonstration {
-    /// From recorded frames: frames where the arm stands still (within 0.3 mm and 0.2° of the
-    /// last frame kept, same gripper state) dropped, then subsampled evenly to at most
-    /// `max_waypoints`, keeping the first frame and every frame where the gripper changes.
-    ///
-    /// Why drop the still frames: a demonstrator that waits (for the gripper to close, say)
-    /// records identity actions in the middle of the task, and deployment reads a policy that
-    /// predicts the identity as "done" — it would stop where the demonstration paused.
-    pub fn from_observations(task: &str, frames: Vec<Observation>, max_waypoints: usize) -> Self {
-        let mut moving: Vec<usize> = vec![];
-        for i in 0..frames.len() {
-            let keep = match moving.last() {
-                None => true,
-                Some(&j) => {
-                    let e = pose_error(&frames[j].state.ee_pose, &frames[i].state.ee_pose);
-                    frames[i].state.gripper != frames[j].state.gripper
-                        || e.translation_m > 3e-4
-                        || e.rotation_rad > 0.2f64.to_radians()
-                }
-            };
-            if keep {
-                moving.push(i);
-            }
-        }
-        let n = moving.len();
-        let mut keep: Vec<usize> = if n <= max_waypoints.max(2) {
-            (0..n).collect()
-        } else {
-            let m = max_waypoints.max(2);
-            (0..m).map(|i| i * (n - 1) / (m - 1)).collect()
-        };
-        for i in 1..n {
-            if frames[moving[i]].state.gripper != frames[moving[i - 1]].state.gripper {
-                keep.push(i);
-                keep.push(i - 1);
-            }
-        }
-        keep.sort_unstable();
-        keep.dedup();
-        let keep: Vec<usize> = keep.into_iter().map(|i| moving[i]).collect();
-        let observations: Vec<Observation> = keep.into_iter().map(|i| frames[i].clone()).collect();
-        Self {
-            task: task.into(),
-            waypoints: observations.iter().map(|o| o.state.ee_pose).collect(),
-            grippers: observations.iter().map(|o| o.state.gripper).collect(),
-            observations,
-        }
-    }
-
-    /// N, the number of waypoints.
-    pub fn len(&self) -> usize {
-        self.waypoints.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.waypoints.is_empty()
-    }
-
-    /// The demo's action a_k: from w_k to w_{k+1}, relative, in the EE frame.
-    pub fn action(&self, k: usize) -> Pose {
-        relative_pose(&self.waypoints[k], &self.waypoints[k + 1])
-    }
-
-    /// The perception reference id of waypoint k's image.
-    pub fn reference_id(&self, k: usize) -> String {
-        format!("demo-{}-{k}", self.task)
-    }
 }
 
 /// One augmentation trajectory τ_k: observations from the sampled pose back to w_k.
@@ -324,7 +246,7 @@ pub async fn check_env_disturbance<P: Perception>(
         .await
         .map_err(CollectError::Perception)?;
     sim.threshold = theta;
-    Ok((vision::check_env_disturbance(&sim), sim))
+    Ok((sim.disturbed(), sim))
 }
 
 /// Where collection puts what it produces: progress events, and each kept trajectory the
@@ -457,56 +379,15 @@ pub async fn collect_augmentations<R: Robot, P: Perception>(
     })
 }
 
-/// Algorithm 6: each augmentation trajectory τ_k followed by the demonstration segment from
-/// w_k to w_R, as one training episode (actions from consecutive poses; the last is identity).
-/// Trajectories come as (waypoint k, observations of τ_k): what collection just kept, or what
-/// the augmentation store gives back after a resumed collection.
-pub fn fuse_augmentations_with_demo<'a>(
-    trajectories: impl IntoIterator<Item = (usize, &'a [Observation])>,
-    r: usize,
-    demo: &Demonstration,
-    fps: f32,
-) -> Result<Vec<Episode>, CollectError> {
-    let mut out = Vec::new();
-    for (waypoint, observations) in trajectories {
-        if waypoint > r {
-            continue;
-        }
-        let mut obs = observations.to_vec();
-        obs.extend(demo.observations[waypoint + 1..=r].iter().cloned());
-        out.push(
-            episode_from_observations(
-                &obs,
-                EpisodeKind::Augmentation,
-                &demo.task,
-                Some(waypoint as u32),
-                fps,
-                &[],
-            )
-            .map_err(CollectError::Invalid)?,
-        );
-    }
-    // The demonstration itself up to R is a trajectory too.
-    out.push(
-        episode_from_observations(
-            &demo.observations[..=r],
-            EpisodeKind::Demo,
-            &demo.task,
-            Some(0),
-            fps,
-            &[],
-        )
-        .map_err(CollectError::Invalid)?,
-    );
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use rand::SeedableRng;
 
     use super::*;
+    use crate::dataset::EpisodeKind;
     use crate::interfaces::MoveResult;
+    use crate::miles::fuse::fuse_augmentations_with_demo;
+    use crate::robot::Gripper;
     use crate::robot::{ImageEncoding, RobotState, Wrench};
     use crate::testing::{block_on, pose};
 

@@ -4,7 +4,7 @@
 //! every 20 %, labelled; the task and episode count on top, each method and its successes
 //! under its bar. The numbers are in evaluation.md/json.
 
-use crate::stages::EvaluationReport;
+use super::EvaluationReport;
 
 const W: usize = 480;
 const H: usize = 300;
@@ -347,7 +347,7 @@ fn colour(method: &str) -> [u8; 3] {
 
 /// A PNG of success rates with confidence intervals.
 pub fn success_bars(r: &EvaluationReport) -> Vec<u8> {
-    miles::store::encode_png(&draw(r), W as u32, H as u32)
+    miles::codec::encode_png(&draw(r), W as u32, H as u32)
 }
 
 /// The picture as RGB8 rows, W × H.
@@ -425,7 +425,7 @@ fn draw(r: &EvaluationReport) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stages::MethodResult;
+    use crate::report::MethodResult;
 
     fn method(name: &str, successes: usize) -> MethodResult {
         let rate = successes as f64 / 10.0;
@@ -434,7 +434,7 @@ mod tests {
             episodes: 10,
             successes,
             rate,
-            wilson95: crate::stages::wilson(successes, 10),
+            wilson95: crate::report::wilson(successes, 10),
             mean_policy_steps: 0.0,
             mean_wall_s: 0.0,
             mean_loop_hz: 0.0,

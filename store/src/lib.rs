@@ -16,7 +16,7 @@
 //! Crash safety: an episode's parquet file is written to a temporary name, synced and renamed,
 //! and only then is its catalog line appended. A crash mid-episode leaves at most an orphan file
 //! that no catalog line names; [`DatasetStore::open`] deletes it, and a torn last catalog line is
-//! dropped. This is the one I/O room of the library; the algorithms never touch it.
+//! dropped. This crate is the only place a dataset touches disk; the library's algorithms never see it.
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
@@ -33,7 +33,8 @@ use parquet::schema::types::{Type, TypePtr};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::dataset::{Episode, EpisodeKind, Frame};
+use miles::codec::{decode_png, encode_png};
+use miles::dataset::{Episode, EpisodeKind, Frame};
 
 const CHUNK_SIZE: u64 = 1000;
 
@@ -410,39 +411,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
     Ok(())
 }
 
-pub fn encode_png(rgb: &[u8], width: u32, height: u32) -> Vec<u8> {
-    let mut out = Vec::new();
-    let mut enc = png::Encoder::new(&mut out, width, height);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.set_compression(png::Compression::Fast);
-    let mut w = enc.write_header().expect("in-memory PNG header");
-    w.write_image_data(rgb).expect("in-memory PNG data");
-    drop(w);
-    out
-}
-
-pub fn decode_png(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32), String> {
-    let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
-    dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = dec.read_info().map_err(|e| format!("bad PNG: {e}"))?;
-    let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
-    let info = reader
-        .next_frame(&mut buf)
-        .map_err(|e| format!("bad PNG: {e}"))?;
-    buf.truncate(info.buffer_size());
-    let rgb = match info.color_type {
-        png::ColorType::Rgb => buf,
-        png::ColorType::Rgba => buf
-            .chunks_exact(4)
-            .flat_map(|p| [p[0], p[1], p[2]])
-            .collect(),
-        png::ColorType::Grayscale => buf.iter().flat_map(|g| [*g, *g, *g]).collect(),
-        other => return Err(format!("unsupported PNG colour type {other:?}")),
-    };
-    Ok((rgb, info.width, info.height))
-}
-
 fn schema() -> TypePtr {
     let prim = |name: &str, t: PhysicalType| {
         Arc::new(
@@ -610,7 +578,7 @@ fn encode_episode(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dataset::test_episode;
+    use miles::testing::test_episode;
 
     fn tmp(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("miles-store-{name}-{}", std::process::id()));

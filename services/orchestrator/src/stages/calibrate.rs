@@ -15,52 +15,22 @@
 
 use std::collections::HashMap;
 
-use miles::collection::{
-    AugmentationTrajectory, CollectError, CollectionEvent, CollectionSink, Demonstration,
+use miles::demonstration::Demonstration;
+use miles::interfaces::{InterfaceError, Perception, Robot};
+use miles::miles::{
+    AugmentationTrajectory, CollectError, CollectionConfig, CollectionEvent, CollectionSink,
     collect_augmentations,
 };
-use miles::interfaces::{InterfaceError, Perception, Robot};
 use miles::se3::{pose_error, sample_pose_within};
 use miles::vision::PatchSimilarity;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::clients::Services;
+use crate::config::JobConfig;
 use crate::error::JobError;
 use crate::events::Reporter;
-use crate::stages::{JobConfig, Services};
-use miles::collection::CollectionConfig;
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct CalibrationConfig {
-    pub tasks: Vec<String>,
-    /// Scenes per task (seeds from 20000: never a demo or evaluation seed).
-    pub seeds_per_task: u64,
-    /// Checked waypoints in the re-placed scene.
-    pub checks: usize,
-    /// Cuts of the fraction rule: "disturbed when more than f of the patches are below c".
-    pub patch_cuts: Vec<f64>,
-    /// Waypoints the demonstrations are subsampled to.
-    pub max_waypoints: usize,
-}
-
-impl Default for CalibrationConfig {
-    fn default() -> Self {
-        Self {
-            tasks: vec![
-                "usb_insertion".into(),
-                "open_lid".into(),
-                "plug_in_socket".into(),
-                "pick_and_place".into(),
-            ],
-            seeds_per_task: 1,
-            checks: 6,
-            patch_cuts: vec![0.5, 0.6, 0.7, 0.8],
-            max_waypoints: 40,
-        }
-    }
-}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Sample {

@@ -1,0 +1,243 @@
+//! The whole configuration tree of a job: every parameter, with the papers' defaults. A job's
+//! `config_json` overrides any subset (merged over the daemon's defaults).
+
+use std::path::PathBuf;
+
+use miles::miles::{CollectionConfig, DeployConfig};
+use miles::self_replay::SelfReplayConfig;
+use miles_proto::v1;
+use serde::{Deserialize, Serialize};
+
+/// Every parameter of a job, with the papers' defaults; a job's `config_json` overrides any
+/// subset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct JobConfig {
+    pub task: String,
+    /// The scene the demonstration (and collection) happen in.
+    pub demo_seed: u64,
+    /// The perception service's models directory (policies are registered there).
+    pub models_dir: PathBuf,
+    /// Recorded wrist images; the DINO check sees them at this size (64² upscaled to 224
+    /// raised false alarms near contact), the policy's manifest resizes to its own.
+    pub image_size: u32,
+    pub collection: CollectionConfig,
+    /// Use θ from `<data>/calibration.json` (written by a calibrate job) instead of
+    /// `collection.theta`.
+    pub use_calibrated_theta: bool,
+    pub deploy: DeployConfig,
+    /// The trainer binary and its arguments beyond dataset/models/name: for the MILES policy,
+    /// and for the demo-only baseline (a single demonstration needs far fewer steps to fit).
+    pub trainer: PathBuf,
+    pub train_args: Vec<String>,
+    pub baseline_train_args: Vec<String>,
+    pub evaluation: EvalConfig,
+    pub calibration: CalibrationConfig,
+    pub reconnect: ReconnectConfig,
+    /// Self-Replay jobs: the algorithm's parameters, training and evaluation.
+    pub self_replay: SelfReplayJobConfig,
+}
+
+impl Default for JobConfig {
+    fn default() -> Self {
+        Self {
+            task: "usb_insertion".into(),
+            demo_seed: 0,
+            models_dir: PathBuf::from(".cache/models"),
+            image_size: 128,
+            collection: CollectionConfig::default(),
+            use_calibrated_theta: false,
+            deploy: DeployConfig::default(),
+            trainer: PathBuf::from("miles-trainer"),
+            // A step budget, not epochs: 1500 AdamW steps of 16 × 8 frames (~6 min on 2 CPU
+            // cores). The epoch count the trainer derives from the data size (≈ 15 steps per
+            // epoch on a usb_insertion collection) left the policy stopping ~30 mm from w_R at
+            // 450 steps; 2250 steps brought that to ~3 mm.
+            train_args: args(&["--epochs", "30", "--steps-per-epoch", "50"]),
+            baseline_train_args: args(&["--epochs", "20", "--steps-per-epoch", "20"]),
+            evaluation: EvalConfig::default(),
+            calibration: CalibrationConfig::default(),
+            reconnect: ReconnectConfig::default(),
+            self_replay: SelfReplayJobConfig::default(),
+        }
+    }
+}
+
+fn args(a: &[&str]) -> Vec<String> {
+    a.iter().map(|s| s.to_string()).collect()
+}
+
+impl JobConfig {
+    pub fn miles_policy(&self) -> String {
+        self.evaluation
+            .policy
+            .clone()
+            .unwrap_or_else(|| format!("{}-miles", self.task))
+    }
+    pub fn bc_policy(&self) -> String {
+        format!("{}-bc-demo", self.task)
+    }
+    pub fn wants(&self, method: &str) -> bool {
+        self.evaluation.methods.iter().any(|m| m == method)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EvalConfig {
+    /// Held-out evaluation seeds (≥ 10000 by the evaluation protocol; collection uses the demo's).
+    pub seeds: Vec<u64>,
+    /// Any of `miles`, `replay` (open-loop demo replay), `bc-demo` (BC on the demo alone); or
+    /// `self-replay`, which evaluates the run's Self-Replay network (against replay, with and
+    /// without distractors) instead.
+    pub methods: Vec<String>,
+    /// The MILES policy to deploy (default `<task>-miles`).
+    pub policy: Option<String>,
+    /// Scene variation of every evaluation episode (lighting, noise, distractors, …).
+    pub variation: Variation,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            seeds: (10000..10010).collect(),
+            methods: vec!["miles".into(), "replay".into(), "bc-demo".into()],
+            policy: None,
+            variation: Variation::default(),
+        }
+    }
+}
+
+/// `SimControl`'s scene variation, as configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Variation {
+    pub lighting: f64,
+    pub camera_noise: f64,
+    pub distractors: u32,
+    pub shadows: bool,
+    pub wrench_noise: f64,
+}
+
+impl Variation {
+    pub(crate) fn to_pb(self) -> Option<v1::Variation> {
+        (self != Self::default()).then_some(v1::Variation {
+            lighting: self.lighting,
+            camera_noise: self.camera_noise,
+            distractors: self.distractors,
+            shadows: self.shadows,
+            wrench_noise: self.wrench_noise,
+        })
+    }
+}
+
+/// How long a job waits for a service that went away before it gives up.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ReconnectConfig {
+    pub attempts: u32,
+    pub initial_backoff_s: f64,
+    pub max_backoff_s: f64,
+}
+
+impl Default for ReconnectConfig {
+    fn default() -> Self {
+        Self {
+            attempts: 10,
+            initial_backoff_s: 0.5,
+            max_backoff_s: 15.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CalibrationConfig {
+    pub tasks: Vec<String>,
+    /// Scenes per task (seeds from 20000: never a demo or evaluation seed).
+    pub seeds_per_task: u64,
+    /// Checked waypoints in the re-placed scene.
+    pub checks: usize,
+    /// Cuts of the fraction rule: "disturbed when more than f of the patches are below c".
+    pub patch_cuts: Vec<f64>,
+    /// Waypoints the demonstrations are subsampled to.
+    pub max_waypoints: usize,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        Self {
+            tasks: vec![
+                "usb_insertion".into(),
+                "open_lid".into(),
+                "plug_in_socket".into(),
+                "pick_and_place".into(),
+            ],
+            seeds_per_task: 1,
+            checks: 6,
+            patch_cuts: vec![0.5, 0.6, 0.7, 0.8],
+            max_waypoints: 40,
+        }
+    }
+}
+
+/// The Self-Replay part of a job's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SelfReplayJobConfig {
+    pub algorithm: SelfReplayConfig,
+    /// Extra arguments of `miles-trainer train-keypoints`.
+    pub train_args: Vec<String>,
+    /// Active Self-Replay: re-training iterations after the first network, each collecting
+    /// where the current networks go (and fail) in the demonstration's scene, then retraining
+    /// on everything.
+    pub active_iterations: u32,
+    /// Distractor objects in the second evaluation condition (0 = no second condition).
+    pub distractors: u32,
+    /// Demo frame indices where each stage's interaction starts, for users who know better
+    /// than the gripper events (empty = cut at gripper events).
+    pub stage_marks: Vec<usize>,
+    /// After a disturbance stops a stage's collection the scene is reset, and the same stage
+    /// goes on from its next sample — at most this many times per stage and collection round;
+    /// after that, collection goes on from the next stage. A stage whose flights keep
+    /// disturbing the scene would otherwise be starved of data (stack_blocks' second pick
+    /// stopped after 7 and 12 of 150 flights).
+    #[serde(default = "default_resumes")]
+    pub resumes_per_stage: u32,
+}
+
+fn default_resumes() -> u32 {
+    3
+}
+
+impl Default for SelfReplayJobConfig {
+    fn default() -> Self {
+        Self {
+            algorithm: SelfReplayConfig::default(),
+            // 1800 AdamW steps of 32 frames (~3.5 min on 2 CPU cores).
+            train_args: ["--epochs", "30", "--steps-per-epoch", "60"]
+                .map(String::from)
+                .to_vec(),
+            active_iterations: 1,
+            distractors: 3,
+            stage_marks: vec![],
+            resumes_per_stage: default_resumes(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn job_config_overrides_merge_over_the_defaults() {
+        let c: super::JobConfig = serde_json::from_value(serde_json::json!({
+            "collection": {"trajectories_per_waypoint": 3},
+            "evaluation": {"methods": ["miles"]}
+        }))
+        .unwrap();
+        assert_eq!(c.collection.trajectories_per_waypoint, 3);
+        assert_eq!(c.collection.theta, 0.94);
+        assert_eq!(c.evaluation.seeds.len(), 10);
+        assert_eq!(c.task, "usb_insertion");
+    }
+}

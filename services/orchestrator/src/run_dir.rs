@@ -1,0 +1,75 @@
+//! A run's directory — what the jobs of one run share (layout in ARCHITECTURE.md) — and the
+//! JSON files in it, written atomically.
+
+use std::path::{Path, PathBuf};
+
+use miles_store::{DatasetStore, write_atomic};
+use serde::Serialize;
+
+use crate::error::JobError;
+
+/// A run's directory: what its jobs read and write.
+#[derive(Debug, Clone)]
+pub struct RunDir(pub PathBuf);
+
+impl RunDir {
+    pub fn demo(&self) -> PathBuf {
+        self.0.join("demo")
+    }
+    pub fn augmentations(&self) -> PathBuf {
+        self.0.join("augmentations")
+    }
+    pub fn dataset(&self) -> PathBuf {
+        self.0.join("dataset")
+    }
+    pub fn checkpoints(&self) -> PathBuf {
+        self.0.join("checkpoints")
+    }
+    /// Simulator-only: object poses at the end of the demonstration, for the judge.
+    pub fn demo_ground_truth(&self) -> PathBuf {
+        self.0.join("demo-ground-truth.json")
+    }
+    pub fn collection_progress(&self) -> PathBuf {
+        self.0.join("collection-progress.json")
+    }
+    pub fn collection(&self) -> PathBuf {
+        self.0.join("collection.json")
+    }
+    pub fn training(&self) -> PathBuf {
+        self.0.join("training.json")
+    }
+    pub fn evaluation(&self, ext: &str) -> PathBuf {
+        self.0.join(format!("evaluation.{ext}"))
+    }
+    pub fn self_replay(&self) -> PathBuf {
+        self.0.join("self-replay")
+    }
+    pub fn self_replay_dataset(&self) -> PathBuf {
+        self.self_replay().join("dataset")
+    }
+}
+
+pub fn has_episodes(dir: &Path) -> bool {
+    dir.join("meta/info.json").is_file()
+        && DatasetStore::open(dir).is_ok_and(|s| !s.episodes().is_empty())
+}
+
+pub(crate) fn fresh_store(dir: &Path) -> Result<DatasetStore, JobError> {
+    let _ = std::fs::remove_dir_all(dir);
+    Ok(DatasetStore::open(dir)?)
+}
+
+pub(crate) fn write_json(path: &Path, v: &impl Serialize) -> Result<(), JobError> {
+    write_atomic(path, &serde_json::to_vec_pretty(v)?)?;
+    Ok(())
+}
+
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+) -> Result<Option<T>, JobError> {
+    match std::fs::read(path) {
+        Ok(b) => Ok(Some(serde_json::from_slice(&b)?)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e.into()),
+    }
+}

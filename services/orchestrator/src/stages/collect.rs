@@ -1,0 +1,368 @@
+//! MILES collection around the run's demonstration (MILES Algorithms 1–5), then fusion
+//! (Algorithm 6) into `<run>/dataset`: resumable after a crash, retried after a lost robot.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use miles::dataset::{EpisodeKind, episode_from_observations, observations_from_episode};
+use miles::interfaces::{InterfaceError, Robot};
+use miles::miles::{
+    AugmentationTrajectory, CollectError, CollectionEvent, CollectionOutcome, CollectionSink,
+    collect_augmentations, fuse_augmentations_with_demo,
+};
+use miles_store::DatasetStore;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::demo::load_demo;
+use crate::clients::Services;
+use crate::config::{JobConfig, ReconnectConfig};
+use crate::error::JobError;
+use crate::events::Reporter;
+use crate::run_dir::{RunDir, fresh_store, read_json, write_json};
+
+/// Where an interrupted collection picks up: every waypoint before `next_waypoint` is done.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CollectionProgress {
+    pub next_waypoint: usize,
+    pub unreachable: usize,
+    pub resumes: u32,
+    pub robot_s: f64,
+    pub wall_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CollectionSummary {
+    pub outcome: CollectionOutcome,
+    pub waypoints: usize,
+    pub theta: f64,
+    pub wall_s: f64,
+    pub robot_s: f64,
+    pub resumes: u32,
+    /// Evaluation-side only (SimControl ground truth, never seen by the algorithm): was the
+    /// scene really disturbed when collection ended? Tells a true stop from a false alarm.
+    /// None against a robot without the simulator's API.
+    pub ground_truth_disturbed: Option<bool>,
+    pub ground_truth_disturbance: String,
+    pub fused_episodes: usize,
+    pub fused_frames: u64,
+}
+
+/// Appends each kept trajectory to the store as it is made and records progress after every
+/// waypoint, so a crash loses at most the waypoint in flight.
+struct ProgressSink<'a> {
+    store: &'a mut DatasetStore,
+    progress: &'a mut CollectionProgress,
+    path: PathBuf,
+    task: String,
+    fps: f32,
+    rep: &'a Reporter,
+}
+
+impl CollectionSink for ProgressSink<'_> {
+    fn event(&mut self, e: CollectionEvent) {
+        let detail = serde_json::to_value(&e).unwrap_or_default();
+        let (kind, msg, k) = match &e {
+            CollectionEvent::Waypoint { k, n } => {
+                self.progress.next_waypoint = *k;
+                if let Err(err) = write_json(&self.path, &*self.progress) {
+                    tracing::warn!("cannot record collection progress: {err}");
+                }
+                ("waypoint", format!("waypoint {k}/{n}"), *k)
+            }
+            CollectionEvent::Kept {
+                k, j, similarity, ..
+            } => (
+                "kept",
+                format!("waypoint {k}: trajectory {j} kept (similarity {similarity:.3})"),
+                *k,
+            ),
+            CollectionEvent::Unreachable {
+                k,
+                j,
+                error_mm,
+                error_deg,
+                ..
+            } => {
+                self.progress.unreachable += 1;
+                (
+                    "unreachable",
+                    format!(
+                        "waypoint {k}: trajectory {j} unreachable ({error_mm:.2} mm, {error_deg:.2}°) — returning by replay"
+                    ),
+                    *k,
+                )
+            }
+            CollectionEvent::Returned { k } => {
+                ("returned", format!("back on the demo at waypoint {k}"), *k)
+            }
+            CollectionEvent::Disturbed {
+                k,
+                similarity,
+                peak_force_n,
+            } => (
+                "disturbed",
+                match (similarity, peak_force_n) {
+                    (Some(s), _) => {
+                        format!("waypoint {k}: scene disturbed (similarity {s:.3}): R = {k}")
+                    }
+                    (_, Some(f)) => format!("waypoint {k}: force limit ({f:.1} N): R = {k}"),
+                    _ => format!("waypoint {k}: disturbed: R = {k}"),
+                },
+                *k,
+            ),
+            CollectionEvent::Finished { r, .. } => {
+                ("finished", format!("collection finished, R = {r}"), *r)
+            }
+        };
+        self.rep.emit(kind, msg, (k, 0), detail);
+    }
+
+    fn keep(&mut self, t: AugmentationTrajectory) -> Result<(), CollectError> {
+        let e = episode_from_observations(
+            &t.observations,
+            EpisodeKind::Augmentation,
+            &self.task,
+            Some(t.waypoint as u32),
+            self.fps,
+            &[],
+        )
+        .map_err(CollectError::Invalid)?;
+        self.store
+            .append(&e)
+            .map_err(|e| CollectError::Invalid(e.to_string()))?;
+        Ok(())
+    }
+}
+
+/// θ for this job: the calibrated one when asked for and present.
+pub fn effective_theta(cfg: &JobConfig, data_root: &Path) -> Result<f64, JobError> {
+    if !cfg.use_calibrated_theta {
+        return Ok(cfg.collection.theta);
+    }
+    let c: crate::stages::calibrate::CalibrationReport =
+        read_json(&data_root.join("calibration.json"))?.ok_or_else(|| {
+            JobError::Precondition(
+                "use_calibrated_theta is set but no calibration.json: run a calibrate job first"
+                    .into(),
+            )
+        })?;
+    Ok(c.mean_rule.threshold)
+}
+
+fn unavailable(e: &CollectError) -> bool {
+    matches!(
+        e,
+        CollectError::Robot(InterfaceError::Unavailable(_))
+            | CollectError::Perception(InterfaceError::Unavailable(_))
+    )
+}
+
+/// Waits, with exponential backoff, until the robot answers again.
+pub async fn wait_for_robot(
+    svc: &mut Services,
+    cfg: &ReconnectConfig,
+    rep: &Reporter,
+) -> Result<(), JobError> {
+    let mut wait = cfg.initial_backoff_s;
+    for attempt in 1..=cfg.attempts {
+        rep.emit(
+            "reconnecting",
+            format!(
+                "robot unavailable: retry {attempt}/{} in {wait:.1} s",
+                cfg.attempts
+            ),
+            (attempt as usize, cfg.attempts as usize),
+            serde_json::Value::Null,
+        );
+        tokio::time::sleep(std::time::Duration::from_secs_f64(wait)).await;
+        if svc.robot.observe().await.is_ok() {
+            return Ok(());
+        }
+        wait = (wait * 2.0).min(cfg.max_backoff_s);
+    }
+    Err(JobError::Unavailable(format!(
+        "the robot did not come back after {} attempts",
+        cfg.attempts
+    )))
+}
+
+/// MILES collection around the run's demonstration (Algorithms 1–5), then fusion
+/// (Algorithm 6) into `<run>/dataset`. With `resume`, continues an interrupted collection
+/// from the last completed waypoint; a lost robot connection is retried with backoff and
+/// resumed the same way (the arm first returns to the demo by replay).
+pub async fn collect(
+    cfg: &JobConfig,
+    run: &RunDir,
+    data_root: &Path,
+    svc: &mut Services,
+    rep: &Reporter,
+    resume: bool,
+) -> Result<CollectionSummary, JobError> {
+    let demo = load_demo(cfg, run)?;
+    let mut ccfg = cfg.collection.clone();
+    ccfg.theta = effective_theta(cfg, data_root)?;
+    let mut progress: CollectionProgress = if resume {
+        read_json(&run.collection_progress())?.unwrap_or_default()
+    } else {
+        CollectionProgress::default()
+    };
+    if !resume || progress == CollectionProgress::default() {
+        let _ = std::fs::remove_dir_all(run.augmentations());
+        let _ = std::fs::remove_file(run.collection_progress());
+        let _ = std::fs::remove_file(run.collection());
+        progress = CollectionProgress::default();
+        // The human resets the scene after demonstrating.
+        svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+    } else {
+        rep.emit(
+            "resumed",
+            format!("resuming collection at waypoint {}", progress.next_waypoint),
+            (progress.next_waypoint, demo.len()),
+            serde_json::to_value(&progress)?,
+        );
+    }
+    let mut store = DatasetStore::open(run.augmentations())?;
+    let fps = ccfg.record_hz as f32;
+    let outcome = loop {
+        let t0 = Instant::now();
+        let robot_t0 = svc.robot.observe().await.ok().map(|o| o.state.time_s);
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            ccfg.seed
+                ^ (progress.next_waypoint as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                ^ u64::from(progress.resumes),
+        );
+        let start = progress.next_waypoint;
+        let mut sink = ProgressSink {
+            store: &mut store,
+            progress: &mut progress,
+            path: run.collection_progress(),
+            task: cfg.task.clone(),
+            fps,
+            rep,
+        };
+        let result = collect_augmentations(
+            &mut svc.robot,
+            &mut svc.perception,
+            &demo,
+            &ccfg,
+            start,
+            &mut rng,
+            &mut sink,
+        )
+        .await;
+        progress.wall_s += t0.elapsed().as_secs_f64();
+        if let (Some(a), Ok(o)) = (robot_t0, svc.robot.observe().await) {
+            progress.robot_s += o.state.time_s - a;
+        }
+        match result {
+            Ok(o) => break o,
+            Err(e) if unavailable(&e) => {
+                rep.log(format!(
+                    "lost a service at waypoint {}: {e}",
+                    progress.next_waypoint
+                ));
+                wait_for_robot(svc, &cfg.reconnect, rep).await?;
+                progress.resumes += 1;
+                write_json(&run.collection_progress(), &progress)?;
+                rep.emit(
+                    "resumed",
+                    format!(
+                        "reconnected: returning to the demo and resuming at waypoint {}",
+                        progress.next_waypoint
+                    ),
+                    (progress.next_waypoint, demo.len()),
+                    serde_json::Value::Null,
+                );
+            }
+            Err(e) => return Err(e.into()),
+        }
+    };
+    // The store is the truth about what was kept (across every attempt).
+    let outcome = CollectionOutcome {
+        kept: store.episodes().len(),
+        unreachable: progress.unreachable,
+        ..outcome
+    };
+    let gt = svc.sim.ground_truth().await.ok();
+    let trajectories: Vec<(usize, Vec<miles::robot::Observation>)> = store
+        .read_all()?
+        .iter()
+        .map(|e| {
+            (
+                e.waypoint.unwrap_or(0) as usize,
+                observations_from_episode(e),
+            )
+        })
+        .collect();
+    let fused = fuse_augmentations_with_demo(
+        trajectories.iter().map(|(k, o)| (*k, o.as_slice())),
+        outcome.r,
+        &demo,
+        fps,
+    )?;
+    let mut dataset = fresh_store(&run.dataset())?;
+    for e in &fused {
+        dataset.append(e)?;
+    }
+    let summary = CollectionSummary {
+        outcome,
+        waypoints: demo.len(),
+        theta: ccfg.theta,
+        wall_s: progress.wall_s,
+        robot_s: progress.robot_s,
+        resumes: progress.resumes,
+        ground_truth_disturbed: gt.as_ref().map(|g| g.disturbed),
+        ground_truth_disturbance: gt.map(|g| g.disturbance).unwrap_or_default(),
+        fused_episodes: fused.len(),
+        fused_frames: dataset.total_frames(),
+    };
+    write_json(&run.collection(), &summary)?;
+    rep.emit(
+        "collected",
+        format!(
+            "kept {}, unreachable {}, R = {}{}; fused {} episodes / {} frames",
+            summary.outcome.kept,
+            summary.outcome.unreachable,
+            summary.outcome.r,
+            if summary.outcome.disturbed {
+                " (disturbance)"
+            } else {
+                ""
+            },
+            summary.fused_episodes,
+            summary.fused_frames
+        ),
+        (demo.len(), demo.len()),
+        serde_json::to_value(&summary)?,
+    );
+    Ok(summary)
+}
+
+/// One line about collection, for the pipeline's summary.
+pub fn collection_markdown(c: &CollectionSummary) -> String {
+    format!(
+        "collection: kept {} / unreachable {}, R = {}{}{} ({:.0} s wall, {:.0} s robot time, θ = {:.3}), fused {} episodes / {} frames",
+        c.outcome.kept,
+        c.outcome.unreachable,
+        c.outcome.r,
+        if c.outcome.disturbed {
+            " (disturbance)"
+        } else {
+            ""
+        },
+        match (c.outcome.disturbed, c.ground_truth_disturbed) {
+            (true, Some(false)) => {
+                " — the simulator's bottle flag says intact (it does not cover the task's own objects)"
+            }
+            (false, Some(true)) => " — missed: the simulator says the bottle was disturbed",
+            _ => "",
+        },
+        c.wall_s,
+        c.robot_s,
+        c.theta,
+        c.fused_episodes,
+        c.fused_frames
+    )
+}

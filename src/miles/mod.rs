@@ -1,0 +1,35 @@
+//! MILES (seed `miles-supplementary.txt`): one demonstration, self-supervised augmentation
+//! trajectories around its waypoints, behavioural cloning, and deployment that hands over to
+//! the demonstration's replay once the policy says it is done.
+//!
+//! - [`collect`]: MILES Algorithms 1–5 — [`sample_trajectory`], [`check_reachability`],
+//!   [`return_to_demo_waypoint`], [`check_env_disturbance`], [`collect_augmentations`].
+//! - [`fuse`]: MILES Algorithm 6 — [`fuse_augmentations_with_demo`].
+//! - [`deploy`]: MILES Algorithm 8 — [`deploy`](deploy()) = [`run_policy_until_identity`],
+//!   then [`complete_from_waypoint`].
+//! - [`replay`]: Algorithm 8's second half — [`align_at_waypoint`] (beyond the paper) and
+//!   [`replay_demo_actions`], which calls [`contact`]'s search when a step is blocked.
+//!
+//! Algorithm 7 (training the policy) runs in the trainer service; the demonstration type is
+//! [`crate::demonstration::Demonstration`].
+
+pub mod collect;
+pub mod contact;
+pub mod deploy;
+pub mod fuse;
+pub mod replay;
+
+pub use collect::{
+    AugmentationTrajectory, CollectError, CollectionConfig, CollectionEvent, CollectionOutcome,
+    CollectionSink, TrajectoryEnd, check_env_disturbance, check_reachability,
+    collect_augmentations, return_to_demo_waypoint, sample_trajectory,
+};
+pub use contact::{ContactSearchConfig, SearchOutcome, check_blocked, search_for_opening};
+pub use deploy::{
+    DeployConfig, DeployError, DeployOutcome, PolicyPhase, deploy, run_policy_until_identity,
+};
+pub use fuse::fuse_augmentations_with_demo;
+pub use replay::{
+    Completion, ReplayOutcome, align_at_waypoint, complete_from_waypoint, may_align_at,
+    replay_demo_actions,
+};

@@ -1,0 +1,328 @@
+//! Self-Replay Algorithm 1 for one stage: sample a state, fly back to the bottleneck with the
+//! optimal action, record every step with its stage and "reached" labels, and check the scene
+//! (MILES' disturbance check) once back.
+
+use std::ops::Range;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use rand::Rng;
+
+use super::{
+    SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
+};
+use crate::action::action_from_pose;
+use crate::dataset::{Episode, EpisodeKind, Frame};
+use crate::interfaces::{InterfaceError, MotionOutcome, Perception, Robot};
+use crate::robot::{Gripper, ImageEncoding, Observation};
+use crate::se3::{Pose, interpolate, pose_error, relative_pose, sample_pose_within};
+
+/// "Sample a state in the robot workspace": a pose within the region around a random pose of
+/// the stage's approach — so the data covers wherever the previous stage (or the start) leaves
+/// the arm, not only the bottleneck's neighbourhood.
+pub fn sample_state<R: Rng + ?Sized>(stage: &Stage, cfg: &SelfReplayConfig, rng: &mut R) -> Pose {
+    let around = if stage.approach.is_empty() {
+        stage.bottleneck
+    } else {
+        stage.approach[rng.random_range(0..stage.approach.len())]
+    };
+    let mut p = sample_pose_within(&around, &cfg.region, rng);
+    let below = cfg.region_below_m.min(cfg.region.translation_m);
+    if below < cfg.region.translation_m {
+        p.translation.vector.z =
+            around.translation.vector.z + rng.random_range(-below..=cfg.region.translation_m);
+    }
+    if cfg.yaw_rad > 0.0 {
+        let yaw = rng.random_range(-cfg.yaw_rad..=cfg.yaw_rad);
+        p.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * p.rotation;
+    }
+    p
+}
+
+/// "Compute the optimal action as s_bottleneck − s_t": the relative transform to the
+/// bottleneck, clipped to one control step (the same fraction of translation and rotation, so
+/// the flight is straight).
+pub fn compute_optimal_action(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> Pose {
+    let full = relative_pose(current, bottleneck);
+    let t = full.translation.vector.norm();
+    let r = full.rotation.angle();
+    let scale = (cfg.max_step_m / t.max(1e-12))
+        .min(cfg.max_step_rad / r.max(1e-12))
+        .min(1.0);
+    interpolate(&Pose::identity(), &full, scale)
+}
+
+/// True when the flight has arrived at the bottleneck.
+pub fn arrived(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> bool {
+    let e = pose_error(current, bottleneck);
+    e.translation_m <= cfg.arrive_m && e.rotation_rad <= cfg.arrive_rad
+}
+
+/// True when `current` is near enough the bottleneck to start the interaction (the "reached"
+/// label).
+pub fn bottleneck_reached(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> bool {
+    let e = pose_error(current, bottleneck);
+    e.translation_m <= cfg.reached_m && e.rotation_rad <= cfg.reached_rad
+}
+
+/// One labelled frame of Self-Replay data.
+pub(super) fn frame(
+    o: &Observation,
+    action: &Pose,
+    gripper: Gripper,
+    stage: u32,
+    reached: bool,
+) -> Frame {
+    let p = &o.state.ee_pose;
+    let t = p.translation.vector;
+    let q = p.rotation.quaternion();
+    Frame {
+        rgb: o.wrist_rgb.data.clone(),
+        wrench: o.state.wrench.to_array().map(|v| v as f32),
+        ee_pose: [t.x, t.y, t.z, q.i, q.j, q.k, q.w].map(|v| v as f32),
+        action: action_from_pose(action, gripper).map(|v| v as f32),
+        stage,
+        reached,
+    }
+}
+
+/// The return flight: from the observation `o`, the optimal action toward the bottleneck until
+/// it is reached (or `max_return_steps`), every step recorded. True when it got there.
+pub(super) async fn fly_back<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+    mut o: Observation,
+    frames: &mut Vec<Frame>,
+) -> Result<bool, SelfReplayError> {
+    for _ in 0..cfg.max_return_steps {
+        let s_t = o.state.ee_pose;
+        let reached = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
+        let there = arrived(&s_t, &stage.bottleneck, cfg);
+        let a_t = if there {
+            Pose::identity()
+        } else {
+            compute_optimal_action(&s_t, &stage.bottleneck, cfg)
+        };
+        frames.push(frame(&o, &a_t, stage.gripper, stage.index, reached));
+        if there {
+            return Ok(true);
+        }
+        match control_step(robot, a_t, stage.gripper, cfg).await? {
+            Some(next) => o = next,
+            None => break,
+        }
+    }
+    Ok(false)
+}
+
+/// One control step of a flight; `None` when the flight must end there (the arm refused the
+/// target — out of its workspace — or stopped on a safety limit).
+pub(super) async fn control_step<R: Robot>(
+    robot: &mut R,
+    action: Pose,
+    gripper: Gripper,
+    cfg: &SelfReplayConfig,
+) -> Result<Option<Observation>, SelfReplayError> {
+    match robot
+        .apply_action(action, gripper, cfg.control_period_s)
+        .await
+    {
+        Ok((r, _))
+            if matches!(
+                r.outcome,
+                MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
+            ) =>
+        {
+            Ok(None)
+        }
+        Ok((_, next)) => Ok(Some(next)),
+        Err(InterfaceError::Rejected(_)) => Ok(None),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Moves to a sampled state; false (and back to the bottleneck) when the arm refuses.
+pub(super) async fn go_to_sample<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+    s_r: Pose,
+    sample: usize,
+    out: &mut StageCollection,
+    sink: &mut impl SelfReplaySink,
+) -> Result<bool, SelfReplayError> {
+    // A state outside the arm's workspace (below the table, say) is refused like one the arm
+    // cannot reach.
+    let outcome = match robot.move_to(s_r, stage.gripper, cfg.move_speed).await {
+        Ok(moved) => moved.outcome,
+        Err(InterfaceError::Rejected(_)) => MotionOutcome::WorkspaceLimit,
+        Err(e) => return Err(e.into()),
+    };
+    if matches!(
+        outcome,
+        MotionOutcome::Settled | MotionOutcome::Stalled | MotionOutcome::Timeout
+    ) {
+        return Ok(true);
+    }
+    out.refused += 1;
+    sink.event(SelfReplayEvent::SampleRefused {
+        stage: stage.index,
+        sample,
+        outcome,
+    });
+    robot
+        .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+        .await?;
+    Ok(false)
+}
+
+/// The perception reference for a stage's scene: the wrist image at its bottleneck when the
+/// stage's collection starts.
+pub fn reference_id(stage: &Stage) -> String {
+    format!("self-replay-bottleneck-{}", stage.index)
+}
+
+/// Takes the stage's reference image at the bottleneck (the arm is there).
+pub async fn set_bottleneck_reference<R: Robot, P: Perception>(
+    robot: &mut R,
+    perception: &mut P,
+    stage: &Stage,
+) -> Result<(), SelfReplayError> {
+    let o = robot.observe().await?;
+    perception
+        .set_reference(&reference_id(stage), &o.wrist_rgb)
+        .await
+        .map_err(SelfReplayError::Perception)
+}
+
+/// MILES' Algorithm 5 at the bottleneck: settle there, and compare the wrist image with the
+/// stage's reference. True (with the mean patch similarity) when the scene was disturbed.
+pub async fn check_env_disturbance<R: Robot, P: Perception>(
+    robot: &mut R,
+    perception: &mut P,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+) -> Result<(bool, f64), SelfReplayError> {
+    robot
+        .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+        .await?;
+    let o = robot.observe().await?;
+    let mut sim = perception
+        .similarity(&reference_id(stage), &o.wrist_rgb)
+        .await
+        .map_err(SelfReplayError::Perception)?;
+    sim.threshold = cfg.theta;
+    Ok((sim.disturbed(), sim.mean))
+}
+
+/// The check after a flight (when `theta` > 0); on a disturbance records it and says stop.
+pub(super) async fn disturbed_after<R: Robot, P: Perception>(
+    robot: &mut R,
+    perception: &mut P,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+    sample: usize,
+    out: &mut StageCollection,
+    sink: &mut impl SelfReplaySink,
+) -> Result<bool, SelfReplayError> {
+    if cfg.theta <= 0.0 {
+        return Ok(false);
+    }
+    let (disturbed, similarity) = check_env_disturbance(robot, perception, stage, cfg).await?;
+    if disturbed {
+        out.disturbed = Some((sample, similarity));
+        sink.event(SelfReplayEvent::Disturbed {
+            stage: stage.index,
+            sample,
+            similarity,
+        });
+    }
+    Ok(disturbed)
+}
+
+/// Hands a recorded trajectory to the sink, and gets the arm to the bottleneck if the flight
+/// did not.
+#[allow(clippy::too_many_arguments)]
+pub(super) async fn keep_trajectory<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    task: &str,
+    cfg: &SelfReplayConfig,
+    sample: usize,
+    frames: Vec<Frame>,
+    reached: bool,
+    size: (u32, u32),
+    out: &mut StageCollection,
+    sink: &mut impl SelfReplaySink,
+) -> Result<(), SelfReplayError> {
+    out.trajectories += 1;
+    out.reached += usize::from(reached);
+    out.frames += frames.len();
+    sink.event(SelfReplayEvent::Trajectory {
+        stage: stage.index,
+        sample,
+        frames: frames.len(),
+        reached,
+    });
+    sink.keep(Episode {
+        index: 0,
+        kind: EpisodeKind::SelfReplay,
+        task: task.into(),
+        waypoint: Some(stage.index),
+        width: size.0,
+        height: size.1,
+        fps: (1.0 / cfg.control_period_s) as f32,
+        frames,
+    })?;
+    if !reached {
+        robot
+            .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+            .await?;
+    }
+    Ok(())
+}
+
+pub(super) fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
+    if o.wrist_rgb.encoding != ImageEncoding::Rgb8 {
+        return Err(SelfReplayError::Invalid(
+            "Self-Replay records RGB8 wrist images".into(),
+        ));
+    }
+    Ok((o.wrist_rgb.width, o.wrist_rgb.height))
+}
+
+/// Algorithm 1 (Self-Replay) for one stage: for each of the `samples` (K in all, the rest of
+/// them for a stage resumed after a reset), move to a random state around the stage's
+/// approach, then fly back to the bottleneck with the optimal action, recording (o_t, a_t)
+/// with the stage and "reached" labels. The arm ends at the bottleneck.
+#[allow(clippy::too_many_arguments)]
+pub async fn self_replay<R: Robot, P: Perception, G: Rng + Send>(
+    robot: &mut R,
+    perception: &mut P,
+    stage: &Stage,
+    samples: Range<usize>,
+    task: &str,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+    sink: &mut impl SelfReplaySink,
+) -> Result<StageCollection, SelfReplayError> {
+    let mut out = StageCollection::default();
+    for sample in samples {
+        let s_r = sample_state(stage, cfg, rng);
+        if !go_to_sample(robot, stage, cfg, s_r, sample, &mut out, sink).await? {
+            continue;
+        }
+        let o = robot.observe().await?;
+        let size = image_size(&o)?;
+        let mut frames = vec![];
+        let reached = fly_back(robot, stage, cfg, o, &mut frames).await?;
+        if disturbed_after(robot, perception, stage, cfg, sample, &mut out, sink).await? {
+            break;
+        }
+        keep_trajectory(
+            robot, stage, task, cfg, sample, frames, reached, size, &mut out, sink,
+        )
+        .await?;
+    }
+    Ok(out)
+}
