@@ -311,10 +311,8 @@ pub async fn align_to_reference<R: Robot>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::interfaces::MoveResult;
     use crate::robot::{Image, ImageEncoding};
-    use crate::robot::{Observation, RobotState, Wrench};
-    use crate::testing::{block_on, pose};
+    use crate::testing::{KinematicArm, block_on, pose};
 
     const SIZE: usize = 64;
     /// Ground metres per pixel of the synthetic top-down camera.
@@ -363,51 +361,9 @@ mod tests {
         }
     }
 
-    /// A kinematic arm over that table; it refuses moves further than `reach` from the origin.
-    struct TopDownArm {
-        pose: Pose,
-        finger: bool,
-        moves: usize,
-    }
-
-    impl Robot for TopDownArm {
-        async fn observe(&mut self) -> Result<Observation, InterfaceError> {
-            Ok(Observation {
-                state: RobotState {
-                    ee_pose: self.pose,
-                    linear_velocity: Vector3::zeros(),
-                    angular_velocity: Vector3::zeros(),
-                    gripper_width: 0.08,
-                    gripper: Gripper::Open,
-                    wrench: Wrench::default(),
-                    time_s: 0.0,
-                    safety_stop: false,
-                },
-                wrist_rgb: render(&self.pose, self.finger),
-            })
-        }
-        async fn move_to(
-            &mut self,
-            target: Pose,
-            _: Gripper,
-            _: f64,
-        ) -> Result<MoveResult, InterfaceError> {
-            self.pose = target;
-            self.moves += 1;
-            Ok(MoveResult {
-                outcome: MotionOutcome::Settled,
-                pose: target,
-                peak_force_n: 0.0,
-            })
-        }
-        async fn apply_action(
-            &mut self,
-            _: Pose,
-            _: Gripper,
-            _: f64,
-        ) -> Result<(MoveResult, Observation), InterfaceError> {
-            Err(InterfaceError::Rejected("not used".into()))
-        }
+    /// A kinematic arm over that table, its camera looking straight down.
+    fn top_down_arm(pose: Pose, finger: bool) -> KinematicArm {
+        KinematicArm::at(pose).with_camera(move |p| render(p, finger))
     }
 
     fn at(x: f64, y: f64, yaw_deg: f64) -> Pose {
@@ -463,11 +419,7 @@ mod tests {
     fn the_servo_brings_the_hand_onto_the_reference_view() {
         let goal = at(0.0, 0.0, 0.0);
         let reference = img(&goal, true);
-        let mut arm = TopDownArm {
-            pose: at(0.007, -0.005, 4.0),
-            finger: true,
-            moves: 0,
-        };
+        let mut arm = top_down_arm(at(0.007, -0.005, 4.0), true);
         let out = block_on(align_to_reference(
             &mut arm,
             &reference,
@@ -481,11 +433,7 @@ mod tests {
         assert!((out.moved_m - 0.0086).abs() < 0.0015, "{out:?}");
         // The turn is left alone by default, and corrected when asked.
         assert!(out.turned_rad < 1e-9, "{out:?}");
-        let mut arm = TopDownArm {
-            pose: at(0.007, -0.005, 4.0),
-            finger: true,
-            moves: 0,
-        };
+        let mut arm = top_down_arm(at(0.007, -0.005, 4.0), true);
         let turning = ServoConfig {
             turn: true,
             ..ServoConfig::default()
@@ -504,11 +452,7 @@ mod tests {
             "{out:?}"
         );
         // A correction past the limit is not made: the hand stays where the servo found it.
-        let mut far = TopDownArm {
-            pose: at(0.007, -0.005, 4.0),
-            finger: true,
-            moves: 0,
-        };
+        let mut far = top_down_arm(at(0.007, -0.005, 4.0), true);
         let tight = ServoConfig {
             max_correction_m: 0.002,
             ..ServoConfig::default()
@@ -524,6 +468,6 @@ mod tests {
         assert!(out.stopped.is_some_and(|s| s.contains("limit")));
         assert_eq!(far.pose, at(0.007, -0.005, 4.0));
         // 3 calibration moves and the return.
-        assert_eq!(far.moves, 4);
+        assert_eq!(far.moves.len(), 4);
     }
 }

@@ -11,7 +11,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use nalgebra::Vector3;
 
 use crate::interfaces::{InterfaceError, MotionOutcome, MoveResult, Robot};
-use crate::robot::{Gripper, Observation, RobotState, Wrench};
+use crate::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
 use crate::se3::Pose;
 
 /// The in-memory robots and perception of the tests are always ready, so polling completes them.
@@ -42,6 +42,111 @@ pub fn one_patch_similarity(mean: f64) -> crate::vision::PatchSimilarity {
     }
 }
 
+/// An observation of a still arm at `pose` with `gripper`, seeing a 1×1 black wrist image.
+pub fn observation(pose: Pose, gripper: Gripper) -> Observation {
+    Observation {
+        state: RobotState {
+            ee_pose: pose,
+            linear_velocity: Vector3::zeros(),
+            angular_velocity: Vector3::zeros(),
+            gripper_width: 0.0,
+            gripper,
+            wrench: Wrench::default(),
+            time_s: 0.0,
+            safety_stop: false,
+        },
+        wrist_rgb: Image {
+            width: 1,
+            height: 1,
+            encoding: ImageEncoding::Rgb8,
+            data: vec![0; 3],
+        },
+    }
+}
+
+/// What a [`KinematicArm`]'s wrist camera sees from a pose.
+pub type Camera = Box<dyn Fn(&Pose) -> Image + Send>;
+
+/// A kinematic arm: reaches every target exactly and logs it — `moves` for `move_to`, `steps`
+/// for `apply_action` — and where the gripper was commanded open after being closed (a
+/// release). Its camera sees a 1×1 black image unless
+/// given one ([`KinematicArm::with_camera`]).
+pub struct KinematicArm {
+    pub pose: Pose,
+    pub gripper: Gripper,
+    pub moves: Vec<Pose>,
+    pub steps: Vec<Pose>,
+    pub releases: Vec<Pose>,
+    camera: Option<Camera>,
+}
+
+impl KinematicArm {
+    /// At `pose` with the gripper open.
+    pub fn at(pose: Pose) -> Self {
+        Self {
+            pose,
+            gripper: Gripper::Open,
+            moves: vec![],
+            steps: vec![],
+            releases: vec![],
+            camera: None,
+        }
+    }
+
+    /// With a camera that renders what the arm sees from its pose.
+    pub fn with_camera(mut self, camera: impl Fn(&Pose) -> Image + Send + 'static) -> Self {
+        self.camera = Some(Box::new(camera));
+        self
+    }
+
+    pub fn obs(&self) -> Observation {
+        let mut o = observation(self.pose, self.gripper);
+        if let Some(camera) = &self.camera {
+            o.wrist_rgb = camera(&self.pose);
+        }
+        o
+    }
+
+    fn go(&mut self, target: Pose, gripper: Gripper) -> MoveResult {
+        if self.gripper == Gripper::Close && gripper == Gripper::Open {
+            self.releases.push(target);
+        }
+        self.pose = target;
+        self.gripper = gripper;
+        MoveResult {
+            outcome: MotionOutcome::Settled,
+            pose: target,
+            peak_force_n: 0.0,
+        }
+    }
+}
+
+impl Robot for KinematicArm {
+    async fn observe(&mut self) -> Result<Observation, InterfaceError> {
+        Ok(self.obs())
+    }
+    async fn move_to(
+        &mut self,
+        target: Pose,
+        gripper: Gripper,
+        _speed: f64,
+    ) -> Result<MoveResult, InterfaceError> {
+        self.moves.push(target);
+        Ok(self.go(target, gripper))
+    }
+    async fn apply_action(
+        &mut self,
+        delta: Pose,
+        gripper: Gripper,
+        _duration_s: f64,
+    ) -> Result<(MoveResult, Observation), InterfaceError> {
+        let target = self.pose * delta;
+        self.steps.push(target);
+        let r = self.go(target, gripper);
+        Ok((r, self.obs()))
+    }
+}
+
 /// A plate at z = 0 with a hole at (hx, hy), 0.4 mm of clearance each way, for a tool moving
 /// down: the arm stops on the plate unless it is within the clearance.
 pub struct Plate {
@@ -52,24 +157,7 @@ pub struct Plate {
 
 impl Robot for Plate {
     async fn observe(&mut self) -> Result<Observation, InterfaceError> {
-        Ok(Observation {
-            state: RobotState {
-                ee_pose: self.pose,
-                linear_velocity: Vector3::zeros(),
-                angular_velocity: Vector3::zeros(),
-                gripper_width: 0.0,
-                gripper: Gripper::Close,
-                wrench: Wrench::default(),
-                time_s: 0.0,
-                safety_stop: false,
-            },
-            wrist_rgb: crate::robot::Image {
-                width: 1,
-                height: 1,
-                encoding: crate::robot::ImageEncoding::Rgb8,
-                data: vec![0; 3],
-            },
-        })
+        Ok(observation(self.pose, Gripper::Close))
     }
     async fn move_to(
         &mut self,

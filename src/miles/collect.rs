@@ -387,9 +387,8 @@ mod tests {
     use crate::dataset::EpisodeKind;
     use crate::interfaces::MoveResult;
     use crate::miles::fuse::fuse_augmentations_with_demo;
-    use crate::robot::Gripper;
-    use crate::robot::{ImageEncoding, RobotState, Wrench};
-    use crate::testing::{block_on, pose};
+    use crate::robot::{Gripper, ImageEncoding};
+    use crate::testing::{block_on, observation, pose};
 
     /// A kinematic arm: reaches any target exactly, except `jam` (a waypoint it stops 3 mm short
     /// of unless it arrives from the previous demo waypoint), and trips the force limit when
@@ -447,24 +446,15 @@ mod tests {
         }
 
         fn obs(&self) -> Observation {
-            Observation {
-                state: RobotState {
-                    ee_pose: self.pose,
-                    linear_velocity: Vector3::zeros(),
-                    angular_velocity: Vector3::zeros(),
-                    gripper_width: 0.0,
-                    gripper: self.gripper,
-                    wrench: Wrench::default(),
-                    time_s: self.moves as f64,
-                    safety_stop: false,
-                },
-                wrist_rgb: Image {
-                    width: 2,
-                    height: 2,
-                    encoding: ImageEncoding::Rgb8,
-                    data: vec![if self.knocked { 0 } else { 200 }; 12],
-                },
-            }
+            let mut o = observation(self.pose, self.gripper);
+            o.state.time_s = self.moves as f64;
+            o.wrist_rgb = Image {
+                width: 2,
+                height: 2,
+                encoding: ImageEncoding::Rgb8,
+                data: vec![if self.knocked { 0 } else { 200 }; 12],
+            };
+            o
         }
     }
 

@@ -184,75 +184,11 @@ pub async fn deploy<R: Robot, P: Policy>(
 
 #[cfg(test)]
 mod tests {
-    use nalgebra::Vector3;
-
     use super::*;
-    use crate::interfaces::MoveResult;
     use crate::miles::replay::{ReplayOutcome, may_align_at, replay_demo_actions};
-    use crate::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
+    use crate::robot::{Gripper, Observation};
     use crate::se3::{Pose, pose_error};
-    use crate::testing::{block_on, pose};
-
-    /// A kinematic arm that goes exactly where it is told and logs its move targets.
-    struct Arm {
-        pose: Pose,
-        moves: Vec<Pose>,
-    }
-
-    impl Arm {
-        fn obs(&self) -> Observation {
-            Observation {
-                state: RobotState {
-                    ee_pose: self.pose,
-                    linear_velocity: Vector3::zeros(),
-                    angular_velocity: Vector3::zeros(),
-                    gripper_width: 0.0,
-                    gripper: Gripper::Open,
-                    wrench: Wrench::default(),
-                    time_s: 0.0,
-                    safety_stop: false,
-                },
-                wrist_rgb: Image {
-                    width: 1,
-                    height: 1,
-                    encoding: ImageEncoding::Rgb8,
-                    data: vec![0; 3],
-                },
-            }
-        }
-        fn done(&self) -> MoveResult {
-            MoveResult {
-                outcome: MotionOutcome::Settled,
-                pose: self.pose,
-                peak_force_n: 0.0,
-            }
-        }
-    }
-
-    impl Robot for Arm {
-        async fn observe(&mut self) -> Result<Observation, InterfaceError> {
-            Ok(self.obs())
-        }
-        async fn move_to(
-            &mut self,
-            target: Pose,
-            _g: Gripper,
-            _speed: f64,
-        ) -> Result<MoveResult, InterfaceError> {
-            self.pose = target;
-            self.moves.push(target);
-            Ok(self.done())
-        }
-        async fn apply_action(
-            &mut self,
-            delta: Pose,
-            _g: Gripper,
-            _duration_s: f64,
-        ) -> Result<(MoveResult, Observation), InterfaceError> {
-            self.pose *= delta;
-            Ok((self.done(), self.obs()))
-        }
-    }
+    use crate::testing::{KinematicArm, block_on, observation, pose};
 
     /// Servoes toward `target` in steps of at most 4 mm (a perfectly learnt MILES policy);
     /// with `drift`, never predicts the identity.
@@ -284,20 +220,12 @@ mod tests {
 
     fn demo() -> Demonstration {
         let poses: Vec<Pose> = (0..5).map(|k| pose(0.01 * k as f64, 0.0, 0.2)).collect();
-        let arm = Arm {
-            pose: poses[0],
-            moves: vec![],
-        };
         Demonstration {
             task: "t".into(),
             grippers: vec![Gripper::Open; poses.len()],
             observations: poses
                 .iter()
-                .map(|p| {
-                    let mut o = arm.obs();
-                    o.state.ee_pose = *p;
-                    o
-                })
+                .map(|p| observation(*p, Gripper::Open))
                 .collect(),
             waypoints: poses,
         }
@@ -308,10 +236,7 @@ mod tests {
         let d = demo();
         // The scene moved by 1 cm in y: the policy servoes to w_2 as it is in this scene.
         let target = pose(0.02, 0.01, 0.2);
-        let mut arm = Arm {
-            pose: pose(-0.01, 0.03, 0.23),
-            moves: vec![],
-        };
+        let mut arm = KinematicArm::at(pose(-0.01, 0.03, 0.23));
         let mut policy = Servo {
             target,
             drift: false,
@@ -343,10 +268,7 @@ mod tests {
     #[test]
     fn a_policy_that_never_settles_stops_at_the_step_limit() {
         let d = demo();
-        let mut arm = Arm {
-            pose: d.waypoints[0],
-            moves: vec![],
-        };
+        let mut arm = KinematicArm::at(d.waypoints[0]);
         let mut policy = Servo {
             target: d.waypoints[0],
             drift: true,

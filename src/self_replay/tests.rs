@@ -3,91 +3,18 @@ use rand::SeedableRng;
 
 use super::*;
 use crate::dataset::Episode;
-use crate::interfaces::MoveResult;
-use crate::interfaces::{InterfaceError, MotionOutcome, Perception, Robot};
-use crate::robot::{Gripper, ImageEncoding, Observation};
-use crate::robot::{Image, RobotState, Wrench};
+use crate::interfaces::{InterfaceError, Perception};
+use crate::robot::{Gripper, Image, Observation};
 use crate::se3::{Pose, apply_relative, pose_error, relative_pose};
-use crate::testing::{block_on, pose};
+use crate::testing::{KinematicArm, block_on, observation, pose};
 
-/// A kinematic arm that reaches every target exactly; its "camera" encodes the position.
-struct Arm {
-    pose: Pose,
-    gripper: Gripper,
-    moves: Vec<Pose>,
-    /// Where the gripper was commanded open after being closed (a release).
-    releases: Vec<Pose>,
-}
-
-impl Arm {
-    fn new() -> Self {
-        Self {
-            pose: pose(0.0, 0.0, 0.3),
-            gripper: Gripper::Open,
-            moves: vec![],
-            releases: vec![],
-        }
-    }
-    fn obs(&self) -> Observation {
-        obs_at(self.pose, self.gripper)
-    }
-    fn go(&mut self, target: Pose, gripper: Gripper) -> MoveResult {
-        if self.gripper == Gripper::Close && gripper == Gripper::Open {
-            self.releases.push(target);
-        }
-        self.pose = target;
-        self.gripper = gripper;
-        self.moves.push(target);
-        MoveResult {
-            outcome: MotionOutcome::Settled,
-            pose: target,
-            peak_force_n: 0.0,
-        }
-    }
+/// The kinematic arm every test starts with: 30 cm above the origin, gripper open.
+fn new_arm() -> KinematicArm {
+    KinematicArm::at(pose(0.0, 0.0, 0.3))
 }
 
 fn obs_at(p: Pose, gripper: Gripper) -> Observation {
-    Observation {
-        state: RobotState {
-            ee_pose: p,
-            linear_velocity: Vector3::zeros(),
-            angular_velocity: Vector3::zeros(),
-            gripper_width: 0.0,
-            gripper,
-            wrench: Wrench::default(),
-            time_s: 0.0,
-            safety_stop: false,
-        },
-        wrist_rgb: Image {
-            width: 1,
-            height: 1,
-            encoding: ImageEncoding::Rgb8,
-            data: vec![0; 3],
-        },
-    }
-}
-
-impl Robot for Arm {
-    async fn observe(&mut self) -> Result<Observation, InterfaceError> {
-        Ok(self.obs())
-    }
-    async fn move_to(
-        &mut self,
-        target: Pose,
-        gripper: Gripper,
-        _speed: f64,
-    ) -> Result<MoveResult, InterfaceError> {
-        Ok(self.go(target, gripper))
-    }
-    async fn apply_action(
-        &mut self,
-        delta: Pose,
-        gripper: Gripper,
-        _duration_s: f64,
-    ) -> Result<(MoveResult, Observation), InterfaceError> {
-        let r = self.go(self.pose * delta, gripper);
-        Ok((r, self.obs()))
-    }
+    observation(p, gripper)
 }
 
 #[derive(Default)]
@@ -327,8 +254,8 @@ fn collect_in_calm_scene(
     stages: &[Stage],
     cfg: &SelfReplayConfig,
     seed: u64,
-) -> (Vec<StageCollection>, Arm, Sink, Dino) {
-    let mut arm = Arm::new();
+) -> (Vec<StageCollection>, KinematicArm, Sink, Dino) {
+    let mut arm = new_arm();
     let mut sink = Sink::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut dino = Dino::calm();
@@ -480,7 +407,7 @@ fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures(
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
     // Perfect networks: every flight is theirs and ends at the bottleneck.
-    let mut arm = Arm::new();
+    let mut arm = new_arm();
     let mut sink = Sink::default();
     let mut oracle = Oracle {
         stages: stages.clone(),
@@ -556,7 +483,7 @@ fn the_active_drive_stays_above_the_sampling_floor() {
             max_return_steps: 10,
             ..SelfReplayConfig::default()
         };
-        let mut arm = Arm::new();
+        let mut arm = new_arm();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let out = block_on(active_self_replay(
             &mut arm,
@@ -571,7 +498,7 @@ fn the_active_drive_stays_above_the_sampling_floor() {
         ))
         .unwrap();
         assert_eq!(out.network_lost, 3, "{out:?}");
-        let z = arm.moves.iter().map(|p| p.translation.z);
+        let z = arm.moves.iter().chain(&arm.steps).map(|p| p.translation.z);
         (
             z.fold(f64::INFINITY, f64::min),
             sampling_floor(&stages[0], &cfg),
@@ -603,7 +530,7 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
         ..SelfReplayConfig::default()
     };
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
-    let mut arm = Arm::new();
+    let mut arm = new_arm();
     let mut sink = Sink::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     // The third flight of stage 0 knocks the object.
@@ -641,7 +568,7 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     );
     // After a reset, collection goes on from the next stage: stage 0's interaction is
     // replayed to get there, only stage 1 is collected.
-    let mut arm = Arm::new();
+    let mut arm = new_arm();
     let mut sink = Sink::default();
     let out = block_on(collect_stages(
         &mut arm,
@@ -667,7 +594,7 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     // rest of its K = 5), replays its interaction, and stage 1 is collected in full.
     let mut sink = Sink::default();
     let mut rest = block_on(collect_stages(
-        &mut Arm::new(),
+        &mut new_arm(),
         &mut Dino::calm(),
         &stages,
         Resume {
@@ -705,7 +632,7 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let cfg = SelfReplayConfig { theta: 0.0, ..cfg };
     let mut dino = Dino::knocked_after(0);
     let out = block_on(collect_stages(
-        &mut Arm::new(),
+        &mut new_arm(),
         &mut dino,
         &stages,
         Resume::default(),
@@ -753,7 +680,7 @@ fn a_stage_recognised_again_is_retried_from_a_fresh_start_state() {
             stages: stages.clone(),
             cfg: cfg.clone(),
         });
-        let mut arm = Arm::new();
+        let mut arm = new_arm();
         let out = block_on(solve_task(
             &mut arm,
             &mut nets,
@@ -811,7 +738,7 @@ fn the_recognised_stage_never_runs_ahead_of_the_interactions_replayed() {
         })
     };
     let out = block_on(solve_task(
-        &mut Arm::new(),
+        &mut new_arm(),
         &mut oracle(),
         &stages,
         &[],
@@ -826,7 +753,7 @@ fn the_recognised_stage_never_runs_ahead_of_the_interactions_replayed() {
         ..cfg.clone()
     };
     let out = block_on(solve_task(
-        &mut Arm::new(),
+        &mut new_arm(),
         &mut oracle(),
         &stages,
         &[],
@@ -858,7 +785,7 @@ fn solving_reaches_each_bottleneck_then_replays_its_interaction() {
     let frames = demo();
     let cfg = SelfReplayConfig::default();
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
-    let mut arm = Arm::new();
+    let mut arm = new_arm();
     arm.pose = pose(0.03, -0.02, 0.1);
     let mut nets = Oracle {
         stages: stages.clone(),

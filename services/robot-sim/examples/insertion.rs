@@ -11,45 +11,16 @@
 //! (defaults usb_insertion, 10, 12). Environment: `OFF` (mm, default 5), `TURN` (°, default 3),
 //! `ALIGN=0` (no fine alignment), `SEARCH=0` (no contact search), `SERVO_TURN=0` (position only).
 use miles::demonstration::Demonstration;
-use miles::interfaces::{InterfaceError, MoveResult, Robot};
 use miles::miles::{DeployConfig, complete_from_waypoint};
-use miles::robot::{Gripper, ImageEncoding, Observation};
 use miles::se3::{Pose, pose_error};
 use miles_robot_sim::demo::run_demonstration;
 use miles_robot_sim::episode::{Episode, Variation};
-use miles_robot_sim::motion::{self, Motion, MoveSpec};
+use miles_robot_sim::in_process::InProcessArm;
+use miles_robot_sim::motion;
 use miles_robot_sim::tasks::TaskKind;
 use miles_robot_sim::world::RobotConfig;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
-
-/// The simulated arm in-process, as the gRPC server drives it.
-struct SimArm(Episode);
-
-impl Robot for SimArm {
-    async fn observe(&mut self) -> Result<Observation, InterfaceError> {
-        Ok(self.0.capture(128, ImageEncoding::Rgb8))
-    }
-    async fn move_to(&mut self, t: Pose, g: Gripper, s: f64) -> Result<MoveResult, InterfaceError> {
-        let w = &mut self.0.world;
-        let spec = MoveSpec::new(w, t).speed(s).gripper(g);
-        let m = Motion::move_to(w, &spec);
-        let r = motion::run_to_end(w, m);
-        Ok(MoveResult {
-            outcome: r.outcome,
-            pose: w.tcp_pose(),
-            peak_force_n: r.peak_force_n,
-        })
-    }
-    async fn apply_action(
-        &mut self,
-        _: Pose,
-        _: Gripper,
-        _: f64,
-    ) -> Result<(MoveResult, Observation), InterfaceError> {
-        Err(InterfaceError::Rejected("not used".into()))
-    }
-}
 
 fn env_f(k: &str, default: f64) -> f64 {
     std::env::var(k).map_or(default, |v| v.parse().expect("a number"))
@@ -109,12 +80,15 @@ async fn main() {
         };
         let e0 = err(&ep.world.tcp_pose());
         let (t_sim, t_wall) = (ep.world.time_s, std::time::Instant::now());
-        let mut arm = SimArm(ep);
+        let mut arm = InProcessArm {
+            episode: ep,
+            image_size: 128,
+        };
         let done = complete_from_waypoint(&mut arm, &demo, r, &cfg)
             .await
             .expect("completion");
         let e1 = err(&done.start);
-        let ok = arm.0.evaluate().success;
+        let ok = arm.episode.evaluate().success;
         successes += usize::from(ok);
         let probes: Vec<String> = done
             .replay
@@ -122,7 +96,10 @@ async fn main() {
             .iter()
             .map(|s| format!("{}{}", s.probes, if s.found.is_some() { "✓" } else { "✗" }))
             .collect();
-        let (ds, dw) = (arm.0.world.time_s - t_sim, t_wall.elapsed().as_secs_f64());
+        let (ds, dw) = (
+            arm.episode.world.time_s - t_sim,
+            t_wall.elapsed().as_secs_f64(),
+        );
         println!(
             "seed {seed}: start {:.1} mm {:.1}° -> aligned {:.2} mm {:.2}°  searches [{}] {}  {}  ({ds:.1} s sim, {dw:.1} s wall)",
             e0.0,

@@ -8,46 +8,17 @@
 //! (block: 1 green = stage 0, 2 red = stage 2's block without the stack; default 1, 0).
 //! Environment: `SIGMA`, `CALIB`, `GAIN` override the servo's centre weighting, calibration
 //! step and gain; `SERVO_DUMP=dir` writes the reference, true-bottleneck and final images.
-use miles::interfaces::{InterfaceError, MotionOutcome, MoveResult, Robot};
-use miles::robot::{Gripper, ImageEncoding, Observation};
+use miles::robot::{Gripper, ImageEncoding};
 use miles::se3::Pose;
 use miles::servo::{ServoConfig, align_to_reference};
 use miles::vision::ServoImage;
 use miles_robot_sim::episode::{Episode, Variation};
+use miles_robot_sim::in_process::InProcessArm;
 use miles_robot_sim::motion;
 use miles_robot_sim::tasks::{TaskKind, tcp_over};
 use miles_robot_sim::world::RobotConfig;
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
-
-struct SimArm(Episode);
-
-impl Robot for SimArm {
-    async fn observe(&mut self) -> Result<Observation, InterfaceError> {
-        Ok(self.0.capture(128, ImageEncoding::Rgb8))
-    }
-    async fn move_to(
-        &mut self,
-        t: Pose,
-        _g: Gripper,
-        s: f64,
-    ) -> Result<MoveResult, InterfaceError> {
-        let r = motion::move_to(&mut self.0.world, t, s);
-        Ok(MoveResult {
-            outcome: MotionOutcome::Settled,
-            pose: self.0.world.tcp_pose(),
-            peak_force_n: r.peak_force_n,
-        })
-    }
-    async fn apply_action(
-        &mut self,
-        _: Pose,
-        _: Gripper,
-        _: f64,
-    ) -> Result<(MoveResult, Observation), InterfaceError> {
-        Err(InterfaceError::Rejected("no".into()))
-    }
-}
 
 fn bottleneck(ep: &Episode, part: usize, h: f64) -> Pose {
     let obj = ep.world.object_pose(ep.scene.parts[part]);
@@ -109,18 +80,21 @@ async fn main() {
         };
         let e0 = err(&ep.world.tcp_pose());
         let t = std::time::Instant::now();
-        let mut arm = SimArm(ep);
+        let mut arm = InProcessArm {
+            episode: ep,
+            image_size: 128,
+        };
         let out = align_to_reference(&mut arm, &ref_img, Gripper::Open, &cfg)
             .await
             .unwrap();
-        let e1 = err(&arm.0.world.tcp_pose());
+        let e1 = err(&arm.episode.world.tcp_pose());
         if let Ok(dir) = std::env::var("SERVO_DUMP") {
             let bn_img = {
                 let mut e2 = Episode::reset(task, seed, var, RobotConfig::default());
                 motion::move_to(&mut e2.world, bn, 0.1);
                 e2.capture(128, ImageEncoding::Rgb8).wrist_rgb
             };
-            let fin = arm.0.capture(128, ImageEncoding::Rgb8).wrist_rgb;
+            let fin = arm.episode.capture(128, ImageEncoding::Rgb8).wrist_rgb;
             std::fs::write(
                 format!("{dir}/{seed}_truebn.png"),
                 miles_robot_sim::camera::encode_png(128, 128, &bn_img.data),

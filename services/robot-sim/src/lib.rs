@@ -10,12 +10,14 @@
 //! - [`episode`] / [`demo`]: one reset task with its ground truth; the scripted demonstrator.
 //! - [`actor`]: the single owner of the world, stepping motions and serving requests in order.
 //! - [`server`]: the tonic services over the actor.
+//! - [`in_process`]: the arm as the library's `Robot` without the network, for benchmarks.
 
 pub mod actor;
 pub mod camera;
 pub mod demo;
 pub mod episode;
 pub mod geometry;
+pub mod in_process;
 pub mod motion;
 pub mod server;
 pub mod tasks;
