@@ -17,9 +17,19 @@ pub fn encode_png(rgb: &[u8], width: u32, height: u32) -> Vec<u8> {
 /// Decodes a PNG to RGB8 (RGBA and grey are converted, 16-bit stripped) with its width and
 /// height.
 pub fn decode_png(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32), String> {
+    decode_png_within(bytes, u32::MAX)
+}
+
+/// [`decode_png`] for bytes from outside: an image wider or taller than `max_side` is refused
+/// before its pixels are allocated.
+pub fn decode_png_within(bytes: &[u8], max_side: u32) -> Result<(Vec<u8>, u32, u32), String> {
     let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
     let mut reader = dec.read_info().map_err(|e| format!("bad PNG: {e}"))?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    if w > max_side || h > max_side {
+        return Err(format!("{w}x{h} exceeds {max_side} per side"));
+    }
     let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
     let info = reader
         .next_frame(&mut buf)
@@ -32,7 +42,26 @@ pub fn decode_png(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32), String> {
             .flat_map(|p| [p[0], p[1], p[2]])
             .collect(),
         png::ColorType::Grayscale => buf.iter().flat_map(|g| [*g, *g, *g]).collect(),
+        png::ColorType::GrayscaleAlpha => buf
+            .chunks_exact(2)
+            .flat_map(|p| [p[0], p[0], p[0]])
+            .collect(),
         other => return Err(format!("unsupported PNG colour type {other:?}")),
     };
     Ok((rgb, info.width, info.height))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn png_round_trips_and_oversized_images_are_refused() {
+        let rgb: Vec<u8> = (0..4 * 3 * 3).map(|i| (i * 7) as u8).collect();
+        let png = encode_png(&rgb, 4, 3);
+        assert_eq!(decode_png(&png).unwrap(), (rgb, 4, 3));
+        let err = decode_png_within(&png, 3).unwrap_err();
+        assert!(err.contains("4x3 exceeds 3"), "{err}");
+        assert!(decode_png(b"not a png").is_err());
+    }
 }

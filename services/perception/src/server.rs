@@ -183,34 +183,11 @@ pub fn decode(field: &str, img: Option<&v1::Image>) -> Result<Rgb, Status> {
 }
 
 fn decode_png(field: &str, bytes: &[u8]) -> Result<Rgb, Status> {
-    let bad = |e: String| Status::invalid_argument(format!("{field}: undecodable PNG: {e}"));
-    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
-    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-    let mut reader = decoder.read_info().map_err(|e| bad(e.to_string()))?;
-    let (w, h) = (reader.info().width, reader.info().height);
-    if w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
-        return Err(bad(format!("{w}x{h} exceeds {MAX_IMAGE_SIDE} per side")));
-    }
-    let mut buf = vec![
-        0;
-        reader
-            .output_buffer_size()
-            .ok_or_else(|| bad("too large".into()))?
-    ];
-    let frame = reader
-        .next_frame(&mut buf)
-        .map_err(|e| bad(e.to_string()))?;
-    buf.truncate(frame.buffer_size());
-    let data = match frame.color_type {
-        png::ColorType::Rgb => buf,
-        png::ColorType::Rgba => buf.chunks(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
-        png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
-        png::ColorType::GrayscaleAlpha => buf.chunks(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
-        other => return Err(bad(format!("unsupported colour type {other:?}"))),
-    };
+    let (data, width, height) = miles::codec::decode_png_within(bytes, MAX_IMAGE_SIDE)
+        .map_err(|e| Status::invalid_argument(format!("{field}: undecodable PNG: {e}")))?;
     Ok(Rgb {
-        width: w,
-        height: h,
+        width,
+        height,
         data,
     })
 }

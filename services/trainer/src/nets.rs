@@ -2,7 +2,7 @@
 //! in the paper, or a compact CNN for CPUs — plus a force-torque MLP into an LSTM and action
 //! heads) and Self-Replay's deep spatial autoencoder with its heads.
 //!
-//! Every module here has a twin in [`crate::export`] that writes the same computation as ONNX
+//! Every module here has a twin in the `export` module that writes the same computation as ONNX
 //! nodes; the export test holds the two to 1e-4.
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
