@@ -31,9 +31,8 @@ pub struct SelfReplayConfig {
     /// Active Self-Replay: the networks' drive never goes below the lowest state sampling
     /// draws (the stage's approach less `region_below_m`); a step that would is kept at that
     /// height. Their drive is where the disturbances come from — on stack_blocks it pushes
-    /// into the stack it has built. Off by default: in one stack_blocks run it cut the Active
-    /// round's stops from 6 to 2, but the networks solved 3/20 and 1/20 validation episodes
-    /// (0 / 3 distractors) against 5/20 and 5/20 without it (one run each).
+    /// into the stack it has built. Off by default: it cut the disturbances but did not make
+    /// better networks (docs/experiments).
     pub active_floor: bool,
     /// K, random start states per stage and re-training iteration.
     pub samples_per_stage: usize,
@@ -57,9 +56,8 @@ pub struct SelfReplayConfig {
     pub reached_steps: usize,
     /// Test time: "reached" when the classifier's probability is at least this and the
     /// reaching action is at most `reached_max_action_m` long and turns at most
-    /// `reached_max_action_rad`. 0.4, not 0.5: the loss up-weights the rare "reached" frames, yet
-    /// in scenes the network has not seen P(reached) runs lower; on validation seeds
-    /// (11000–11019, pick_and_place) 0.2–0.4 solved 10–11 of 20 and 0.5 solved 6.
+    /// `reached_max_action_rad`. Below 0.5: the loss up-weights the rare "reached" frames, yet
+    /// in scenes the network has not seen P(reached) runs lower.
     pub reached_probability: f64,
     pub reached_max_action_m: f64,
     pub reached_max_action_rad: f64,
@@ -96,9 +94,7 @@ pub struct SelfReplayConfig {
     /// first moves to a fresh random state of that stage's region (`sample_state`) and
     /// reaches from there: from where the miss left it, the networks see nearly the same
     /// view and lead it back to nearly the same wrong spot, pushing the object a little each
-    /// try (pick_and_place's main failure). On pick_and_place's validation seeds: 18/20 and
-    /// 17/20 (0 / 3 distractors) against 17/20 and 16/20 for one set of networks, no change
-    /// for another that never missed a grasp there.
+    /// try (pick_and_place's main failure).
     pub retry_from_sample: bool,
     /// Test time, beyond the seed: once "reached", servo the wrist image onto the
     /// demonstration's image at the bottleneck ([`crate::servo::align_to_reference`], DOME's
@@ -113,8 +109,8 @@ pub struct SelfReplayConfig {
     /// more in each of those scenes before picking it up again (`relocation.rotation_rad` is
     /// the turn about the vertical). In one demo scene the object, the table, the tray and the
     /// room keep one layout, so a network may servo on any of them; scenes the robot makes
-    /// itself (it knows where it put the object) break that tie. 0 = the seed's Algorithm 2;
-    /// off by default (one validation run with 2 was no better, see the README).
+    /// itself (it knows where it put the object) break that tie. 0 = the seed's Self-Replay
+    /// Algorithm 2; off by default (it has not measured better, docs/experiments).
     pub relocations: usize,
     pub relocation: SamplingRange,
     /// Collection: the scene counts as disturbed when the DINO mean patch similarity of the
@@ -130,7 +126,7 @@ impl Default for SelfReplayConfig {
         Self {
             approach_m: 0.05,
             retreat_m: 0.05,
-            // The best of the settings tried on pick_and_place (see the README): 15° about
+            // The best of the settings tried on pick_and_place (docs/experiments): 15° about
             // a random axis, no separate yaw; arrival = "reached" = 3 mm / 1.5°.
             region: SamplingRange {
                 translation_m: 0.05,

@@ -36,8 +36,7 @@ pub fn hold_bottleneck_height(
 
 /// The test-time controller's reading of the networks at pose `at`: their inference, with the
 /// height taken from the demo when `height_from_demo` is on. (Active Self-Replay drives with
-/// the networks' own action: with the held height there too, one validation run solved 3/20
-/// against 14/20 — not told apart from run-to-run spread, so the measured setting stays.)
+/// the networks' own action, where the data is to be collected.)
 pub fn controller_inference(
     mut inf: StageInference,
     at: &Pose,

@@ -36,13 +36,12 @@ pub struct KeypointTrainConfig {
     pub image_size: u32,
     pub keypoints: usize,
     pub recon_size: usize,
-    /// 1: reconstruct grayscale (default); 3: RGB — measured worse on pick_and_place (0/20
-    /// validation episodes against 10/20), kept for tasks where colour is what matters.
+    /// 1: reconstruct grayscale (default); 3: RGB, for tasks where colour is what matters
+    /// (worse on pick_and_place: docs/experiments).
     pub recon_channels: usize,
     /// A reaching head and a "reached" head per stage, picked by the stage (the seed's network
-    /// per stage). Off by default: on pick_and_place it solved 0 of 20 validation episodes
-    /// against 10/20 for the shared heads (the in-scene stops at stage 0 grew from ~10–13 mm
-    /// to ~16 mm, and test-time bottleneck errors from ~23 to ~51 mm).
+    /// per stage). Off by default: each head then learns from a fraction of the data, and the
+    /// reach ended further from the bottleneck (docs/experiments).
     pub per_stage_heads: bool,
     /// 0 = one more than the largest stage label in the dataset.
     pub stages: usize,
@@ -54,8 +53,7 @@ pub struct KeypointTrainConfig {
     pub weight_decay: f32,
     pub seed: u64,
     /// Input augmentation; the reconstruction target stays clean. Up to 3 pasted blobs by
-    /// default: pick_and_place with 3 unseen distractors went from 7/20 to 16/20 on the
-    /// validation seeds (0 distractors: 15/20 → 17/20) — the keypoints leave the blobs alone.
+    /// default (a denoising autoencoder): the keypoints learn to leave unseen objects alone.
     pub augment: AugmentConfig,
     /// Loss weights: reconstruction, reaching action, stage, reached.
     pub weights: [f32; 4],

@@ -462,127 +462,31 @@ async fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if let Cmd::Run {
+        job,
+        episodes,
+        trajectories,
+        epochs,
+        data,
+        models,
+        bin_dir,
+    } = cli.command
+    {
+        return run(job, episodes, trajectories, epochs, data, models, bin_dir).await;
+    }
+    let mut c = client(&cli.addr).await?;
     match cli.command {
-        Cmd::Run {
-            job,
-            episodes,
-            trajectories,
-            epochs,
-            data,
-            models,
-            bin_dir,
-        } => run(job, episodes, trajectories, epochs, data, models, bin_dir).await,
+        Cmd::Run { .. } => unreachable!("handled above"),
         Cmd::Start {
             kind: k,
             job,
             watch: w,
-        } => {
-            let mut c = client(&cli.addr).await?;
-            let j = start(&mut c, kind(&k)?, &job, serde_json::json!({})).await?;
-            if w {
-                finish(&watch(&mut c, &j.id).await?)?;
-            } else {
-                println!("{}", j.id);
-            }
-            Ok(())
-        }
-        Cmd::Watch { id } => {
-            let mut c = client(&cli.addr).await?;
-            finish(&watch(&mut c, &id).await?).map(|_| ())
-        }
-        Cmd::Cancel { id } => {
-            let mut c = client(&cli.addr).await?;
-            let j = c
-                .cancel_job(v1::CancelJobRequest { id: id.clone() })
-                .await
-                .map_err(|s| anyhow::anyhow!("{}", s.message()))?
-                .into_inner();
-            println!("{}: {} (cancel requested)", j.id, state_name(j.state));
-            Ok(())
-        }
-        Cmd::List => {
-            let mut c = client(&cli.addr).await?;
-            let jobs = c
-                .list_jobs(v1::ListJobsRequest { states: vec![] })
-                .await
-                .map_err(|s| anyhow::anyhow!("{}", s.message()))?
-                .into_inner()
-                .jobs;
-            println!(
-                "{:16} {:10} {:16} {:10} {:>9}  message",
-                "id", "state", "task", "stage", "progress"
-            );
-            for j in jobs {
-                println!(
-                    "{:16} {:10} {:16} {:10} {:>4}/{:<4}  {}",
-                    j.id,
-                    state_name(j.state),
-                    j.task,
-                    j.stage,
-                    j.progress_current,
-                    j.progress_total,
-                    j.message
-                );
-            }
-            Ok(())
-        }
-        Cmd::Get { id, json } => {
-            let mut c = client(&cli.addr).await?;
-            let j = c
-                .get_job(v1::GetJobRequest { id })
-                .await
-                .map_err(|s| anyhow::anyhow!("{}", s.message()))?
-                .into_inner();
-            if json {
-                let v = serde_json::json!({
-                    "id": j.id, "state": state_name(j.state), "task": j.task, "run": j.run,
-                    "stage": j.stage, "message": j.message, "error": j.error, "resumes": j.resumes,
-                    "config": serde_json::from_str::<serde_json::Value>(&j.config_json).unwrap_or_default(),
-                    "result": serde_json::from_str::<serde_json::Value>(&j.result_json).unwrap_or_default(),
-                });
-                println!("{}", serde_json::to_string_pretty(&v)?);
-            } else {
-                println!(
-                    "{} {} on {} (run {}), stage {} {}/{}: {}{}",
-                    j.id,
-                    state_name(j.state),
-                    j.task,
-                    j.run,
-                    j.stage,
-                    j.progress_current,
-                    j.progress_total,
-                    j.message,
-                    if j.error.is_empty() {
-                        String::new()
-                    } else {
-                        format!("\nerror: {}", j.error)
-                    }
-                );
-                let _ = finish(&j);
-            }
-            Ok(())
-        }
-        Cmd::Train { job, epochs } => {
-            let mut c = client(&cli.addr).await?;
-            let extra = match epochs {
-                Some(e) => {
-                    serde_json::json!({"train_args": ["--epochs", e.to_string(), "--steps-per-epoch", "50"]})
-                }
-                None => serde_json::json!({}),
-            };
-            let j = start(&mut c, v1::JobKind::Train, &job, extra).await?;
-            let j = watch(&mut c, &j.id).await?;
-            let r = finish(&j)?;
-            for p in r["policies"].as_array().into_iter().flatten() {
-                println!(
-                    "registered {} v{} ({:.0} s)",
-                    p["name"].as_str().unwrap_or(""),
-                    p["version"],
-                    p["wall_s"].as_f64().unwrap_or(0.0)
-                );
-            }
-            Ok(())
-        }
+        } => start_job(&mut c, &k, &job, w).await,
+        Cmd::Watch { id } => finish(&watch(&mut c, &id).await?).map(|_| ()),
+        Cmd::Cancel { id } => cancel(&mut c, id).await,
+        Cmd::List => list(&mut c).await,
+        Cmd::Get { id, json } => get(&mut c, id, json).await,
+        Cmd::Train { job, epochs } => train(&mut c, &job, epochs).await,
         Cmd::Eval {
             job,
             policy,
@@ -591,72 +495,184 @@ async fn main() -> Result<()> {
             methods,
             variation,
         } => {
-            let mut c = client(&cli.addr).await?;
-            let mut e = serde_json::json!({});
-            if let Some(p) = policy {
-                e["policy"] = p.into();
-            }
-            match (seeds, episodes) {
-                (Some(s), n) => {
-                    let mut s = parse_seeds(&s)?;
-                    if let Some(n) = n {
-                        s.truncate(n as usize);
-                    }
-                    e["seeds"] = serde_json::json!(s);
-                }
-                (None, Some(n)) => {
-                    e["seeds"] = serde_json::json!((10000..10000 + n).collect::<Vec<_>>())
-                }
-                (None, None) => {}
-            }
-            if let Some(m) = methods {
-                e["methods"] = serde_json::json!(m.split(',').collect::<Vec<_>>());
-            }
-            if let Some(v) = variation {
-                e["variation"] = parse_variation(&v)?;
-            }
-            let j = start(
-                &mut c,
-                v1::JobKind::Evaluate,
-                &job,
-                serde_json::json!({"evaluation": e}),
-            )
-            .await?;
-            let j = watch(&mut c, &j.id).await?;
-            finish(&j).map(|_| ())
+            let e = evaluation_overrides(policy, episodes, seeds, methods, variation)?;
+            let j = start(&mut c, v1::JobKind::Evaluate, &job, e).await?;
+            finish(&watch(&mut c, &j.id).await?).map(|_| ())
         }
         Cmd::Calibrate {
             job,
             tasks,
             seeds_per_task,
             checks,
-        } => {
-            let mut c = client(&cli.addr).await?;
-            let mut e = serde_json::json!({});
-            if let Some(t) = tasks {
-                e["tasks"] = serde_json::json!(t.split(',').collect::<Vec<_>>());
-            }
-            if let Some(s) = seeds_per_task {
-                e["seeds_per_task"] = s.into();
-            }
-            if let Some(n) = checks {
-                e["checks"] = n.into();
-            }
-            let j = start(
-                &mut c,
-                v1::JobKind::Calibrate,
-                &job,
-                serde_json::json!({"calibration": e}),
-            )
-            .await?;
-            let j = watch(&mut c, &j.id).await?;
-            let r = finish(&j)?;
-            println!(
-                "calibrated θ = {:.3} (jobs use it with --set use_calibrated_theta=true)",
-                r["theta"].as_f64().unwrap_or(f64::NAN)
-            );
-            let _ = std::io::stdout().flush();
-            Ok(())
-        }
+        } => calibrate(&mut c, &job, tasks, seeds_per_task, checks).await,
     }
+}
+
+type Client = OrchestratorClient<Channel>;
+
+/// `miles start KIND`: the job's id, or with `--watch` its events to the end.
+async fn start_job(c: &mut Client, k: &str, job: &JobArgs, w: bool) -> Result<()> {
+    let j = start(c, kind(k)?, job, serde_json::json!({})).await?;
+    if w {
+        finish(&watch(c, &j.id).await?)?;
+    } else {
+        println!("{}", j.id);
+    }
+    Ok(())
+}
+
+async fn cancel(c: &mut Client, id: String) -> Result<()> {
+    let j = c
+        .cancel_job(v1::CancelJobRequest { id })
+        .await
+        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .into_inner();
+    println!("{}: {} (cancel requested)", j.id, state_name(j.state));
+    Ok(())
+}
+
+/// `miles list`: every job, newest first, with its stage and progress.
+async fn list(c: &mut Client) -> Result<()> {
+    let jobs = c
+        .list_jobs(v1::ListJobsRequest { states: vec![] })
+        .await
+        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .into_inner()
+        .jobs;
+    println!(
+        "{:16} {:10} {:16} {:10} {:>9}  message",
+        "id", "state", "task", "stage", "progress"
+    );
+    for j in jobs {
+        println!(
+            "{:16} {:10} {:16} {:10} {:>4}/{:<4}  {}",
+            j.id,
+            state_name(j.state),
+            j.task,
+            j.stage,
+            j.progress_current,
+            j.progress_total,
+            j.message
+        );
+    }
+    Ok(())
+}
+
+/// `miles get ID`: one job, as a line (and its result) or as JSON.
+async fn get(c: &mut Client, id: String, json: bool) -> Result<()> {
+    let j = c
+        .get_job(v1::GetJobRequest { id })
+        .await
+        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .into_inner();
+    if json {
+        let v = serde_json::json!({
+            "id": j.id, "state": state_name(j.state), "task": j.task, "run": j.run,
+            "stage": j.stage, "message": j.message, "error": j.error, "resumes": j.resumes,
+            "config": serde_json::from_str::<serde_json::Value>(&j.config_json).unwrap_or_default(),
+            "result": serde_json::from_str::<serde_json::Value>(&j.result_json).unwrap_or_default(),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "{} {} on {} (run {}), stage {} {}/{}: {}{}",
+        j.id,
+        state_name(j.state),
+        j.task,
+        j.run,
+        j.stage,
+        j.progress_current,
+        j.progress_total,
+        j.message,
+        if j.error.is_empty() {
+            String::new()
+        } else {
+            format!("\nerror: {}", j.error)
+        }
+    );
+    let _ = finish(&j);
+    Ok(())
+}
+
+/// `miles train`: a train job, watched; prints the registered versions.
+async fn train(c: &mut Client, job: &JobArgs, epochs: Option<u32>) -> Result<()> {
+    let extra = match epochs {
+        Some(e) => {
+            serde_json::json!({"train_args": ["--epochs", e.to_string(), "--steps-per-epoch", "50"]})
+        }
+        None => serde_json::json!({}),
+    };
+    let j = start(c, v1::JobKind::Train, job, extra).await?;
+    let r = finish(&watch(c, &j.id).await?)?;
+    for p in r["policies"].as_array().into_iter().flatten() {
+        println!(
+            "registered {} v{} ({:.0} s)",
+            p["name"].as_str().unwrap_or(""),
+            p["version"],
+            p["wall_s"].as_f64().unwrap_or(0.0)
+        );
+    }
+    Ok(())
+}
+
+/// `miles eval`'s flags as the job's `evaluation` overrides.
+fn evaluation_overrides(
+    policy: Option<String>,
+    episodes: Option<u64>,
+    seeds: Option<String>,
+    methods: Option<String>,
+    variation: Option<String>,
+) -> Result<serde_json::Value> {
+    let mut e = serde_json::json!({});
+    if let Some(p) = policy {
+        e["policy"] = p.into();
+    }
+    match (seeds, episodes) {
+        (Some(s), n) => {
+            let mut s = parse_seeds(&s)?;
+            if let Some(n) = n {
+                s.truncate(n as usize);
+            }
+            e["seeds"] = serde_json::json!(s);
+        }
+        (None, Some(n)) => e["seeds"] = serde_json::json!((10000..10000 + n).collect::<Vec<_>>()),
+        (None, None) => {}
+    }
+    if let Some(m) = methods {
+        e["methods"] = serde_json::json!(m.split(',').collect::<Vec<_>>());
+    }
+    if let Some(v) = variation {
+        e["variation"] = parse_variation(&v)?;
+    }
+    Ok(serde_json::json!({"evaluation": e}))
+}
+
+/// `miles calibrate`: a calibrate job, watched; prints the calibrated θ.
+async fn calibrate(
+    c: &mut Client,
+    job: &JobArgs,
+    tasks: Option<String>,
+    seeds_per_task: Option<u64>,
+    checks: Option<usize>,
+) -> Result<()> {
+    let mut e = serde_json::json!({});
+    if let Some(t) = tasks {
+        e["tasks"] = serde_json::json!(t.split(',').collect::<Vec<_>>());
+    }
+    if let Some(s) = seeds_per_task {
+        e["seeds_per_task"] = s.into();
+    }
+    if let Some(n) = checks {
+        e["checks"] = n.into();
+    }
+    let overrides = serde_json::json!({"calibration": e});
+    let j = start(c, v1::JobKind::Calibrate, job, overrides).await?;
+    let r = finish(&watch(c, &j.id).await?)?;
+    println!(
+        "calibrated θ = {:.3} (jobs use it with --set use_calibrated_theta=true)",
+        r["theta"].as_f64().unwrap_or(f64::NAN)
+    );
+    let _ = std::io::stdout().flush();
+    Ok(())
 }

@@ -21,7 +21,7 @@ use miles::miles::{
     AugmentationTrajectory, CollectError, CollectionConfig, CollectionEvent, CollectionSink,
     collect_augmentations,
 };
-use miles::se3::{pose_error, sample_pose_within};
+use miles::se3::{Pose, pose_error, sample_pose_within};
 use miles::vision::PatchSimilarity;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -374,139 +374,18 @@ pub async fn calibrate(
     rep: &Reporter,
 ) -> Result<CalibrationReport, JobError> {
     let cc = &cfg.calibration;
-    let mut samples = vec![];
     let total = cc.tasks.len() * cc.seeds_per_task as usize * (cc.max_waypoints + cc.checks);
+    let pass = Passes { cfg, rep, total };
+    let mut samples = vec![];
     for task in &cc.tasks {
         for i in 0..cc.seeds_per_task {
-            let seed = 20000 + i;
-            svc.sim.reset(task, seed, None).await?;
-            let reference_objects = svc.sim.ground_truth().await?.objects;
-            let frames = svc
-                .sim
-                .demonstrate(cfg.collection.record_hz, cfg.image_size)
+            let scene = pass.demo_scene(svc, task, 20000 + i).await?;
+            let mut rng = ChaCha8Rng::seed_from_u64(scene.seed);
+            samples = pass
+                .collection_checks(svc, &scene, samples, &mut rng)
                 .await?;
-            let demo = Demonstration::from_observations(task, frames, cc.max_waypoints);
-
-            let contact = (1..demo.len())
-                .find(|&k| {
-                    demo.grippers[k] != demo.grippers[0]
-                        || demo.observations[k].state.wrench.force_norm() > 1.0
-                })
-                .unwrap_or(demo.len());
-
-            // 1. Collection itself in the demo's scene, every check recorded with its label.
-            svc.sim.reset(task, seed, None).await?;
-            let reference_ee = svc.robot.observe().await?.state.ee_pose;
-            let mut recorder = Recorder {
-                svc: svc.clone(),
-                reference_objects: reference_objects.clone(),
-                reference_ee,
-                contact,
-                cuts: &cc.patch_cuts,
-                task: task.clone(),
-                seed,
-                samples: std::mem::take(&mut samples),
-                rep,
-                total,
-            };
-            let ccfg = CollectionConfig {
-                trajectories_per_waypoint: 1,
-                theta: -1.0,
-                ..cfg.collection.clone()
-            };
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            match collect_augmentations(
-                &mut svc.robot,
-                &mut recorder,
-                &demo,
-                &ccfg,
-                0,
-                &mut rng,
-                &mut Discard,
-            )
-            .await
-            {
-                Ok(_) => {}
-                Err(CollectError::Robot(InterfaceError::Unavailable(m))) => {
-                    return Err(JobError::Unavailable(m));
-                }
-                // The arm could not get back onto the demo: the checks so far still count.
-                Err(e) => rep.log(format!("{task} scene {seed}: collection ended early: {e}")),
-            }
-            samples = recorder.samples;
-
-            // 2. A re-placed scene, before the demonstration's first contact.
-            let span = contact.saturating_sub(1).max(1);
-            let checked: Vec<usize> = (0..cc.checks.min(span))
-                .map(|j| 1 + j * (span - 1) / cc.checks.max(1))
-                .collect();
-            for &k in &checked {
-                svc.perception
-                    .set_reference(&format!("calib-{k}"), &demo.observations[k].wrist_rgb)
-                    .await?;
-            }
-            let scene = seed + 500_000;
-            svc.sim.reset(task, scene, None).await?;
-            let (dt, dr, which) = object_shift(
-                &reference_objects,
-                &svc.sim.ground_truth().await?.objects,
-                &[],
-            );
-            let last = *checked.iter().max().unwrap_or(&0);
-            for k in 0..=last {
-                let w = demo.waypoints[k];
-                if checked.contains(&k) {
-                    let out = sample_pose_within(&w, &cfg.collection.range, &mut rng);
-                    svc.robot
-                        .move_to(out, demo.grippers[k], cfg.collection.move_speed)
-                        .await?;
-                }
-                svc.robot
-                    .move_to(w, demo.grippers[k], cfg.collection.move_speed)
-                    .await?;
-                if !checked.contains(&k) {
-                    continue;
-                }
-                let o = svc.robot.observe().await?;
-                let gt = svc.sim.ground_truth().await?;
-                let (disturbed, why) = if dt > 0.005 || dr > 3f64.to_radians() {
-                    (
-                        true,
-                        format!(
-                            "re-placed scene: {which} moved {:.1} mm / {:.1}°",
-                            dt * 1e3,
-                            dr.to_degrees()
-                        ),
-                    )
-                } else if gt.disturbed {
-                    (true, gt.disturbance.clone())
-                } else {
-                    (false, String::new())
-                };
-                let (mean, fractions) =
-                    score(svc, &format!("calib-{k}"), &o.wrist_rgb, &cc.patch_cuts).await?;
-                let s = Sample {
-                    task: task.clone(),
-                    seed: scene,
-                    waypoint: k,
-                    replaced: true,
-                    post_contact: false,
-                    disturbed,
-                    why,
-                    mean_similarity: mean,
-                    fractions,
-                };
-                rep.emit(
-                    "check",
-                    format!(
-                        "{task} scene {scene} waypoint {k} (re-placed): similarity {mean:.3}, {}",
-                        if disturbed { "disturbed" } else { "intact" }
-                    ),
-                    (samples.len() + 1, total),
-                    serde_json::to_value(&s)?,
-                );
-                samples.push(s);
-            }
+            pass.replaced_checks(svc, &scene, &mut samples, &mut rng)
+                .await?;
         }
     }
     let report = analyse(samples, &cc.patch_cuts);
@@ -525,6 +404,206 @@ pub async fn calibrate(
         serde_json::Value::Null,
     );
     Ok(report)
+}
+
+/// A demonstration scene of the calibration, as the judge recorded it.
+struct DemoScene {
+    task: String,
+    seed: u64,
+    demo: Demonstration,
+    /// The first waypoint with a grasp or a wrist force over 1 N.
+    contact: usize,
+    reference_objects: Vec<(String, Pose)>,
+}
+
+/// The calibration's two passes, with where their events go.
+struct Passes<'a> {
+    cfg: &'a JobConfig,
+    rep: &'a Reporter,
+    total: usize,
+}
+
+impl Passes<'_> {
+    /// The scene of `seed`, its objects as placed, and its demonstration.
+    async fn demo_scene(
+        &self,
+        svc: &mut Services,
+        task: &str,
+        seed: u64,
+    ) -> Result<DemoScene, JobError> {
+        let cfg = self.cfg;
+        svc.sim.reset(task, seed, None).await?;
+        let reference_objects = svc.sim.ground_truth().await?.objects;
+        let frames = svc
+            .sim
+            .demonstrate(cfg.collection.record_hz, cfg.image_size)
+            .await?;
+        let demo = Demonstration::from_observations(task, frames, cfg.calibration.max_waypoints);
+        let contact = (1..demo.len())
+            .find(|&k| {
+                demo.grippers[k] != demo.grippers[0]
+                    || demo.observations[k].state.wrench.force_norm() > 1.0
+            })
+            .unwrap_or(demo.len());
+        Ok(DemoScene {
+            task: task.into(),
+            seed,
+            demo,
+            contact,
+            reference_objects,
+        })
+    }
+
+    /// 1. Collection itself in the demo's scene, every check recorded with its label.
+    async fn collection_checks(
+        &self,
+        svc: &mut Services,
+        scene: &DemoScene,
+        samples: Vec<Sample>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Sample>, JobError> {
+        let (cfg, task, seed) = (self.cfg, &scene.task, scene.seed);
+        svc.sim.reset(task, seed, None).await?;
+        let reference_ee = svc.robot.observe().await?.state.ee_pose;
+        let mut recorder = Recorder {
+            svc: svc.clone(),
+            reference_objects: scene.reference_objects.clone(),
+            reference_ee,
+            contact: scene.contact,
+            cuts: &cfg.calibration.patch_cuts,
+            task: task.clone(),
+            seed,
+            samples,
+            rep: self.rep,
+            total: self.total,
+        };
+        let ccfg = CollectionConfig {
+            trajectories_per_waypoint: 1,
+            theta: -1.0,
+            ..cfg.collection.clone()
+        };
+        let collected = collect_augmentations(
+            &mut svc.robot,
+            &mut recorder,
+            &scene.demo,
+            &ccfg,
+            0,
+            rng,
+            &mut Discard,
+        )
+        .await;
+        match collected {
+            Ok(_) => {}
+            Err(CollectError::Robot(InterfaceError::Unavailable(m))) => {
+                return Err(JobError::Unavailable(m));
+            }
+            // The arm could not get back onto the demo: the checks so far still count.
+            Err(e) => self
+                .rep
+                .log(format!("{task} scene {seed}: collection ended early: {e}")),
+        }
+        Ok(recorder.samples)
+    }
+
+    /// 2. A re-placed scene, at waypoints before the demonstration's first contact.
+    async fn replaced_checks(
+        &self,
+        svc: &mut Services,
+        scene: &DemoScene,
+        samples: &mut Vec<Sample>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), JobError> {
+        let (cfg, demo) = (self.cfg, &scene.demo);
+        let cc = &cfg.calibration;
+        let span = scene.contact.saturating_sub(1).max(1);
+        let checked: Vec<usize> = (0..cc.checks.min(span))
+            .map(|j| 1 + j * (span - 1) / cc.checks.max(1))
+            .collect();
+        for &k in &checked {
+            svc.perception
+                .set_reference(&format!("calib-{k}"), &demo.observations[k].wrist_rgb)
+                .await?;
+        }
+        let seed = scene.seed + 500_000;
+        svc.sim.reset(&scene.task, seed, None).await?;
+        let moved = object_shift(
+            &scene.reference_objects,
+            &svc.sim.ground_truth().await?.objects,
+            &[],
+        );
+        let last = *checked.iter().max().unwrap_or(&0);
+        for k in 0..=last {
+            let w = demo.waypoints[k];
+            if checked.contains(&k) {
+                let out = sample_pose_within(&w, &cfg.collection.range, rng);
+                svc.robot
+                    .move_to(out, demo.grippers[k], cfg.collection.move_speed)
+                    .await?;
+            }
+            svc.robot
+                .move_to(w, demo.grippers[k], cfg.collection.move_speed)
+                .await?;
+            if checked.contains(&k) {
+                let s = self.replaced_check(svc, scene, seed, k, &moved).await?;
+                self.rep.emit(
+                    "check",
+                    format!(
+                        "{} scene {seed} waypoint {k} (re-placed): similarity {:.3}, {}",
+                        scene.task,
+                        s.mean_similarity,
+                        if s.disturbed { "disturbed" } else { "intact" }
+                    ),
+                    (samples.len() + 1, self.total),
+                    serde_json::to_value(&s)?,
+                );
+                samples.push(s);
+            }
+        }
+        Ok(())
+    }
+
+    /// One check at waypoint `k` of the re-placed scene `seed`: scored by perception,
+    /// labelled disturbed when the objects were re-placed by more than 5 mm or 3° (`moved`)
+    /// or the simulator says the scene is disturbed.
+    async fn replaced_check(
+        &self,
+        svc: &mut Services,
+        scene: &DemoScene,
+        seed: u64,
+        k: usize,
+        moved: &(f64, f64, String),
+    ) -> Result<Sample, JobError> {
+        let (dt, dr, which) = moved;
+        let o = svc.robot.observe().await?;
+        let gt = svc.sim.ground_truth().await?;
+        let (disturbed, why) = if *dt > 0.005 || *dr > 3f64.to_radians() {
+            (
+                true,
+                format!(
+                    "re-placed scene: {which} moved {:.1} mm / {:.1}°",
+                    dt * 1e3,
+                    dr.to_degrees()
+                ),
+            )
+        } else if gt.disturbed {
+            (true, gt.disturbance.clone())
+        } else {
+            (false, String::new())
+        };
+        let cuts = &self.cfg.calibration.patch_cuts;
+        let (mean, fractions) = score(svc, &format!("calib-{k}"), &o.wrist_rgb, cuts).await?;
+        Ok(Sample {
+            task: scene.task.clone(),
+            seed,
+            waypoint: k,
+            replaced: true,
+            post_contact: false,
+            disturbed,
+            why,
+            mean_similarity: mean,
+            fractions,
+        })
+    }
 }
 
 /// The report as markdown: confusion matrices of the paper's rule and the calibrated ones.

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use miles::dataset::{EpisodeKind, episode_from_observations, observations_from_episode};
+use miles::demonstration::Demonstration;
 use miles::interfaces::{InterfaceError, Robot};
 use miles::miles::{
     AugmentationTrajectory, CollectError, CollectionEvent, CollectionOutcome, CollectionSink,
@@ -188,7 +189,7 @@ pub async fn wait_for_robot(
     )))
 }
 
-/// MILES collection around the run's demonstration (Algorithms 1–5), then fusion
+/// MILES collection around the run's demonstration (MILES Algorithms 1–5), then fusion
 /// (Algorithm 6) into `<run>/dataset`. With `resume`, continues an interrupted collection
 /// from the last completed waypoint; a lost robot connection is retried with backoff and
 /// resumed the same way (the arm first returns to the demo by replay).
@@ -203,26 +204,7 @@ pub async fn collect(
     let demo = load_demo(cfg, run)?;
     let mut ccfg = cfg.collection.clone();
     ccfg.theta = effective_theta(cfg, data_root)?;
-    let mut progress: CollectionProgress = if resume {
-        read_json(&run.collection_progress())?.unwrap_or_default()
-    } else {
-        CollectionProgress::default()
-    };
-    if !resume || progress == CollectionProgress::default() {
-        let _ = std::fs::remove_dir_all(run.augmentations());
-        let _ = std::fs::remove_file(run.collection_progress());
-        let _ = std::fs::remove_file(run.collection());
-        progress = CollectionProgress::default();
-        // The human resets the scene after demonstrating.
-        svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
-    } else {
-        rep.emit(
-            "resumed",
-            format!("resuming collection at waypoint {}", progress.next_waypoint),
-            (progress.next_waypoint, demo.len()),
-            serde_json::to_value(&progress)?,
-        );
-    }
+    let mut progress = start_or_resume(cfg, run, svc, rep, resume, demo.len()).await?;
     let mut store = DatasetStore::open(run.augmentations())?;
     let fps = ccfg.record_hz as f32;
     let outcome = loop {
@@ -259,22 +241,7 @@ pub async fn collect(
         match result {
             Ok(o) => break o,
             Err(e) if unavailable(&e) => {
-                rep.log(format!(
-                    "lost a service at waypoint {}: {e}",
-                    progress.next_waypoint
-                ));
-                wait_for_robot(svc, &cfg.reconnect, rep).await?;
-                progress.resumes += 1;
-                write_json(&run.collection_progress(), &progress)?;
-                rep.emit(
-                    "resumed",
-                    format!(
-                        "reconnected: returning to the demo and resuming at waypoint {}",
-                        progress.next_waypoint
-                    ),
-                    (progress.next_waypoint, demo.len()),
-                    serde_json::Value::Null,
-                );
+                reconnect(cfg, run, svc, rep, &mut progress, &e, demo.len()).await?;
             }
             Err(e) => return Err(e.into()),
         }
@@ -285,27 +252,9 @@ pub async fn collect(
         unreachable: progress.unreachable,
         ..outcome
     };
+    // The judge's word on whether the scene really was disturbed (never read by the learner).
     let gt = svc.sim.ground_truth().await.ok();
-    let trajectories: Vec<(usize, Vec<miles::robot::Observation>)> = store
-        .read_all()?
-        .iter()
-        .map(|e| {
-            (
-                e.waypoint.unwrap_or(0) as usize,
-                observations_from_episode(e),
-            )
-        })
-        .collect();
-    let fused = fuse_augmentations_with_demo(
-        trajectories.iter().map(|(k, o)| (*k, o.as_slice())),
-        outcome.r,
-        &demo,
-        fps,
-    )?;
-    let mut dataset = fresh_store(&run.dataset())?;
-    for e in &fused {
-        dataset.append(e)?;
-    }
+    let (fused_episodes, fused_frames) = fuse_into_dataset(run, &store, &demo, outcome.r, fps)?;
     let summary = CollectionSummary {
         outcome,
         waypoints: demo.len(),
@@ -315,8 +264,8 @@ pub async fn collect(
         resumes: progress.resumes,
         ground_truth_disturbed: gt.as_ref().map(|g| g.disturbed),
         ground_truth_disturbance: gt.map(|g| g.disturbance).unwrap_or_default(),
-        fused_episodes: fused.len(),
-        fused_frames: dataset.total_frames(),
+        fused_episodes,
+        fused_frames,
     };
     write_json(&run.collection(), &summary)?;
     rep.emit(
@@ -338,6 +287,99 @@ pub async fn collect(
         serde_json::to_value(&summary)?,
     );
     Ok(summary)
+}
+
+/// Where collection starts: with `resume` and recorded progress, after the last completed
+/// waypoint; otherwise afresh, in the demo's scene reset as the human leaves it.
+async fn start_or_resume(
+    cfg: &JobConfig,
+    run: &RunDir,
+    svc: &mut Services,
+    rep: &Reporter,
+    resume: bool,
+    waypoints: usize,
+) -> Result<CollectionProgress, JobError> {
+    let progress: CollectionProgress = if resume {
+        read_json(&run.collection_progress())?.unwrap_or_default()
+    } else {
+        CollectionProgress::default()
+    };
+    if resume && progress != CollectionProgress::default() {
+        rep.emit(
+            "resumed",
+            format!("resuming collection at waypoint {}", progress.next_waypoint),
+            (progress.next_waypoint, waypoints),
+            serde_json::to_value(&progress)?,
+        );
+        return Ok(progress);
+    }
+    let _ = std::fs::remove_dir_all(run.augmentations());
+    let _ = std::fs::remove_file(run.collection_progress());
+    let _ = std::fs::remove_file(run.collection());
+    // The human resets the scene after demonstrating.
+    svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+    Ok(CollectionProgress::default())
+}
+
+/// After a lost service: wait for the robot with backoff, count the resume and record it.
+async fn reconnect(
+    cfg: &JobConfig,
+    run: &RunDir,
+    svc: &mut Services,
+    rep: &Reporter,
+    progress: &mut CollectionProgress,
+    lost: &CollectError,
+    waypoints: usize,
+) -> Result<(), JobError> {
+    rep.log(format!(
+        "lost a service at waypoint {}: {lost}",
+        progress.next_waypoint
+    ));
+    wait_for_robot(svc, &cfg.reconnect, rep).await?;
+    progress.resumes += 1;
+    write_json(&run.collection_progress(), &*progress)?;
+    rep.emit(
+        "resumed",
+        format!(
+            "reconnected: returning to the demo and resuming at waypoint {}",
+            progress.next_waypoint
+        ),
+        (progress.next_waypoint, waypoints),
+        serde_json::Value::Null,
+    );
+    Ok(())
+}
+
+/// MILES Algorithm 6 over everything the store kept, written afresh to `<run>/dataset`:
+/// the fused episodes and frames.
+fn fuse_into_dataset(
+    run: &RunDir,
+    store: &DatasetStore,
+    demo: &Demonstration,
+    r: usize,
+    fps: f32,
+) -> Result<(usize, u64), JobError> {
+    let trajectories: Vec<(usize, Vec<miles::robot::Observation>)> = store
+        .read_all()?
+        .iter()
+        .map(|e| {
+            (
+                e.waypoint.unwrap_or(0) as usize,
+                observations_from_episode(e),
+            )
+        })
+        .collect();
+    let fused = fuse_augmentations_with_demo(
+        trajectories.iter().map(|(k, o)| (*k, o.as_slice())),
+        r,
+        demo,
+        fps,
+    )?;
+    let mut dataset = fresh_store(&run.dataset())?;
+    for e in &fused {
+        dataset.append(e)?;
+    }
+    Ok((fused.len(), dataset.total_frames()))
 }
 
 /// One line about collection, for the pipeline's summary.

@@ -10,14 +10,15 @@ use miles::interfaces::Robot;
 use miles::miles::{
     ContactSearchConfig, complete_from_waypoint, replay_demo_actions, run_policy_until_identity,
 };
-use miles::se3::sample_pose_within;
+use miles::robot::Gripper;
+use miles::se3::{Pose, sample_pose_within};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::collect::CollectionSummary;
 use super::demo::load_demo;
-use crate::clients::{GrpcPolicy, Services, load_model};
-use crate::config::JobConfig;
+use crate::clients::{GrpcPolicy, GrpcRobot, Services, load_model};
+use crate::config::{JobConfig, Variation};
 use crate::error::JobError;
 use crate::events::Reporter;
 use crate::judge::{DemoGroundTruth, object_error, stop_error_vs_demo};
@@ -33,6 +34,7 @@ enum Method<'a> {
     Replay,
 }
 
+#[derive(Default)]
 struct EpisodeResult {
     success: bool,
     steps: usize,
@@ -57,17 +59,9 @@ async fn episode(
     method: Method<'_>,
     seed: u64,
 ) -> Result<EpisodeResult, JobError> {
-    svc.sim
-        .reset(&cfg.task, seed, cfg.evaluation.variation.to_pb())
-        .await?;
-    let start_objects = svc.sim.ground_truth().await?.objects;
+    let variation = cfg.evaluation.variation;
+    let (start_objects, _) = start_episode(cfg, svc, seed, variation, demo.grippers[0]).await?;
     let robot = &mut svc.robot;
-    let start = robot.observe().await?.state.ee_pose;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    let perturbed = sample_pose_within(&start, &cfg.collection.range, &mut rng);
-    robot
-        .move_to(perturbed, demo.grippers[0], cfg.collection.move_speed)
-        .await?;
     let t0 = Instant::now();
     let policy_run = match method {
         Method::Miles(model, r) => Some((model, r)),
@@ -106,14 +100,7 @@ async fn episode(
                 probes = done.replay.searches.iter().map(|s| s.probes).sum();
             }
         }
-        None => {
-            let here = robot.observe().await?.state.ee_pose;
-            // The baseline stays open loop: no contact search.
-            let off = ContactSearchConfig::off();
-            replay_demo_actions(robot, demo, 0, here, cfg.deploy.replay_speed, &off)
-                .await
-                .map_err(JobError::from)?;
-        }
+        None => replay_baseline(cfg, robot, demo).await?,
     }
     let wall_s = t0.elapsed().as_secs_f64();
     let gt = svc.sim.ground_truth().await?;
@@ -130,7 +117,42 @@ async fn episode(
     })
 }
 
-/// Algorithm 8 on held-out seeds: every method on the same episodes. Writes
+/// An evaluation episode's start, the same for every method: the scene reset to `seed` with
+/// `variation` (the human), the judge's record of the objects as placed, and the arm moved to
+/// its start perturbed within the collection range. Returns the record and the generator the
+/// perturbation drew from, for whatever the episode draws next.
+pub(crate) async fn start_episode(
+    cfg: &JobConfig,
+    svc: &mut Services,
+    seed: u64,
+    variation: Variation,
+    gripper: Gripper,
+) -> Result<(Vec<(String, Pose)>, ChaCha8Rng), JobError> {
+    svc.sim.reset(&cfg.task, seed, variation.to_pb()).await?;
+    let objects = svc.sim.ground_truth().await?.objects;
+    let start = svc.robot.observe().await?.state.ee_pose;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let perturbed = sample_pose_within(&start, &cfg.collection.range, &mut rng);
+    svc.robot
+        .move_to(perturbed, gripper, cfg.collection.move_speed)
+        .await?;
+    Ok((objects, rng))
+}
+
+/// The open-loop replay baseline: the demonstration's actions from wherever the arm is, with
+/// no contact search.
+pub(crate) async fn replay_baseline(
+    cfg: &JobConfig,
+    robot: &mut GrpcRobot,
+    demo: &Demonstration,
+) -> Result<(), JobError> {
+    let here = robot.observe().await?.state.ee_pose;
+    let off = ContactSearchConfig::off();
+    replay_demo_actions(robot, demo, 0, here, cfg.deploy.replay_speed, &off).await?;
+    Ok(())
+}
+
+/// MILES Algorithm 8 on held-out seeds: every method on the same episodes. Writes
 /// `<run>/evaluation.{json,md,png}`.
 pub async fn evaluate(
     cfg: &JobConfig,
@@ -140,16 +162,7 @@ pub async fn evaluate(
 ) -> Result<EvaluationReport, JobError> {
     let t0 = Instant::now();
     let demo = load_demo(cfg, run)?;
-    let r = match read_json::<CollectionSummary>(&run.collection())? {
-        Some(c) => c.outcome.r,
-        None if cfg.wants("miles") => {
-            return Err(JobError::Precondition(format!(
-                "no collection result in {}: MILES needs R from a collect job",
-                run.0.display()
-            )));
-        }
-        None => demo.len() - 1,
-    };
+    let r = collection_stop(cfg, run, &demo)?;
     let demo_objects: DemoGroundTruth = read_json(&run.demo_ground_truth())?.unwrap_or_default();
     let (miles_name, bc_name) = (cfg.miles_policy(), cfg.bc_policy());
     let mut methods = vec![];
@@ -175,9 +188,7 @@ pub async fn evaluate(
     let total = seeds.len() * methods.len();
     let mut results = Vec::new();
     for (mi, (label, m)) in methods.into_iter().enumerate() {
-        let (mut ok, mut steps, mut wall, mut hz, mut progress) = (0, 0, 0.0, 0.0, 0.0);
-        let (mut errors, mut stops, mut aligned) = (vec![], vec![], vec![]);
-        let mut probes = 0;
+        let mut episodes = vec![];
         for (si, &seed) in seeds.iter().enumerate() {
             let e = match episode(cfg, svc, &demo, &demo_objects, m, seed).await {
                 Ok(e) => e,
@@ -185,73 +196,21 @@ pub async fn evaluate(
                 Err(e @ (JobError::Unavailable(_) | JobError::Cancelled)) => return Err(e),
                 Err(e) => {
                     rep.log(format!("{label} seed {seed}: episode failed: {e}"));
-                    EpisodeResult {
-                        success: false,
-                        steps: 0,
-                        wall_s: 0.0,
-                        loop_hz: 0.0,
-                        progress: 0.0,
-                        object_error: None,
-                        stop_error: None,
-                        aligned_error: None,
-                        probes: 0,
-                    }
+                    EpisodeResult::default()
                 }
             };
-            errors.extend(e.object_error);
-            stops.extend(e.stop_error);
-            aligned.extend(e.aligned_error);
-            probes += e.probes;
-            ok += e.success as usize;
-            steps += e.steps;
-            wall += e.wall_s;
-            hz += e.loop_hz;
-            progress += e.progress;
             rep.emit(
                 "episode",
-                format!(
-                    "{label} seed {seed}: {} (progress {:.2}, {} policy steps{})",
-                    if e.success { "success" } else { "failure" },
-                    e.progress,
-                    e.steps,
-                    e.stop_error.map_or(String::new(), |(mm, deg)| format!(
-                        ", policy stopped {mm:.1} mm / {deg:.1}° from w_R"
-                    )) + &e.aligned_error.map_or(String::new(), |(mm, deg)| format!(
-                        ", aligned to {mm:.1} mm / {deg:.1}°"
-                    )) + &(if e.probes > 0 {
-                        format!(", {} contact probes", e.probes)
-                    } else {
-                        String::new()
-                    }) + &e.object_error.map_or(String::new(), |(mm, deg)| format!(
-                        ", object {mm:.1} mm / {deg:.1}° from the demo's"
-                    ))
-                ),
+                episode_message(label, seed, &e),
                 (mi * seeds.len() + si + 1, total),
                 serde_json::json!({"method": label, "seed": seed, "success": e.success,
                     "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
                     "object_error": e.object_error, "stop_error": e.stop_error,
                     "aligned_error": e.aligned_error, "probes": e.probes}),
             );
+            episodes.push(e);
         }
-        let n = seeds.len().max(1);
-        results.push(MethodResult {
-            method: label.into(),
-            episodes: seeds.len(),
-            successes: ok,
-            rate: ok as f64 / n as f64,
-            wilson95: wilson(ok, seeds.len()),
-            mean_policy_steps: steps as f64 / n as f64,
-            mean_wall_s: wall / n as f64,
-            mean_loop_hz: hz / n as f64,
-            mean_progress: progress / n as f64,
-            mean_object_error_mm: mean(errors.iter().map(|e| e.0)),
-            median_object_error_mm: median(errors.iter().map(|e| e.0)),
-            mean_object_error_deg: mean(errors.iter().map(|e| e.1)),
-            median_stop_error_mm: median(stops.iter().map(|e| e.0)),
-            median_stop_error_deg: median(stops.iter().map(|e| e.1)),
-            median_aligned_error_mm: median(aligned.iter().map(|e| e.0)),
-            mean_probes: probes as f64 / n as f64,
-        });
+        results.push(method_result(label, &episodes));
     }
     let report = EvaluationReport {
         task: cfg.task.clone(),
@@ -266,4 +225,69 @@ pub async fn evaluate(
     std::fs::write(run.evaluation("md"), evaluation_markdown(&report))?;
     std::fs::write(run.evaluation("png"), report::plot::success_bars(&report))?;
     Ok(report)
+}
+
+/// R, where collection stopped (the MILES policy hands over to the replay there); without a
+/// collection, the demo's end — only the baselines can run then.
+fn collection_stop(cfg: &JobConfig, run: &RunDir, demo: &Demonstration) -> Result<usize, JobError> {
+    match read_json::<CollectionSummary>(&run.collection())? {
+        Some(c) => Ok(c.outcome.r),
+        None if cfg.wants("miles") => Err(JobError::Precondition(format!(
+            "no collection result in {}: MILES needs R from a collect job",
+            run.0.display()
+        ))),
+        None => Ok(demo.len() - 1),
+    }
+}
+
+/// One episode's line in the job's events.
+fn episode_message(label: &str, seed: u64, e: &EpisodeResult) -> String {
+    let stop = e.stop_error.map_or(String::new(), |(mm, deg)| {
+        format!(", policy stopped {mm:.1} mm / {deg:.1}° from w_R")
+    });
+    let aligned = e.aligned_error.map_or(String::new(), |(mm, deg)| {
+        format!(", aligned to {mm:.1} mm / {deg:.1}°")
+    });
+    let probes = if e.probes > 0 {
+        format!(", {} contact probes", e.probes)
+    } else {
+        String::new()
+    };
+    let object = e.object_error.map_or(String::new(), |(mm, deg)| {
+        format!(", object {mm:.1} mm / {deg:.1}° from the demo's")
+    });
+    format!(
+        "{label} seed {seed}: {} (progress {:.2}, {} policy steps{stop}{aligned}{probes}{object})",
+        if e.success { "success" } else { "failure" },
+        e.progress,
+        e.steps,
+    )
+}
+
+/// One method's row: its episodes' successes, means and medians.
+fn method_result(label: &str, episodes: &[EpisodeResult]) -> MethodResult {
+    let n = episodes.len().max(1) as f64;
+    let sum = |f: fn(&EpisodeResult) -> f64| episodes.iter().map(f).sum::<f64>();
+    let ok = episodes.iter().filter(|e| e.success).count();
+    let errors: Vec<(f64, f64)> = episodes.iter().filter_map(|e| e.object_error).collect();
+    let stops: Vec<(f64, f64)> = episodes.iter().filter_map(|e| e.stop_error).collect();
+    let aligned: Vec<(f64, f64)> = episodes.iter().filter_map(|e| e.aligned_error).collect();
+    MethodResult {
+        method: label.into(),
+        episodes: episodes.len(),
+        successes: ok,
+        rate: ok as f64 / n,
+        wilson95: wilson(ok, episodes.len()),
+        mean_policy_steps: episodes.iter().map(|e| e.steps).sum::<usize>() as f64 / n,
+        mean_wall_s: sum(|e| e.wall_s) / n,
+        mean_loop_hz: sum(|e| e.loop_hz) / n,
+        mean_progress: sum(|e| e.progress) / n,
+        mean_object_error_mm: mean(errors.iter().map(|e| e.0)),
+        median_object_error_mm: median(errors.iter().map(|e| e.0)),
+        mean_object_error_deg: mean(errors.iter().map(|e| e.1)),
+        median_stop_error_mm: median(stops.iter().map(|e| e.0)),
+        median_stop_error_deg: median(stops.iter().map(|e| e.1)),
+        median_aligned_error_mm: median(aligned.iter().map(|e| e.0)),
+        mean_probes: episodes.iter().map(|e| e.probes).sum::<usize>() as f64 / n,
+    }
 }

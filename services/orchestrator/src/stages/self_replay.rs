@@ -12,9 +12,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use miles::dataset::{Episode, observations_from_episode};
-use miles::interfaces::Robot;
-use miles::miles::replay_demo_actions;
-use miles::se3::{Pose, pose_error, sample_pose_within};
+use miles::se3::{Pose, pose_error};
 use miles::self_replay::{
     Resume, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
     collect_stages, collect_stages_active, segment_demonstration, solve_task,
@@ -27,6 +25,7 @@ use serde::{Deserialize, Serialize};
 use tokio::task::JoinHandle;
 
 use super::demo::load_demo;
+use super::evaluate::{replay_baseline, start_episode};
 use crate::clients::{GrpcStageNetworks, SimEnv};
 use crate::clients::{Services, load_model};
 use crate::config::{JobConfig, Variation};
@@ -538,7 +537,8 @@ pub struct SelfReplayEvaluation {
     pub wall_s: f64,
 }
 
-/// Algorithm 3 on held-out seeds, without and with distractors, against open-loop replay.
+/// Self-Replay Algorithm 3 on held-out seeds, without and with distractors, against
+/// open-loop replay.
 pub async fn evaluate(
     cfg: &JobConfig,
     run: &RunDir,
@@ -547,13 +547,17 @@ pub async fn evaluate(
 ) -> Result<SelfReplayEvaluation, JobError> {
     let t0 = Instant::now();
     let stages = saved_stages(cfg, run)?;
-    let references = bottleneck_images(&stages, run)?;
     let demo = load_demo(cfg, run)?;
-    let demo_objects = read_json::<DemoGroundTruth>(&run.demo_ground_truth())?
-        .unwrap_or_default()
-        .start;
-    let name = network_name(cfg);
-    load_model(&svc.perception, &name).await?;
+    let solver = Solver {
+        cfg,
+        name: network_name(cfg),
+        references: bottleneck_images(&stages, run)?,
+        demo_objects: read_json::<DemoGroundTruth>(&run.demo_ground_truth())?
+            .unwrap_or_default()
+            .start,
+        stages,
+    };
+    load_model(&svc.perception, &solver.name).await?;
     let base = cfg.evaluation.variation;
     let mut conditions = vec![base];
     if cfg.self_replay.distractors > 0 {
@@ -568,109 +572,22 @@ pub async fn evaluate(
     let mut results = vec![];
     for variation in &conditions {
         for method in ["self-replay", "replay"] {
-            let mut r = ConditionResult {
-                method: method.into(),
-                distractors: variation.distractors,
-                episodes: 0,
-                successes: 0,
-                rate: 0.0,
-                wilson95: (0.0, 1.0),
-                mean_progress: 0.0,
-                completed: 0,
-                mean_steps: 0.0,
-                mean_loop_hz: 0.0,
-                median_bottleneck_error_mm: vec![],
-                failures: vec![],
-            };
-            let mut errors: Vec<Vec<f64>> = vec![vec![]; stages.len()];
+            let mut r = ConditionResult::new(method, variation.distractors);
+            let mut errors: Vec<Vec<f64>> = vec![vec![]; solver.stages.len()];
             for &seed in seeds {
-                svc.sim.reset(&cfg.task, seed, variation.to_pb()).await?;
-                let objects = svc.sim.ground_truth().await?.objects;
-                let start = svc.robot.observe().await?.state.ee_pose;
-                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-                let perturbed = sample_pose_within(&start, &cfg.collection.range, &mut rng);
-                svc.robot
-                    .move_to(perturbed, demo.grippers[0], cfg.collection.move_speed)
-                    .await?;
-                let mut attempts: Vec<(u32, f64)> = vec![];
-                // The same starts measured against the demo's bottleneck where it was in the
-                // world: a policy that reads the room rather than the object stops near it.
-                let mut world_mm: Vec<f64> = vec![];
-                let mut why = None;
-                let mut retries = 0;
-                // How far each fine alignment moved the hand (mm), and why any stopped early.
-                let mut aligned: Vec<(f64, Option<String>)> = vec![];
-                if method == "self-replay" {
-                    let mut nets = GrpcStageNetworks::new(&svc.perception, &name).await?;
-                    let out = solve_task(
-                        &mut svc.robot,
-                        &mut nets,
-                        &stages,
-                        &references,
-                        &cfg.self_replay.algorithm,
-                        &mut rng,
-                    )
-                    .await?;
-                    nets.close().await;
-                    for (n, here) in out.replayed.iter().zip(&out.interaction_starts) {
-                        if let Some(e) = bottleneck_error(
-                            &demo_objects,
-                            &objects,
-                            &stages[*n as usize].bottleneck,
-                            here,
-                        ) {
-                            errors[*n as usize].push(e);
-                            attempts.push((*n, e));
-                            world_mm.push(
-                                pose_error(here, &stages[*n as usize].bottleneck).translation_m
-                                    * 1e3,
-                            );
-                        }
+                let (objects, mut rng) =
+                    start_episode(cfg, svc, seed, *variation, demo.grippers[0]).await?;
+                let solved = if method == "self-replay" {
+                    let e = solver.episode(svc, &objects, &mut rng).await?;
+                    for &(n, mm) in &e.attempts {
+                        errors[n as usize].push(mm);
                     }
-                    if !out.completed {
-                        let mut w = out
-                            .aborted
-                            .clone()
-                            .unwrap_or_else(|| format!("step budget ({} steps)", out.steps));
-                        if let (Some(n), Some(at)) = (out.last_stage, out.final_pose) {
-                            let now = svc.sim.ground_truth().await?.objects;
-                            if let Some((mm, dz)) = bottleneck_offset(
-                                &demo_objects,
-                                &now,
-                                &stages[n as usize].bottleneck,
-                                &at,
-                            ) {
-                                w.push_str(&format!(
-                                    "; ended in stage {n}, {mm:.0} mm from its bottleneck ({dz:+.0} mm above)"
-                                ));
-                            }
-                        }
-                        r.failures.push(w.clone());
-                        why = Some(w);
-                    }
-                    retries = out.retries;
-                    aligned = out
-                        .alignments
-                        .iter()
-                        .map(|a| ((a.moved_m * 1e4).round() / 10.0, a.stopped.clone()))
-                        .collect();
-                    r.completed += usize::from(out.completed);
-                    r.mean_steps += out.steps as f64;
-                    r.mean_loop_hz += out.loop_hz;
+                    r.add_solved(&e);
+                    e
                 } else {
-                    let here = svc.robot.observe().await?.state.ee_pose;
-                    let off = miles::miles::ContactSearchConfig::off();
-                    replay_demo_actions(
-                        &mut svc.robot,
-                        &demo,
-                        0,
-                        here,
-                        cfg.deploy.replay_speed,
-                        &off,
-                    )
-                    .await
-                    .map_err(JobError::from)?;
-                }
+                    replay_baseline(cfg, &mut svc.robot, &demo).await?;
+                    SolvedEpisode::default()
+                };
                 let gt = svc.sim.ground_truth().await?;
                 r.episodes += 1;
                 r.successes += usize::from(gt.success);
@@ -682,39 +599,161 @@ pub async fn evaluate(
                         "{method} (distractors {}) seed {seed}: {}{}{}",
                         variation.distractors,
                         if gt.success { "success" } else { "failure" },
-                        attempts
+                        solved
+                            .attempts
                             .iter()
                             .map(|(n, e)| format!(", stage {n} from {e:.1} mm"))
                             .collect::<String>(),
-                        why.as_ref().map_or(String::new(), |w| format!(" ({w})"))
+                        solved.ended.as_ref().map_or(String::new(), |w| format!(" ({w})"))
                     ),
                     (done, total),
                     serde_json::json!({"method": method, "seed": seed, "success": gt.success,
                         "distractors": variation.distractors, "progress": gt.progress,
-                        "interactions": attempts, "interactions_world_mm": world_mm,
-                        "retries": retries, "aligned": aligned, "ended": why}),
+                        "interactions": solved.attempts, "interactions_world_mm": solved.world_mm,
+                        "retries": solved.retries, "aligned": solved.aligned, "ended": solved.ended}),
                 );
             }
-            let n = r.episodes.max(1) as f64;
-            r.rate = r.successes as f64 / n;
-            r.wilson95 = wilson(r.successes, r.episodes);
-            r.mean_progress /= n;
-            r.mean_steps /= n;
-            r.mean_loop_hz /= n;
-            r.median_bottleneck_error_mm = errors.into_iter().map(median).collect();
+            r.finish(errors);
             results.push(r);
         }
     }
     let e = SelfReplayEvaluation {
         task: cfg.task.clone(),
         seeds: seeds.clone(),
-        stages: stages.len(),
+        stages: solver.stages.len(),
         results,
         wall_s: t0.elapsed().as_secs_f64(),
     };
     write_json(&run.self_replay().join("evaluation.json"), &e)?;
     std::fs::write(run.self_replay().join("evaluation.md"), markdown(&e))?;
     Ok(e)
+}
+
+impl ConditionResult {
+    fn new(method: &str, distractors: u32) -> Self {
+        Self {
+            method: method.into(),
+            distractors,
+            episodes: 0,
+            successes: 0,
+            rate: 0.0,
+            wilson95: (0.0, 1.0),
+            mean_progress: 0.0,
+            completed: 0,
+            mean_steps: 0.0,
+            mean_loop_hz: 0.0,
+            median_bottleneck_error_mm: vec![],
+            failures: vec![],
+        }
+    }
+
+    fn add_solved(&mut self, e: &SolvedEpisode) {
+        self.failures.extend(e.ended.clone());
+        self.completed += usize::from(e.completed);
+        self.mean_steps += e.steps as f64;
+        self.mean_loop_hz += e.loop_hz;
+    }
+
+    /// Sums become means; `errors` (per stage, mm) become the medians.
+    fn finish(&mut self, errors: Vec<Vec<f64>>) {
+        let n = self.episodes.max(1) as f64;
+        self.rate = self.successes as f64 / n;
+        self.wilson95 = wilson(self.successes, self.episodes);
+        self.mean_progress /= n;
+        self.mean_steps /= n;
+        self.mean_loop_hz /= n;
+        self.median_bottleneck_error_mm = errors.into_iter().map(median).collect();
+    }
+}
+
+/// What the test-time loop needs for every episode, and the judge's record of the demo scene.
+struct Solver<'a> {
+    cfg: &'a JobConfig,
+    name: String,
+    stages: Vec<Stage>,
+    references: Vec<ServoImage>,
+    demo_objects: Vec<(String, Pose)>,
+}
+
+/// One Self-Replay episode as the judge saw it.
+#[derive(Default)]
+struct SolvedEpisode {
+    /// (stage, mm) where each replayed interaction started against the stage's bottleneck in
+    /// this scene.
+    attempts: Vec<(u32, f64)>,
+    /// The same starts measured against the demo's bottleneck where it was in the world: a
+    /// policy that reads the room rather than the object stops near it.
+    world_mm: Vec<f64>,
+    /// Why it ended without completing, and where it was then.
+    ended: Option<String>,
+    retries: usize,
+    /// How far each fine alignment moved the hand (mm), and why any stopped early.
+    aligned: Vec<(f64, Option<String>)>,
+    completed: bool,
+    steps: usize,
+    loop_hz: f64,
+}
+
+impl Solver<'_> {
+    /// Self-Replay Algorithm 3 from where the episode's start left the arm, then the judge's
+    /// measures against the scene's `objects` as placed.
+    async fn episode(
+        &self,
+        svc: &mut Services,
+        objects: &[(String, Pose)],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<SolvedEpisode, JobError> {
+        let stages = &self.stages;
+        let mut nets = GrpcStageNetworks::new(&svc.perception, &self.name).await?;
+        let out = solve_task(
+            &mut svc.robot,
+            &mut nets,
+            stages,
+            &self.references,
+            &self.cfg.self_replay.algorithm,
+            rng,
+        )
+        .await?;
+        nets.close().await;
+        let mut e = SolvedEpisode {
+            retries: out.retries,
+            aligned: out
+                .alignments
+                .iter()
+                .map(|a| ((a.moved_m * 1e4).round() / 10.0, a.stopped.clone()))
+                .collect(),
+            completed: out.completed,
+            steps: out.steps,
+            loop_hz: out.loop_hz,
+            ..SolvedEpisode::default()
+        };
+        for (n, here) in out.replayed.iter().zip(&out.interaction_starts) {
+            let bottleneck = &stages[*n as usize].bottleneck;
+            if let Some(mm) = bottleneck_error(&self.demo_objects, objects, bottleneck, here) {
+                e.attempts.push((*n, mm));
+                e.world_mm
+                    .push(pose_error(here, bottleneck).translation_m * 1e3);
+            }
+        }
+        if !out.completed {
+            let mut why = out
+                .aborted
+                .clone()
+                .unwrap_or_else(|| format!("step budget ({} steps)", out.steps));
+            if let (Some(n), Some(at)) = (out.last_stage, out.final_pose) {
+                let now = svc.sim.ground_truth().await?.objects;
+                let bottleneck = &stages[n as usize].bottleneck;
+                if let Some((mm, dz)) = bottleneck_offset(&self.demo_objects, &now, bottleneck, &at)
+                {
+                    why.push_str(&format!(
+                        "; ended in stage {n}, {mm:.0} mm from its bottleneck ({dz:+.0} mm above)"
+                    ));
+                }
+            }
+            e.ended = Some(why);
+        }
+        Ok(e)
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
