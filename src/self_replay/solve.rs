@@ -115,12 +115,12 @@ pub struct SolveOutcome {
     pub loop_hz: f64,
 }
 
-/// Algorithm 3: while the task is not complete, recognise the stage, reach its bottleneck
-/// with that stage's policy until the classifier says "reached" (`reached_steps` times in a
-/// row), then replicate the stage's interaction. The last stage's interaction completes it.
-/// `rng` draws the fresh start states of retries (`retry_from_sample`); `references` are the
-/// demonstration's wrist images at the stages' bottlenecks, in stage order, for `fine_align`
-/// (empty: no alignment).
+/// Self-Replay Algorithm 3: while the task is not complete, recognise the stage, reach its
+/// bottleneck with that stage's policy until the classifier says "reached" (`reached_steps`
+/// times in a row), then replicate the stage's interaction. The last stage's interaction
+/// completes it. `rng` draws the fresh start states of retries (`retry_from_sample`);
+/// `references` are the demonstration's wrist images at the stages' bottlenecks, in stage
+/// order, for `fine_align` (empty: no alignment).
 pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
     robot: &mut R,
     networks: &mut N,
@@ -134,8 +134,7 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
     let mut in_loop = std::time::Duration::ZERO;
     let mut out = SolveOutcome::default();
     let mut o = robot.observe().await?;
-    let mut in_a_row = 0;
-    let mut still = 0;
+    let mut verdict = ReachedVerdict::default();
     let mut policy_steps = 0;
     // The stage whose interaction was replayed last, until the next stage is recognised.
     let mut just_replayed: Option<usize> = None;
@@ -143,28 +142,13 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
         let step_started = std::time::Instant::now();
         let inf = networks.infer(&o).await?;
         out.steps += 1;
-        let furthest = if cfg.stages_in_order {
-            out.replayed.iter().max().map_or(0, |&s| s as usize + 1)
-        } else {
-            usize::MAX
-        };
-        let n = inf
-            .stage_at_most(furthest)
-            .min(stages.len().saturating_sub(1));
+        let n = recognise_stage(&inf, &out.replayed, stages.len(), cfg);
         let stage = &stages[n];
-        if cfg.retry_from_sample && just_replayed.is_some_and(|done| n <= done) {
-            just_replayed = None;
+        if cfg.retry_from_sample && just_replayed.take().is_some_and(|done| n <= done) {
             out.retries += 1;
-            let fresh = sample_state(stage, cfg, rng);
-            match robot.move_to(fresh, stage.gripper, cfg.move_speed).await {
-                // A refused or blocked move: the reach goes on from wherever the arm is.
-                Ok(_) | Err(InterfaceError::Rejected(_)) => {}
-                Err(e) => return Err(e.into()),
-            }
-            o = robot.observe().await?;
+            o = retry_from_fresh_state(robot, stage, cfg, rng).await?;
             continue;
         }
-        just_replayed = None;
         let inf = controller_inference(inf, &o.state.ee_pose, stage, cfg);
         tracing::debug!(
             step = out.steps,
@@ -176,43 +160,10 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
         );
         out.last_stage = Some(stage.index);
         out.final_pose = Some(o.state.ee_pose);
-        if says_reached(&inf, cfg) {
-            in_a_row += 1;
-        } else {
-            in_a_row = 0;
-        }
-        if is_identity(
-            &inf.action,
-            cfg.converged_action_m,
-            cfg.converged_action_rad,
-        ) {
-            still += 1;
-        } else {
-            still = 0;
-        }
-        let converged = cfg.converged_steps > 0 && still >= cfg.converged_steps;
-        if in_a_row >= cfg.reached_steps || converged {
-            in_a_row = 0;
-            still = 0;
-            let mut here = o.state.ee_pose;
-            if cfg.fine_align
-                && let Some(reference) = references.get(n)
-            {
-                let a = level_and_align(
-                    robot,
-                    reference,
-                    &stage.bottleneck,
-                    stage.gripper,
-                    &cfg.servo,
-                )
-                .await?;
-                tracing::debug!(stage = n, ?a, "fine alignment");
-                out.alignments.push(a);
-                here = robot.observe().await?.state.ee_pose;
-            }
-            out.interaction_starts.push(here);
-            let (_, stopped) = replay_interaction(robot, stage, here, cfg.move_speed).await?;
-            out.replayed.push(stage.index);
+        if verdict.reached(&inf, cfg) {
+            let here = o.state.ee_pose;
+            let reference = references.get(n);
+            let stopped = align_and_replay(robot, stage, here, reference, cfg, &mut out).await?;
             just_replayed = Some(n);
             if let Some(why) = stopped {
                 out.aborted = Some(format!("stage {n} interaction: {why}"));
@@ -226,28 +177,138 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
             continue;
         }
         policy_steps += 1;
-        let (r, next) = match robot
-            .apply_action(inf.action, stage.gripper, cfg.control_period_s)
-            .await
-        {
-            Ok(r) => r,
-            Err(InterfaceError::Rejected(m)) => {
-                out.aborted = Some(format!("action refused: {m}"));
+        match reach_step(robot, &inf.action, stage, cfg).await? {
+            Ok(next) => o = next,
+            Err(why) => {
+                out.aborted = Some(why);
                 break;
             }
-            Err(e) => return Err(e.into()),
-        };
-        if matches!(
-            r.outcome,
-            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
-        ) {
-            out.aborted = Some(format!("{:?} while reaching stage {n}", r.outcome));
-            break;
         }
-        o = next;
         out.final_pose = Some(o.state.ee_pose);
         in_loop += step_started.elapsed();
     }
     out.loop_hz = policy_steps as f64 / in_loop.as_secs_f64().max(1e-9);
     Ok(out)
+}
+
+/// The stage the networks recognise: the stage head's argmax, with `stages_in_order` among
+/// the stages up to one past the furthest interaction replayed.
+fn recognise_stage(
+    inf: &StageInference,
+    replayed: &[u32],
+    stages: usize,
+    cfg: &SelfReplayConfig,
+) -> usize {
+    let furthest = if cfg.stages_in_order {
+        replayed.iter().max().map_or(0, |&s| s as usize + 1)
+    } else {
+        usize::MAX
+    };
+    inf.stage_at_most(furthest).min(stages.saturating_sub(1))
+}
+
+/// `retry_from_sample`: the arm moves to a fresh random state of the stage's region and the
+/// reach starts again from there (a refused or blocked move: from wherever the arm is).
+async fn retry_from_fresh_state<R: Robot, G: Rng + Send>(
+    robot: &mut R,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+    rng: &mut G,
+) -> Result<Observation, SelfReplayError> {
+    let fresh = sample_state(stage, cfg, rng);
+    match robot.move_to(fresh, stage.gripper, cfg.move_speed).await {
+        Ok(_) | Err(InterfaceError::Rejected(_)) => {}
+        Err(e) => return Err(e.into()),
+    }
+    Ok(robot.observe().await?)
+}
+
+/// When the reach is over: `reached_steps` "reached" verdicts in a row ([`says_reached`]), or
+/// the policy at rest for `converged_steps` (MILES' stop rule).
+#[derive(Debug, Default)]
+struct ReachedVerdict {
+    in_a_row: usize,
+    still: usize,
+}
+
+impl ReachedVerdict {
+    /// Counts this step's inference; true (and the counts start over) when the reach is over.
+    fn reached(&mut self, inf: &StageInference, cfg: &SelfReplayConfig) -> bool {
+        self.in_a_row = if says_reached(inf, cfg) {
+            self.in_a_row + 1
+        } else {
+            0
+        };
+        let at_rest = is_identity(
+            &inf.action,
+            cfg.converged_action_m,
+            cfg.converged_action_rad,
+        );
+        self.still = if at_rest { self.still + 1 } else { 0 };
+        let converged = cfg.converged_steps > 0 && self.still >= cfg.converged_steps;
+        if self.in_a_row >= cfg.reached_steps || converged {
+            *self = Self::default();
+            return true;
+        }
+        false
+    }
+}
+
+/// At a reached bottleneck (the hand `here`): the fine alignment onto the demonstration's
+/// image there (with `fine_align` and a `reference`), then the stage's interaction replayed
+/// from where the hand is. Records both in `out`; returns why the interaction stopped early,
+/// if it did.
+async fn align_and_replay<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    mut here: Pose,
+    reference: Option<&ServoImage>,
+    cfg: &SelfReplayConfig,
+    out: &mut SolveOutcome,
+) -> Result<Option<String>, SelfReplayError> {
+    if cfg.fine_align
+        && let Some(reference) = reference
+    {
+        let a = level_and_align(
+            robot,
+            reference,
+            &stage.bottleneck,
+            stage.gripper,
+            &cfg.servo,
+        )
+        .await?;
+        tracing::debug!(stage = stage.index, ?a, "fine alignment");
+        out.alignments.push(a);
+        here = robot.observe().await?.state.ee_pose;
+    }
+    out.interaction_starts.push(here);
+    let (_, stopped) = replay_interaction(robot, stage, here, cfg.move_speed).await?;
+    out.replayed.push(stage.index);
+    Ok(stopped)
+}
+
+/// One reaching step: the action for one control period. The next observation, or why the
+/// reach must end (a refused action, a safety stop).
+async fn reach_step<R: Robot>(
+    robot: &mut R,
+    action: &Pose,
+    stage: &Stage,
+    cfg: &SelfReplayConfig,
+) -> Result<Result<Observation, String>, SelfReplayError> {
+    let (r, next) = match robot
+        .apply_action(*action, stage.gripper, cfg.control_period_s)
+        .await
+    {
+        Ok(r) => r,
+        Err(InterfaceError::Rejected(m)) => return Ok(Err(format!("action refused: {m}"))),
+        Err(e) => return Err(e.into()),
+    };
+    if matches!(
+        r.outcome,
+        MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit
+    ) {
+        let why = format!("{:?} while reaching stage {}", r.outcome, stage.index);
+        return Ok(Err(why));
+    }
+    Ok(Ok(next))
 }

@@ -22,7 +22,18 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 pub fn run(quick: bool, json: Option<PathBuf>) -> Result<()> {
     let mut report = serde_json::Map::new();
     println!("miles-sim bench ({} threads)", rayon::current_num_threads());
+    report.insert("physics_steps_per_s".into(), physics(quick).into());
+    report.insert("render_ms".into(), render(quick).into());
+    report.insert("capture_128_rgb8_ms".into(), capture(quick)?);
+    if let Some(path) = json {
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
+}
 
+/// Physics steps per second per task, the robot holding still in its scene.
+fn physics(quick: bool) -> serde_json::Map<String, serde_json::Value> {
     println!("\nphysics (dt = 1/240 s, robot holding still in its scene)");
     println!("{:<18} {:>12}", "task", "steps/s");
     let steps = if quick { 480 } else { 4800 };
@@ -37,8 +48,11 @@ pub fn run(quick: bool, json: Option<PathBuf>) -> Result<()> {
         println!("{:<18} {:>12.0}", task.info().name, rate);
         physics.insert(task.info().name.into(), rate.into());
     }
-    report.insert("physics_steps_per_s".into(), physics.into());
+    physics
+}
 
+/// Wrist render time at every size (usb_insertion, RGB8), p50 and p99.
+fn render(quick: bool) -> serde_json::Map<String, serde_json::Value> {
     println!("\nwrist render (usb_insertion, RGB8)");
     println!("{:<8} {:>10} {:>10}", "size", "p50 ms", "p99 ms");
     let ep = Episode::reset(
@@ -66,61 +80,14 @@ pub fn run(quick: bool, json: Option<PathBuf>) -> Result<()> {
             serde_json::json!({"p50_ms": p50, "p99_ms": p99}),
         );
     }
-    report.insert("render_ms".into(), render.into());
+    render
+}
 
+/// The Capture round trip over loopback gRPC at 128², a fresh frame and a reused one.
+fn capture(quick: bool) -> Result<serde_json::Value> {
     println!("\nCapture round trip over loopback gRPC (128², RGB8)");
     let rt = tokio::runtime::Runtime::new()?;
-    let (fresh, repeat) = rt.block_on(async {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-        let addr = listener.local_addr()?;
-        let cancel = CancellationToken::new();
-        let server = tokio::spawn(serve(listener, ServerConfig::default(), cancel.clone()));
-        let mut client = RobotControlClient::connect(format!("http://{addr}")).await?;
-        let req = || CaptureRequest {
-            image: Some(ImageRequest {
-                size: 128,
-                encoding: miles_proto::v1::ImageEncoding::Rgb8 as i32,
-            }),
-        };
-        for _ in 0..20 {
-            client.capture(req()).await?;
-        }
-        let n = if quick { 100 } else { 1000 };
-        // Repeated: the robot is idle, so the frame of this physics step is served again.
-        let mut repeat = Vec::with_capacity(n);
-        for _ in 0..n {
-            let t = Instant::now();
-            client.capture(req()).await?;
-            repeat.push(t.elapsed().as_secs_f64() * 1e3);
-        }
-        // Fresh: a zero action between captures advances the world, so every capture renders.
-        let mut control = miles_proto::v1::robot_control_client::RobotControlClient::connect(
-            format!("http://{addr}"),
-        )
-        .await?;
-        let identity = miles_proto::pose_to_pb(&miles::se3::Pose::identity());
-        let mut fresh = Vec::with_capacity(n);
-        for _ in 0..n {
-            control
-                .apply_action(miles_proto::v1::ApplyActionRequest {
-                    delta: Some(identity),
-                    duration_s: 1.0 / 240.0,
-                    ..Default::default()
-                })
-                .await?;
-            let t = Instant::now();
-            client.capture(req()).await?;
-            fresh.push(t.elapsed().as_secs_f64() * 1e3);
-        }
-        cancel.cancel();
-        let _ = server.await;
-        fresh.sort_by(f64::total_cmp);
-        repeat.sort_by(f64::total_cmp);
-        anyhow::Ok((
-            (percentile(&fresh, 0.5), percentile(&fresh, 0.99)),
-            (percentile(&repeat, 0.5), percentile(&repeat, 0.99)),
-        ))
-    })?;
+    let (fresh, repeat) = rt.block_on(capture_times(if quick { 100 } else { 1000 }))?;
     println!(
         "fresh frame (renders):   p50 {:.2} ms, p99 {:.2} ms",
         fresh.0, fresh.1
@@ -129,17 +96,58 @@ pub fn run(quick: bool, json: Option<PathBuf>) -> Result<()> {
         "same step (frame reused): p50 {:.2} ms, p99 {:.2} ms",
         repeat.0, repeat.1
     );
-    report.insert(
-        "capture_128_rgb8_ms".into(),
-        serde_json::json!({
-            "fresh": {"p50": fresh.0, "p99": fresh.1},
-            "same_step": {"p50": repeat.0, "p99": repeat.1},
-        }),
-    );
+    Ok(serde_json::json!({
+        "fresh": {"p50": fresh.0, "p99": fresh.1},
+        "same_step": {"p50": repeat.0, "p99": repeat.1},
+    }))
+}
 
-    if let Some(path) = json {
-        std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
-        println!("\nwrote {}", path.display());
+/// `n` captures of a fresh frame and `n` of a reused one against a server of this process:
+/// (p50, p99) in ms of each.
+async fn capture_times(n: usize) -> Result<((f64, f64), (f64, f64))> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let cancel = CancellationToken::new();
+    let server = tokio::spawn(serve(listener, ServerConfig::default(), cancel.clone()));
+    let mut client = RobotControlClient::connect(format!("http://{addr}")).await?;
+    let req = || CaptureRequest {
+        image: Some(ImageRequest {
+            size: 128,
+            encoding: miles_proto::v1::ImageEncoding::Rgb8 as i32,
+        }),
+    };
+    for _ in 0..20 {
+        client.capture(req()).await?;
     }
-    Ok(())
+    // Repeated: the robot is idle, so the frame of this physics step is served again.
+    let mut repeat = Vec::with_capacity(n);
+    for _ in 0..n {
+        let t = Instant::now();
+        client.capture(req()).await?;
+        repeat.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    // Fresh: a zero action between captures advances the world, so every capture renders.
+    let mut control = RobotControlClient::connect(format!("http://{addr}")).await?;
+    let identity = miles_proto::pose_to_pb(&miles::se3::Pose::identity());
+    let mut fresh = Vec::with_capacity(n);
+    for _ in 0..n {
+        control
+            .apply_action(miles_proto::v1::ApplyActionRequest {
+                delta: Some(identity),
+                duration_s: 1.0 / 240.0,
+                ..Default::default()
+            })
+            .await?;
+        let t = Instant::now();
+        client.capture(req()).await?;
+        fresh.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    cancel.cancel();
+    let _ = server.await;
+    fresh.sort_by(f64::total_cmp);
+    repeat.sort_by(f64::total_cmp);
+    Ok((
+        (percentile(&fresh, 0.5), percentile(&fresh, 0.99)),
+        (percentile(&repeat, 0.5), percentile(&repeat, 0.99)),
+    ))
 }

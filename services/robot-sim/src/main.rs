@@ -120,39 +120,14 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         None => {
-            let robot = match &cli.robot_config {
-                Some(path) => {
-                    let text = std::fs::read_to_string(path)
-                        .with_context(|| format!("reading {}", path.display()))?;
-                    let c: RobotConfig = serde_json::from_str(&text)
-                        .with_context(|| format!("parsing {} as a RobotConfig", path.display()))?;
-                    c.validate().map_err(anyhow::Error::msg)?;
-                    c
-                }
-                None => RobotConfig::default(),
+            let robot = robot_config(cli.robot_config.as_deref())?;
+            let cfg = ServerConfig {
+                robot,
+                task: task(&cli.task)?,
+                seed: cli.seed,
+                realtime: cli.realtime,
             };
-            let rt = tokio::runtime::Runtime::new()?;
-            rt.block_on(async {
-                let listener = tokio::net::TcpListener::bind(&cli.listen)
-                    .await
-                    .with_context(|| format!("binding {}", cli.listen))?;
-                println!("miles-sim listening on {}", listener.local_addr()?);
-                let cancel = CancellationToken::new();
-                let c2 = cancel.clone();
-                tokio::spawn(async move {
-                    let _ = tokio::signal::ctrl_c().await;
-                    tracing::info!("shutting down");
-                    c2.cancel();
-                });
-                let cfg = ServerConfig {
-                    robot,
-                    task: task(&cli.task)?,
-                    seed: cli.seed,
-                    realtime: cli.realtime,
-                };
-                serve(listener, cfg, cancel).await?;
-                Ok(())
-            })
+            tokio::runtime::Runtime::new()?.block_on(listen(&cli.listen, cfg))
         }
         Some(Command::Render {
             task: t,
@@ -164,91 +139,137 @@ fn main() -> Result<()> {
             distractors,
             shadows,
         }) => {
-            if !camera::WRIST_SIZES.contains(&size) {
-                bail!("--size must be one of {:?}", camera::WRIST_SIZES);
-            }
             let variation = Variation {
                 lighting,
                 distractors,
                 shadows,
                 ..Default::default()
             };
-            let mut ep = Episode::reset(task(&t)?, seed, variation, RobotConfig::default());
-            if after_demo {
-                run_demonstration(&mut ep, 10.0, 64).map_err(anyhow::Error::msg)?;
-            }
-            let overview = ep.render_overview(640, 480, ImageEncoding::Png);
-            std::fs::write(&out, &overview.data)
-                .with_context(|| format!("writing {}", out.display()))?;
-            let wrist = ep.capture(size, ImageEncoding::Png);
-            let stem = out.file_stem().unwrap_or_default().to_string_lossy();
-            let wrist_path = out.with_file_name(format!("{stem}_wrist.png"));
-            std::fs::write(&wrist_path, &wrist.wrist_rgb.data)?;
-            println!("wrote {} and {}", out.display(), wrist_path.display());
-            Ok(())
+            render(task(&t)?, seed, variation, &out, size, after_demo)
         }
         Some(Command::Demo {
             task: t,
-            seed: first_seed,
+            seed,
             dataset,
             episodes,
             size,
-        }) => {
-            let mut store = match &dataset {
-                Some(d) => Some(miles_store::DatasetStore::open(d)?),
-                None => None,
-            };
-            for seed in first_seed..first_seed + episodes.max(1) {
-                let mut ep = Episode::reset(
-                    task(&t)?,
-                    seed,
-                    Variation::default(),
-                    RobotConfig::default(),
-                );
-                let started = std::time::Instant::now();
-                let frames = run_demonstration(&mut ep, 10.0, size).map_err(anyhow::Error::msg)?;
-                let gt = ep.ground_truth();
-                let stage_starts: Vec<usize> = frames
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, f)| f.stage_start)
-                    .map(|(i, _)| i)
-                    .collect();
-                let summary = serde_json::json!({
-                    "task": t,
-                    "seed": seed,
-                    "frames": frames.len(),
-                    "stage_starts": stage_starts,
-                    "robot_time_s": ep.world.time_s,
-                    "wall_time_s": started.elapsed().as_secs_f64(),
-                    "success": gt.evaluation.success,
-                    "progress": gt.evaluation.progress,
-                    "disturbed": gt.disturbed,
-                    "disturbance": gt.disturbance,
-                    "peak_force_n": frames.iter().map(|f| f.observation.state.wrench.force_norm()).fold(0.0, f64::max),
-                });
-                println!("{}", serde_json::to_string_pretty(&summary)?);
-                if let Some(store) = store.as_mut() {
-                    let stages: Vec<u32> = frames.iter().map(|f| f.stage).collect();
-                    let obs: Vec<_> = frames.into_iter().map(|f| f.observation).collect();
-                    let e = miles::dataset::episode_from_observations(
-                        &obs,
-                        miles::dataset::EpisodeKind::Demo,
-                        &t,
-                        None,
-                        10.0,
-                        &stages,
-                    )
-                    .map_err(anyhow::Error::msg)?;
-                    store.append(&e)?;
-                }
-            }
-            Ok(())
-        }
+        }) => demo(&t, seed, episodes, size, dataset.as_deref()),
         Some(Command::PrintConfig) => {
             println!("{}", serde_json::to_string_pretty(&RobotConfig::default())?);
             Ok(())
         }
         Some(Command::Bench { quick, json }) => bench::run(quick, json),
     }
+}
+
+/// The robot's configuration: the defaults, or a JSON file of them (validated).
+fn robot_config(path: Option<&std::path::Path>) -> Result<RobotConfig> {
+    let Some(path) = path else {
+        return Ok(RobotConfig::default());
+    };
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let c: RobotConfig = serde_json::from_str(&text)
+        .with_context(|| format!("parsing {} as a RobotConfig", path.display()))?;
+    c.validate().map_err(anyhow::Error::msg)?;
+    Ok(c)
+}
+
+/// Serves on `addr` until Ctrl-C.
+async fn listen(addr: &str, cfg: ServerConfig) -> Result<()> {
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("binding {addr}"))?;
+    println!("miles-sim listening on {}", listener.local_addr()?);
+    let cancel = CancellationToken::new();
+    let c2 = cancel.clone();
+    tokio::spawn(async move {
+        let _ = tokio::signal::ctrl_c().await;
+        tracing::info!("shutting down");
+        c2.cancel();
+    });
+    serve(listener, cfg, cancel).await?;
+    Ok(())
+}
+
+/// `miles-sim render`: the overview to `out` and the wrist view beside it.
+fn render(
+    task: TaskKind,
+    seed: u64,
+    variation: Variation,
+    out: &std::path::Path,
+    size: u32,
+    after_demo: bool,
+) -> Result<()> {
+    if !camera::WRIST_SIZES.contains(&size) {
+        bail!("--size must be one of {:?}", camera::WRIST_SIZES);
+    }
+    let mut ep = Episode::reset(task, seed, variation, RobotConfig::default());
+    if after_demo {
+        run_demonstration(&mut ep, 10.0, 64).map_err(anyhow::Error::msg)?;
+    }
+    let overview = ep.render_overview(640, 480, ImageEncoding::Png);
+    std::fs::write(out, &overview.data).with_context(|| format!("writing {}", out.display()))?;
+    let wrist = ep.capture(size, ImageEncoding::Png);
+    let stem = out.file_stem().unwrap_or_default().to_string_lossy();
+    let wrist_path = out.with_file_name(format!("{stem}_wrist.png"));
+    std::fs::write(&wrist_path, &wrist.wrist_rgb.data)?;
+    println!("wrote {} and {}", out.display(), wrist_path.display());
+    Ok(())
+}
+
+/// `miles-sim demo`: the scripted demonstrator on `episodes` seeds from `first_seed`, a JSON
+/// summary of each, appended to `dataset` when given.
+fn demo(
+    t: &str,
+    first_seed: u64,
+    episodes: u64,
+    size: u32,
+    dataset: Option<&std::path::Path>,
+) -> Result<()> {
+    let mut store = match dataset {
+        Some(d) => Some(miles_store::DatasetStore::open(d)?),
+        None => None,
+    };
+    for seed in first_seed..first_seed + episodes.max(1) {
+        let mut ep = Episode::reset(task(t)?, seed, Variation::default(), RobotConfig::default());
+        let started = std::time::Instant::now();
+        let frames = run_demonstration(&mut ep, 10.0, size).map_err(anyhow::Error::msg)?;
+        let gt = ep.ground_truth();
+        let stage_starts: Vec<usize> = frames
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| f.stage_start)
+            .map(|(i, _)| i)
+            .collect();
+        let summary = serde_json::json!({
+            "task": t,
+            "seed": seed,
+            "frames": frames.len(),
+            "stage_starts": stage_starts,
+            "robot_time_s": ep.world.time_s,
+            "wall_time_s": started.elapsed().as_secs_f64(),
+            "success": gt.evaluation.success,
+            "progress": gt.evaluation.progress,
+            "disturbed": gt.disturbed,
+            "disturbance": gt.disturbance,
+            "peak_force_n": frames.iter().map(|f| f.observation.state.wrench.force_norm()).fold(0.0, f64::max),
+        });
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+        if let Some(store) = store.as_mut() {
+            let stages: Vec<u32> = frames.iter().map(|f| f.stage).collect();
+            let obs: Vec<_> = frames.into_iter().map(|f| f.observation).collect();
+            let e = miles::dataset::episode_from_observations(
+                &obs,
+                miles::dataset::EpisodeKind::Demo,
+                t,
+                None,
+                10.0,
+                &stages,
+            )
+            .map_err(anyhow::Error::msg)?;
+            store.append(&e)?;
+        }
+    }
+    Ok(())
 }

@@ -373,27 +373,40 @@ pub fn run(
         frames_per_s: seen as f64 / train_s.max(1e-9),
         wall_s: wall.elapsed().as_secs_f64(),
     };
-    let manifest = keypoint_manifest(cfg, &report, &onnx, &norm);
     let picture = keypoint_figure(&inference, &held, cfg, stages);
-    let loss_png = crate::report::loss_plot(&report.train_loss, &[]);
-    let version_files = VersionFiles {
-        onnx: &onnx,
-        manifest: &manifest,
-        report: &report,
-        config: cfg,
-        loss_png: &loss_png,
-        extra: &[("keypoints.png", &picture)],
-    };
-    version_files.register(&dir, |staging| {
-        inference
-            .save_file(staging.join("weights.bpk"))
-            .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
-    })?;
+    register_keypoints(cfg, &report, &onnx, &norm, &picture, inference)?;
     on_progress(Progress::Finished {
         version,
         dir: dir.clone(),
     });
     Ok(report)
+}
+
+/// Registers the trained network as `report.dir`: the graph, its manifest, the report, the
+/// config, the loss plot, the keypoint figure and the weights.
+fn register_keypoints(
+    cfg: &KeypointTrainConfig,
+    report: &KeypointReport,
+    onnx: &[u8],
+    norm: &Normalisation,
+    picture: &[u8],
+    inference: Dsae,
+) -> Result<(), TrainError> {
+    let manifest = keypoint_manifest(cfg, report, onnx, norm);
+    let loss_png = crate::report::loss_plot(&report.train_loss, &[]);
+    let version_files = VersionFiles {
+        onnx,
+        manifest: &manifest,
+        report,
+        config: cfg,
+        loss_png: &loss_png,
+        extra: &[("keypoints.png", picture)],
+    };
+    version_files.register(&report.dir, |staging| {
+        inference
+            .save_file(staging.join("weights.bpk"))
+            .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
+    })
 }
 
 /// The sizes and counts a keypoint network can be built with.

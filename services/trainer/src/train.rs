@@ -359,21 +359,7 @@ pub fn run(
         resumed_from_epoch,
         seed: cfg.seed,
     };
-    let manifest = policy_manifest(cfg, &report, &onnx, &norm, pcfg.hidden);
-    let loss_png = report::loss_plot(&report.train_loss, &report.validation_loss);
-    let version_files = VersionFiles {
-        onnx: &onnx,
-        manifest: &manifest,
-        report: &report,
-        config: cfg,
-        loss_png: &loss_png,
-        extra: &[],
-    };
-    version_files.register(&dir, |staging| {
-        inference
-            .save_file(staging.join("weights.bpk"))
-            .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
-    })?;
+    register_policy(cfg, &report, &onnx, &norm, pcfg.hidden, inference)?;
     // The job is done: its checkpoint is no longer a resume point.
     let _ = std::fs::remove_file(work.join("state.json"));
     on_progress(Progress::Finished {
@@ -381,6 +367,33 @@ pub fn run(
         dir: dir.clone(),
     });
     Ok(report)
+}
+
+/// Registers the trained policy as `report.dir`: the graph, its manifest, the report, the
+/// config, the loss plot and the weights.
+fn register_policy(
+    cfg: &TrainConfig,
+    report: &TrainReport,
+    onnx: &[u8],
+    norm: &Normalisation,
+    hidden: usize,
+    inference: BcPolicy,
+) -> Result<(), TrainError> {
+    let manifest = policy_manifest(cfg, report, onnx, norm, hidden);
+    let loss_png = report::loss_plot(&report.train_loss, &report.validation_loss);
+    let version_files = VersionFiles {
+        onnx,
+        manifest: &manifest,
+        report,
+        config: cfg,
+        loss_png: &loss_png,
+        extra: &[],
+    };
+    version_files.register(&report.dir, |staging| {
+        inference
+            .save_file(staging.join("weights.bpk"))
+            .map_err(|e| TrainError::Io(format!("weights: {e:?}")))
+    })
 }
 
 /// Training and validation episodes (`validation_fraction` of them, evenly spaced).

@@ -163,40 +163,8 @@ async fn collect_with_resets(
         let Some(last) = per_stage.last().filter(|s| s.stopped()) else {
             break Ok(());
         };
-        let moved = match (
-            sink.stage_start_objects().await,
-            svc.sim.ground_truth().await,
-        ) {
-            (Some(b), Ok(now)) => moved_objects(&b, &now.objects),
-            _ => vec![],
-        };
-        let moved_text = if moved.is_empty() {
-            "nothing (a false alarm)".to_string()
-        } else {
-            moved
-                .iter()
-                .map(|(n, mm)| format!("{n} {mm:.1} mm"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        };
         let stage = per_stage.len() - 1;
-        match (last.disturbed, &last.relocation_failed) {
-            (Some((sample, similarity)), _) => {
-                rep.log(format!(
-                    "stage {stage} stopped on a disturbance; the simulator (judge only) says moved: {moved_text}"
-                ));
-                stops.push(DisturbanceStop {
-                    stage,
-                    sample,
-                    similarity,
-                    ground_truth_moved_mm: moved,
-                });
-            }
-            (None, why) => rep.log(format!(
-                "stage {stage} stopped: a relocation failed ({}); the scene is reset",
-                why.as_deref().unwrap_or("?")
-            )),
-        }
+        stops.extend(judge_stop(svc, sink, rep, last, stage).await);
         from = match resumable.filter(|_| resumes[stage] < cfg.self_replay.resumes_per_stage) {
             Some(sample) => {
                 resumes[stage] += 1;
@@ -218,6 +186,47 @@ async fn collect_with_resets(
         n.close().await;
     }
     result.map(|()| (per_stage, stops))
+}
+
+/// A stopped stage in the job's log, and for a disturbance the stop with what the simulator
+/// (the judge, never the learner) says moved since the stage started.
+async fn judge_stop(
+    svc: &mut Services,
+    sink: &mut Sink<'_>,
+    rep: &Reporter,
+    last: &StageCollection,
+    stage: usize,
+) -> Option<DisturbanceStop> {
+    let stage_start = sink.stage_start_objects().await;
+    let Some((sample, similarity)) = last.disturbed else {
+        rep.log(format!(
+            "stage {stage} stopped: a relocation failed ({}); the scene is reset",
+            last.relocation_failed.as_deref().unwrap_or("?")
+        ));
+        return None;
+    };
+    let moved = match (stage_start, svc.sim.ground_truth().await) {
+        (Some(b), Ok(now)) => moved_objects(&b, &now.objects),
+        _ => vec![],
+    };
+    let moved_text = if moved.is_empty() {
+        "nothing (a false alarm)".to_string()
+    } else {
+        moved
+            .iter()
+            .map(|(n, mm)| format!("{n} {mm:.1} mm"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    rep.log(format!(
+        "stage {stage} stopped on a disturbance; the simulator (judge only) says moved: {moved_text}"
+    ));
+    Some(DisturbanceStop {
+        stage,
+        sample,
+        similarity,
+        ground_truth_moved_mm: moved,
+    })
 }
 
 /// Objects (by name) that moved more than 2 mm between two ground-truth snapshots.
