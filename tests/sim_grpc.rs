@@ -69,6 +69,14 @@ async fn reset(s: &mut Sim, task: &str, seed: u64) -> v1::ResetResponse {
         .into_inner()
 }
 
+async fn state(s: &mut Sim) -> v1::RobotState {
+    s.robot
+        .get_state(v1::GetStateRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+}
+
 fn ee_pose(state: &v1::RobotState) -> se3::Pose {
     pose_from_pb("ee_pose", state.ee_pose.as_ref()).unwrap()
 }
@@ -112,12 +120,7 @@ async fn health_info_and_state() {
     assert_eq!(info.max_torque_nm, 20.0);
     assert!((info.control_period_s - 0.1).abs() < 1e-12);
 
-    let st = s
-        .robot
-        .get_state(v1::GetStateRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let st = state(&mut s).await;
     let q = st.ee_pose.as_ref().unwrap().orientation.as_ref().unwrap();
     let norm = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
     assert!((norm - 1.0).abs() < 1e-9);
@@ -170,12 +173,7 @@ async fn capture_every_size_and_encoding() {
 async fn move_to_and_relative_action() {
     let mut s = start().await;
     reset(&mut s, "open_lid", 4).await;
-    let st = s
-        .robot
-        .get_state(v1::GetStateRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let st = state(&mut s).await;
     let start = ee_pose(&st);
     let target = start * pose_from_xyz_rotvec([0.02, 0.01, -0.03], [0.0, 0.0, 0.1]);
     let r = move_to(&mut s, target, 0.0).await;
@@ -271,12 +269,7 @@ async fn stream_observations_at_a_rate() {
 async fn stream_while_moving_and_stop() {
     let mut s = start().await;
     reset(&mut s, "open_lid", 5).await;
-    let st = s
-        .robot
-        .get_state(v1::GetStateRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let st = state(&mut s).await;
     let far = ee_pose(&st) * pose_from_xyz_rotvec([0.0, 0.0, -0.15], [0.0; 3]);
     let mut robot2 = s.robot.clone();
     let slow = tokio::spawn(async move {
@@ -378,12 +371,7 @@ async fn misaligned_insertion_ends_unreachable() {
         .into_inner();
     let port = gt.objects.iter().find(|o| o.name == "usb_port").unwrap();
     let port = pose_from_pb("port", port.pose.as_ref()).unwrap();
-    let st = s
-        .robot
-        .get_state(v1::GetStateRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let st = state(&mut s).await;
     let rot = ee_pose(&st).rotation;
     let top = port.translation.vector + Vector3::new(0.0, 0.0, 0.045);
     let offset = port.rotation * Vector3::new(0.0, 0.0035, 0.0);
@@ -471,146 +459,102 @@ async fn same_seed_same_commands_same_observations() {
     assert_ne!(a[0].0, a[3].0);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn bad_input_gets_invalid_argument_with_a_useful_message() {
-    let mut s = start().await;
-    let st = s
-        .robot
-        .get_state(v1::GetStateRequest {})
-        .await
-        .unwrap()
-        .into_inner();
-    let good = st.ee_pose.unwrap();
+/// The call was refused with `INVALID_ARGUMENT` and a message that mentions `needle`.
+fn assert_invalid<T: std::fmt::Debug>(r: Result<T, tonic::Status>, needle: &str) {
+    let e = r.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(
+        e.message().contains(needle),
+        "{:?} does not mention {needle:?}",
+        e.message()
+    );
+}
 
-    let expect = |r: Result<tonic::Response<v1::MoveToResponse>, tonic::Status>, needle: &str| {
-        let e = r.unwrap_err();
-        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
-        assert!(
-            e.message().contains(needle),
-            "{:?} does not mention {needle:?}",
-            e.message()
-        );
+/// A `MoveTo` to `target` with the rest of the request as given.
+fn move_request(target: v1::Pose, rest: v1::MoveToRequest) -> v1::MoveToRequest {
+    v1::MoveToRequest {
+        target: Some(target),
+        ..rest
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_moves_get_invalid_argument_with_a_useful_message() {
+    let mut s = start().await;
+    let good = state(&mut s).await.ee_pose.unwrap();
+    let with = |edit: fn(&mut v1::Pose)| {
+        let mut p = good;
+        edit(&mut p);
+        move_request(p, v1::MoveToRequest::default())
     };
-    let mut nan = good;
-    nan.position.as_mut().unwrap().x = f64::NAN;
-    expect(
-        s.robot
-            .move_to(v1::MoveToRequest {
-                target: Some(nan),
-                ..Default::default()
-            })
-            .await,
-        "target.position.x",
-    );
-    let mut sloppy = good;
-    sloppy.orientation = Some(v1::Quaternion {
-        w: 1.0,
-        x: 0.5,
-        y: 0.0,
-        z: 0.0,
+    let nan = with(|p| p.position.as_mut().unwrap().x = f64::NAN);
+    assert_invalid(s.robot.move_to(nan).await, "target.position.x");
+    let sloppy = with(|p| {
+        p.orientation = Some(v1::Quaternion {
+            w: 1.0,
+            x: 0.5,
+            y: 0.0,
+            z: 0.0,
+        })
     });
-    expect(
-        s.robot
-            .move_to(v1::MoveToRequest {
-                target: Some(sloppy),
-                ..Default::default()
-            })
-            .await,
-        "1.118034",
-    );
-    let mut far = good;
-    far.position.as_mut().unwrap().z = 2.0;
-    expect(
-        s.robot
-            .move_to(v1::MoveToRequest {
-                target: Some(far),
-                ..Default::default()
-            })
-            .await,
-        "outside the workspace",
-    );
-    expect(
-        s.robot.move_to(v1::MoveToRequest::default()).await,
-        "target is missing",
-    );
-    expect(
-        s.robot
-            .move_to(v1::MoveToRequest {
-                target: Some(good),
-                gripper: 9,
-                ..Default::default()
-            })
-            .await,
+    assert_invalid(s.robot.move_to(sloppy).await, "1.118034");
+    let far = with(|p| p.position.as_mut().unwrap().z = 2.0);
+    assert_invalid(s.robot.move_to(far).await, "outside the workspace");
+    let missing = v1::MoveToRequest::default();
+    assert_invalid(s.robot.move_to(missing).await, "target is missing");
+    let gripper = v1::MoveToRequest {
+        gripper: 9,
+        ..Default::default()
+    };
+    assert_invalid(
+        s.robot.move_to(move_request(good, gripper)).await,
         "GripperCommand",
     );
-    expect(
-        s.robot
-            .move_to(v1::MoveToRequest {
-                target: Some(good),
-                max_linear_speed: -1.0,
-                ..Default::default()
-            })
-            .await,
+    let speed = v1::MoveToRequest {
+        max_linear_speed: -1.0,
+        ..Default::default()
+    };
+    assert_invalid(
+        s.robot.move_to(move_request(good, speed)).await,
         "max_linear_speed",
     );
-
-    let code_and_msg = |e: tonic::Status| (e.code(), e.message().to_string());
-    let (c, m) = code_and_msg(
-        s.robot
-            .capture(v1::CaptureRequest {
-                image: img(100, v1::ImageEncoding::Rgb8),
-            })
-            .await
-            .unwrap_err(),
-    );
-    assert_eq!(c, Code::InvalidArgument);
-    assert!(m.contains("[64, 128, 224]"), "{m}");
-    let (c, m) = code_and_msg(
-        s.robot
-            .apply_action(v1::ApplyActionRequest {
-                delta: Some(pose_to_pb(&pose_from_xyz_rotvec([0.2, 0.0, 0.0], [0.0; 3]))),
-                ..Default::default()
-            })
-            .await
-            .unwrap_err(),
-    );
-    assert_eq!(c, Code::InvalidArgument);
-    assert!(m.contains("per-step limit"), "{m}");
-    let (c, m) = code_and_msg(
-        s.sim
-            .reset(v1::ResetRequest {
-                task: "juggling".into(),
-                seed: 0,
-                variation: None,
-            })
-            .await
-            .unwrap_err(),
-    );
-    assert_eq!(c, Code::InvalidArgument);
-    assert!(m.contains("usb_insertion"), "lists the known tasks: {m}");
-    let stream_err = s
-        .robot
-        .stream_observations(v1::StreamObservationsRequest {
-            rate_hz: 0.0,
-            image: None,
-            max_frames: 1,
-        })
-        .await
-        .unwrap_err();
-    assert_eq!(stream_err.code(), Code::InvalidArgument);
-    let (c, _) = code_and_msg(
-        s.sim
-            .render_overview(v1::RenderOverviewRequest {
-                width: 5000,
-                height: 10,
-                encoding: 0,
-            })
-            .await
-            .unwrap_err(),
-    );
-    assert_eq!(c, Code::InvalidArgument);
     // And the server is still fine.
-    s.robot.get_state(v1::GetStateRequest {}).await.unwrap();
+    state(&mut s).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_captures_actions_resets_streams_and_renders_get_invalid_argument() {
+    let mut s = start().await;
+    let capture = v1::CaptureRequest {
+        image: img(100, v1::ImageEncoding::Rgb8),
+    };
+    assert_invalid(s.robot.capture(capture).await, "[64, 128, 224]");
+    let action = v1::ApplyActionRequest {
+        delta: Some(pose_to_pb(&pose_from_xyz_rotvec([0.2, 0.0, 0.0], [0.0; 3]))),
+        ..Default::default()
+    };
+    assert_invalid(s.robot.apply_action(action).await, "per-step limit");
+    let reset = v1::ResetRequest {
+        task: "juggling".into(),
+        seed: 0,
+        variation: None,
+    };
+    // The message lists the known tasks.
+    assert_invalid(s.sim.reset(reset).await, "usb_insertion");
+    let stream = v1::StreamObservationsRequest {
+        rate_hz: 0.0,
+        image: None,
+        max_frames: 1,
+    };
+    assert_invalid(s.robot.stream_observations(stream).await, "");
+    let render = v1::RenderOverviewRequest {
+        width: 5000,
+        height: 10,
+        encoding: 0,
+    };
+    assert_invalid(s.sim.render_overview(render).await, "");
+    // And the server is still fine.
+    state(&mut s).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -639,12 +583,7 @@ async fn realtime_mode_paces_motions_to_the_wall_clock() {
     })
     .await;
     reset(&mut s, "open_lid", 3).await;
-    let st = s
-        .robot
-        .get_state(v1::GetStateRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let st = state(&mut s).await;
     let target = ee_pose(&st) * pose_from_xyz_rotvec([0.0, 0.03, 0.0], [0.0; 3]);
     let t = std::time::Instant::now();
     let r = move_to(&mut s, target, 0.1).await;

@@ -8,7 +8,8 @@ use nalgebra::{UnitQuaternion, Vector3};
 use rand::Rng;
 
 use super::{
-    SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
+    Collector, SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage,
+    StageCollection,
 };
 use crate::action::action_from_pose;
 use crate::dataset::{Episode, EpisodeKind, Frame};
@@ -141,19 +142,35 @@ pub(super) async fn control_step<R: Robot>(
     }
 }
 
-/// Moves to a sampled state; false (and back to the bottleneck) when the arm refuses.
-pub(super) async fn go_to_sample<R: Robot>(
-    robot: &mut R,
+/// The start of one flight: a sampled state, the arm there and what it sees (RGB8, with its
+/// size) — or `None` when the arm refused the state (it is then back at the bottleneck).
+pub(super) async fn start_flight<R: Robot, P, G: Rng, S: SelfReplaySink>(
+    c: &mut Collector<'_, R, P, G, S>,
     stage: &Stage,
-    cfg: &SelfReplayConfig,
+    sample: usize,
+    out: &mut StageCollection,
+) -> Result<Option<(Observation, (u32, u32))>, SelfReplayError> {
+    let s_r = sample_state(stage, c.cfg, c.rng);
+    if !go_to_sample(c, stage, s_r, sample, out).await? {
+        return Ok(None);
+    }
+    let o = c.robot.observe().await?;
+    let size = image_size(&o)?;
+    Ok(Some((o, size)))
+}
+
+/// Moves to a sampled state; false (and back to the bottleneck) when the arm refuses.
+async fn go_to_sample<R: Robot, P, G, S: SelfReplaySink>(
+    c: &mut Collector<'_, R, P, G, S>,
+    stage: &Stage,
     s_r: Pose,
     sample: usize,
     out: &mut StageCollection,
-    sink: &mut impl SelfReplaySink,
 ) -> Result<bool, SelfReplayError> {
+    let speed = c.cfg.move_speed;
     // A state outside the arm's workspace (below the table, say) is refused like one the arm
     // cannot reach.
-    let outcome = match robot.move_to(s_r, stage.gripper, cfg.move_speed).await {
+    let outcome = match c.robot.move_to(s_r, stage.gripper, speed).await {
         Ok(moved) => moved.outcome,
         Err(InterfaceError::Rejected(_)) => MotionOutcome::WorkspaceLimit,
         Err(e) => return Err(e.into()),
@@ -165,13 +182,13 @@ pub(super) async fn go_to_sample<R: Robot>(
         return Ok(true);
     }
     out.refused += 1;
-    sink.event(SelfReplayEvent::SampleRefused {
+    c.sink.event(SelfReplayEvent::SampleRefused {
         stage: stage.index,
         sample,
         outcome,
     });
-    robot
-        .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+    c.robot
+        .move_to(stage.bottleneck, stage.gripper, speed)
         .await?;
     Ok(false)
 }
@@ -215,23 +232,45 @@ pub async fn check_env_disturbance<R: Robot, P: Perception>(
     Ok((sim.disturbed(), sim.mean))
 }
 
-/// The check after a flight (when `theta` > 0); on a disturbance records it and says stop.
-pub(super) async fn disturbed_after<R: Robot, P: Perception>(
-    robot: &mut R,
-    perception: &mut P,
+/// The end of one flight: back at the bottleneck the disturbance check (when `theta` > 0);
+/// if the scene is as it was, the trajectory goes to the sink. False when the scene was
+/// disturbed (the flight is dropped and the stage stops).
+pub(super) async fn finish_flight<R: Robot, P: Perception, G, S: SelfReplaySink>(
+    c: &mut Collector<'_, R, P, G, S>,
     stage: &Stage,
-    cfg: &SelfReplayConfig,
     sample: usize,
+    flight: Flight,
     out: &mut StageCollection,
-    sink: &mut impl SelfReplaySink,
 ) -> Result<bool, SelfReplayError> {
-    if cfg.theta <= 0.0 {
+    if disturbed_after(c, stage, sample, out).await? {
         return Ok(false);
     }
-    let (disturbed, similarity) = check_env_disturbance(robot, perception, stage, cfg).await?;
+    keep_trajectory(c, stage, sample, flight, out).await?;
+    Ok(true)
+}
+
+/// A recorded flight: its frames, whether it reached the bottleneck, the image size.
+pub(super) struct Flight {
+    pub frames: Vec<Frame>,
+    pub reached: bool,
+    pub size: (u32, u32),
+}
+
+/// The check after a flight (when `theta` > 0); on a disturbance records it and says stop.
+async fn disturbed_after<R: Robot, P: Perception, G, S: SelfReplaySink>(
+    c: &mut Collector<'_, R, P, G, S>,
+    stage: &Stage,
+    sample: usize,
+    out: &mut StageCollection,
+) -> Result<bool, SelfReplayError> {
+    if c.cfg.theta <= 0.0 {
+        return Ok(false);
+    }
+    let (disturbed, similarity) =
+        check_env_disturbance(c.robot, c.perception, stage, c.cfg).await?;
     if disturbed {
         out.disturbed = Some((sample, similarity));
-        sink.event(SelfReplayEvent::Disturbed {
+        c.sink.event(SelfReplayEvent::Disturbed {
             stage: stage.index,
             sample,
             similarity,
@@ -242,47 +281,46 @@ pub(super) async fn disturbed_after<R: Robot, P: Perception>(
 
 /// Hands a recorded trajectory to the sink, and gets the arm to the bottleneck if the flight
 /// did not.
-#[allow(clippy::too_many_arguments)]
-pub(super) async fn keep_trajectory<R: Robot>(
-    robot: &mut R,
+async fn keep_trajectory<R: Robot, P, G, S: SelfReplaySink>(
+    c: &mut Collector<'_, R, P, G, S>,
     stage: &Stage,
-    task: &str,
-    cfg: &SelfReplayConfig,
     sample: usize,
-    frames: Vec<Frame>,
-    reached: bool,
-    size: (u32, u32),
+    flight: Flight,
     out: &mut StageCollection,
-    sink: &mut impl SelfReplaySink,
 ) -> Result<(), SelfReplayError> {
+    let Flight {
+        frames,
+        reached,
+        size,
+    } = flight;
     out.trajectories += 1;
     out.reached += usize::from(reached);
     out.frames += frames.len();
-    sink.event(SelfReplayEvent::Trajectory {
+    c.sink.event(SelfReplayEvent::Trajectory {
         stage: stage.index,
         sample,
         frames: frames.len(),
         reached,
     });
-    sink.keep(Episode {
+    c.sink.keep(Episode {
         index: 0,
         kind: EpisodeKind::SelfReplay,
-        task: task.into(),
+        task: c.task.into(),
         waypoint: Some(stage.index),
         width: size.0,
         height: size.1,
-        fps: (1.0 / cfg.control_period_s) as f32,
+        fps: (1.0 / c.cfg.control_period_s) as f32,
         frames,
     })?;
     if !reached {
-        robot
-            .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+        c.robot
+            .move_to(stage.bottleneck, stage.gripper, c.cfg.move_speed)
             .await?;
     }
     Ok(())
 }
 
-pub(super) fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
+fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
     if o.wrist_rgb.encoding != ImageEncoding::Rgb8 {
         return Err(SelfReplayError::Invalid(
             "Self-Replay records RGB8 wrist images".into(),
@@ -291,38 +329,30 @@ pub(super) fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError>
     Ok((o.wrist_rgb.width, o.wrist_rgb.height))
 }
 
-/// Algorithm 1 (Self-Replay) for one stage: for each of the `samples` (K in all, the rest of
+/// Self-Replay Algorithm 1 for one stage: for each of the `samples` (K in all, the rest of
 /// them for a stage resumed after a reset), move to a random state around the stage's
 /// approach, then fly back to the bottleneck with the optimal action, recording (o_t, a_t)
 /// with the stage and "reached" labels. The arm ends at the bottleneck.
-#[allow(clippy::too_many_arguments)]
-pub async fn self_replay<R: Robot, P: Perception, G: Rng + Send>(
-    robot: &mut R,
-    perception: &mut P,
+pub async fn self_replay<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink>(
+    c: &mut Collector<'_, R, P, G, S>,
     stage: &Stage,
     samples: Range<usize>,
-    task: &str,
-    cfg: &SelfReplayConfig,
-    rng: &mut G,
-    sink: &mut impl SelfReplaySink,
 ) -> Result<StageCollection, SelfReplayError> {
     let mut out = StageCollection::default();
     for sample in samples {
-        let s_r = sample_state(stage, cfg, rng);
-        if !go_to_sample(robot, stage, cfg, s_r, sample, &mut out, sink).await? {
+        let Some((o, size)) = start_flight(c, stage, sample, &mut out).await? else {
             continue;
-        }
-        let o = robot.observe().await?;
-        let size = image_size(&o)?;
+        };
         let mut frames = vec![];
-        let reached = fly_back(robot, stage, cfg, o, &mut frames).await?;
-        if disturbed_after(robot, perception, stage, cfg, sample, &mut out, sink).await? {
+        let reached = fly_back(c.robot, stage, c.cfg, o, &mut frames).await?;
+        let flight = Flight {
+            frames,
+            reached,
+            size,
+        };
+        if !finish_flight(c, stage, sample, flight, &mut out).await? {
             break;
         }
-        keep_trajectory(
-            robot, stage, task, cfg, sample, frames, reached, size, &mut out, sink,
-        )
-        .await?;
     }
     Ok(out)
 }

@@ -42,7 +42,7 @@ pub use collect::{
     sample_state, self_replay, set_bottleneck_reference,
 };
 pub use config::SelfReplayConfig;
-pub use record::{SelfReplayEvent, SelfReplaySink, StageCollection};
+pub use record::{Collector, SelfReplayEvent, SelfReplaySink, StageCollection};
 pub use relocate::{picks_up, relocate_object, relocated, sample_relocation};
 pub use round::{Resume, collect_stages, collect_stages_active};
 pub use solve::{

@@ -3,9 +3,21 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::SelfReplayError;
+use super::{SelfReplayConfig, SelfReplayError};
 use crate::dataset::Episode;
 use crate::interfaces::MotionOutcome;
+
+/// What a Self-Replay collection runs with: the arm, perception for the disturbance check,
+/// the task its episodes are recorded under, the settings, the random source of the sampled
+/// states, and where the episodes and events go.
+pub struct Collector<'a, R, P, G, S> {
+    pub robot: &'a mut R,
+    pub perception: &'a mut P,
+    pub task: &'a str,
+    pub cfg: &'a SelfReplayConfig,
+    pub rng: &'a mut G,
+    pub sink: &'a mut S,
+}
 
 /// What a Self-Replay collection tells whoever watches it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -7,8 +7,8 @@ use rand::Rng;
 use super::round::{collect_stage_scene, replay_stage_interaction};
 use super::stages::stops_interaction;
 use super::{
-    SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
-    StageNetworks,
+    Collector, SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage,
+    StageCollection, StageNetworks,
 };
 use crate::interfaces::{InterfaceError, Perception, Robot};
 use crate::robot::Gripper;
@@ -16,59 +16,44 @@ use crate::se3::Pose;
 
 /// `relocations` scenes of one stage whose object the robot holds after the interaction: each
 /// time put it down elsewhere ([`sample_relocation`], [`relocate_object`]), collect the stage
-/// there into `c`, pick it up again. Stops at a disturbance or a failed relocation.
-#[allow(clippy::too_many_arguments)]
+/// there into `col`, pick it up again. Stops at a disturbance or a failed relocation.
 pub(super) async fn collect_relocated_scenes<
     R: Robot,
     N: StageNetworks,
     P: Perception,
     G: Rng + Send,
+    S: SelfReplaySink,
 >(
-    robot: &mut R,
+    c: &mut Collector<'_, R, P, G, S>,
     mut networks: Option<&mut N>,
-    perception: &mut P,
     stage: &Stage,
     grasp: usize,
-    c: &mut StageCollection,
-    task: &str,
-    cfg: &SelfReplayConfig,
-    rng: &mut G,
-    sink: &mut impl SelfReplaySink,
+    col: &mut StageCollection,
 ) -> Result<(), SelfReplayError> {
-    for scene in 1..=cfg.relocations {
-        let (moved, offset_mm, yaw_deg) = sample_relocation(stage, grasp, cfg, rng);
-        if let Some(why) = relocate_object(robot, &moved, grasp, cfg).await? {
-            sink.event(SelfReplayEvent::RelocationFailed {
+    for scene in 1..=c.cfg.relocations {
+        let (moved, offset_mm, yaw_deg) = sample_relocation(stage, grasp, c.cfg, c.rng);
+        if let Some(why) = relocate_object(c.robot, &moved, grasp, c.cfg).await? {
+            c.sink.event(SelfReplayEvent::RelocationFailed {
                 stage: stage.index,
                 scene,
                 why: why.clone(),
             });
-            c.relocation_failed = Some(why);
+            col.relocation_failed = Some(why);
             break;
         }
-        sink.event(SelfReplayEvent::Relocated {
+        c.sink.event(SelfReplayEvent::Relocated {
             stage: stage.index,
             scene,
             offset_mm,
             yaw_deg,
         });
-        let more = collect_stage_scene(
-            robot,
-            networks.as_deref_mut(),
-            perception,
-            &moved,
-            0..cfg.samples_per_stage,
-            task,
-            cfg,
-            rng,
-            sink,
-        )
-        .await?;
-        c.absorb(more);
-        if c.stopped() {
+        let samples = 0..c.cfg.samples_per_stage;
+        let more = collect_stage_scene(c, networks.as_deref_mut(), &moved, samples).await?;
+        col.absorb(more);
+        if col.stopped() {
             break;
         }
-        replay_stage_interaction(robot, &moved, cfg, sink).await?;
+        replay_stage_interaction(c, &moved).await?;
     }
     Ok(())
 }

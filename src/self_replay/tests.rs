@@ -8,6 +8,24 @@ use crate::robot::{Gripper, Image, Observation};
 use crate::se3::{Pose, apply_relative, pose_error, relative_pose};
 use crate::testing::{KinematicArm, block_on, observation, pose};
 
+/// A collection against the tests' arm and "DINO", task "t".
+fn collector<'a, P, S>(
+    robot: &'a mut KinematicArm,
+    perception: &'a mut P,
+    cfg: &'a SelfReplayConfig,
+    rng: &'a mut rand_chacha::ChaCha8Rng,
+    sink: &'a mut S,
+) -> Collector<'a, KinematicArm, P, rand_chacha::ChaCha8Rng, S> {
+    Collector {
+        robot,
+        perception,
+        task: "t",
+        cfg,
+        rng,
+        sink,
+    }
+}
+
 /// The kinematic arm every test starts with: 30 cm above the origin, gripper open.
 fn new_arm() -> KinematicArm {
     KinematicArm::at(pose(0.0, 0.0, 0.3))
@@ -260,14 +278,9 @@ fn collect_in_calm_scene(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut dino = Dino::calm();
     let out = block_on(collect_stages(
-        &mut arm,
-        &mut dino,
+        &mut collector(&mut arm, &mut dino, cfg, &mut rng, &mut sink),
         stages,
         Resume::default(),
-        "t",
-        cfg,
-        &mut rng,
-        &mut sink,
     ))
     .unwrap();
     (out, arm, sink, dino)
@@ -414,15 +427,10 @@ fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures(
         cfg: cfg.clone(),
     };
     let out = block_on(collect_stages_active(
-        &mut arm,
+        &mut collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink),
         &mut oracle,
-        &mut Dino::calm(),
         &stages,
         Resume::default(),
-        "t",
-        &cfg,
-        &mut rng,
-        &mut sink,
     ))
     .unwrap();
     assert!(out.iter().all(|s| s.network_reached == 3 && s.reached == 3));
@@ -440,15 +448,10 @@ fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures(
     }
     let mut sink = Sink::default();
     let out = block_on(collect_stages_active(
-        &mut arm,
+        &mut collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink),
         &mut Liar,
-        &mut Dino::calm(),
         &stages,
         Resume::default(),
-        "t",
-        &cfg,
-        &mut rng,
-        &mut sink,
     ))
     .unwrap();
     assert!(out.iter().all(|s| s.network_false_reached == 3), "{out:?}");
@@ -486,15 +489,16 @@ fn the_active_drive_stays_above_the_sampling_floor() {
         let mut arm = new_arm();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let out = block_on(active_self_replay(
-            &mut arm,
+            &mut collector(
+                &mut arm,
+                &mut Dino::calm(),
+                &cfg,
+                &mut rng,
+                &mut Sink::default(),
+            ),
             &mut Diver,
-            &mut Dino::calm(),
             &stages[0],
             0..3,
-            "t",
-            &cfg,
-            &mut rng,
-            &mut Sink::default(),
         ))
         .unwrap();
         assert_eq!(out.network_lost, 3, "{out:?}");
@@ -536,14 +540,9 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     // The third flight of stage 0 knocks the object.
     let mut dino = Dino::knocked_after(2);
     let out = block_on(collect_stages(
-        &mut arm,
-        &mut dino,
+        &mut collector(&mut arm, &mut dino, &cfg, &mut rng, &mut sink),
         &stages,
         Resume::default(),
-        "t",
-        &cfg,
-        &mut rng,
-        &mut sink,
     ))
     .unwrap();
     assert_eq!(out.len(), 1, "no stage after the disturbance: {out:?}");
@@ -571,14 +570,9 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let mut arm = new_arm();
     let mut sink = Sink::default();
     let out = block_on(collect_stages(
-        &mut arm,
-        &mut Dino::calm(),
+        &mut collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink),
         &stages,
         Resume::at_stage(1),
-        "t",
-        &cfg,
-        &mut rng,
-        &mut sink,
     ))
     .unwrap();
     assert_eq!(out.len(), 1);
@@ -594,17 +588,12 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     // rest of its K = 5), replays its interaction, and stage 1 is collected in full.
     let mut sink = Sink::default();
     let mut rest = block_on(collect_stages(
-        &mut new_arm(),
-        &mut Dino::calm(),
+        &mut collector(&mut new_arm(), &mut Dino::calm(), &cfg, &mut rng, &mut sink),
         &stages,
         Resume {
             stage: 0,
             sample: 3,
         },
-        "t",
-        &cfg,
-        &mut rng,
-        &mut sink,
     ))
     .unwrap();
     assert_eq!(rest.len(), 2);
@@ -632,14 +621,15 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let cfg = SelfReplayConfig { theta: 0.0, ..cfg };
     let mut dino = Dino::knocked_after(0);
     let out = block_on(collect_stages(
-        &mut new_arm(),
-        &mut dino,
+        &mut collector(
+            &mut new_arm(),
+            &mut dino,
+            &cfg,
+            &mut rng,
+            &mut Sink::default(),
+        ),
         &stages,
         Resume::default(),
-        "t",
-        &cfg,
-        &mut rng,
-        &mut Sink::default(),
     ))
     .unwrap();
     assert_eq!(out.len(), 2);

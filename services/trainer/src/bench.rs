@@ -5,12 +5,12 @@
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::AdamWConfig;
 use burn::prelude::*;
 
 use crate::TrainError;
 use crate::nets::{Architecture, BcPolicy, PolicyConfig};
-use crate::train::{masked_mse, to_tensors};
+use crate::train::{masked_mse, optimizer_step, to_tensors};
 
 pub struct Throughput {
     pub batch: usize,
@@ -20,30 +20,37 @@ pub struct Throughput {
     pub parameters: usize,
 }
 
+/// Seconds per call of `step` over `steps` calls (at least one), after one warm-up call
+/// (allocations, kernel selection).
+pub(crate) fn seconds_per_step<M>(
+    model: M,
+    steps: usize,
+    mut step: impl FnMut(M) -> Result<M, TrainError>,
+) -> Result<(M, f64), TrainError> {
+    let mut model = step(model)?;
+    let t0 = Instant::now();
+    for _ in 0..steps.max(1) {
+        model = step(model)?;
+    }
+    Ok((model, t0.elapsed().as_secs_f64() / steps.max(1) as f64))
+}
+
 pub fn throughput(arch: Architecture, size: u32, steps: usize) -> Result<Throughput, TrainError> {
     let (batch, seq) = (16, 8);
     let size = size as usize;
     let device = Device::default().autodiff();
     device.seed(0);
-    let mut model = BcPolicy::new(&PolicyConfig::new(arch, size), &device);
+    let model = BcPolicy::new(&PolicyConfig::new(arch, size), &device);
     let mut optim = AdamWConfig::new().init();
     let n = batch * seq;
     let b = crate::data::Batch::random(batch, seq, size, 0);
-    let mut step = |model: BcPolicy| {
+    let step = |model: BcPolicy| {
         let (images, wrench, action, mask) = to_tensors(&b, size, &device);
         let (pred, _) = model.forward(images, wrench, None);
         let loss = masked_mse(pred, action, mask);
-        let _ = loss.clone().into_scalar::<f32>();
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        optim.step(1e-3, model, grads)
+        Ok(optimizer_step(model, loss, &mut optim, 1e-3, (0, 0))?.0)
     };
-    // One warm-up step (allocations, kernel selection).
-    model = step(model);
-    let t0 = Instant::now();
-    for _ in 0..steps.max(1) {
-        model = step(model);
-    }
-    let dt = t0.elapsed().as_secs_f64() / steps.max(1) as f64;
+    let (model, dt) = seconds_per_step(model, steps, step)?;
     Ok(Throughput {
         batch,
         seq,

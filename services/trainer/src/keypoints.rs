@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::AdamWConfig;
 use burn::prelude::*;
 use burn::tensor::activation::{log_softmax, softplus};
 use rand::{Rng, SeedableRng};
@@ -22,7 +22,7 @@ use crate::TrainError;
 use crate::data::{self, AugmentConfig, IMAGE_MEAN, IMAGE_STD, Normalisation};
 use crate::export::{self, names};
 use crate::nets::{Dsae, DsaeConfig};
-use crate::train::{Progress, VersionFiles, hex, load_episodes, version_dir};
+use crate::train::{Progress, VersionFiles, hex, load_episodes, optimizer_step, version_dir};
 use miles::manifest::{self, PolicyManifest, SelfReplayOutputs};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -534,12 +534,8 @@ impl EpochSteps<'_> {
                 &cfg.weights,
                 self.pos_weight,
             );
-            let v = l.clone().into_scalar::<f32>() as f64;
-            if !v.is_finite() {
-                return Err(TrainError::Diverged { epoch, step });
-            }
-            let grads = GradientsParams::from_grads(l.backward(), &model);
-            model = optim.step(cfg.learning_rate, model, grads);
+            let v;
+            (model, v) = optimizer_step(model, l, optim, cfg.learning_rate, (epoch, step))?;
             sum += v;
             on_progress(Progress::Step {
                 epoch,
@@ -631,25 +627,14 @@ pub fn throughput(
         })
         .collect();
     let refs: Vec<&Sample> = samples.iter().collect();
-    let mut model = Dsae::new(dcfg, &device);
+    let model = Dsae::new(dcfg, &device);
     let mut optim = AdamWConfig::new().init();
-    let mut step = |model: Dsae| {
-        let l = loss(
-            &model,
-            batch(&refs, &cfg, dcfg.stages, &device),
-            &cfg.weights,
-            4.0,
-        );
-        let _ = l.clone().into_scalar::<f32>();
-        let grads = GradientsParams::from_grads(l.backward(), &model);
-        optim.step(1e-3, model, grads)
+    let step = |model: Dsae| {
+        let b = batch(&refs, &cfg, dcfg.stages, &device);
+        let l = loss(&model, b, &cfg.weights, 4.0);
+        Ok(optimizer_step(model, l, &mut optim, 1e-3, (0, 0))?.0)
     };
-    model = step(model);
-    let t0 = Instant::now();
-    for _ in 0..steps.max(1) {
-        model = step(model);
-    }
-    let dt = t0.elapsed().as_secs_f64() / steps.max(1) as f64;
+    let (model, dt) = crate::bench::seconds_per_step(model, steps, step)?;
     Ok(crate::bench::Throughput {
         batch: batch_size,
         seq: 1,

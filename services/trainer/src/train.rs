@@ -501,12 +501,8 @@ impl EpochSteps<'_> {
             let (images, wrench, action, mask) = to_tensors(&batch, size, self.device);
             let (pred, _) = model.forward(images, wrench, None);
             let loss = masked_mse(pred, action, mask);
-            let l = loss.clone().into_scalar::<f32>() as f64;
-            if !l.is_finite() {
-                return Err(TrainError::Diverged { epoch, step });
-            }
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
-            model = optim.step(cfg.learning_rate, model, grads);
+            let l;
+            (model, l) = optimizer_step(model, loss, optim, cfg.learning_rate, (epoch, step))?;
             loss_sum += l;
             on_progress(Progress::Step {
                 epoch,
@@ -516,6 +512,23 @@ impl EpochSteps<'_> {
         }
         Ok((model, loss_sum))
     }
+}
+
+/// One optimiser step on `loss` at (epoch, step): the model updated and the loss's value; a
+/// loss that is not finite stops the job as diverged.
+pub(crate) fn optimizer_step<M: Module>(
+    model: M,
+    loss: Tensor<1>,
+    optim: &mut Optimizer,
+    learning_rate: f64,
+    (epoch, step): (usize, usize),
+) -> Result<(M, f64), TrainError> {
+    let l = loss.clone().into_scalar::<f32>() as f64;
+    if !l.is_finite() {
+        return Err(TrainError::Diverged { epoch, step });
+    }
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    Ok((optim.step(learning_rate, model, grads), l))
 }
 
 /// Checkpoint: weights and optimiser first, the state file that names the epoch last.

@@ -14,7 +14,7 @@ use std::time::Instant;
 use miles::dataset::{Episode, observations_from_episode};
 use miles::se3::{Pose, pose_error};
 use miles::self_replay::{
-    Resume, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
+    Collector, Resume, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
     collect_stages, collect_stages_active, segment_demonstration, solve_task,
 };
 use miles::vision::ServoImage;
@@ -113,34 +113,17 @@ async fn collect_with_resets(
     let mut from = Resume::default();
     let mut resumes = vec![0u32; stages.len()];
     let result = loop {
+        let mut c = Collector {
+            robot: &mut svc.robot,
+            perception: &mut svc.perception,
+            task: &cfg.task,
+            cfg: a,
+            rng: &mut *rng,
+            sink: &mut *sink,
+        };
         let r = match networks.as_mut() {
-            None => {
-                collect_stages(
-                    &mut svc.robot,
-                    &mut svc.perception,
-                    stages,
-                    from,
-                    &cfg.task,
-                    a,
-                    rng,
-                    sink,
-                )
-                .await
-            }
-            Some(n) => {
-                collect_stages_active(
-                    &mut svc.robot,
-                    n,
-                    &mut svc.perception,
-                    stages,
-                    from,
-                    &cfg.task,
-                    a,
-                    rng,
-                    sink,
-                )
-                .await
-            }
+            None => collect_stages(&mut c, stages, from).await,
+            Some(n) => collect_stages_active(&mut c, n, stages, from).await,
         };
         let r = match r {
             Ok(r) => r,
