@@ -14,7 +14,7 @@
 //! - [`miles`]: MILES (Algorithms 1–6 and 8); [`self_replay`]: Self-Replay (segmentation,
 //!   Algorithms 1–3); [`servo`]: fine alignment by the wrist image, used by both (beyond the
 //!   seeds); [`vision`]: ViT preprocessing, patch similarity, image registration.
-//! - [`testing`] (feature `testing`): the in-memory arm and helpers the tests share.
+//! - `testing` (feature `testing`): the in-memory arm and helpers the tests share.
 //!
 //! Services (`services/`) wire these to gRPC; the generated contract lives in `miles-proto`,
 //! the dataset on disk in `miles-store`.

@@ -40,7 +40,7 @@ pub struct DeployConfig {
     /// Beyond the paper: before the replay from w_R, level the hand to w_R's height and tilt
     /// and servo its wrist image onto the demonstration's image at w_R
     /// ([`crate::servo::align_to_reference`]), unless the hand grasped something on the way
-    /// ([`may_align_at`]). Insertions need sub-millimetre precision at w_R, and the policy
+    /// ([`super::replay::may_align_at`]). Insertions need sub-millimetre precision at w_R, and the policy
     /// comes to rest millimetres away: on usb_insertion the alignment takes the stop from
     /// ~4 mm to under a millimetre of w_R, and the contact search finds the rest.
     pub fine_align: bool,

@@ -5,7 +5,7 @@
 //! - [`collect`]: MILES Algorithms 1–5 — [`sample_trajectory`], [`check_reachability`],
 //!   [`return_to_demo_waypoint`], [`check_env_disturbance`], [`collect_augmentations`].
 //! - [`fuse`]: MILES Algorithm 6 — [`fuse_augmentations_with_demo`].
-//! - [`deploy`]: MILES Algorithm 8 — [`deploy`](deploy()) = [`run_policy_until_identity`],
+//! - [`deploy`](mod@deploy): MILES Algorithm 8 — [`deploy()`] = [`run_policy_until_identity`],
 //!   then [`complete_from_waypoint`].
 //! - [`replay`]: Algorithm 8's second half — [`align_at_waypoint`] (beyond the paper) and
 //!   [`replay_demo_actions`], which calls [`contact`]'s search when a step is blocked.

@@ -142,57 +142,6 @@ pub(super) async fn control_step<R: Robot>(
     }
 }
 
-/// The start of one flight: a sampled state, the arm there and what it sees (RGB8, with its
-/// size) — or `None` when the arm refused the state (it is then back at the bottleneck).
-pub(super) async fn start_flight<R: Robot, P, G: Rng, S: SelfReplaySink>(
-    c: &mut Collector<'_, R, P, G, S>,
-    stage: &Stage,
-    sample: usize,
-    out: &mut StageCollection,
-) -> Result<Option<(Observation, (u32, u32))>, SelfReplayError> {
-    let s_r = sample_state(stage, c.cfg, c.rng);
-    if !go_to_sample(c, stage, s_r, sample, out).await? {
-        return Ok(None);
-    }
-    let o = c.robot.observe().await?;
-    let size = image_size(&o)?;
-    Ok(Some((o, size)))
-}
-
-/// Moves to a sampled state; false (and back to the bottleneck) when the arm refuses.
-async fn go_to_sample<R: Robot, P, G, S: SelfReplaySink>(
-    c: &mut Collector<'_, R, P, G, S>,
-    stage: &Stage,
-    s_r: Pose,
-    sample: usize,
-    out: &mut StageCollection,
-) -> Result<bool, SelfReplayError> {
-    let speed = c.cfg.move_speed;
-    // A state outside the arm's workspace (below the table, say) is refused like one the arm
-    // cannot reach.
-    let outcome = match c.robot.move_to(s_r, stage.gripper, speed).await {
-        Ok(moved) => moved.outcome,
-        Err(InterfaceError::Rejected(_)) => MotionOutcome::WorkspaceLimit,
-        Err(e) => return Err(e.into()),
-    };
-    if matches!(
-        outcome,
-        MotionOutcome::Settled | MotionOutcome::Stalled | MotionOutcome::Timeout
-    ) {
-        return Ok(true);
-    }
-    out.refused += 1;
-    c.sink.event(SelfReplayEvent::SampleRefused {
-        stage: stage.index,
-        sample,
-        outcome,
-    });
-    c.robot
-        .move_to(stage.bottleneck, stage.gripper, speed)
-        .await?;
-    Ok(false)
-}
-
 /// The perception reference for a stage's scene: the wrist image at its bottleneck when the
 /// stage's collection starts.
 pub fn reference_id(stage: &Stage) -> String {
@@ -232,92 +181,11 @@ pub async fn check_env_disturbance<R: Robot, P: Perception>(
     Ok((sim.disturbed(), sim.mean))
 }
 
-/// The end of one flight: back at the bottleneck the disturbance check (when `theta` > 0);
-/// if the scene is as it was, the trajectory goes to the sink. False when the scene was
-/// disturbed (the flight is dropped and the stage stops).
-pub(super) async fn finish_flight<R: Robot, P: Perception, G, S: SelfReplaySink>(
-    c: &mut Collector<'_, R, P, G, S>,
-    stage: &Stage,
-    sample: usize,
-    flight: Flight,
-    out: &mut StageCollection,
-) -> Result<bool, SelfReplayError> {
-    if disturbed_after(c, stage, sample, out).await? {
-        return Ok(false);
-    }
-    keep_trajectory(c, stage, sample, flight, out).await?;
-    Ok(true)
-}
-
 /// A recorded flight: its frames, whether it reached the bottleneck, the image size.
 pub(super) struct Flight {
     pub frames: Vec<Frame>,
     pub reached: bool,
     pub size: (u32, u32),
-}
-
-/// The check after a flight (when `theta` > 0); on a disturbance records it and says stop.
-async fn disturbed_after<R: Robot, P: Perception, G, S: SelfReplaySink>(
-    c: &mut Collector<'_, R, P, G, S>,
-    stage: &Stage,
-    sample: usize,
-    out: &mut StageCollection,
-) -> Result<bool, SelfReplayError> {
-    if c.cfg.theta <= 0.0 {
-        return Ok(false);
-    }
-    let (disturbed, similarity) =
-        check_env_disturbance(c.robot, c.perception, stage, c.cfg).await?;
-    if disturbed {
-        out.disturbed = Some((sample, similarity));
-        c.sink.event(SelfReplayEvent::Disturbed {
-            stage: stage.index,
-            sample,
-            similarity,
-        });
-    }
-    Ok(disturbed)
-}
-
-/// Hands a recorded trajectory to the sink, and gets the arm to the bottleneck if the flight
-/// did not.
-async fn keep_trajectory<R: Robot, P, G, S: SelfReplaySink>(
-    c: &mut Collector<'_, R, P, G, S>,
-    stage: &Stage,
-    sample: usize,
-    flight: Flight,
-    out: &mut StageCollection,
-) -> Result<(), SelfReplayError> {
-    let Flight {
-        frames,
-        reached,
-        size,
-    } = flight;
-    out.trajectories += 1;
-    out.reached += usize::from(reached);
-    out.frames += frames.len();
-    c.sink.event(SelfReplayEvent::Trajectory {
-        stage: stage.index,
-        sample,
-        frames: frames.len(),
-        reached,
-    });
-    c.sink.keep(Episode {
-        index: 0,
-        kind: EpisodeKind::SelfReplay,
-        task: c.task.into(),
-        waypoint: Some(stage.index),
-        width: size.0,
-        height: size.1,
-        fps: (1.0 / c.cfg.control_period_s) as f32,
-        frames,
-    })?;
-    if !reached {
-        c.robot
-            .move_to(stage.bottleneck, stage.gripper, c.cfg.move_speed)
-            .await?;
-    }
-    Ok(())
 }
 
 fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
@@ -329,30 +197,164 @@ fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
     Ok((o.wrist_rgb.width, o.wrist_rgb.height))
 }
 
-/// Self-Replay Algorithm 1 for one stage: for each of the `samples` (K in all, the rest of
-/// them for a stage resumed after a reset), move to a random state around the stage's
-/// approach, then fly back to the bottleneck with the optimal action, recording (o_t, a_t)
-/// with the stage and "reached" labels. The arm ends at the bottleneck.
-pub async fn self_replay<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink>(
-    c: &mut Collector<'_, R, P, G, S>,
-    stage: &Stage,
-    samples: Range<usize>,
-) -> Result<StageCollection, SelfReplayError> {
-    let mut out = StageCollection::default();
-    for sample in samples {
-        let Some((o, size)) = start_flight(c, stage, sample, &mut out).await? else {
-            continue;
+impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R, P, G, S> {
+    /// The start of one flight: a sampled state, the arm there and what it sees (RGB8, with its
+    /// size) — or `None` when the arm refused the state (it is then back at the bottleneck).
+    pub(super) async fn start_flight(
+        &mut self,
+        stage: &Stage,
+        sample: usize,
+        out: &mut StageCollection,
+    ) -> Result<Option<(Observation, (u32, u32))>, SelfReplayError> {
+        let s_r = sample_state(stage, self.cfg, self.rng);
+        if !self.go_to_sample(stage, s_r, sample, out).await? {
+            return Ok(None);
+        }
+        let o = self.robot.observe().await?;
+        let size = image_size(&o)?;
+        Ok(Some((o, size)))
+    }
+
+    /// Moves to a sampled state; false (and back to the bottleneck) when the arm refuses.
+    async fn go_to_sample(
+        &mut self,
+        stage: &Stage,
+        s_r: Pose,
+        sample: usize,
+        out: &mut StageCollection,
+    ) -> Result<bool, SelfReplayError> {
+        let speed = self.cfg.move_speed;
+        // A state outside the arm's workspace (below the table, say) is refused like one the arm
+        // cannot reach.
+        let outcome = match self.robot.move_to(s_r, stage.gripper, speed).await {
+            Ok(moved) => moved.outcome,
+            Err(InterfaceError::Rejected(_)) => MotionOutcome::WorkspaceLimit,
+            Err(e) => return Err(e.into()),
         };
-        let mut frames = vec![];
-        let reached = fly_back(c.robot, stage, c.cfg, o, &mut frames).await?;
-        let flight = Flight {
+        if matches!(
+            outcome,
+            MotionOutcome::Settled | MotionOutcome::Stalled | MotionOutcome::Timeout
+        ) {
+            return Ok(true);
+        }
+        out.refused += 1;
+        self.sink.event(SelfReplayEvent::SampleRefused {
+            stage: stage.index,
+            sample,
+            outcome,
+        });
+        self.robot
+            .move_to(stage.bottleneck, stage.gripper, speed)
+            .await?;
+        Ok(false)
+    }
+
+    /// The end of one flight: back at the bottleneck the disturbance check (when `theta` > 0);
+    /// if the scene is as it was, the trajectory goes to the sink. False when the scene was
+    /// disturbed (the flight is dropped and the stage stops).
+    pub(super) async fn finish_flight(
+        &mut self,
+        stage: &Stage,
+        sample: usize,
+        flight: Flight,
+        out: &mut StageCollection,
+    ) -> Result<bool, SelfReplayError> {
+        if self.disturbed_after(stage, sample, out).await? {
+            return Ok(false);
+        }
+        self.keep_trajectory(stage, sample, flight, out).await?;
+        Ok(true)
+    }
+
+    /// The check after a flight (when `theta` > 0); on a disturbance records it and says stop.
+    async fn disturbed_after(
+        &mut self,
+        stage: &Stage,
+        sample: usize,
+        out: &mut StageCollection,
+    ) -> Result<bool, SelfReplayError> {
+        if self.cfg.theta <= 0.0 {
+            return Ok(false);
+        }
+        let (disturbed, similarity) =
+            check_env_disturbance(self.robot, self.perception, stage, self.cfg).await?;
+        if disturbed {
+            out.disturbed = Some((sample, similarity));
+            self.sink.event(SelfReplayEvent::Disturbed {
+                stage: stage.index,
+                sample,
+                similarity,
+            });
+        }
+        Ok(disturbed)
+    }
+
+    /// Hands a recorded trajectory to the sink, and gets the arm to the bottleneck if the flight
+    /// did not.
+    async fn keep_trajectory(
+        &mut self,
+        stage: &Stage,
+        sample: usize,
+        flight: Flight,
+        out: &mut StageCollection,
+    ) -> Result<(), SelfReplayError> {
+        let Flight {
             frames,
             reached,
             size,
-        };
-        if !finish_flight(c, stage, sample, flight, &mut out).await? {
-            break;
+        } = flight;
+        out.trajectories += 1;
+        out.reached += usize::from(reached);
+        out.frames += frames.len();
+        self.sink.event(SelfReplayEvent::Trajectory {
+            stage: stage.index,
+            sample,
+            frames: frames.len(),
+            reached,
+        });
+        self.sink.keep(Episode {
+            index: 0,
+            kind: EpisodeKind::SelfReplay,
+            task: self.task.into(),
+            waypoint: Some(stage.index),
+            width: size.0,
+            height: size.1,
+            fps: (1.0 / self.cfg.control_period_s) as f32,
+            frames,
+        })?;
+        if !reached {
+            self.robot
+                .move_to(stage.bottleneck, stage.gripper, self.cfg.move_speed)
+                .await?;
         }
+        Ok(())
     }
-    Ok(out)
+
+    /// Self-Replay Algorithm 1 for one stage: for each of the `samples` (K in all, the rest of
+    /// them for a stage resumed after a reset), move to a random state around the stage's
+    /// approach, then fly back to the bottleneck with the optimal action, recording (o_t, a_t)
+    /// with the stage and "reached" labels. The arm ends at the bottleneck.
+    pub async fn self_replay(
+        &mut self,
+        stage: &Stage,
+        samples: Range<usize>,
+    ) -> Result<StageCollection, SelfReplayError> {
+        let mut out = StageCollection::default();
+        for sample in samples {
+            let Some((o, size)) = self.start_flight(stage, sample, &mut out).await? else {
+                continue;
+            };
+            let mut frames = vec![];
+            let reached = fly_back(self.robot, stage, self.cfg, o, &mut frames).await?;
+            let flight = Flight {
+                frames,
+                reached,
+                size,
+            };
+            if !self.finish_flight(stage, sample, flight, &mut out).await? {
+                break;
+            }
+        }
+        Ok(out)
+    }
 }

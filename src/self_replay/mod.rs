@@ -1,5 +1,5 @@
 //! Self-Replay (Johns et al., "Coarse-to-Fine Imitation Learning"; seed
-//! `self-replay-supplementary.txt`, Algorithms 1–3), over the same [`Robot`] trait as MILES.
+//! `self-replay-supplementary.txt`, Algorithms 1–3), over the same [`Robot`](crate::interfaces::Robot) trait as MILES.
 //!
 //! A multi-stage demonstration is cut into stages; each stage has a *bottleneck* pose (where
 //! its object interaction starts) and the interaction itself (the demo's motion from there).
@@ -10,18 +10,18 @@
 //! and the demo's interaction is replayed from there.
 //!
 //! - [`segment_demonstration`]: stages from gripper events (default) or explicit marks.
-//! - [`self_replay`] (Algorithm 1): one stage's reaching data.
-//! - [`collect_stages`] (Algorithm 2): every stage in turn, replaying each interaction to get
-//!   the scene into the next stage. Collection happens in one scene with no reset, so each
-//!   flight ends with MILES' disturbance check at the bottleneck
+//! - A [`Collector`] (the arm, perception, the settings, where the episodes go) runs the
+//!   collection: [`Collector::self_replay`] is Self-Replay Algorithm 1, one stage's reaching
+//!   data; [`Collector::collect_stages`] is Algorithm 2, every stage in turn, replaying each
+//!   interaction to get the scene into the next stage. Collection happens in one scene with no
+//!   reset, so each flight ends with MILES' disturbance check at the bottleneck
 //!   ([`check_env_disturbance`]): once the robot has moved an object, the rest of the round
 //!   would teach the wrong scene, so the round stops there.
 //! - [`solve_task`] (Algorithm 3): the test-time loop over [`StageNetworks`].
-
 //!
 //! Files: [`config`](SelfReplayConfig), `stages` (segmentation, interaction replay), `collect`
 //! (Algorithm 1), `active` (Active Self-Replay), `round` (Algorithm 2), `relocate`
-//! (relocations), `record` (events, sink, tallies), `solve` (Algorithm 3).
+//! (relocations), `record` (events, the sink, the collector, tallies), `solve` (Algorithm 3).
 
 mod active;
 mod collect;
@@ -36,15 +36,15 @@ mod tests;
 
 use thiserror::Error;
 
-pub use active::{active_self_replay, keep_above, sampling_floor};
+pub use active::{keep_above, sampling_floor};
 pub use collect::{
     arrived, bottleneck_reached, check_env_disturbance, compute_optimal_action, reference_id,
-    sample_state, self_replay, set_bottleneck_reference,
+    sample_state, set_bottleneck_reference,
 };
 pub use config::SelfReplayConfig;
 pub use record::{Collector, SelfReplayEvent, SelfReplaySink, StageCollection};
 pub use relocate::{picks_up, relocate_object, relocated, sample_relocation};
-pub use round::{Resume, collect_stages, collect_stages_active};
+pub use round::Resume;
 pub use solve::{
     SolveOutcome, StageInference, StageNetworks, controller_inference, hold_bottleneck_height,
     says_reached, solve_task,

@@ -123,7 +123,7 @@ impl StageCollection {
         self.relocated_scenes += 1;
     }
 
-    /// Adds the rest of the stage, collected after a reset (see [`Resume`]), to what was
+    /// Adds the rest of the stage, collected after a reset (see [`Resume`](super::Resume)), to what was
     /// collected before it: the counts add up, and whether the stage stopped is the rest's.
     pub fn resumed_with(&mut self, more: StageCollection) {
         self.add(more);

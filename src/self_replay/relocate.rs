@@ -4,7 +4,6 @@
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 
-use super::round::{collect_stage_scene, replay_stage_interaction};
 use super::stages::stops_interaction;
 use super::{
     Collector, SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage,
@@ -14,48 +13,46 @@ use crate::interfaces::{InterfaceError, Perception, Robot};
 use crate::robot::Gripper;
 use crate::se3::Pose;
 
-/// `relocations` scenes of one stage whose object the robot holds after the interaction: each
-/// time put it down elsewhere ([`sample_relocation`], [`relocate_object`]), collect the stage
-/// there into `col`, pick it up again. Stops at a disturbance or a failed relocation.
-pub(super) async fn collect_relocated_scenes<
-    R: Robot,
-    N: StageNetworks,
-    P: Perception,
-    G: Rng + Send,
-    S: SelfReplaySink,
->(
-    c: &mut Collector<'_, R, P, G, S>,
-    mut networks: Option<&mut N>,
-    stage: &Stage,
-    grasp: usize,
-    col: &mut StageCollection,
-) -> Result<(), SelfReplayError> {
-    for scene in 1..=c.cfg.relocations {
-        let (moved, offset_mm, yaw_deg) = sample_relocation(stage, grasp, c.cfg, c.rng);
-        if let Some(why) = relocate_object(c.robot, &moved, grasp, c.cfg).await? {
-            c.sink.event(SelfReplayEvent::RelocationFailed {
+impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R, P, G, S> {
+    /// `relocations` scenes of one stage whose object the robot holds after the interaction: each
+    /// time put it down elsewhere ([`sample_relocation`], [`relocate_object`]), collect the stage
+    /// there into `col`, pick it up again. Stops at a disturbance or a failed relocation.
+    pub(super) async fn collect_relocated_scenes<N: StageNetworks>(
+        &mut self,
+        mut networks: Option<&mut N>,
+        stage: &Stage,
+        grasp: usize,
+        col: &mut StageCollection,
+    ) -> Result<(), SelfReplayError> {
+        for scene in 1..=self.cfg.relocations {
+            let (moved, offset_mm, yaw_deg) = sample_relocation(stage, grasp, self.cfg, self.rng);
+            if let Some(why) = relocate_object(self.robot, &moved, grasp, self.cfg).await? {
+                self.sink.event(SelfReplayEvent::RelocationFailed {
+                    stage: stage.index,
+                    scene,
+                    why: why.clone(),
+                });
+                col.relocation_failed = Some(why);
+                break;
+            }
+            self.sink.event(SelfReplayEvent::Relocated {
                 stage: stage.index,
                 scene,
-                why: why.clone(),
+                offset_mm,
+                yaw_deg,
             });
-            col.relocation_failed = Some(why);
-            break;
+            let samples = 0..self.cfg.samples_per_stage;
+            let more = self
+                .collect_stage_scene(networks.as_deref_mut(), &moved, samples)
+                .await?;
+            col.absorb(more);
+            if col.stopped() {
+                break;
+            }
+            self.replay_stage_interaction(&moved).await?;
         }
-        c.sink.event(SelfReplayEvent::Relocated {
-            stage: stage.index,
-            scene,
-            offset_mm,
-            yaw_deg,
-        });
-        let samples = 0..c.cfg.samples_per_stage;
-        let more = collect_stage_scene(c, networks.as_deref_mut(), &moved, samples).await?;
-        col.absorb(more);
-        if col.stopped() {
-            break;
-        }
-        replay_stage_interaction(c, &moved).await?;
+        Ok(())
     }
-    Ok(())
 }
 
 /// The interaction picks something up: the stage is reached with the gripper open and its

@@ -6,11 +6,9 @@ use std::ops::Range;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::relocate::collect_relocated_scenes;
 use super::{
     Collector, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
-    StageInference, StageNetworks, active_self_replay, picks_up, replay_interaction, self_replay,
-    set_bottleneck_reference,
+    StageInference, StageNetworks, picks_up, replay_interaction, set_bottleneck_reference,
 };
 use crate::interfaces::{InterfaceError, Perception, Robot};
 use crate::robot::Observation;
@@ -32,36 +30,6 @@ impl Resume {
     }
 }
 
-/// Self-Replay Algorithm 2: for each stage, collect its data through Self-Replay, go to its
-/// bottleneck, replicate the interaction, proceed to the next stage. The scene must be as the
-/// demonstration found it (one environment reset) and stays untouched by anyone else.
-/// With `from` past the start, the stages before it are only passed through (bottleneck,
-/// interaction): after a reset, collection picks up where a disturbance stopped it.
-pub async fn collect_stages<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink>(
-    c: &mut Collector<'_, R, P, G, S>,
-    stages: &[Stage],
-    from: Resume,
-) -> Result<Vec<StageCollection>, SelfReplayError> {
-    collect_stages_with::<R, NoNetworks, P, G, S>(c, None, stages, from).await
-}
-
-/// Algorithm 2 with Active Self-Replay's collection ([`active_self_replay`]) per stage: one
-/// re-training iteration's data, gathered where the current networks go.
-pub async fn collect_stages_active<
-    R: Robot,
-    N: StageNetworks,
-    P: Perception,
-    G: Rng + Send,
-    S: SelfReplaySink,
->(
-    c: &mut Collector<'_, R, P, G, S>,
-    networks: &mut N,
-    stages: &[Stage],
-    from: Resume,
-) -> Result<Vec<StageCollection>, SelfReplayError> {
-    collect_stages_with(c, Some(networks), stages, from).await
-}
-
 /// No networks: plain Self-Replay.
 enum NoNetworks {}
 
@@ -71,91 +39,109 @@ impl StageNetworks for NoNetworks {
     }
 }
 
-async fn collect_stages_with<
-    R: Robot,
-    N: StageNetworks,
-    P: Perception,
-    G: Rng + Send,
-    S: SelfReplaySink,
->(
-    c: &mut Collector<'_, R, P, G, S>,
-    mut networks: Option<&mut N>,
-    stages: &[Stage],
-    from: Resume,
-) -> Result<Vec<StageCollection>, SelfReplayError> {
-    let mut out = vec![];
-    // Stages before `from.stage` (collected before a reset) only bring the scene to the first
-    // stage to collect: their bottleneck, their interaction.
-    for stage in &stages[..from.stage.min(stages.len())] {
-        replay_stage_interaction(c, stage).await?;
+impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R, P, G, S> {
+    /// Self-Replay Algorithm 2: for each stage, collect its data through Self-Replay, go to its
+    /// bottleneck, replicate the interaction, proceed to the next stage. The scene must be as the
+    /// demonstration found it (one environment reset) and stays untouched by anyone else.
+    /// With `from` past the start, the stages before it are only passed through (bottleneck,
+    /// interaction): after a reset, collection picks up where a disturbance stopped it.
+    pub async fn collect_stages(
+        &mut self,
+        stages: &[Stage],
+        from: Resume,
+    ) -> Result<Vec<StageCollection>, SelfReplayError> {
+        self.collect_stages_with::<NoNetworks>(None, stages, from)
+            .await
     }
-    let k = c.cfg.samples_per_stage;
-    for (i, stage) in stages.iter().enumerate().skip(from.stage) {
-        c.sink.event(SelfReplayEvent::StageStarted {
+
+    /// Algorithm 2 with Active Self-Replay's collection ([`Collector::active_self_replay`]) per stage: one
+    /// re-training iteration's data, gathered where the current networks go.
+    pub async fn collect_stages_active<N: StageNetworks>(
+        &mut self,
+        networks: &mut N,
+        stages: &[Stage],
+        from: Resume,
+    ) -> Result<Vec<StageCollection>, SelfReplayError> {
+        self.collect_stages_with(Some(networks), stages, from).await
+    }
+
+    async fn collect_stages_with<N: StageNetworks>(
+        &mut self,
+        mut networks: Option<&mut N>,
+        stages: &[Stage],
+        from: Resume,
+    ) -> Result<Vec<StageCollection>, SelfReplayError> {
+        let mut out = vec![];
+        // Stages before `from.stage` (collected before a reset) only bring the scene to the first
+        // stage to collect: their bottleneck, their interaction.
+        for stage in &stages[..from.stage.min(stages.len())] {
+            self.replay_stage_interaction(stage).await?;
+        }
+        let k = self.cfg.samples_per_stage;
+        for (i, stage) in stages.iter().enumerate().skip(from.stage) {
+            self.sink.event(SelfReplayEvent::StageStarted {
+                stage: stage.index,
+                of: stages.len() as u32,
+            });
+            let first = if i == from.stage { from.sample } else { 0 };
+            let samples = first.min(k)..k;
+            let mut col = self
+                .collect_stage_scene(networks.as_deref_mut(), stage, samples)
+                .await?;
+            // The object may have moved: the interaction and the later stages would start from a
+            // scene the demonstration never showed.
+            if !col.stopped() {
+                self.replay_stage_interaction(stage).await?;
+            }
+            // `relocations`: the object is in the gripper now; put it down elsewhere, collect the
+            // stage there, pick it up again.
+            if let Some(grasp) = picks_up(stage).filter(|_| !col.stopped()) {
+                self.collect_relocated_scenes(networks.as_deref_mut(), stage, grasp, &mut col)
+                    .await?;
+            }
+            let stopped = col.stopped();
+            out.push(col);
+            if stopped {
+                break;
+            }
+        }
+        Ok(out)
+    }
+
+    /// One stage's collection in the scene as it is: to the bottleneck, the reference image for
+    /// the disturbance check, then Self-Replay (or Active Self-Replay with networks).
+    pub(super) async fn collect_stage_scene<N: StageNetworks>(
+        &mut self,
+        networks: Option<&mut N>,
+        stage: &Stage,
+        samples: Range<usize>,
+    ) -> Result<StageCollection, SelfReplayError> {
+        self.robot
+            .move_to(stage.bottleneck, stage.gripper, self.cfg.move_speed)
+            .await?;
+        if self.cfg.theta > 0.0 {
+            set_bottleneck_reference(self.robot, self.perception, stage).await?;
+        }
+        match networks {
+            None => self.self_replay(stage, samples).await,
+            Some(n) => self.active_self_replay(n, stage, samples).await,
+        }
+    }
+
+    /// "Go to state s_n; execute actions a_n": to the bottleneck, the demo's interaction from it.
+    pub(super) async fn replay_stage_interaction(
+        &mut self,
+        stage: &Stage,
+    ) -> Result<(), SelfReplayError> {
+        let speed = self.cfg.move_speed;
+        self.robot
+            .move_to(stage.bottleneck, stage.gripper, speed)
+            .await?;
+        let (actions, _) = replay_interaction(self.robot, stage, stage.bottleneck, speed).await?;
+        self.sink.event(SelfReplayEvent::InteractionReplayed {
             stage: stage.index,
-            of: stages.len() as u32,
+            actions,
         });
-        let first = if i == from.stage { from.sample } else { 0 };
-        let samples = first.min(k)..k;
-        let mut col = collect_stage_scene(c, networks.as_deref_mut(), stage, samples).await?;
-        // The object may have moved: the interaction and the later stages would start from a
-        // scene the demonstration never showed.
-        if !col.stopped() {
-            replay_stage_interaction(c, stage).await?;
-        }
-        // `relocations`: the object is in the gripper now; put it down elsewhere, collect the
-        // stage there, pick it up again.
-        if let Some(grasp) = picks_up(stage).filter(|_| !col.stopped()) {
-            collect_relocated_scenes(c, networks.as_deref_mut(), stage, grasp, &mut col).await?;
-        }
-        let stopped = col.stopped();
-        out.push(col);
-        if stopped {
-            break;
-        }
+        Ok(())
     }
-    Ok(out)
-}
-
-/// One stage's collection in the scene as it is: to the bottleneck, the reference image for
-/// the disturbance check, then Self-Replay (or Active Self-Replay with networks).
-pub(super) async fn collect_stage_scene<
-    R: Robot,
-    N: StageNetworks,
-    P: Perception,
-    G: Rng + Send,
-    S: SelfReplaySink,
->(
-    c: &mut Collector<'_, R, P, G, S>,
-    networks: Option<&mut N>,
-    stage: &Stage,
-    samples: Range<usize>,
-) -> Result<StageCollection, SelfReplayError> {
-    c.robot
-        .move_to(stage.bottleneck, stage.gripper, c.cfg.move_speed)
-        .await?;
-    if c.cfg.theta > 0.0 {
-        set_bottleneck_reference(c.robot, c.perception, stage).await?;
-    }
-    match networks {
-        None => self_replay(c, stage, samples).await,
-        Some(n) => active_self_replay(c, n, stage, samples).await,
-    }
-}
-
-/// "Go to state s_n; execute actions a_n": to the bottleneck, the demo's interaction from it.
-pub(super) async fn replay_stage_interaction<R: Robot, P, G, S: SelfReplaySink>(
-    c: &mut Collector<'_, R, P, G, S>,
-    stage: &Stage,
-) -> Result<(), SelfReplayError> {
-    let speed = c.cfg.move_speed;
-    c.robot
-        .move_to(stage.bottleneck, stage.gripper, speed)
-        .await?;
-    let (actions, _) = replay_interaction(c.robot, stage, stage.bottleneck, speed).await?;
-    c.sink.event(SelfReplayEvent::InteractionReplayed {
-        stage: stage.index,
-        actions,
-    });
-    Ok(())
 }

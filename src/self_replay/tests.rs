@@ -277,11 +277,10 @@ fn collect_in_calm_scene(
     let mut sink = Sink::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut dino = Dino::calm();
-    let out = block_on(collect_stages(
-        &mut collector(&mut arm, &mut dino, cfg, &mut rng, &mut sink),
-        stages,
-        Resume::default(),
-    ))
+    let out = block_on(
+        collector(&mut arm, &mut dino, cfg, &mut rng, &mut sink)
+            .collect_stages(stages, Resume::default()),
+    )
     .unwrap();
     (out, arm, sink, dino)
 }
@@ -426,13 +425,12 @@ fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures(
         stages: stages.clone(),
         cfg: cfg.clone(),
     };
-    let out = block_on(collect_stages_active(
-        &mut collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink),
-        &mut oracle,
-        &stages,
-        Resume::default(),
-    ))
-    .unwrap();
+    let out =
+        block_on(
+            collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink)
+                .collect_stages_active(&mut oracle, &stages, Resume::default()),
+        )
+        .unwrap();
     assert!(out.iter().all(|s| s.network_reached == 3 && s.reached == 3));
     // Networks that stand still and say "reached" at once: each sample is a false
     // "reached", corrected by the optimal flight from where they stopped.
@@ -447,13 +445,12 @@ fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures(
         }
     }
     let mut sink = Sink::default();
-    let out = block_on(collect_stages_active(
-        &mut collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink),
-        &mut Liar,
-        &stages,
-        Resume::default(),
-    ))
-    .unwrap();
+    let out =
+        block_on(
+            collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink)
+                .collect_stages_active(&mut Liar, &stages, Resume::default()),
+        )
+        .unwrap();
     assert!(out.iter().all(|s| s.network_false_reached == 3), "{out:?}");
     assert!(
         sink.episodes
@@ -488,18 +485,16 @@ fn the_active_drive_stays_above_the_sampling_floor() {
         };
         let mut arm = new_arm();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-        let out = block_on(active_self_replay(
-            &mut collector(
+        let out = block_on(
+            collector(
                 &mut arm,
                 &mut Dino::calm(),
                 &cfg,
                 &mut rng,
                 &mut Sink::default(),
-            ),
-            &mut Diver,
-            &stages[0],
-            0..3,
-        ))
+            )
+            .active_self_replay(&mut Diver, &stages[0], 0..3),
+        )
         .unwrap();
         assert_eq!(out.network_lost, 3, "{out:?}");
         let z = arm.moves.iter().chain(&arm.steps).map(|p| p.translation.z);
@@ -539,11 +534,10 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     // The third flight of stage 0 knocks the object.
     let mut dino = Dino::knocked_after(2);
-    let out = block_on(collect_stages(
-        &mut collector(&mut arm, &mut dino, &cfg, &mut rng, &mut sink),
-        &stages,
-        Resume::default(),
-    ))
+    let out = block_on(
+        collector(&mut arm, &mut dino, &cfg, &mut rng, &mut sink)
+            .collect_stages(&stages, Resume::default()),
+    )
     .unwrap();
     assert_eq!(out.len(), 1, "no stage after the disturbance: {out:?}");
     assert_eq!(out[0].trajectories, 2);
@@ -569,11 +563,10 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     // replayed to get there, only stage 1 is collected.
     let mut arm = new_arm();
     let mut sink = Sink::default();
-    let out = block_on(collect_stages(
-        &mut collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink),
-        &stages,
-        Resume::at_stage(1),
-    ))
+    let out = block_on(
+        collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink)
+            .collect_stages(&stages, Resume::at_stage(1)),
+    )
     .unwrap();
     assert_eq!(out.len(), 1);
     assert_eq!(out[0].trajectories, 5);
@@ -587,14 +580,15 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     // Or from the stopped stage's next sample: stage 0 draws samples 3 and 4 only (the
     // rest of its K = 5), replays its interaction, and stage 1 is collected in full.
     let mut sink = Sink::default();
-    let mut rest = block_on(collect_stages(
-        &mut collector(&mut new_arm(), &mut Dino::calm(), &cfg, &mut rng, &mut sink),
-        &stages,
-        Resume {
-            stage: 0,
-            sample: 3,
-        },
-    ))
+    let mut rest = block_on(
+        collector(&mut new_arm(), &mut Dino::calm(), &cfg, &mut rng, &mut sink).collect_stages(
+            &stages,
+            Resume {
+                stage: 0,
+                sample: 3,
+            },
+        ),
+    )
     .unwrap();
     assert_eq!(rest.len(), 2);
     assert_eq!((rest[0].trajectories, rest[1].trajectories), (2, 5));
@@ -620,17 +614,16 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     // θ = 0: no check at all.
     let cfg = SelfReplayConfig { theta: 0.0, ..cfg };
     let mut dino = Dino::knocked_after(0);
-    let out = block_on(collect_stages(
-        &mut collector(
+    let out = block_on(
+        collector(
             &mut new_arm(),
             &mut dino,
             &cfg,
             &mut rng,
             &mut Sink::default(),
-        ),
-        &stages,
-        Resume::default(),
-    ))
+        )
+        .collect_stages(&stages, Resume::default()),
+    )
     .unwrap();
     assert_eq!(out.len(), 2);
     assert_eq!((dino.references, dino.checks), (0, 0));

@@ -15,7 +15,7 @@ use miles::dataset::{Episode, observations_from_episode};
 use miles::se3::{Pose, pose_error};
 use miles::self_replay::{
     Collector, Resume, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
-    collect_stages, collect_stages_active, segment_demonstration, solve_task,
+    segment_demonstration, solve_task,
 };
 use miles::vision::ServoImage;
 use miles_store::DatasetStore;
@@ -122,8 +122,8 @@ async fn collect_with_resets(
             sink: &mut *sink,
         };
         let r = match networks.as_mut() {
-            None => collect_stages(&mut c, stages, from).await,
-            Some(n) => collect_stages_active(&mut c, n, stages, from).await,
+            None => c.collect_stages(stages, from).await,
+            Some(n) => c.collect_stages_active(n, stages, from).await,
         };
         let r = match r {
             Ok(r) => r,
