@@ -77,6 +77,24 @@ async fn state(s: &mut Sim) -> v1::RobotState {
         .into_inner()
 }
 
+/// A `MoveTo` to `target` at `speed` on a second client, running while the test goes on.
+fn spawn_move(
+    s: &Sim,
+    target: se3::Pose,
+    speed: f64,
+) -> tokio::task::JoinHandle<Result<tonic::Response<v1::MoveToResponse>, tonic::Status>> {
+    let mut robot = s.robot.clone();
+    tokio::spawn(async move {
+        robot
+            .move_to(v1::MoveToRequest {
+                target: Some(pose_to_pb(&target)),
+                max_linear_speed: speed,
+                ..Default::default()
+            })
+            .await
+    })
+}
+
 fn ee_pose(state: &v1::RobotState) -> se3::Pose {
     pose_from_pb("ee_pose", state.ee_pose.as_ref()).unwrap()
 }
@@ -271,18 +289,9 @@ async fn stream_while_moving_and_stop() {
     reset(&mut s, "open_lid", 5).await;
     let st = state(&mut s).await;
     let far = ee_pose(&st) * pose_from_xyz_rotvec([0.0, 0.0, -0.15], [0.0; 3]);
-    let mut robot2 = s.robot.clone();
-    let slow = tokio::spawn(async move {
-        robot2
-            .move_to(v1::MoveToRequest {
-                target: Some(pose_to_pb(&far)),
-                // About 90 s of robot time: far longer than this test takes, even though the
-                // simulator runs faster than real time.
-                max_linear_speed: 0.003,
-                ..Default::default()
-            })
-            .await
-    });
+    // About 90 s of robot time: far longer than this test takes, even though the
+    // simulator runs faster than real time.
+    let slow = spawn_move(&s, far, 0.003);
     tokio::time::sleep(Duration::from_millis(20)).await;
     // A second motion while one runs is refused.
     let busy = s
@@ -597,16 +606,7 @@ async fn realtime_mode_paces_motions_to_the_wall_clock() {
     );
     // Captures are still answered while a paced motion runs.
     let far = target * pose_from_xyz_rotvec([0.0, -0.03, 0.0], [0.0; 3]);
-    let mut robot2 = s.robot.clone();
-    let moving = tokio::spawn(async move {
-        robot2
-            .move_to(v1::MoveToRequest {
-                target: Some(pose_to_pb(&far)),
-                max_linear_speed: 0.05,
-                ..Default::default()
-            })
-            .await
-    });
+    let moving = spawn_move(&s, far, 0.05);
     tokio::time::sleep(Duration::from_millis(100)).await;
     let t = std::time::Instant::now();
     s.robot

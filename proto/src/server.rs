@@ -7,6 +7,7 @@ use std::future::Future;
 use tokio::net::{TcpListener, TcpStream};
 use tokio_stream::wrappers::TcpListenerStream;
 use tokio_stream::{Stream, StreamExt};
+use tokio_util::sync::CancellationToken;
 use tonic::service::Routes;
 use tonic_health::ServingStatus;
 
@@ -18,6 +19,36 @@ pub fn incoming_nodelay(listener: TcpListener) -> impl Stream<Item = std::io::Re
         conn.set_nodelay(true)?;
         Ok(conn)
     })
+}
+
+/// Logs to stderr, filtered by `RUST_LOG` (`default` when it is unset or unreadable).
+pub fn init_logging(default: &str) {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| default.into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+/// Binds `addr` and prints `<name> listening on <address>` on stdout: with port 0, how
+/// scripts and the `miles` CLI learn the port.
+pub async fn bind(name: &str, addr: &str) -> std::io::Result<TcpListener> {
+    let listener = TcpListener::bind(addr)
+        .await
+        .map_err(|e| std::io::Error::new(e.kind(), format!("binding {addr}: {e}")))?;
+    println!("{name} listening on {}", listener.local_addr()?);
+    Ok(listener)
+}
+
+/// Cancels `token` on Ctrl-C (SIGINT), logging `message`: what a server's shutdown waits for.
+pub fn cancel_on_ctrl_c(token: CancellationToken, message: &'static str) {
+    tokio::spawn(async move {
+        let _ = tokio::signal::ctrl_c().await;
+        tracing::info!("{message}");
+        token.cancel();
+    });
 }
 
 /// The health service's own name, advertised beside a server's services.

@@ -26,6 +26,17 @@ fn collector<'a, P, S>(
     }
 }
 
+/// Self-Replay Algorithm 3 with no bottleneck images (no fine alignment), retries drawn by
+/// the tests' generator.
+fn solve<N: StageNetworks>(
+    arm: &mut KinematicArm,
+    nets: &mut N,
+    stages: &[Stage],
+    cfg: &SelfReplayConfig,
+) -> SolveOutcome {
+    block_on(solve_task(arm, nets, stages, &[], cfg, &mut rng())).unwrap()
+}
+
 /// The kinematic arm every test starts with: 30 cm above the origin, gripper open.
 fn new_arm() -> KinematicArm {
     KinematicArm::at(pose(0.0, 0.0, 0.3))
@@ -664,15 +675,7 @@ fn a_stage_recognised_again_is_retried_from_a_fresh_start_state() {
             cfg: cfg.clone(),
         });
         let mut arm = new_arm();
-        let out = block_on(solve_task(
-            &mut arm,
-            &mut nets,
-            &stages,
-            &[],
-            &cfg,
-            &mut rng(),
-        ))
-        .unwrap();
+        let out = solve(&mut arm, &mut nets, &stages, &cfg);
         (out, arm.moves)
     };
     let (out, _) = run(false);
@@ -720,30 +723,14 @@ fn the_recognised_stage_never_runs_ahead_of_the_interactions_replayed() {
             cfg: cfg.clone(),
         })
     };
-    let out = block_on(solve_task(
-        &mut new_arm(),
-        &mut oracle(),
-        &stages,
-        &[],
-        &cfg,
-        &mut rng(),
-    ))
-    .unwrap();
+    let out = solve(&mut new_arm(), &mut oracle(), &stages, &cfg);
     assert_eq!(out.replayed, vec![0, 1], "{out:?}");
     // The seed's plain argmax goes straight to the last stage's interaction.
     let plain = SelfReplayConfig {
         stages_in_order: false,
         ..cfg.clone()
     };
-    let out = block_on(solve_task(
-        &mut new_arm(),
-        &mut oracle(),
-        &stages,
-        &[],
-        &plain,
-        &mut rng(),
-    ))
-    .unwrap();
+    let out = solve(&mut new_arm(), &mut oracle(), &stages, &plain);
     assert_eq!(out.replayed, vec![1], "{out:?}");
 }
 
@@ -774,15 +761,7 @@ fn solving_reaches_each_bottleneck_then_replays_its_interaction() {
         stages: stages.clone(),
         cfg: cfg.clone(),
     };
-    let out = block_on(solve_task(
-        &mut arm,
-        &mut nets,
-        &stages,
-        &[],
-        &cfg,
-        &mut rng(),
-    ))
-    .unwrap();
+    let out = solve(&mut arm, &mut nets, &stages, &cfg);
     assert!(out.completed, "{out:?}");
     assert_eq!(out.replayed, vec![0, 1]);
     assert!(out.aborted.is_none());
@@ -806,15 +785,7 @@ fn solving_reaches_each_bottleneck_then_replays_its_interaction() {
         height_from_demo: false,
         ..cfg.clone()
     };
-    let out = block_on(solve_task(
-        &mut arm,
-        &mut Never,
-        &stages,
-        &[],
-        &cfg2,
-        &mut rng(),
-    ))
-    .unwrap();
+    let out = solve(&mut arm, &mut Never, &stages, &cfg2);
     assert!(!out.completed);
     assert_eq!(out.steps, 20);
     assert!(out.replayed.is_empty());
@@ -827,15 +798,7 @@ fn solving_reaches_each_bottleneck_then_replays_its_interaction() {
         ..cfg
     };
     let resting = arm.pose;
-    let out = block_on(solve_task(
-        &mut arm,
-        &mut Never,
-        &stages,
-        &[],
-        &cfg3,
-        &mut rng(),
-    ))
-    .unwrap();
+    let out = solve(&mut arm, &mut Never, &stages, &cfg3);
     assert_eq!(out.replayed.first(), Some(&0), "{out:?}");
     assert_eq!(out.interaction_starts[0], resting);
 }

@@ -81,12 +81,7 @@ fn defaults(args: &ServeArgs) -> Result<JobConfig> {
 
 #[tokio::main]
 async fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    miles_proto::server::init_logging("info");
     let cli = Cli::parse();
     let args = cli.serve;
     match cli.command.unwrap_or(Command::Serve) {
@@ -106,17 +101,10 @@ async fn main() -> Result<()> {
                 resume: !args.no_resume,
             };
             std::fs::create_dir_all(&cfg.data_root)?;
-            let listener = tokio::net::TcpListener::bind(&args.listen)
-                .await
-                .with_context(|| format!("binding {}", args.listen))?;
-            println!("miles-orchestrator listening on {}", listener.local_addr()?);
+            let listener = miles_proto::server::bind("miles-orchestrator", &args.listen).await?;
             let shutdown = CancellationToken::new();
-            let s = shutdown.clone();
-            tokio::spawn(async move {
-                let _ = tokio::signal::ctrl_c().await;
-                tracing::info!("shutting down; running jobs resume on the next start");
-                s.cancel();
-            });
+            let why = "shutting down; running jobs resume on the next start";
+            miles_proto::server::cancel_on_ctrl_c(shutdown.clone(), why);
             serve(listener, cfg, shutdown).await?;
             Ok(())
         }

@@ -7,7 +7,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 use miles_perception::server::{PerceptionConfig, default_models_dir, load, serve};
 use tokio_util::sync::CancellationToken;
@@ -49,12 +49,7 @@ enum Command {
 mod bench;
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    miles_proto::server::init_logging("info");
     let cli = Cli::parse();
     let config = PerceptionConfig {
         models: cli.models.unwrap_or_else(default_models_dir),
@@ -69,15 +64,8 @@ fn main() -> Result<()> {
     let loaded = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async {
-        let listener = tokio::net::TcpListener::bind(&cli.listen)
-            .await
-            .with_context(|| format!("binding {}", cli.listen))?;
-        println!("miles-perception listening on {}", listener.local_addr()?);
-        let c2 = cancel.clone();
-        tokio::spawn(async move {
-            let _ = tokio::signal::ctrl_c().await;
-            c2.cancel();
-        });
+        let listener = miles_proto::server::bind("miles-perception", &cli.listen).await?;
+        miles_proto::server::cancel_on_ctrl_c(cancel.clone(), "shutting down");
         serve(listener, loaded, cancel).await?;
         Ok(())
     })

@@ -111,12 +111,7 @@ fn task(name: &str) -> Result<TaskKind> {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    miles_proto::server::init_logging("info");
     let cli = Cli::parse();
     match cli.command {
         None => {
@@ -177,17 +172,9 @@ fn robot_config(path: Option<&std::path::Path>) -> Result<RobotConfig> {
 
 /// Serves on `addr` until Ctrl-C.
 async fn listen(addr: &str, cfg: ServerConfig) -> Result<()> {
-    let listener = tokio::net::TcpListener::bind(addr)
-        .await
-        .with_context(|| format!("binding {addr}"))?;
-    println!("miles-sim listening on {}", listener.local_addr()?);
+    let listener = miles_proto::server::bind("miles-sim", addr).await?;
     let cancel = CancellationToken::new();
-    let c2 = cancel.clone();
-    tokio::spawn(async move {
-        let _ = tokio::signal::ctrl_c().await;
-        tracing::info!("shutting down");
-        c2.cancel();
-    });
+    miles_proto::server::cancel_on_ctrl_c(cancel.clone(), "shutting down");
     serve(listener, cfg, cancel).await?;
     Ok(())
 }

@@ -455,12 +455,7 @@ fn parse_seeds(s: &str) -> Result<Vec<u64>> {
 
 #[tokio::main]
 async fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    miles_proto::server::init_logging("warn");
     let cli = Cli::parse();
     if let Cmd::Run {
         job,
