@@ -462,8 +462,8 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
     let perception = start_perception(&models, cancel.clone()).await;
     let data = root.join("data");
     let mut cfg = small_defaults(&models);
-    cfg.self_replay.algorithm.samples_per_stage = 4;
-    cfg.self_replay.algorithm.max_steps = 30;
+    cfg.self_replay.algorithm.sampling.samples_per_stage = 4;
+    cfg.self_replay.algorithm.test_time.max_steps = 30;
     cfg.self_replay.distractors = 1;
     cfg.self_replay.active_iterations = 1;
     cfg.self_replay.train_args = "--epochs 1 --steps-per-epoch 3 --batch-size 8"

@@ -25,7 +25,11 @@ pub fn sampling_floor(stage: &Stage, cfg: &SelfReplayConfig) -> f64 {
         .chain(std::iter::once(&stage.bottleneck))
         .map(|p| p.translation.vector.z)
         .fold(f64::INFINITY, f64::min);
-    lowest - cfg.region_below_m.min(cfg.region.translation_m)
+    lowest
+        - cfg
+            .sampling
+            .region_below_m
+            .min(cfg.sampling.region.translation_m)
 }
 
 /// The action from `current`, its target raised to `floor` if it would end below it (and
@@ -90,7 +94,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         let cfg = self.cfg;
         let mut said_reached = false;
         let mut steps = 0;
-        for _ in 0..cfg.max_return_steps {
+        for _ in 0..cfg.flight.max_return_steps {
             steps += 1;
             let s_t = o.state.ee_pose;
             let truly = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
@@ -106,7 +110,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
                 said_reached = true;
                 break;
             }
-            let action = if cfg.active_floor {
+            let action = if cfg.sampling.active_floor {
                 keep_above(&s_t, &inf.action, sampling_floor(stage, cfg))
             } else {
                 inf.action

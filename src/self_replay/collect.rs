@@ -26,14 +26,17 @@ pub fn sample_state<R: Rng + ?Sized>(stage: &Stage, cfg: &SelfReplayConfig, rng:
     } else {
         stage.approach[rng.random_range(0..stage.approach.len())]
     };
-    let mut p = sample_pose_within(&around, &cfg.region, rng);
-    let below = cfg.region_below_m.min(cfg.region.translation_m);
-    if below < cfg.region.translation_m {
-        p.translation.vector.z =
-            around.translation.vector.z + rng.random_range(-below..=cfg.region.translation_m);
+    let mut p = sample_pose_within(&around, &cfg.sampling.region, rng);
+    let below = cfg
+        .sampling
+        .region_below_m
+        .min(cfg.sampling.region.translation_m);
+    if below < cfg.sampling.region.translation_m {
+        p.translation.vector.z = around.translation.vector.z
+            + rng.random_range(-below..=cfg.sampling.region.translation_m);
     }
-    if cfg.yaw_rad > 0.0 {
-        let yaw = rng.random_range(-cfg.yaw_rad..=cfg.yaw_rad);
+    if cfg.sampling.yaw_rad > 0.0 {
+        let yaw = rng.random_range(-cfg.sampling.yaw_rad..=cfg.sampling.yaw_rad);
         p.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * p.rotation;
     }
     p
@@ -46,8 +49,8 @@ pub fn compute_optimal_action(current: &Pose, bottleneck: &Pose, cfg: &SelfRepla
     let full = relative_pose(current, bottleneck);
     let t = full.translation.vector.norm();
     let r = full.rotation.angle();
-    let scale = (cfg.max_step_m / t.max(1e-12))
-        .min(cfg.max_step_rad / r.max(1e-12))
+    let scale = (cfg.flight.max_step_m / t.max(1e-12))
+        .min(cfg.flight.max_step_rad / r.max(1e-12))
         .min(1.0);
     interpolate(&Pose::identity(), &full, scale)
 }
@@ -55,14 +58,14 @@ pub fn compute_optimal_action(current: &Pose, bottleneck: &Pose, cfg: &SelfRepla
 /// True when the flight has arrived at the bottleneck.
 pub fn arrived(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> bool {
     let e = pose_error(current, bottleneck);
-    e.translation_m <= cfg.arrive_m && e.rotation_rad <= cfg.arrive_rad
+    e.translation_m <= cfg.flight.arrive_m && e.rotation_rad <= cfg.flight.arrive_rad
 }
 
 /// True when `current` is near enough the bottleneck to start the interaction (the "reached"
 /// label).
 pub fn bottleneck_reached(current: &Pose, bottleneck: &Pose, cfg: &SelfReplayConfig) -> bool {
     let e = pose_error(current, bottleneck);
-    e.translation_m <= cfg.reached_m && e.rotation_rad <= cfg.reached_rad
+    e.translation_m <= cfg.flight.reached_m && e.rotation_rad <= cfg.flight.reached_rad
 }
 
 /// One labelled frame of Self-Replay data.
@@ -95,7 +98,7 @@ pub(super) async fn fly_back<R: Robot>(
     mut o: Observation,
     frames: &mut Vec<Frame>,
 ) -> Result<bool, SelfReplayError> {
-    for _ in 0..cfg.max_return_steps {
+    for _ in 0..cfg.flight.max_return_steps {
         let s_t = o.state.ee_pose;
         let reached = bottleneck_reached(&s_t, &stage.bottleneck, cfg);
         let there = arrived(&s_t, &stage.bottleneck, cfg);
@@ -125,7 +128,7 @@ pub(super) async fn control_step<R: Robot>(
     cfg: &SelfReplayConfig,
 ) -> Result<Option<Observation>, SelfReplayError> {
     match robot
-        .apply_action(action, gripper, cfg.control_period_s)
+        .apply_action(action, gripper, cfg.flight.control_period_s)
         .await
     {
         Ok((r, _))
@@ -170,7 +173,7 @@ pub async fn check_env_disturbance<R: Robot, P: Perception>(
     cfg: &SelfReplayConfig,
 ) -> Result<(bool, f64), SelfReplayError> {
     robot
-        .move_to(stage.bottleneck, stage.gripper, cfg.move_speed)
+        .move_to(stage.bottleneck, stage.gripper, cfg.flight.move_speed)
         .await?;
     let o = robot.observe().await?;
     let mut sim = perception
@@ -223,7 +226,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         sample: usize,
         out: &mut StageCollection,
     ) -> Result<bool, SelfReplayError> {
-        let speed = self.cfg.move_speed;
+        let speed = self.cfg.flight.move_speed;
         // A state outside the arm's workspace (below the table, say) is refused like one the arm
         // cannot reach.
         let outcome = match self.robot.move_to(s_r, stage.gripper, speed).await {
@@ -319,12 +322,12 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
             waypoint: Some(stage.index),
             width: size.0,
             height: size.1,
-            fps: (1.0 / self.cfg.control_period_s) as f32,
+            fps: (1.0 / self.cfg.flight.control_period_s) as f32,
             frames,
         })?;
         if !reached {
             self.robot
-                .move_to(stage.bottleneck, stage.gripper, self.cfg.move_speed)
+                .move_to(stage.bottleneck, stage.gripper, self.cfg.flight.move_speed)
                 .await?;
         }
         Ok(())

@@ -1,5 +1,7 @@
-//! Every setting of Self-Replay: segmentation, sampling, the return flight, test time, the
-//! fine alignment, relocations and the disturbance check.
+//! Every setting of Self-Replay, grouped by the step that reads it: segmentation, sampling,
+//! the return flight, test time (with the fine alignment), relocations, and the disturbance
+//! check. The groups are flattened in JSON: a job's config keeps one flat
+//! `self_replay.algorithm` object (`samples_per_stage`, `theta`, …).
 
 use serde::{Deserialize, Serialize};
 
@@ -9,11 +11,62 @@ use crate::servo::ServoConfig;
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
 pub struct SelfReplayConfig {
+    #[serde(flatten)]
+    pub segmentation: SegmentationConfig,
+    #[serde(flatten)]
+    pub sampling: SamplingConfig,
+    #[serde(flatten)]
+    pub flight: FlightConfig,
+    #[serde(flatten)]
+    pub test_time: TestTimeConfig,
+    #[serde(flatten)]
+    pub relocating: RelocationConfig,
+    /// Collection: the scene counts as disturbed when the DINO mean patch similarity of the
+    /// wrist image at the bottleneck, after a flight, to the one taken there when the stage
+    /// started is below this (MILES' θ); 0 turns the check off. Active Self-Replay's
+    /// network-driven flights can push the object, and collection has no reset.
+    pub theta: f64,
+    pub seed: u64,
+}
+
+impl Default for SelfReplayConfig {
+    fn default() -> Self {
+        Self {
+            segmentation: SegmentationConfig::default(),
+            sampling: SamplingConfig::default(),
+            flight: FlightConfig::default(),
+            test_time: TestTimeConfig::default(),
+            relocating: RelocationConfig::default(),
+            theta: 0.94,
+            seed: 0,
+        }
+    }
+}
+
+/// Segmentation: where each stage's bottleneck is and where its interaction ends.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct SegmentationConfig {
     /// Segmentation: a stage's bottleneck is the last demo pose at least this far (m) before
     /// the pose of its gripper event; its interaction ends once the arm has moved this far
     /// (`retreat_m`) after the event.
     pub approach_m: f64,
     pub retreat_m: f64,
+}
+
+impl Default for SegmentationConfig {
+    fn default() -> Self {
+        Self {
+            approach_m: 0.05,
+            retreat_m: 0.05,
+        }
+    }
+}
+
+/// Collection: where the start states of the return flights are drawn, and how many.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct SamplingConfig {
     /// Where Self-Replay samples its start states (the stage's workspace region): around a
     /// random pose of the demo's approach to the bottleneck (from where the previous stage's
     /// interaction ended, or the demo's start), within this range.
@@ -36,6 +89,29 @@ pub struct SelfReplayConfig {
     pub active_floor: bool,
     /// K, random start states per stage and re-training iteration.
     pub samples_per_stage: usize,
+}
+
+impl Default for SamplingConfig {
+    fn default() -> Self {
+        Self {
+            // The best of the settings tried on pick_and_place (docs/experiments): 15° about
+            // a random axis, no separate yaw; arrival = "reached" = 3 mm / 1.5°.
+            region: SamplingRange {
+                translation_m: 0.05,
+                rotation_rad: 15f64.to_radians(),
+            },
+            yaw_rad: 0.0,
+            region_below_m: 0.01,
+            active_floor: false,
+            samples_per_stage: 150,
+        }
+    }
+}
+
+/// The return flight to a bottleneck (and the control period and speed the test-time loop shares).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct FlightConfig {
     /// The return flight: the optimal action toward the bottleneck, clipped to these per step.
     pub max_step_m: f64,
     pub max_step_rad: f64,
@@ -52,6 +128,28 @@ pub struct SelfReplayConfig {
     pub max_return_steps: usize,
     /// Speed (m/s) of the free moves: to the sampled state, and replayed interactions.
     pub move_speed: f64,
+}
+
+impl Default for FlightConfig {
+    fn default() -> Self {
+        Self {
+            max_step_m: 0.01,
+            max_step_rad: 3f64.to_radians(),
+            arrive_m: 0.003,
+            arrive_rad: 1.5f64.to_radians(),
+            reached_m: 0.003,
+            reached_rad: 1.5f64.to_radians(),
+            control_period_s: 0.1,
+            max_return_steps: 60,
+            move_speed: 0.06,
+        }
+    }
+}
+
+/// Test time (Self-Replay Algorithm 3): when the reach is over, how the height is held, which stage may be recognised, retries and the fine alignment.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct TestTimeConfig {
     /// Test time: this many consecutive "reached" predictions start the interaction.
     pub reached_steps: usize,
     /// Test time: "reached" when the classifier's probability is at least this and the
@@ -103,48 +201,11 @@ pub struct SelfReplayConfig {
     /// bottleneck images (`solve_task`'s `references`); without them it does nothing.
     pub fine_align: bool,
     pub servo: ServoConfig,
-    /// Collection, beyond the seed: after a stage whose interaction picks an object up, the
-    /// robot puts it down again this many times, each time moved within `relocation` (planar:
-    /// x, y and a turn about the vertical through the grasp point), and collects the stage once
-    /// more in each of those scenes before picking it up again (`relocation.rotation_rad` is
-    /// the turn about the vertical). In one demo scene the object, the table, the tray and the
-    /// room keep one layout, so a network may servo on any of them; scenes the robot makes
-    /// itself (it knows where it put the object) break that tie. 0 = the seed's Self-Replay
-    /// Algorithm 2; off by default (it has not measured better, docs/experiments).
-    pub relocations: usize,
-    pub relocation: SamplingRange,
-    /// Collection: the scene counts as disturbed when the DINO mean patch similarity of the
-    /// wrist image at the bottleneck, after a flight, to the one taken there when the stage
-    /// started is below this (MILES' θ); 0 turns the check off. Active Self-Replay's
-    /// network-driven flights can push the object, and collection has no reset.
-    pub theta: f64,
-    pub seed: u64,
 }
 
-impl Default for SelfReplayConfig {
+impl Default for TestTimeConfig {
     fn default() -> Self {
         Self {
-            approach_m: 0.05,
-            retreat_m: 0.05,
-            // The best of the settings tried on pick_and_place (docs/experiments): 15° about
-            // a random axis, no separate yaw; arrival = "reached" = 3 mm / 1.5°.
-            region: SamplingRange {
-                translation_m: 0.05,
-                rotation_rad: 15f64.to_radians(),
-            },
-            yaw_rad: 0.0,
-            region_below_m: 0.01,
-            active_floor: false,
-            samples_per_stage: 150,
-            max_step_m: 0.01,
-            max_step_rad: 3f64.to_radians(),
-            arrive_m: 0.003,
-            arrive_rad: 1.5f64.to_radians(),
-            reached_m: 0.003,
-            reached_rad: 1.5f64.to_radians(),
-            control_period_s: 0.1,
-            max_return_steps: 60,
-            move_speed: 0.06,
             reached_steps: 2,
             reached_probability: 0.4,
             reached_max_action_m: 0.004,
@@ -159,13 +220,73 @@ impl Default for SelfReplayConfig {
             retry_from_sample: true,
             fine_align: true,
             servo: ServoConfig::default(),
+        }
+    }
+}
+
+/// Collection, beyond the seed: relocations of a picked object.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct RelocationConfig {
+    /// Collection, beyond the seed: after a stage whose interaction picks an object up, the
+    /// robot puts it down again this many times, each time moved within `relocation` (planar:
+    /// x, y and a turn about the vertical through the grasp point), and collects the stage once
+    /// more in each of those scenes before picking it up again (`relocation.rotation_rad` is
+    /// the turn about the vertical). In one demo scene the object, the table, the tray and the
+    /// room keep one layout, so a network may servo on any of them; scenes the robot makes
+    /// itself (it knows where it put the object) break that tie. 0 = the seed's Self-Replay
+    /// Algorithm 2; off by default (it has not measured better, docs/experiments).
+    pub relocations: usize,
+    pub relocation: SamplingRange,
+}
+
+impl Default for RelocationConfig {
+    fn default() -> Self {
+        Self {
             relocations: 0,
             relocation: SamplingRange {
                 translation_m: 0.03,
                 rotation_rad: 15f64.to_radians(),
             },
-            theta: 0.94,
-            seed: 0,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_groups_are_flat_in_json_and_any_subset_overrides_the_defaults() {
+        let v = serde_json::to_value(SelfReplayConfig::default()).unwrap();
+        let keys = v.as_object().unwrap();
+        for k in [
+            "approach_m",
+            "samples_per_stage",
+            "max_return_steps",
+            "max_steps",
+        ] {
+            assert!(keys.contains_key(k), "{k} in {v}");
+        }
+        for k in ["servo", "relocation", "theta", "seed"] {
+            assert!(keys.contains_key(k), "{k} in {v}");
+        }
+        assert!(!keys.contains_key("sampling") && !keys.contains_key("test_time"));
+        let c: SelfReplayConfig = serde_json::from_value(serde_json::json!({
+            "samples_per_stage": 3,
+            "max_steps": 800,
+            "relocation": {"translation_m": 0.02, "rotation_rad": 0.1},
+            "theta": 0.5
+        }))
+        .unwrap();
+        assert_eq!(c.sampling.samples_per_stage, 3);
+        assert_eq!(c.test_time.max_steps, 800);
+        assert_eq!(c.relocating.relocation.translation_m, 0.02);
+        assert_eq!(c.theta, 0.5);
+        let d = SelfReplayConfig::default();
+        assert_eq!(c.flight, d.flight);
+        assert_eq!(c.segmentation, d.segmentation);
+        let back: SelfReplayConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back, d);
     }
 }

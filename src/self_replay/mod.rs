@@ -41,7 +41,10 @@ pub use collect::{
     arrived, bottleneck_reached, check_env_disturbance, compute_optimal_action, reference_id,
     sample_state, set_bottleneck_reference,
 };
-pub use config::SelfReplayConfig;
+pub use config::{
+    FlightConfig, RelocationConfig, SamplingConfig, SegmentationConfig, SelfReplayConfig,
+    TestTimeConfig,
+};
 pub use record::{Collector, SelfReplayEvent, SelfReplaySink, StageCollection};
 pub use relocate::{picks_up, relocate_object, relocated, sample_relocation};
 pub use round::Resume;

@@ -24,7 +24,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         grasp: usize,
         col: &mut StageCollection,
     ) -> Result<(), SelfReplayError> {
-        for scene in 1..=self.cfg.relocations {
+        for scene in 1..=self.cfg.relocating.relocations {
             let (moved, offset_mm, yaw_deg) = sample_relocation(stage, grasp, self.cfg, self.rng);
             if let Some(why) = relocate_object(self.robot, &moved, grasp, self.cfg).await? {
                 self.sink.event(SelfReplayEvent::RelocationFailed {
@@ -41,7 +41,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
                 offset_mm,
                 yaw_deg,
             });
-            let samples = 0..self.cfg.samples_per_stage;
+            let samples = 0..self.cfg.sampling.samples_per_stage;
             let more = self
                 .collect_stage_scene(networks.as_deref_mut(), &moved, samples)
                 .await?;
@@ -88,7 +88,10 @@ pub fn sample_relocation<G: Rng + ?Sized>(
     cfg: &SelfReplayConfig,
     rng: &mut G,
 ) -> (Stage, f64, f64) {
-    let (m, r) = (cfg.relocation.translation_m, cfg.relocation.rotation_rad);
+    let (m, r) = (
+        cfg.relocating.relocation.translation_m,
+        cfg.relocating.relocation.rotation_rad,
+    );
     let g = stage.interaction[grasp].0.translation.vector;
     let d = Vector3::new(rng.random_range(-m..=m), rng.random_range(-m..=m), 0.0);
     let yaw = rng.random_range(-r..=r);
@@ -116,7 +119,7 @@ pub async fn relocate_object<R: Robot>(
     let release = std::iter::once((path[grasp].0, Gripper::Open));
     let up = path[..grasp].iter().rev().map(|(p, _)| (*p, Gripper::Open));
     for (pose, gripper) in down.chain(release).chain(up) {
-        let r = match robot.move_to(pose, gripper, cfg.move_speed).await {
+        let r = match robot.move_to(pose, gripper, cfg.flight.move_speed).await {
             Ok(r) => r,
             Err(InterfaceError::Rejected(m)) => return Ok(Some(format!("refused: {m}"))),
             Err(e) => return Err(e.into()),

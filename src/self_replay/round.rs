@@ -77,7 +77,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         for stage in &stages[..from.stage.min(stages.len())] {
             self.replay_stage_interaction(stage).await?;
         }
-        let k = self.cfg.samples_per_stage;
+        let k = self.cfg.sampling.samples_per_stage;
         for (i, stage) in stages.iter().enumerate().skip(from.stage) {
             self.sink.event(SelfReplayEvent::StageStarted {
                 stage: stage.index,
@@ -117,7 +117,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         samples: Range<usize>,
     ) -> Result<StageCollection, SelfReplayError> {
         self.robot
-            .move_to(stage.bottleneck, stage.gripper, self.cfg.move_speed)
+            .move_to(stage.bottleneck, stage.gripper, self.cfg.flight.move_speed)
             .await?;
         if self.cfg.theta > 0.0 {
             set_bottleneck_reference(self.robot, self.perception, stage).await?;
@@ -133,7 +133,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         &mut self,
         stage: &Stage,
     ) -> Result<(), SelfReplayError> {
-        let speed = self.cfg.move_speed;
+        let speed = self.cfg.flight.move_speed;
         self.robot
             .move_to(stage.bottleneck, stage.gripper, speed)
             .await?;

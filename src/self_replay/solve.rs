@@ -27,10 +27,11 @@ pub fn hold_bottleneck_height(
     let across = (target.translation.vector - current.translation.vector)
         .xy()
         .norm();
-    if dz < 0.0 && cfg.descend_within_m > 0.0 && across > cfg.descend_within_m {
+    if dz < 0.0 && cfg.test_time.descend_within_m > 0.0 && across > cfg.test_time.descend_within_m {
         dz = 0.0;
     }
-    target.translation.z = current.translation.z + dz.clamp(-cfg.max_step_m, cfg.max_step_m);
+    target.translation.z =
+        current.translation.z + dz.clamp(-cfg.flight.max_step_m, cfg.flight.max_step_m);
     relative_pose(current, &target)
 }
 
@@ -43,7 +44,7 @@ pub fn controller_inference(
     stage: &Stage,
     cfg: &SelfReplayConfig,
 ) -> StageInference {
-    if cfg.height_from_demo {
+    if cfg.test_time.height_from_demo {
         inf.action = hold_bottleneck_height(at, &inf.action, &stage.bottleneck, cfg);
     }
     inf
@@ -52,9 +53,9 @@ pub fn controller_inference(
 /// The networks' verdict "bottleneck reached": the classifier says so and the reaching policy
 /// agrees (its action is nearly still — the optimal action shrinks only near the bottleneck).
 pub fn says_reached(inf: &StageInference, cfg: &SelfReplayConfig) -> bool {
-    inf.reached >= cfg.reached_probability
-        && inf.action.translation.vector.norm() <= cfg.reached_max_action_m
-        && inf.action.rotation.angle() <= cfg.reached_max_action_rad
+    inf.reached >= cfg.test_time.reached_probability
+        && inf.action.translation.vector.norm() <= cfg.test_time.reached_max_action_m
+        && inf.action.rotation.angle() <= cfg.test_time.reached_max_action_rad
 }
 
 /// What the networks say about one observation.
@@ -138,13 +139,13 @@ pub async fn solve_task<R: Robot, N: StageNetworks, G: Rng + Send>(
     let mut policy_steps = 0;
     // The stage whose interaction was replayed last, until the next stage is recognised.
     let mut just_replayed: Option<usize> = None;
-    while out.steps < cfg.max_steps {
+    while out.steps < cfg.test_time.max_steps {
         let step_started = std::time::Instant::now();
         let inf = networks.infer(&o).await?;
         out.steps += 1;
         let n = recognise_stage(&inf, &out.replayed, stages.len(), cfg);
         let stage = &stages[n];
-        if cfg.retry_from_sample && just_replayed.take().is_some_and(|done| n <= done) {
+        if cfg.test_time.retry_from_sample && just_replayed.take().is_some_and(|done| n <= done) {
             out.retries += 1;
             o = retry_from_fresh_state(robot, stage, cfg, rng).await?;
             continue;
@@ -199,7 +200,7 @@ fn recognise_stage(
     stages: usize,
     cfg: &SelfReplayConfig,
 ) -> usize {
-    let furthest = if cfg.stages_in_order {
+    let furthest = if cfg.test_time.stages_in_order {
         replayed.iter().max().map_or(0, |&s| s as usize + 1)
     } else {
         usize::MAX
@@ -216,7 +217,10 @@ async fn retry_from_fresh_state<R: Robot, G: Rng + Send>(
     rng: &mut G,
 ) -> Result<Observation, SelfReplayError> {
     let fresh = sample_state(stage, cfg, rng);
-    match robot.move_to(fresh, stage.gripper, cfg.move_speed).await {
+    match robot
+        .move_to(fresh, stage.gripper, cfg.flight.move_speed)
+        .await
+    {
         Ok(_) | Err(InterfaceError::Rejected(_)) => {}
         Err(e) => return Err(e.into()),
     }
@@ -241,12 +245,13 @@ impl ReachedVerdict {
         };
         let at_rest = is_identity(
             &inf.action,
-            cfg.converged_action_m,
-            cfg.converged_action_rad,
+            cfg.test_time.converged_action_m,
+            cfg.test_time.converged_action_rad,
         );
         self.still = if at_rest { self.still + 1 } else { 0 };
-        let converged = cfg.converged_steps > 0 && self.still >= cfg.converged_steps;
-        if self.in_a_row >= cfg.reached_steps || converged {
+        let converged =
+            cfg.test_time.converged_steps > 0 && self.still >= cfg.test_time.converged_steps;
+        if self.in_a_row >= cfg.test_time.reached_steps || converged {
             *self = Self::default();
             return true;
         }
@@ -266,7 +271,7 @@ async fn align_and_replay<R: Robot>(
     cfg: &SelfReplayConfig,
     out: &mut SolveOutcome,
 ) -> Result<Option<String>, SelfReplayError> {
-    if cfg.fine_align
+    if cfg.test_time.fine_align
         && let Some(reference) = reference
     {
         let a = level_and_align(
@@ -274,7 +279,7 @@ async fn align_and_replay<R: Robot>(
             reference,
             &stage.bottleneck,
             stage.gripper,
-            &cfg.servo,
+            &cfg.test_time.servo,
         )
         .await?;
         tracing::debug!(stage = stage.index, ?a, "fine alignment");
@@ -282,7 +287,7 @@ async fn align_and_replay<R: Robot>(
         here = robot.observe().await?.state.ee_pose;
     }
     out.interaction_starts.push(here);
-    let (_, stopped) = replay_interaction(robot, stage, here, cfg.move_speed).await?;
+    let (_, stopped) = replay_interaction(robot, stage, here, cfg.flight.move_speed).await?;
     out.replayed.push(stage.index);
     Ok(stopped)
 }
@@ -296,7 +301,7 @@ async fn reach_step<R: Robot>(
     cfg: &SelfReplayConfig,
 ) -> Result<Result<Observation, String>, SelfReplayError> {
     let (r, next) = match robot
-        .apply_action(*action, stage.gripper, cfg.control_period_s)
+        .apply_action(*action, stage.gripper, cfg.flight.control_period_s)
         .await
     {
         Ok(r) => r,

@@ -60,7 +60,7 @@ pub fn segment_demonstration(
         .collect();
     let retreat_end = |event: usize, limit: usize| {
         (event + 1..limit)
-            .find(|&j| distance(&frames[j], &frames[event]) >= cfg.retreat_m - 1e-9)
+            .find(|&j| distance(&frames[j], &frames[event]) >= cfg.segmentation.retreat_m - 1e-9)
             .unwrap_or(limit.saturating_sub(1).max(event))
     };
     let mut spans: Vec<(usize, usize)> = vec![];
@@ -98,7 +98,9 @@ pub fn segment_demonstration(
             for (n, &e) in events.iter().enumerate() {
                 let b = (floor..e)
                     .rev()
-                    .find(|&j| distance(&frames[j], &frames[e]) >= cfg.approach_m - 1e-9)
+                    .find(|&j| {
+                        distance(&frames[j], &frames[e]) >= cfg.segmentation.approach_m - 1e-9
+                    })
                     .unwrap_or(floor);
                 let end = match events.get(n + 1) {
                     None => frames.len() - 1,

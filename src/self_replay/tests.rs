@@ -199,17 +199,26 @@ fn sampled_states_stay_above_the_approach_less_the_allowance() {
             .collect();
         let min = z.iter().copied().fold(f64::INFINITY, f64::min);
         let max = z.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        assert!(min >= lowest(stage) - cfg.region_below_m - 1e-9, "{min}");
-        // Still the region's full reach upward, and down to the allowance.
-        assert!(min < lowest(stage) - 0.8 * cfg.region_below_m, "{min}");
         assert!(
-            max > lowest(stage) + 0.8 * cfg.region.translation_m,
+            min >= lowest(stage) - cfg.sampling.region_below_m - 1e-9,
+            "{min}"
+        );
+        // Still the region's full reach upward, and down to the allowance.
+        assert!(
+            min < lowest(stage) - 0.8 * cfg.sampling.region_below_m,
+            "{min}"
+        );
+        assert!(
+            max > lowest(stage) + 0.8 * cfg.sampling.region.translation_m,
             "{max}"
         );
     }
     // The allowance at the region's size: the seed's symmetric region.
     let cfg = SelfReplayConfig {
-        region_below_m: 1.0,
+        sampling: SamplingConfig {
+            region_below_m: 1.0,
+            ..cfg.sampling
+        },
         ..cfg
     };
     let min = (0..2000)
@@ -220,14 +229,14 @@ fn sampled_states_stay_above_the_approach_less_the_allowance() {
                 .z
         })
         .fold(f64::INFINITY, f64::min);
-    assert!(min < lowest(&stages[0]) - 0.8 * cfg.region.translation_m);
+    assert!(min < lowest(&stages[0]) - 0.8 * cfg.sampling.region.translation_m);
 }
 
 #[test]
 fn the_optimal_action_is_clipped_and_straight() {
     let cfg = SelfReplayConfig::default();
     let a = compute_optimal_action(&pose(0.0, 0.0, 0.0), &pose(0.05, 0.0, 0.0), &cfg);
-    assert!((a.translation.x - cfg.max_step_m).abs() < 1e-12);
+    assert!((a.translation.x - cfg.flight.max_step_m).abs() < 1e-12);
     let b = compute_optimal_action(&pose(0.0, 0.0, 0.0), &pose(0.002, 0.001, 0.0), &cfg);
     assert!((b.translation.vector - Vector3::new(0.002, 0.001, 0.0)).norm() < 1e-12);
 }
@@ -247,7 +256,7 @@ fn the_height_from_the_demo_replaces_the_networks_vertical_step_only() {
     let held = hold_bottleneck_height(&here, &action, &bottleneck, &cfg);
     let (before, after) = (here * action, here * held);
     // Up by one clipped step toward 9 cm although the network said down by 4 mm.
-    assert!((after.translation.z - (0.05 + cfg.max_step_m)).abs() < 1e-12);
+    assert!((after.translation.z - (0.05 + cfg.flight.max_step_m)).abs() < 1e-12);
     assert!((after.translation.x - before.translation.x).abs() < 1e-12);
     assert!((after.translation.y - before.translation.y).abs() < 1e-12);
     assert!(after.rotation.angle_to(&before.rotation) < 1e-12);
@@ -269,13 +278,16 @@ fn the_height_from_the_demo_replaces_the_networks_vertical_step_only() {
         UnitQuaternion::identity(),
     );
     let step = high * hold_bottleneck_height(&high, &near, &bottleneck, &cfg);
-    assert!((step.translation.z - (0.14 - cfg.max_step_m)).abs() < 1e-12);
+    assert!((step.translation.z - (0.14 - cfg.flight.max_step_m)).abs() < 1e-12);
     let always = SelfReplayConfig {
-        descend_within_m: 0.0,
+        test_time: TestTimeConfig {
+            descend_within_m: 0.0,
+            ..cfg.test_time.clone()
+        },
         ..cfg.clone()
     };
     let step = high * hold_bottleneck_height(&high, &far, &bottleneck, &always);
-    assert!((step.translation.z - (0.14 - cfg.max_step_m)).abs() < 1e-12);
+    assert!((step.translation.z - (0.14 - cfg.flight.max_step_m)).abs() < 1e-12);
 }
 
 /// Plain Self-Replay of every stage on the in-memory arm, the scene never disturbed.
@@ -300,7 +312,10 @@ fn collect_in_calm_scene(
 fn self_replay_flies_back_to_each_bottleneck_and_replays_interactions() {
     let frames = demo();
     let cfg = SelfReplayConfig {
-        samples_per_stage: 5,
+        sampling: SamplingConfig {
+            samples_per_stage: 5,
+            ..Default::default()
+        },
         ..SelfReplayConfig::default()
     };
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
@@ -323,7 +338,7 @@ fn self_replay_flies_back_to_each_bottleneck_and_replays_interactions() {
         // Every action moves at most one step.
         for f in &e.frames {
             let t = Vector3::new(f.action[0], f.action[1], f.action[2]).norm() as f64;
-            assert!(t <= cfg.max_step_m + 1e-6);
+            assert!(t <= cfg.flight.max_step_m + 1e-6);
         }
     }
     // Stage 1 is collected carrying the object.
@@ -343,8 +358,14 @@ fn self_replay_flies_back_to_each_bottleneck_and_replays_interactions() {
 fn relocations_put_the_object_down_elsewhere_and_collect_the_stage_there_again() {
     let frames = demo();
     let cfg = SelfReplayConfig {
-        samples_per_stage: 3,
-        relocations: 2,
+        sampling: SamplingConfig {
+            samples_per_stage: 3,
+            ..Default::default()
+        },
+        relocating: RelocationConfig {
+            relocations: 2,
+            ..Default::default()
+        },
         ..SelfReplayConfig::default()
     };
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
@@ -361,7 +382,7 @@ fn relocations_put_the_object_down_elsewhere_and_collect_the_stage_there_again()
     for r in &arm.releases[..2] {
         assert!((r.translation.z - demo_grasp.translation.z).abs() < 1e-9);
         let d = (r.translation.vector - demo_grasp.translation.vector).norm();
-        assert!(d > 1e-4 && d <= cfg.relocation.translation_m * 2f64.sqrt() + 1e-9);
+        assert!(d > 1e-4 && d <= cfg.relocating.relocation.translation_m * 2f64.sqrt() + 1e-9);
     }
     // The stage-0 flights of each scene end on that scene's bottleneck: three of them, all
     // at the demo's bottleneck height.
@@ -424,7 +445,10 @@ impl StageNetworks for Oracle {
 fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures() {
     let frames = demo();
     let cfg = SelfReplayConfig {
-        samples_per_stage: 3,
+        sampling: SamplingConfig {
+            samples_per_stage: 3,
+            ..Default::default()
+        },
         ..SelfReplayConfig::default()
     };
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
@@ -490,8 +514,14 @@ fn the_active_drive_stays_above_the_sampling_floor() {
     }
     let lowest_drive = |active_floor: bool| {
         let cfg = SelfReplayConfig {
-            active_floor,
-            max_return_steps: 10,
+            sampling: SamplingConfig {
+                active_floor,
+                ..Default::default()
+            },
+            flight: FlightConfig {
+                max_return_steps: 10,
+                ..Default::default()
+            },
             ..SelfReplayConfig::default()
         };
         let mut arm = new_arm();
@@ -536,7 +566,10 @@ fn the_active_drive_stays_above_the_sampling_floor() {
 fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let frames = demo();
     let cfg = SelfReplayConfig {
-        samples_per_stage: 5,
+        sampling: SamplingConfig {
+            samples_per_stage: 5,
+            ..Default::default()
+        },
         ..SelfReplayConfig::default()
     };
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
@@ -661,13 +694,19 @@ impl StageNetworks for NeverHolds {
 fn a_stage_recognised_again_is_retried_from_a_fresh_start_state() {
     let frames = demo();
     let cfg = SelfReplayConfig {
-        max_steps: 200,
+        test_time: TestTimeConfig {
+            max_steps: 200,
+            ..Default::default()
+        },
         ..SelfReplayConfig::default()
     };
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
     let run = |retry_from_sample: bool| {
         let cfg = SelfReplayConfig {
-            retry_from_sample,
+            test_time: TestTimeConfig {
+                retry_from_sample,
+                ..cfg.test_time.clone()
+            },
             ..cfg.clone()
         };
         let mut nets = NeverHolds(Oracle {
@@ -727,7 +766,10 @@ fn the_recognised_stage_never_runs_ahead_of_the_interactions_replayed() {
     assert_eq!(out.replayed, vec![0, 1], "{out:?}");
     // The seed's plain argmax goes straight to the last stage's interaction.
     let plain = SelfReplayConfig {
-        stages_in_order: false,
+        test_time: TestTimeConfig {
+            stages_in_order: false,
+            ..cfg.test_time.clone()
+        },
         ..cfg.clone()
     };
     let out = solve(&mut new_arm(), &mut oracle(), &stages, &plain);
@@ -780,9 +822,12 @@ fn solving_reaches_each_bottleneck_then_replays_its_interaction() {
         }
     }
     let cfg2 = SelfReplayConfig {
-        max_steps: 20,
-        converged_steps: 0,
-        height_from_demo: false,
+        test_time: TestTimeConfig {
+            max_steps: 20,
+            converged_steps: 0,
+            height_from_demo: false,
+            ..cfg.test_time.clone()
+        },
         ..cfg.clone()
     };
     let out = solve(&mut arm, &mut Never, &stages, &cfg2);
@@ -792,9 +837,12 @@ fn solving_reaches_each_bottleneck_then_replays_its_interaction() {
     // With the convergence rule, a policy at rest for `converged_steps` starts the
     // interaction where it rests although the classifier never agrees.
     let cfg3 = SelfReplayConfig {
-        max_steps: 20,
-        converged_steps: 15,
-        height_from_demo: false,
+        test_time: TestTimeConfig {
+            max_steps: 20,
+            converged_steps: 15,
+            height_from_demo: false,
+            ..cfg.test_time
+        },
         ..cfg
     };
     let resting = arm.pose;
