@@ -184,9 +184,22 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
         cancel.clone(),
     )
     .await;
+    bad_requests_are_refused(&mut c).await;
+    let (job, events, kept) = a_pipeline_runs_to_its_end(&mut c).await;
+    the_pipeline_left_its_files(&data, &models, &job, events.len(), kept);
+    // Watching a finished job replays its history and ends.
+    let again = watch_until(&mut c, &job.id, |_| false).await;
+    assert_eq!(again.len(), events.len());
 
-    // Bad requests: a clear status, nothing started.
-    let e = start_job(&mut c, v1::JobKind::Unspecified, serde_json::json!({}))
+    a_small_calibration_runs(&mut c, &data).await;
+    a_training_is_cancelled_while_it_trains(&mut c).await;
+    cancel.cancel();
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// Bad requests: a clear status, nothing started.
+async fn bad_requests_are_refused(c: &mut OrchestratorClient<Channel>) {
+    let e = start_job(c, v1::JobKind::Unspecified, serde_json::json!({}))
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
@@ -200,7 +213,7 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     let e = start_job(
-        &mut c,
+        c,
         v1::JobKind::Pipeline,
         serde_json::json!({"collection": {"theta": "high"}}),
     )
@@ -208,7 +221,7 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
     .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     assert!(e.message().contains("theta"), "{}", e.message());
-    let e = start_job(&mut c, v1::JobKind::Train, serde_json::json!({}))
+    let e = start_job(c, v1::JobKind::Train, serde_json::json!({}))
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
@@ -218,16 +231,21 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::NotFound);
+}
 
-    // The pipeline, watched from start to end.
-    let job = start_job(&mut c, v1::JobKind::Pipeline, serde_json::json!({}))
+/// The pipeline, watched from start to end: its events and result. Returns the job, its
+/// events and how many trajectories collection kept.
+async fn a_pipeline_runs_to_its_end(
+    c: &mut OrchestratorClient<Channel>,
+) -> (v1::Job, Vec<v1::JobEvent>, u64) {
+    let job = start_job(c, v1::JobKind::Pipeline, serde_json::json!({}))
         .await
         .unwrap();
     assert_eq!(job.task, "usb_insertion");
     assert_eq!(job.run, "usb_insertion");
-    let events = watch_until(&mut c, &job.id, |_| false).await;
+    let events = watch_until(c, &job.id, |_| false).await;
     let last = events.last().unwrap();
-    let done = get(&mut c, &job.id).await;
+    let done = get(c, &job.id).await;
     assert_eq!(
         done.state,
         v1::JobState::Succeeded as i32,
@@ -261,7 +279,17 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
         .collect();
     assert_eq!(methods, ["miles", "replay", "bc-demo"]);
     assert!(result["markdown"].as_str().unwrap().contains("| miles |"));
-    // On disk: the run's data, the evaluation files, the job's record and events.
+    (job, events, kept)
+}
+
+/// On disk: the run's data, the evaluation files, the policies, the job's record and events.
+fn the_pipeline_left_its_files(
+    data: &Path,
+    models: &Path,
+    job: &v1::Job,
+    events: usize,
+    kept: u64,
+) {
     let run = data.join("runs/usb_insertion");
     assert_eq!(
         DatasetStore::open(run.join("augmentations"))
@@ -300,24 +328,22 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
         .unwrap()
         .lines()
         .count();
-    assert_eq!(lines, events.len());
+    assert_eq!(lines, events);
+}
 
-    // Watching a finished job replays its history and ends.
-    let again = watch_until(&mut c, &job.id, |_| false).await;
-    assert_eq!(again.len(), events.len());
-
-    // θ calibration, small: one task, collection over a 4-waypoint demonstration in its own
-    // scene, two checks in a re-placed one.
+/// θ calibration, small: one task, collection over a 4-waypoint demonstration in its own
+/// scene, two checks in a re-placed one.
+async fn a_small_calibration_runs(c: &mut OrchestratorClient<Channel>, data: &Path) {
     let cal = start_job(
-        &mut c,
+        c,
         v1::JobKind::Calibrate,
         serde_json::json!({"calibration": {"tasks": ["usb_insertion"], "checks": 2,
             "max_waypoints": 4, "patch_cuts": [0.6]}}),
     )
     .await
     .unwrap();
-    let events = watch_until(&mut c, &cal.id, |_| false).await;
-    let cal = get(&mut c, &cal.id).await;
+    let events = watch_until(c, &cal.id, |_| false).await;
+    let cal = get(c, &cal.id).await;
     assert_eq!(cal.state, v1::JobState::Succeeded as i32, "{}", cal.error);
     let checks = events.iter().filter(|e| e.kind == "check").count() as u64;
     assert!(checks >= 3, "{checks} checks");
@@ -338,22 +364,24 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
             .contains("paper: mean < 0.94")
     );
     assert!(data.join("calibration.json").is_file());
+}
 
-    // A train job on the same run now passes the precondition; cancel it while it trains.
+/// A train job on the same run now passes the precondition; cancel it while it trains.
+async fn a_training_is_cancelled_while_it_trains(c: &mut OrchestratorClient<Channel>) {
     let train = start_job(
-        &mut c,
+        c,
         v1::JobKind::Train,
         serde_json::json!({"train_args": ["--epochs", "50", "--steps-per-epoch", "2", "--batch-size", "4"]}),
     )
     .await
     .unwrap();
-    watch_until(&mut c, &train.id, |e| e.kind == "epoch").await;
+    watch_until(c, &train.id, |e| e.kind == "epoch").await;
     c.cancel_job(v1::CancelJobRequest {
         id: train.id.clone(),
     })
     .await
     .unwrap();
-    let tail = watch_until(&mut c, &train.id, |_| false).await;
+    let tail = watch_until(c, &train.id, |_| false).await;
     assert_eq!(
         tail.last().unwrap().state,
         v1::JobState::Cancelled as i32,
@@ -370,8 +398,6 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
         .jobs;
     assert_eq!(list.len(), 1);
     assert_eq!(list[0].id, train.id);
-    cancel.cancel();
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -472,7 +498,18 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
         .collect();
     let mut c = start_daemon(&data, sim, perception, cfg, cancel.clone()).await;
 
-    // A task without gripper events cannot be cut into stages: the job says so.
+    let done = self_replay_jobs_run(&mut c).await;
+    let run = data.join("runs/pick_and_place/self-replay");
+    the_self_replay_collection_is_labelled(&run);
+    the_self_replay_network_is_registered_and_evaluated(&models, &done);
+    assert!(run.join("evaluation.md").is_file());
+    cancel.cancel();
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// A task without gripper events cannot be cut into stages: the job says so. Then the
+/// pick_and_place job runs to its end; returns its record.
+async fn self_replay_jobs_run(c: &mut OrchestratorClient<Channel>) -> v1::Job {
     let job = c
         .start_job(v1::StartJobRequest {
             kind: v1::JobKind::SelfReplay as i32,
@@ -482,8 +519,8 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
         .await
         .unwrap()
         .into_inner();
-    watch_until(&mut c, &job.id, |_| false).await;
-    let failed = get(&mut c, &job.id).await;
+    watch_until(c, &job.id, |_| false).await;
+    let failed = get(c, &job.id).await;
     assert_eq!(failed.state, v1::JobState::Failed as i32);
     assert!(failed.error.contains("gripper event"), "{}", failed.error);
 
@@ -496,8 +533,8 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
         .await
         .unwrap()
         .into_inner();
-    let events = watch_until(&mut c, &job.id, |_| false).await;
-    let done = get(&mut c, &job.id).await;
+    let events = watch_until(c, &job.id, |_| false).await;
+    let done = get(c, &job.id).await;
     assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
     for kind in [
         "stage",
@@ -509,8 +546,11 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
     ] {
         assert!(events.iter().any(|e| e.kind == kind), "no {kind} event");
     }
-    // Two stages cut at the grasp and the release; 4 labelled reaching trajectories each.
-    let run = data.join("runs/pick_and_place/self-replay");
+    done
+}
+
+/// Two stages cut at the grasp and the release; 4 labelled reaching trajectories each.
+fn the_self_replay_collection_is_labelled(run: &Path) {
     let stages: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("stages.json")).unwrap()).unwrap();
     assert_eq!(stages.as_array().unwrap().len(), 2);
@@ -556,8 +596,11 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
         episodes.iter().filter(|e| e.waypoint == Some(1)).count() as u64,
         4 + per_stage[1]["trajectories"].as_u64().unwrap()
     );
-    // The network is registered with its keypoint picture; evaluation ran both methods in
-    // both conditions.
+}
+
+/// The network is registered with its keypoint picture; evaluation ran both methods in
+/// both conditions.
+fn the_self_replay_network_is_registered_and_evaluated(models: &Path, done: &v1::Job) {
     let dir = models.join("policies/pick_and_place-self-replay/2");
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("policy.json")).unwrap()).unwrap();
@@ -587,7 +630,4 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
             ("replay".to_string(), 1, 1),
         ]
     );
-    assert!(run.join("evaluation.md").is_file());
-    cancel.cancel();
-    let _ = std::fs::remove_dir_all(&root);
 }

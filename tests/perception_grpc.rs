@@ -340,6 +340,24 @@ fn observations() -> Vec<miles::Observation> {
 async fn policy_sessions_match_onnxruntime_and_carry_state() {
     let mut s = start().await;
     let c = &mut s.client;
+    the_registry_lists_versions_and_refuses_bad_names(c).await;
+    let (id, obs, first) = a_session_matches_onnxruntime_and_carries_state(c).await;
+    a_hot_swap_keeps_open_sessions_on_their_version(c, id, &obs, &first).await;
+    bad_steps_are_refused_and_sessions_close(c, id, &obs).await;
+}
+
+type Client = PerceptionClient<Channel>;
+
+/// An `Act` of session `id` on observation `o`.
+fn act_request(id: u64, o: &miles::Observation) -> v1::ActRequest {
+    v1::ActRequest {
+        session_id: id,
+        observation: Some(miles_proto::observation_to_pb(o)),
+    }
+}
+
+/// The test policy's versions are listed; a bad name, an unknown version or model are refused.
+async fn the_registry_lists_versions_and_refuses_bad_names(c: &mut Client) {
     let models = c
         .list_models(v1::ListModelsRequest {})
         .await
@@ -376,7 +394,14 @@ async fn policy_sessions_match_onnxruntime_and_carry_state() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::NotFound);
+}
 
+/// Version 1 in a session: every step equals ONNX Runtime called directly, the LSTM state
+/// carries and a reset brings the first action back. Returns the session, the observations
+/// and the first actions.
+async fn a_session_matches_onnxruntime_and_carries_state(
+    c: &mut Client,
+) -> (u64, Vec<miles::Observation>, Vec<Vec<f32>>) {
     let loaded = c
         .load_model(v1::LoadModelRequest {
             name: "test-compact".into(),
@@ -398,13 +423,9 @@ async fn policy_sessions_match_onnxruntime_and_carry_state() {
 
     let obs = observations();
     let mut direct = Direct::new(1);
-    let act = |o: &miles::Observation| v1::ActRequest {
-        session_id: id,
-        observation: Some(miles_proto::observation_to_pb(o)),
-    };
     let mut first = Vec::new();
     for (i, o) in obs.iter().enumerate() {
-        let r = c.act(act(o)).await.unwrap().into_inner();
+        let r = c.act(act_request(id, o)).await.unwrap().into_inner();
         let d = direct.step(o);
         assert_eq!(r.step, i as u64 + 1);
         assert_eq!(r.raw.len(), 7);
@@ -421,7 +442,7 @@ async fn policy_sessions_match_onnxruntime_and_carry_state() {
         first.push(r.raw);
     }
     // State carries: the same observation again gives another action...
-    let again = c.act(act(&obs[0])).await.unwrap().into_inner();
+    let again = c.act(act_request(id, &obs[0])).await.unwrap().into_inner();
     assert!(
         again
             .raw
@@ -434,13 +455,22 @@ async fn policy_sessions_match_onnxruntime_and_carry_state() {
     c.reset_session(v1::SessionRequest { session_id: id })
         .await
         .unwrap();
-    let fresh = c.act(act(&obs[0])).await.unwrap().into_inner();
+    let fresh = c.act(act_request(id, &obs[0])).await.unwrap().into_inner();
     assert_eq!(fresh.step, 1);
     for (a, b) in fresh.raw.iter().zip(&first[0]) {
         assert!((a - b).abs() <= 1e-6);
     }
 
-    // Hot swap: version 2 for new sessions, the old session keeps version 1.
+    (id, obs, first)
+}
+
+/// Hot swap: version 2 for new sessions, the open session keeps version 1.
+async fn a_hot_swap_keeps_open_sessions_on_their_version(
+    c: &mut Client,
+    id: u64,
+    obs: &[miles::Observation],
+    first: &[Vec<f32>],
+) {
     let swapped = c
         .load_model(v1::LoadModelRequest {
             name: "test-compact".into(),
@@ -473,12 +503,18 @@ async fn policy_sessions_match_onnxruntime_and_carry_state() {
     c.reset_session(v1::SessionRequest { session_id: id })
         .await
         .unwrap();
-    let still_v1 = c.act(act(&obs[0])).await.unwrap().into_inner();
+    let still_v1 = c.act(act_request(id, &obs[0])).await.unwrap().into_inner();
     for (a, b) in still_v1.raw.iter().zip(&first[0]) {
         assert!((a - b).abs() <= 1e-6, "the open session kept version 1");
     }
+}
 
-    // Bad input.
+/// A NaN wrench and an unknown session are refused; closing and unloading end the model's use.
+async fn bad_steps_are_refused_and_sessions_close(
+    c: &mut Client,
+    id: u64,
+    obs: &[miles::Observation],
+) {
     let mut nan = miles_proto::observation_to_pb(&obs[0]);
     nan.state
         .as_mut()
