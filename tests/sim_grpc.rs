@@ -77,6 +77,19 @@ async fn state(s: &mut Sim) -> v1::RobotState {
         .into_inner()
 }
 
+/// One `ApplyAction` of `delta` for the default period, with the next observation at `size`².
+async fn apply_observed(s: &mut Sim, delta: &se3::Pose, size: u32) -> v1::ApplyActionResponse {
+    s.robot
+        .apply_action(v1::ApplyActionRequest {
+            delta: Some(pose_to_pb(delta)),
+            observe: img(size, v1::ImageEncoding::Rgb8),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+}
+
 /// A `MoveTo` to `target` at `speed` on a second client, running while the test goes on.
 fn spawn_move(
     s: &Sim,
@@ -223,16 +236,7 @@ async fn move_to_and_relative_action() {
         se3::pose_error(&after, &before).translation_m < 1e-3,
         "identity actions hold still"
     );
-    let a = s
-        .robot
-        .apply_action(v1::ApplyActionRequest {
-            delta: Some(pose_to_pb(&delta)),
-            observe: img(64, v1::ImageEncoding::Rgb8),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let a = apply_observed(&mut s, &delta, 64).await;
     assert_eq!(a.outcome, v1::MotionOutcome::PeriodElapsed as i32);
     assert_eq!(a.observation.unwrap().wrist_rgb.unwrap().width, 64);
     // Let the controller finish tracking, then compare with the commanded displacement.
@@ -441,16 +445,7 @@ async fn same_seed_same_commands_same_observations() {
         let mut hashes = Vec::new();
         for i in 0..4 {
             let d = pose_from_xyz_rotvec([0.003, -0.002 * i as f64, 0.004], [0.01, 0.0, 0.02]);
-            let a = s
-                .robot
-                .apply_action(v1::ApplyActionRequest {
-                    delta: Some(pose_to_pb(&d)),
-                    observe: img(128, v1::ImageEncoding::Rgb8),
-                    ..Default::default()
-                })
-                .await
-                .unwrap()
-                .into_inner();
+            let a = apply_observed(s, &d, 128).await;
             let o = a.observation.unwrap();
             let st = o.state.unwrap();
             hashes.push((

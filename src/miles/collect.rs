@@ -384,7 +384,7 @@ mod tests {
     use rand::SeedableRng;
 
     use super::*;
-    use crate::dataset::EpisodeKind;
+    use crate::dataset::{Episode, EpisodeKind};
     use crate::interfaces::MoveResult;
     use crate::miles::fuse::fuse_augmentations_with_demo;
     use crate::robot::{Gripper, ImageEncoding};
@@ -542,6 +542,17 @@ mod tests {
         }
     }
 
+    /// Algorithm 6 over what collection kept, at 10 Hz.
+    fn fuse(kept: &[AugmentationTrajectory], r: usize, d: &Demonstration) -> Vec<Episode> {
+        fuse_augmentations_with_demo(
+            kept.iter().map(|t| (t.waypoint, t.observations.as_slice())),
+            r,
+            d,
+            10.0,
+        )
+        .unwrap()
+    }
+
     fn cfg() -> CollectionConfig {
         CollectionConfig {
             trajectories_per_waypoint: 3,
@@ -607,13 +618,7 @@ mod tests {
                     .all(|o| o.state.gripper == d.grippers[t.waypoint])
             );
         }
-        let fused = fuse_augmentations_with_demo(
-            kept.iter().map(|t| (t.waypoint, t.observations.as_slice())),
-            out.r,
-            &d,
-            10.0,
-        )
-        .unwrap();
+        let fused = fuse(&kept, out.r, &d);
         assert_eq!(fused.len(), 16);
         for (e, t) in fused.iter().zip(&kept) {
             // τ_k then the demo from w_{k+1} to w_R; the last action is "stay".
@@ -660,13 +665,7 @@ mod tests {
         assert!(events.iter().any(
             |e| matches!(e, CollectionEvent::Disturbed { similarity: Some(s), .. } if *s < 0.94)
         ));
-        let fused = fuse_augmentations_with_demo(
-            kept.iter().map(|t| (t.waypoint, t.observations.as_slice())),
-            out.r,
-            &d,
-            10.0,
-        )
-        .unwrap();
+        let fused = fuse(&kept, out.r, &d);
         assert!(fused.iter().all(|e| e.frames.len() >= 2));
     }
 
