@@ -10,9 +10,10 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 use nalgebra::Vector3;
 
-use crate::interfaces::{InterfaceError, MotionOutcome, MoveResult, Robot};
+use crate::interfaces::{InterfaceError, MotionOutcome, MoveResult, Perception, Policy, Robot};
 use crate::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
 use crate::se3::Pose;
+use crate::vision::PatchSimilarity;
 
 /// The in-memory robots and perception of the tests are always ready, so polling completes them.
 pub fn block_on<F: Future>(f: F) -> F::Output {
@@ -31,8 +32,8 @@ pub fn pose(x: f64, y: f64, z: f64) -> Pose {
 }
 
 /// What a fake "DINO" answers: one patch whose similarity is `mean`, against MILES' θ.
-pub fn one_patch_similarity(mean: f64) -> crate::vision::PatchSimilarity {
-    crate::vision::PatchSimilarity {
+pub fn one_patch_similarity(mean: f64) -> PatchSimilarity {
+    PatchSimilarity {
         mean,
         min: mean,
         p05: mean,
@@ -144,6 +145,100 @@ impl Robot for KinematicArm {
         self.steps.push(target);
         let r = self.go(target, gripper);
         Ok((r, self.obs()))
+    }
+}
+
+/// A "DINO" that compares images: the same bytes as the reference → 1.0, anything else → 0.5
+/// (a changed scene). Counts its checks.
+#[derive(Default)]
+pub struct ImageDino {
+    pub refs: std::collections::HashMap<String, Image>,
+    pub checks: usize,
+}
+
+impl Perception for ImageDino {
+    async fn set_reference(&mut self, id: &str, image: &Image) -> Result<(), InterfaceError> {
+        self.refs.insert(id.into(), image.clone());
+        Ok(())
+    }
+    async fn similarity(
+        &mut self,
+        id: &str,
+        live: &Image,
+    ) -> Result<PatchSimilarity, InterfaceError> {
+        self.checks += 1;
+        let r = self
+            .refs
+            .get(id)
+            .ok_or_else(|| InterfaceError::Rejected(format!("no reference {id}")))?;
+        let mean = if r.data == live.data { 1.0 } else { 0.5 };
+        Ok(one_patch_similarity(mean))
+    }
+}
+
+/// A "DINO" over a scene that looks as it did for `undisturbed` checks, then as if knocked.
+/// Counts the references it was given and its checks.
+pub struct CountingDino {
+    pub references: usize,
+    pub checks: usize,
+    pub undisturbed: usize,
+}
+
+impl CountingDino {
+    /// A scene nothing ever disturbs.
+    pub fn calm() -> Self {
+        Self::knocked_after(usize::MAX)
+    }
+    pub fn knocked_after(undisturbed: usize) -> Self {
+        Self {
+            references: 0,
+            checks: 0,
+            undisturbed,
+        }
+    }
+}
+
+impl Perception for CountingDino {
+    async fn set_reference(&mut self, _: &str, _: &Image) -> Result<(), InterfaceError> {
+        self.references += 1;
+        Ok(())
+    }
+    async fn similarity(&mut self, _: &str, _: &Image) -> Result<PatchSimilarity, InterfaceError> {
+        self.checks += 1;
+        let mean = if self.checks > self.undisturbed {
+            0.5
+        } else {
+            1.0
+        };
+        Ok(one_patch_similarity(mean))
+    }
+}
+
+/// A policy that servoes toward `target` in steps of at most 4 mm (a perfectly learnt MILES
+/// policy); with `drift`, it never predicts the identity. Counts its resets.
+pub struct ServoingPolicy {
+    pub target: Pose,
+    pub drift: bool,
+    pub resets: usize,
+}
+
+impl Policy for ServoingPolicy {
+    async fn reset(&mut self) -> Result<(), InterfaceError> {
+        self.resets += 1;
+        Ok(())
+    }
+    async fn act(&mut self, o: &Observation) -> Result<(Pose, Gripper), InterfaceError> {
+        if self.drift {
+            return Ok((pose(0.002, 0.0, 0.0), Gripper::Open));
+        }
+        let d = o.state.ee_pose.inverse() * self.target;
+        let t = d.translation.vector;
+        let step = if t.norm() > 0.004 {
+            t * (0.004 / t.norm())
+        } else {
+            t
+        };
+        Ok((pose(step.x, step.y, step.z), Gripper::Open))
     }
 }
 

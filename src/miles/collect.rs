@@ -388,7 +388,7 @@ mod tests {
     use crate::interfaces::MoveResult;
     use crate::miles::fuse::fuse_augmentations_with_demo;
     use crate::robot::{Gripper, ImageEncoding};
-    use crate::testing::{block_on, observation, pose};
+    use crate::testing::{ImageDino, block_on, observation, pose};
 
     /// A kinematic arm: reaches any target exactly, except `jam` (a waypoint it stops 3 mm short
     /// of unless it arrives from the previous demo waypoint), and trips the force limit when
@@ -483,33 +483,6 @@ mod tests {
         }
     }
 
-    /// "DINO" for the fake camera: identical images → 1.0, a knocked bottle → 0.5.
-    #[derive(Default)]
-    struct FakeDino {
-        refs: std::collections::HashMap<String, Image>,
-        checks: usize,
-    }
-
-    impl Perception for FakeDino {
-        async fn set_reference(&mut self, id: &str, image: &Image) -> Result<(), InterfaceError> {
-            self.refs.insert(id.into(), image.clone());
-            Ok(())
-        }
-        async fn similarity(
-            &mut self,
-            id: &str,
-            live: &Image,
-        ) -> Result<PatchSimilarity, InterfaceError> {
-            self.checks += 1;
-            let r = self
-                .refs
-                .get(id)
-                .ok_or_else(|| InterfaceError::Rejected(format!("no reference {id}")))?;
-            let mean = if r.data == live.data { 1.0 } else { 0.5 };
-            Ok(crate::testing::one_patch_similarity(mean))
-        }
-    }
-
     fn demo(arm: &mut FakeArm, n: usize) -> Demonstration {
         let frames: Vec<Observation> = (0..n)
             .map(|i| {
@@ -568,7 +541,7 @@ mod tests {
         Vec<AugmentationTrajectory>,
         Vec<CollectionEvent>,
     ) {
-        let mut dino = FakeDino::default();
+        let mut dino = ImageDino::default();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let mut sink = Recorder::default();
         let out = block_on(collect_augmentations(

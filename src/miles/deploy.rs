@@ -186,37 +186,9 @@ pub async fn deploy<R: Robot, P: Policy>(
 mod tests {
     use super::*;
     use crate::miles::replay::{ReplayOutcome, may_align_at, replay_demo_actions};
-    use crate::robot::{Gripper, Observation};
+    use crate::robot::Gripper;
     use crate::se3::{Pose, pose_error};
-    use crate::testing::{KinematicArm, block_on, observation, pose};
-
-    /// Servoes toward `target` in steps of at most 4 mm (a perfectly learnt MILES policy);
-    /// with `drift`, never predicts the identity.
-    struct Servo {
-        target: Pose,
-        drift: bool,
-        resets: usize,
-    }
-
-    impl Policy for Servo {
-        async fn reset(&mut self) -> Result<(), InterfaceError> {
-            self.resets += 1;
-            Ok(())
-        }
-        async fn act(&mut self, o: &Observation) -> Result<(Pose, Gripper), InterfaceError> {
-            if self.drift {
-                return Ok((pose(0.002, 0.0, 0.0), Gripper::Open));
-            }
-            let d = o.state.ee_pose.inverse() * self.target;
-            let t = d.translation.vector;
-            let step = if t.norm() > 0.004 {
-                t * (0.004 / t.norm())
-            } else {
-                t
-            };
-            Ok((pose(step.x, step.y, step.z), Gripper::Open))
-        }
-    }
+    use crate::testing::{KinematicArm, ServoingPolicy, block_on, observation, pose};
 
     fn demo() -> Demonstration {
         let poses: Vec<Pose> = (0..5).map(|k| pose(0.01 * k as f64, 0.0, 0.2)).collect();
@@ -237,7 +209,7 @@ mod tests {
         // The scene moved by 1 cm in y: the policy servoes to w_2 as it is in this scene.
         let target = pose(0.02, 0.01, 0.2);
         let mut arm = KinematicArm::at(pose(-0.01, 0.03, 0.23));
-        let mut policy = Servo {
+        let mut policy = ServoingPolicy {
             target,
             drift: false,
             resets: 0,
@@ -269,7 +241,7 @@ mod tests {
     fn a_policy_that_never_settles_stops_at_the_step_limit() {
         let d = demo();
         let mut arm = KinematicArm::at(d.waypoints[0]);
-        let mut policy = Servo {
+        let mut policy = ServoingPolicy {
             target: d.waypoints[0],
             drift: true,
             resets: 0,

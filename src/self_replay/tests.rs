@@ -3,10 +3,10 @@ use rand::SeedableRng;
 
 use super::*;
 use crate::dataset::Episode;
-use crate::interfaces::{InterfaceError, Perception};
-use crate::robot::{Gripper, Image, Observation};
+use crate::interfaces::InterfaceError;
+use crate::robot::{Gripper, Observation};
 use crate::se3::{Pose, apply_relative, pose_error, relative_pose};
-use crate::testing::{KinematicArm, block_on, observation, pose};
+use crate::testing::{CountingDino, KinematicArm, block_on, observation, pose};
 
 /// A collection against the tests' arm and "DINO", task "t".
 fn collector<'a, P, S>(
@@ -50,46 +50,6 @@ fn obs_at(p: Pose, gripper: Gripper) -> Observation {
 struct Sink {
     episodes: Vec<Episode>,
     events: Vec<SelfReplayEvent>,
-}
-
-/// "DINO" over a scene that looks as it did for `undisturbed` checks, then as if knocked.
-struct Dino {
-    references: usize,
-    checks: usize,
-    undisturbed: usize,
-}
-
-impl Dino {
-    fn calm() -> Self {
-        Self::knocked_after(usize::MAX)
-    }
-    fn knocked_after(undisturbed: usize) -> Self {
-        Self {
-            references: 0,
-            checks: 0,
-            undisturbed,
-        }
-    }
-}
-
-impl Perception for Dino {
-    async fn set_reference(&mut self, _: &str, _: &Image) -> Result<(), InterfaceError> {
-        self.references += 1;
-        Ok(())
-    }
-    async fn similarity(
-        &mut self,
-        _: &str,
-        _: &Image,
-    ) -> Result<crate::vision::PatchSimilarity, InterfaceError> {
-        self.checks += 1;
-        let mean = if self.checks > self.undisturbed {
-            0.5
-        } else {
-            1.0
-        };
-        Ok(crate::testing::one_patch_similarity(mean))
-    }
 }
 
 impl SelfReplaySink for Sink {
@@ -295,11 +255,11 @@ fn collect_in_calm_scene(
     stages: &[Stage],
     cfg: &SelfReplayConfig,
     seed: u64,
-) -> (Vec<StageCollection>, KinematicArm, Sink, Dino) {
+) -> (Vec<StageCollection>, KinematicArm, Sink, CountingDino) {
     let mut arm = new_arm();
     let mut sink = Sink::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut dino = Dino::calm();
+    let mut dino = CountingDino::calm();
     let out = block_on(
         collector(&mut arm, &mut dino, cfg, &mut rng, &mut sink)
             .collect_stages(stages, Resume::default()),
@@ -460,12 +420,17 @@ fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures(
         stages: stages.clone(),
         cfg: cfg.clone(),
     };
-    let out =
-        block_on(
-            collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink)
-                .collect_stages_active(&mut oracle, &stages, Resume::default()),
+    let out = block_on(
+        collector(
+            &mut arm,
+            &mut CountingDino::calm(),
+            &cfg,
+            &mut rng,
+            &mut sink,
         )
-        .unwrap();
+        .collect_stages_active(&mut oracle, &stages, Resume::default()),
+    )
+    .unwrap();
     assert!(out.iter().all(|s| s.network_reached == 3 && s.reached == 3));
     // Networks that stand still and say "reached" at once: each sample is a false
     // "reached", corrected by the optimal flight from where they stopped.
@@ -480,12 +445,17 @@ fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures(
         }
     }
     let mut sink = Sink::default();
-    let out =
-        block_on(
-            collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink)
-                .collect_stages_active(&mut Liar, &stages, Resume::default()),
+    let out = block_on(
+        collector(
+            &mut arm,
+            &mut CountingDino::calm(),
+            &cfg,
+            &mut rng,
+            &mut sink,
         )
-        .unwrap();
+        .collect_stages_active(&mut Liar, &stages, Resume::default()),
+    )
+    .unwrap();
     assert!(out.iter().all(|s| s.network_false_reached == 3), "{out:?}");
     assert!(
         sink.episodes
@@ -529,7 +499,7 @@ fn the_active_drive_stays_above_the_sampling_floor() {
         let out = block_on(
             collector(
                 &mut arm,
-                &mut Dino::calm(),
+                &mut CountingDino::calm(),
                 &cfg,
                 &mut rng,
                 &mut Sink::default(),
@@ -577,7 +547,7 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let mut sink = Sink::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     // The third flight of stage 0 knocks the object.
-    let mut dino = Dino::knocked_after(2);
+    let mut dino = CountingDino::knocked_after(2);
     let out = block_on(
         collector(&mut arm, &mut dino, &cfg, &mut rng, &mut sink)
             .collect_stages(&stages, Resume::default()),
@@ -608,8 +578,14 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let mut arm = new_arm();
     let mut sink = Sink::default();
     let out = block_on(
-        collector(&mut arm, &mut Dino::calm(), &cfg, &mut rng, &mut sink)
-            .collect_stages(&stages, Resume::at_stage(1)),
+        collector(
+            &mut arm,
+            &mut CountingDino::calm(),
+            &cfg,
+            &mut rng,
+            &mut sink,
+        )
+        .collect_stages(&stages, Resume::at_stage(1)),
     )
     .unwrap();
     assert_eq!(out.len(), 1);
@@ -625,7 +601,14 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     // rest of its K = 5), replays its interaction, and stage 1 is collected in full.
     let mut sink = Sink::default();
     let mut rest = block_on(
-        collector(&mut new_arm(), &mut Dino::calm(), &cfg, &mut rng, &mut sink).collect_stages(
+        collector(
+            &mut new_arm(),
+            &mut CountingDino::calm(),
+            &cfg,
+            &mut rng,
+            &mut sink,
+        )
+        .collect_stages(
             &stages,
             Resume {
                 stage: 0,
@@ -657,7 +640,7 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     assert_eq!(stage0.resumed, 1);
     // θ = 0: no check at all.
     let cfg = SelfReplayConfig { theta: 0.0, ..cfg };
-    let mut dino = Dino::knocked_after(0);
+    let mut dino = CountingDino::knocked_after(0);
     let out = block_on(
         collector(
             &mut new_arm(),
