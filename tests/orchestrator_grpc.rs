@@ -221,6 +221,33 @@ async fn bad_requests_are_refused(c: &mut OrchestratorClient<Channel>) {
     .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     assert!(e.message().contains("theta"), "{}", e.message());
+    // No code and no paths from the wire; an unknown field is named.
+    for (overrides, needle) in [
+        (serde_json::json!({"trainer": "/bin/sh"}), "trainer"),
+        (
+            serde_json::json!({"train_args": ["--work-dir", "/"]}),
+            "--work-dir",
+        ),
+        (
+            serde_json::json!({"collection": {"thetaa": 0.9}}),
+            "collection.thetaa",
+        ),
+    ] {
+        let e = start_job(c, v1::JobKind::Pipeline, overrides)
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+        assert!(e.message().contains(needle), "{}", e.message());
+    }
+    let e = c
+        .start_job(v1::StartJobRequest {
+            kind: v1::JobKind::Demo as i32,
+            task: "../../etc".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     let e = start_job(c, v1::JobKind::Train, serde_json::json!({}))
         .await
         .unwrap_err();

@@ -8,6 +8,8 @@ use miles::self_replay::SelfReplayConfig;
 use miles_proto::v1;
 use serde::{Deserialize, Serialize};
 
+use crate::error::JobError;
+
 /// Every parameter of a job, with the papers' defaults; a job's `config_json` overrides any
 /// subset.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -226,6 +228,130 @@ impl Default for SelfReplayJobConfig {
     }
 }
 
+/// Fields a job's `config_json` may not set: what the daemon runs and where it writes models
+/// are the daemon's own configuration (`miles-orchestrator --trainer`, `--models`).
+const DAEMON_ONLY: [&str; 2] = ["trainer", "models_dir"];
+
+/// Trainer flags a job may pass (`train_args`, `baseline_train_args`, `self_replay.train_args`):
+/// the training budget and hyper-parameters, each with a number — never a path, a name or a
+/// config file, which would let a caller choose what the trainer reads and writes.
+const TRAIN_FLAGS: [&str; 8] = [
+    "--epochs",
+    "--steps-per-epoch",
+    "--batch-size",
+    "--seq-len",
+    "--learning-rate",
+    "--image-size",
+    "--seed",
+    "--keypoints",
+];
+
+/// Checks a job's `config_json` against the daemon's defaults (as JSON) before it is merged:
+/// every key must be a field of the configuration (an unknown one is named with its path), the
+/// daemon-only fields are refused, and trainer arguments are limited to [`TRAIN_FLAGS`] with
+/// numbers, `--architecture miles-resnet18|compact` and `--no-augment`.
+pub fn check_overrides(
+    overrides: &serde_json::Value,
+    defaults: &serde_json::Value,
+) -> Result<(), JobError> {
+    if let Some(o) = overrides.as_object() {
+        for field in DAEMON_ONLY {
+            if o.contains_key(field) {
+                return Err(JobError::Invalid(format!(
+                    "config_json: {field} is daemon configuration (miles-orchestrator flags), not a job's"
+                )));
+            }
+        }
+    }
+    known_fields(overrides, defaults, "")?;
+    for path in [
+        &["train_args"][..],
+        &["baseline_train_args"],
+        &["self_replay", "train_args"],
+    ] {
+        let v = path.iter().try_fold(overrides, |v, k| v.get(*k));
+        if let Some(args) = v {
+            check_train_args(&path.join("."), args)?;
+        }
+    }
+    Ok(())
+}
+
+fn known_fields(
+    overrides: &serde_json::Value,
+    defaults: &serde_json::Value,
+    at: &str,
+) -> Result<(), JobError> {
+    let (Some(o), Some(d)) = (overrides.as_object(), defaults.as_object()) else {
+        return Ok(());
+    };
+    for (k, v) in o {
+        let path = if at.is_empty() {
+            k.clone()
+        } else {
+            format!("{at}.{k}")
+        };
+        match d.get(k) {
+            Some(dv) => known_fields(v, dv, &path)?,
+            None => {
+                let mut known: Vec<&str> = d.keys().map(String::as_str).collect();
+                known.sort_unstable();
+                return Err(JobError::Invalid(format!(
+                    "config_json: unknown field {path} (known here: {})",
+                    known.join(", ")
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn check_train_args(field: &str, args: &serde_json::Value) -> Result<(), JobError> {
+    let bad = |why: String| Err(JobError::Invalid(format!("config_json: {field}: {why}")));
+    let Some(list) = args.as_array() else {
+        return bad("a list of trainer flags".into());
+    };
+    let mut words = list.iter();
+    while let Some(w) = words.next() {
+        let Some(flag) = w.as_str() else {
+            return bad(format!("{w} is not a flag"));
+        };
+        if flag == "--no-augment" {
+            continue;
+        }
+        let value = words.next().and_then(|v| v.as_str());
+        let ok = match (flag, value) {
+            ("--architecture", Some(a)) => matches!(a, "miles-resnet18" | "compact"),
+            (f, Some(v)) if TRAIN_FLAGS.contains(&f) => v.parse::<f64>().is_ok_and(f64::is_finite),
+            _ => false,
+        };
+        if !ok {
+            return bad(format!(
+                "{flag} {} is not allowed (allowed: {}, --architecture miles-resnet18|compact, --no-augment, each flag with a number)",
+                value.unwrap_or(""),
+                TRAIN_FLAGS.join(", ")
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// A task name as the simulator spells them: lower-case letters, digits and `_`, at most 64.
+pub fn check_task(task: &str) -> Result<(), JobError> {
+    let ok = !task.is_empty()
+        && task.len() <= 64
+        && task
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
+    if ok {
+        Ok(())
+    } else {
+        Err(JobError::Invalid(format!(
+            "task {task:?}: lower-case letters, digits and _ only (e.g. usb_insertion)"
+        )))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -239,5 +365,43 @@ mod tests {
         assert_eq!(c.collection.theta, 0.94);
         assert_eq!(c.evaluation.seeds.len(), 10);
         assert_eq!(c.task, "usb_insertion");
+    }
+
+    #[test]
+    fn config_json_may_not_name_a_program_a_path_or_an_unknown_field() {
+        let defaults = serde_json::to_value(super::JobConfig::default()).unwrap();
+        let check = |v: serde_json::Value| super::check_overrides(&v, &defaults);
+        let e = check(serde_json::json!({"trainer": "/bin/sh"})).unwrap_err();
+        assert!(
+            e.to_string().contains("trainer is daemon configuration"),
+            "{e}"
+        );
+        assert!(check(serde_json::json!({"models_dir": "/etc"})).is_err());
+        let e = check(serde_json::json!({"collection": {"thetaa": 0.9}})).unwrap_err();
+        assert!(
+            e.to_string().contains("unknown field collection.thetaa"),
+            "{e}"
+        );
+        assert!(e.to_string().contains("theta"), "{e}");
+        let e = check(serde_json::json!({"train_args": ["--models", "/tmp/x"]})).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("train_args: --models /tmp/x is not allowed"),
+            "{e}"
+        );
+        assert!(
+            check(serde_json::json!({"self_replay": {"train_args": ["--work-dir", "/"]}})).is_err()
+        );
+        assert!(check(serde_json::json!({"train_args": ["--epochs", "ten"]})).is_err());
+        // What the CLI and a user legitimately set.
+        check(serde_json::json!({
+            "collection": {"theta": 0.9, "range": {"translation_m": 0.02}},
+            "train_args": ["--epochs", "3", "--steps-per-epoch", "50", "--architecture", "compact", "--no-augment"],
+            "self_replay": {"algorithm": {"samples_per_stage": 4, "servo": {"turn": true}}},
+            "evaluation": {"policy": "p", "seeds": [10000]}
+        }))
+        .unwrap();
+        assert!(super::check_task("usb_insertion").is_ok());
+        assert!(super::check_task("../etc").is_err());
     }
 }

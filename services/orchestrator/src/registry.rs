@@ -334,6 +334,7 @@ impl Registry {
         }
         // No config_json (null) means no overrides: the daemon's defaults as they are.
         if !overrides.is_null() {
+            crate::config::check_overrides(&overrides, &base)?;
             merge(&mut base, &overrides);
         }
         if !task.is_empty() {
@@ -344,6 +345,7 @@ impl Registry {
         if config.task.is_empty() {
             return Err(JobError::Invalid("no task".into()));
         }
+        crate::config::check_task(&config.task)?;
         if config.evaluation.seeds.is_empty()
             && matches!(
                 kind,
