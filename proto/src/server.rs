@@ -42,9 +42,23 @@ pub async fn bind(name: &str, addr: &str) -> std::io::Result<TcpListener> {
     Ok(listener)
 }
 
-/// Cancels `token` on Ctrl-C (SIGINT), logging `message`: what a server's shutdown waits for.
-pub fn cancel_on_ctrl_c(token: CancellationToken, message: &'static str) {
+/// Cancels `token` on Ctrl-C (SIGINT) or SIGTERM (what systemd and Kubernetes send), logging
+/// `message`: what a server's graceful shutdown waits for.
+/// The SIGTERM handler is in place when this returns (call it before announcing the port).
+pub fn cancel_on_signal(token: CancellationToken, message: &'static str) {
+    #[cfg(unix)]
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
     tokio::spawn(async move {
+        #[cfg(unix)]
+        if let Some(term) = term.as_mut() {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        } else {
+            let _ = tokio::signal::ctrl_c().await;
+        }
+        #[cfg(not(unix))]
         let _ = tokio::signal::ctrl_c().await;
         tracing::info!("{message}");
         token.cancel();

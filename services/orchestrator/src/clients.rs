@@ -53,7 +53,23 @@ pub async fn load_model(p: &GrpcPerception, name: &str) -> Result<(), JobError> 
 
 const BIG: usize = 64 * 1024 * 1024;
 
+/// A call cut off by a connection that went away mid-call: tonic reports it as `Unknown`
+/// ("transport error", the transport error as its source), not as `Unavailable`.
+fn connection_lost(s: &tonic::Status) -> bool {
+    let mut source = std::error::Error::source(s);
+    while let Some(e) = source {
+        if e.is::<tonic::transport::Error>() {
+            return true;
+        }
+        source = e.source();
+    }
+    s.code() == tonic::Code::Unknown && s.message().contains("transport error")
+}
+
 fn status(s: tonic::Status) -> InterfaceError {
+    if connection_lost(&s) {
+        return InterfaceError::Unavailable(format!("connection lost: {}", s.message()));
+    }
     match s.code() {
         tonic::Code::Unavailable | tonic::Code::DeadlineExceeded | tonic::Code::Cancelled => {
             InterfaceError::Unavailable(s.message().to_string())
@@ -491,5 +507,20 @@ impl SimEnv {
                 .collect::<Result<_, miles::ValidationError>>()
                 .map_err(invalid)?,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_connection_lost_mid_call_is_unavailable_and_bad_input_is_rejected() {
+        let lost = tonic::Status::new(tonic::Code::Unknown, "transport error");
+        assert!(matches!(status(lost), InterfaceError::Unavailable(_)));
+        let other = tonic::Status::new(tonic::Code::Unknown, "the server panicked");
+        assert!(matches!(status(other), InterfaceError::Other(_)));
+        let bad = tonic::Status::invalid_argument("target.position.x is NaN");
+        assert!(matches!(status(bad), InterfaceError::Rejected(_)));
     }
 }

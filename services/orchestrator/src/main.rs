@@ -101,10 +101,10 @@ async fn main() -> Result<()> {
                 resume: !args.no_resume,
             };
             std::fs::create_dir_all(&cfg.data_root)?;
-            let listener = miles_proto::server::bind("miles-orchestrator", &args.listen).await?;
             let shutdown = CancellationToken::new();
             let why = "shutting down; running jobs resume on the next start";
-            miles_proto::server::cancel_on_ctrl_c(shutdown.clone(), why);
+            miles_proto::server::cancel_on_signal(shutdown.clone(), why);
+            let listener = miles_proto::server::bind("miles-orchestrator", &args.listen).await?;
             serve(listener, cfg, shutdown).await?;
             Ok(())
         }

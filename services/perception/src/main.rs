@@ -64,8 +64,8 @@ fn main() -> Result<()> {
     let loaded = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async {
+        miles_proto::server::cancel_on_signal(cancel.clone(), "shutting down");
         let listener = miles_proto::server::bind("miles-perception", &cli.listen).await?;
-        miles_proto::server::cancel_on_ctrl_c(cancel.clone(), "shutting down");
         serve(listener, loaded, cancel).await?;
         Ok(())
     })

@@ -172,9 +172,9 @@ fn robot_config(path: Option<&std::path::Path>) -> Result<RobotConfig> {
 
 /// Serves on `addr` until Ctrl-C.
 async fn listen(addr: &str, cfg: ServerConfig) -> Result<()> {
-    let listener = miles_proto::server::bind("miles-sim", addr).await?;
     let cancel = CancellationToken::new();
-    miles_proto::server::cancel_on_ctrl_c(cancel.clone(), "shutting down");
+    miles_proto::server::cancel_on_signal(cancel.clone(), "shutting down");
+    let listener = miles_proto::server::bind("miles-sim", addr).await?;
     serve(listener, cfg, cancel).await?;
     Ok(())
 }

@@ -160,31 +160,42 @@ fn unavailable(e: &CollectError) -> bool {
     )
 }
 
-/// Waits, with exponential backoff, until the robot answers again.
-pub async fn wait_for_robot(
+/// Waits, with exponential backoff, until the robot and the perception service both answer
+/// again (collection needs both: a check against only the robot retried a perception outage
+/// without end).
+pub async fn wait_for_services(
     svc: &mut Services,
     cfg: &ReconnectConfig,
     rep: &Reporter,
 ) -> Result<(), JobError> {
     let mut wait = cfg.initial_backoff_s;
+    let mut down = "the robot or perception";
     for attempt in 1..=cfg.attempts {
         rep.emit(
             "reconnecting",
             format!(
-                "robot unavailable: retry {attempt}/{} in {wait:.1} s",
+                "{down} unavailable: retry {attempt}/{} in {wait:.1} s",
                 cfg.attempts
             ),
             (attempt as usize, cfg.attempts as usize),
             serde_json::Value::Null,
         );
         tokio::time::sleep(std::time::Duration::from_secs_f64(wait)).await;
-        if svc.robot.observe().await.is_ok() {
+        let robot = svc.robot.observe().await.is_ok();
+        let perception = svc
+            .perception
+            .client()
+            .list_models(miles_proto::v1::ListModelsRequest {})
+            .await
+            .is_ok();
+        if robot && perception {
             return Ok(());
         }
+        down = if robot { "perception" } else { "the robot" };
         wait = (wait * 2.0).min(cfg.max_backoff_s);
     }
     Err(JobError::Unavailable(format!(
-        "the robot did not come back after {} attempts",
+        "{down} did not come back after {} attempts",
         cfg.attempts
     )))
 }
@@ -335,7 +346,7 @@ async fn reconnect(
         "lost a service at waypoint {}: {lost}",
         progress.next_waypoint
     ));
-    wait_for_robot(svc, &cfg.reconnect, rep).await?;
+    wait_for_services(svc, &cfg.reconnect, rep).await?;
     progress.resumes += 1;
     write_json(&run.collection_progress(), &*progress)?;
     rep.emit(
