@@ -114,15 +114,37 @@ pub struct DatasetStore {
     tasks: Vec<String>,
     size: Option<(u32, u32)>,
     fps: f32,
+    /// Opened with [`open_read_only`](Self::open_read_only): appends are refused.
+    read_only: bool,
 }
 
 impl DatasetStore {
-    /// Opens (or creates) a dataset, dropping what a crash left half-written.
+    /// Opens (or creates) a dataset to append to, dropping what a crash left half-written.
     pub fn open(root: impl Into<PathBuf>) -> Result<Self, StoreError> {
         let root = root.into();
         for d in ["meta", "data"] {
             fs::create_dir_all(root.join(d)).map_err(io(&root))?;
         }
+        let store = Self::read_meta(root, false)?;
+        store.remove_orphans()?;
+        // Rewrite the catalog without a torn tail so the next append starts on a clean line.
+        store.rewrite_meta()?;
+        Ok(store)
+    }
+
+    /// Opens an existing dataset for reading only: nothing on disk is created, removed or
+    /// rewritten (a dataset being written by a collection stays exactly as it is), and
+    /// [`append`](Self::append) is refused. A torn catalog line is still passed over.
+    pub fn open_read_only(root: impl Into<PathBuf>) -> Result<Self, StoreError> {
+        let root = root.into();
+        let info = root.join("meta/info.json");
+        if !info.is_file() {
+            return Err(format(&root, "not a dataset (no meta/info.json)"));
+        }
+        Self::read_meta(root, true)
+    }
+
+    fn read_meta(root: PathBuf, read_only: bool) -> Result<Self, StoreError> {
         let catalog = root.join("meta/episodes.jsonl");
         let mut entries = Vec::new();
         if catalog.exists() {
@@ -165,17 +187,14 @@ impl DatasetStore {
             }
             Err(_) => (None, 10.0),
         };
-        let store = Self {
+        Ok(Self {
             root,
             entries,
             tasks,
             size,
             fps,
-        };
-        store.remove_orphans()?;
-        // Rewrite the catalog without a torn tail so the next append starts on a clean line.
-        store.rewrite_meta()?;
-        Ok(store)
+            read_only,
+        })
     }
 
     pub fn root(&self) -> &Path {
@@ -260,6 +279,12 @@ impl DatasetStore {
 
     /// Appends a complete episode (its `index` is assigned here) and returns its index.
     pub fn append(&mut self, episode: &Episode) -> Result<u64, StoreError> {
+        if self.read_only {
+            return Err(StoreError::Invalid(format!(
+                "{} was opened read-only",
+                self.root.display()
+            )));
+        }
         if episode.frames.is_empty() {
             return Err(StoreError::Invalid(
                 "an episode needs at least one frame".into(),
@@ -657,5 +682,30 @@ mod tests {
         e.frames[0].rgb.truncate(5);
         assert!(store.append(&e).is_err());
         fs::remove_dir_all(root).unwrap();
+    }
+
+    #[test]
+    fn a_read_only_open_changes_nothing_and_refuses_appends() {
+        let dir = tmp("read-only");
+        let mut store = DatasetStore::open(&dir).unwrap();
+        store.append(&test_episode(0, 2, 8)).unwrap();
+        // A torn line, as a crash mid-append leaves it.
+        let catalog = dir.join("meta/episodes.jsonl");
+        let mut f = OpenOptions::new().append(true).open(&catalog).unwrap();
+        f.write_all(b"{\"episode_index\": 1, \"tas").unwrap();
+        drop(f);
+        let before = std::fs::read(&catalog).unwrap();
+        let mut ro = DatasetStore::open_read_only(&dir).unwrap();
+        assert_eq!(ro.episodes().len(), 1);
+        assert_eq!(ro.read_all().unwrap().len(), 1);
+        assert!(ro.append(&test_episode(0, 2, 8)).is_err());
+        assert_eq!(
+            std::fs::read(&catalog).unwrap(),
+            before,
+            "the catalog was rewritten"
+        );
+        assert!(DatasetStore::open_read_only(dir.join("nowhere")).is_err());
+        assert!(!dir.join("nowhere").exists());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

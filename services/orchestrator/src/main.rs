@@ -100,7 +100,7 @@ async fn main() -> Result<()> {
                 defaults: defaults(&args)?,
                 resume: !args.no_resume,
             };
-            std::fs::create_dir_all(&cfg.data_root)?;
+            let _lock = miles_orchestrator::run_dir::lock_data_dir(&cfg.data_root)?;
             let shutdown = CancellationToken::new();
             let why = "shutting down; running jobs resume on the next start";
             miles_proto::server::cancel_on_signal(shutdown.clone(), why);

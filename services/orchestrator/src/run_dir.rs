@@ -51,7 +51,7 @@ impl RunDir {
 
 pub fn has_episodes(dir: &Path) -> bool {
     dir.join("meta/info.json").is_file()
-        && DatasetStore::open(dir).is_ok_and(|s| !s.episodes().is_empty())
+        && DatasetStore::open_read_only(dir).is_ok_and(|s| !s.episodes().is_empty())
 }
 
 pub(crate) fn fresh_store(dir: &Path) -> Result<DatasetStore, JobError> {
@@ -71,5 +71,48 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
         Ok(b) => Ok(Some(serde_json::from_slice(&b)?)),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(e.into()),
+    }
+}
+
+/// The daemon's hold on its data directory: `<data>/daemon.lock`, locked for as long as this
+/// lives. A second daemon on the same directory would resume the same jobs and write the same
+/// runs; it is refused instead.
+pub struct DataDirLock {
+    _file: std::fs::File,
+}
+
+/// Takes the data directory for this daemon, or says that another process has it.
+pub fn lock_data_dir(root: &Path) -> Result<DataDirLock, JobError> {
+    std::fs::create_dir_all(root)?;
+    let path = root.join("daemon.lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)?;
+    match file.try_lock() {
+        Ok(()) => Ok(DataDirLock { _file: file }),
+        Err(std::fs::TryLockError::WouldBlock) => Err(JobError::Precondition(format!(
+            "{} is in use by another miles-orchestrator (lock {})",
+            root.display(),
+            path.display()
+        ))),
+        Err(std::fs::TryLockError::Error(e)) => Err(e.into()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_second_daemon_on_the_same_data_directory_is_refused() {
+        let root = std::env::temp_dir().join(format!("miles-lock-{}", std::process::id()));
+        let held = super::lock_data_dir(&root).unwrap();
+        let e = super::lock_data_dir(&root)
+            .err()
+            .expect("a second lock is refused");
+        assert!(e.to_string().contains("in use by another"), "{e}");
+        drop(held);
+        super::lock_data_dir(&root).unwrap();
+        let _ = std::fs::remove_dir_all(&root);
     }
 }

@@ -160,7 +160,7 @@ pub fn load_episodes(dataset: &Path) -> Result<Vec<Episode>, TrainError> {
             dataset.display()
         )));
     }
-    let store = DatasetStore::open(dataset)?;
+    let store = DatasetStore::open_read_only(dataset)?;
     let episodes = store.read_all()?;
     validate_episodes(&episodes).map_err(|e| TrainError::BadInput(e.to_string()))?;
     Ok(episodes)

@@ -73,7 +73,7 @@ pub fn load_demo(cfg: &JobConfig, run: &RunDir) -> Result<Demonstration, JobErro
             run.demo().display()
         )));
     }
-    let store = DatasetStore::open(run.demo())?;
+    let store = DatasetStore::open_read_only(run.demo())?;
     let e = store.read(store.episodes()[0].episode_index)?;
     Ok(Demonstration::from_observations(
         &cfg.task,

@@ -44,7 +44,7 @@ fn demo_frames(run: &RunDir) -> Result<Vec<miles::Observation>, JobError> {
             run.demo().display()
         )));
     }
-    let store = DatasetStore::open(run.demo())?;
+    let store = DatasetStore::open_read_only(run.demo())?;
     let e = store
         .read_all()?
         .into_iter()
