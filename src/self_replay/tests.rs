@@ -532,6 +532,28 @@ fn the_active_drive_stays_above_the_sampling_floor() {
     assert!((to.rotation.angle_to(&at.rotation) - 0.02).abs() < 1e-9);
 }
 
+/// Algorithm 2 from `from` in a scene nothing disturbs, with a fresh arm.
+fn calm_round(
+    stages: &[Stage],
+    from: Resume,
+    cfg: &SelfReplayConfig,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> (Vec<StageCollection>, Sink) {
+    let mut sink = Sink::default();
+    let out = block_on(
+        collector(
+            &mut new_arm(),
+            &mut CountingDino::calm(),
+            cfg,
+            rng,
+            &mut sink,
+        )
+        .collect_stages(stages, from),
+    )
+    .unwrap();
+    (out, sink)
+}
+
 #[test]
 fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let frames = demo();
@@ -575,19 +597,7 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     );
     // After a reset, collection goes on from the next stage: stage 0's interaction is
     // replayed to get there, only stage 1 is collected.
-    let mut arm = new_arm();
-    let mut sink = Sink::default();
-    let out = block_on(
-        collector(
-            &mut arm,
-            &mut CountingDino::calm(),
-            &cfg,
-            &mut rng,
-            &mut sink,
-        )
-        .collect_stages(&stages, Resume::at_stage(1)),
-    )
-    .unwrap();
+    let (out, sink) = calm_round(&stages, Resume::at_stage(1), &cfg, &mut rng);
     assert_eq!(out.len(), 1);
     assert_eq!(out[0].trajectories, 5);
     assert!(sink.episodes.iter().all(|e| e.waypoint == Some(1)));
@@ -599,24 +609,11 @@ fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     );
     // Or from the stopped stage's next sample: stage 0 draws samples 3 and 4 only (the
     // rest of its K = 5), replays its interaction, and stage 1 is collected in full.
-    let mut sink = Sink::default();
-    let mut rest = block_on(
-        collector(
-            &mut new_arm(),
-            &mut CountingDino::calm(),
-            &cfg,
-            &mut rng,
-            &mut sink,
-        )
-        .collect_stages(
-            &stages,
-            Resume {
-                stage: 0,
-                sample: 3,
-            },
-        ),
-    )
-    .unwrap();
+    let from = Resume {
+        stage: 0,
+        sample: 3,
+    };
+    let (mut rest, sink) = calm_round(&stages, from, &cfg, &mut rng);
     assert_eq!(rest.len(), 2);
     assert_eq!((rest[0].trajectories, rest[1].trajectories), (2, 5));
     let samples: Vec<usize> = sink
