@@ -8,6 +8,13 @@ use crate::robot::{Gripper, Observation};
 use crate::se3::{Pose, apply_relative, pose_error, relative_pose};
 use crate::testing::{CountingDino, KinematicArm, block_on, observation, pose};
 
+/// The default settings with K = `k` samples per stage.
+fn with_samples(k: usize) -> SelfReplayConfig {
+    let mut cfg = SelfReplayConfig::default();
+    cfg.sampling.samples_per_stage = k;
+    cfg
+}
+
 /// A collection against the tests' arm and "DINO", task "t".
 fn collector<'a, P, S>(
     robot: &'a mut KinematicArm,
@@ -271,13 +278,7 @@ fn collect_in_calm_scene(
 #[test]
 fn self_replay_flies_back_to_each_bottleneck_and_replays_interactions() {
     let frames = demo();
-    let cfg = SelfReplayConfig {
-        sampling: SamplingConfig {
-            samples_per_stage: 5,
-            ..Default::default()
-        },
-        ..SelfReplayConfig::default()
-    };
+    let cfg = with_samples(5);
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
     let (out, arm, sink, dino) = collect_in_calm_scene(&stages, &cfg, 1);
     assert_eq!(out.len(), 2);
@@ -404,13 +405,7 @@ impl StageNetworks for Oracle {
 #[test]
 fn active_self_replay_records_where_the_networks_go_and_corrects_their_failures() {
     let frames = demo();
-    let cfg = SelfReplayConfig {
-        sampling: SamplingConfig {
-            samples_per_stage: 3,
-            ..Default::default()
-        },
-        ..SelfReplayConfig::default()
-    };
+    let cfg = with_samples(3);
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
     // Perfect networks: every flight is theirs and ends at the bottleneck.
@@ -557,13 +552,7 @@ fn calm_round(
 #[test]
 fn a_disturbed_scene_drops_that_flight_and_stops_the_round_until_a_reset() {
     let frames = demo();
-    let cfg = SelfReplayConfig {
-        sampling: SamplingConfig {
-            samples_per_stage: 5,
-            ..Default::default()
-        },
-        ..SelfReplayConfig::default()
-    };
+    let cfg = with_samples(5);
     let stages = segment_demonstration(&frames, None, &cfg).unwrap();
     let mut arm = new_arm();
     let mut sink = Sink::default();
