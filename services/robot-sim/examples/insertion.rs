@@ -1,7 +1,7 @@
 //! Benchmark of MILES' second half on an insertion — fine alignment at w_R, then the replay
 //! with the contact search (`miles::miles::complete_from_waypoint`) — judged by the
 //! simulator's ground truth, without a policy: the demonstration is recorded in the demo
-//! scene (seed 0, 10 Hz, 128²); in each held-out scene the hand starts at the true w_R (the
+//! scene (seed 0, 10 Hz, 128²); in each other scene (validation seeds from 11000) the hand starts at the true w_R (the
 //! demo's w_R carried over with the fixture) perturbed like a policy's stop (±`OFF` mm across,
 //! ±2 mm in height, ±`TURN`° of yaw), and the rest runs as deployment runs it. Printed per
 //! scene: the start and post-alignment error against the true w_R, the searches, success, and
@@ -60,7 +60,8 @@ async fn main() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let (mut aligned_mm, mut wall, mut sim) = (vec![], vec![], vec![]);
     let mut successes = 0;
-    for seed in 10000..10000 + episodes {
+    // Validation seeds (11000–19999): the test seeds are for the evaluation alone.
+    for seed in 11000..11000 + episodes {
         let mut ep = Episode::reset(task, seed, Variation::default(), RobotConfig::default());
         let fixture = ep.world.object_pose(ep.scene.parts[0]);
         let true_wr = fixture * fixture_then.inverse() * demo.waypoints[r];

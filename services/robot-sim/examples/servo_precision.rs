@@ -1,6 +1,6 @@
 //! Benchmark of the fine alignment (`miles::servo`), judged with the simulator's ground truth:
 //! the reference image is taken at a pick bottleneck of stack_blocks (seed 1); in 12 other
-//! scenes (seeds 30000–30011) the hand starts within ±12 mm / ±6° of that scene's true
+//! scenes (validation seeds 11000–11011) the hand starts within ±12 mm / ±6° of that scene's true
 //! bottleneck and `align_to_reference` runs; printed: the horizontal error before and after,
 //! per scene and as median / worst, and the wall time per alignment.
 //!
@@ -54,7 +54,7 @@ async fn main() {
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let (mut before, mut after, mut secs) = (vec![], vec![], vec![]);
-    for seed in 30000..30012u64 {
+    for seed in 11000..11012u64 {
         let var = Variation {
             distractors,
             ..Variation::default()
