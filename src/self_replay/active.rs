@@ -5,9 +5,7 @@ use std::ops::Range;
 
 use rand::Rng;
 
-use super::collect::{
-    Flight, arrived, bottleneck_reached, compute_optimal_action, control_step, fly_back, frame,
-};
+use super::collect::{arrived, bottleneck_reached, compute_optimal_action, control_step, frame};
 use super::{
     Collector, SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage,
     StageCollection, StageNetworks, says_reached,
@@ -66,13 +64,10 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
                 .await?;
             // The flight records the state the networks stopped in again, as its first frame.
             frames.pop();
-            let reached = fly_back(self.robot, stage, self.cfg, o, &mut frames).await?;
-            let flight = Flight {
-                frames,
-                reached,
-                size,
-            };
-            if !self.finish_flight(stage, sample, flight, &mut out).await? {
+            if !self
+                .finish_flight(stage, sample, (o, size), frames, &mut out)
+                .await?
+            {
                 break;
             }
         }

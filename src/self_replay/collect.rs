@@ -185,10 +185,10 @@ pub async fn check_env_disturbance<R: Robot, P: Perception>(
 }
 
 /// A recorded flight: its frames, whether it reached the bottleneck, the image size.
-pub(super) struct Flight {
-    pub frames: Vec<Frame>,
-    pub reached: bool,
-    pub size: (u32, u32),
+struct Flight {
+    frames: Vec<Frame>,
+    reached: bool,
+    size: (u32, u32),
 }
 
 fn image_size(o: &Observation) -> Result<(u32, u32), SelfReplayError> {
@@ -252,19 +252,27 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         Ok(false)
     }
 
-    /// The end of one flight: back at the bottleneck the disturbance check (when `theta` > 0);
-    /// if the scene is as it was, the trajectory goes to the sink. False when the scene was
-    /// disturbed (the flight is dropped and the stage stops).
+    /// The end of one flight: the optimal return from `o` to the bottleneck (its steps
+    /// appended to `frames`), the disturbance check there (when `theta` > 0), and, if the scene
+    /// is as it was, the trajectory to the sink. False when the scene was disturbed (the flight
+    /// is dropped and the stage stops).
     pub(super) async fn finish_flight(
         &mut self,
         stage: &Stage,
         sample: usize,
-        flight: Flight,
+        (o, size): (Observation, (u32, u32)),
+        mut frames: Vec<Frame>,
         out: &mut StageCollection,
     ) -> Result<bool, SelfReplayError> {
+        let reached = fly_back(self.robot, stage, self.cfg, o, &mut frames).await?;
         if self.disturbed_after(stage, sample, out).await? {
             return Ok(false);
         }
+        let flight = Flight {
+            frames,
+            reached,
+            size,
+        };
         self.keep_trajectory(stage, sample, flight, out).await?;
         Ok(true)
     }
@@ -347,14 +355,10 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
             let Some((o, size)) = self.start_flight(stage, sample, &mut out).await? else {
                 continue;
             };
-            let mut frames = vec![];
-            let reached = fly_back(self.robot, stage, self.cfg, o, &mut frames).await?;
-            let flight = Flight {
-                frames,
-                reached,
-                size,
-            };
-            if !self.finish_flight(stage, sample, flight, &mut out).await? {
+            if !self
+                .finish_flight(stage, sample, (o, size), vec![], &mut out)
+                .await?
+            {
                 break;
             }
         }

@@ -654,7 +654,7 @@ impl ConditionResult {
         self.mean_progress /= n;
         self.mean_steps /= n;
         self.mean_loop_hz /= n;
-        self.median_bottleneck_error_mm = errors.into_iter().map(median).collect();
+        self.median_bottleneck_error_mm = errors.into_iter().map(upper_median).collect();
     }
 }
 
@@ -748,7 +748,9 @@ impl Solver<'_> {
     }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+/// The upper of the two middle values for an even count (the reported Self-Replay tables were
+/// made so; `report::median` averages them for MILES').
+fn upper_median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
