@@ -24,6 +24,7 @@ pub mod codec;
 pub mod dataset;
 pub mod demonstration;
 pub mod interfaces;
+pub mod lease;
 pub mod manifest;
 pub mod miles;
 pub mod progress;

@@ -8,16 +8,15 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use miles_orchestrator::clients::connect;
 use miles_orchestrator::config::JobConfig;
 use miles_orchestrator::{DaemonConfig, serve};
 use miles_perception::PerceptionConfig;
+use miles_proto::client::{ClientSecurity, Conn};
 use miles_proto::v1::{self, orchestrator_client::OrchestratorClient};
 use miles_robot_sim::ServerConfig;
 use miles_store::DatasetStore;
 use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::Channel;
 
 fn real_models() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.cache/models")
@@ -56,7 +55,12 @@ fn root(name: &str) -> (PathBuf, PathBuf) {
 async fn start_sim(addr: &str, cancel: CancellationToken) -> SocketAddr {
     let l = tokio::net::TcpListener::bind(addr).await.unwrap();
     let a = l.local_addr().unwrap();
-    tokio::spawn(miles_robot_sim::serve(l, ServerConfig::default(), cancel));
+    tokio::spawn(miles_robot_sim::serve(
+        l,
+        ServerConfig::default(),
+        Default::default(),
+        cancel,
+    ));
     a
 }
 
@@ -68,7 +72,12 @@ async fn start_perception(models: &Path, cancel: CancellationToken) -> SocketAdd
     let loaded = miles_perception::server::load(&pc, cancel.clone()).unwrap();
     let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let a = l.local_addr().unwrap();
-    tokio::spawn(miles_perception::serve(l, loaded, cancel));
+    tokio::spawn(miles_perception::serve(
+        l,
+        loaded,
+        Default::default(),
+        cancel,
+    ));
     a
 }
 
@@ -101,7 +110,7 @@ async fn start_daemon(
     perception: SocketAddr,
     defaults: JobConfig,
     cancel: CancellationToken,
-) -> OrchestratorClient<Channel> {
+) -> OrchestratorClient<Conn> {
     let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let a = l.local_addr().unwrap();
     tokio::spawn(serve(
@@ -112,14 +121,21 @@ async fn start_daemon(
             perception_addr: perception.to_string(),
             defaults,
             resume: true,
+            security: Default::default(),
+            client: Default::default(),
         },
         cancel,
     ));
-    OrchestratorClient::new(connect(&a.to_string()).await.unwrap())
+    OrchestratorClient::new(
+        ClientSecurity::default()
+            .connect(&a.to_string())
+            .await
+            .unwrap(),
+    )
 }
 
 async fn start_job(
-    c: &mut OrchestratorClient<Channel>,
+    c: &mut OrchestratorClient<Conn>,
     kind: v1::JobKind,
     config: serde_json::Value,
 ) -> Result<v1::Job, tonic::Status> {
@@ -135,7 +151,7 @@ async fn start_job(
 
 /// Watches until the job ends (or until `stop` says so); returns the events seen.
 async fn watch_until(
-    c: &mut OrchestratorClient<Channel>,
+    c: &mut OrchestratorClient<Conn>,
     id: &str,
     mut stop: impl FnMut(&v1::JobEvent) -> bool,
 ) -> Vec<v1::JobEvent> {
@@ -162,7 +178,7 @@ async fn watch_until(
     events
 }
 
-async fn get(c: &mut OrchestratorClient<Channel>, id: &str) -> v1::Job {
+async fn get(c: &mut OrchestratorClient<Conn>, id: &str) -> v1::Job {
     c.get_job(v1::GetJobRequest { id: id.into() })
         .await
         .unwrap()
@@ -198,7 +214,7 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
 }
 
 /// Bad requests: a clear status, nothing started.
-async fn bad_requests_are_refused(c: &mut OrchestratorClient<Channel>) {
+async fn bad_requests_are_refused(c: &mut OrchestratorClient<Conn>) {
     let e = start_job(c, v1::JobKind::Unspecified, serde_json::json!({}))
         .await
         .unwrap_err();
@@ -263,7 +279,7 @@ async fn bad_requests_are_refused(c: &mut OrchestratorClient<Channel>) {
 /// The pipeline, watched from start to end: its events and result. Returns the job, its
 /// events and how many trajectories collection kept.
 async fn a_pipeline_runs_to_its_end(
-    c: &mut OrchestratorClient<Channel>,
+    c: &mut OrchestratorClient<Conn>,
 ) -> (v1::Job, Vec<v1::JobEvent>, u64) {
     let job = start_job(c, v1::JobKind::Pipeline, serde_json::json!({}))
         .await
@@ -360,7 +376,7 @@ fn the_pipeline_left_its_files(
 
 /// θ calibration, small: one task, collection over a 4-waypoint demonstration in its own
 /// scene, two checks in a re-placed one.
-async fn a_small_calibration_runs(c: &mut OrchestratorClient<Channel>, data: &Path) {
+async fn a_small_calibration_runs(c: &mut OrchestratorClient<Conn>, data: &Path) {
     let cal = start_job(
         c,
         v1::JobKind::Calibrate,
@@ -394,7 +410,7 @@ async fn a_small_calibration_runs(c: &mut OrchestratorClient<Channel>, data: &Pa
 }
 
 /// A train job on the same run now passes the precondition; cancel it while it trains.
-async fn a_training_is_cancelled_while_it_trains(c: &mut OrchestratorClient<Channel>) {
+async fn a_training_is_cancelled_while_it_trains(c: &mut OrchestratorClient<Conn>) {
     let train = start_job(
         c,
         v1::JobKind::Train,
@@ -536,7 +552,7 @@ async fn a_self_replay_job_segments_collects_trains_and_evaluates_with_distracto
 
 /// A task without gripper events cannot be cut into stages: the job says so. Then the
 /// pick_and_place job runs to its end; returns its record.
-async fn self_replay_jobs_run(c: &mut OrchestratorClient<Channel>) -> v1::Job {
+async fn self_replay_jobs_run(c: &mut OrchestratorClient<Conn>) -> v1::Job {
     let job = c
         .start_job(v1::StartJobRequest {
             kind: v1::JobKind::SelfReplay as i32,

@@ -42,7 +42,12 @@ async fn start() -> Server {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let cancel = CancellationToken::new();
-    tokio::spawn(serve(listener, loaded(), cancel.clone()));
+    tokio::spawn(serve(
+        listener,
+        loaded(),
+        Default::default(),
+        cancel.clone(),
+    ));
     let client = PerceptionClient::connect(format!("http://{addr}"))
         .await
         .unwrap();

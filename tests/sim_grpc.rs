@@ -35,7 +35,7 @@ async fn start_with(config: ServerConfig) -> Sim {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let cancel = CancellationToken::new();
-    tokio::spawn(serve(listener, config, cancel.clone()));
+    tokio::spawn(serve(listener, config, Default::default(), cancel.clone()));
     let channel = Channel::from_shared(format!("http://{addr}"))
         .unwrap()
         .connect()

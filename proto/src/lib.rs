@@ -14,6 +14,8 @@ pub mod v1 {
         tonic::include_file_descriptor_set!("miles_v1_descriptor");
 }
 
+pub mod client;
+pub mod security;
 pub mod server;
 
 use miles::interfaces::MotionOutcome;

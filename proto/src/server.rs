@@ -1,6 +1,7 @@
 //! What every miles gRPC server does alike ([`serve`]): its own services, health (SERVING for
 //! each), reflection of exactly those services (v1 and v1alpha, so older grpcurl builds work
-//! too), connections with Nagle's algorithm off, and a graceful shutdown.
+//! too), connections with Nagle's algorithm off, the token and TLS of [`Security`], and a
+//! graceful shutdown.
 
 use std::future::Future;
 
@@ -10,6 +11,8 @@ use tokio_stream::{Stream, StreamExt};
 use tokio_util::sync::CancellationToken;
 use tonic::service::Routes;
 use tonic_health::ServingStatus;
+
+use crate::security::{Security, ServerSecurityArgs};
 
 /// Accepted connections with `TCP_NODELAY`: small replies must not wait for a delayed ACK (with
 /// Nagle on, a 50 kB Capture round trip on loopback costs ~40 ms more).
@@ -32,14 +35,21 @@ pub fn init_logging(default: &str) {
         .init();
 }
 
-/// Binds `addr` and prints `<name> listening on <address>` on stdout: with port 0, how
-/// scripts and the `miles` CLI learn the port.
-pub async fn bind(name: &str, addr: &str) -> std::io::Result<TcpListener> {
+/// Binds `addr`, loads the security its address calls for (refusing a network address
+/// without TLS and a token unless `--insecure`), and prints `<name> listening on <address>`
+/// on stdout: with port 0, how scripts and the `miles` CLI learn the port.
+pub async fn bind(
+    name: &str,
+    addr: &str,
+    security: &ServerSecurityArgs,
+) -> Result<(TcpListener, Security), Box<dyn std::error::Error + Send + Sync>> {
     let listener = TcpListener::bind(addr)
         .await
         .map_err(|e| std::io::Error::new(e.kind(), format!("binding {addr}: {e}")))?;
-    println!("{name} listening on {}", listener.local_addr()?);
-    Ok(listener)
+    let local = listener.local_addr()?;
+    let security = security.load(local)?;
+    println!("{name} listening on {local}");
+    Ok((listener, security))
 }
 
 /// Cancels `token` on Ctrl-C (SIGINT) or SIGTERM (what systemd and Kubernetes send), logging
@@ -68,13 +78,19 @@ pub fn cancel_on_signal(token: CancellationToken, message: &'static str) {
 /// The health service's own name, advertised beside a server's services.
 const HEALTH: &str = "grpc.health.v1.Health";
 
+/// A worker a server depends on (an actor thread, say): the future completes when it has died.
+pub type Worker = std::pin::Pin<Box<dyn Future<Output = ()> + Send>>;
+
 /// Serves `services` (whose fully qualified names are `names`, e.g. `miles.v1.RobotControl`)
-/// on `listener` until `shutdown` completes, with health reporting each of them SERVING and
+/// on `listener` until `shutdown` completes, with `security`'s token and TLS, health
+/// reporting each of them SERVING — NOT_SERVING once any of `workers` has died — and
 /// reflection listing exactly them and health.
 pub async fn serve(
     listener: TcpListener,
     services: Routes,
-    names: &[&str],
+    names: &[&'static str],
+    security: &Security,
+    workers: Vec<Worker>,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
     let (reporter, health) = tonic_health::server::health_reporter();
@@ -83,13 +99,33 @@ pub async fn serve(
             .set_service_status(*name, ServingStatus::Serving)
             .await;
     }
-    tonic::transport::Server::builder()
+    let names_owned = names.to_vec();
+    let watcher = tokio::spawn(async move {
+        let mut workers: tokio::task::JoinSet<()> = workers.into_iter().collect();
+        if workers.join_next().await.is_none() {
+            return;
+        }
+        tracing::error!("a worker thread has died: health now reports NOT_SERVING");
+        for name in names_owned.iter().copied().chain([""]) {
+            reporter
+                .set_service_status(name, ServingStatus::NotServing)
+                .await;
+        }
+    });
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = security.tls() {
+        builder = builder.tls_config(tls)?;
+    }
+    let result = builder
+        .layer(security.layer())
         .add_routes(services)
         .add_service(health)
         .add_service(reflection_v1(names))
         .add_service(reflection_v1alpha(names))
         .serve_with_incoming_shutdown(incoming_nodelay(listener), shutdown)
-        .await
+        .await;
+    watcher.abort();
+    result
 }
 
 fn reflection_builder(names: &[&str]) -> tonic_reflection::server::Builder<'static> {
@@ -123,4 +159,30 @@ pub fn reflection_v1alpha(
     reflection_builder(names)
         .build_v1alpha()
         .expect("the contract's descriptor set is valid")
+}
+
+/// Tells when a worker thread has ended, cleanly or by a panic (see [`spawn_worker`]).
+#[derive(Clone)]
+pub struct Liveness(tokio::sync::watch::Receiver<()>);
+
+impl Liveness {
+    /// A future completing when the thread has ended: what [`serve`] turns into NOT_SERVING.
+    pub fn ended(&self) -> Worker {
+        let mut rx = self.0.clone();
+        Box::pin(async move { while rx.changed().await.is_ok() {} })
+    }
+}
+
+/// Runs `run` on a thread named `name` (an actor that owns blocking state: a physics world,
+/// ONNX Runtime sessions) and returns its [`Liveness`].
+pub fn spawn_worker(name: &str, run: impl FnOnce() + Send + 'static) -> Liveness {
+    let (alive, rx) = tokio::sync::watch::channel(());
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            let _alive = alive;
+            run()
+        })
+        .unwrap_or_else(|e| panic!("spawning the {name} thread: {e}"));
+    Liveness(rx)
 }

@@ -8,6 +8,7 @@ use miles::robot::{Gripper, Image, Observation};
 use miles::se3::Pose;
 use miles::self_replay::{StageInference, StageNetworks};
 use miles::vision::PatchSimilarity;
+use miles_proto::client::Conn;
 use miles_proto::v1::{
     self, perception_client::PerceptionClient, robot_control_client::RobotControlClient,
     sim_control_client::SimControlClient,
@@ -17,7 +18,6 @@ use miles_proto::{
     observation_to_pb, pose_from_pb, pose_to_pb, state_from_pb,
 };
 use tokio_stream::StreamExt;
-use tonic::transport::Channel;
 
 use crate::error::JobError;
 
@@ -86,30 +86,6 @@ fn invalid(e: impl std::fmt::Display) -> InterfaceError {
     InterfaceError::Other(format!("bad reply: {e}"))
 }
 
-/// `host:port` or a full URI, as an endpoint with Nagle off.
-fn endpoint(addr: &str) -> tonic::transport::Endpoint {
-    let uri = if addr.starts_with("http") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    };
-    Channel::from_shared(uri)
-        .expect("valid address")
-        .tcp_nodelay(true)
-}
-
-pub async fn connect(addr: &str) -> Result<Channel, tonic::transport::Error> {
-    endpoint(addr).connect().await
-}
-
-/// A channel that connects on first use and reconnects after the server comes back: what a
-/// daemon wants for services that may start after it or restart under it.
-pub fn connect_lazy(addr: &str) -> Channel {
-    endpoint(addr)
-        .connect_timeout(std::time::Duration::from_secs(5))
-        .connect_lazy()
-}
-
 fn image_request(size: u32) -> Option<v1::ImageRequest> {
     Some(v1::ImageRequest {
         size,
@@ -120,12 +96,12 @@ fn image_request(size: u32) -> Option<v1::ImageRequest> {
 /// A robot behind `RobotControl`.
 #[derive(Clone)]
 pub struct GrpcRobot {
-    client: RobotControlClient<Channel>,
+    client: RobotControlClient<Conn>,
     image_size: u32,
 }
 
 impl GrpcRobot {
-    pub fn new(channel: Channel, image_size: u32) -> Self {
+    pub fn new(channel: Conn, image_size: u32) -> Self {
         Self {
             client: RobotControlClient::new(channel).max_decoding_message_size(BIG),
             image_size,
@@ -134,6 +110,46 @@ impl GrpcRobot {
 }
 
 impl GrpcRobot {
+    /// The robot server's boot id: it changes when the server restarts.
+    pub async fn boot_id(&mut self) -> Result<String, InterfaceError> {
+        let info = self
+            .client
+            .get_info(v1::GetInfoRequest {})
+            .await
+            .map_err(status)?;
+        Ok(info.into_inner().boot_id)
+    }
+
+    /// `RobotControl.AcquireLease` (also its renewal): the ttl granted.
+    pub async fn acquire_lease(
+        &mut self,
+        lease_id: &str,
+        holder: &str,
+        ttl: std::time::Duration,
+    ) -> Result<std::time::Duration, InterfaceError> {
+        let l = self
+            .client
+            .acquire_lease(v1::AcquireLeaseRequest {
+                lease_id: lease_id.into(),
+                holder: holder.into(),
+                ttl_s: ttl.as_secs_f64(),
+            })
+            .await
+            .map_err(status)?;
+        Ok(std::time::Duration::from_secs_f64(l.into_inner().ttl_s))
+    }
+
+    pub async fn release_lease(&mut self, lease_id: &str) -> Result<bool, InterfaceError> {
+        let r = self
+            .client
+            .release_lease(v1::ReleaseLeaseRequest {
+                lease_id: lease_id.into(),
+            })
+            .await
+            .map_err(status)?;
+        Ok(r.into_inner().released)
+    }
+
     /// `RobotControl.Stop`: halts any motion (what cancelling a job does to the arm).
     pub async fn stop(&mut self) -> Result<(), InterfaceError> {
         self.client.stop(v1::StopRequest {}).await.map_err(status)?;
@@ -218,17 +234,17 @@ impl Robot for GrpcRobot {
 /// The perception service's DINO references and checks.
 #[derive(Clone)]
 pub struct GrpcPerception {
-    client: PerceptionClient<Channel>,
+    client: PerceptionClient<Conn>,
 }
 
 impl GrpcPerception {
-    pub fn new(channel: Channel) -> Self {
+    pub fn new(channel: Conn) -> Self {
         Self {
             client: PerceptionClient::new(channel).max_decoding_message_size(BIG),
         }
     }
 
-    pub fn client(&self) -> PerceptionClient<Channel> {
+    pub fn client(&self) -> PerceptionClient<Conn> {
         self.client.clone()
     }
 }
@@ -299,7 +315,7 @@ impl Perception for GrpcPerception {
 
 /// A policy session in the perception service.
 pub struct GrpcPolicy {
-    client: PerceptionClient<Channel>,
+    client: PerceptionClient<Conn>,
     model: String,
     session: Option<u64>,
 }
@@ -367,7 +383,7 @@ impl Policy for GrpcPolicy {
 /// Self-Replay's networks (stage recognition, reaching, reached) in a perception session of a
 /// `"self_replay"` model.
 pub struct GrpcStageNetworks {
-    client: PerceptionClient<Channel>,
+    client: PerceptionClient<Conn>,
     session: u64,
 }
 
@@ -424,7 +440,7 @@ impl StageNetworks for GrpcStageNetworks {
 /// Simulator-only: scene resets, the scripted demonstrator, ground truth.
 #[derive(Clone)]
 pub struct SimEnv {
-    client: SimControlClient<Channel>,
+    client: SimControlClient<Conn>,
 }
 
 pub struct GroundTruth {
@@ -438,7 +454,7 @@ pub struct GroundTruth {
 }
 
 impl SimEnv {
-    pub fn new(channel: Channel) -> Self {
+    pub fn new(channel: Conn) -> Self {
         Self {
             client: SimControlClient::new(channel).max_decoding_message_size(BIG),
         }

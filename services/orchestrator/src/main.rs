@@ -45,6 +45,11 @@ struct ServeArgs {
     /// Do not restart the jobs a previous daemon left queued or running (mark them failed).
     #[arg(long)]
     no_resume: bool,
+    #[command(flatten)]
+    security: miles_proto::security::ServerSecurityArgs,
+    /// How the daemon reaches the robot and perception services.
+    #[command(flatten)]
+    client: miles_proto::client::ClientSecurityArgs,
 }
 
 #[derive(Subcommand)]
@@ -93,19 +98,26 @@ async fn main() -> Result<()> {
             Ok(())
         }
         Command::Serve => {
+            let _lock = miles_orchestrator::run_dir::lock_data_dir(&args.data)?;
+            let shutdown = CancellationToken::new();
+            let why = "shutting down; running jobs resume on the next start";
+            miles_proto::server::cancel_on_signal(shutdown.clone(), why);
+            let (listener, security) =
+                miles_proto::server::bind("miles-orchestrator", &args.listen, &args.security)
+                    .await
+                    .map_err(|e| anyhow::anyhow!(e))?;
             let cfg = DaemonConfig {
                 data_root: args.data.clone(),
                 robot_addr: args.robot.clone(),
                 perception_addr: args.perception.clone(),
                 defaults: defaults(&args)?,
                 resume: !args.no_resume,
+                security,
+                client: args.client.load()?,
             };
-            let _lock = miles_orchestrator::run_dir::lock_data_dir(&cfg.data_root)?;
-            let shutdown = CancellationToken::new();
-            let why = "shutting down; running jobs resume on the next start";
-            miles_proto::server::cancel_on_signal(shutdown.clone(), why);
-            let listener = miles_proto::server::bind("miles-orchestrator", &args.listen).await?;
-            serve(listener, cfg, shutdown).await?;
+            serve(listener, cfg, shutdown)
+                .await
+                .map_err(|e| anyhow::anyhow!(e))?;
             Ok(())
         }
     }

@@ -1,13 +1,20 @@
 //! The actor that owns the robot connection: jobs that move the arm ask it for a [`Lease`] and
 //! wait in line, so only one job drives the robot at a time. Dropping the lease (the job ended,
 //! failed or was cancelled) hands the robot to the next job in line.
+//!
+//! While a job holds the robot, the daemon also holds the arm's lease on the robot server
+//! (`RobotControl.AcquireLease`, renewed at a third of its ttl), so no script or second daemon
+//! can move the arm under the job; it is released when the job lets go.
 
 use std::collections::VecDeque;
+use std::time::Duration;
 
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
-use crate::clients::Services;
+use miles::interfaces::InterfaceError;
+
+use crate::clients::{GrpcRobot, Services};
 use crate::error::JobError;
 
 enum Msg {
@@ -28,6 +35,34 @@ pub struct Lease {
     pub services: Services,
     job: String,
     tx: mpsc::UnboundedSender<Msg>,
+    /// Stops renewing the arm's lease (and releases it) when the job lets go.
+    _arm: Option<tokio_util::sync::DropGuard>,
+}
+
+/// The arm lease the daemon presents: its id (a secret, the same on every call of its robot
+/// connection), who it says it is, and the ttl it asks for.
+#[derive(Clone, Debug)]
+pub struct ArmLease {
+    pub id: String,
+    pub holder: String,
+    pub ttl: Duration,
+}
+
+impl ArmLease {
+    /// A fresh random id for this daemon.
+    pub fn for_this_daemon() -> Self {
+        let host = std::env::var("HOSTNAME")
+            .ok()
+            .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+            .map(|h| h.trim().to_string())
+            .filter(|h| !h.is_empty())
+            .unwrap_or_else(|| "localhost".into());
+        Self {
+            id: format!("{:032x}", rand::random::<u128>()),
+            holder: format!("miles-orchestrator@{host} (pid {})", std::process::id()),
+            ttl: Duration::from_secs(15),
+        }
+    }
 }
 
 impl Drop for Lease {
@@ -81,6 +116,7 @@ impl RobotOwner {
                 services: self.services.clone(),
                 job: job.clone(),
                 tx: self.tx.clone(),
+                _arm: None,
             };
             match reply.send(lease) {
                 Ok(()) => {
@@ -100,10 +136,11 @@ impl RobotOwner {
 #[derive(Clone)]
 pub struct RobotHandle {
     tx: mpsc::UnboundedSender<Msg>,
+    arm: ArmLease,
 }
 
 impl RobotHandle {
-    pub fn spawn(services: Services, cancel: CancellationToken) -> Self {
+    pub fn spawn(services: Services, arm: ArmLease, cancel: CancellationToken) -> Self {
         let (tx, rx) = mpsc::unbounded_channel();
         let owner = RobotOwner {
             rx,
@@ -113,10 +150,12 @@ impl RobotHandle {
             waiting: VecDeque::new(),
         };
         tokio::spawn(owner.run(cancel));
-        Self { tx }
+        Self { tx, arm }
     }
 
-    /// Waits until the robot is free and returns it to `job`.
+    /// Waits until the robot is free, takes the arm's lease, and returns the robot to `job`.
+    /// An arm leased to someone else is a precondition failure naming the holder; a robot
+    /// server not up yet is not (the lease is taken when it answers, as the job waits for it).
     pub async fn acquire(&self, job: &str) -> Result<Lease, JobError> {
         let (reply, rx) = oneshot::channel();
         self.tx
@@ -125,8 +164,22 @@ impl RobotHandle {
                 reply,
             })
             .map_err(|_| JobError::Failed("the robot owner has stopped".into()))?;
-        rx.await
-            .map_err(|_| JobError::Failed("the robot owner has stopped".into()))
+        let mut lease = rx
+            .await
+            .map_err(|_| JobError::Failed("the robot owner has stopped".into()))?;
+        let mut robot = lease.services.robot.clone();
+        match robot
+            .acquire_lease(&self.arm.id, &self.arm.holder, self.arm.ttl)
+            .await
+        {
+            Ok(_) => {}
+            Err(InterfaceError::Rejected(m)) => return Err(JobError::Precondition(m)),
+            Err(e) => tracing::warn!(job, "arm lease not taken yet: {e}"),
+        }
+        let stop = CancellationToken::new();
+        tokio::spawn(keep_arm_lease(robot, self.arm.clone(), stop.clone()));
+        lease._arm = Some(stop.drop_guard());
+        Ok(lease)
     }
 
     /// The job holding the robot now.
@@ -134,5 +187,22 @@ impl RobotHandle {
         let (reply, rx) = oneshot::channel();
         self.tx.send(Msg::Holder { reply }).ok()?;
         rx.await.ok().flatten()
+    }
+}
+
+/// Renews the arm's lease at a third of its ttl until `stop`, then releases it. A robot
+/// server that restarted forgot the lease: the next renewal takes it afresh.
+async fn keep_arm_lease(mut robot: GrpcRobot, arm: ArmLease, stop: CancellationToken) {
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(arm.ttl / 3) => {}
+            _ = stop.cancelled() => break,
+        }
+        if let Err(e) = robot.acquire_lease(&arm.id, &arm.holder, arm.ttl).await {
+            tracing::warn!("renewing the arm lease: {e}");
+        }
+    }
+    if let Err(e) = robot.release_lease(&arm.id).await {
+        tracing::debug!("releasing the arm lease: {e}");
     }
 }

@@ -15,11 +15,11 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
 use crate::clients::Services;
-use crate::clients::{GrpcPerception, GrpcRobot, SimEnv, connect_lazy};
+use crate::clients::{GrpcPerception, GrpcRobot, SimEnv};
 use crate::config::JobConfig;
 use crate::jobs::JobKind;
 use crate::registry::{Environment, JobRecord, JobState, RegistryHandle, StoredEvent};
-use crate::robot_owner::RobotHandle;
+use crate::robot_owner::{ArmLease, RobotHandle};
 
 /// What the daemon needs to start.
 #[derive(Debug, Clone)]
@@ -32,6 +32,10 @@ pub struct DaemonConfig {
     pub defaults: JobConfig,
     /// Restart the jobs a previous daemon left queued or running.
     pub resume: bool,
+    /// The daemon's own token and TLS.
+    pub security: miles_proto::security::Security,
+    /// How it reaches the robot and perception (token, CA, deadlines).
+    pub client: miles_proto::client::ClientSecurity,
 }
 
 pub fn kind_from_pb(k: i32) -> Result<JobKind, Status> {
@@ -243,15 +247,20 @@ pub async fn serve(
     listener: TcpListener,
     cfg: DaemonConfig,
     shutdown: CancellationToken,
-) -> Result<(), tonic::transport::Error> {
-    let robot_channel = connect_lazy(&cfg.robot_addr);
-    let perception = GrpcPerception::new(connect_lazy(&cfg.perception_addr));
+) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+    let arm = ArmLease::for_this_daemon();
+    let robot_channel = cfg
+        .client
+        .clone()
+        .with_lease(arm.id.clone())
+        .connect_lazy(&cfg.robot_addr)?;
+    let perception = GrpcPerception::new(cfg.client.connect_lazy(&cfg.perception_addr)?);
     let services = Services {
         robot: GrpcRobot::new(robot_channel.clone(), cfg.defaults.image_size),
         sim: SimEnv::new(robot_channel),
         perception: perception.clone(),
     };
-    let robot = RobotHandle::spawn(services, shutdown.clone());
+    let robot = RobotHandle::spawn(services, arm, shutdown.clone());
     let registry = RegistryHandle::spawn(
         Environment {
             data_root: cfg.data_root.clone(),
@@ -265,5 +274,14 @@ pub async fn serve(
     tracing::info!(data = %cfg.data_root.display(), robot = cfg.robot_addr, perception = cfg.perception_addr, "miles-orchestrator serving");
     let services = Routes::new(OrchestratorServer::new(OrchestratorService { registry }));
     let names = [OrchestratorServer::<OrchestratorService>::NAME];
-    miles_proto::server::serve(listener, services, &names, shutdown.cancelled_owned()).await
+    miles_proto::server::serve(
+        listener,
+        services,
+        &names,
+        &cfg.security,
+        Vec::new(),
+        shutdown.cancelled_owned(),
+    )
+    .await?;
+    Ok(())
 }

@@ -2,7 +2,9 @@
 //! `&mut self`) and the cache of reference features, and answers requests in order. ONNX Runtime
 //! parallelises each forward pass over its intra-op threads, so one owner loses no throughput.
 
-use std::collections::{HashMap, VecDeque};
+use std::num::NonZeroUsize;
+
+use lru::LruCache;
 use std::sync::mpsc;
 
 use miles::vision::{self, PatchSimilarity};
@@ -42,16 +44,22 @@ pub struct Info {
     pub max_cached: usize,
 }
 
+/// Requests an actor holds before callers get RESOURCE_EXHAUSTED: a bounded queue, so a burst
+/// of clients costs bounded memory (each request holds its image) and a bounded wait.
+pub(crate) const QUEUE: usize = 64;
+
 pub(crate) type Reply<T> = oneshot::Sender<Result<T, PerceptionError>>;
 
 /// Sends an actor a request built around a reply channel and awaits the answer.
 pub(crate) async fn ask<R, T>(
-    tx: &mpsc::Sender<R>,
+    tx: &mpsc::SyncSender<R>,
     make: impl FnOnce(Reply<T>) -> R,
 ) -> Result<T, PerceptionError> {
     let (reply, rx) = oneshot::channel();
-    tx.send(make(reply))
-        .map_err(|_| PerceptionError::Unavailable)?;
+    tx.try_send(make(reply)).map_err(|e| match e {
+        mpsc::TrySendError::Full(_) => PerceptionError::Busy(QUEUE),
+        mpsc::TrySendError::Disconnected(_) => PerceptionError::Unavailable,
+    })?;
     rx.await.map_err(|_| PerceptionError::Unavailable)?
 }
 
@@ -64,26 +72,28 @@ enum Request {
 
 #[derive(Clone)]
 pub struct PerceptionHandle {
-    tx: mpsc::Sender<Request>,
+    tx: mpsc::SyncSender<Request>,
+    liveness: miles_proto::server::Liveness,
 }
 
 impl PerceptionHandle {
+    /// Tells when the actor thread has ended (health turns NOT_SERVING).
+    pub fn liveness(&self) -> &miles_proto::server::Liveness {
+        &self.liveness
+    }
+
     /// Starts the actor thread with a loaded feature model.
     pub fn spawn(model: FeatureModel, max_cached: usize, cancel: CancellationToken) -> Self {
-        let (tx, rx) = mpsc::channel();
+        let (tx, rx) = mpsc::sync_channel(crate::actor::QUEUE);
         let actor = PerceptionActor {
             rx,
             model,
-            references: HashMap::new(),
-            order: VecDeque::new(),
+            references: LruCache::new(NonZeroUsize::new(max_cached.max(1)).expect("at least 1")),
             max_cached,
             cancel,
         };
-        std::thread::Builder::new()
-            .name("miles-perception".into())
-            .spawn(move || actor.run())
-            .expect("spawning the perception thread");
-        Self { tx }
+        let liveness = miles_proto::server::spawn_worker("miles-perception", move || actor.run());
+        Self { tx, liveness }
     }
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, PerceptionError> {
@@ -120,9 +130,9 @@ impl PerceptionHandle {
 struct PerceptionActor {
     rx: mpsc::Receiver<Request>,
     model: FeatureModel,
-    references: HashMap<String, Vec<f32>>,
-    /// Insertion order, for evicting the oldest reference when the cache is full.
-    order: VecDeque<String>,
+    /// Reference features by id; the least recently used is evicted when full. Each entry is
+    /// one image's patch features (patches × dim floats), so the count bounds the bytes.
+    references: LruCache<String, Vec<f32>>,
     max_cached: usize,
     cancel: CancellationToken,
 }
@@ -147,8 +157,7 @@ impl PerceptionActor {
                     let _ = r.send(self.set_reference(id, &img));
                 }
                 Request::Delete(id, r) => {
-                    let existed = self.references.remove(&id).is_some();
-                    self.order.retain(|x| *x != id);
+                    let existed = self.references.pop(&id).is_some();
                     let _ = r.send(Ok(existed));
                 }
                 Request::Check(reference, img, threshold, r) => {
@@ -161,14 +170,7 @@ impl PerceptionActor {
     fn set_reference(&mut self, id: String, img: &Rgb) -> Result<(usize, f64), PerceptionError> {
         let (features, ms) = self.model.extract(img.width, img.height, &img.data)?;
         let patches = features.len() / self.model.manifest.output.dim;
-        if self.references.insert(id.clone(), features).is_none() {
-            self.order.push_back(id);
-            while self.order.len() > self.max_cached {
-                if let Some(old) = self.order.pop_front() {
-                    self.references.remove(&old);
-                }
-            }
-        }
+        self.references.put(id, features);
         Ok((patches, ms))
     }
 

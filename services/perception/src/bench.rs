@@ -62,7 +62,7 @@ pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Resu
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let addr = listener.local_addr()?;
         let cancel = CancellationToken::new();
-        let server = tokio::spawn(serve(listener, loaded, cancel.clone()));
+        let server = tokio::spawn(serve(listener, loaded, Default::default(), cancel.clone()));
         let mut c = PerceptionClient::connect(format!("http://{addr}")).await?;
         let mut report = serde_json::Map::new();
         println!("miles-perception bench ({} intra-op threads)", config.threads);

@@ -35,6 +35,9 @@ pub enum PerceptionError {
     Runtime(String),
     #[error("the perception service has shut down")]
     Unavailable,
+    /// The actor's queue is full: the client should back off and retry.
+    #[error("the perception service is busy: {0} requests are waiting; retry later")]
+    Busy(usize),
 }
 
 impl From<miles::vision::VisionError> for PerceptionError {

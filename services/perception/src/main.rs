@@ -31,6 +31,8 @@ struct Cli {
     /// ONNX Runtime intra-op threads.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    #[command(flatten)]
+    security: miles_proto::security::ServerSecurityArgs,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -65,8 +67,11 @@ fn main() -> Result<()> {
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async {
         miles_proto::server::cancel_on_signal(cancel.clone(), "shutting down");
-        let listener = miles_proto::server::bind("miles-perception", &cli.listen).await?;
-        serve(listener, loaded, cancel).await?;
+        let (listener, security) =
+            miles_proto::server::bind("miles-perception", &cli.listen, &cli.security)
+                .await
+                .map_err(|e| anyhow::anyhow!(e))?;
+        serve(listener, loaded, security, cancel).await?;
         Ok(())
     })
 }

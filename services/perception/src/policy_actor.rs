@@ -56,12 +56,18 @@ enum Request {
 
 #[derive(Clone)]
 pub struct PolicyHandle {
-    tx: mpsc::Sender<Request>,
+    tx: mpsc::SyncSender<Request>,
+    liveness: miles_proto::server::Liveness,
 }
 
 impl PolicyHandle {
+    /// Tells when the actor thread has ended (health turns NOT_SERVING).
+    pub fn liveness(&self) -> &miles_proto::server::Liveness {
+        &self.liveness
+    }
+
     pub fn spawn(env: Environment, registry: PathBuf, threads: usize, max_sessions: usize) -> Self {
-        let (tx, rx) = mpsc::channel();
+        let (tx, rx) = mpsc::sync_channel(crate::actor::QUEUE);
         let actor = PolicyActor {
             rx,
             env,
@@ -74,11 +80,8 @@ impl PolicyHandle {
             next_id: 1,
             clock: 0,
         };
-        std::thread::Builder::new()
-            .name("miles-policies".into())
-            .spawn(move || actor.run())
-            .expect("spawning the policy thread");
-        Self { tx }
+        let liveness = miles_proto::server::spawn_worker("miles-policies", move || actor.run());
+        Self { tx, liveness }
     }
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, PerceptionError> {

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use tonic::server::NamedService;
 use tonic::service::Routes;
 
+use miles_proto::security::Security;
 use miles_proto::v1::{
     self,
     perception_server::{Perception, PerceptionServer},
@@ -23,8 +24,10 @@ pub const DEFAULT_FEATURE_MODEL: &str = "dino-int8";
 /// The MILES paper's similarity threshold θ.
 pub const DEFAULT_THRESHOLD: f64 = 0.94;
 /// Images larger than this are refused rather than resampled.
-pub const MAX_IMAGE_SIDE: u32 = 4096;
-pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+pub const MAX_IMAGE_SIDE: u32 = 2048;
+/// Largest message: a check with two raw RGB8 images of the largest size, plus headroom.
+pub const MAX_MESSAGE_BYTES: usize =
+    2 * (MAX_IMAGE_SIDE as usize * MAX_IMAGE_SIDE as usize * 3) + 1024 * 1024;
 
 #[derive(Debug, Clone)]
 pub struct PerceptionConfig {
@@ -68,6 +71,7 @@ pub fn status(e: PerceptionError) -> Status {
         PerceptionError::Setup(m) => Status::failed_precondition(m),
         PerceptionError::Runtime(m) => Status::internal(m),
         PerceptionError::Unavailable => Status::unavailable("the perception service has shut down"),
+        e @ PerceptionError::Busy(_) => Status::resource_exhausted(e.to_string()),
     }
 }
 
@@ -108,8 +112,13 @@ pub fn load(
 pub async fn serve(
     listener: TcpListener,
     loaded: Loaded,
+    security: Security,
     shutdown: CancellationToken,
 ) -> Result<(), tonic::transport::Error> {
+    let workers = vec![
+        loaded.features.liveness().ended(),
+        loaded.policies.liveness().ended(),
+    ];
     let svc = PerceptionService {
         handle: loaded.features,
         policies: loaded.policies,
@@ -122,7 +131,15 @@ pub async fn serve(
             .max_encoding_message_size(MAX_MESSAGE_BYTES),
     );
     let names = [PerceptionServer::<PerceptionService>::NAME];
-    miles_proto::server::serve(listener, services, &names, shutdown.cancelled_owned()).await
+    miles_proto::server::serve(
+        listener,
+        services,
+        &names,
+        &security,
+        workers,
+        shutdown.cancelled_owned(),
+    )
+    .await
 }
 
 #[derive(Clone)]

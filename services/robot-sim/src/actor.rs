@@ -23,6 +23,9 @@ use crate::world::{DT, RobotConfig};
 /// robot time, well under a millisecond of wall time).
 const STEPS_PER_POLL: usize = 8;
 
+/// How long the actor sleeps between tries when a demonstration's reader is behind.
+const READER_WAIT: Duration = Duration::from_micros(200);
+
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum SimError {
     #[error("{0}")]
@@ -111,9 +114,15 @@ enum Request {
 #[derive(Clone)]
 pub struct SimHandle {
     tx: mpsc::Sender<Request>,
+    liveness: miles_proto::server::Liveness,
 }
 
 impl SimHandle {
+    /// Tells when the actor thread has ended (health turns NOT_SERVING).
+    pub fn liveness(&self) -> &miles_proto::server::Liveness {
+        &self.liveness
+    }
+
     /// Starts the actor on its own thread with an initial episode.
     /// With `realtime`, motions are paced so that robot time advances no faster than wall time
     /// (for clients written against a real arm's timing); otherwise they run as fast as the CPU allows.
@@ -136,11 +145,8 @@ impl SimHandle {
             pace: None,
             cancel,
         };
-        std::thread::Builder::new()
-            .name("miles-sim-actor".into())
-            .spawn(move || actor.run())
-            .expect("spawning the simulator thread");
-        Self { tx }
+        let liveness = miles_proto::server::spawn_worker("miles-sim-actor", move || actor.run());
+        Self { tx, liveness }
     }
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, SimError> {
@@ -269,6 +275,10 @@ enum Activity {
     Demo {
         run: Box<DemoRun>,
         tx: tmpsc::Sender<Result<DemoFrame, SimError>>,
+        /// The frame (or error) the reader has not taken yet: the demonstration waits for it.
+        pending: Option<Result<DemoFrame, SimError>>,
+        /// Ends once `pending` is delivered.
+        ending: bool,
     },
 }
 
@@ -468,6 +478,8 @@ impl SimActor {
                     self.activity = Some(Activity::Demo {
                         run: Box::new(run),
                         tx,
+                        pending: None,
+                        ending: false,
                     });
                 }
             },
@@ -531,26 +543,45 @@ impl SimActor {
             Activity::Move { motion, .. } | Activity::Action { motion, .. } => {
                 motion.tick(&mut ep.world)
             }
-            Activity::Demo { run, tx } => {
-                match run.tick(ep) {
-                    Ok(Some(frame)) => {
-                        // The demonstrator waits for a slow reader rather than dropping frames.
-                        if tx.blocking_send(Ok(frame)).is_err() {
+            Activity::Demo {
+                run,
+                tx,
+                pending,
+                ending,
+            } => {
+                if let Some(item) = pending.take() {
+                    match tx.try_send(item) {
+                        Ok(()) => {}
+                        Err(tmpsc::error::TrySendError::Full(item)) => {
+                            // A slow reader pauses the demonstration (no frame is dropped) but
+                            // never the actor: Stop and every other request are still served.
+                            *pending = Some(item);
+                            std::thread::sleep(READER_WAIT);
+                            return;
+                        }
+                        Err(tmpsc::error::TrySendError::Closed(_)) => {
                             self.activity = None;
                             return;
                         }
                     }
+                }
+                if *ending {
+                    self.activity = None;
+                    return;
+                }
+                match run.tick(ep) {
+                    Ok(Some(frame)) => *pending = Some(Ok(frame)),
                     Ok(None) => {}
                     Err(e) => {
                         crate::motion::hold_current_pose(&mut ep.world);
-                        let _ = tx.blocking_send(Err(SimError::Failed(e)));
-                        self.activity = None;
+                        *pending = Some(Err(SimError::Failed(e)));
+                        *ending = true;
                         return;
                     }
                 }
                 if run.is_finished() {
                     info!("demonstration finished");
-                    self.activity = None;
+                    *ending = true;
                 }
                 return;
             }

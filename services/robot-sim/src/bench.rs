@@ -108,7 +108,12 @@ async fn capture_times(n: usize) -> Result<((f64, f64), (f64, f64))> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let cancel = CancellationToken::new();
-    let server = tokio::spawn(serve(listener, ServerConfig::default(), cancel.clone()));
+    let server = tokio::spawn(serve(
+        listener,
+        ServerConfig::default(),
+        Default::default(),
+        cancel.clone(),
+    ));
     let mut client = RobotControlClient::connect(format!("http://{addr}")).await?;
     let req = || CaptureRequest {
         image: Some(ImageRequest {

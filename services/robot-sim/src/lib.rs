@@ -18,6 +18,7 @@ pub mod demo;
 pub mod episode;
 pub mod geometry;
 pub mod in_process;
+pub mod lease;
 pub mod motion;
 pub mod server;
 pub mod tasks;

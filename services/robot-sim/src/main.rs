@@ -44,6 +44,8 @@ struct Cli {
     /// `miles-sim print-config` shows the defaults).
     #[arg(long)]
     robot_config: Option<PathBuf>,
+    #[command(flatten)]
+    security: miles_proto::security::ServerSecurityArgs,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -122,7 +124,7 @@ fn main() -> Result<()> {
                 seed: cli.seed,
                 realtime: cli.realtime,
             };
-            tokio::runtime::Runtime::new()?.block_on(listen(&cli.listen, cfg))
+            tokio::runtime::Runtime::new()?.block_on(listen(&cli.listen, cfg, &cli.security))
         }
         Some(Command::Render {
             task: t,
@@ -171,11 +173,17 @@ fn robot_config(path: Option<&std::path::Path>) -> Result<RobotConfig> {
 }
 
 /// Serves on `addr` until Ctrl-C.
-async fn listen(addr: &str, cfg: ServerConfig) -> Result<()> {
+async fn listen(
+    addr: &str,
+    cfg: ServerConfig,
+    security: &miles_proto::security::ServerSecurityArgs,
+) -> Result<()> {
     let cancel = CancellationToken::new();
     miles_proto::server::cancel_on_signal(cancel.clone(), "shutting down");
-    let listener = miles_proto::server::bind("miles-sim", addr).await?;
-    serve(listener, cfg, cancel).await?;
+    let (listener, security) = miles_proto::server::bind("miles-sim", addr, security)
+        .await
+        .map_err(|e| anyhow::anyhow!(e))?;
+    serve(listener, cfg, security, cancel).await?;
     Ok(())
 }
 

@@ -9,6 +9,7 @@ use tonic::service::Routes;
 
 use miles::robot::ImageEncoding;
 use miles::validate;
+use miles_proto::security::Security;
 use miles_proto::v1::{
     self,
     robot_control_server::{RobotControl, RobotControlServer},
@@ -27,6 +28,7 @@ use tonic::{Request, Response, Status};
 use crate::actor::{ImageSpec, SimError, SimHandle};
 use crate::camera::{DEFAULT_WRIST_SIZE, WRIST_SIZES};
 use crate::episode::Variation;
+use crate::lease::{LeaseHandle, lease_status};
 use crate::motion::{MotionResult, MoveSpec};
 use crate::tasks::{ALL_TASKS, TaskInfo, TaskKind};
 use crate::world::{Outcome, RobotConfig, camera_in_ee};
@@ -73,6 +75,7 @@ fn invalid(e: miles::ValidationError) -> Status {
 pub async fn serve(
     listener: TcpListener,
     config: ServerConfig,
+    security: Security,
     shutdown: CancellationToken,
 ) -> Result<(), tonic::transport::Error> {
     let handle = SimHandle::spawn(
@@ -82,9 +85,12 @@ pub async fn serve(
         config.realtime,
         shutdown.clone(),
     );
+    let workers = vec![handle.liveness().ended()];
     let svc = SimService {
         sim: handle,
         config: Arc::new(config.robot),
+        leases: LeaseHandle::spawn(shutdown.clone()),
+        boot_id: boot_id().into(),
     };
     tracing::info!(addr = ?listener.local_addr().ok(), "miles-sim listening");
     let services = Routes::new(
@@ -101,13 +107,42 @@ pub async fn serve(
         RobotControlServer::<SimService>::NAME,
         SimControlServer::<SimService>::NAME,
     ];
-    miles_proto::server::serve(listener, services, &names, shutdown.cancelled_owned()).await
+    miles_proto::server::serve(
+        listener,
+        services,
+        &names,
+        &security,
+        workers,
+        shutdown.cancelled_owned(),
+    )
+    .await
+}
+
+/// A fresh id per server start (time and process), so clients can tell a restart.
+fn boot_id() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or_default();
+    format!("{nanos:x}-{:x}", std::process::id())
 }
 
 #[derive(Clone)]
 struct SimService {
     sim: SimHandle,
     config: Arc<RobotConfig>,
+    leases: LeaseHandle,
+    boot_id: Arc<str>,
+}
+
+impl SimService {
+    /// Refuses a motion from anyone but the lease's holder (FAILED_PRECONDITION, naming it).
+    async fn check_lease<T>(&self, req: &Request<T>) -> Result<(), Status> {
+        self.leases
+            .check(req.metadata())
+            .await
+            .map_err(lease_status)
+    }
 }
 
 fn image_spec(req: Option<&v1::ImageRequest>) -> Result<ImageSpec, Status> {
@@ -152,7 +187,11 @@ impl RobotControl for SimService {
         _: Request<v1::GetInfoRequest>,
     ) -> Result<Response<v1::RobotInfo>, Status> {
         let c = &self.config;
+        let (lease_holder, remaining) = self.leases.holder().await.unwrap_or_default();
         Ok(Response::new(v1::RobotInfo {
+            boot_id: self.boot_id.to_string(),
+            lease_holder,
+            lease_remaining_s: remaining.as_secs_f64(),
             name: "miles-sim (rapier3d free-flying Cartesian arm, two-finger gripper)".into(),
             workspace_min: Some(miles_proto::vec3_to_pb(&c.workspace.min)),
             workspace_max: Some(miles_proto::vec3_to_pb(&c.workspace.max)),
@@ -192,6 +231,7 @@ impl RobotControl for SimService {
         &self,
         req: Request<v1::MoveToRequest>,
     ) -> Result<Response<v1::MoveToResponse>, Status> {
+        self.check_lease(&req).await?;
         let r = req.get_ref();
         let c = &self.config;
         let target = pose_from_pb("target", r.target.as_ref()).map_err(invalid)?;
@@ -233,6 +273,7 @@ impl RobotControl for SimService {
         &self,
         req: Request<v1::ApplyActionRequest>,
     ) -> Result<Response<v1::ApplyActionResponse>, Status> {
+        self.check_lease(&req).await?;
         let r = req.get_ref();
         let c = &self.config;
         let delta = pose_from_pb("delta", r.delta.as_ref()).map_err(invalid)?;
@@ -303,6 +344,36 @@ impl RobotControl for SimService {
             state: Some(state_to_pb(&s)),
             interrupted,
         }))
+    }
+
+    async fn acquire_lease(
+        &self,
+        req: Request<v1::AcquireLeaseRequest>,
+    ) -> Result<Response<v1::Lease>, Status> {
+        let r = req.into_inner();
+        let ttl = validate::in_range("ttl_s", r.ttl_s, 0.0, 1e6).map_err(invalid)?;
+        let holder = r.holder.clone();
+        let granted = self
+            .leases
+            .acquire(
+                r.lease_id,
+                r.holder,
+                std::time::Duration::from_secs_f64(ttl),
+            )
+            .await
+            .map_err(lease_status)?;
+        Ok(Response::new(v1::Lease {
+            holder,
+            ttl_s: granted.as_secs_f64(),
+        }))
+    }
+
+    async fn release_lease(
+        &self,
+        req: Request<v1::ReleaseLeaseRequest>,
+    ) -> Result<Response<v1::ReleaseLeaseResponse>, Status> {
+        let released = self.leases.release(req.into_inner().lease_id).await;
+        Ok(Response::new(v1::ReleaseLeaseResponse { released }))
     }
 }
 
@@ -381,6 +452,7 @@ impl SimControl for SimService {
         &self,
         req: Request<v1::ResetRequest>,
     ) -> Result<Response<v1::ResetResponse>, Status> {
+        self.check_lease(&req).await?;
         let r = req.get_ref();
         let task = parse_task(&r.task)?;
         let variation = variation_from_pb(r.variation.as_ref())?;
@@ -401,6 +473,7 @@ impl SimControl for SimService {
         &self,
         req: Request<v1::RunDemonstratorRequest>,
     ) -> Result<Response<Self::RunDemonstratorStream>, Status> {
+        self.check_lease(&req).await?;
         let r = req.get_ref();
         let hz = positive_or_default("record_hz", r.record_hz, 10.0, 60.0)?;
         let img = image_spec(r.image.as_ref())?;

@@ -10,10 +10,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use miles_orchestrator::clients::connect;
+use miles_proto::client::{ClientSecurity, ClientSecurityArgs, Conn};
 use miles_proto::v1::{self, orchestrator_client::OrchestratorClient};
 use tokio_stream::StreamExt;
-use tonic::transport::Channel;
 
 #[derive(Parser)]
 #[command(
@@ -29,6 +28,8 @@ struct Cli {
         global = true
     )]
     addr: String,
+    #[command(flatten)]
+    security: miles_proto::client::ClientSecurityArgs,
     #[command(subcommand)]
     command: Cmd,
 }
@@ -176,15 +177,15 @@ fn overrides(job: &JobArgs, mut extra: serde_json::Value) -> Result<serde_json::
     Ok(o)
 }
 
-async fn client(addr: &str) -> Result<OrchestratorClient<Channel>> {
-    let ch = connect(addr).await.with_context(|| {
+async fn client(addr: &str, security: &ClientSecurity) -> Result<OrchestratorClient<Conn>> {
+    let ch = security.connect(addr).await.with_context(|| {
         format!("no orchestrator at {addr} (start miles-orchestrator, or use `miles run`)")
     })?;
     Ok(OrchestratorClient::new(ch).max_decoding_message_size(64 << 20))
 }
 
 async fn start(
-    c: &mut OrchestratorClient<Channel>,
+    c: &mut OrchestratorClient<Conn>,
     kind: v1::JobKind,
     job: &JobArgs,
     extra: serde_json::Value,
@@ -222,7 +223,7 @@ fn state_name(s: i32) -> &'static str {
 
 /// Streams a job's events: a progress bar for counted steps on a terminal, lines otherwise.
 /// Returns the finished job.
-async fn watch(c: &mut OrchestratorClient<Channel>, id: &str) -> Result<v1::Job> {
+async fn watch(c: &mut OrchestratorClient<Conn>, id: &str) -> Result<v1::Job> {
     let tty = std::io::stderr().is_terminal();
     let mut stream = c
         .watch_job(v1::WatchJobRequest {
@@ -397,7 +398,7 @@ async fn run(
         daemon.addr,
         data.display()
     );
-    let mut c = client(&daemon.addr).await?;
+    let mut c = client(&daemon.addr, &ClientSecurityArgs::default().load()?).await?;
     let mut extra = serde_json::json!({
         "evaluation": {"seeds": (10000..10000 + episodes).collect::<Vec<_>>()},
     });
@@ -469,7 +470,7 @@ async fn main() -> Result<()> {
     {
         return run(job, episodes, trajectories, epochs, data, models, bin_dir).await;
     }
-    let mut c = client(&cli.addr).await?;
+    let mut c = client(&cli.addr, &cli.security.load()?).await?;
     match cli.command {
         Cmd::Run { .. } => unreachable!("handled above"),
         Cmd::Start {
@@ -503,7 +504,7 @@ async fn main() -> Result<()> {
     }
 }
 
-type Client = OrchestratorClient<Channel>;
+type Client = OrchestratorClient<Conn>;
 
 /// `miles start KIND`: the job's id, or with `--watch` its events to the end.
 async fn start_job(c: &mut Client, k: &str, job: &JobArgs, w: bool) -> Result<()> {

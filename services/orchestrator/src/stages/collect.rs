@@ -31,6 +31,10 @@ pub struct CollectionProgress {
     pub resumes: u32,
     pub robot_s: f64,
     pub wall_s: f64,
+    /// The robot server's boot id when the scene was last set up: a different one after a
+    /// reconnect (or a daemon restart) means the server restarted and lost the scene.
+    #[serde(default)]
+    pub robot_boot_id: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -316,6 +320,8 @@ async fn start_or_resume(
         CollectionProgress::default()
     };
     if resume && progress != CollectionProgress::default() {
+        let mut progress = progress;
+        restore_scene_after_restart(cfg, svc, rep, &mut progress).await?;
         rep.emit(
             "resumed",
             format!("resuming collection at waypoint {}", progress.next_waypoint),
@@ -329,7 +335,37 @@ async fn start_or_resume(
     let _ = std::fs::remove_file(run.collection());
     // The human resets the scene after demonstrating.
     svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
-    Ok(CollectionProgress::default())
+    Ok(CollectionProgress {
+        robot_boot_id: svc.robot.boot_id().await.unwrap_or_default(),
+        ..CollectionProgress::default()
+    })
+}
+
+/// A robot server whose boot id changed has restarted: a simulator is back at its start-up
+/// scene, so the human's reset is done again (the demo's scene) before the arm returns to the
+/// demo by replay.
+async fn restore_scene_after_restart(
+    cfg: &JobConfig,
+    svc: &mut Services,
+    rep: &Reporter,
+    progress: &mut CollectionProgress,
+) -> Result<(), JobError> {
+    // Unreachable now: the first call fails as unavailable and the reconnect checks again.
+    let Ok(now) = svc.robot.boot_id().await else {
+        return Ok(());
+    };
+    if progress.robot_boot_id == now {
+        return Ok(());
+    }
+    if !progress.robot_boot_id.is_empty() {
+        rep.log(format!(
+            "the robot server restarted (boot id {} -> {now}): resetting the scene",
+            progress.robot_boot_id
+        ));
+        svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+    }
+    progress.robot_boot_id = now;
+    Ok(())
 }
 
 /// After a lost service: wait for the robot with backoff, count the resume and record it.
@@ -347,6 +383,7 @@ async fn reconnect(
         progress.next_waypoint
     ));
     wait_for_services(svc, &cfg.reconnect, rep).await?;
+    restore_scene_after_restart(cfg, svc, rep, progress).await?;
     progress.resumes += 1;
     write_json(&run.collection_progress(), &*progress)?;
     rep.emit(
