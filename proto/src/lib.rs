@@ -195,12 +195,13 @@ pub fn image_to_pb(i: &Image) -> v1::Image {
 
 pub fn image_from_pb(i: &v1::Image) -> Result<Image, ValidationError> {
     let encoding = encoding_from_pb("image.encoding", i.encoding)?;
-    if encoding == ImageEncoding::Rgb8 && i.data.len() != (i.width * i.height * 3) as usize {
+    // In u128: no header, however hostile, overflows it.
+    let expected = u128::from(i.width) * u128::from(i.height) * 3;
+    if encoding == ImageEncoding::Rgb8 && i.data.len() as u128 != expected {
         return Err(ValidationError::Other(format!(
-            "RGB8 image of {}x{} must carry {} bytes, got {}",
+            "RGB8 image of {}x{} must carry {expected} bytes, got {}",
             i.width,
             i.height,
-            i.width * i.height * 3,
             i.data.len()
         )));
     }
@@ -239,6 +240,61 @@ pub fn observation_from_pb(o: &v1::Observation) -> Result<Observation, Validatio
 mod tests {
     use super::*;
     use miles::se3::pose_from_xyz_rotvec;
+    use proptest::prelude::*;
+    use prost::Message;
+
+    proptest! {
+        /// Whatever bytes arrive, decoding and converting them answers Ok or an error naming
+        /// the field (INVALID_ARGUMENT at the servers): never a panic.
+        #[test]
+        fn any_bytes_convert_or_fail_without_panic(
+            bytes in proptest::collection::vec(any::<u8>(), 0..256)
+        ) {
+            if let Ok(o) = v1::Observation::decode(bytes.as_slice()) {
+                let _ = observation_from_pb(&o);
+            }
+            if let Ok(r) = v1::MoveToRequest::decode(bytes.as_slice()) {
+                let _ = pose_from_pb("target", r.target.as_ref());
+                let _ = gripper_from_pb("gripper", r.gripper);
+            }
+            if let Ok(r) = v1::ApplyActionRequest::decode(bytes.as_slice()) {
+                let _ = pose_from_pb("delta", r.delta.as_ref());
+            }
+            if let Ok(i) = v1::Image::decode(bytes.as_slice()) {
+                let _ = image_from_pb(&i);
+            }
+        }
+
+        /// A pose is accepted exactly when its numbers are finite and its quaternion can be
+        /// normalised, and then it is a proper rigid transform.
+        #[test]
+        fn poses_are_accepted_only_when_usable(
+            t in proptest::array::uniform3(prop_oneof![any::<f64>(), -10.0..10.0f64]),
+            q in proptest::array::uniform4(prop_oneof![any::<f64>(), -1.0..1.0f64]),
+        ) {
+            let pb = v1::Pose {
+                position: Some(v1::Vec3 { x: t[0], y: t[1], z: t[2] }),
+                orientation: Some(v1::Quaternion { w: q[0], x: q[1], y: q[2], z: q[3] }),
+            };
+            let finite = t.iter().chain(&q).all(|v| v.is_finite());
+            match pose_from_pb("p", Some(&pb)) {
+                Ok(p) => {
+                    prop_assert!(finite);
+                    prop_assert!((p.rotation.quaternion().norm() - 1.0).abs() < 1e-9);
+                    prop_assert!(p.translation.vector.iter().all(|v| v.is_finite()));
+                }
+                Err(e) => prop_assert!(e.to_string().starts_with('p'), "{e}"),
+            }
+        }
+
+        /// Images: an RGB8 header and its byte count must agree, whatever the numbers.
+        #[test]
+        fn rgb8_sizes_must_match(w in any::<u32>(), h in any::<u32>(), n in 0usize..64) {
+            let i = v1::Image { width: w, height: h, encoding: 1, data: vec![0; n] };
+            let ok = image_from_pb(&i).is_ok();
+            prop_assert_eq!(ok, u128::from(w) * u128::from(h) * 3 == n as u128);
+        }
+    }
 
     #[test]
     fn pose_round_trip() {
