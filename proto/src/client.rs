@@ -35,8 +35,8 @@ pub struct ClientSecurityArgs {
     #[arg(long, requires = "client_cert")]
     pub client_key: Option<PathBuf>,
     /// File holding the bearer token (else the MILES_TOKEN variable).
-    #[arg(long = "client-token-file")]
-    pub token_file: Option<PathBuf>,
+    #[arg(long)]
+    pub client_token_file: Option<PathBuf>,
     /// Deadline of each unary call, in seconds (0 = 120).
     #[arg(long, default_value_t = 120.0)]
     pub call_timeout_s: f64,
@@ -88,7 +88,7 @@ impl ClientSecurityArgs {
             None => None,
         };
         Ok(ClientSecurity {
-            token: load_token(self.token_file.as_deref())?,
+            token: load_token(self.client_token_file.as_deref())?,
             tls,
             call_timeout: if self.call_timeout_s > 0.0 {
                 Duration::from_secs_f64(self.call_timeout_s)

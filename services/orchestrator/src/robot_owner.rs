@@ -49,19 +49,32 @@ pub struct ArmLease {
 }
 
 impl ArmLease {
-    /// A fresh random id for this daemon.
-    pub fn for_this_daemon() -> Self {
+    /// The lease of the daemon on `data_root`: its id is kept in `<data>/arm-lease.id`, so a
+    /// daemon restarted on the same data directory (one at a time, by the directory's lock)
+    /// is the same driver and takes its lease back at once, instead of waiting for the dead
+    /// one's to expire.
+    pub fn for_data_dir(data_root: &std::path::Path) -> std::io::Result<Self> {
+        let path = data_root.join("arm-lease.id");
+        let id = match std::fs::read_to_string(&path) {
+            Ok(id) if id.trim().len() >= 16 => id.trim().to_string(),
+            _ => {
+                let id = format!("{:032x}", rand::random::<u128>());
+                std::fs::create_dir_all(data_root)?;
+                crate::run_dir::write_secret(&path, id.as_bytes())?;
+                id
+            }
+        };
         let host = std::env::var("HOSTNAME")
             .ok()
             .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
             .map(|h| h.trim().to_string())
             .filter(|h| !h.is_empty())
             .unwrap_or_else(|| "localhost".into());
-        Self {
-            id: format!("{:032x}", rand::random::<u128>()),
-            holder: format!("miles-orchestrator@{host} (pid {})", std::process::id()),
+        Ok(Self {
+            id,
+            holder: format!("miles-orchestrator@{host} ({})", data_root.display()),
             ttl: Duration::from_secs(15),
-        }
+        })
     }
 }
 

@@ -81,6 +81,16 @@ pub struct DataDirLock {
     _file: std::fs::File,
 }
 
+/// Writes a file only its owner may read (a lease id is a capability).
+pub fn write_secret(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut o = std::fs::OpenOptions::new();
+    o.create(true).truncate(true).write(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut o, 0o600);
+    o.open(path)?.write_all(bytes)
+}
+
 /// Takes the data directory for this daemon, or says that another process has it.
 pub fn lock_data_dir(root: &Path) -> Result<DataDirLock, JobError> {
     std::fs::create_dir_all(root)?;

@@ -248,7 +248,7 @@ pub async fn serve(
     cfg: DaemonConfig,
     shutdown: CancellationToken,
 ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
-    let arm = ArmLease::for_this_daemon();
+    let arm = ArmLease::for_data_dir(&cfg.data_root)?;
     let robot_channel = cfg
         .client
         .clone()

@@ -672,3 +672,12 @@ async fn calibrate(
     let _ = std::io::stdout().flush();
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_command_line_is_well_formed() {
+        use clap::CommandFactory;
+        super::Cli::command().debug_assert();
+    }
+}
