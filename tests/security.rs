@@ -190,7 +190,7 @@ async fn one_driver_per_arm_while_a_lease_is_held() {
     assert!(info.lease_remaining_s > 25.0);
 
     let here = get_pose(&mut b).await;
-    let e = b.move_to(move_to(here.clone())).await.unwrap_err();
+    let e = b.move_to(move_to(here)).await.unwrap_err();
     assert_eq!(e.code(), Code::FailedPrecondition);
     assert!(e.message().contains("daemon-a"), "{}", e.message());
     let reset = v1::ResetRequest {
@@ -212,7 +212,7 @@ async fn one_driver_per_arm_while_a_lease_is_held() {
     get_state(&mut b).await.unwrap();
     b.stop(v1::StopRequest {}).await.unwrap();
     // The holder drives.
-    a.move_to(move_to(here.clone())).await.unwrap();
+    a.move_to(move_to(here)).await.unwrap();
     a_sim.reset(reset).await.unwrap();
 
     let released = a

@@ -18,6 +18,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)  # generated stubs live in examples/python/miles/v1/
 
 import grpc  # noqa: E402
+from miles import connect  # noqa: E402
 from grpc_health.v1 import health_pb2, health_pb2_grpc  # noqa: E402
 
 from miles.v1 import (  # noqa: E402
@@ -58,7 +59,7 @@ def main():
     os.makedirs(args.out, exist_ok=True)
 
     opts = [("grpc.max_receive_message_length", MAX_MSG)]
-    with grpc.insecure_channel(args.addr, options=opts) as channel:
+    with connect.channel(args.addr, options=opts) as channel:
         wait_healthy(channel)
         robot = rc_grpc.RobotControlStub(channel)
         sim = sc_grpc.SimControlStub(channel)

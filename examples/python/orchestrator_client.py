@@ -13,6 +13,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)  # generated stubs live in examples/python/miles/v1/
 
 import grpc  # noqa: E402
+from miles import connect  # noqa: E402
 
 from miles.v1 import orchestrator_pb2 as op, orchestrator_pb2_grpc as op_grpc  # noqa: E402
 from client import wait_healthy  # noqa: E402
@@ -25,7 +26,7 @@ def main():
     ap.add_argument("--task", default="usb_insertion")
     ap.add_argument("--config", default="{}", help="job config overrides (JSON object)")
     args = ap.parse_args()
-    with grpc.insecure_channel(args.addr) as ch:
+    with connect.channel(args.addr) as ch:
         wait_healthy(ch, service="miles.v1.Orchestrator")
         orch = op_grpc.OrchestratorStub(ch)
         try:

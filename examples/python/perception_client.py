@@ -12,6 +12,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)  # generated stubs live in examples/python/miles/v1/
 
 import grpc  # noqa: E402
+from miles import connect  # noqa: E402
 
 from miles.v1 import (  # noqa: E402
     perception_pb2 as pp,
@@ -29,8 +30,8 @@ def main():
     ap.add_argument("--perception", default="127.0.0.1:50052")
     args = ap.parse_args()
     opts = [("grpc.max_receive_message_length", MAX_MSG), ("grpc.max_send_message_length", MAX_MSG)]
-    with grpc.insecure_channel(args.robot, options=opts) as rch, \
-            grpc.insecure_channel(args.perception, options=opts) as pch:
+    with connect.channel(args.robot, options=opts) as rch, \
+            connect.channel(args.perception, options=opts) as pch:
         wait_healthy(rch)
         robot = rc_grpc.RobotControlStub(rch)
         perception = pp_grpc.PerceptionStub(pch)
