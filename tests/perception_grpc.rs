@@ -161,6 +161,13 @@ async fn disturbance_checks_with_a_cached_reference() {
     for t in tasks {
         assert!(!t.await.unwrap().unwrap().into_inner().disturbed);
     }
+    // A client naming its own namespace (x-miles-client) does not see the shared one's ids.
+    let mut other = tonic::Request::new(check(rgb(&demo)));
+    other
+        .metadata_mut()
+        .insert("x-miles-client", "daemon-b".parse().unwrap());
+    let e = s.client.check_disturbance(other).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound, "{e:?}");
     assert!(
         s.client
             .delete_reference(v1::DeleteReferenceRequest {

@@ -77,7 +77,6 @@ impl PolicyHandle {
             models: HashMap::new(),
             active: HashMap::new(),
             sessions: HashMap::new(),
-            next_id: 1,
             clock: 0,
         };
         let liveness = miles_proto::server::spawn_worker("miles-policies", move || actor.run());
@@ -136,7 +135,6 @@ struct PolicyActor {
     /// The version new sessions of a name get.
     active: HashMap<String, u32>,
     sessions: HashMap<u64, ClientSession>,
-    next_id: u64,
     clock: u64,
 }
 
@@ -278,8 +276,14 @@ impl PolicyActor {
             }
         }
         let model = &self.models[&(name.to_string(), version)];
-        let id = self.next_id;
-        self.next_id += 1;
+        // Random, not sequential: a session id is all another client would need to drive or
+        // close it. 53 bits, so JSON clients read it exactly.
+        let id = loop {
+            let id = rand::random::<u64>() >> 11;
+            if id != 0 && !self.sessions.contains_key(&id) {
+                break id;
+            }
+        };
         self.clock += 1;
         self.sessions.insert(
             id,

@@ -142,6 +142,33 @@ pub async fn serve(
     .await
 }
 
+/// The request metadata key a client may set to keep its reference ids apart from others'.
+pub const CLIENT_METADATA: &str = "x-miles-client";
+
+/// Whose references these are: the client certificate's fingerprint under mutual TLS (a
+/// client cannot read or overwrite another's), else the `x-miles-client` metadata (cooperating
+/// clients keep their ids apart), else the shared space.
+fn client_namespace<T>(req: &Request<T>) -> String {
+    use sha2::Digest;
+    if let Some(cert) = req.peer_certs().as_deref().and_then(|c| c.first()) {
+        let d = sha2::Sha256::digest(cert.as_ref());
+        return format!("cert:{}", d.iter().take(12).map(|b| format!("{b:02x}")).collect::<String>());
+    }
+    match req.metadata().get(CLIENT_METADATA).and_then(|v| v.to_str().ok()) {
+        Some(c) if !c.is_empty() && c.len() <= 64 => format!("client:{c}"),
+        _ => String::new(),
+    }
+}
+
+/// A reference id inside its client's namespace.
+fn scoped(namespace: &str, id: &str) -> String {
+    if namespace.is_empty() {
+        id.to_string()
+    } else {
+        format!("{namespace}/{id}")
+    }
+}
+
 #[derive(Clone)]
 struct PerceptionService {
     handle: PerceptionHandle,
@@ -245,12 +272,13 @@ impl Perception for PerceptionService {
         &self,
         req: Request<v1::SetReferenceRequest>,
     ) -> Result<Response<v1::SetReferenceResponse>, Status> {
+        let ns = client_namespace(&req);
         let r = req.into_inner();
         check_id(&r.id)?;
         let img = decode("image", r.image.as_ref())?;
         let (patches, ms) = self
             .handle
-            .set_reference(r.id.clone(), img)
+            .set_reference(scoped(&ns, &r.id), img)
             .await
             .map_err(status)?;
         Ok(Response::new(v1::SetReferenceResponse {
@@ -264,9 +292,10 @@ impl Perception for PerceptionService {
         &self,
         req: Request<v1::DeleteReferenceRequest>,
     ) -> Result<Response<v1::DeleteReferenceResponse>, Status> {
+        let ns = client_namespace(&req);
         let existed = self
             .handle
-            .delete_reference(req.into_inner().id)
+            .delete_reference(scoped(&ns, &req.into_inner().id))
             .await
             .map_err(status)?;
         Ok(Response::new(v1::DeleteReferenceResponse { existed }))
@@ -276,6 +305,7 @@ impl Perception for PerceptionService {
         &self,
         req: Request<v1::CheckDisturbanceRequest>,
     ) -> Result<Response<v1::DisturbanceCheck>, Status> {
+        let ns = client_namespace(&req);
         let r = req.into_inner();
         let threshold = if r.threshold == 0.0 {
             DEFAULT_THRESHOLD
@@ -290,7 +320,7 @@ impl Perception for PerceptionService {
         let reference = match r.reference {
             Some(v1::check_disturbance_request::Reference::ReferenceId(id)) => {
                 check_id(&id)?;
-                Reference::Cached(id)
+                Reference::Cached(scoped(&ns, &id))
             }
             Some(v1::check_disturbance_request::Reference::ReferenceImage(img)) => {
                 Reference::Image(decode("reference_image", Some(&img))?)

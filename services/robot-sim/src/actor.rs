@@ -23,6 +23,9 @@ use crate::world::{DT, RobotConfig};
 /// robot time, well under a millisecond of wall time).
 const STEPS_PER_POLL: usize = 8;
 
+/// Requests the actor holds before callers get RESOURCE_EXHAUSTED.
+const QUEUE: usize = 256;
+
 /// How long the actor sleeps between tries when a demonstration's reader is behind.
 const READER_WAIT: Duration = Duration::from_micros(200);
 
@@ -36,6 +39,9 @@ pub enum SimError {
     Failed(String),
     #[error("the simulator has shut down")]
     Unavailable,
+    /// The actor's queue is full: back off and retry.
+    #[error("the simulator is busy: {0} requests are waiting; retry later")]
+    Overloaded(usize),
 }
 
 impl From<miles::ValidationError> for SimError {
@@ -113,7 +119,7 @@ enum Request {
 /// A cloneable handle to the simulator actor.
 #[derive(Clone)]
 pub struct SimHandle {
-    tx: mpsc::Sender<Request>,
+    tx: mpsc::SyncSender<Request>,
     liveness: miles_proto::server::Liveness,
 }
 
@@ -133,7 +139,7 @@ impl SimHandle {
         realtime: bool,
         cancel: CancellationToken,
     ) -> Self {
-        let (tx, rx) = mpsc::channel();
+        let (tx, rx) = mpsc::sync_channel(QUEUE);
         let episode = Episode::reset(task, seed, Variation::default(), config.clone());
         let actor = SimActor {
             rx,
@@ -151,10 +157,16 @@ impl SimHandle {
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, SimError> {
         let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(make(reply))
-            .map_err(|_| SimError::Unavailable)?;
+        self.send(make(reply))?;
         rx.await.map_err(|_| SimError::Unavailable)
+    }
+
+    /// Queues a request; a full queue is `Overloaded`, never a wait.
+    fn send(&self, req: Request) -> Result<(), SimError> {
+        self.tx.try_send(req).map_err(|e| match e {
+            mpsc::TrySendError::Full(_) => SimError::Overloaded(QUEUE),
+            mpsc::TrySendError::Disconnected(_) => SimError::Unavailable,
+        })
     }
 
     pub async fn state(&self) -> Result<RobotState, SimError> {
@@ -199,14 +211,12 @@ impl SimHandle {
         max_frames: u32,
     ) -> Result<tmpsc::Receiver<Observation>, SimError> {
         let (tx, rx) = tmpsc::channel(4);
-        self.tx
-            .send(Request::Subscribe {
-                rate_hz,
-                image,
-                max_frames,
-                tx,
-            })
-            .map_err(|_| SimError::Unavailable)?;
+        self.send(Request::Subscribe {
+            rate_hz,
+            image,
+            max_frames,
+            tx,
+        })?;
         Ok(rx)
     }
 
@@ -232,13 +242,11 @@ impl SimHandle {
         image: ImageSpec,
     ) -> Result<tmpsc::Receiver<Result<DemoFrame, SimError>>, SimError> {
         let (tx, rx) = tmpsc::channel(64);
-        self.tx
-            .send(Request::Demonstrate {
-                record_hz,
-                image,
-                tx,
-            })
-            .map_err(|_| SimError::Unavailable)?;
+        self.send(Request::Demonstrate {
+            record_hz,
+            image,
+            tx,
+        })?;
         Ok(rx)
     }
 

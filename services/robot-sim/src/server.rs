@@ -33,8 +33,9 @@ use crate::motion::{MotionResult, MoveSpec};
 use crate::tasks::{ALL_TASKS, TaskInfo, TaskKind};
 use crate::world::{Outcome, RobotConfig, camera_in_ee};
 
-/// Largest message either side may send: a 224² RGB8 observation is 150 kB, a PNG overview a few MB.
-pub const MAX_MESSAGE_BYTES: usize = 32 * 1024 * 1024;
+/// Largest message either side may send: the largest image, a 1920x1080 RGB8 overview (6.2 MB),
+/// with headroom (a 224² observation is 150 kB).
+pub const MAX_MESSAGE_BYTES: usize = 8 * 1024 * 1024;
 
 /// How the server starts.
 #[derive(Debug, Clone)]
@@ -64,6 +65,7 @@ pub fn status(e: SimError) -> Status {
         SimError::Busy(m) => Status::failed_precondition(m),
         SimError::Failed(m) => Status::aborted(m),
         SimError::Unavailable => Status::unavailable("the simulator has shut down"),
+        e @ SimError::Overloaded(_) => Status::resource_exhausted(e.to_string()),
     }
 }
 
