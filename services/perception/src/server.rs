@@ -152,9 +152,19 @@ fn client_namespace<T>(req: &Request<T>) -> String {
     use sha2::Digest;
     if let Some(cert) = req.peer_certs().as_deref().and_then(|c| c.first()) {
         let d = sha2::Sha256::digest(cert.as_ref());
-        return format!("cert:{}", d.iter().take(12).map(|b| format!("{b:02x}")).collect::<String>());
+        return format!(
+            "cert:{}",
+            d.iter()
+                .take(12)
+                .map(|b| format!("{b:02x}"))
+                .collect::<String>()
+        );
     }
-    match req.metadata().get(CLIENT_METADATA).and_then(|v| v.to_str().ok()) {
+    match req
+        .metadata()
+        .get(CLIENT_METADATA)
+        .and_then(|v| v.to_str().ok())
+    {
         Some(c) if !c.is_empty() && c.len() <= 64 => format!("client:{c}"),
         _ => String::new(),
     }
