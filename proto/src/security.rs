@@ -61,7 +61,7 @@ pub struct ServerSecurityArgs {
     pub insecure: bool,
 }
 
-/// What [`crate::server::serve`] enforces: an optional token and an optional TLS config.
+/// What a server enforces: an optional token and an optional TLS config.
 #[derive(Clone, Default)]
 pub struct Security {
     token: Option<Arc<[u8]>>,
