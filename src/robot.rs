@@ -69,6 +69,14 @@ pub struct Image {
     pub data: Vec<u8>,
 }
 
+/// A wrist depth image: metres along the optical axis per pixel, row-major, 0 = no return.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthImage {
+    pub width: u32,
+    pub height: u32,
+    pub metres: Vec<f32>,
+}
+
 /// One synchronised sample of every sensor.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Observation {

@@ -168,6 +168,7 @@ async fn capture_every_size_and_encoding() {
             .robot
             .capture(v1::CaptureRequest {
                 image: img(size, v1::ImageEncoding::Rgb8),
+                depth: false,
             })
             .await
             .unwrap()
@@ -190,6 +191,7 @@ async fn capture_every_size_and_encoding() {
         .robot
         .capture(v1::CaptureRequest {
             image: img(0, v1::ImageEncoding::Png),
+            depth: false,
         })
         .await
         .unwrap()
@@ -311,6 +313,7 @@ async fn stream_while_moving_and_stop() {
     s.robot
         .capture(v1::CaptureRequest {
             image: img(64, v1::ImageEncoding::Rgb8),
+            depth: false,
         })
         .await
         .unwrap();
@@ -531,6 +534,7 @@ async fn bad_captures_actions_resets_streams_and_renders_get_invalid_argument() 
     let mut s = start().await;
     let capture = v1::CaptureRequest {
         image: img(100, v1::ImageEncoding::Rgb8),
+        depth: false,
     };
     assert_invalid(s.robot.capture(capture).await, "[64, 128, 224]");
     let action = v1::ApplyActionRequest {
@@ -607,6 +611,7 @@ async fn realtime_mode_paces_motions_to_the_wall_clock() {
     s.robot
         .capture(v1::CaptureRequest {
             image: img(64, v1::ImageEncoding::Rgb8),
+            depth: false,
         })
         .await
         .unwrap();

@@ -19,7 +19,7 @@ pub mod security;
 pub mod server;
 
 use miles::interfaces::MotionOutcome;
-use miles::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
+use miles::robot::{DepthImage, Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
 use miles::se3::Pose;
 use miles::validate::{self, ValidationError};
 use nalgebra::Vector3;
@@ -217,7 +217,43 @@ pub fn observation_to_pb(o: &Observation) -> v1::Observation {
     v1::Observation {
         state: Some(state_to_pb(&o.state)),
         wrist_rgb: Some(image_to_pb(&o.wrist_rgb)),
+        wrist_depth: None,
     }
+}
+
+/// Depth in millimetres on the wire (0.065 m ≤ range ≤ 65.5 m, 1 mm steps; 0 = no return).
+pub fn depth_to_pb(d: &DepthImage) -> v1::DepthImage {
+    let data = d
+        .metres
+        .iter()
+        .flat_map(|&m| ((m * 1000.0).round().clamp(0.0, 65535.0) as u16).to_le_bytes())
+        .collect();
+    v1::DepthImage {
+        width: d.width,
+        height: d.height,
+        data,
+    }
+}
+
+pub fn depth_from_pb(d: &v1::DepthImage) -> Result<DepthImage, ValidationError> {
+    let expected = u128::from(d.width) * u128::from(d.height) * 2;
+    if d.data.len() as u128 != expected {
+        return Err(ValidationError::Other(format!(
+            "depth image of {}x{} must carry {expected} bytes, got {}",
+            d.width,
+            d.height,
+            d.data.len()
+        )));
+    }
+    Ok(DepthImage {
+        width: d.width,
+        height: d.height,
+        metres: d
+            .data
+            .chunks_exact(2)
+            .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]])) / 1000.0)
+            .collect(),
+    })
 }
 
 pub fn observation_from_pb(o: &v1::Observation) -> Result<Observation, ValidationError> {

@@ -7,18 +7,25 @@
 //! - [`fuse`]: MILES Algorithm 6 — [`fuse_augmentations_with_demo`].
 //! - [`deploy`](mod@deploy): MILES Algorithm 8 — [`deploy()`] = [`run_policy_until_identity`],
 //!   then [`complete_from_waypoint`].
+//! - [`coarse_pose`]: B.1 — [`estimate_object_motion`] from the demonstration's first RGB-D view
+//!   to a live one (after [`self_mask`] removes the robot itself), and [`start_for`].
 //! - [`replay`]: Algorithm 8's second half — [`align_at_waypoint`] (beyond the paper) and
 //!   [`replay_demo_actions`], which calls [`contact`]'s search when a step is blocked.
 //!
 //! Algorithm 7 (training the policy) runs in the trainer service; the demonstration type is
 //! [`crate::demonstration::Demonstration`].
 
+pub mod coarse_pose;
 pub mod collect;
 pub mod contact;
 pub mod deploy;
 pub mod fuse;
 pub mod replay;
 
+pub use coarse_pose::{
+    CoarsePoseConfig, CoarsePoseError, ObjectMotion, RgbdView, estimate_object_motion, self_mask,
+    start_for,
+};
 pub use collect::{
     AugmentationTrajectory, CollectError, CollectionConfig, CollectionEvent, CollectionOutcome,
     CollectionSink, TrajectoryEnd, check_env_disturbance, check_reachability,

@@ -109,7 +109,10 @@ async fn client(n: u64, sim: String, perception: String, until: Instant) -> Tall
     let mut dino = PerceptionClient::new(security.connect(&perception).await.unwrap());
     let mut t = Tally::default();
     let reference = robot
-        .capture(v1::CaptureRequest { image: image(128) })
+        .capture(v1::CaptureRequest {
+            image: image(128),
+            depth: false,
+        })
         .await
         .unwrap()
         .into_inner()
@@ -140,7 +143,10 @@ async fn client(n: u64, sim: String, perception: String, until: Instant) -> Tall
     while Instant::now() < until {
         let t0 = Instant::now();
         let o = match robot
-            .capture(v1::CaptureRequest { image: image(128) })
+            .capture(v1::CaptureRequest {
+                image: image(128),
+                depth: false,
+            })
             .await
         {
             Ok(o) => o.into_inner(),

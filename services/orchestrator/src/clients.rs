@@ -163,6 +163,7 @@ impl Robot for GrpcRobot {
             .client
             .capture(v1::CaptureRequest {
                 image: image_request(self.image_size),
+                depth: false,
             })
             .await
             .map_err(status)?

@@ -52,6 +52,7 @@ fn observation(size: u32) -> v1::Observation {
             ..Default::default()
         }),
         wrist_rgb: Some(image(size, 7)),
+        wrist_depth: None,
     }
 }
 

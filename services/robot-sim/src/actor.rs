@@ -71,13 +71,15 @@ pub struct ResetReply {
 pub struct ImageSpec {
     pub size: u32,
     pub encoding: ImageEncoding,
+    /// Also the depth image (`Capture` only).
+    pub depth: bool,
 }
 
 type Reply<T> = oneshot::Sender<T>;
 
 enum Request {
     State(Reply<RobotState>),
-    Capture(ImageSpec, Reply<Observation>),
+    Capture(ImageSpec, Reply<(Observation, Option<Vec<f32>>)>),
     MoveTo(
         MoveSpec,
         Reply<Result<(MotionResult, RobotState), SimError>>,
@@ -173,7 +175,11 @@ impl SimHandle {
         self.call(Request::State).await
     }
 
-    pub async fn capture(&self, image: ImageSpec) -> Result<Observation, SimError> {
+    /// An observation, and the depth image when `image.depth` asks for it.
+    pub async fn capture(
+        &self,
+        image: ImageSpec,
+    ) -> Result<(Observation, Option<Vec<f32>>), SimError> {
         self.call(|r| Request::Capture(image, r)).await
     }
 
@@ -403,7 +409,9 @@ impl SimActor {
                 let _ = r.send(world.robot_state());
             }
             Request::Capture(img, r) => {
-                let _ = r.send(self.episode.capture(img.size, img.encoding));
+                let o = self.episode.capture(img.size, img.encoding);
+                let depth = img.depth.then(|| self.episode.capture_depth(img.size));
+                let _ = r.send((o, depth));
             }
             Request::MoveTo(spec, reply) => match busy {
                 Some(e) => {

@@ -120,6 +120,7 @@ async fn capture_times(n: usize) -> Result<((f64, f64), (f64, f64))> {
             size: 128,
             encoding: miles_proto::v1::ImageEncoding::Rgb8 as i32,
         }),
+        depth: false,
     };
     for _ in 0..20 {
         client.capture(req()).await?;

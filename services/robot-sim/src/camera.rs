@@ -171,6 +171,41 @@ pub fn render(world: &SimWorld, cam: &CameraSpec) -> Vec<u8> {
     rgb
 }
 
+/// Depth along the optical axis per pixel, metres, row-major and aligned with [`render`]'s
+/// pixels; 0 where a ray hits nothing within 5 m. What a wrist RGB-D camera reports (without
+/// its noise or holes).
+pub fn render_depth(world: &SimWorld, cam: &CameraSpec) -> Vec<f32> {
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let mut depth = vec![0f32; w * h];
+    let f = (h as f64 / 2.0) / (cam.fov_y / 2.0).tan();
+    let origin = cam.pose.translation.vector;
+    let rot = cam.pose.rotation;
+    let bins = bin_colliders(&world.phys.colliders, cam, f);
+    depth
+        .par_chunks_mut(w * ROWS_PER_TASK)
+        .enumerate()
+        .for_each(|(chunk, buf)| {
+            for (r, row) in buf.chunks_mut(w).enumerate() {
+                let y = chunk * ROWS_PER_TASK + r;
+                for (x, d) in row.iter_mut().enumerate() {
+                    let d_cam = Vector3::new(
+                        x as f64 + 0.5 - w as f64 / 2.0,
+                        y as f64 + 0.5 - h as f64 / 2.0,
+                        f,
+                    )
+                    .normalize();
+                    let tile = &bins.tiles[(y / TILE) * bins.tiles_x + x / TILE];
+                    if let Some((_, hit)) =
+                        first_hit(&bins.colliders, tile, &origin, &(rot * d_cam))
+                    {
+                        *d = (f64::from(hit.time_of_impact) * d_cam.z) as f32;
+                    }
+                }
+            }
+        });
+    depth
+}
+
 /// The nearest of the tile's colliders along the ray.
 fn first_hit<'a>(
     colliders: &[&'a Collider],

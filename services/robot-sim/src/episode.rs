@@ -112,6 +112,12 @@ impl Episode {
         }
     }
 
+    /// The wrist camera's depth now (metres along the optical axis, 0 = no return), aligned
+    /// with `capture`'s pixels at `size`.
+    pub fn capture_depth(&self, size: u32) -> Vec<f32> {
+        camera::render_depth(&self.world, &camera::wrist_camera(&self.world, size))
+    }
+
     pub fn render_overview(&self, width: u32, height: u32, encoding: ImageEncoding) -> Image {
         let cam = camera::overview_camera(width, height);
         camera::encode(width, height, camera::render(&self.world, &cam), encoding)

@@ -156,7 +156,11 @@ fn image_spec(req: Option<&v1::ImageRequest>) -> Result<ImageSpec, Status> {
         )));
     }
     let encoding = encoding_from_pb("image.encoding", enc).map_err(invalid)?;
-    Ok(ImageSpec { size, encoding })
+    Ok(ImageSpec {
+        size,
+        encoding,
+        depth: false,
+    })
 }
 
 fn task_info_to_pb(t: &TaskInfo, objects: Vec<String>) -> v1::TaskInfo {
@@ -224,9 +228,18 @@ impl RobotControl for SimService {
         &self,
         req: Request<v1::CaptureRequest>,
     ) -> Result<Response<v1::Observation>, Status> {
-        let img = image_spec(req.get_ref().image.as_ref())?;
-        let o = self.sim.capture(img).await.map_err(status)?;
-        Ok(Response::new(observation_to_pb(&o)))
+        let mut img = image_spec(req.get_ref().image.as_ref())?;
+        img.depth = req.get_ref().depth;
+        let (o, depth) = self.sim.capture(img).await.map_err(status)?;
+        let mut pb = observation_to_pb(&o);
+        pb.wrist_depth = depth.map(|metres| {
+            miles_proto::depth_to_pb(&miles::robot::DepthImage {
+                width: img.size,
+                height: img.size,
+                metres,
+            })
+        });
+        Ok(Response::new(pb))
     }
 
     async fn move_to(
