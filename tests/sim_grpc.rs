@@ -161,6 +161,50 @@ async fn health_info_and_state() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn capture_with_depth_is_pixel_aligned_rgbd() {
+    let mut s = start().await;
+    let o = s
+        .robot
+        .capture(v1::CaptureRequest {
+            image: img(64, v1::ImageEncoding::Rgb8),
+            depth: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let d = miles_proto::depth_from_pb(o.wrist_depth.as_ref().expect("depth asked for")).unwrap();
+    assert_eq!((d.width, d.height, d.metres.len()), (64, 64, 64 * 64));
+    // The wrist camera looks down at the table from a few tens of centimetres; the fingers
+    // are nearer.
+    let centre = d.metres[32 * 64 + 32];
+    assert!((0.1..0.6).contains(&centre), "{centre}");
+    let returns = d.metres.iter().filter(|&&m| m > 0.0).count();
+    assert!(returns > 64 * 64 * 9 / 10, "{returns} pixels with depth");
+    let far = d.metres.iter().cloned().fold(0.0f32, f32::max);
+    let near = d
+        .metres
+        .iter()
+        .cloned()
+        .filter(|&m| m > 0.0)
+        .fold(1.0f32, f32::min);
+    assert!(
+        far - near > 0.05,
+        "depth varies across the view: {near}..{far}"
+    );
+    // Not asked for: not sent.
+    let plain = s
+        .robot
+        .capture(v1::CaptureRequest {
+            image: img(64, v1::ImageEncoding::Rgb8),
+            depth: false,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(plain.wrist_depth.is_none());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn capture_every_size_and_encoding() {
     let mut s = start().await;
     for size in [64u32, 128, 224] {
