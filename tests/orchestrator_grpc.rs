@@ -322,6 +322,13 @@ async fn a_pipeline_runs_to_its_end(
         .collect();
     assert_eq!(methods, ["miles", "replay", "bc-demo"]);
     assert!(result["markdown"].as_str().unwrap().contains("| miles |"));
+    // Protocol version 2: every method started from home and reached the demo's start by
+    // MILES B.1, within a few millimetres by the judge.
+    assert_eq!(result["evaluation"]["start"], "anywhere");
+    for m in result["evaluation"]["methods"].as_array().unwrap() {
+        let mm = m["median_start_error_mm"].as_f64().unwrap_or(f64::NAN);
+        assert!(mm < 10.0, "B.1 start error {mm} mm: {m}");
+    }
     (job, events, kept)
 }
 

@@ -8,13 +8,15 @@
 //! demonstration's scene and this one is planar — x, y and yaw. It is found by Hough voting
 //! over yaw and translation between colour-matched top-down cells ([`search_motion`]), refined
 //! by colour-gated ICP ([`refine_motion`]). The demonstration's start moved by it is where the
-//! arm goes ([`start_for`]); a second look from there refines the estimate (done by the caller).
+//! arm goes ([`start_for`]); a second look from there refines the estimate
+//! ([`reach_demo_start`], over any robot with an [`RgbdCamera`]).
 
 use std::collections::HashMap;
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
 
-use crate::robot::{DepthImage, Image, ImageEncoding};
+use crate::interfaces::{InterfaceError, Robot};
+use crate::robot::{DepthImage, Gripper, Image, ImageEncoding};
 use crate::se3::Pose;
 
 /// One look of the wrist RGB-D camera, with where the camera was (base frame).
@@ -28,7 +30,7 @@ pub struct RgbdView<'a> {
     pub fov_y: f64,
 }
 
-#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
 pub struct CoarsePoseConfig {
     /// Top-down cell size of the voting, metres.
@@ -357,6 +359,109 @@ pub fn estimate_object_motion(
 /// Where the arm should be: the demonstration's start carried along with the object.
 pub fn start_for(demo_start: &Pose, motion: &ObjectMotion) -> Pose {
     motion.motion * demo_start
+}
+
+/// One RGB-D look, owned: the images and where the camera was.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RgbdLook {
+    pub rgb: Image,
+    pub depth: DepthImage,
+    pub camera: Pose,
+    pub fov_y: f64,
+}
+
+impl RgbdLook {
+    pub fn view(&self) -> RgbdView<'_> {
+        RgbdView {
+            rgb: &self.rgb,
+            depth: &self.depth,
+            camera: self.camera,
+            fov_y: self.fov_y,
+        }
+    }
+}
+
+/// What B.1 needs of a robot beyond moving: its wrist RGB-D camera, and where that is.
+pub trait RgbdCamera: Robot {
+    fn look(&mut self) -> impl Future<Output = Result<RgbdLook, InterfaceError>> + Send;
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct ReachConfig {
+    pub estimate: CoarsePoseConfig,
+    /// The second look of the self mask is this much higher, metres.
+    pub lift_m: f64,
+    /// Look-estimate-move rounds (the second refines from near the start).
+    pub rounds: usize,
+    /// Speed of B.1's motions, m/s.
+    pub speed: f64,
+}
+
+impl Default for ReachConfig {
+    fn default() -> Self {
+        Self {
+            estimate: CoarsePoseConfig::default(),
+            lift_m: 0.03,
+            rounds: 2,
+            speed: 0.1,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ReachError {
+    #[error("robot: {0}")]
+    Robot(#[from] InterfaceError),
+    #[error("coarse pose estimation: {0}")]
+    Estimate(#[from] CoarsePoseError),
+}
+
+/// What B.1 did: where the arm ended and each round's estimate.
+#[derive(Debug, Clone)]
+pub struct Reached {
+    pub pose: Pose,
+    pub estimates: Vec<ObjectMotion>,
+}
+
+/// MILES B.1: from wherever the arm is, to the demonstration's start relative to the task
+/// object. A look, a second look a little higher (what stays put in the camera is the robot
+/// itself: the self mask, applied to both scenes), then `rounds` of estimate → move → look.
+pub async fn reach_demo_start<R: RgbdCamera>(
+    robot: &mut R,
+    demo: &RgbdLook,
+    demo_start: &Pose,
+    gripper: Gripper,
+    cfg: &ReachConfig,
+) -> Result<Reached, ReachError> {
+    let first = robot.look().await?;
+    let here = robot.observe().await?.state.ee_pose;
+    let higher = Translation3::new(0.0, 0.0, cfg.lift_m) * here;
+    robot.move_to(higher, gripper, cfg.speed).await?;
+    let mut latest = robot.look().await?;
+    let mask = self_mask(&first.depth, &latest.depth, 0.004, 0.30);
+    let focus = Some(demo_start.translation.vector.xy());
+    let mut estimates = Vec::with_capacity(cfg.rounds);
+    let mut pose = higher;
+    for round in 0..cfg.rounds {
+        let m = estimate_object_motion(
+            &demo.view(),
+            Some(&mask),
+            &latest.view(),
+            Some(&mask),
+            focus,
+            &cfg.estimate,
+        )?;
+        estimates.push(m);
+        pose = robot
+            .move_to(start_for(demo_start, &m), gripper, cfg.speed)
+            .await?
+            .pose;
+        if round + 1 < cfg.rounds {
+            latest = robot.look().await?;
+        }
+    }
+    Ok(Reached { pose, estimates })
 }
 
 #[cfg(test)]

@@ -8,7 +8,8 @@
 //! - [`deploy`](mod@deploy): MILES Algorithm 8 — [`deploy()`] = [`run_policy_until_identity`],
 //!   then [`complete_from_waypoint`].
 //! - [`coarse_pose`]: B.1 — [`estimate_object_motion`] from the demonstration's first RGB-D view
-//!   to a live one (after [`self_mask`] removes the robot itself), and [`start_for`].
+//!   to a live one (after [`self_mask`] removes the robot itself), [`start_for`], and the
+//!   whole B.1 procedure, [`reach_demo_start`].
 //! - [`replay`]: Algorithm 8's second half — [`align_at_waypoint`] (beyond the paper) and
 //!   [`replay_demo_actions`], which calls [`contact`]'s search when a step is blocked.
 //!
@@ -23,8 +24,8 @@ pub mod fuse;
 pub mod replay;
 
 pub use coarse_pose::{
-    CoarsePoseConfig, CoarsePoseError, ObjectMotion, RgbdView, estimate_object_motion, self_mask,
-    start_for,
+    CoarsePoseConfig, CoarsePoseError, ObjectMotion, ReachConfig, ReachError, Reached, RgbdCamera,
+    RgbdLook, RgbdView, estimate_object_motion, reach_demo_start, self_mask, start_for,
 };
 pub use collect::{
     AugmentationTrajectory, CollectError, CollectionConfig, CollectionEvent, CollectionOutcome,

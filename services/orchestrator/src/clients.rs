@@ -4,6 +4,7 @@
 //! evaluation harness uses as the judge — never the learner.
 
 use miles::interfaces::{InterfaceError, MoveResult, Perception, Policy, Robot};
+use miles::miles::{RgbdCamera, RgbdLook};
 use miles::robot::{Gripper, Image, Observation};
 use miles::se3::Pose;
 use miles::self_replay::{StageInference, StageNetworks};
@@ -229,6 +230,44 @@ impl Robot for GrpcRobot {
             },
             o,
         ))
+    }
+}
+
+/// Side of B.1's RGB-D looks: the largest wrist size (more points on a far object).
+pub const LOOK_SIZE: u32 = 224;
+
+impl RgbdCamera for GrpcRobot {
+    async fn look(&mut self) -> Result<RgbdLook, InterfaceError> {
+        let info = self
+            .client
+            .get_info(v1::GetInfoRequest {})
+            .await
+            .map_err(status)?
+            .into_inner();
+        let camera_in_ee =
+            pose_from_pb("camera_in_ee", info.camera_in_ee.as_ref()).map_err(invalid)?;
+        let o = self
+            .client
+            .capture(v1::CaptureRequest {
+                image: image_request(LOOK_SIZE),
+                depth: true,
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        let depth = miles_proto::depth_from_pb(
+            o.wrist_depth
+                .as_ref()
+                .ok_or_else(|| invalid("this robot sent no depth: B.1 needs an RGB-D camera"))?,
+        )
+        .map_err(invalid)?;
+        let o = observation_from_pb(&o).map_err(invalid)?;
+        Ok(RgbdLook {
+            camera: o.state.ee_pose * camera_in_ee,
+            rgb: o.wrist_rgb,
+            depth,
+            fov_y: info.camera_fov_rad,
+        })
     }
 }
 

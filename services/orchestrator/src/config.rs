@@ -3,7 +3,8 @@
 
 use std::path::PathBuf;
 
-use miles::miles::{CollectionConfig, DeployConfig};
+use miles::miles::{CollectionConfig, DeployConfig, ReachConfig};
+use miles::se3::{Pose, SamplingRange};
 use miles::self_replay::SelfReplayConfig;
 use miles_proto::v1;
 use serde::{Deserialize, Serialize};
@@ -97,6 +98,8 @@ pub struct EvalConfig {
     pub policy: Option<String>,
     /// Scene variation of every evaluation episode (lighting, noise, distractors, …).
     pub variation: Variation,
+    /// Where each episode's arm starts (the same for every method).
+    pub start: StartConfig,
 }
 
 impl Default for EvalConfig {
@@ -106,7 +109,53 @@ impl Default for EvalConfig {
             methods: vec!["miles".into(), "replay".into(), "bc-demo".into()],
             policy: None,
             variation: Variation::default(),
+            start: StartConfig::default(),
         }
+    }
+}
+
+/// How an evaluation episode starts (evaluation protocol version 2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StartMode {
+    /// From home perturbed in the world frame; MILES B.1 (coarse pose estimation from the
+    /// wrist RGB-D camera) then brings the arm to the demonstration's start. Nothing reads the
+    /// objects' poses.
+    Anywhere,
+    /// Protocol version 1, an oracle: the demonstration's start carried over with the objects'
+    /// true poses, perturbed within the collection range.
+    OracleStart,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct StartConfig {
+    pub mode: StartMode,
+    /// Home: the tool centre point's position (base frame), the hand pointing down.
+    pub home_m: [f64; 3],
+    /// How far each episode's start is from home (world frame).
+    pub home_range: SamplingRange,
+    /// MILES B.1's settings.
+    pub reach: ReachConfig,
+}
+
+impl Default for StartConfig {
+    fn default() -> Self {
+        Self {
+            mode: StartMode::Anywhere,
+            home_m: [0.5, 0.0, 0.30],
+            home_range: SamplingRange {
+                translation_m: 0.10,
+                rotation_rad: 20f64.to_radians(),
+            },
+            reach: ReachConfig::default(),
+        }
+    }
+}
+
+impl StartConfig {
+    pub fn home(&self) -> Pose {
+        miles::se3::pose_from_xyz_rotvec(self.home_m, [std::f64::consts::PI, 0.0, 0.0])
     }
 }
 

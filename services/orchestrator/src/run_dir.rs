@@ -25,6 +25,11 @@ impl RunDir {
     pub fn checkpoints(&self) -> PathBuf {
         self.0.join("checkpoints")
     }
+    /// The demonstration's first RGB-D look (`rgb.png`, `depth.png` — 16-bit millimetres —,
+    /// `look.json`): what B.1 registers a live view against.
+    pub fn demo_start(&self) -> PathBuf {
+        self.0.join("demo-start")
+    }
     /// Simulator-only: object poses at the end of the demonstration, for the judge.
     pub fn demo_ground_truth(&self) -> PathBuf {
         self.0.join("demo-ground-truth.json")

@@ -10,13 +10,13 @@
 //! (defaults usb_insertion, 20; `all` runs every task). Environment: `SIZE` (wrist image side,
 //! default 224), `DISTRACTORS` (default 0), `FOCUS` (the focus radius, metres; 0 = off).
 use miles::interfaces::Robot;
-use miles::miles::{CoarsePoseConfig, RgbdView, estimate_object_motion, self_mask, start_for};
-use miles::robot::{DepthImage, Gripper, ImageEncoding};
+use miles::miles::{ReachConfig, RgbdCamera, RgbdLook, reach_demo_start};
+use miles::robot::Gripper;
 use miles::se3::{Pose, SamplingRange, pose_error, sample_pose_within};
 use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::in_process::InProcessArm;
 use miles_robot_sim::tasks::{ALL_TASKS, TaskKind};
-use miles_robot_sim::world::{RobotConfig, camera_in_ee};
+use miles_robot_sim::world::RobotConfig;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 
@@ -40,77 +40,21 @@ fn home() -> Pose {
     )
 }
 
-/// One RGB-D look: the observation's image and pose, and the depth.
-struct Look {
-    rgb: miles::robot::Image,
-    depth: DepthImage,
-    camera: Pose,
-}
-
-fn look(ep: &Episode, size: u32) -> Look {
-    let o = ep.capture(size, ImageEncoding::Rgb8);
-    Look {
-        camera: o.state.ee_pose * camera_in_ee(),
-        rgb: o.wrist_rgb,
-        depth: DepthImage {
-            width: size,
-            height: size,
-            metres: ep.capture_depth(size),
-        },
-    }
-}
-
-fn view(l: &Look, fov: f64) -> RgbdView<'_> {
-    RgbdView {
-        rgb: &l.rgb,
-        depth: &l.depth,
-        camera: l.camera,
-        fov_y: fov,
-    }
-}
-
-/// B.1 from wherever the arm is; returns the pose reached and the estimates' match fractions.
+/// B.1 from wherever the arm is; returns the pose reached and the rounds' match fractions.
 async fn coarse_pose(
     arm: &mut InProcessArm,
-    demo: &Look,
+    demo: &RgbdLook,
     demo_start: &Pose,
     gripper: Gripper,
-    size: u32,
 ) -> Result<(Pose, Vec<f64>), String> {
-    let mut cfg = CoarsePoseConfig::default();
+    let mut cfg = ReachConfig::default();
     if let Ok(f) = std::env::var("FOCUS") {
-        cfg.focus_radius_m = f.parse::<f64>().expect("metres");
+        cfg.estimate.focus_radius_m = f.parse::<f64>().expect("metres");
     }
-    let fov = arm.episode.world.config.camera_fov_rad;
-    let a = look(&arm.episode, size);
-    let here = arm.episode.world.tcp_pose();
-    let higher = Translation3::new(0.0, 0.0, 0.03) * here;
-    arm.move_to(higher, gripper, 0.1)
+    let r = reach_demo_start(arm, demo, demo_start, gripper, &cfg)
         .await
         .map_err(|e| e.to_string())?;
-    let b = look(&arm.episode, size);
-    let mask = self_mask(&a.depth, &b.depth, 0.004, 0.30);
-    let mut latest = b;
-    let mut matched = vec![];
-    for _ in 0..2 {
-        let focus = Some(demo_start.translation.vector.xy());
-        let m = estimate_object_motion(
-            &view(demo, fov),
-            Some(&mask),
-            &view(&latest, fov),
-            Some(&mask),
-            focus,
-            &cfg,
-        )
-        .map_err(|e| e.to_string())?;
-        matched.push(m.matched);
-        let target = start_for(demo_start, &m);
-        arm.move_to(target, gripper, 0.1)
-            .await
-            .map_err(|e| e.to_string())?;
-        latest = look(&arm.episode, size);
-    }
-    Ok((arm.episode.world.tcp_pose(), matched))
+    Ok((r.pose, r.estimates.iter().map(|m| m.matched).collect()))
 }
 
 async fn run_task(
@@ -120,10 +64,13 @@ async fn run_task(
     distractors: u32,
 ) -> (Vec<f64>, Vec<f64>, usize) {
     let config = RobotConfig::default();
-    let demo_ep = Episode::reset(task, 0, Variation::default(), config.clone());
-    let demo = look(&demo_ep, size);
-    let demo_start = demo_ep.world.tcp_pose();
-    let gripper = demo_ep.world.robot.gripper.command;
+    let mut demo_arm = InProcessArm {
+        episode: Episode::reset(task, 0, Variation::default(), config.clone()),
+        image_size: size,
+    };
+    let demo = demo_arm.look().await.expect("the demo's first look");
+    let demo_start = demo_arm.episode.world.tcp_pose();
+    let gripper = demo_arm.episode.world.robot.gripper.command;
     let variation = Variation {
         distractors,
         ..Variation::default()
@@ -145,7 +92,7 @@ async fn run_task(
         };
         let start = sample_pose_within(&home(), &range, &mut rng);
         let _ = arm.move_to(start, gripper, 0.2).await;
-        match coarse_pose(&mut arm, &demo, &demo_start, gripper, size).await {
+        match coarse_pose(&mut arm, &demo, &demo_start, gripper).await {
             Ok((reached, matched)) => {
                 let e = pose_error(&reached, &truth);
                 let (t, r) = (e.translation_m, e.rotation_rad);

@@ -3,7 +3,8 @@
 //! algorithms against the simulator and judge them by its ground truth.
 
 use miles::interfaces::{InterfaceError, MoveResult, Robot};
-use miles::robot::{Gripper, ImageEncoding, Observation};
+use miles::miles::{RgbdCamera, RgbdLook};
+use miles::robot::{DepthImage, Gripper, ImageEncoding, Observation};
 use miles::se3::Pose;
 
 use crate::episode::Episode;
@@ -45,5 +46,22 @@ impl Robot for InProcessArm {
         Err(InterfaceError::Rejected(
             "apply_action is not offered in-process".into(),
         ))
+    }
+}
+
+impl RgbdCamera for InProcessArm {
+    async fn look(&mut self) -> Result<RgbdLook, InterfaceError> {
+        let ep = &self.episode;
+        let o = ep.capture(self.image_size, ImageEncoding::Rgb8);
+        Ok(RgbdLook {
+            camera: o.state.ee_pose * crate::world::camera_in_ee(),
+            rgb: o.wrist_rgb,
+            depth: DepthImage {
+                width: self.image_size,
+                height: self.image_size,
+                metres: ep.capture_depth(self.image_size),
+            },
+            fov_y: ep.world.config.camera_fov_rad,
+        })
     }
 }

@@ -5,7 +5,7 @@ pub mod plot;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::Variation;
+use crate::config::{StartMode, Variation};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MethodResult {
@@ -35,6 +35,16 @@ pub struct MethodResult {
     /// Contact-search probes per episode (mean).
     #[serde(default)]
     pub mean_probes: f64,
+    /// Evaluation only: where MILES B.1 left the hand against the demonstration's start
+    /// (medians; NaN when the episodes started at the oracle start).
+    #[serde(default = "nan")]
+    pub median_start_error_mm: f64,
+    #[serde(default = "nan")]
+    pub median_start_error_deg: f64,
+}
+
+fn oracle() -> StartMode {
+    StartMode::OracleStart
 }
 
 fn nan() -> f64 {
@@ -46,6 +56,9 @@ pub struct EvaluationReport {
     pub task: String,
     pub seeds: Vec<u64>,
     pub variation: Variation,
+    /// How the episodes started (reports from before version 2 of the protocol: the oracle).
+    #[serde(default = "oracle")]
+    pub start: StartMode,
     pub r: usize,
     pub demo_waypoints: usize,
     pub methods: Vec<MethodResult>,
@@ -87,8 +100,12 @@ pub fn median(v: impl Iterator<Item = f64>) -> f64 {
 
 /// The evaluation table as markdown.
 pub fn evaluation_markdown(r: &EvaluationReport) -> String {
+    let start = match r.start {
+        StartMode::Anywhere => "starts from home ± perturbation, MILES B.1 to the demo's start",
+        StartMode::OracleStart => "oracle start (the demo's start from the objects' true poses)",
+    };
     let mut s = format!(
-        "task `{}`, {} held-out seeds ({}–{}), R = {} of {} waypoints{}\n\n| method | success | 95% CI | progress | policy stop vs w_R mm (median) | aligned vs w_R mm (median) | contact probes (mean) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "task `{}`, {} held-out seeds ({}–{}), {start}, R = {} of {} waypoints{}\n\n| method | success | 95% CI | progress | B.1 start vs demo start mm (median) | policy stop vs w_R mm (median) | aligned vs w_R mm (median) | contact probes (mean) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         r.task,
         r.seeds.len(),
         r.seeds.first().copied().unwrap_or(0),
@@ -101,9 +118,17 @@ pub fn evaluation_markdown(r: &EvaluationReport) -> String {
             format!(", variation {:?}", r.variation)
         }
     );
+    // A dash, never NaN, where a value does not apply.
+    let num = |v: f64, digits: usize| {
+        if v.is_finite() {
+            format!("{v:.digits$}")
+        } else {
+            "—".to_string()
+        }
+    };
     for m in &r.methods {
         s.push_str(&format!(
-            "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} |\n",
+            "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {} | {} | {} | {:.1} | {} | {:.1} | {:.2} | {:.1} |\n",
             m.method,
             m.successes,
             m.episodes,
@@ -111,10 +136,11 @@ pub fn evaluation_markdown(r: &EvaluationReport) -> String {
             m.wilson95.0 * 100.0,
             m.wilson95.1 * 100.0,
             m.mean_progress,
-            m.median_stop_error_mm,
-            m.median_aligned_error_mm,
+            num(m.median_start_error_mm, 1),
+            num(m.median_stop_error_mm, 1),
+            num(m.median_aligned_error_mm, 1),
             m.mean_probes,
-            m.median_object_error_mm,
+            num(m.median_object_error_mm, 1),
             m.mean_policy_steps,
             m.mean_wall_s,
             m.mean_loop_hz

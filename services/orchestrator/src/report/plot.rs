@@ -446,6 +446,8 @@ mod tests {
             median_stop_error_deg: 0.0,
             median_aligned_error_mm: f64::NAN,
             mean_probes: 0.0,
+            median_start_error_mm: f64::NAN,
+            median_start_error_deg: f64::NAN,
         }
     }
 
@@ -462,6 +464,7 @@ mod tests {
             task: "usb_insertion".into(),
             seeds: (10000..10010).collect(),
             variation: Default::default(),
+            start: crate::config::StartMode::Anywhere,
             r: 10,
             demo_waypoints: 43,
             methods: vec![

@@ -18,6 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use super::collect::CollectionSummary;
 use super::demo::load_demo;
 use crate::clients::{GrpcPolicy, GrpcRobot, Services, load_model};
+use crate::config::StartMode;
 use crate::config::{JobConfig, Variation};
 use crate::error::JobError;
 use crate::events::Reporter;
@@ -26,6 +27,8 @@ use crate::report::{
     self, EvaluationReport, MethodResult, evaluation_markdown, mean, median, wilson,
 };
 use crate::run_dir::{RunDir, read_json, write_json};
+use crate::stages::demo::{DemoStart, load_demo_start};
+use miles::miles::{ReachError, reach_demo_start};
 
 #[derive(Clone, Copy)]
 enum Method<'a> {
@@ -47,6 +50,8 @@ struct EpisodeResult {
     aligned_error: Option<(f64, f64)>,
     /// Contact-search probes during the replay (0: the replay was never blocked).
     probes: usize,
+    /// Where B.1 left the hand against the demonstration's start (mm, degrees), if it ran.
+    start_error: Option<(f64, f64)>,
 }
 
 /// One evaluation episode: reset (new object placement), start perturbed within the
@@ -58,9 +63,25 @@ async fn episode(
     demo_objects: &DemoGroundTruth,
     method: Method<'_>,
     seed: u64,
+    demo_start: Option<&DemoStart>,
 ) -> Result<EpisodeResult, JobError> {
     let variation = cfg.evaluation.variation;
-    let (start_objects, _) = start_episode(cfg, svc, seed, variation, demo.grippers[0]).await?;
+    let begin = start_episode(
+        cfg,
+        svc,
+        seed,
+        variation,
+        cfg.evaluation.start.mode,
+        demo_start,
+        demo.grippers[0],
+    )
+    .await?;
+    let start_objects = begin.objects;
+    // The judge's word on B.1: the reached pose against the demo's start carried with the objects.
+    let start_error = begin.reached.and_then(|p| {
+        demo_start
+            .and_then(|d| stop_error_vs_demo(&demo_objects.start, &start_objects, &d.start, &p))
+    });
     let robot = &mut svc.robot;
     let t0 = Instant::now();
     let policy_run = match method {
@@ -114,29 +135,79 @@ async fn episode(
         stop_error,
         aligned_error,
         probes,
+        start_error,
     })
 }
 
 /// An evaluation episode's start, the same for every method: the scene reset to `seed` with
-/// `variation` (the human), the judge's record of the objects as placed, and the arm moved to
-/// its start perturbed within the collection range. Returns the record and the generator the
-/// perturbation drew from, for whatever the episode draws next.
+/// `variation` (the human) and the judge's record of the objects as placed; then, under
+/// `anywhere`, the arm at home perturbed in the world frame and MILES B.1 to the
+/// demonstration's start (`demo_start`), or under `oracle-start` the demonstration's start
+/// carried with the objects' true poses, perturbed within the collection range.
 pub(crate) async fn start_episode(
     cfg: &JobConfig,
     svc: &mut Services,
     seed: u64,
     variation: Variation,
+    mode: StartMode,
+    demo_start: Option<&DemoStart>,
     gripper: Gripper,
-) -> Result<(Vec<(String, Pose)>, ChaCha8Rng), JobError> {
+) -> Result<EpisodeStart, JobError> {
     svc.sim.reset(&cfg.task, seed, variation.to_pb()).await?;
     let objects = svc.sim.ground_truth().await?.objects;
-    let start = svc.robot.observe().await?.state.ee_pose;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    let perturbed = sample_pose_within(&start, &cfg.collection.range, &mut rng);
-    svc.robot
-        .move_to(perturbed, gripper, cfg.collection.move_speed)
-        .await?;
-    Ok((objects, rng))
+    let start = &cfg.evaluation.start;
+    let reached = match (mode, demo_start) {
+        (StartMode::Anywhere, Some(demo)) => {
+            let from = sample_pose_within(&start.home(), &start.home_range, &mut rng);
+            svc.robot
+                .move_to(from, gripper, cfg.collection.move_speed)
+                .await?;
+            let r = reach_demo_start(
+                &mut svc.robot,
+                &demo.look,
+                &demo.start,
+                gripper,
+                &start.reach,
+            )
+            .await;
+            match r {
+                Ok(r) => Some(r.pose),
+                // A failed estimate leaves the arm where it is: the episode runs from there.
+                Err(ReachError::Estimate(e)) => {
+                    tracing::warn!(seed, "B.1 failed: {e}");
+                    None
+                }
+                Err(ReachError::Robot(e)) => return Err(e.into()),
+            }
+        }
+        (StartMode::Anywhere, None) => {
+            return Err(JobError::Precondition(
+                "evaluation.start.mode = anywhere needs the demonstration's first RGB-D look: record the demonstration again".into(),
+            ));
+        }
+        (StartMode::OracleStart, _) => {
+            let here = svc.robot.observe().await?.state.ee_pose;
+            let perturbed = sample_pose_within(&here, &cfg.collection.range, &mut rng);
+            svc.robot
+                .move_to(perturbed, gripper, cfg.collection.move_speed)
+                .await?;
+            None
+        }
+    };
+    Ok(EpisodeStart {
+        objects,
+        rng,
+        reached,
+    })
+}
+
+/// Where an episode began: the judge's record of the objects, the generator the start drew
+/// from (for whatever the episode draws next), and the pose B.1 reached (under `anywhere`).
+pub(crate) struct EpisodeStart {
+    pub objects: Vec<(String, Pose)>,
+    pub rng: ChaCha8Rng,
+    pub reached: Option<Pose>,
 }
 
 /// The open-loop replay baseline: the demonstration's actions from wherever the arm is, with
@@ -164,6 +235,10 @@ pub async fn evaluate(
     let demo = load_demo(cfg, run)?;
     let r = collection_stop(cfg, run, &demo)?;
     let demo_objects: DemoGroundTruth = read_json(&run.demo_ground_truth())?.unwrap_or_default();
+    let demo_start = match cfg.evaluation.start.mode {
+        StartMode::Anywhere => Some(load_demo_start(run)?),
+        StartMode::OracleStart => None,
+    };
     let (miles_name, bc_name) = (cfg.miles_policy(), cfg.bc_policy());
     let mut methods = vec![];
     for m in &cfg.evaluation.methods {
@@ -190,15 +265,16 @@ pub async fn evaluate(
     for (mi, (label, m)) in methods.into_iter().enumerate() {
         let mut episodes = vec![];
         for (si, &seed) in seeds.iter().enumerate() {
-            let e = match episode(cfg, svc, &demo, &demo_objects, m, seed).await {
-                Ok(e) => e,
-                // A lost connection ends the evaluation; anything else fails the episode.
-                Err(e @ (JobError::Unavailable(_) | JobError::Cancelled)) => return Err(e),
-                Err(e) => {
-                    rep.log(format!("{label} seed {seed}: episode failed: {e}"));
-                    EpisodeResult::default()
-                }
-            };
+            let e =
+                match episode(cfg, svc, &demo, &demo_objects, m, seed, demo_start.as_ref()).await {
+                    Ok(e) => e,
+                    // A lost connection ends the evaluation; anything else fails the episode.
+                    Err(e @ (JobError::Unavailable(_) | JobError::Cancelled)) => return Err(e),
+                    Err(e) => {
+                        rep.log(format!("{label} seed {seed}: episode failed: {e}"));
+                        EpisodeResult::default()
+                    }
+                };
             rep.emit(
                 "episode",
                 episode_message(label, seed, &e),
@@ -206,7 +282,8 @@ pub async fn evaluate(
                 serde_json::json!({"method": label, "seed": seed, "success": e.success,
                     "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
                     "object_error": e.object_error, "stop_error": e.stop_error,
-                    "aligned_error": e.aligned_error, "probes": e.probes}),
+                    "aligned_error": e.aligned_error, "probes": e.probes,
+                    "start_error": e.start_error}),
             );
             episodes.push(e);
         }
@@ -216,6 +293,7 @@ pub async fn evaluate(
         task: cfg.task.clone(),
         seeds: seeds.clone(),
         variation: cfg.evaluation.variation,
+        start: cfg.evaluation.start.mode,
         r,
         demo_waypoints: demo.len(),
         methods: results,
@@ -256,8 +334,11 @@ fn episode_message(label: &str, seed: u64, e: &EpisodeResult) -> String {
     let object = e.object_error.map_or(String::new(), |(mm, deg)| {
         format!(", object {mm:.1} mm / {deg:.1}° from the demo's")
     });
+    let start = e.start_error.map_or(String::new(), |(mm, deg)| {
+        format!("B.1 start {mm:.1} mm / {deg:.1}° off, ")
+    });
     format!(
-        "{label} seed {seed}: {} (progress {:.2}, {} policy steps{stop}{aligned}{probes}{object})",
+        "{label} seed {seed}: {} ({start}progress {:.2}, {} policy steps{stop}{aligned}{probes}{object})",
         if e.success { "success" } else { "failure" },
         e.progress,
         e.steps,
@@ -272,6 +353,7 @@ fn method_result(label: &str, episodes: &[EpisodeResult]) -> MethodResult {
     let errors: Vec<(f64, f64)> = episodes.iter().filter_map(|e| e.object_error).collect();
     let stops: Vec<(f64, f64)> = episodes.iter().filter_map(|e| e.stop_error).collect();
     let aligned: Vec<(f64, f64)> = episodes.iter().filter_map(|e| e.aligned_error).collect();
+    let starts: Vec<(f64, f64)> = episodes.iter().filter_map(|e| e.start_error).collect();
     MethodResult {
         method: label.into(),
         episodes: episodes.len(),
@@ -288,6 +370,8 @@ fn method_result(label: &str, episodes: &[EpisodeResult]) -> MethodResult {
         median_stop_error_mm: median(stops.iter().map(|e| e.0)),
         median_stop_error_deg: median(stops.iter().map(|e| e.1)),
         median_aligned_error_mm: median(aligned.iter().map(|e| e.0)),
+        median_start_error_mm: median(starts.iter().map(|e| e.0)),
+        median_start_error_deg: median(starts.iter().map(|e| e.1)),
         mean_probes: episodes.iter().map(|e| e.probes).sum::<usize>() as f64 / n,
     }
 }

@@ -28,6 +28,7 @@ use super::demo::load_demo;
 use super::evaluate::{replay_baseline, start_episode};
 use crate::clients::{GrpcStageNetworks, SimEnv};
 use crate::clients::{Services, load_model};
+use crate::config::StartMode;
 use crate::config::{JobConfig, Variation};
 use crate::error::JobError;
 use crate::events::Reporter;
@@ -567,8 +568,13 @@ pub async fn evaluate(
             let mut r = ConditionResult::new(method, variation.distractors);
             let mut errors: Vec<Vec<f64>> = vec![vec![]; solver.stages.len()];
             for &seed in seeds {
-                let (objects, mut rng) =
-                    start_episode(cfg, svc, seed, *variation, demo.grippers[0]).await?;
+                // Self-Replay still starts at the oracle start (protocol version 1): its
+                // reaching from a world-frame home is not built yet.
+                let start = StartMode::OracleStart;
+                let begin =
+                    start_episode(cfg, svc, seed, *variation, start, None, demo.grippers[0])
+                        .await?;
+                let (objects, mut rng) = (begin.objects, begin.rng);
                 let solved = if method == "self-replay" {
                     let e = solver.episode(svc, &objects, &mut rng).await?;
                     for &(n, mm) in &e.attempts {
