@@ -207,6 +207,7 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
     let again = watch_until(&mut c, &job.id, |_| false).await;
     assert_eq!(again.len(), events.len());
 
+    the_ablations_evaluate(&mut c).await;
     a_small_calibration_runs(&mut c, &data).await;
     a_training_is_cancelled_while_it_trains(&mut c).await;
     cancel.cancel();
@@ -379,6 +380,30 @@ fn the_pipeline_left_its_files(
         .lines()
         .count();
     assert_eq!(lines, events);
+}
+
+/// The methods that isolate what MILES contributes, on the pipeline's run: the paper's
+/// deployment alone, and the add-ons given to replay and to BC on the demo.
+async fn the_ablations_evaluate(c: &mut OrchestratorClient<Conn>) {
+    let methods = ["miles-paper", "replay+align+search", "bc-demo+align+search"];
+    let job = start_job(
+        c,
+        v1::JobKind::Evaluate,
+        serde_json::json!({"evaluation": {"methods": methods}}),
+    )
+    .await
+    .unwrap();
+    watch_until(c, &job.id, |_| false).await;
+    let done = get(c, &job.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let rows: Vec<&str> = r["evaluation"]["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(rows, methods, "{r}");
 }
 
 /// θ calibration, small: one task, collection over a 4-waypoint demonstration in its own

@@ -90,7 +90,10 @@ impl JobConfig {
 pub struct EvalConfig {
     /// Held-out evaluation seeds (≥ 10000 by the evaluation protocol; collection uses the demo's).
     pub seeds: Vec<u64>,
-    /// Any of `miles`, `replay` (open-loop demo replay), `bc-demo` (BC on the demo alone); or
+    /// Any of `miles`, `miles-paper` (the paper's Algorithm 8: no fine alignment, no contact
+    /// search), `replay` (open-loop demo replay), `replay+align+search` (the same with the
+    /// deployment add-ons), `bc-demo` (BC on the demo alone), `bc-demo+align+search` (that
+    /// network deployed as MILES is: hand-over at R, the add-ons); or
     /// `self-replay`, which evaluates the run's Self-Replay network (against replay, with and
     /// without distractors) instead.
     pub methods: Vec<String>,

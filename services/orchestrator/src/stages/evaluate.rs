@@ -8,7 +8,8 @@ use std::time::Instant;
 use miles::demonstration::Demonstration;
 use miles::interfaces::Robot;
 use miles::miles::{
-    ContactSearchConfig, complete_from_waypoint, replay_demo_actions, run_policy_until_identity,
+    ContactSearchConfig, DeployConfig, complete_from_waypoint, replay_demo_actions,
+    run_policy_until_identity,
 };
 use miles::robot::Gripper;
 use miles::se3::{Pose, sample_pose_within};
@@ -32,9 +33,14 @@ use miles::miles::{ReachError, reach_demo_start};
 
 #[derive(Clone, Copy)]
 enum Method<'a> {
-    Miles(&'a str, usize),
+    /// A policy until it predicts identity, then the demonstration from waypoint R with these
+    /// deployment settings (MILES Algorithm 8; its add-ons as the settings say).
+    Policy(&'a str, usize, &'a DeployConfig),
+    /// BC on the demo alone, run to the demo's end: nothing to replay after it.
     BcDemo(&'a str),
-    Replay,
+    /// Open-loop replay of the demonstration from its start; with settings, aligned at the
+    /// first waypoint and replayed with the contact search (the add-ons without a policy).
+    Replay(Option<&'a DeployConfig>),
 }
 
 #[derive(Default)]
@@ -85,18 +91,18 @@ async fn episode(
     let robot = &mut svc.robot;
     let t0 = Instant::now();
     let policy_run = match method {
-        Method::Miles(model, r) => Some((model, r)),
+        Method::Policy(model, r, deploy) => Some((model, r, deploy)),
         // BC on the demo alone: no collection, so nothing to replay after it.
-        Method::BcDemo(model) => Some((model, demo.len() - 1)),
-        Method::Replay => None,
+        Method::BcDemo(model) => Some((model, demo.len() - 1, &cfg.deploy)),
+        Method::Replay(_) => None,
     };
     let (mut steps, mut loop_hz, mut stop_error) = (0, 0.0, None);
     let (mut aligned_error, mut probes) = (None, 0);
     match policy_run {
         // Algorithm 8 in its two phases, so that the judge can look in between.
-        Some((model, r)) => {
+        Some((model, r, deploy)) => {
             let mut policy = GrpcPolicy::new(&svc.perception, model);
-            let phase = run_policy_until_identity(robot, &mut policy, &cfg.deploy)
+            let phase = run_policy_until_identity(robot, &mut policy, deploy)
                 .await
                 .map_err(JobError::from)?;
             (steps, loop_hz) = (phase.steps, phase.loop_hz);
@@ -106,7 +112,7 @@ async fn episode(
             };
             stop_error = against_w_r(&here);
             if phase.aborted.is_none() && r + 1 < demo.len() {
-                let done = complete_from_waypoint(robot, demo, r, &cfg.deploy)
+                let done = complete_from_waypoint(robot, demo, r, deploy)
                     .await
                     .map_err(JobError::from)?;
                 tracing::debug!(
@@ -121,7 +127,15 @@ async fn episode(
                 probes = done.replay.searches.iter().map(|s| s.probes).sum();
             }
         }
-        None => replay_baseline(cfg, robot, demo).await?,
+        None => match method {
+            Method::Replay(Some(deploy)) => {
+                let done = complete_from_waypoint(robot, demo, 0, deploy)
+                    .await
+                    .map_err(JobError::from)?;
+                probes = done.replay.searches.iter().map(|s| s.probes).sum();
+            }
+            _ => replay_baseline(cfg, robot, demo).await?,
+        },
     }
     let wall_s = t0.elapsed().as_secs_f64();
     let gt = svc.sim.ground_truth().await?;
@@ -240,24 +254,34 @@ pub async fn evaluate(
         StartMode::OracleStart => None,
     };
     let (miles_name, bc_name) = (cfg.miles_policy(), cfg.bc_policy());
+    // The paper's Algorithm 8 alone: no fine alignment, no contact search.
+    let mut paper = cfg.deploy.clone();
+    paper.fine_align = false;
+    paper.contact_search.enabled = false;
     let mut methods = vec![];
     for m in &cfg.evaluation.methods {
-        methods.push(match m.as_str() {
-            "miles" => {
-                load_model(&svc.perception, &miles_name).await?;
-                ("miles", Method::Miles(&miles_name, r))
-            }
-            "bc-demo" => {
-                load_model(&svc.perception, &bc_name).await?;
-                ("bc-demo", Method::BcDemo(&bc_name))
-            }
-            "replay" => ("replay", Method::Replay),
+        let method = match m.as_str() {
+            "miles" => Method::Policy(&miles_name, r, &cfg.deploy),
+            "miles-paper" => Method::Policy(&miles_name, r, &paper),
+            "bc-demo" => Method::BcDemo(&bc_name),
+            // The same deployment as MILES (hand-over at R, the add-ons): what the policy's
+            // training data adds, with everything else equal.
+            "bc-demo+align+search" => Method::Policy(&bc_name, r, &cfg.deploy),
+            "replay" => Method::Replay(None),
+            "replay+align+search" => Method::Replay(Some(&cfg.deploy)),
             other => {
                 return Err(JobError::Invalid(format!(
-                    "unknown method {other:?}: miles, replay or bc-demo (or self-replay alone, for a Self-Replay run)"
+                    "unknown method {other:?}: miles, miles-paper, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
                 )));
             }
-        });
+        };
+        match method {
+            Method::Policy(model, ..) | Method::BcDemo(model) => {
+                load_model(&svc.perception, model).await?
+            }
+            Method::Replay(_) => {}
+        }
+        methods.push((m.as_str(), method));
     }
     let seeds = &cfg.evaluation.seeds;
     let total = seeds.len() * methods.len();
@@ -310,10 +334,15 @@ pub async fn evaluate(
 fn collection_stop(cfg: &JobConfig, run: &RunDir, demo: &Demonstration) -> Result<usize, JobError> {
     match read_json::<CollectionSummary>(&run.collection())? {
         Some(c) => Ok(c.outcome.r),
-        None if cfg.wants("miles") => Err(JobError::Precondition(format!(
-            "no collection result in {}: MILES needs R from a collect job",
-            run.0.display()
-        ))),
+        None if cfg.wants("miles")
+            || cfg.wants("miles-paper")
+            || cfg.wants("bc-demo+align+search") =>
+        {
+            Err(JobError::Precondition(format!(
+                "no collection result in {}: MILES needs R from a collect job",
+                run.0.display()
+            )))
+        }
         None => Ok(demo.len() - 1),
     }
 }

@@ -45,7 +45,7 @@ pub async fn train_policies(
         )
         .await?,
     );
-    if cfg.wants("bc-demo") {
+    if cfg.wants("bc-demo") || cfg.wants("bc-demo+align+search") {
         let bc = cfg.bc_policy();
         policies.push(
             run_trainer(
