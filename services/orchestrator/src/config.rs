@@ -111,7 +111,7 @@ impl Default for EvalConfig {
             seeds: (10000..10010).collect(),
             methods: vec!["miles".into(), "replay".into(), "bc-demo".into()],
             policy: None,
-            variation: Variation::default(),
+            variation: Variation::protocol_v2(),
             start: StartConfig::default(),
         }
     }
@@ -171,6 +171,21 @@ pub struct Variation {
     pub distractors: u32,
     pub shadows: bool,
     pub wrench_noise: f64,
+    /// Object placement half-ranges (metres per axis, radians of yaw); 0 = the task's own
+    /// (±3 cm, ±15°).
+    pub placement_position_m: f64,
+    pub placement_yaw_rad: f64,
+}
+
+impl Variation {
+    /// Evaluation protocol version 2's placement: ±8 cm, ±30° around the task's nominal poses.
+    pub fn protocol_v2() -> Self {
+        Self {
+            placement_position_m: 0.08,
+            placement_yaw_rad: 30f64.to_radians(),
+            ..Self::default()
+        }
+    }
 }
 
 impl Variation {
@@ -181,6 +196,8 @@ impl Variation {
             distractors: self.distractors,
             shadows: self.shadows,
             wrench_noise: self.wrench_noise,
+            placement_position_m: self.placement_position_m,
+            placement_yaw_rad: self.placement_yaw_rad,
         })
     }
 }

@@ -1,6 +1,6 @@
 //! Benchmark of MILES B.1 (`miles::miles::coarse_pose`), judged by the simulator's ground truth.
 //! The demonstration's first RGB-D view is taken at the demo scene's start (seed 0). In each
-//! other scene (validation seeds from 11000) the hand starts at home — over the table's middle,
+//! other scene (validation seeds from 11000; objects placed within ±8 cm / ±30°) the hand starts at home — over the table's middle,
 //! pointing down — perturbed within ±10 cm / ±20°, and B.1 runs as deployment would: a look, a
 //! second look 3 cm higher (what stays put in the camera is the robot itself), an estimate and
 //! a move, then a look, an estimate and a move from there. The error is the reached pose
@@ -8,7 +8,8 @@
 //!
 //! `cargo run --release -p miles-robot-sim --example coarse_pose -- [task] [starts]`
 //! (defaults usb_insertion, 20; `all` runs every task). Environment: `SIZE` (wrist image side,
-//! default 224), `DISTRACTORS` (default 0), `FOCUS` (the focus radius, metres; 0 = off).
+//! default 224), `DISTRACTORS` (default 0), `FOCUS` (the focus width, metres; 0 = off),
+//! `PLACEMENT=v1` (the tasks' own ±3 cm / ±15° instead of version 2's ±8 cm / ±30°).
 use miles::interfaces::Robot;
 use miles::miles::{ReachConfig, RgbdCamera, RgbdLook, reach_demo_start};
 use miles::robot::Gripper;
@@ -16,7 +17,7 @@ use miles::se3::{Pose, SamplingRange, pose_error, sample_pose_within};
 use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::in_process::InProcessArm;
 use miles_robot_sim::tasks::{ALL_TASKS, TaskKind};
-use miles_robot_sim::world::RobotConfig;
+use miles_robot_sim::world::{Placement, RobotConfig};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 
@@ -71,8 +72,18 @@ async fn run_task(
     let demo = demo_arm.look().await.expect("the demo's first look");
     let demo_start = demo_arm.episode.world.tcp_pose();
     let gripper = demo_arm.episode.world.robot.gripper.command;
+    // Evaluation protocol version 2 widens the placement to ±8 cm / ±30° (PLACEMENT=v1: the
+    // task's own ±3 cm / ±15°); the demonstration's scene keeps the task's own.
+    let placement = match std::env::var("PLACEMENT").as_deref() {
+        Ok("v1") => None,
+        _ => Some(Placement {
+            position_m: 0.08,
+            yaw_rad: 30f64.to_radians(),
+        }),
+    };
     let variation = Variation {
         distractors,
+        placement,
         ..Variation::default()
     };
     let (mut mm, mut deg, mut failed) = (vec![], vec![], 0);

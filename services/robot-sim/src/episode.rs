@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::camera;
 use crate::tasks::{Evaluation, TaskKind, TaskScene, add_distractors};
-use crate::world::{Lighting, RobotConfig, Role, SceneBuilder, SimWorld};
+use crate::world::{Lighting, Placement, RobotConfig, Role, SceneBuilder, SimWorld};
 
 /// Appearance and sensor variation of an episode (the evaluation protocol's variations).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -23,6 +23,8 @@ pub struct Variation {
     pub distractors: u32,
     pub shadows: bool,
     pub wrench_noise: f64,
+    /// Object placement range; `None` = the task's own.
+    pub placement: Option<Placement>,
 }
 
 /// Ground truth about one object.
@@ -64,6 +66,9 @@ impl Episode {
     pub fn reset(task: TaskKind, seed: u64, variation: Variation, config: RobotConfig) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut b = SceneBuilder::new();
+        if let Some(p) = variation.placement {
+            b.placement = p;
+        }
         let scene = task.build(&mut b, &mut rng);
         if variation.distractors > 0 {
             let main = b.objects[1].rest_pose;

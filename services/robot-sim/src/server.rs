@@ -31,7 +31,7 @@ use crate::episode::Variation;
 use crate::lease::{LeaseHandle, lease_status};
 use crate::motion::{MotionResult, MoveSpec};
 use crate::tasks::{ALL_TASKS, TaskInfo, TaskKind};
-use crate::world::{Outcome, RobotConfig, camera_in_ee};
+use crate::world::{Outcome, Placement, RobotConfig, camera_in_ee};
 
 /// Largest message either side may send: the largest image, a 1920x1080 RGB8 overview (6.2 MB),
 /// with headroom (a 224² observation is 150 kB).
@@ -425,7 +425,30 @@ fn variation_from_pb(v: Option<&v1::Variation>) -> Result<Variation, Status> {
         shadows: v.shadows,
         wrench_noise: validate::in_range("variation.wrench_noise", v.wrench_noise, 0.0, 10.0)
             .map_err(invalid)?,
+        placement: placement_from_pb(v)?,
     })
+}
+
+/// The placement range: both half-ranges 0 = the task's own; one given, the other keeps the
+/// task's.
+fn placement_from_pb(v: &v1::Variation) -> Result<Option<Placement>, Status> {
+    let p = validate::in_range(
+        "variation.placement_position_m",
+        v.placement_position_m,
+        0.0,
+        0.12,
+    )
+    .map_err(invalid)?;
+    let y = validate::in_range("variation.placement_yaw_rad", v.placement_yaw_rad, 0.0, 0.8)
+        .map_err(invalid)?;
+    if p == 0.0 && y == 0.0 {
+        return Ok(None);
+    }
+    let task = Placement::default();
+    Ok(Some(Placement {
+        position_m: if p > 0.0 { p } else { task.position_m },
+        yaw_rad: if y > 0.0 { y } else { task.yaw_rad },
+    }))
 }
 
 fn parse_task(name: &str) -> Result<TaskKind, Status> {

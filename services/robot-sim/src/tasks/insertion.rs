@@ -33,7 +33,7 @@ fn start_over(fixture: &Pose, feature_top: f64, tip: f64) -> Pose {
 }
 
 pub fn usb(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-    let port_pose = randomised(rng, 0.5, 0.0, 0.0);
+    let port_pose = randomised(b, rng, 0.5, 0.0, 0.0);
     let top = 0.045;
     let mut parts = vec![Part::cuboid(
         [0.0, 0.0, 0.015],
@@ -73,7 +73,7 @@ pub fn usb(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
 }
 
 pub fn plug(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-    let socket_pose = randomised(rng, 0.5, 0.0, 0.0);
+    let socket_pose = randomised(b, rng, 0.5, 0.0, 0.0);
     let top = 0.048;
     // Pins in the socket frame: earth (3 x 6 mm) and live/neutral (6 x 3 mm), 0.5 mm clearance.
     let pins = [
@@ -187,7 +187,7 @@ fn add_rotor(
 }
 
 pub fn key(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-    let base_pose = randomised(rng, 0.5, 0.0, 0.0);
+    let base_pose = randomised(b, rng, 0.5, 0.0, 0.0);
     let rotor = Rotor {
         outer: 0.015,
         slot: Rect::new(0.0, 0.0, 0.00525, 0.0013),
@@ -227,7 +227,7 @@ pub fn key(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
 }
 
 pub fn screwdriver(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-    let base_pose = randomised(rng, 0.5, 0.0, 0.0);
+    let base_pose = randomised(b, rng, 0.5, 0.0, 0.0);
     let rotor = Rotor {
         outer: 0.011,
         slot: Rect::new(0.0, 0.0, 0.007, 0.0009),

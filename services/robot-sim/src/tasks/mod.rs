@@ -51,8 +51,8 @@ pub const ALL_TASKS: [TaskKind; 8] = [
 ];
 
 /// Objects are placed within ±3 cm and ±15° of their nominal pose.
-pub const POSITION_RANGE: f64 = 0.03;
-pub const YAW_RANGE: f64 = 0.2618;
+pub const POSITION_RANGE: f64 = crate::world::PLACEMENT_V1.0;
+pub const YAW_RANGE: f64 = crate::world::PLACEMENT_V1.1;
 
 impl TaskKind {
     pub fn from_name(name: &str) -> Option<Self> {
@@ -254,13 +254,15 @@ pub fn pose_xyz_yaw(x: f64, y: f64, z: f64, yaw: f64) -> Pose {
     )
 }
 
-/// A nominal placement perturbed within the task's randomisation range.
-pub fn randomised(rng: &mut ChaCha8Rng, x: f64, y: f64, yaw: f64) -> Pose {
+/// A nominal placement perturbed within the scene's placement range (the task's, unless the
+/// episode's variation widens it). The draws are the same for every range, scaled.
+pub fn randomised(b: &SceneBuilder, rng: &mut ChaCha8Rng, x: f64, y: f64, yaw: f64) -> Pose {
+    let (p, r) = (b.placement.position_m, b.placement.yaw_rad);
     pose_xyz_yaw(
-        x + rng.random_range(-POSITION_RANGE..=POSITION_RANGE),
-        y + rng.random_range(-POSITION_RANGE..=POSITION_RANGE),
+        x + rng.random_range(-1.0..=1.0) * p,
+        y + rng.random_range(-1.0..=1.0) * p,
         0.0,
-        yaw + rng.random_range(-YAW_RANGE..=YAW_RANGE),
+        yaw + rng.random_range(-1.0..=1.0) * r,
     )
 }
 

@@ -82,7 +82,7 @@ fn place_steps(goal: &Pose, approach: f64, stage: u32) -> Vec<DemoStep> {
 }
 
 pub fn open_lid(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-    let box_pose = randomised(rng, 0.5, 0.0, 0.0);
+    let box_pose = randomised(b, rng, 0.5, 0.0, 0.0);
     let bx = b.add_object(
         "box",
         Role::Fixture,
@@ -154,7 +154,7 @@ pub fn evaluate_lid(scene: &TaskScene, world: &SimWorld) -> Evaluation {
 }
 
 pub fn bread(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-    let toaster_pose = randomised(rng, 0.55, 0.06, 0.0);
+    let toaster_pose = randomised(b, rng, 0.55, 0.06, 0.0);
     let mut parts = vec![Part::cuboid([0.0, 0.0, 0.01], [0.09, 0.06, 0.01], CHROME)];
     parts.extend(
         plate_with_holes(0.09, 0.06, 0.02, 0.08, &[Rect::new(0.0, 0.0, 0.055, 0.013)])
@@ -227,8 +227,8 @@ pub fn evaluate_bread(scene: &TaskScene, world: &SimWorld) -> Evaluation {
 }
 
 pub fn pick_and_place(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-    let cube_pose = randomised(rng, 0.45, -0.08, 0.0);
-    let tray_pose = randomised(rng, 0.52, 0.10, 0.0);
+    let cube_pose = randomised(b, rng, 0.45, -0.08, 0.0);
+    let tray_pose = randomised(b, rng, 0.52, 0.10, 0.0);
     let c = b.add_object(
         "red_cube",
         Role::Task,
@@ -289,7 +289,7 @@ pub fn evaluate_pick_and_place(scene: &TaskScene, world: &SimWorld) -> Evaluatio
 }
 
 pub fn stack(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-    let blue_pose = randomised(rng, 0.52, 0.0, 0.0);
+    let blue_pose = randomised(b, rng, 0.52, 0.0, 0.0);
     let place = |rng: &mut ChaCha8Rng, dx: f64, dy: f64| {
         let p = blue_pose
             * Point3::new(

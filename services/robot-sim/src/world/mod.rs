@@ -20,7 +20,10 @@ mod config;
 mod scene;
 
 pub use config::RobotConfig;
-pub use scene::{BodyKind, Lighting, Material, Part, Role, SceneBuilder, SceneObject, Texture};
+pub use scene::{
+    BodyKind, Lighting, Material, PLACEMENT_V1, Part, Placement, Role, SceneBuilder, SceneObject,
+    Texture,
+};
 
 /// Physics step, seconds.
 pub const DT: f64 = 1.0 / 240.0;

@@ -106,6 +106,27 @@ pub struct SceneBuilder {
     pub phys: PhysicsWorld,
     pub objects: Vec<SceneObject>,
     pub materials: Vec<Material>,
+    /// How far the task's objects are placed from their nominal poses.
+    pub placement: Placement,
+}
+
+/// Half-ranges of an object placement: position (per axis, metres) and yaw (radians).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Placement {
+    pub position_m: f64,
+    pub yaw_rad: f64,
+}
+
+/// The tasks' own range (evaluation protocol version 1): ±3 cm, ±15°.
+pub const PLACEMENT_V1: (f64, f64) = (0.03, 0.2618);
+
+impl Default for Placement {
+    fn default() -> Self {
+        Self {
+            position_m: PLACEMENT_V1.0,
+            yaw_rad: PLACEMENT_V1.1,
+        }
+    }
 }
 
 /// One collider of an object under construction.
@@ -173,6 +194,7 @@ impl SceneBuilder {
             phys,
             objects: Vec::new(),
             materials: Vec::new(),
+            placement: Placement::default(),
         }
     }
 
