@@ -145,7 +145,7 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     }
     let defaults = root.join("defaults.json");
     let config = serde_json::json!({
-        "collection": {"trajectories_per_waypoint": 2, "max_waypoints": 6},
+        "collection": {"trajectories_per_waypoint": 2, "max_waypoints": 12},
         "reconnect": {"initial_backoff_s": 0.2, "max_backoff_s": 1.0, "attempts": 30},
     });
     std::fs::write(&defaults, config.to_string()).unwrap();

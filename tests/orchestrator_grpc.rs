@@ -485,6 +485,10 @@ async fn collection_resumes_after_a_daemon_restart_and_a_simulator_restart() {
     let data = root.join("data");
     let mut defaults = small_defaults(&models);
     defaults.collection.trajectories_per_waypoint = 2;
+    // Enough waypoints after the simulator's restart (at waypoint 3) that the job still needs
+    // the robot when the restart lands, even if the events reach this test late on a busy
+    // machine (it once finished first, under load, and never saw the restart).
+    defaults.collection.max_waypoints = 12;
 
     let daemon1 = CancellationToken::new();
     let mut c = start_daemon(&data, sim, perception, defaults.clone(), daemon1.clone()).await;
