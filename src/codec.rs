@@ -22,11 +22,7 @@ pub fn encode_depth_png(depth: &crate::robot::DepthImage) -> Vec<u8> {
     enc.set_color(png::ColorType::Grayscale);
     enc.set_depth(png::BitDepth::Sixteen);
     enc.set_compression(png::Compression::Fast);
-    let data: Vec<u8> = depth
-        .metres
-        .iter()
-        .flat_map(|&m| ((m * 1000.0).round().clamp(0.0, 65535.0) as u16).to_be_bytes())
-        .collect();
+    let data: Vec<u8> = depth.millimetres().flat_map(u16::to_be_bytes).collect();
     let mut w = enc.write_header().expect("in-memory PNG header");
     w.write_image_data(&data).expect("in-memory PNG data");
     drop(w);
@@ -47,14 +43,12 @@ pub fn decode_depth_png(bytes: &[u8]) -> Result<crate::robot::DepthImage, String
         .next_frame(&mut buf)
         .map_err(|e| format!("bad PNG: {e}"))?;
     buf.truncate(frame.buffer_size());
-    Ok(crate::robot::DepthImage {
+    Ok(crate::robot::DepthImage::from_millimetres(
         width,
         height,
-        metres: buf
-            .chunks_exact(2)
-            .map(|b| f32::from(u16::from_be_bytes([b[0], b[1]])) / 1000.0)
-            .collect(),
-    })
+        buf.chunks_exact(2)
+            .map(|b| u16::from_be_bytes([b[0], b[1]])),
+    ))
 }
 
 /// Decodes a PNG to RGB8 (RGBA and grey are converted, 16-bit stripped) with its width and

@@ -77,6 +77,25 @@ pub struct DepthImage {
     pub metres: Vec<f32>,
 }
 
+impl DepthImage {
+    /// The pixels as whole millimetres, the usual RGB-D wire and file unit (0 = no return,
+    /// 65.535 m at most).
+    pub fn millimetres(&self) -> impl Iterator<Item = u16> + '_ {
+        self.metres
+            .iter()
+            .map(|&m| (m * 1000.0).round().clamp(0.0, 65535.0) as u16)
+    }
+
+    /// The inverse of [`DepthImage::millimetres`].
+    pub fn from_millimetres(width: u32, height: u32, mm: impl Iterator<Item = u16>) -> Self {
+        Self {
+            width,
+            height,
+            metres: mm.map(|v| f32::from(v) / 1000.0).collect(),
+        }
+    }
+}
+
 /// One synchronised sample of every sensor.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Observation {

@@ -5,10 +5,10 @@
 //! restarted on the same data directory. The job must still succeed, and the dataset must
 //! hold exactly the trajectories the job reports, each readable.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::Duration;
+
+use miles_e2e::{Service, bin};
 
 use miles_proto::client::{ClientSecurity, Conn};
 use miles_proto::v1::{self, orchestrator_client::OrchestratorClient};
@@ -17,69 +17,14 @@ use tokio_stream::StreamExt;
 
 const TOKEN: &str = "fault-injection-token-0123456789";
 
-/// A binary cargo built for this workspace (target/<profile>/NAME).
-fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let bin = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(
-        bin.is_file(),
-        "build the workspace's binaries first: {} missing",
-        bin.display()
-    );
-    bin
-}
-
-/// A running service: the child and the address it announced.
-struct Service {
-    child: Child,
-    addr: String,
-}
-
-impl Service {
-    /// Starts `name` with `args` and the token, and waits for `… listening on ADDR`.
-    fn start(name: &str, args: &[&str], log: &Path) -> Service {
-        let mut child = Command::new(bin(name))
-            .args(args)
-            .env("MILES_TOKEN", TOKEN)
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::piped())
-            .stderr(std::fs::File::create(log).unwrap())
-            .spawn()
-            .unwrap();
-        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-        let addr = loop {
-            let line = lines
-                .next()
-                .unwrap_or_else(|| panic!("{name} exited; see {}", log.display()))
-                .unwrap();
-            if let Some(a) = line.split("listening on ").nth(1) {
-                break a.trim().to_string();
-            }
-        };
-        // Keep reading, so a later line on stdout never meets a closed pipe.
-        std::thread::spawn(move || lines.for_each(drop));
-        Service { child, addr }
-    }
-
-    fn kill(&mut self) {
-        let _ = self.child.kill(); // SIGKILL
-        let _ = self.child.wait();
-    }
-
-    fn signal(&self, sig: &str) {
-        let ok = Command::new("kill")
-            .args([sig, &self.child.id().to_string()])
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "kill {sig}");
-    }
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        self.kill();
-    }
+/// A service with the token in its environment, its log under the test's root.
+fn start(name: &str, args: &[&str], log: &Path) -> Service {
+    Service::start(
+        name,
+        args,
+        &[("MILES_TOKEN", TOKEN), ("RUST_LOG", "info")],
+        Some(log),
+    )
 }
 
 async fn client(addr: &str, token: Option<&str>) -> OrchestratorClient<Conn> {
@@ -152,9 +97,9 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     let data = root.join("data");
     let log = |n: &str| root.join(format!("{n}.log"));
 
-    let mut sim = Service::start("miles-sim", &["--listen", "127.0.0.1:0"], &log("sim"));
+    let mut sim = start("miles-sim", &["--listen", "127.0.0.1:0"], &log("sim"));
     let models_s = models.to_string_lossy().to_string();
-    let perception = Service::start(
+    let perception = start(
         "miles-perception",
         &["--listen", "127.0.0.1:0", "--models", &models_s],
         &log("perception"),
@@ -186,7 +131,7 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     };
     let args = daemon_args("127.0.0.1:0");
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let mut daemon = Service::start("miles-orchestrator", &args, &log("daemon1"));
+    let mut daemon = start("miles-orchestrator", &args, &log("daemon1"));
 
     // Without the token nothing is served.
     let mut anonymous = client(&daemon.addr, None).await;
@@ -219,7 +164,7 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     );
     sim.kill();
     tokio::time::sleep(Duration::from_secs(1)).await;
-    sim = Service::start("miles-sim", &["--listen", &sim_addr], &log("sim2"));
+    sim = start("miles-sim", &["--listen", &sim_addr], &log("sim2"));
 
     // Waypoint 4: the daemon is killed and a new one takes the same data directory and port.
     let seq = events.last().unwrap().seq + 1;
@@ -233,7 +178,7 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     let daemon_addr = daemon.addr.clone();
     let args = daemon_args(&daemon_addr);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    daemon = Service::start("miles-orchestrator", &args, &log("daemon2"));
+    daemon = start("miles-orchestrator", &args, &log("daemon2"));
     let mut c = client(&daemon.addr, Some(TOKEN)).await;
     events.extend(watch(&mut c, &job.id, 0, |_| false).await);
 

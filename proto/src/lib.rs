@@ -223,11 +223,7 @@ pub fn observation_to_pb(o: &Observation) -> v1::Observation {
 
 /// Depth in millimetres on the wire (0.065 m ≤ range ≤ 65.5 m, 1 mm steps; 0 = no return).
 pub fn depth_to_pb(d: &DepthImage) -> v1::DepthImage {
-    let data = d
-        .metres
-        .iter()
-        .flat_map(|&m| ((m * 1000.0).round().clamp(0.0, 65535.0) as u16).to_le_bytes())
-        .collect();
+    let data = d.millimetres().flat_map(u16::to_le_bytes).collect();
     v1::DepthImage {
         width: d.width,
         height: d.height,
@@ -245,15 +241,13 @@ pub fn depth_from_pb(d: &v1::DepthImage) -> Result<DepthImage, ValidationError> 
             d.data.len()
         )));
     }
-    Ok(DepthImage {
-        width: d.width,
-        height: d.height,
-        metres: d
-            .data
+    Ok(DepthImage::from_millimetres(
+        d.width,
+        d.height,
+        d.data
             .chunks_exact(2)
-            .map(|b| f32::from(u16::from_le_bytes([b[0], b[1]])) / 1000.0)
-            .collect(),
-    })
+            .map(|b| u16::from_le_bytes([b[0], b[1]])),
+    ))
 }
 
 pub fn observation_from_pb(o: &v1::Observation) -> Result<Observation, ValidationError> {

@@ -9,66 +9,15 @@
 //! cargo run --release -p miles-e2e --example load -- --clients 16 --seconds 60
 //! ```
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+
+use miles_e2e::Service;
 
 use miles_proto::client::ClientSecurity;
 use miles_proto::v1::{
     self, perception_client::PerceptionClient, robot_control_client::RobotControlClient,
 };
 use tokio_stream::StreamExt;
-
-struct Service {
-    child: Child,
-    addr: String,
-}
-
-impl Service {
-    fn start(name: &str, args: &[&str]) -> Service {
-        let exe = std::env::current_exe().unwrap();
-        let bin = exe.parent().unwrap().parent().unwrap().join(name);
-        assert!(
-            bin.is_file(),
-            "cargo build --release --bins first ({})",
-            bin.display()
-        );
-        let mut child = Command::new(bin)
-            .args(args)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-        let addr = loop {
-            let line = lines.next().expect("the service exited").unwrap();
-            if let Some(a) = line.split("listening on ").nth(1) {
-                break a.trim().to_string();
-            }
-        };
-        std::thread::spawn(move || lines.for_each(drop));
-        Service { child, addr }
-    }
-
-    /// Resident set size now, MiB (`VmRSS` in /proc).
-    fn rss_mib(&self) -> f64 {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))
-            .unwrap_or_default();
-        status
-            .lines()
-            .find_map(|l| l.strip_prefix("VmRSS:"))
-            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-            .map(|kb| kb / 1024.0)
-            .unwrap_or(f64::NAN)
-    }
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 fn arg(name: &str, default: u64) -> u64 {
     let args: Vec<String> = std::env::args().collect();
@@ -179,8 +128,18 @@ async fn client(n: u64, sim: String, perception: String, until: Instant) -> Tall
 async fn main() {
     let clients = arg("--clients", 16);
     let seconds = arg("--seconds", 60);
-    let sim = Service::start("miles-sim", &["--listen", "127.0.0.1:0"]);
-    let perception = Service::start("miles-perception", &["--listen", "127.0.0.1:0"]);
+    let sim = Service::start(
+        "miles-sim",
+        &["--listen", "127.0.0.1:0"],
+        &[("RUST_LOG", "warn")],
+        None,
+    );
+    let perception = Service::start(
+        "miles-perception",
+        &["--listen", "127.0.0.1:0"],
+        &[("RUST_LOG", "warn")],
+        None,
+    );
     tokio::time::sleep(Duration::from_secs(1)).await;
     let start = Instant::now();
     let until = start + Duration::from_secs(seconds);
