@@ -9,7 +9,8 @@
 //!   [`dataset`] (episodes and frames, the checks a trainer runs), [`manifest`] (what the
 //!   trainer writes and perception reads), [`progress`] (what the trainer reports while it
 //!   runs), [`validate`] (checks for numbers from clients,
-//!   shared by every service), [`codec`] (PNG in memory).
+//!   shared by every service), [`codec`] (PNG in memory), [`seeds`] (the evaluation
+//!   protocol's seed split).
 //! - The traits the algorithms run over: [`interfaces`] (`Robot`, `Perception`, `Policy`).
 //! - [`miles`]: MILES (Algorithms 1–6 and 8); [`self_replay`]: Self-Replay (segmentation,
 //!   Algorithms 1–3); [`servo`]: fine alignment by the wrist image, used by both (beyond the
@@ -30,6 +31,7 @@ pub mod miles;
 pub mod progress;
 pub mod robot;
 pub mod se3;
+pub mod seeds;
 pub mod self_replay;
 pub mod servo;
 #[cfg(any(test, feature = "testing"))]

@@ -99,7 +99,7 @@ fn small_defaults(models: &Path) -> JobConfig {
     cfg.collection.trajectories_per_waypoint = 1;
     cfg.collection.max_waypoints = 6;
     cfg.deploy.max_steps = 20;
-    cfg.evaluation.seeds = vec![10000];
+    cfg.evaluation.seeds = vec![11000];
     cfg.reconnect.initial_backoff_s = 0.2;
     cfg
 }

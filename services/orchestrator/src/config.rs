@@ -80,6 +80,11 @@ impl JobConfig {
     pub fn bc_policy(&self) -> String {
         format!("{}-bc-demo", self.task)
     }
+    /// The demonstration's scene variation, as every reset of the demo scene (demonstration,
+    /// collection, Self-Replay) sends it.
+    pub fn demo_variation(&self) -> Option<v1::Variation> {
+        self.evaluation.variation.for_demonstration().to_pb()
+    }
     pub fn wants(&self, method: &str) -> bool {
         self.evaluation.methods.iter().any(|m| m == method)
     }
@@ -88,7 +93,8 @@ impl JobConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct EvalConfig {
-    /// Held-out evaluation seeds (≥ 10000 by the evaluation protocol; collection uses the demo's).
+    /// Held-out evaluation seeds (default the first validation seeds; a reported table uses a
+    /// fresh test block: `miles::seeds`; collection uses the demo's).
     pub seeds: Vec<u64>,
     /// Any of `miles`, `miles-paper` (the paper's Algorithm 8: no fine alignment, no contact
     /// search), `replay` (open-loop demo replay), `replay+align+search` (the same with the
@@ -108,7 +114,7 @@ pub struct EvalConfig {
 impl Default for EvalConfig {
     fn default() -> Self {
         Self {
-            seeds: (10000..10010).collect(),
+            seeds: miles::seeds::validation(10),
             methods: vec!["miles".into(), "replay".into(), "bc-demo".into()],
             policy: None,
             variation: Variation::protocol_v2(),
@@ -175,14 +181,36 @@ pub struct Variation {
     /// (±3 cm, ±15°).
     pub placement_position_m: f64,
     pub placement_yaw_rad: f64,
+    /// For tasks that start holding a tool: half-ranges of the in-hand pose's offset along the
+    /// fingers' pads (metres) and rotation about the tool's axis (radians); 0 = fixed grasp.
+    /// The demonstration's scene draws from the same range (its own draw).
+    pub grasp_offset_m: f64,
+    pub grasp_yaw_rad: f64,
+    /// Distractors near the task's objects, in the wrist camera's view (else 16–24 cm away).
+    pub distractors_in_view: bool,
 }
 
 impl Variation {
-    /// Evaluation protocol version 2's placement: ±8 cm, ±30° around the task's nominal poses.
+    /// Evaluation protocol version 2: objects within ±8 cm, ±30° of the task's nominal poses,
+    /// the starting grasp within ±1.5 mm, ±3°, three distractors in view.
     pub fn protocol_v2() -> Self {
         Self {
             placement_position_m: 0.08,
             placement_yaw_rad: 30f64.to_radians(),
+            grasp_offset_m: 0.0015,
+            grasp_yaw_rad: 3f64.to_radians(),
+            distractors: 3,
+            distractors_in_view: true,
+            ..Self::default()
+        }
+    }
+
+    /// The demonstration's scene: the task's own placement, no distractors, the starting
+    /// grasp drawn from this variation's range.
+    pub fn for_demonstration(self) -> Self {
+        Self {
+            grasp_offset_m: self.grasp_offset_m,
+            grasp_yaw_rad: self.grasp_yaw_rad,
             ..Self::default()
         }
     }
@@ -198,6 +226,9 @@ impl Variation {
             wrench_noise: self.wrench_noise,
             placement_position_m: self.placement_position_m,
             placement_yaw_rad: self.placement_yaw_rad,
+            grasp_offset_m: self.grasp_offset_m,
+            grasp_yaw_rad: self.grasp_yaw_rad,
+            distractors_in_view: self.distractors_in_view,
         })
     }
 }

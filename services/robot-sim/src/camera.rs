@@ -175,19 +175,43 @@ pub fn render(world: &SimWorld, cam: &CameraSpec) -> Vec<u8> {
 /// pixels; 0 where a ray hits nothing within 5 m. What a wrist RGB-D camera reports (without
 /// its noise or holes).
 pub fn render_depth(world: &SimWorld, cam: &CameraSpec) -> Vec<f32> {
+    cast_primary(world, cam, |_, hit, cos| {
+        (f64::from(hit.time_of_impact) * cos) as f32
+    })
+}
+
+/// The index (in `world.objects`) of the object each pixel sees, `None` for the robot, its
+/// held object's colliders excepted, and for nothing: ground truth, for the judge and the
+/// tests.
+pub fn render_objects(world: &SimWorld, cam: &CameraSpec) -> Vec<Option<usize>> {
+    let bodies = &world.phys.bodies;
+    cast_primary(world, cam, |c, _, _| {
+        let body = c.parent()?;
+        let id = bodies[body].user_data;
+        (id != u128::MAX).then_some(id as usize)
+    })
+}
+
+/// One primary ray per pixel, row-major; `value` maps the nearest hit (its collider, the
+/// intersection and the cosine of the ray to the optical axis) to the pixel's value, which
+/// stays `T::default()` where nothing is hit.
+fn cast_primary<T, F>(world: &SimWorld, cam: &CameraSpec, value: F) -> Vec<T>
+where
+    T: Default + Clone + Send,
+    F: Fn(&Collider, &RayIntersection, f64) -> T + Sync,
+{
     let (w, h) = (cam.width as usize, cam.height as usize);
-    let mut depth = vec![0f32; w * h];
+    let mut out = vec![T::default(); w * h];
     let f = (h as f64 / 2.0) / (cam.fov_y / 2.0).tan();
     let origin = cam.pose.translation.vector;
     let rot = cam.pose.rotation;
     let bins = bin_colliders(&world.phys.colliders, cam, f);
-    depth
-        .par_chunks_mut(w * ROWS_PER_TASK)
+    out.par_chunks_mut(w * ROWS_PER_TASK)
         .enumerate()
         .for_each(|(chunk, buf)| {
             for (r, row) in buf.chunks_mut(w).enumerate() {
                 let y = chunk * ROWS_PER_TASK + r;
-                for (x, d) in row.iter_mut().enumerate() {
+                for (x, px) in row.iter_mut().enumerate() {
                     let d_cam = Vector3::new(
                         x as f64 + 0.5 - w as f64 / 2.0,
                         y as f64 + 0.5 - h as f64 / 2.0,
@@ -195,15 +219,15 @@ pub fn render_depth(world: &SimWorld, cam: &CameraSpec) -> Vec<f32> {
                     )
                     .normalize();
                     let tile = &bins.tiles[(y / TILE) * bins.tiles_x + x / TILE];
-                    if let Some((_, hit)) =
+                    if let Some((c, hit)) =
                         first_hit(&bins.colliders, tile, &origin, &(rot * d_cam))
                     {
-                        *d = (f64::from(hit.time_of_impact) * d_cam.z) as f32;
+                        *px = value(c, &hit, d_cam.z);
                     }
                 }
             }
         });
-    depth
+    out
 }
 
 /// The nearest of the tile's colliders along the ray.

@@ -5,12 +5,12 @@ use std::cell::RefCell;
 
 use miles::robot::{Gripper, Image, ImageEncoding, Observation};
 use miles::se3::Pose;
-use nalgebra::Vector3;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::camera;
-use crate::tasks::{Evaluation, TaskKind, TaskScene, add_distractors};
+use crate::tasks::{Evaluation, TaskKind, TaskScene, add_distractors, add_distractors_in_view};
 use crate::world::{Lighting, Placement, RobotConfig, Role, SceneBuilder, SimWorld};
 
 /// Appearance and sensor variation of an episode (the evaluation protocol's variations).
@@ -25,6 +25,33 @@ pub struct Variation {
     pub wrench_noise: f64,
     /// Object placement range; `None` = the task's own.
     pub placement: Option<Placement>,
+    /// How far the in-hand pose of a tool the task starts holding varies.
+    pub grasp: GraspRange,
+    /// Distractors near the task's objects, where the wrist camera sees them.
+    pub distractors_in_view: bool,
+}
+
+/// Half-ranges of a starting grasp's in-hand pose: an offset along the fingers' pads (the
+/// hand's x, metres) and a rotation about the tool's axis (the hand's z, radians). Zero = the
+/// task's fixed grasp.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct GraspRange {
+    pub offset_m: f64,
+    pub yaw_rad: f64,
+}
+
+impl GraspRange {
+    /// The in-hand pose of the tool relative to the task's nominal grasp, drawn from the
+    /// episode's seed (its own stream, so that the scene's other draws stay as they were).
+    pub fn draw(&self, seed: u64) -> Pose {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0067_7261_7370);
+        let dx = rng.random_range(-1.0..=1.0) * self.offset_m;
+        let yaw = rng.random_range(-1.0..=1.0) * self.yaw_rad;
+        Isometry3::from_parts(
+            Translation3::new(dx, 0.0, 0.0),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+        )
+    }
 }
 
 /// Ground truth about one object.
@@ -72,12 +99,19 @@ impl Episode {
         let scene = task.build(&mut b, &mut rng);
         if variation.distractors > 0 {
             let main = b.objects[1].rest_pose;
-            add_distractors(&mut b, &mut rng, &main, variation.distractors.min(4));
+            let n = variation.distractors.min(4);
+            if variation.distractors_in_view {
+                add_distractors_in_view(&mut b, &mut rng, &scene.start, n);
+            } else {
+                add_distractors(&mut b, &mut rng, &main, n);
+            }
         }
         let mut world = b.finish(scene.start, config, seed);
         world.lighting = lighting_for(&mut rng, &variation);
         world.wrench_noise = variation.wrench_noise;
         if let Some((tool, width)) = scene.held {
+            let in_hand = scene.start * variation.grasp.draw(seed);
+            world.place_object(tool, &in_hand);
             world.robot.gripper.command = Gripper::Close;
             world.robot.gripper.width = width;
             world.grasp(tool);
@@ -121,6 +155,20 @@ impl Episode {
     /// with `capture`'s pixels at `size`.
     pub fn capture_depth(&self, size: u32) -> Vec<f32> {
         camera::render_depth(&self.world, &camera::wrist_camera(&self.world, size))
+    }
+
+    /// How many pixels of the wrist view at `size` each object fills, by index in
+    /// `world.objects` (ground truth: the judge's and the tests').
+    pub fn pixels_in_view(&self, size: u32) -> Vec<usize> {
+        let cam = camera::wrist_camera(&self.world, size);
+        let mut n = vec![0; self.world.objects.len()];
+        for i in camera::render_objects(&self.world, &cam)
+            .into_iter()
+            .flatten()
+        {
+            n[i] += 1;
+        }
+        n
     }
 
     pub fn render_overview(&self, width: u32, height: u32, encoding: ImageEncoding) -> Image {

@@ -27,7 +27,7 @@ use tonic::{Request, Response, Status};
 
 use crate::actor::{ImageSpec, SimError, SimHandle};
 use crate::camera::{DEFAULT_WRIST_SIZE, WRIST_SIZES};
-use crate::episode::Variation;
+use crate::episode::{GraspRange, Variation};
 use crate::lease::{LeaseHandle, lease_status};
 use crate::motion::{MotionResult, MoveSpec};
 use crate::tasks::{ALL_TASKS, TaskInfo, TaskKind};
@@ -426,6 +426,13 @@ fn variation_from_pb(v: Option<&v1::Variation>) -> Result<Variation, Status> {
         wrench_noise: validate::in_range("variation.wrench_noise", v.wrench_noise, 0.0, 10.0)
             .map_err(invalid)?,
         placement: placement_from_pb(v)?,
+        grasp: GraspRange {
+            offset_m: validate::in_range("variation.grasp_offset_m", v.grasp_offset_m, 0.0, 0.005)
+                .map_err(invalid)?,
+            yaw_rad: validate::in_range("variation.grasp_yaw_rad", v.grasp_yaw_rad, 0.0, 0.1)
+                .map_err(invalid)?,
+        },
+        distractors_in_view: v.distractors_in_view,
     })
 }
 

@@ -49,6 +49,29 @@ struct JobArgs {
     set: Vec<String>,
 }
 
+/// `miles eval`'s flags: what to evaluate, on which seeds, under which variation.
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// The MILES policy to deploy (default <task>-miles).
+    #[arg(long)]
+    policy: Option<String>,
+    #[arg(long)]
+    episodes: Option<u64>,
+    /// Seeds A..B (B exclusive); default the validation seeds 11000 + episodes.
+    #[arg(long, conflicts_with = "test_block")]
+    seeds: Option<String>,
+    /// Test block K (seeds 40000 + 1000 K, …, `--episodes` of them, default 50): for a
+    /// reported table, once, after every choice is frozen (docs/evaluation.md#seeds).
+    #[arg(long)]
+    test_block: Option<u64>,
+    /// Comma-separated methods: miles, replay, bc-demo; or self-replay (a Self-Replay run).
+    #[arg(long)]
+    methods: Option<String>,
+    /// Scene variation, e.g. lighting=0.5,camera_noise=0.02,distractors=2,shadows=true.
+    #[arg(long)]
+    variation: Option<String>,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Start the simulator, perception and orchestrator on loopback and run the MILES
@@ -56,9 +79,13 @@ enum Cmd {
     Run {
         #[command(flatten)]
         job: JobArgs,
-        /// Evaluation episodes per method (held-out seeds 10000, 10001, …).
+        /// Evaluation episodes per method (validation seeds 11000, 11001, …).
         #[arg(long, default_value_t = 10)]
         episodes: u64,
+        /// Evaluate on test block K instead (seeds 40000 + 1000 K, …): for a reported table,
+        /// once, after every choice is frozen (docs/evaluation.md#seeds).
+        #[arg(long)]
+        test_block: Option<u64>,
         /// Z, augmentation trajectories per waypoint.
         #[arg(long)]
         trajectories: Option<usize>,
@@ -109,20 +136,8 @@ enum Cmd {
     Eval {
         #[command(flatten)]
         job: JobArgs,
-        /// The MILES policy to deploy (default <task>-miles).
-        #[arg(long)]
-        policy: Option<String>,
-        #[arg(long)]
-        episodes: Option<u64>,
-        /// Seeds A..B (B exclusive); default 10000 + episodes.
-        #[arg(long)]
-        seeds: Option<String>,
-        /// Comma-separated methods: miles, replay, bc-demo; or self-replay (a Self-Replay run).
-        #[arg(long)]
-        methods: Option<String>,
-        /// Scene variation, e.g. lighting=0.5,camera_noise=0.02,distractors=2,shadows=true.
-        #[arg(long)]
-        variation: Option<String>,
+        #[command(flatten)]
+        eval: EvalArgs,
     },
     /// Calibrate the disturbance threshold θ against the simulator's ground truth.
     Calibrate {
@@ -334,7 +349,7 @@ fn spawn_service(bin: &std::path::Path, args: &[&str], log: &std::path::Path) ->
 #[allow(clippy::too_many_arguments)]
 async fn run(
     job: JobArgs,
-    episodes: u64,
+    seeds: Vec<u64>,
     trajectories: Option<usize>,
     epochs: Option<u32>,
     data: PathBuf,
@@ -400,7 +415,7 @@ async fn run(
     );
     let mut c = client(&daemon.addr, &ClientSecurityArgs::default().load()?).await?;
     let mut extra = serde_json::json!({
-        "evaluation": {"seeds": (10000..10000 + episodes).collect::<Vec<_>>()},
+        "evaluation": {"seeds": seeds},
     });
     if let Some(e) = epochs {
         extra["train_args"] =
@@ -429,20 +444,39 @@ fn parse_variation(s: &str) -> Result<serde_json::Value> {
         let (k, val) = kv
             .split_once('=')
             .with_context(|| format!("--variation {kv}: expected key=value"))?;
+        const KEYS: [&str; 10] = [
+            "lighting",
+            "camera_noise",
+            "distractors",
+            "distractors_in_view",
+            "shadows",
+            "wrench_noise",
+            "placement_position_m",
+            "placement_yaw_rad",
+            "grasp_offset_m",
+            "grasp_yaw_rad",
+        ];
         anyhow::ensure!(
-            [
-                "lighting",
-                "camera_noise",
-                "distractors",
-                "shadows",
-                "wrench_noise"
-            ]
-            .contains(&k),
-            "--variation: unknown key {k} (lighting, camera_noise, distractors, shadows, wrench_noise)"
+            KEYS.contains(&k),
+            "--variation: unknown key {k} ({})",
+            KEYS.join(", ")
         );
         v[k] = serde_json::from_str(val).with_context(|| format!("--variation {kv}"))?;
     }
     Ok(v)
+}
+
+/// `episodes` validation seeds, or of test block `test_block`.
+fn evaluation_seeds(episodes: u64, test_block: Option<u64>) -> Result<Vec<u64>> {
+    match test_block {
+        None => Ok(miles::seeds::validation(episodes)),
+        Some(k) => miles::seeds::test_block(k, episodes).with_context(|| {
+            format!(
+                "--test-block {k} --episodes {episodes}: a test block holds {} seeds",
+                miles::seeds::TEST_BLOCK_LEN
+            )
+        }),
+    }
 }
 
 fn parse_seeds(s: &str) -> Result<Vec<u64>> {
@@ -461,6 +495,7 @@ async fn main() -> Result<()> {
     if let Cmd::Run {
         job,
         episodes,
+        test_block,
         trajectories,
         epochs,
         data,
@@ -468,7 +503,8 @@ async fn main() -> Result<()> {
         bin_dir,
     } = cli.command
     {
-        return run(job, episodes, trajectories, epochs, data, models, bin_dir).await;
+        let seeds = evaluation_seeds(episodes, test_block)?;
+        return run(job, seeds, trajectories, epochs, data, models, bin_dir).await;
     }
     let mut c = client(&cli.addr, &cli.security.load()?).await?;
     match cli.command {
@@ -483,15 +519,8 @@ async fn main() -> Result<()> {
         Cmd::List => list(&mut c).await,
         Cmd::Get { id, json } => get(&mut c, id, json).await,
         Cmd::Train { job, epochs } => train(&mut c, &job, epochs).await,
-        Cmd::Eval {
-            job,
-            policy,
-            episodes,
-            seeds,
-            methods,
-            variation,
-        } => {
-            let e = evaluation_overrides(policy, episodes, seeds, methods, variation)?;
+        Cmd::Eval { job, eval } => {
+            let e = evaluation_overrides(eval)?;
             let j = start(&mut c, v1::JobKind::Evaluate, &job, e).await?;
             finish(&watch(&mut c, &j.id).await?).map(|_| ())
         }
@@ -613,27 +642,30 @@ async fn train(c: &mut Client, job: &JobArgs, epochs: Option<u32>) -> Result<()>
 }
 
 /// `miles eval`'s flags as the job's `evaluation` overrides.
-fn evaluation_overrides(
-    policy: Option<String>,
-    episodes: Option<u64>,
-    seeds: Option<String>,
-    methods: Option<String>,
-    variation: Option<String>,
-) -> Result<serde_json::Value> {
+fn evaluation_overrides(a: EvalArgs) -> Result<serde_json::Value> {
+    let EvalArgs {
+        policy,
+        episodes,
+        seeds,
+        test_block,
+        methods,
+        variation,
+    } = a;
     let mut e = serde_json::json!({});
     if let Some(p) = policy {
         e["policy"] = p.into();
     }
-    match (seeds, episodes) {
-        (Some(s), n) => {
+    match (seeds, episodes, test_block) {
+        (Some(s), n, _) => {
             let mut s = parse_seeds(&s)?;
             if let Some(n) = n {
                 s.truncate(n as usize);
             }
             e["seeds"] = serde_json::json!(s);
         }
-        (None, Some(n)) => e["seeds"] = serde_json::json!((10000..10000 + n).collect::<Vec<_>>()),
-        (None, None) => {}
+        (None, n, Some(k)) => e["seeds"] = evaluation_seeds(n.unwrap_or(50), Some(k))?.into(),
+        (None, Some(n), None) => e["seeds"] = evaluation_seeds(n, None)?.into(),
+        (None, None, None) => {}
     }
     if let Some(m) = methods {
         e["methods"] = serde_json::json!(m.split(',').collect::<Vec<_>>());

@@ -98,12 +98,17 @@ pub fn median(v: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
-/// The evaluation table as markdown.
-pub fn evaluation_markdown(r: &EvaluationReport) -> String {
-    let start = match r.start {
+/// How an evaluation's episodes started, in the tables' words.
+pub fn start_words(start: StartMode) -> &'static str {
+    match start {
         StartMode::Anywhere => "starts from home ± perturbation, MILES B.1 to the demo's start",
         StartMode::OracleStart => "oracle start (the demo's start from the objects' true poses)",
-    };
+    }
+}
+
+/// The evaluation table as markdown.
+pub fn evaluation_markdown(r: &EvaluationReport) -> String {
+    let start = start_words(r.start);
     let mut s = format!(
         "task `{}`, {} held-out seeds ({}–{}), {start}, R = {} of {} waypoints{}\n\n| method | success | 95% CI | progress | B.1 start vs demo start mm (median) | policy stop vs w_R mm (median) | aligned vs w_R mm (median) | contact probes (mean) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         r.task,

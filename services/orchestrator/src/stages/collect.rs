@@ -334,7 +334,9 @@ async fn start_or_resume(
     let _ = std::fs::remove_file(run.collection_progress());
     let _ = std::fs::remove_file(run.collection());
     // The human resets the scene after demonstrating.
-    svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+    svc.sim
+        .reset(&cfg.task, cfg.demo_seed, cfg.demo_variation())
+        .await?;
     Ok(CollectionProgress {
         robot_boot_id: svc.robot.boot_id().await.unwrap_or_default(),
         ..CollectionProgress::default()
@@ -362,7 +364,9 @@ async fn restore_scene_after_restart(
             "the robot server restarted (boot id {} -> {now}): resetting the scene",
             progress.robot_boot_id
         ));
-        svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+        svc.sim
+            .reset(&cfg.task, cfg.demo_seed, cfg.demo_variation())
+            .await?;
     }
     progress.robot_boot_id = now;
     Ok(())

@@ -37,7 +37,9 @@ pub async fn record_demo(
         "recording the demonstration of {} (scene {})",
         cfg.task, cfg.demo_seed
     ));
-    svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+    svc.sim
+        .reset(&cfg.task, cfg.demo_seed, cfg.demo_variation())
+        .await?;
     let start = svc.sim.ground_truth().await?.objects;
     // The first look, with depth, before the human moves the arm: B.1 brings later starts here.
     let look = svc.robot.look().await?;

@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tokio::task::JoinHandle;
 
-use super::demo::load_demo;
+use super::demo::{load_demo, load_demo_start};
 use super::evaluate::{replay_baseline, start_episode};
 use crate::clients::{GrpcStageNetworks, SimEnv};
 use crate::clients::{Services, load_model};
@@ -162,7 +162,11 @@ async fn collect_with_resets(
             None => break Ok(()),
         };
         // The operator puts the objects back (in simulation: the demonstration's scene).
-        if let Err(e) = svc.sim.reset(&cfg.task, cfg.demo_seed, None).await {
+        if let Err(e) = svc
+            .sim
+            .reset(&cfg.task, cfg.demo_seed, cfg.demo_variation())
+            .await
+        {
             break Err(e.into());
         }
     };
@@ -388,7 +392,9 @@ pub async fn collect(
     } else {
         saved_stages(cfg, run)?
     };
-    svc.sim.reset(&cfg.task, cfg.demo_seed, None).await?;
+    svc.sim
+        .reset(&cfg.task, cfg.demo_seed, cfg.demo_variation())
+        .await?;
     let dir = run.self_replay_dataset();
     if iteration == 0 {
         let _ = std::fs::remove_dir_all(&dir);
@@ -525,13 +531,38 @@ pub struct ConditionResult {
 pub struct SelfReplayEvaluation {
     pub task: String,
     pub seeds: Vec<u64>,
+    #[serde(default = "oracle_start")]
+    pub start: StartMode,
     pub stages: usize,
     pub results: Vec<ConditionResult>,
     pub wall_s: f64,
 }
 
+/// Reports written before the start was recorded used the oracle start.
+fn oracle_start() -> StartMode {
+    StartMode::OracleStart
+}
+
+/// The evaluation's conditions: its variation without distractors and, unless
+/// `self_replay.distractors` is 0, with that many (placed as the variation says).
+fn distractor_conditions(cfg: &JobConfig) -> Vec<Variation> {
+    let base = cfg.evaluation.variation;
+    let mut conditions = vec![Variation {
+        distractors: 0,
+        ..base
+    }];
+    if cfg.self_replay.distractors > 0 {
+        conditions.push(Variation {
+            distractors: cfg.self_replay.distractors,
+            ..base
+        });
+    }
+    conditions
+}
+
 /// Self-Replay Algorithm 3 on held-out seeds, without and with distractors, against
-/// open-loop replay.
+/// open-loop replay; each episode starts as `evaluation.start` says (under `anywhere`: from
+/// home, MILES B.1 to the demonstration's start, then Self-Replay).
 pub async fn evaluate(
     cfg: &JobConfig,
     run: &RunDir,
@@ -551,14 +582,12 @@ pub async fn evaluate(
         stages,
     };
     load_model(&svc.perception, &solver.name).await?;
-    let base = cfg.evaluation.variation;
-    let mut conditions = vec![base];
-    if cfg.self_replay.distractors > 0 {
-        conditions.push(Variation {
-            distractors: cfg.self_replay.distractors,
-            ..base
-        });
-    }
+    let mode = cfg.evaluation.start.mode;
+    let demo_start = match mode {
+        StartMode::Anywhere => Some(load_demo_start(run)?),
+        StartMode::OracleStart => None,
+    };
+    let conditions = distractor_conditions(cfg);
     let seeds = &cfg.evaluation.seeds;
     let total = conditions.len() * seeds.len() * 2;
     let mut done = 0;
@@ -568,12 +597,16 @@ pub async fn evaluate(
             let mut r = ConditionResult::new(method, variation.distractors);
             let mut errors: Vec<Vec<f64>> = vec![vec![]; solver.stages.len()];
             for &seed in seeds {
-                // Self-Replay still starts at the oracle start (protocol version 1): its
-                // reaching from a world-frame home is not built yet.
-                let start = StartMode::OracleStart;
-                let begin =
-                    start_episode(cfg, svc, seed, *variation, start, None, demo.grippers[0])
-                        .await?;
+                let begin = start_episode(
+                    cfg,
+                    svc,
+                    seed,
+                    *variation,
+                    mode,
+                    demo_start.as_ref(),
+                    demo.grippers[0],
+                )
+                .await?;
                 let (objects, mut rng) = (begin.objects, begin.rng);
                 let solved = if method == "self-replay" {
                     let e = solver.episode(svc, &objects, &mut rng).await?;
@@ -618,6 +651,7 @@ pub async fn evaluate(
     let e = SelfReplayEvaluation {
         task: cfg.task.clone(),
         seeds: seeds.clone(),
+        start: mode,
         stages: solver.stages.len(),
         results,
         wall_s: t0.elapsed().as_secs_f64(),
@@ -766,12 +800,13 @@ fn upper_median(mut v: Vec<f64>) -> f64 {
 
 pub fn markdown(e: &SelfReplayEvaluation) -> String {
     let mut s = format!(
-        "task `{}` ({} stages), {} held-out seeds ({}–{})\n\n| method | distractors | success | 95% CI | progress | all stages replayed | bottleneck error mm (median per stage) | mean steps | loop Hz |\n|---|---|---|---|---|---|---|---|---|\n",
+        "task `{}` ({} stages), {} held-out seeds ({}–{}), {}\n\n| method | distractors | success | 95% CI | progress | all stages replayed | bottleneck error mm (median per stage) | mean steps | loop Hz |\n|---|---|---|---|---|---|---|---|---|\n",
         e.task,
         e.stages,
         e.seeds.len(),
         e.seeds.first().unwrap_or(&0),
-        e.seeds.last().unwrap_or(&0)
+        e.seeds.last().unwrap_or(&0),
+        crate::report::start_words(e.start)
     );
     for r in &e.results {
         s += &format!(

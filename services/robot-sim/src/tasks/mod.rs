@@ -318,36 +318,15 @@ pub fn add_fragile(b: &mut SceneBuilder, near: &Pose, local_xy: [f64; 2]) -> usi
     )
 }
 
-/// Unseen objects in view, away from the task's path (fixed, so they never count as disturbed).
+/// Unseen objects 16–24 cm from `around`, away from the task's path (protocol version 1;
+/// fixed, so they never count as disturbed).
 pub fn add_distractors(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, around: &Pose, n: u32) {
-    let palette = [
-        [0.9, 0.8, 0.1],
-        [0.6, 0.2, 0.7],
-        [0.1, 0.6, 0.8],
-        [0.9, 0.4, 0.6],
-        [0.3, 0.3, 0.3],
-    ];
     for i in 0..n {
         let ang = rng.random_range(0.0..std::f64::consts::TAU);
         let r = rng.random_range(0.16..0.24);
         let c = around.translation.vector;
         let (x, y) = (c.x + r * ang.cos(), c.y + r * ang.sin());
-        let col = palette[rng.random_range(0..palette.len())];
-        let mat = Material::noisy(col[0], col[1], col[2], 60.0, 0.2);
-        let h = rng.random_range(0.015..0.05);
-        let part = if rng.random_bool(0.5) {
-            Part::cuboid(
-                [0.0, 0.0, h],
-                [
-                    rng.random_range(0.012..0.03),
-                    rng.random_range(0.012..0.03),
-                    h,
-                ],
-                mat,
-            )
-        } else {
-            Part::cylinder_z([0.0, 0.0, h], rng.random_range(0.01..0.025), h, mat)
-        };
+        let (part, ..) = distractor_part(rng, 0.015..0.05);
         b.add_object(
             &format!("distractor_{i}"),
             Role::Distractor,
@@ -356,6 +335,128 @@ pub fn add_distractors(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, around: &Pose
             vec![part],
         );
     }
+}
+
+/// Distractors (protocol version 2) where the wrist camera sees them from the demonstration's
+/// `start`: their tops inside that view (its central 80% across, below the palm that hides the
+/// top quarter of the image), at least 3 cm clear of every other
+/// object's footprint and of each other, 2–6 cm tall (the hand passes over them). A distractor
+/// that finds no free spot in 400 draws is left out. Fixed, like [`add_distractors`]'.
+pub fn add_distractors_in_view(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, start: &Pose, n: u32) {
+    const CLEARANCE: f64 = 0.035;
+    let view = View::from_start(start);
+    let mut taken: Vec<[f64; 4]> = footprints(b);
+    for i in 0..n {
+        let spot = (0..400).find_map(|_| {
+            let (x, y) = view.draw_on_table(rng);
+            let (part, radius, top) = distractor_part(rng, 0.01..0.02);
+            let clear = taken.iter().all(|f| {
+                let dx = x - x.clamp(f[0], f[2]);
+                let dy = y - y.clamp(f[1], f[3]);
+                dx.hypot(dy) > radius + CLEARANCE
+            });
+            (clear && view.sees(x, y, top)).then_some((x, y, part, radius))
+        });
+        let Some((x, y, part, radius)) = spot else {
+            continue;
+        };
+        taken.push([x - radius, y - radius, x + radius, y + radius]);
+        b.add_object(
+            &format!("distractor_{i}"),
+            Role::Distractor,
+            BodyKind::Fixed,
+            pose_xyz_yaw(x, y, 0.0, rng.random_range(0.0..3.0)),
+            vec![part],
+        );
+    }
+}
+
+/// The wrist camera's view from a hand pose, for placing objects in it.
+struct View {
+    camera: Pose,
+    /// tan of half the field of view.
+    half: f64,
+    /// Where the optical axis meets the table, and the half-width seen there.
+    centre: Vector3<f64>,
+    reach: f64,
+}
+
+impl View {
+    fn from_start(start: &Pose) -> Self {
+        let camera = start * crate::world::camera_in_ee();
+        let half = (crate::world::RobotConfig::default().camera_fov_rad / 2.0).tan();
+        let o = camera.translation.vector;
+        let axis = camera.rotation * Vector3::z();
+        let t = if axis.z < -1e-3 { -o.z / axis.z } else { 0.3 };
+        Self {
+            camera,
+            half,
+            centre: o + t * axis,
+            reach: 0.8 * t * half,
+        }
+    }
+
+    fn draw_on_table(&self, rng: &mut ChaCha8Rng) -> (f64, f64) {
+        (
+            self.centre.x + rng.random_range(-1.0..=1.0) * self.reach,
+            self.centre.y + rng.random_range(-1.0..=1.0) * self.reach,
+        )
+    }
+
+    /// Whether the point `top` above the table at (x, y) is inside the kept view: the central
+    /// 80% across, from below the palm (the image's top 30%) to 90% down.
+    fn sees(&self, x: f64, y: f64, top: f64) -> bool {
+        let p = self.camera.inverse() * nalgebra::Point3::new(x, y, top);
+        let (u, v) = (p.x / p.z / self.half, p.y / p.z / self.half);
+        p.z > 0.0 && u.abs() < 0.8 && (-0.4..0.9).contains(&v)
+    }
+}
+
+/// A distractor's shape (a box or an upright cylinder, half-height drawn from `half_height`),
+/// the radius of the disc that covers its footprint, and its height.
+fn distractor_part(rng: &mut ChaCha8Rng, half_height: std::ops::Range<f64>) -> (Part, f64, f64) {
+    const PALETTE: [[f32; 3]; 5] = [
+        [0.9, 0.8, 0.1],
+        [0.6, 0.2, 0.7],
+        [0.1, 0.6, 0.8],
+        [0.9, 0.4, 0.6],
+        [0.3, 0.3, 0.3],
+    ];
+    let col = PALETTE[rng.random_range(0..PALETTE.len())];
+    let mat = Material::noisy(col[0], col[1], col[2], 60.0, 0.2);
+    let h = rng.random_range(half_height);
+    if rng.random_bool(0.5) {
+        let (hx, hy) = (rng.random_range(0.012..0.03), rng.random_range(0.012..0.03));
+        (
+            Part::cuboid([0.0, 0.0, h], [hx, hy, h], mat),
+            hx.hypot(hy),
+            2.0 * h,
+        )
+    } else {
+        let r = rng.random_range(0.01..0.025);
+        (Part::cylinder_z([0.0, 0.0, h], r, h, mat), r, 2.0 * h)
+    }
+}
+
+/// Every object's footprint on the table but the table's: `[min x, min y, max x, max y]` of
+/// each collider, metres.
+fn footprints(b: &SceneBuilder) -> Vec<[f64; 4]> {
+    let mut out = Vec::new();
+    for o in b.objects.iter().filter(|o| o.name != "table") {
+        let body = &b.phys.bodies[o.body];
+        for ch in body.colliders() {
+            let c = &b.phys.colliders[*ch];
+            let local = c.position_wrt_parent().copied().unwrap_or_default();
+            let aabb = c.shape().compute_aabb(&(*body.position() * local));
+            out.push([
+                f64::from(aabb.mins.x),
+                f64::from(aabb.mins.y),
+                f64::from(aabb.maxs.x),
+                f64::from(aabb.maxs.y),
+            ]);
+        }
+    }
+    out
 }
 
 /// Rotation of `body` relative to `base` about the base's z axis, radians in (-π, π].

@@ -152,6 +152,17 @@ impl SimWorld {
         from_rpose(self.phys.bodies[self.objects[idx].body].position())
     }
 
+    /// Moves an object (not a held one) to `pose` at rest, as the scene's builder would have
+    /// placed it there.
+    pub fn place_object(&mut self, idx: usize, pose: &Pose) {
+        let o = &mut self.objects[idx];
+        o.rest_pose = *pose;
+        let rb = &mut self.phys.bodies[o.body];
+        rb.set_position(to_rpose(pose), true);
+        rb.set_linvel(Default::default(), true);
+        rb.set_angvel(Default::default(), true);
+    }
+
     pub fn object_index(&self, name: &str) -> Option<usize> {
         self.objects.iter().position(|o| o.name == name)
     }
@@ -358,8 +369,15 @@ impl SimWorld {
         let hand_pose = *self.phys.bodies[self.robot.hand].position();
         let colliders: Vec<ColliderHandle> = self.phys.bodies[body].colliders().to_vec();
         let groups = InteractionGroups::new(ROBOT_GROUP, Group::ALL, InteractionTestMode::And);
+        // From the body's pose, not the colliders' cached world poses: those lag a body moved
+        // since the last step (`place_object`).
+        let body_pose = *self.phys.bodies[body].position();
         for ch in colliders {
-            let world = *self.phys.colliders[ch].position();
+            let local = self.phys.colliders[ch]
+                .position_wrt_parent()
+                .copied()
+                .unwrap_or_default();
+            let world = body_pose * local;
             self.phys
                 .colliders
                 .set_parent(ch, Some(self.robot.hand), &mut self.phys.bodies);
