@@ -8,7 +8,8 @@
 //!
 //! `cargo run --release -p miles-robot-sim --example coarse_pose -- [task] [starts]`
 //! (defaults usb_insertion, 20; `all` runs every task). Environment: `SIZE` (wrist image side,
-//! default 224), `DISTRACTORS` (default 0), `FOCUS` (the focus width, metres; 0 = off),
+//! default 224), `DISTRACTORS` (default 0; placed in the view from the demo's start, `AWAY=1`: 16–24 cm
+//! off as in protocol version 1), `FOCUS` (the focus width, metres; 0 = off),
 //! `PLACEMENT=v1` (the tasks' own ±3 cm / ±15° instead of version 2's ±8 cm / ±30°).
 use miles::interfaces::Robot;
 use miles::miles::{ReachConfig, RgbdCamera, RgbdLook, reach_demo_start};
@@ -81,8 +82,11 @@ async fn run_task(
             yaw_rad: 30f64.to_radians(),
         }),
     };
+    // Protocol version 2's distractors stand in the view from the demo's start (AWAY=1: the
+    // version-1 ones, 16–24 cm off).
     let variation = Variation {
         distractors,
+        distractors_in_view: std::env::var("AWAY").is_err(),
         placement,
         ..Variation::default()
     };
