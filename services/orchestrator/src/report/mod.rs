@@ -98,6 +98,15 @@ pub fn median(v: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
+/// A table's number: a dash, never NaN, where a value does not apply.
+pub fn num(v: f64, digits: usize) -> String {
+    if v.is_finite() {
+        format!("{v:.digits$}")
+    } else {
+        "—".to_string()
+    }
+}
+
 /// How an evaluation's episodes started, in the tables' words.
 pub fn start_words(start: StartMode) -> &'static str {
     match start {
@@ -123,14 +132,6 @@ pub fn evaluation_markdown(r: &EvaluationReport) -> String {
             format!(", variation {:?}", r.variation)
         }
     );
-    // A dash, never NaN, where a value does not apply.
-    let num = |v: f64, digits: usize| {
-        if v.is_finite() {
-            format!("{v:.digits$}")
-        } else {
-            "—".to_string()
-        }
-    };
     for m in &r.methods {
         s.push_str(&format!(
             "| {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {} | {} | {} | {:.1} | {} | {:.1} | {:.2} | {:.1} |\n",

@@ -33,7 +33,7 @@ use crate::config::{JobConfig, Variation};
 use crate::error::JobError;
 use crate::events::Reporter;
 use crate::judge::{DemoGroundTruth, bottleneck_error, bottleneck_offset};
-use crate::report::wilson;
+use crate::report::{num, wilson};
 use crate::run_dir::{RunDir, has_episodes, read_json, write_json};
 use crate::trainer_child::{RegisteredPolicy, run_trainer};
 
@@ -809,8 +809,11 @@ pub fn markdown(e: &SelfReplayEvaluation) -> String {
         crate::report::start_words(e.start)
     );
     for r in &e.results {
+        let replay = r.method == "replay";
+        // Open-loop replay has no reaching loop: no steps, rate or bottleneck error to show.
+        let loop_figure = |v: f64| if replay { num(f64::NAN, 1) } else { num(v, 1) };
         s += &format!(
-            "| {} | {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {} | {} | {:.1} | {:.1} |\n",
+            "| {} | {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.2} | {} | {} | {} | {} |\n",
             r.method,
             r.distractors,
             r.successes,
@@ -819,18 +822,18 @@ pub fn markdown(e: &SelfReplayEvaluation) -> String {
             r.wilson95.0 * 100.0,
             r.wilson95.1 * 100.0,
             r.mean_progress,
-            if r.method == "replay" {
-                "-".to_string()
+            if replay {
+                num(f64::NAN, 0)
             } else {
                 r.completed.to_string()
             },
             r.median_bottleneck_error_mm
                 .iter()
-                .map(|v| format!("{v:.1}"))
+                .map(|v| num(*v, 1))
                 .collect::<Vec<_>>()
                 .join(" / "),
-            r.mean_steps,
-            r.mean_loop_hz
+            loop_figure(r.mean_steps),
+            loop_figure(r.mean_loop_hz)
         );
     }
     s
@@ -843,4 +846,50 @@ pub fn keypoint_figure(models: &Path, r: &RegisteredPolicy) -> PathBuf {
         .join(&r.name)
         .join(r.version.to_string())
         .join("keypoints.png")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SelfReplayJobConfig;
+
+    #[test]
+    fn the_table_shows_a_dash_where_a_figure_does_not_apply() {
+        let mut replay = ConditionResult::new("replay", 3);
+        replay.finish(vec![vec![], vec![]]);
+        let e = SelfReplayEvaluation {
+            task: "pick_and_place".into(),
+            seeds: vec![11000],
+            start: StartMode::Anywhere,
+            stages: 2,
+            results: vec![replay],
+            wall_s: 1.0,
+        };
+        let md = markdown(&e);
+        assert!(!md.contains("NaN"), "{md}");
+        assert!(
+            md.contains("| replay | 3 |") && md.contains("— / —"),
+            "{md}"
+        );
+        assert!(md.contains("starts from home"), "{md}");
+    }
+
+    #[test]
+    fn the_evaluation_runs_without_and_with_distractors_under_the_protocols_variation() {
+        let cfg = JobConfig::default();
+        let c = distractor_conditions(&cfg);
+        assert_eq!(c.iter().map(|v| v.distractors).collect::<Vec<_>>(), [0, 3]);
+        assert!(
+            c.iter()
+                .all(|v| v.distractors_in_view && v.placement_position_m == 0.08)
+        );
+        let none = JobConfig {
+            self_replay: SelfReplayJobConfig {
+                distractors: 0,
+                ..SelfReplayJobConfig::default()
+            },
+            ..JobConfig::default()
+        };
+        assert_eq!(distractor_conditions(&none).len(), 1);
+    }
 }
