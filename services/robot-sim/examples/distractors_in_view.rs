@@ -10,9 +10,9 @@
 //! `DISTRACTORS` (default 3) asks for another number.
 use miles::robot::ImageEncoding;
 use miles_robot_sim::demo::DemoRun;
-use miles_robot_sim::episode::{Episode, GraspRange, Variation};
+use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::tasks::ALL_TASKS;
-use miles_robot_sim::world::{Placement, RobotConfig, Role};
+use miles_robot_sim::world::{RobotConfig, Role};
 
 const IN_VIEW_PX: usize = 20;
 
@@ -21,17 +21,8 @@ fn main() {
         .nth(1)
         .map_or(20, |s| s.parse().expect("a number of scenes"));
     let variation = Variation {
-        placement: Some(Placement {
-            position_m: 0.08,
-            yaw_rad: 30f64.to_radians(),
-        }),
-        grasp: GraspRange {
-            offset_m: 0.0015,
-            yaw_rad: 3f64.to_radians(),
-        },
         distractors: std::env::var("DISTRACTORS").map_or(3, |v| v.parse().expect("a number")),
-        distractors_in_view: true,
-        ..Variation::default()
+        ..Variation::protocol_v2()
     };
     println!(
         "| task | scenes | placed / asked | in view at the start | in view at a bottleneck | none in view at the start | demonstrator solved |"

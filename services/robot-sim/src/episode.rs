@@ -31,6 +31,26 @@ pub struct Variation {
     pub distractors_in_view: bool,
 }
 
+impl Variation {
+    /// Evaluation protocol version 2's scene: objects within ±8 cm / ±30°, the starting grasp
+    /// within ±1.5 mm / ±3°, three distractors in view (the orchestrator's default evaluation).
+    pub fn protocol_v2() -> Self {
+        Self {
+            placement: Some(Placement {
+                position_m: 0.08,
+                yaw_rad: 30f64.to_radians(),
+            }),
+            grasp: GraspRange {
+                offset_m: 0.0015,
+                yaw_rad: 3f64.to_radians(),
+            },
+            distractors: 3,
+            distractors_in_view: true,
+            ..Self::default()
+        }
+    }
+}
+
 /// Half-ranges of a starting grasp's in-hand pose: an offset along the fingers' pads (the
 /// hand's x, metres) and a rotation about the tool's axis (the hand's z, radians). Zero = the
 /// task's fixed grasp.

@@ -2,30 +2,14 @@
 //! seed, and distractors placed in the wrist camera's view, clear of the task's objects.
 
 use miles_robot_sim::demo::run_demonstration;
-use miles_robot_sim::episode::{Episode, GraspRange, Variation};
+use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::tasks::{ALL_TASKS, TaskKind};
-use miles_robot_sim::world::{Placement, RobotConfig, Role};
-
-fn v2() -> Variation {
-    Variation {
-        placement: Some(Placement {
-            position_m: 0.08,
-            yaw_rad: 30f64.to_radians(),
-        }),
-        grasp: GraspRange {
-            offset_m: 0.0015,
-            yaw_rad: 3f64.to_radians(),
-        },
-        distractors: 3,
-        distractors_in_view: true,
-        ..Variation::default()
-    }
-}
+use miles_robot_sim::world::{RobotConfig, Role};
 
 #[test]
 fn the_starting_grasp_varies_by_seed_within_its_range_and_the_demonstrator_still_succeeds() {
     let v = Variation {
-        grasp: v2().grasp,
+        grasp: Variation::protocol_v2().grasp,
         ..Variation::default()
     };
     let mut offsets = Vec::new();
@@ -66,7 +50,7 @@ fn distractors_in_view_are_seen_at_the_start_and_touch_nothing() {
     let (mut seen, mut placed, mut total) = (0, 0, 0);
     for task in ALL_TASKS {
         for seed in [11000u64, 11001] {
-            let ep = Episode::reset(task, seed, v2(), RobotConfig::default());
+            let ep = Episode::reset(task, seed, Variation::protocol_v2(), RobotConfig::default());
             let name = task.info().name;
             let gt = ep.ground_truth();
             assert!(!gt.disturbed, "{name} {seed}: {}", gt.disturbance);

@@ -318,8 +318,7 @@ pub fn add_fragile(b: &mut SceneBuilder, near: &Pose, local_xy: [f64; 2]) -> usi
     )
 }
 
-/// Unseen objects 16–24 cm from `around`, away from the task's path (protocol version 1;
-/// fixed, so they never count as disturbed).
+/// Unseen objects 16–24 cm from `around`, away from the task's path (protocol version 1).
 pub fn add_distractors(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, around: &Pose, n: u32) {
     for i in 0..n {
         let ang = rng.random_range(0.0..std::f64::consts::TAU);
@@ -327,21 +326,27 @@ pub fn add_distractors(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, around: &Pose
         let c = around.translation.vector;
         let (x, y) = (c.x + r * ang.cos(), c.y + r * ang.sin());
         let (part, ..) = distractor_part(rng, 0.015..0.05);
-        b.add_object(
-            &format!("distractor_{i}"),
-            Role::Distractor,
-            BodyKind::Fixed,
-            pose_xyz_yaw(x, y, 0.0, rng.random_range(0.0..3.0)),
-            vec![part],
-        );
+        add_distractor(b, rng, i, (x, y), part);
     }
+}
+
+/// Distractor `i`, fixed (so it never counts as disturbed), at (x, y) on the table, turned by a
+/// random yaw.
+fn add_distractor(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, i: u32, at: (f64, f64), part: Part) {
+    b.add_object(
+        &format!("distractor_{i}"),
+        Role::Distractor,
+        BodyKind::Fixed,
+        pose_xyz_yaw(at.0, at.1, 0.0, rng.random_range(0.0..3.0)),
+        vec![part],
+    );
 }
 
 /// Distractors (protocol version 2) where the wrist camera sees them from the demonstration's
 /// `start`: their tops inside that view (its central 80% across, below the palm that hides the
-/// top quarter of the image), at least 3 cm clear of every other
-/// object's footprint and of each other, 2–6 cm tall (the hand passes over them). A distractor
-/// that finds no free spot in 400 draws is left out. Fixed, like [`add_distractors`]'.
+/// top quarter of the image), at least 3.5 cm clear of every other object's footprint and of
+/// each other, 2–4 cm tall (the hand passes over them). A distractor that finds no free spot in
+/// 400 draws is left out.
 pub fn add_distractors_in_view(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, start: &Pose, n: u32) {
     const CLEARANCE: f64 = 0.035;
     let view = View::from_start(start);
@@ -361,13 +366,7 @@ pub fn add_distractors_in_view(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, start
             continue;
         };
         taken.push([x - radius, y - radius, x + radius, y + radius]);
-        b.add_object(
-            &format!("distractor_{i}"),
-            Role::Distractor,
-            BodyKind::Fixed,
-            pose_xyz_yaw(x, y, 0.0, rng.random_range(0.0..3.0)),
-            vec![part],
-        );
+        add_distractor(b, rng, i, (x, y), part);
     }
 }
 
