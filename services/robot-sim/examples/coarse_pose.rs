@@ -18,7 +18,7 @@ use miles::se3::{Pose, SamplingRange, pose_error, sample_pose_within};
 use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::in_process::InProcessArm;
 use miles_robot_sim::tasks::{ALL_TASKS, TaskKind};
-use miles_robot_sim::world::{Placement, RobotConfig};
+use miles_robot_sim::world::RobotConfig;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 
@@ -77,10 +77,7 @@ async fn run_task(
     // task's own ±3 cm / ±15°); the demonstration's scene keeps the task's own.
     let placement = match std::env::var("PLACEMENT").as_deref() {
         Ok("v1") => None,
-        _ => Some(Placement {
-            position_m: 0.08,
-            yaw_rad: 30f64.to_radians(),
-        }),
+        _ => Variation::protocol_v2().placement,
     };
     // Protocol version 2's distractors stand in the view from the demo's start (AWAY=1: the
     // version-1 ones, 16–24 cm off).
