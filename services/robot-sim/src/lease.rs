@@ -35,9 +35,14 @@ pub struct LeaseHandle {
     tx: mpsc::Sender<Msg>,
 }
 
-/// The actor has stopped (the server is shutting down).
-fn gone() -> LeaseError {
-    LeaseError::Invalid("the robot server is shutting down".into())
+/// Why the lease actor refused a call: the lease's own rule, or the actor has stopped because
+/// the server is shutting down (a client should retry elsewhere or later, so UNAVAILABLE).
+#[derive(Debug, thiserror::Error)]
+pub enum LeaseCallError {
+    #[error(transparent)]
+    Lease(#[from] LeaseError),
+    #[error("the robot server is shutting down")]
+    ShuttingDown,
 }
 
 impl LeaseHandle {
@@ -47,8 +52,9 @@ impl LeaseHandle {
             let mut table = LeaseTable::default();
             loop {
                 let msg = tokio::select! {
-                    m = rx.recv() => match m { Some(m) => m, None => return },
+                    biased;
                     _ = cancel.cancelled() => return,
+                    m = rx.recv() => match m { Some(m) => m, None => return },
                 };
                 let now = Instant::now();
                 match msg {
@@ -85,7 +91,7 @@ impl LeaseHandle {
         id: String,
         holder: String,
         ttl: Duration,
-    ) -> Result<Duration, LeaseError> {
+    ) -> Result<Duration, LeaseCallError> {
         let (reply, rx) = oneshot::channel();
         let msg = Msg::Acquire {
             id,
@@ -93,7 +99,11 @@ impl LeaseHandle {
             ttl,
             reply,
         };
-        self.ask(msg, rx).await.unwrap_or_else(|| Err(gone()))
+        let r = self
+            .ask(msg, rx)
+            .await
+            .ok_or(LeaseCallError::ShuttingDown)?;
+        Ok(r?)
     }
 
     pub async fn release(&self, id: String) -> bool {
@@ -104,15 +114,20 @@ impl LeaseHandle {
     }
 
     /// May the caller whose request carries `metadata` move the arm?
-    pub async fn check(&self, metadata: &tonic::metadata::MetadataMap) -> Result<(), LeaseError> {
+    pub async fn check(
+        &self,
+        metadata: &tonic::metadata::MetadataMap,
+    ) -> Result<(), LeaseCallError> {
         let presented = metadata
             .get(LEASE_METADATA)
             .and_then(|v| v.to_str().ok())
             .map(str::to_string);
         let (reply, rx) = oneshot::channel();
-        self.ask(Msg::Check { presented, reply }, rx)
+        let r = self
+            .ask(Msg::Check { presented, reply }, rx)
             .await
-            .unwrap_or_else(|| Err(gone()))
+            .ok_or(LeaseCallError::ShuttingDown)?;
+        Ok(r?)
     }
 
     pub async fn holder(&self) -> Option<(String, Duration)> {
@@ -122,9 +137,35 @@ impl LeaseHandle {
 }
 
 /// The one mapping of lease errors to gRPC status codes.
-pub fn lease_status(e: LeaseError) -> tonic::Status {
+pub fn lease_status(e: LeaseCallError) -> tonic::Status {
     match e {
-        LeaseError::Held { .. } => tonic::Status::failed_precondition(e.to_string()),
-        LeaseError::Invalid(m) => tonic::Status::invalid_argument(m),
+        LeaseCallError::Lease(e @ LeaseError::Held { .. }) => {
+            tonic::Status::failed_precondition(e.to_string())
+        }
+        LeaseCallError::Lease(LeaseError::Invalid(m)) => tonic::Status::invalid_argument(m),
+        LeaseCallError::ShuttingDown => tonic::Status::unavailable(e.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_stopped_lease_actor_answers_unavailable_so_clients_reconnect() {
+        let cancel = CancellationToken::new();
+        let leases = LeaseHandle::spawn(cancel.clone());
+        let none = tonic::metadata::MetadataMap::new();
+        assert!(leases.check(&none).await.is_ok());
+        cancel.cancel();
+        tokio::task::yield_now().await;
+        let e = leases.check(&none).await.unwrap_err();
+        assert!(matches!(e, LeaseCallError::ShuttingDown), "{e:?}");
+        assert_eq!(lease_status(e).code(), tonic::Code::Unavailable);
+        let e = leases
+            .acquire("id".into(), "me".into(), Duration::from_secs(5))
+            .await
+            .unwrap_err();
+        assert_eq!(lease_status(e).code(), tonic::Code::Unavailable);
     }
 }
