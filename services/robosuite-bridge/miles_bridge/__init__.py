@@ -1,0 +1,1 @@
+"""miles-robosuite-bridge: robosuite's Panda served behind the miles.v1 robot contract."""

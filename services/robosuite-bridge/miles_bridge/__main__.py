@@ -1,0 +1,43 @@
+"""`python -m miles_bridge --listen 127.0.0.1:0 [--task Lift] [--task-module FILE ...]`"""
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from . import tasks
+from .server import Bridge, serve
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(prog="miles-robosuite-bridge", description=__doc__)
+    ap.add_argument("--listen", default="127.0.0.1:50061", help="address to serve on")
+    ap.add_argument("--task", default="Lift", help="the task the scene starts with")
+    ap.add_argument("--seed", type=int, default=0, help="the start-up scene's seed")
+    ap.add_argument(
+        "--task-module",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a Python file defining TASK = TaskSpec(...) or TASKS = [...] (repeatable)",
+    )
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    found = tasks.builtin()
+    for path in args.task_module:
+        found += tasks.load_module(path)
+    bridge = Bridge(found, args.task, args.seed)
+    server, port = serve(bridge, args.listen)
+    host = args.listen.rsplit(":", 1)[0]
+    print(f"miles-robosuite-bridge listening on {host}:{port}", flush=True)
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    done.wait()
+    server.stop(grace=1.0).wait()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
