@@ -8,6 +8,7 @@ log="$(mktemp)"
 trap 'rm -f "$log"' EXIT
 bash scripts/fetch-models.sh   # ONNX Runtime + the DINO model, for the perception tests
 "$(bash scripts/python-env.sh)" scripts/make_test_policy.py   # a small ONNX policy in the registry
+rs_py="$(bash scripts/robosuite-env.sh)"   # robosuite + MuJoCo for the bridge (its tests, the e2e test)
 # Every binary first: the end-to-end tests run miles-trainer, the live checks below the services.
 cargo build --workspace --locked --bins
 cargo test --workspace --locked 2>&1 | tee "$log"
@@ -29,4 +30,7 @@ data="$(mktemp -d)"
 bash scripts/with-service.sh MILES_SIM_ADDR target/debug/miles-sim -- bash scripts/orchestrator-client-check.sh "$py" "$data"
 rm -rf "$data"
 echo "python orchestrator client (a demo job, watched) against live miles-orchestrator + miles-sim: ok"
-echo "$((rust_passed + 3)) passed, 0 failed"
+(cd services/robosuite-bridge && "$rs_py" -m pytest -q -p no:cacheprovider tests) 2>&1 | grep -v 'robosuite WARNING' | tee "$log"
+bridge_passed=$(sed -n 's/^\([0-9][0-9]*\) passed.*/\1/p' "$log" | tail -n 1)
+echo "robosuite bridge's pytest suite: ${bridge_passed:?no pytest summary} passed"
+echo "$((rust_passed + bridge_passed + 3)) passed, 0 failed"

@@ -27,13 +27,43 @@ impl Service {
     /// Starts `name` with `args` and `env`, stderr to `log` (or discarded), and waits for
     /// its `… listening on ADDR` line.
     pub fn start(name: &str, args: &[&str], env: &[(&str, &str)], log: Option<&Path>) -> Service {
+        let mut command = Command::new(bin(name));
+        command.args(args).envs(env.iter().copied());
+        Self::spawn(name, command, log)
+    }
+
+    /// The robosuite bridge (services/robosuite-bridge, Python) serving `task` on loopback,
+    /// from the venv `scripts/robosuite-env.sh` makes (or `MILES_ROBOSUITE_PYTHON`).
+    pub fn robosuite_bridge(task: &str, log: Option<&Path>) -> Service {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let python = std::env::var_os("MILES_ROBOSUITE_PYTHON")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| root.join(".cache/robosuite-venv/bin/python"));
+        assert!(
+            python.is_file(),
+            "run `bash scripts/robosuite-env.sh` first (the bridge's venv): {} missing",
+            python.display()
+        );
+        let mut command = Command::new(python);
+        command
+            .args([
+                "-m",
+                "miles_bridge",
+                "--listen",
+                "127.0.0.1:0",
+                "--task",
+                task,
+            ])
+            .current_dir(root.join("services/robosuite-bridge"));
+        Self::spawn("miles-robosuite-bridge", command, log)
+    }
+
+    fn spawn(name: &str, mut command: Command, log: Option<&Path>) -> Service {
         let stderr = match log {
             Some(p) => Stdio::from(std::fs::File::create(p).unwrap()),
             None => Stdio::null(),
         };
-        let mut child = Command::new(bin(name))
-            .args(args)
-            .envs(env.iter().copied())
+        let mut child = command
             .stdout(Stdio::piped())
             .stderr(stderr)
             .spawn()

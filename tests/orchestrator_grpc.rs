@@ -710,3 +710,52 @@ fn the_self_replay_network_is_registered_and_evaluated(models: &Path, done: &v1:
         ]
     );
 }
+
+/// robosuite's Panda (services/robosuite-bridge) behind miles.v1, driven by the orchestrator's
+/// unchanged robot client: a demonstration of robosuite's Lift and a short MILES collection
+/// around its first waypoints (motions out and back, DINO checks against the bridge's camera).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_orchestrator_runs_a_demonstration_and_a_collection_on_robosuites_panda() {
+    let (root, models) = root("robosuite");
+    let bridge = miles_e2e::Service::robosuite_bridge("lift", Some(&root.join("bridge.log")));
+    let cancel = CancellationToken::new();
+    let perception = start_perception(&models, cancel.clone()).await;
+    let data = root.join("data");
+    let mut defaults = small_defaults(&models);
+    defaults.task = "lift".into();
+    defaults.collection.max_waypoints = 2;
+    let robot: SocketAddr = bridge.addr.parse().unwrap();
+    let mut c = start_daemon(&data, robot, perception, defaults, cancel.clone()).await;
+
+    let demo = start_job(&mut c, v1::JobKind::Demo, serde_json::json!({}))
+        .await
+        .unwrap();
+    watch_until(&mut c, &demo.id, |_| false).await;
+    let done = get(&mut c, &demo.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    let demos = DatasetStore::open(data.join("runs/lift/demo")).unwrap();
+    let frames = demos.episodes()[0].length;
+    assert!(frames > 20, "a demonstration of {frames} frames");
+
+    let job = start_job(&mut c, v1::JobKind::Collect, serde_json::json!({}))
+        .await
+        .unwrap();
+    let events = watch_until(&mut c, &job.id, |_| false).await;
+    let done = get(&mut c, &job.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    let waypoints = events.iter().filter(|e| e.kind == "waypoint").count();
+    assert!(
+        waypoints >= 1,
+        "{:?}",
+        events.iter().map(|e| &e.kind).collect::<Vec<_>>()
+    );
+    let result: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let outcome = &result["collection"]["outcome"];
+    let kept = outcome["kept"].as_u64().unwrap();
+    let aug = DatasetStore::open(data.join("runs/lift/augmentations")).unwrap();
+    assert_eq!(aug.episodes().len() as u64, kept, "{outcome}");
+    assert!(kept >= 1, "no trajectory kept on robosuite: {outcome}");
+    cancel.cancel();
+    drop(bridge);
+    let _ = std::fs::remove_dir_all(&root);
+}

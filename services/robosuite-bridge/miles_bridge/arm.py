@@ -37,8 +37,8 @@ DEFAULT_ROTATION_TOLERANCE_RAD = np.deg2rad(1.0)
 DEFAULT_LINEAR_SPEED = 0.15
 DEFAULT_ANGULAR_SPEED = 1.0
 # Tool centre point workspace, contract base frame (in front of the robot, above the table).
-WORKSPACE_MIN = np.array([0.25, -0.40, 0.0])
-WORKSPACE_MAX = np.array([0.85, 0.40, 0.60])
+WORKSPACE_MIN = np.array([0.20, -0.60, 0.0])
+WORKSPACE_MAX = np.array([0.90, 0.60, 0.60])
 
 
 @dataclass

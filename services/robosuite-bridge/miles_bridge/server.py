@@ -52,15 +52,13 @@ OUTCOMES = {
 }
 GRIPPER = {ty.GRIPPER_COMMAND_OPEN: "open", ty.GRIPPER_COMMAND_CLOSE: "close"}
 GRIPPER_PB = {"open": ty.GRIPPER_COMMAND_OPEN, "close": ty.GRIPPER_COMMAND_CLOSE}
-# Variation fields robosuite's scenes cannot honour here (robosuite's own samplers place the
-# objects; it has no distractors or in-hand tools).
+# Variation fields robosuite's scenes cannot honour here: robosuite's own samplers place the
+# objects and it has no distractors. (The grasp fields apply only to tasks that start with a
+# tool in the hand, which none of robosuite's does, so they change nothing, as in miles-sim.)
 UNSUPPORTED_VARIATION = (
     "distractors",
-    "shadows",
     "placement_position_m",
     "placement_yaw_rad",
-    "grasp_offset_m",
-    "grasp_yaw_rad",
     "distractors_in_view",
 )
 
@@ -192,6 +190,7 @@ class Bridge:
         self.variation = v
         self.noise_rng = np.random.default_rng(seed ^ 0x5EED)
         model = self.arm.env.sim.model
+        model.light_castshadow[:] = 1 if v.shadows else 0
         if not hasattr(self.arm, "_lights"):
             self.arm._lights = (np.array(model.light_dir), np.array(model.light_diffuse))
         light_dir, diffuse = self.arm._lights

@@ -25,7 +25,7 @@ from miles_bridge.tasks import TaskSpec
 from miles_bridge.tasks.lift import demonstrate
 
 TASK = TaskSpec(
-    name="LiftPlugin",
+    name="lift_plugin",
     description="Lift, loaded as a plug-in",
     env_name="Lift",
     objects={"cube": "cube_main"},
@@ -44,7 +44,7 @@ def plugin(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def channel(plugin):
-    bridge = Bridge(tasks.builtin() + tasks.load_module(plugin), "Lift", 0)
+    bridge = Bridge(tasks.builtin() + tasks.load_module(plugin), "lift", 0)
     server, port = serve(bridge, "127.0.0.1:0")
     ch = grpc.insecure_channel(f"127.0.0.1:{port}")
     yield ch
@@ -78,7 +78,7 @@ def code_of(call) -> grpc.StatusCode:
 
 def test_reset_is_deterministic_per_seed(sim):
     def poses(seed):
-        sim.Reset(sc.ResetRequest(task="Lift", seed=seed))
+        sim.Reset(sc.ResetRequest(task="lift", seed=seed))
         gt = sim.GetGroundTruth(sc.GetGroundTruthRequest())
         return [(o.pose.position.x, o.pose.position.y, o.pose.orientation.z) for o in gt.objects]
 
@@ -108,7 +108,7 @@ def test_every_builtin_demonstrator_solves_its_task_by_robosuites_check(sim):
 
 
 def test_bad_input_is_invalid_argument_naming_the_field(robot, sim):
-    sim.Reset(sc.ResetRequest(task="Lift", seed=0))
+    sim.Reset(sc.ResetRequest(task="lift", seed=0))
     nan = down(float("nan"), 0, 0.2)
     assert code_of(lambda: robot.MoveTo(rc.MoveToRequest(target=nan))) == grpc.StatusCode.INVALID_ARGUMENT
     skew = down(0.5, 0, 0.2)
@@ -122,13 +122,13 @@ def test_bad_input_is_invalid_argument_naming_the_field(robot, sim):
     assert code_of(lambda: robot.Capture(odd)) == grpc.StatusCode.INVALID_ARGUMENT
     assert code_of(lambda: sim.Reset(sc.ResetRequest(task="NoSuchTask"))) == grpc.StatusCode.INVALID_ARGUMENT
     with pytest.raises(grpc.RpcError) as e:
-        sim.Reset(sc.ResetRequest(task="Lift", variation=sc.Variation(distractors=2)))
+        sim.Reset(sc.ResetRequest(task="lift", variation=sc.Variation(distractors=2)))
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert "distractors" in e.value.details()
 
 
 def test_a_second_motion_while_one_runs_is_failed_precondition_and_reads_go_on(robot, sim):
-    sim.Reset(sc.ResetRequest(task="Lift", seed=0))
+    sim.Reset(sc.ResetRequest(task="lift", seed=0))
     start = robot.GetState(rc.GetStateRequest()).ee_pose.position
     slow = rc.MoveToRequest(target=down(start.x, start.y + 0.15, start.z), max_linear_speed=0.05)
     result = {}
@@ -148,15 +148,15 @@ def test_a_held_lease_refuses_other_drivers(robot, sim):
     lease = "a" * 20
     robot.AcquireLease(rc.AcquireLeaseRequest(lease_id=lease, holder="pytest", ttl_s=5))
     try:
-        assert code_of(lambda: sim.Reset(sc.ResetRequest(task="Lift"))) == grpc.StatusCode.FAILED_PRECONDITION
-        sim.Reset(sc.ResetRequest(task="Lift"), metadata=[("x-miles-lease", lease)])
+        assert code_of(lambda: sim.Reset(sc.ResetRequest(task="lift"))) == grpc.StatusCode.FAILED_PRECONDITION
+        sim.Reset(sc.ResetRequest(task="lift"), metadata=[("x-miles-lease", lease)])
         assert robot.GetInfo(rc.GetInfoRequest()).lease_holder == "pytest"
     finally:
         robot.ReleaseLease(rc.ReleaseLeaseRequest(lease_id=lease))
 
 
 def test_depth_and_wrench_are_what_a_wrist_rgbd_and_ft_sensor_give(robot, sim):
-    sim.Reset(sc.ResetRequest(task="Lift", seed=0))
+    sim.Reset(sc.ResetRequest(task="lift", seed=0))
     obs = robot.Capture(rc.CaptureRequest(image=ty.ImageRequest(size=64), depth=True))
     depth = np.frombuffer(obs.wrist_depth.data, dtype="<u2").reshape(64, 64)
     cam_height = obs.state.ee_pose.position.z
@@ -173,10 +173,10 @@ def test_depth_and_wrench_are_what_a_wrist_rgbd_and_ft_sensor_give(robot, sim):
 
 def test_a_plugin_task_loads_and_serves_health_and_reflection(channel, sim):
     names = [t.name for t in sim.ListTasks(sc.ListTasksRequest()).tasks]
-    assert "LiftPlugin" in names and "Lift" in names
-    sim.Reset(sc.ResetRequest(task="LiftPlugin", seed=3))
+    assert "lift_plugin" in names and "lift" in names
+    sim.Reset(sc.ResetRequest(task="lift_plugin", seed=3))
     health = health_pb2_grpc.HealthStub(channel)
     for service in ("", "miles.v1.RobotControl", "miles.v1.SimControl"):
         reply = health.Check(health_pb2.HealthCheckRequest(service=service))
         assert reply.status == health_pb2.HealthCheckResponse.SERVING
-    sim.Reset(sc.ResetRequest(task="Lift", seed=0))
+    sim.Reset(sc.ResetRequest(task="lift", seed=0))

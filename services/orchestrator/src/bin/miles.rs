@@ -101,6 +101,13 @@ enum Cmd {
         /// Directory of the service binaries (default: this binary's).
         #[arg(long)]
         bin_dir: Option<PathBuf>,
+        /// The robot server to start on loopback: `sim` (miles-sim) or `robosuite` (the
+        /// robosuite bridge, services/robosuite-bridge: its venv from scripts/robosuite-env.sh).
+        #[arg(long, value_enum, default_value_t = RobotServer::Sim, conflicts_with = "robot")]
+        robot_server: RobotServer,
+        /// A robot server already running (any miles.v1 RobotControl + SimControl) instead.
+        #[arg(long)]
+        robot: Option<String>,
     },
     /// Start a job: pipeline, demo, collect, train, evaluate, calibrate or self-replay.
     Start {
@@ -310,14 +317,50 @@ impl Drop for Service {
     }
 }
 
+/// Which robot server `miles run` starts.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum RobotServer {
+    Sim,
+    Robosuite,
+}
+
 fn spawn_service(bin: &std::path::Path, args: &[&str], log: &std::path::Path) -> Result<Service> {
-    let mut child = Command::new(bin)
-        .args(args)
+    let mut command = Command::new(bin);
+    command.args(args);
+    spawn_command(&bin.display().to_string(), command, log)
+}
+
+/// The robosuite bridge serving `task`, from the venv scripts/robosuite-env.sh makes (or
+/// `MILES_ROBOSUITE_PYTHON`), run from the source tree (`MILES_ROBOSUITE_BRIDGE`, default
+/// ./services/robosuite-bridge).
+fn spawn_robosuite_bridge(task: &str, log: &std::path::Path) -> Result<Service> {
+    let python = std::env::var_os("MILES_ROBOSUITE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(".cache/robosuite-venv/bin/python"));
+    let dir = std::env::var_os("MILES_ROBOSUITE_BRIDGE")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("services/robosuite-bridge"));
+    anyhow::ensure!(
+        python.is_file() && dir.join("miles_bridge").is_dir(),
+        "the robosuite bridge needs {} and {}: run `bash scripts/robosuite-env.sh` from the \
+         repository root (or set MILES_ROBOSUITE_PYTHON / MILES_ROBOSUITE_BRIDGE)",
+        python.display(),
+        dir.display()
+    );
+    let mut command = Command::new(std::path::absolute(&python)?);
+    command
+        .args(["-m", "miles_bridge", "--task", task])
+        .current_dir(dir);
+    spawn_command("miles-robosuite-bridge", command, log)
+}
+
+fn spawn_command(name: &str, mut command: Command, log: &std::path::Path) -> Result<Service> {
+    let mut child = command
         .args(["--listen", "127.0.0.1:0"])
         .stdout(Stdio::piped())
         .stderr(std::fs::File::create(log)?)
         .spawn()
-        .with_context(|| format!("starting {}", bin.display()))?;
+        .with_context(|| format!("starting {name}"))?;
     let stdout = child.stdout.take().expect("piped");
     let mut lines = std::io::BufReader::new(stdout).lines();
     let t0 = Instant::now();
@@ -333,15 +376,11 @@ fn spawn_service(bin: &std::path::Path, args: &[&str], log: &std::path::Path) ->
             }
             _ => {
                 let _ = child.kill();
-                bail!(
-                    "{} exited before listening; see {}",
-                    bin.display(),
-                    log.display()
-                );
+                bail!("{name} exited before listening; see {}", log.display());
             }
         }
         if t0.elapsed() > Duration::from_secs(120) {
-            bail!("{} did not start in 2 min", bin.display());
+            bail!("{name} did not start in 2 min");
         }
     }
 }
@@ -355,6 +394,7 @@ async fn run(
     data: PathBuf,
     models: PathBuf,
     bin_dir: Option<PathBuf>,
+    robot: (RobotServer, Option<String>),
 ) -> Result<()> {
     let t0 = Instant::now();
     let bin_dir = match bin_dir {
@@ -381,7 +421,24 @@ async fn run(
     std::fs::create_dir_all(&data)?;
     let models_s = models.to_string_lossy().to_string();
     let data_s = data.to_string_lossy().to_string();
-    let sim = spawn_service(&bin("miles-sim")?, &[], &data.join("miles-sim.log"))?;
+    let mut job = job;
+    let (server, robot_addr) = robot;
+    let sim = match (&robot_addr, server) {
+        (Some(_), _) => None,
+        (None, RobotServer::Sim) => Some(spawn_service(
+            &bin("miles-sim")?,
+            &[],
+            &data.join("miles-sim.log"),
+        )?),
+        (None, RobotServer::Robosuite) => {
+            let task = job.task.get_or_insert_with(|| "lift".into()).clone();
+            Some(spawn_robosuite_bridge(
+                &task,
+                &data.join("miles-robosuite-bridge.log"),
+            )?)
+        }
+    };
+    let robot_addr = robot_addr.unwrap_or_else(|| sim.as_ref().expect("started").addr.clone());
     let perception = spawn_service(
         &bin("miles-perception")?,
         &["--models", &models_s],
@@ -392,7 +449,7 @@ async fn run(
         &bin("miles-orchestrator")?,
         &[
             "--robot",
-            &sim.addr,
+            &robot_addr,
             "--perception",
             &perception.addr,
             "--data",
@@ -406,9 +463,9 @@ async fn run(
         &data.join("miles-orchestrator.log"),
     )?;
     eprintln!(
-        "services up in {:.1} s: simulator {}, perception {}, orchestrator {} (logs in {})",
+        "services up in {:.1} s: robot {}, perception {}, orchestrator {} (logs in {})",
         t0.elapsed().as_secs_f64(),
-        sim.addr,
+        robot_addr,
         perception.addr,
         daemon.addr,
         data.display()
@@ -417,6 +474,12 @@ async fn run(
     let mut extra = serde_json::json!({
         "evaluation": {"seeds": seeds},
     });
+    if server == RobotServer::Robosuite {
+        // robosuite places its objects with its own samplers and has no distractors: the
+        // evaluation's scene variation is robosuite's default (docs/evaluation.md).
+        extra["evaluation"]["variation"] =
+            serde_json::to_value(miles_orchestrator::config::Variation::default())?;
+    }
     if let Some(e) = epochs {
         extra["train_args"] =
             serde_json::json!(["--epochs", e.to_string(), "--steps-per-epoch", "50"]);
@@ -501,10 +564,23 @@ async fn main() -> Result<()> {
         data,
         models,
         bin_dir,
+        robot_server,
+        robot,
     } = cli.command
     {
         let seeds = evaluation_seeds(episodes, test_block)?;
-        return run(job, seeds, trajectories, epochs, data, models, bin_dir).await;
+        let robot = (robot_server, robot);
+        return run(
+            job,
+            seeds,
+            trajectories,
+            epochs,
+            data,
+            models,
+            bin_dir,
+            robot,
+        )
+        .await;
     }
     let mut c = client(&cli.addr, &cli.security.load()?).await?;
     match cli.command {

@@ -15,7 +15,7 @@ def demonstrate(scene):
 
 
 TASK = TaskSpec(
-    name="Lift",
+    name="lift",
     description="pick the red cube up off the table (robosuite Lift)",
     env_name="Lift",
     objects={"cube": "cube_main"},
