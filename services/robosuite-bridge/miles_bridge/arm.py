@@ -203,16 +203,26 @@ class Arm:
         q = self.env.sim.data.qpos[self.robot._ref_gripper_joint_pos_indexes["right"]]
         return float(min(GRIPPER_MAX_WIDTH, abs(q[0]) + abs(q[1])))
 
+    def render(self, width: int, height: int, camera: str, depth: bool = False):
+        """MuJoCo's offscreen render of `camera`, top row first: RGB, and with `depth` the
+        normalised depth buffer too. Each task's environment has its own GL context: make this
+        one current first (the bridge keeps several environments on one thread)."""
+        sim = self.env.sim
+        sim._render_context_offscreen.gl_ctx.make_current()
+        if depth:
+            rgb, z = sim.render(width=width, height=height, camera_name=camera, depth=True)
+            return np.ascontiguousarray(rgb[::-1]), np.ascontiguousarray(np.asarray(z)[::-1])
+        rgb = sim.render(width=width, height=height, camera_name=camera)
+        return np.ascontiguousarray(rgb[::-1])
+
     def capture(self, size: int, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """Wrist RGB (size², top row first) and, when asked, depth in millimetres (uint16)."""
-        sim = self.env.sim
         if depth:
-            rgb, z = sim.render(width=size, height=size, camera_name=CAMERA, depth=True)
-            metres = _depth_metres(sim.model, np.asarray(z))
-            mm = np.clip(np.round(np.asarray(metres)[::-1] * 1000.0), 0, 65535).astype(np.uint16)
-            return np.ascontiguousarray(rgb[::-1]), np.ascontiguousarray(mm)
-        rgb = sim.render(width=size, height=size, camera_name=CAMERA)
-        return np.ascontiguousarray(rgb[::-1]), None
+            rgb, z = self.render(size, size, CAMERA, depth=True)
+            metres = _depth_metres(self.env.sim.model, z)
+            mm = np.clip(np.round(metres * 1000.0), 0, 65535).astype(np.uint16)
+            return rgb, mm
+        return self.render(size, size, CAMERA), None
 
     def camera_in_ee(self) -> Pose:
         """The wrist camera's pose in the end-effector frame (MuJoCo cameras look along -z)."""

@@ -494,10 +494,8 @@ class SimControl(sc_grpc.SimControlServicer):
         if not (16 <= w <= 1920 and 16 <= h <= 1080):
             raise invalid(f"overview size must be within 16x16..1920x1080, got {w}x{h}")
         enc = request.encoding or ty.IMAGE_ENCODING_PNG
-        rgb = self.b.run(
-            lambda: self.b.arm.env.sim.render(width=w, height=h, camera_name="frontview")
-        )
-        return encode(np.ascontiguousarray(rgb[::-1]), enc)
+        rgb = self.b.run(lambda: self.b.arm.render(w, h, "frontview"))
+        return encode(rgb, enc)
 
 
 class Cancelled(Exception):

@@ -102,7 +102,8 @@ def test_every_builtin_demonstrator_solves_its_task_by_robosuites_check(sim):
             times = [f.observation.state.time_s for f in frames]
             assert len(frames) > 20
             assert np.allclose(np.diff(times)[:-1], 0.1, atol=0.051), times[:5]
-            assert frames[0].stage_start
+            # One marked start per stage, in order (Self-Replay's bottlenecks).
+            assert [f.stage for f in frames if f.stage_start] == list(range(len(t.stages)))
             img = frames[0].observation.wrist_rgb
             assert (img.width, img.height, len(img.data)) == (64, 64, 64 * 64 * 3)
 
@@ -175,6 +176,8 @@ def test_a_plugin_task_loads_and_serves_health_and_reflection(channel, sim):
     names = [t.name for t in sim.ListTasks(sc.ListTasksRequest()).tasks]
     assert "lift_plugin" in names and "lift" in names
     sim.Reset(sc.ResetRequest(task="lift_plugin", seed=3))
+    overview = sim.RenderOverview(sc.RenderOverviewRequest(width=160, height=120))
+    assert overview.data[:4] == b"\x89PNG"
     health = health_pb2_grpc.HealthStub(channel)
     for service in ("", "miles.v1.RobotControl", "miles.v1.SimControl"):
         reply = health.Check(health_pb2.HealthCheckRequest(service=service))
