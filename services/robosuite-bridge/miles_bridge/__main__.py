@@ -23,14 +23,17 @@ def main() -> int:
         help="a Python file defining TASK = TaskSpec(...) or TASKS = [...] (repeatable)",
     )
     args = ap.parse_args()
+    host = args.listen.rsplit(":", 1)[0].strip("[]")
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        # No TLS or token here yet (the Rust servers have both): loopback only.
+        ap.error(f"--listen {args.listen}: the bridge serves on loopback only (127.0.0.1, ::1)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     found = tasks.builtin()
     for path in args.task_module:
         found += tasks.load_module(path)
     bridge = Bridge(found, args.task, args.seed)
     server, port = serve(bridge, args.listen)
-    host = args.listen.rsplit(":", 1)[0]
-    print(f"miles-robosuite-bridge listening on {host}:{port}", flush=True)
+    print(f"miles-robosuite-bridge listening on {args.listen.rsplit(':', 1)[0]}:{port}", flush=True)
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
