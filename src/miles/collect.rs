@@ -10,7 +10,7 @@ use thiserror::Error;
 
 use crate::demonstration::Demonstration;
 use crate::interfaces::{InterfaceError, MotionOutcome, Perception, Robot};
-use crate::robot::{Image, Observation};
+use crate::robot::{Image, Observation, Workspace};
 use crate::se3::{self, Pose, SamplingRange, pose_error, relative_pose, sample_pose_within};
 use crate::vision::PatchSimilarity;
 
@@ -24,7 +24,8 @@ pub struct CollectionConfig {
     pub range: SamplingRange,
     /// θ of Algorithm 5.
     pub theta: f64,
-    /// Reachability (Algorithm 3): the controller's precision, per axis and in rotation.
+    /// Reachability (Algorithm 3): the controller's precision, per axis and in rotation (the
+    /// orchestrator raises it to the robot's own settling tolerance, from `GetInfo`).
     pub reach_position_m: f64,
     pub reach_rotation_rad: f64,
     /// Recording rate of augmentation trajectories.
@@ -37,6 +38,10 @@ pub struct CollectionConfig {
     /// Waypoints taken from the demonstration (evenly subsampled, gripper changes kept).
     pub max_waypoints: usize,
     pub seed: u64,
+    /// The arm's workspace, as the robot reports it (not a setting): sampled starts are drawn
+    /// inside it, since a start the arm refuses teaches nothing.
+    #[serde(skip)]
+    pub workspace: Option<Workspace>,
 }
 
 impl Default for CollectionConfig {
@@ -53,6 +58,7 @@ impl Default for CollectionConfig {
             move_speed: 0.05,
             max_waypoints: 100,
             seed: 0,
+            workspace: None,
         }
     }
 }
@@ -147,7 +153,7 @@ pub async fn sample_trajectory<R: Robot>(
 ) -> Result<TrajectoryEnd, CollectError> {
     let w_k = demo.waypoints[k];
     let g = demo.grippers[k];
-    let start = sample_pose_within(&w_k, &cfg.range, rng);
+    let start = sample_start_pose(&w_k, cfg, rng);
     let out = robot(robot_.move_to(start, g, cfg.move_speed).await)?;
     if out.outcome == MotionOutcome::ForceLimit {
         return Ok(TrajectoryEnd::ForceLimit {
@@ -193,6 +199,24 @@ pub async fn sample_trajectory<R: Robot>(
         obs.push(last);
     }
     Ok(TrajectoryEnd::Returned(obs))
+}
+
+/// Algorithm 2's start: a pose within ±range of w_k, inside the arm's workspace when it is
+/// known (redrawn until inside, up to 100 draws; then moved onto the box).
+pub fn sample_start_pose(w_k: &Pose, cfg: &CollectionConfig, rng: &mut impl Rng) -> Pose {
+    let Some(ws) = &cfg.workspace else {
+        return sample_pose_within(w_k, &cfg.range, rng);
+    };
+    let mut p = sample_pose_within(w_k, &cfg.range, rng);
+    for _ in 1..100 {
+        if ws.contains(&p.translation.vector) {
+            return p;
+        }
+        p = sample_pose_within(w_k, &cfg.range, rng);
+    }
+    let t = &mut p.translation.vector;
+    *t = t.sup(&ws.min).inf(&ws.max);
+    p
 }
 
 /// Algorithm 3: the achieved pose equals w_k within the controller's precision.
@@ -389,6 +413,33 @@ mod tests {
     use crate::miles::fuse::fuse_augmentations_with_demo;
     use crate::robot::{Gripper, ImageEncoding};
     use crate::testing::{ImageDino, block_on, observation, pose};
+
+    #[test]
+    fn sampled_starts_stay_inside_the_arms_workspace() {
+        let w_k = pose(0.5, 0.0, 0.01); // 1 cm above the workspace's floor
+        let ws = Workspace {
+            min: Vector3::new(0.2, -0.6, 0.0),
+            max: Vector3::new(0.9, 0.6, 0.6),
+        };
+        let mut cfg = CollectionConfig::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let below = (0..200)
+            .filter(|_| sample_start_pose(&w_k, &cfg, &mut rng).translation.z < 0.0)
+            .count();
+        assert!(
+            below > 50,
+            "without a workspace, ±4 cm reaches below the floor"
+        );
+        cfg.workspace = Some(ws);
+        for _ in 0..200 {
+            let p = sample_start_pose(&w_k, &cfg, &mut rng);
+            assert!(ws.contains(&p.translation.vector), "{p}");
+            assert!(pose_error(&p, &w_k).translation_m <= 0.04 * 3f64.sqrt() + 1e-9);
+        }
+        // A waypoint outside the box (nothing within range is inside): clamped onto it.
+        let p = sample_start_pose(&pose(0.5, 0.0, -0.2), &cfg, &mut rng);
+        assert!(ws.contains(&p.translation.vector), "{p}");
+    }
 
     /// A kinematic arm: reaches any target exactly, except `jam` (a waypoint it stops 3 mm short
     /// of unless it arrives from the previous demo waypoint), and trips the force limit when

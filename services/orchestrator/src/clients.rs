@@ -5,7 +5,7 @@
 
 use miles::interfaces::{InterfaceError, MoveResult, Perception, Policy, Robot};
 use miles::miles::{RgbdCamera, RgbdLook};
-use miles::robot::{Gripper, Image, Observation};
+use miles::robot::{Gripper, Image, Observation, Workspace};
 use miles::se3::Pose;
 use miles::self_replay::{StageInference, StageNetworks};
 use miles::vision::PatchSimilarity;
@@ -110,6 +110,14 @@ impl GrpcRobot {
     }
 }
 
+/// An arm's workspace and settling tolerances, from its `GetInfo`.
+#[derive(Debug, Clone, Copy)]
+pub struct ArmLimits {
+    pub workspace: Workspace,
+    pub position_tolerance_m: f64,
+    pub rotation_tolerance_rad: f64,
+}
+
 impl GrpcRobot {
     /// The robot server's boot id: it changes when the server restarts.
     pub async fn boot_id(&mut self) -> Result<String, InterfaceError> {
@@ -119,6 +127,27 @@ impl GrpcRobot {
             .await
             .map_err(status)?;
         Ok(info.into_inner().boot_id)
+    }
+
+    /// What collection must respect of this arm (`GetInfo`): its workspace and the
+    /// tolerances it settles to.
+    pub async fn limits(&mut self) -> Result<ArmLimits, InterfaceError> {
+        let info = self
+            .client
+            .get_info(v1::GetInfoRequest {})
+            .await
+            .map_err(status)?
+            .into_inner();
+        let vec =
+            |name: &str, v: Option<&v1::Vec3>| miles_proto::vec3_from_pb(name, v).map_err(invalid);
+        Ok(ArmLimits {
+            workspace: Workspace {
+                min: vec("workspace_min", info.workspace_min.as_ref())?,
+                max: vec("workspace_max", info.workspace_max.as_ref())?,
+            },
+            position_tolerance_m: info.default_position_tolerance_m,
+            rotation_tolerance_rad: info.default_rotation_tolerance_rad,
+        })
     }
 
     /// `RobotControl.AcquireLease` (also its renewal): the ttl granted.

@@ -219,6 +219,12 @@ pub async fn collect(
     let demo = load_demo(cfg, run)?;
     let mut ccfg = cfg.collection.clone();
     ccfg.theta = effective_theta(cfg, data_root)?;
+    // What this arm allows and how precisely it settles (robosuite's OSC settles to ~2 mm,
+    // miles-sim to 1 mm): starts inside its workspace, reachability no finer than it settles.
+    let arm = svc.robot.limits().await?;
+    ccfg.workspace = Some(arm.workspace);
+    ccfg.reach_position_m = ccfg.reach_position_m.max(arm.position_tolerance_m);
+    ccfg.reach_rotation_rad = ccfg.reach_rotation_rad.max(arm.rotation_tolerance_rad);
     let mut progress = start_or_resume(cfg, run, svc, rep, resume, demo.len()).await?;
     let mut store = DatasetStore::open(run.augmentations())?;
     let fps = ccfg.record_hz as f32;
