@@ -18,7 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import robosuite  # noqa: E402
 from robosuite.controllers import load_composite_controller_config  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
+from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
 
 from .frames import BaseFrame, Pose  # noqa: E402
 from .tasks import TaskSpec  # noqa: E402
@@ -102,6 +102,7 @@ class Arm:
         self.robot = self.env.robots[0]
         self.seed = 0
         self.stop_requested = False
+        self._lights = None  # robosuite's own light directions and intensities
         self._reset_bookkeeping()
 
     # --- scene -------------------------------------------------------------------------------
@@ -152,6 +153,23 @@ class Arm:
     def object_pose(self, name: str) -> Pose:
         p, r = self.object_pose_world(name)
         return self.base.from_world(p, r)
+
+    def set_lighting(self, jitter: float, shadows: bool, seed: int) -> None:
+        """The scene's lights as robosuite made them, their direction and intensity jittered by
+        `jitter` in [0, 1] (drawn from `seed`), casting shadows or not."""
+        model = self.env.sim.model
+        if self._lights is None:
+            self._lights = (np.array(model.light_dir), np.array(model.light_diffuse))
+        direction, diffuse = self._lights
+        rng = np.random.default_rng(seed ^ 0x11647)
+        d = direction + jitter * rng.uniform(-0.5, 0.5, direction.shape)
+        model.light_dir[:] = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+        scale = 1 + jitter * rng.uniform(-0.4, 0.4, (len(diffuse), 1))
+        model.light_diffuse[:] = np.clip(diffuse * scale, 0, 1)
+        model.light_castshadow[:] = 1 if shadows else 0
+        # The renderer reads the lights' world directions from the data, computed by the
+        # forward kinematics: recompute them now, not at the next step.
+        self.env.sim.forward()
 
     # --- sensors -----------------------------------------------------------------------------
 
@@ -291,8 +309,6 @@ class Arm:
         best = (np.inf, np.inf)
         last_progress = t0
         outcome = "timeout"
-        from scipy.spatial.transform import Slerp
-
         slerp = Slerp([0.0, 1.0], Rotation.concatenate([start_r, goal_r]))
         k = 0
         while True:

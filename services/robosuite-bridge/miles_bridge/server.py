@@ -189,16 +189,7 @@ class Bridge:
                 raise invalid(f"variation.{name} must be in [0, {hi}]")
         self.variation = v
         self.noise_rng = np.random.default_rng(seed ^ 0x5EED)
-        model = self.arm.env.sim.model
-        model.light_castshadow[:] = 1 if v.shadows else 0
-        if not hasattr(self.arm, "_lights"):
-            self.arm._lights = (np.array(model.light_dir), np.array(model.light_diffuse))
-        light_dir, diffuse = self.arm._lights
-        rng = np.random.default_rng(seed ^ 0x11647)
-        j = v.lighting
-        d = light_dir + j * rng.uniform(-0.5, 0.5, light_dir.shape)
-        model.light_dir[:] = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-        model.light_diffuse[:] = np.clip(diffuse * (1 + j * rng.uniform(-0.4, 0.4, (len(diffuse), 1))), 0, 1)
+        self.arm.set_lighting(v.lighting, v.shadows, seed)
 
 
 # --- wire helpers ----------------------------------------------------------------------------

@@ -183,3 +183,15 @@ def test_a_plugin_task_loads_and_serves_health_and_reflection(channel, sim):
         reply = health.Check(health_pb2.HealthCheckRequest(service=service))
         assert reply.status == health_pb2.HealthCheckResponse.SERVING
     sim.Reset(sc.ResetRequest(task="lift", seed=0))
+
+
+def test_lighting_and_camera_noise_change_the_image_and_nominal_comes_back(robot, sim):
+    def image(variation):
+        sim.Reset(sc.ResetRequest(task="lift", seed=5, variation=variation))
+        obs = robot.Capture(rc.CaptureRequest(image=ty.ImageRequest(size=64)))
+        return np.frombuffer(obs.wrist_rgb.data, dtype=np.uint8).astype(int)
+
+    nominal = image(sc.Variation())
+    lit = image(sc.Variation(lighting=1.0, camera_noise=4.0, shadows=True))
+    assert np.abs(lit - nominal).mean() > 1.0
+    assert np.array_equal(image(sc.Variation()), nominal)
