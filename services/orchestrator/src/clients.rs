@@ -119,25 +119,20 @@ pub struct ArmLimits {
 }
 
 impl GrpcRobot {
+    async fn info(&mut self) -> Result<v1::RobotInfo, InterfaceError> {
+        let info = self.client.get_info(v1::GetInfoRequest {}).await;
+        Ok(info.map_err(status)?.into_inner())
+    }
+
     /// The robot server's boot id: it changes when the server restarts.
     pub async fn boot_id(&mut self) -> Result<String, InterfaceError> {
-        let info = self
-            .client
-            .get_info(v1::GetInfoRequest {})
-            .await
-            .map_err(status)?;
-        Ok(info.into_inner().boot_id)
+        Ok(self.info().await?.boot_id)
     }
 
     /// What collection must respect of this arm (`GetInfo`): its workspace and the
     /// tolerances it settles to.
     pub async fn limits(&mut self) -> Result<ArmLimits, InterfaceError> {
-        let info = self
-            .client
-            .get_info(v1::GetInfoRequest {})
-            .await
-            .map_err(status)?
-            .into_inner();
+        let info = self.info().await?;
         let vec =
             |name: &str, v: Option<&v1::Vec3>| miles_proto::vec3_from_pb(name, v).map_err(invalid);
         Ok(ArmLimits {
@@ -267,12 +262,7 @@ pub const LOOK_SIZE: u32 = 224;
 
 impl RgbdCamera for GrpcRobot {
     async fn look(&mut self) -> Result<RgbdLook, InterfaceError> {
-        let info = self
-            .client
-            .get_info(v1::GetInfoRequest {})
-            .await
-            .map_err(status)?
-            .into_inner();
+        let info = self.info().await?;
         let camera_in_ee =
             pose_from_pb("camera_in_ee", info.camera_in_ee.as_ref()).map_err(invalid)?;
         let o = self

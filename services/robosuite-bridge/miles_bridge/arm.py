@@ -282,6 +282,22 @@ class Arm:
             return "workspace_limit", fn, tn
         return None, fn, tn
 
+    def _control_step(self, on_step) -> tuple[str | None, float, float]:
+        """One controller period towards the current target; what interrupted the motion, if
+        anything (a safety limit holds the arm where it is; so does a Stop), and the wrench."""
+        self._step()
+        if on_step is not None:
+            on_step()
+        hit, fn, tn = self._limits_hit()
+        if hit:
+            self._hold_here()
+            self.safety_stop = True
+            return hit, fn, tn
+        if self.stop_requested:
+            self._hold_here()
+            return "stopped", fn, tn
+        return None, fn, tn
+
     def move_to(
         self,
         target: Pose,
@@ -315,20 +331,11 @@ class Arm:
             k += 1
             s = min(1.0, k * dt / travel)
             self.target_world = (start_p + s * (goal_p - start_p), slerp([s])[0])
-            self._step()
-            if on_step is not None:
-                on_step()
-            hit, fn, tn = self._limits_hit()
+            interrupted, fn, tn = self._control_step(on_step)
             peak_f, peak_t = max(peak_f, fn), max(peak_t, tn)
             now = float(self.env.sim.data.time)
-            if hit:
-                self._hold_here()
-                self.safety_stop = True
-                outcome = hit
-                break
-            if self.stop_requested:
-                self._hold_here()
-                outcome = "stopped"
+            if interrupted:
+                outcome = interrupted
                 break
             ep, er = self.base.from_world(*self._tcp_world()).error_to(target)
             if s >= 1.0:
@@ -364,19 +371,10 @@ class Arm:
         peak_f = peak_t = 0.0
         outcome = "period_elapsed"
         for _ in range(max(1, int(round(duration_s * CONTROL_HZ)))):
-            self._step()
-            if on_step is not None:
-                on_step()
-            hit, fn, tn = self._limits_hit()
+            interrupted, fn, tn = self._control_step(on_step)
             peak_f, peak_t = max(peak_f, fn), max(peak_t, tn)
-            if hit:
-                self._hold_here()
-                self.safety_stop = True
-                outcome = hit
-                break
-            if self.stop_requested:
-                self._hold_here()
-                outcome = "stopped"
+            if interrupted:
+                outcome = interrupted
                 break
         return MotionResult(outcome, peak_f, peak_t, float(self.env.sim.data.time) - t0)
 
