@@ -176,7 +176,9 @@ class Bridge:
             objects=list(t.objects),
         )
 
-    def apply_variation(self, v: sc.Variation, seed: int) -> None:
+    @staticmethod
+    def check_variation(v: sc.Variation) -> None:
+        """Refuses what the bridge cannot honour, before anything changes."""
         for name in UNSUPPORTED_VARIATION:
             if getattr(v, name):
                 raise invalid(
@@ -187,6 +189,8 @@ class Bridge:
             x = getattr(v, name)
             if not np.isfinite(x) or x < 0 or x > hi:
                 raise invalid(f"variation.{name} must be in [0, {hi}]")
+
+    def apply_variation(self, v: sc.Variation, seed: int) -> None:
         self.variation = v
         self.noise_rng = np.random.default_rng(seed ^ 0x5EED)
         self.arm.set_lighting(v.lighting, v.shadows, seed)
@@ -446,6 +450,8 @@ class SimControl(sc_grpc.SimControlServicer):
         task = request.task or b.task
         if task not in b.tasks:
             raise invalid(f"unknown task {task!r}; known: {', '.join(b.tasks)}")
+        b.check_variation(request.variation)
+
         def go():
             b._switch(task, request.seed)
             b.apply_variation(request.variation, request.seed)
