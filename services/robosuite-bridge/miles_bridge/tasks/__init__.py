@@ -89,7 +89,7 @@ def load_module(path: str | Path) -> list[TaskSpec]:
 def builtin() -> list[TaskSpec]:
     """The bridge's own tasks."""
     tasks: list[TaskSpec] = []
-    for name in ("lift", "stack", "pick_place_can"):
+    for name in ("lift", "stack", "pick_place_can", "door", "nut_assembly_square"):
         tasks += _tasks_of(importlib.import_module(f"{__name__}.{name}"), name)
     return tasks
 

@@ -1,8 +1,4 @@
 """robosuite's Door (with its latch): press the lever handle down, then pull the door open.
-
-Not built in yet: its demonstrator solves seeds 1 and 3 but not 2 (the wrist cannot turn to the
-side grip from robosuite's initial configuration there). Serve it as a plug-in meanwhile:
-`--task-module miles_bridge/tasks/door.py`.
 """
 
 import numpy as np
@@ -33,8 +29,15 @@ def demonstrate(scene):
     pivot = latch.position
     axis = latch.rotation.apply([0.0, 1.0, 0.0])
     g = pivot + latch.rotation.apply(GRASP_IN_LATCH)
-    # Turn the hand to the side well clear of the lever, then come in front of it.
-    yield Move(Pose(g - 0.2 * axis + np.array([0.0, 0.0, 0.05]), grip), gripper="open")
+    # Turn the hand to the side well clear of the lever, then come in front of it. The grip is
+    # about a half turn from the hand's start, too close to 180° for one slerp to pick the way
+    # round (one way runs the wrist into its limit): tilt to the mirror grip first (a quarter
+    # turn), then roll the wrist in two quarter turns the way that keeps it in range.
+    clear = g - 0.2 * axis + np.array([0.0, 0.0, 0.05])
+    mirror = grip * Rotation.from_euler("z", np.pi)
+    yield Move(Pose(clear, mirror), gripper="open")
+    yield Move(Pose(clear, mirror * Rotation.from_euler("z", -np.pi / 2)))
+    yield Move(Pose(clear, grip))
     yield Move(Pose(g - 0.08 * axis, grip))
     yield Stage(0)  # in front of the lever
     yield Move(Pose(g, grip), speed=0.06)
