@@ -454,9 +454,9 @@ pub fn collection_markdown(c: &CollectionSummary) -> String {
         },
         match (c.outcome.disturbed, c.ground_truth_disturbed) {
             (true, Some(false)) => {
-                " — the simulator's bottle flag says intact (it does not cover the task's own objects)"
+                " — the robot server's ground truth says intact (its disturbance flag covers only the objects the task must not move)"
             }
-            (false, Some(true)) => " — missed: the simulator says the bottle was disturbed",
+            (false, Some(true)) => " — missed: the robot server's ground truth says disturbed",
             _ => "",
         },
         c.wall_s,
