@@ -289,7 +289,8 @@ impl Perception for Recorder<'_> {
                 match (s.disturbed, s.post_contact) {
                     (true, _) => "disturbed",
                     (false, false) => "intact",
-                    (false, true) => "intact by the ground truth's disturbance flag (after contact)",
+                    (false, true) =>
+                        "intact by the ground truth's disturbance flag (after contact)",
                 }
             ),
             (self.samples.len() + 1, self.total),
