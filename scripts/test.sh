@@ -30,7 +30,10 @@ data="$(mktemp -d)"
 bash scripts/with-service.sh MILES_SIM_ADDR target/debug/miles-sim -- bash scripts/orchestrator-client-check.sh "$py" "$data"
 rm -rf "$data"
 echo "python orchestrator client (a demo job, watched) against live miles-orchestrator + miles-sim: ok"
+# deploy/ without a container runtime: COPY sources, .dockerignore, compose and k8s parse.
+"$py" -c "import yaml" 2>/dev/null || "$py" -m pip install --quiet --disable-pip-version-check pyyaml==6.0.3
+"$py" scripts/check_deploy.py
 (cd services/robosuite-bridge && "$rs_py" -m pytest -q -p no:cacheprovider tests) 2>&1 | grep -v 'robosuite WARNING' | tee "$log"
 bridge_passed=$(sed -n 's/^\([0-9][0-9]*\) passed.*/\1/p' "$log" | tail -n 1)
 echo "robosuite bridge's pytest suite: ${bridge_passed:?no pytest summary} passed"
-echo "$((rust_passed + bridge_passed + 3)) passed, 0 failed"
+echo "$((rust_passed + bridge_passed + 4)) passed, 0 failed"

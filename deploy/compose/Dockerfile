@@ -8,8 +8,11 @@ RUN cargo build --release --locked -p miles-robot-sim -p miles-perception -p mil
 FROM debian:bookworm-slim AS models
 RUN apt-get update && apt-get install -y --no-install-recommends python3 python3-pip python3-venv ca-certificates curl unzip && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
+# fetch-models.sh runs python-env.sh: the client's pinned packages and the stubs from proto/.
 COPY scripts/ scripts/
 COPY models/ models/
+COPY proto/ proto/
+COPY examples/python/requirements.txt examples/python/requirements.txt
 RUN MILES_MODELS=/models bash scripts/fetch-models.sh
 
 FROM debian:bookworm-slim
@@ -17,4 +20,9 @@ RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates
 COPY --from=build /src/target/release/miles-sim /src/target/release/miles-perception \
      /src/target/release/miles-trainer /src/target/release/miles-orchestrator /src/target/release/miles /usr/local/bin/
 COPY --from=models /models /var/lib/miles/models
+# Not root: the services need no privilege. The named volumes mounted at /var/lib/miles/…
+# take this ownership when first created.
+RUN useradd --system --uid 10001 --home-dir /var/lib/miles --shell /usr/sbin/nologin miles \
+ && mkdir -p /var/lib/miles/data && chown -R miles:miles /var/lib/miles
+USER miles
 ENV MILES_MODELS=/var/lib/miles/models RUST_LOG=info
