@@ -8,11 +8,12 @@ RUN cargo build --release --locked -p miles-robot-sim -p miles-perception -p mil
 FROM debian:bookworm-slim AS models
 RUN apt-get update && apt-get install -y --no-install-recommends python3 python3-pip python3-venv ca-certificates curl unzip && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
-# fetch-models.sh runs python-env.sh: the client's pinned packages and the stubs from proto/.
+# fetch-models.sh runs python-env.sh: the pinned packages and the client package (its stubs from proto/).
 COPY scripts/ scripts/
 COPY models/ models/
 COPY proto/ proto/
 COPY examples/python/requirements.txt examples/python/requirements.txt
+COPY clients/python/ clients/python/
 RUN MILES_MODELS=/models bash scripts/fetch-models.sh
 
 FROM debian:bookworm-slim

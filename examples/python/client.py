@@ -11,40 +11,13 @@ recorded frames) and reports the ground-truth outcome.
 import argparse
 import json
 import os
-import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)  # generated stubs live in examples/python/miles/v1/
-
-import grpc  # noqa: E402
-from miles import connect  # noqa: E402
-from grpc_health.v1 import health_pb2, health_pb2_grpc  # noqa: E402
-
-from miles.v1 import (  # noqa: E402
-    robot_control_pb2 as rc,
-    robot_control_pb2_grpc as rc_grpc,
-    sim_control_pb2 as sc,
-    sim_control_pb2_grpc as sc_grpc,
-    types_pb2 as t,
-)
+import grpc
+import miles  # pip install clients/python (scripts/python-env.sh does)
+from miles.v1 import sim_control_pb2 as sc, types_pb2 as t
 
 MAX_MSG = 32 * 1024 * 1024
-
-
-def wait_healthy(channel, timeout_s=30.0, service="miles.v1.RobotControl"):
-    stub = health_pb2_grpc.HealthStub(channel)
-    deadline = time.time() + timeout_s
-    while True:
-        try:
-            r = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=2)
-            if r.status == health_pb2.HealthCheckResponse.SERVING:
-                return
-        except grpc.RpcError:
-            pass
-        if time.time() > deadline:
-            raise SystemExit("server did not become healthy in time")
-        time.sleep(0.2)
 
 
 def main():
@@ -59,13 +32,12 @@ def main():
     os.makedirs(args.out, exist_ok=True)
 
     opts = [("grpc.max_receive_message_length", MAX_MSG)]
-    with connect.channel(args.addr, options=opts) as channel:
-        wait_healthy(channel)
-        robot = rc_grpc.RobotControlStub(channel)
-        sim = sc_grpc.SimControlStub(channel)
+    with miles.channel(args.addr, options=opts) as channel:
+        robot = miles.Robot(channel)
+        robot.wait_healthy()
 
-        info = robot.GetInfo(rc.GetInfoRequest())
-        state = robot.GetState(rc.GetStateRequest())
+        info = robot.info()
+        state = robot.state()
         p, q = state.ee_pose.position, state.ee_pose.orientation
         print(f"robot: {info.name}")
         print(f"ee position  [m]: ({p.x:.4f}, {p.y:.4f}, {p.z:.4f})")
@@ -73,7 +45,7 @@ def main():
         print(f"gripper width [m]: {state.gripper_width:.4f}")
 
         t0 = time.perf_counter()
-        obs = robot.Capture(rc.CaptureRequest(image=t.ImageRequest(size=args.size, encoding=t.IMAGE_ENCODING_PNG)))
+        obs = robot.capture(size=args.size)
         dt_ms = (time.perf_counter() - t0) * 1e3
         img = obs.wrist_rgb
         path = os.path.join(args.out, "wrist.png")
@@ -84,7 +56,7 @@ def main():
         # Bad input is answered with INVALID_ARGUMENT and a message that says what to fix.
         try:
             bad = t.Pose(position=state.ee_pose.position, orientation=t.Quaternion(w=1.0, x=1.0))
-            robot.MoveTo(rc.MoveToRequest(target=bad))
+            robot.move_to(bad)
             raise SystemExit("a non-unit quaternion was accepted")
         except grpc.RpcError as e:
             assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e
@@ -92,18 +64,17 @@ def main():
 
         summary = {"capture_ms": dt_ms, "image": [img.width, img.height], "png_bytes": len(img.data)}
         if args.demo:
-            reset = sim.Reset(sc.ResetRequest(task=args.task, seed=args.seed))
+            reset = robot.reset(args.task, args.seed)
             print(f"task {reset.task.name}: {reset.task.description}")
             frames, starts = 0, []
             t0 = time.perf_counter()
-            for frame in sim.RunDemonstrator(sc.RunDemonstratorRequest(
-                    record_hz=10, image=t.ImageRequest(size=64, encoding=t.IMAGE_ENCODING_RGB8))):
+            for frame in robot.demonstrate(record_hz=10, size=64):
                 if frame.stage_start:
                     starts.append(frames)
                 frames += 1
             wall = time.perf_counter() - t0
-            gt = sim.GetGroundTruth(sc.GetGroundTruthRequest())
-            overview = sim.RenderOverview(sc.RenderOverviewRequest(width=640, height=480))
+            gt = robot.ground_truth()
+            overview = robot.sim.RenderOverview(sc.RenderOverviewRequest(width=640, height=480))
             with open(os.path.join(args.out, "overview.png"), "wb") as f:
                 f.write(overview.data)
             print(f"demonstration: {frames} frames at 10 Hz, stages start at frames {starts}, {wall:.2f} s wall")

@@ -6,17 +6,11 @@ ends, read its result; show that a bad request is refused with a clear status.
 """
 import argparse
 import json
-import os
 import sys
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)  # generated stubs live in examples/python/miles/v1/
-
-import grpc  # noqa: E402
-from miles import connect  # noqa: E402
-
-from miles.v1 import orchestrator_pb2 as op, orchestrator_pb2_grpc as op_grpc  # noqa: E402
-from client import wait_healthy  # noqa: E402
+import grpc
+import miles  # pip install clients/python (scripts/python-env.sh does)
+from miles.v1 import orchestrator_pb2 as op
 
 
 def main():
@@ -26,28 +20,26 @@ def main():
     ap.add_argument("--task", default="usb_insertion")
     ap.add_argument("--config", default="{}", help="job config overrides (JSON object)")
     args = ap.parse_args()
-    with connect.channel(args.addr) as ch:
-        wait_healthy(ch, service="miles.v1.Orchestrator")
-        orch = op_grpc.OrchestratorStub(ch)
+    with miles.channel(args.addr) as ch:
+        jobs = miles.Orchestrator(ch)
+        jobs.wait_healthy()
         try:
-            orch.StartJob(op.StartJobRequest(kind=op.JOB_KIND_UNSPECIFIED))
+            jobs.stub.StartJob(op.StartJobRequest(kind=op.JOB_KIND_UNSPECIFIED))
             sys.exit("an unspecified job kind was accepted")
         except grpc.RpcError as e:
             assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e
             print(f"bad request refused: {e.code().name}: {e.details()}")
-        kind = getattr(op, "JOB_KIND_" + args.kind.upper())
-        job = orch.StartJob(op.StartJobRequest(kind=kind, task=args.task, config_json=args.config))
+        job = jobs.start(args.kind, task=args.task, config=json.loads(args.config))
         print(f"started {job.id} on {job.task} (run {job.run})")
-        for ev in orch.WatchJob(op.WatchJobRequest(id=job.id)):
+        for ev in jobs.watch(job.id):
             print(f"  #{ev.seq} [{ev.stage or '-'}] {ev.kind}: {ev.message}")
-        job = orch.GetJob(op.GetJobRequest(id=job.id))
-        state = op.JobState.Name(job.state)
-        print(f"{job.id}: {state}")
-        if job.state != op.JOB_STATE_SUCCEEDED:
-            sys.exit(f"job ended {state}: {job.error}")
-        result = json.loads(job.result_json)
+        try:
+            result = jobs.result(job.id)
+        except miles.JobFailed as e:
+            sys.exit(str(e))
+        print(f"{job.id}: SUCCEEDED")
         print("result:", json.dumps(result)[:300])
-        listed = [j.id for j in orch.ListJobs(op.ListJobsRequest()).jobs]
+        listed = [j.id for j in jobs.list()]
         assert job.id in listed, listed
 
 
