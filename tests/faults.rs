@@ -221,3 +221,28 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     drop(perception);
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// Every binary names itself and its version (what an operator checks first, and what a bug
+/// report needs), and exits 0 without starting anything.
+#[test]
+fn every_binary_answers_version() {
+    for name in [
+        "miles",
+        "miles-sim",
+        "miles-perception",
+        "miles-trainer",
+        "miles-orchestrator",
+    ] {
+        let out = std::process::Command::new(bin(name))
+            .arg("--version")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{name} --version: {:?}", out.status);
+        assert_eq!(
+            text.trim(),
+            format!("{name} {}", env!("CARGO_PKG_VERSION")),
+            "{name} --version"
+        );
+    }
+}

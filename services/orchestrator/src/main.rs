@@ -12,6 +12,7 @@ use tokio_util::sync::CancellationToken;
 #[derive(Parser)]
 #[command(
     name = "miles-orchestrator",
+    version,
     about = "The miles job daemon: demonstration, MILES collection, training, deployment and evaluation as jobs"
 )]
 struct Cli {

@@ -9,9 +9,12 @@ import threading
 from . import tasks
 from .server import Bridge, serve
 
+VERSION = "0.1.0"
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(prog="miles-robosuite-bridge", description=__doc__)
+    ap.add_argument("--version", action="version", version=f"%(prog)s {VERSION}")
     ap.add_argument("--listen", default="127.0.0.1:50061", help="address to serve on")
     ap.add_argument("--task", default="lift", help="the task the scene starts with")
     ap.add_argument("--seed", type=int, default=0, help="the start-up scene's seed")

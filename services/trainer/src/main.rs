@@ -15,6 +15,7 @@ use tokio_util::sync::CancellationToken;
 #[derive(Parser)]
 #[command(
     name = "miles-trainer",
+    version,
     about = "Train MILES / Self-Replay policies and export them to ONNX"
 )]
 struct Cli {

@@ -17,6 +17,7 @@ use tokio_stream::StreamExt;
 #[derive(Parser)]
 #[command(
     name = "miles",
+    version,
     about = "Teach a robot a task from one demonstration (MILES)"
 )]
 struct Cli {
