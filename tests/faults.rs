@@ -246,3 +246,31 @@ fn every_binary_answers_version() {
         );
     }
 }
+
+/// `--log-format json` writes one JSON object per log line (for a log collector).
+#[test]
+fn a_server_logs_json_lines_when_asked() {
+    let log = std::env::temp_dir().join(format!("miles-json-log-{}.log", std::process::id()));
+    let sim = Service::start("miles-sim", &["--log-format", "json"], &[], Some(&log));
+    let read = || std::fs::read_to_string(&log).unwrap_or_default();
+    for _ in 0..100 {
+        if read().contains("miles-sim listening") {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    drop(sim);
+    let text = read();
+    std::fs::remove_file(&log).ok();
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
+        .collect();
+    assert!(!lines.is_empty(), "no log line");
+    for l in &lines {
+        assert!(
+            l["level"].is_string() && l["fields"]["message"].is_string(),
+            "{l}"
+        );
+    }
+}

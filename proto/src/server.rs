@@ -24,15 +24,36 @@ pub fn incoming_nodelay(listener: TcpListener) -> impl Stream<Item = std::io::Re
     })
 }
 
-/// Logs to stderr, filtered by `RUST_LOG` (`default` when it is unset or unreadable).
-pub fn init_logging(default: &str) {
-    tracing_subscriber::fmt()
+/// How a binary writes its log lines: text for people, one JSON object per line for a log
+/// collector (Loki, Elasticsearch, `jq`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    #[default]
+    Text,
+    Json,
+}
+
+/// The `--log-format` flag every binary takes.
+#[derive(Debug, Clone, Copy, clap::Args)]
+pub struct LogArgs {
+    /// Log lines on stderr as text or as JSON objects.
+    #[arg(long, env = "MILES_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text, global = true)]
+    pub log_format: LogFormat,
+}
+
+/// Logs to stderr in `format`, filtered by `RUST_LOG` (`default` when it is unset or
+/// unreadable).
+pub fn init_logging(default: &str, format: LogFormat) {
+    let fmt = tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| default.into()),
         )
-        .with_writer(std::io::stderr)
-        .init();
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => fmt.init(),
+        LogFormat::Json => fmt.json().init(),
+    }
 }
 
 /// Binds `addr`, loads the security its address calls for (refusing a network address

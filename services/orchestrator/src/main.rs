@@ -16,6 +16,8 @@ use tokio_util::sync::CancellationToken;
     about = "The miles job daemon: demonstration, MILES collection, training, deployment and evaluation as jobs"
 )]
 struct Cli {
+    #[command(flatten)]
+    log: miles_proto::server::LogArgs,
     #[command(subcommand)]
     command: Option<Command>,
     #[command(flatten)]
@@ -87,8 +89,8 @@ fn defaults(args: &ServeArgs) -> Result<JobConfig> {
 
 #[tokio::main]
 async fn main() -> Result<()> {
-    miles_proto::server::init_logging("info");
     let cli = Cli::parse();
+    miles_proto::server::init_logging("info", cli.log.log_format);
     let args = cli.serve;
     match cli.command.unwrap_or(Command::Serve) {
         Command::Config => {

@@ -19,6 +19,8 @@ use tokio_util::sync::CancellationToken;
     about = "DINO disturbance checks on ONNX Runtime over gRPC"
 )]
 struct Cli {
+    #[command(flatten)]
+    log: miles_proto::server::LogArgs,
     /// Address to serve on (port 0 picks a free port and prints it).
     #[arg(long, default_value = "127.0.0.1:50052")]
     listen: String,
@@ -51,8 +53,8 @@ enum Command {
 mod bench;
 
 fn main() -> Result<()> {
-    miles_proto::server::init_logging("info");
     let cli = Cli::parse();
+    miles_proto::server::init_logging("info", cli.log.log_format);
     let config = PerceptionConfig {
         models: cli.models.unwrap_or_else(default_models_dir),
         threads: cli.threads,

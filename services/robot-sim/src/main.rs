@@ -29,6 +29,8 @@ mod bench;
     about = "Simulated robot arm over gRPC (RobotControl + SimControl)"
 )]
 struct Cli {
+    #[command(flatten)]
+    log: miles_proto::server::LogArgs,
     /// Address to serve on (port 0 picks a free port and prints it).
     #[arg(long, default_value = "127.0.0.1:50051")]
     listen: String,
@@ -113,8 +115,8 @@ fn task(name: &str) -> Result<TaskKind> {
 }
 
 fn main() -> Result<()> {
-    miles_proto::server::init_logging("info");
     let cli = Cli::parse();
+    miles_proto::server::init_logging("info", cli.log.log_format);
     match cli.command {
         None => {
             let robot = robot_config(cli.robot_config.as_deref())?;

@@ -94,7 +94,9 @@ pub async fn serve(
         leases: LeaseHandle::spawn(shutdown.clone()),
         boot_id: boot_id().into(),
     };
-    tracing::info!(addr = ?listener.local_addr().ok(), "miles-sim listening");
+    if let Ok(addr) = listener.local_addr() {
+        tracing::info!(%addr, "miles-sim listening");
+    }
     let services = Routes::new(
         RobotControlServer::new(svc.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)

@@ -105,12 +105,17 @@ struct KeypointArgs {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
+    // The daemon that spawns it passes its own MILES_LOG_FORMAT on (text, or json lines).
+    let fmt = tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
-        .with_writer(std::io::stderr)
-        .init();
+        .with_writer(std::io::stderr);
+    if std::env::var("MILES_LOG_FORMAT").is_ok_and(|f| f.eq_ignore_ascii_case("json")) {
+        fmt.json().init();
+    } else {
+        fmt.init();
+    }
     match Cli::parse().command {
         Command::Train(a) => train_cmd(*a),
         Command::TrainKeypoints(a) => keypoints_cmd(*a),

@@ -21,6 +21,8 @@ use tokio_stream::StreamExt;
     about = "Teach a robot a task from one demonstration (MILES)"
 )]
 struct Cli {
+    #[command(flatten)]
+    log: miles_proto::server::LogArgs,
     /// The orchestrator daemon.
     #[arg(
         long,
@@ -554,8 +556,8 @@ fn parse_seeds(s: &str) -> Result<Vec<u64>> {
 
 #[tokio::main]
 async fn main() -> Result<()> {
-    miles_proto::server::init_logging("warn");
     let cli = Cli::parse();
+    miles_proto::server::init_logging("warn", cli.log.log_format);
     if let Cmd::Run {
         job,
         episodes,
