@@ -2,11 +2,13 @@
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
 
 from . import tasks
+from .arm import DEFAULT_KP
 from .server import Bridge, serve
 
 VERSION = "0.1.0"
@@ -25,7 +27,17 @@ def main() -> int:
         metavar="FILE",
         help="a Python file defining TASK = TaskSpec(...) or TASKS = [...] (repeatable)",
     )
+    ap.add_argument(
+        "--kp",
+        type=float,
+        default=float(os.environ.get("MILES_BRIDGE_KP", DEFAULT_KP)),
+        help="the arm controller's stiffness (robosuite's OSC kp, critically damped; default "
+        f"$MILES_BRIDGE_KP or robosuite's {DEFAULT_KP:g}); `python -m miles_bridge.tracking` "
+        "measures what it changes",
+    )
     args = ap.parse_args()
+    if not 10.0 <= args.kp <= 2000.0:
+        ap.error(f"--kp {args.kp}: the stiffness must lie in [10, 2000]")
     host = args.listen.rsplit(":", 1)[0].strip("[]")
     if host not in ("127.0.0.1", "localhost", "::1"):
         # No TLS or token here yet (the Rust servers have both): loopback only.
@@ -34,7 +46,8 @@ def main() -> int:
     found = tasks.builtin()
     for path in args.task_module:
         found += tasks.load_module(path)
-    bridge = Bridge(found, args.task, args.seed)
+    logging.getLogger("miles_bridge").info("arm stiffness: OSC kp %g", args.kp)
+    bridge = Bridge(found, args.task, args.seed, args.kp)
     server, port = serve(bridge, args.listen)
     print(f"miles-robosuite-bridge listening on {args.listen.rsplit(':', 1)[0]}:{port}", flush=True)
     done = threading.Event()

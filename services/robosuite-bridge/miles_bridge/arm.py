@@ -64,12 +64,18 @@ class MotionResult:
     rotation_error_rad: float = 0.0
 
 
-def controller_config() -> dict:
-    """The Panda's default composite controller, its arm switched to absolute world targets."""
+DEFAULT_KP = 150.0  # robosuite's own OSC stiffness for the Panda
+
+
+def controller_config(kp: float = DEFAULT_KP) -> dict:
+    """The Panda's default composite controller, its arm switched to absolute world targets at
+    stiffness `kp` (critically damped, as robosuite's default)."""
     cfg = load_composite_controller_config(robot="Panda")
     arm = cfg["body_parts"]["right"]
     big = 100.0
     arm.update(
+        kp=float(kp),
+        kp_limits=[0.0, max(300.0, float(kp))],
         input_type="absolute",
         input_ref_frame="world",
         input_max=big,
@@ -83,12 +89,13 @@ def controller_config() -> dict:
 class Arm:
     """One robosuite environment of one task, driven as a miles.v1 arm."""
 
-    def __init__(self, task: TaskSpec):
+    def __init__(self, task: TaskSpec, kp: float = DEFAULT_KP):
         self.task = task
+        self.kp = kp
         self.env = robosuite.make(
             task.env_name,
             robots="Panda",
-            controller_configs=controller_config(),
+            controller_configs=controller_config(kp),
             has_renderer=False,
             has_offscreen_renderer=True,
             use_camera_obs=False,

@@ -79,8 +79,11 @@ def invalid(message: str) -> Refused:
 class Bridge:
     """The one robosuite arm this server drives, its current task and scene."""
 
-    def __init__(self, tasks: list[TaskSpec], task: str, seed: int = 0):
+    def __init__(
+        self, tasks: list[TaskSpec], task: str, seed: int = 0, kp: float = A.DEFAULT_KP
+    ):
         self.tasks = {t.name: t for t in tasks}
+        self.kp = kp
         if task not in self.tasks:
             raise ValueError(f"unknown task {task!r}; known: {', '.join(self.tasks)}")
         self.arms: dict[str, A.Arm] = {}
@@ -98,7 +101,7 @@ class Bridge:
 
     def _switch(self, task: str, seed: int) -> None:
         if task not in self.arms:
-            self.arms[task] = A.Arm(self.tasks[task])
+            self.arms[task] = A.Arm(self.tasks[task], self.kp)
         self.task = task
         self.seed = seed
         self.arm.reset(seed)

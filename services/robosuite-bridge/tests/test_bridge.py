@@ -195,3 +195,23 @@ def test_lighting_and_camera_noise_change_the_image_and_nominal_comes_back(robot
     lit = image(sc.Variation(lighting=1.0, camera_noise=4.0, shadows=True))
     assert np.abs(lit - nominal).mean() > 1.0
     assert np.array_equal(image(sc.Variation()), nominal)
+
+
+def test_the_controller_stiffness_is_the_one_asked_for_and_a_stiffer_arm_lags_less():
+    from miles_bridge import arm as A
+    from miles_bridge.tracking import move, step_response
+    from miles_bridge.frames import Pose as P
+
+    lift = {t.name: t for t in tasks.builtin()}["lift"]
+    moved = {}
+    for kp in (A.DEFAULT_KP, 800.0):
+        arm = A.Arm(lift, kp)
+        arm.reset(11000)
+        assert arm.robot.part_controllers["right"].kp[0] == pytest.approx(kp)
+        home = arm.state().ee
+        move(arm, P(home.position + np.array([0.0, 0.0, -0.05]), home.rotation))
+        moved[kp] = step_response(arm)
+        arm.env.close()
+    # A 5 mm step: the stiffer arm is further along after one period and no less settled later.
+    assert moved[800.0][0] > moved[A.DEFAULT_KP][0] + 0.5, moved
+    assert abs(moved[800.0][2] - 5.0) < 0.5, moved
