@@ -1,11 +1,15 @@
 //! `miles`: the user's command line. Talks to the orchestrator daemon (`start`, `watch`,
 //! `cancel`, `list`, `get`, and the shortcuts `train`, `eval`, `calibrate`), and `miles run`,
 //! which starts the simulator, the perception service and the daemon on loopback and runs the
-//! whole MILES pipeline on one task, printing the result table.
+//! whole MILES pipeline on one task, printing the result table. `--json` prints results as
+//! JSON instead; the exit status says how a command ended ([`exit`]).
+
+#[path = "miles/exit.rs"]
+mod exit;
 
 use std::io::{BufRead, IsTerminal, Write};
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -33,6 +37,10 @@ struct Cli {
     addr: String,
     #[command(flatten)]
     security: miles_proto::client::ClientSecurityArgs,
+    /// Print each result as JSON on stdout (a job as `miles get --json` shows it, `list` as an
+    /// array); progress stays on stderr.
+    #[arg(long, global = true)]
+    json: bool,
     #[command(subcommand)]
     command: Cmd,
 }
@@ -128,11 +136,7 @@ enum Cmd {
     /// Jobs, newest first.
     List,
     /// One job, with its configuration and result.
-    Get {
-        id: String,
-        #[arg(long)]
-        json: bool,
-    },
+    Get { id: String },
     /// Train the run's MILES policy (and the demo-only baseline) and watch.
     Train {
         #[command(flatten)]
@@ -173,9 +177,9 @@ fn kind(name: &str) -> Result<v1::JobKind> {
         "calibrate" => v1::JobKind::Calibrate,
         "self-replay" | "self_replay" => v1::JobKind::SelfReplay,
         _ => {
-            bail!(
+            return Err(exit::usage(format!(
                 "unknown job kind {name:?}: pipeline, demo, collect, train, evaluate, calibrate, self-replay"
-            )
+            )));
         }
     })
 }
@@ -183,14 +187,15 @@ fn kind(name: &str) -> Result<v1::JobKind> {
 /// `--config` and `--set` as one JSON object.
 fn overrides(job: &JobArgs, mut extra: serde_json::Value) -> Result<serde_json::Value> {
     let mut o = match &job.config {
-        Some(c) => serde_json::from_str(c).context("--config is not a JSON object")?,
+        Some(c) => serde_json::from_str(c)
+            .map_err(|e| exit::usage(format!("--config is not a JSON object: {e}")))?,
         None => serde_json::json!({}),
     };
     miles_orchestrator::registry::merge(&mut o, &std::mem::take(&mut extra));
     for s in &job.set {
         let (path, value) = s
             .split_once('=')
-            .with_context(|| format!("--set {s}: expected PATH=VALUE"))?;
+            .ok_or_else(|| exit::usage(format!("--set {s}: expected PATH=VALUE")))?;
         let value: serde_json::Value =
             serde_json::from_str(value).unwrap_or_else(|_| serde_json::Value::String(value.into()));
         let mut patch = value;
@@ -223,7 +228,7 @@ async fn start(
             config_json: overrides(job, extra)?.to_string(),
         })
         .await
-        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .map_err(exit::rpc)?
         .into_inner();
     eprintln!(
         "started {} ({} on {}, run {})",
@@ -256,11 +261,11 @@ async fn watch(c: &mut OrchestratorClient<Conn>, id: &str) -> Result<v1::Job> {
             from_seq: 0,
         })
         .await
-        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .map_err(exit::rpc)?
         .into_inner();
     let mut bar = false;
     while let Some(e) = stream.next().await {
-        let e = e.map_err(|s| anyhow::anyhow!("watch: {}", s.message()))?;
+        let e = e.map_err(|s| exit::rpc(s).context("watching the job"))?;
         let counted = e.total > 0 && matches!(e.kind.as_str(), "epoch" | "episode" | "check");
         if tty && (counted || e.kind == "kept") {
             let (cur, tot) = (e.current as usize, e.total.max(1) as usize);
@@ -288,22 +293,48 @@ async fn watch(c: &mut OrchestratorClient<Conn>, id: &str) -> Result<v1::Job> {
     }
     Ok(c.get_job(v1::GetJobRequest { id: id.into() })
         .await
-        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .map_err(exit::rpc)?
         .into_inner())
 }
 
-/// Prints the result's markdown; fails unless the job succeeded.
-fn finish(j: &v1::Job) -> Result<serde_json::Value> {
+/// A job as `--json` prints it: its record, with the configuration and result parsed.
+fn job_json(j: &v1::Job) -> serde_json::Value {
+    let parsed = |s: &str| serde_json::from_str::<serde_json::Value>(s).unwrap_or_default();
+    serde_json::json!({
+        "id": j.id,
+        "kind": v1::JobKind::try_from(j.kind).map(|k| k.as_str_name()).unwrap_or("?"),
+        "state": state_name(j.state), "task": j.task, "run": j.run,
+        "stage": j.stage, "progress": {"current": j.progress_current, "total": j.progress_total},
+        "message": j.message, "error": j.error, "resumes": j.resumes,
+        "created_unix_s": j.created_unix_s, "started_unix_s": j.started_unix_s,
+        "finished_unix_s": j.finished_unix_s,
+        "config": parsed(&j.config_json),
+        "result": parsed(&j.result_json),
+    })
+}
+
+fn print_json(v: &serde_json::Value) -> Result<()> {
+    println!("{}", serde_json::to_string_pretty(v)?);
+    Ok(())
+}
+
+/// Prints the finished job (its result's markdown, or with `json` the whole job); fails with
+/// the job's own exit status unless it succeeded.
+fn finish(j: &v1::Job, json: bool) -> Result<serde_json::Value> {
     let result: serde_json::Value = serde_json::from_str(&j.result_json).unwrap_or_default();
-    if let Some(md) = result["markdown"].as_str() {
-        println!("{md}");
+    if json {
+        print_json(&job_json(j))?;
+    } else {
+        if let Some(md) = result["markdown"].as_str() {
+            println!("{md}");
+        }
+        if let Some(p) = result["plot"].as_str() {
+            println!("plot: {p}");
+        }
     }
-    if let Some(p) = result["plot"].as_str() {
-        println!("plot: {p}");
-    }
-    match v1::JobState::try_from(j.state) {
-        Ok(v1::JobState::Succeeded) => Ok(result),
-        _ => bail!("job {} {}: {}", j.id, state_name(j.state), j.error),
+    match exit::job_ended(j) {
+        None => Ok(result),
+        Some(e) => Err(e),
     }
 }
 
@@ -388,9 +419,8 @@ fn spawn_command(name: &str, mut command: Command, log: &std::path::Path) -> Res
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-async fn run(
-    job: JobArgs,
+/// What `miles run` was asked for, besides the job's own flags.
+struct RunOptions {
     seeds: Vec<u64>,
     trajectories: Option<usize>,
     epochs: Option<u32>,
@@ -398,7 +428,20 @@ async fn run(
     models: PathBuf,
     bin_dir: Option<PathBuf>,
     robot: (RobotServer, Option<String>),
-) -> Result<()> {
+    json: bool,
+}
+
+async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
+    let RunOptions {
+        seeds,
+        trajectories,
+        epochs,
+        data,
+        models,
+        bin_dir,
+        robot,
+        json,
+    } = opts;
     let t0 = Instant::now();
     let bin_dir = match bin_dir {
         Some(d) => d,
@@ -491,11 +534,23 @@ async fn run(
         extra["collection"] = serde_json::json!({ "trajectories_per_waypoint": z });
     }
     let j = start(&mut c, v1::JobKind::Pipeline, &job, extra).await?;
-    let j = watch(&mut c, &j.id).await?;
-    let result = finish(&j)?;
+    // Ctrl-C or SIGTERM cancels the job (the arm is stopped) and takes the services down with
+    // `miles run`: nothing it started outlives it.
+    let mut watcher = c.clone();
+    let j = tokio::select! {
+        j = watch(&mut watcher, &j.id) => j?,
+        sig = interrupted() => {
+            eprintln!("{sig}: cancelling {} and stopping the services", j.id);
+            let _ = c.cancel_job(v1::CancelJobRequest { id: j.id.clone() }).await;
+            let _ = tokio::time::timeout(Duration::from_secs(30), watch(&mut c, &j.id)).await;
+            drop((daemon, perception, sim));
+            return Err(exit::Failed { status: exit::INTERRUPTED, message: format!("{sig}: job {} cancelled", j.id) }.into());
+        }
+    };
+    let result = finish(&j, json)?;
     let out = data.join("runs").join(&j.run).join("pipeline.json");
     std::fs::write(&out, serde_json::to_vec_pretty(&result)?)?;
-    println!(
+    eprintln!(
         "\n`miles run` took {:.0} s end to end; report in {}",
         t0.elapsed().as_secs_f64(),
         out.display()
@@ -504,12 +559,22 @@ async fn run(
     Ok(())
 }
 
+/// Resolves on the first Ctrl-C or SIGTERM, naming it.
+async fn interrupted() -> &'static str {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .expect("a SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => "interrupted",
+        _ = term.recv() => "terminated",
+    }
+}
+
 fn parse_variation(s: &str) -> Result<serde_json::Value> {
     let mut v = serde_json::json!({});
     for kv in s.split(',').filter(|s| !s.is_empty()) {
         let (k, val) = kv
             .split_once('=')
-            .with_context(|| format!("--variation {kv}: expected key=value"))?;
+            .ok_or_else(|| exit::usage(format!("--variation {kv}: expected key=value")))?;
         const KEYS: [&str; 10] = [
             "lighting",
             "camera_noise",
@@ -522,12 +587,14 @@ fn parse_variation(s: &str) -> Result<serde_json::Value> {
             "grasp_offset_m",
             "grasp_yaw_rad",
         ];
-        anyhow::ensure!(
-            KEYS.contains(&k),
-            "--variation: unknown key {k} ({})",
-            KEYS.join(", ")
-        );
-        v[k] = serde_json::from_str(val).with_context(|| format!("--variation {kv}"))?;
+        if !KEYS.contains(&k) {
+            return Err(exit::usage(format!(
+                "--variation: unknown key {k} ({})",
+                KEYS.join(", ")
+            )));
+        }
+        v[k] =
+            serde_json::from_str(val).map_err(|e| exit::usage(format!("--variation {kv}: {e}")))?;
     }
     Ok(v)
 }
@@ -536,28 +603,44 @@ fn parse_variation(s: &str) -> Result<serde_json::Value> {
 fn evaluation_seeds(episodes: u64, test_block: Option<u64>) -> Result<Vec<u64>> {
     match test_block {
         None => Ok(miles::seeds::validation(episodes)),
-        Some(k) => miles::seeds::test_block(k, episodes).with_context(|| {
-            format!(
+        Some(k) => miles::seeds::test_block(k, episodes).ok_or_else(|| {
+            exit::usage(format!(
                 "--test-block {k} --episodes {episodes}: a test block holds {} seeds",
                 miles::seeds::TEST_BLOCK_LEN
-            )
+            ))
         }),
     }
 }
 
 fn parse_seeds(s: &str) -> Result<Vec<u64>> {
-    let (a, b) = s
-        .split_once("..")
-        .with_context(|| format!("--seeds {s}: expected A..B"))?;
-    let (a, b): (u64, u64) = (a.parse()?, b.parse()?);
-    anyhow::ensure!(a < b, "--seeds {s}: empty range");
+    let bad = || exit::usage(format!("--seeds {s}: expected A..B with A < B"));
+    let (a, b) = s.split_once("..").ok_or_else(bad)?;
+    let (a, b): (u64, u64) = (a.parse().map_err(|_| bad())?, b.parse().map_err(|_| bad())?);
+    if a >= b {
+        return Err(bad());
+    }
     Ok((a..b).collect())
 }
 
 #[tokio::main]
-async fn main() -> Result<()> {
-    let cli = Cli::parse();
+async fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        // --help and --version print and exit 0; a usage error exits 2.
+        Err(e) => e.exit(),
+    };
     miles_proto::server::init_logging("warn", cli.log.log_format);
+    match command(cli).await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(exit::status_of(&e))
+        }
+    }
+}
+
+async fn command(cli: Cli) -> Result<()> {
+    let json = cli.json;
     if let Cmd::Run {
         job,
         episodes,
@@ -573,8 +656,7 @@ async fn main() -> Result<()> {
     {
         let seeds = evaluation_seeds(episodes, test_block)?;
         let robot = (robot_server, robot);
-        return run(
-            job,
+        let opts = RunOptions {
             seeds,
             trajectories,
             epochs,
@@ -582,8 +664,9 @@ async fn main() -> Result<()> {
             models,
             bin_dir,
             robot,
-        )
-        .await;
+            json,
+        };
+        return run(job, opts).await;
     }
     let mut c = client(&cli.addr, &cli.security.load()?).await?;
     match cli.command {
@@ -592,57 +675,66 @@ async fn main() -> Result<()> {
             kind: k,
             job,
             watch: w,
-        } => start_job(&mut c, &k, &job, w).await,
-        Cmd::Watch { id } => finish(&watch(&mut c, &id).await?).map(|_| ()),
-        Cmd::Cancel { id } => cancel(&mut c, id).await,
-        Cmd::List => list(&mut c).await,
-        Cmd::Get { id, json } => get(&mut c, id, json).await,
-        Cmd::Train { job, epochs } => train(&mut c, &job, epochs).await,
+        } => start_job(&mut c, &k, &job, w, json).await,
+        Cmd::Watch { id } => finish(&watch(&mut c, &id).await?, json).map(|_| ()),
+        Cmd::Cancel { id } => cancel(&mut c, id, json).await,
+        Cmd::List => list(&mut c, json).await,
+        Cmd::Get { id } => get(&mut c, id, json).await,
+        Cmd::Train { job, epochs } => train(&mut c, &job, epochs, json).await,
         Cmd::Eval { job, eval } => {
             let e = evaluation_overrides(eval)?;
             let j = start(&mut c, v1::JobKind::Evaluate, &job, e).await?;
-            finish(&watch(&mut c, &j.id).await?).map(|_| ())
+            finish(&watch(&mut c, &j.id).await?, json).map(|_| ())
         }
         Cmd::Calibrate {
             job,
             tasks,
             seeds_per_task,
             checks,
-        } => calibrate(&mut c, &job, tasks, seeds_per_task, checks).await,
+        } => calibrate(&mut c, &job, (tasks, seeds_per_task, checks), json).await,
     }
 }
 
 type Client = OrchestratorClient<Conn>;
 
-/// `miles start KIND`: the job's id, or with `--watch` its events to the end.
-async fn start_job(c: &mut Client, k: &str, job: &JobArgs, w: bool) -> Result<()> {
+/// `miles start KIND`: the job's id (with `--json`, the job), or with `--watch` its events to
+/// the end.
+async fn start_job(c: &mut Client, k: &str, job: &JobArgs, w: bool, json: bool) -> Result<()> {
     let j = start(c, kind(k)?, job, serde_json::json!({})).await?;
     if w {
-        finish(&watch(c, &j.id).await?)?;
+        finish(&watch(c, &j.id).await?, json)?;
+    } else if json {
+        print_json(&job_json(&j))?;
     } else {
         println!("{}", j.id);
     }
     Ok(())
 }
 
-async fn cancel(c: &mut Client, id: String) -> Result<()> {
+async fn cancel(c: &mut Client, id: String, json: bool) -> Result<()> {
     let j = c
         .cancel_job(v1::CancelJobRequest { id })
         .await
-        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .map_err(exit::rpc)?
         .into_inner();
+    if json {
+        return print_json(&job_json(&j));
+    }
     println!("{}: {} (cancel requested)", j.id, state_name(j.state));
     Ok(())
 }
 
 /// `miles list`: every job, newest first, with its stage and progress.
-async fn list(c: &mut Client) -> Result<()> {
+async fn list(c: &mut Client, json: bool) -> Result<()> {
     let jobs = c
         .list_jobs(v1::ListJobsRequest { states: vec![] })
         .await
-        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .map_err(exit::rpc)?
         .into_inner()
         .jobs;
+    if json {
+        return print_json(&jobs.iter().map(job_json).collect());
+    }
     println!(
         "{:16} {:10} {:16} {:10} {:>9}  message",
         "id", "state", "task", "stage", "progress"
@@ -662,22 +754,16 @@ async fn list(c: &mut Client) -> Result<()> {
     Ok(())
 }
 
-/// `miles get ID`: one job, as a line (and its result) or as JSON.
+/// `miles get ID`: one job, as a line (and its result) or as JSON. A job that failed is not
+/// an error of `get`: it exits 0 with the record.
 async fn get(c: &mut Client, id: String, json: bool) -> Result<()> {
     let j = c
         .get_job(v1::GetJobRequest { id })
         .await
-        .map_err(|s| anyhow::anyhow!("{}", s.message()))?
+        .map_err(exit::rpc)?
         .into_inner();
     if json {
-        let v = serde_json::json!({
-            "id": j.id, "state": state_name(j.state), "task": j.task, "run": j.run,
-            "stage": j.stage, "message": j.message, "error": j.error, "resumes": j.resumes,
-            "config": serde_json::from_str::<serde_json::Value>(&j.config_json).unwrap_or_default(),
-            "result": serde_json::from_str::<serde_json::Value>(&j.result_json).unwrap_or_default(),
-        });
-        println!("{}", serde_json::to_string_pretty(&v)?);
-        return Ok(());
+        return print_json(&job_json(&j));
     }
     println!(
         "{} {} on {} (run {}), stage {} {}/{}: {}{}",
@@ -695,12 +781,12 @@ async fn get(c: &mut Client, id: String, json: bool) -> Result<()> {
             format!("\nerror: {}", j.error)
         }
     );
-    let _ = finish(&j);
+    let _ = finish(&j, false);
     Ok(())
 }
 
 /// `miles train`: a train job, watched; prints the registered versions.
-async fn train(c: &mut Client, job: &JobArgs, epochs: Option<u32>) -> Result<()> {
+async fn train(c: &mut Client, job: &JobArgs, epochs: Option<u32>, json: bool) -> Result<()> {
     let extra = match epochs {
         Some(e) => {
             serde_json::json!({"train_args": ["--epochs", e.to_string(), "--steps-per-epoch", "50"]})
@@ -708,7 +794,10 @@ async fn train(c: &mut Client, job: &JobArgs, epochs: Option<u32>) -> Result<()>
         None => serde_json::json!({}),
     };
     let j = start(c, v1::JobKind::Train, job, extra).await?;
-    let r = finish(&watch(c, &j.id).await?)?;
+    let r = finish(&watch(c, &j.id).await?, json)?;
+    if json {
+        return Ok(());
+    }
     for p in r["policies"].as_array().into_iter().flatten() {
         println!(
             "registered {} v{} ({:.0} s)",
@@ -759,9 +848,8 @@ fn evaluation_overrides(a: EvalArgs) -> Result<serde_json::Value> {
 async fn calibrate(
     c: &mut Client,
     job: &JobArgs,
-    tasks: Option<String>,
-    seeds_per_task: Option<u64>,
-    checks: Option<usize>,
+    (tasks, seeds_per_task, checks): (Option<String>, Option<u64>, Option<usize>),
+    json: bool,
 ) -> Result<()> {
     let mut e = serde_json::json!({});
     if let Some(t) = tasks {
@@ -775,11 +863,13 @@ async fn calibrate(
     }
     let overrides = serde_json::json!({"calibration": e});
     let j = start(c, v1::JobKind::Calibrate, job, overrides).await?;
-    let r = finish(&watch(c, &j.id).await?)?;
-    println!(
-        "calibrated θ = {:.3} (jobs use it with --set use_calibrated_theta=true)",
-        r["theta"].as_f64().unwrap_or(f64::NAN)
-    );
+    let r = finish(&watch(c, &j.id).await?, json)?;
+    if !json {
+        println!(
+            "calibrated θ = {:.3} (jobs use it with --set use_calibrated_theta=true)",
+            r["theta"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
     let _ = std::io::stdout().flush();
     Ok(())
 }
