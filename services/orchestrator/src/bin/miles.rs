@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
 use miles_proto::client::{ClientSecurity, ClientSecurityArgs, Conn};
 use miles_proto::v1::{self, orchestrator_client::OrchestratorClient};
 use tokio_stream::StreamExt;
@@ -251,10 +252,15 @@ fn state_name(s: i32) -> &'static str {
     }
 }
 
-/// Streams a job's events: a progress bar for counted steps on a terminal, lines otherwise.
-/// Returns the finished job.
+/// Streams a job's events: on a terminal, an indicatif progress bar for counted steps
+/// (epochs, episodes, checks) and a spinner for trajectories kept, other events printed above
+/// it; lines otherwise. Returns the finished job.
 async fn watch(c: &mut OrchestratorClient<Conn>, id: &str) -> Result<v1::Job> {
     let tty = std::io::stderr().is_terminal();
+    let counted_style = ProgressStyle::with_template("[{prefix:9}] {bar:24} {pos}/{len} {msg}")?
+        .progress_chars("█▌░");
+    let kept_style = ProgressStyle::with_template("[{prefix:9}] {spinner} {msg}")?;
+    let mut bar: Option<ProgressBar> = None;
     let mut stream = c
         .watch_job(v1::WatchJobRequest {
             id: id.into(),
@@ -263,33 +269,34 @@ async fn watch(c: &mut OrchestratorClient<Conn>, id: &str) -> Result<v1::Job> {
         .await
         .map_err(exit::rpc)?
         .into_inner();
-    let mut bar = false;
     while let Some(e) = stream.next().await {
         let e = e.map_err(|s| exit::rpc(s).context("watching the job"))?;
         let counted = e.total > 0 && matches!(e.kind.as_str(), "epoch" | "episode" | "check");
         if tty && (counted || e.kind == "kept") {
-            let (cur, tot) = (e.current as usize, e.total.max(1) as usize);
-            let filled = if counted { 24 * cur.min(tot) / tot } else { 0 };
-            eprint!(
-                "\r\x1b[2K[{:9}] {}{} {}",
-                e.stage,
-                "█".repeat(filled),
-                "░".repeat(if counted { 24 - filled } else { 0 }),
-                e.message
-            );
-            bar = true;
+            let b = bar.get_or_insert_with(ProgressBar::no_length);
+            b.set_prefix(e.stage.clone());
+            if counted {
+                b.set_style(counted_style.clone());
+                b.set_length(e.total.into());
+                b.set_position(e.current.into());
+            } else {
+                b.set_style(kept_style.clone());
+                b.tick();
+            }
+            b.set_message(e.message);
             continue;
         }
-        if bar {
-            eprintln!();
-            bar = false;
+        if e.kind == "kept" {
+            continue;
         }
-        if e.kind != "kept" {
-            eprintln!("[{:9}] {}", e.stage, e.message);
+        let line = format!("[{:9}] {}", e.stage, e.message);
+        match &bar {
+            Some(b) => b.println(line),
+            None => eprintln!("{line}"),
         }
     }
-    if bar {
-        eprintln!();
+    if let Some(b) = bar {
+        b.finish_and_clear();
     }
     Ok(c.get_job(v1::GetJobRequest { id: id.into() })
         .await

@@ -164,27 +164,40 @@ fn unavailable(e: &CollectError) -> bool {
     )
 }
 
-/// Waits, with exponential backoff, until the robot and the perception service both answer
-/// again (collection needs both: a check against only the robot retried a perception outage
-/// without end).
+/// The waits between reconnection attempts: exponential from `initial_backoff_s` to
+/// `max_backoff_s`, jittered (backon) so that clients that lost a server together do not
+/// return together, `attempts` of them.
+pub fn reconnect_delays(cfg: &ReconnectConfig) -> impl Iterator<Item = std::time::Duration> {
+    use backon::BackoffBuilder;
+    backon::ExponentialBuilder::default()
+        .with_min_delay(std::time::Duration::from_secs_f64(cfg.initial_backoff_s))
+        .with_max_delay(std::time::Duration::from_secs_f64(cfg.max_backoff_s))
+        .with_max_times(cfg.attempts as usize)
+        .with_jitter()
+        .build()
+}
+
+/// Waits, with jittered exponential backoff, until the robot and the perception service both
+/// answer again (collection needs both: a check against only the robot retried a perception
+/// outage without end).
 pub async fn wait_for_services(
     svc: &mut Services,
     cfg: &ReconnectConfig,
     rep: &Reporter,
 ) -> Result<(), JobError> {
-    let mut wait = cfg.initial_backoff_s;
     let mut down = "the robot or perception";
-    for attempt in 1..=cfg.attempts {
+    for (attempt, wait) in (1..).zip(reconnect_delays(cfg)) {
         rep.emit(
             "reconnecting",
             format!(
-                "{down} unavailable: retry {attempt}/{} in {wait:.1} s",
-                cfg.attempts
+                "{down} unavailable: retry {attempt}/{} in {:.1} s",
+                cfg.attempts,
+                wait.as_secs_f64()
             ),
             (attempt as usize, cfg.attempts as usize),
             serde_json::Value::Null,
         );
-        tokio::time::sleep(std::time::Duration::from_secs_f64(wait)).await;
+        tokio::time::sleep(wait).await;
         let robot = svc.robot.observe().await.is_ok();
         let perception = svc
             .perception
@@ -196,7 +209,6 @@ pub async fn wait_for_services(
             return Ok(());
         }
         down = if robot { "perception" } else { "the robot" };
-        wait = (wait * 2.0).min(cfg.max_backoff_s);
     }
     Err(JobError::Unavailable(format!(
         "{down} did not come back after {} attempts",
@@ -465,4 +477,24 @@ pub fn collection_markdown(c: &CollectionSummary) -> String {
         c.fused_episodes,
         c.fused_frames
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reconnect_delays_grow_are_bounded_and_jittered() {
+        let cfg = ReconnectConfig {
+            attempts: 8,
+            initial_backoff_s: 0.2,
+            max_backoff_s: 1.0,
+        };
+        let a: Vec<f64> = reconnect_delays(&cfg).map(|d| d.as_secs_f64()).collect();
+        let b: Vec<f64> = reconnect_delays(&cfg).map(|d| d.as_secs_f64()).collect();
+        assert_eq!(a.len(), 8, "{a:?}");
+        assert!(a[0] >= 0.2 && a.iter().all(|&d| d <= 2.0), "{a:?}");
+        assert!(a[7] >= 1.0, "grows to the cap: {a:?}");
+        assert_ne!(a, b, "two clients do not retry in step");
+    }
 }
