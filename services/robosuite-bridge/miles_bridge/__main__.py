@@ -32,8 +32,8 @@ def main() -> int:
         type=float,
         default=float(os.environ.get("MILES_BRIDGE_KP", DEFAULT_KP)),
         help="the arm controller's stiffness (robosuite's OSC kp, critically damped; default "
-        f"$MILES_BRIDGE_KP or robosuite's {DEFAULT_KP:g}); `python -m miles_bridge.tracking` "
-        "measures what it changes",
+        f"$MILES_BRIDGE_KP or {DEFAULT_KP:g}; robosuite's own is 150); `python -m "
+        "miles_bridge.tracking` measures what it changes",
     )
     args = ap.parse_args()
     if not 10.0 <= args.kp <= 2000.0:

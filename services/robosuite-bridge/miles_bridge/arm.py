@@ -64,7 +64,12 @@ class MotionResult:
     rotation_error_rad: float = 0.0
 
 
-DEFAULT_KP = 150.0  # robosuite's own OSC stiffness for the Panda
+ROBOSUITE_KP = 150.0  # robosuite's own OSC stiffness for the Panda
+# The bridge's: OSC's kp is an acceleration gain (1/s²), so 800 is a ~4.5 Hz closed loop — about
+# a real Panda's Cartesian impedance (~3000 N/m on ~3 kg). At robosuite's 150 (~2 Hz) a 10 Hz
+# relative-action policy is ahead of the hand by a period or more and MoveTo stalls short
+# (`python -m miles_bridge.tracking`; docs/results.md has the figures and what it did to MILES).
+DEFAULT_KP = 800.0
 
 
 def controller_config(kp: float = DEFAULT_KP) -> dict:

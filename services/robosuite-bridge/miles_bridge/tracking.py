@@ -1,4 +1,4 @@
-"""`python -m miles_bridge.tracking [--task lift] [--kp 150 400] [--seed 11000]`: how closely the
+"""`python -m miles_bridge.tracking [--task lift] [--kp 150 800] [--seed 11000]`: how closely the
 arm follows what miles asks of it, per controller stiffness.
 
 MILES' policy commands one relative action per 0.1 s period and is trained on the hand's
@@ -96,7 +96,7 @@ def measure(task: tasks.TaskSpec, kp: float, seed: int) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(prog="miles_bridge.tracking", description=__doc__)
     ap.add_argument("--task", default="lift")
-    ap.add_argument("--kp", type=float, nargs="+", default=[A.DEFAULT_KP, 400.0])
+    ap.add_argument("--kp", type=float, nargs="+", default=[A.ROBOSUITE_KP, A.DEFAULT_KP])
     ap.add_argument("--seed", type=int, default=11000, help="a validation scene")
     args = ap.parse_args()
     task = {t.name: t for t in tasks.builtin()}[args.task]

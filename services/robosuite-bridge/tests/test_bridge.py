@@ -197,14 +197,15 @@ def test_lighting_and_camera_noise_change_the_image_and_nominal_comes_back(robot
     assert np.array_equal(image(sc.Variation()), nominal)
 
 
-def test_the_controller_stiffness_is_the_one_asked_for_and_a_stiffer_arm_lags_less():
+def test_the_controller_stiffness_is_the_one_asked_for_and_the_default_lags_less_than_robosuites():
     from miles_bridge import arm as A
     from miles_bridge.tracking import move, step_response
     from miles_bridge.frames import Pose as P
 
     lift = {t.name: t for t in tasks.builtin()}["lift"]
     moved = {}
-    for kp in (A.DEFAULT_KP, 800.0):
+    assert A.DEFAULT_KP == 800.0
+    for kp in (A.ROBOSUITE_KP, A.DEFAULT_KP):
         arm = A.Arm(lift, kp)
         arm.reset(11000)
         assert arm.robot.part_controllers["right"].kp[0] == pytest.approx(kp)
@@ -213,5 +214,5 @@ def test_the_controller_stiffness_is_the_one_asked_for_and_a_stiffer_arm_lags_le
         moved[kp] = step_response(arm)
         arm.env.close()
     # A 5 mm step: the stiffer arm is further along after one period and no less settled later.
-    assert moved[800.0][0] > moved[A.DEFAULT_KP][0] + 0.5, moved
+    assert moved[800.0][0] > moved[A.ROBOSUITE_KP][0] + 0.5, moved
     assert abs(moved[800.0][2] - 5.0) < 0.5, moved

@@ -18,7 +18,7 @@ def demonstrate(scene):
     over = np.array([goal[0], goal[1], can[2] + 0.18]) - np.array([held[0], held[1], 0.0])
     yield Move(above(over, DOWN, 0.0), speed=0.12)
     yield Stage(1)  # the place's bottleneck: above the can's quadrant of the right bin
-    yield Move(above(over, DOWN, -0.12), speed=0.06)
+    yield Move(above(over, DOWN, -0.10), speed=0.06)  # release just above the bin floor
     yield Grip("open")
     yield Move(above(over, DOWN, 0.0), speed=0.08)
 
