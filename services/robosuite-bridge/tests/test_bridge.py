@@ -131,11 +131,17 @@ def test_bad_input_is_invalid_argument_naming_the_field(robot, sim):
 def test_a_second_motion_while_one_runs_is_failed_precondition_and_reads_go_on(robot, sim):
     sim.Reset(sc.ResetRequest(task="lift", seed=0))
     start = robot.GetState(rc.GetStateRequest()).ee_pose.position
-    slow = rc.MoveToRequest(target=down(start.x, start.y + 0.15, start.z), max_linear_speed=0.05)
+    # 15 cm at 2 cm/s: 7.5 s of robot time, over a second of wall time even on an idle CPU.
+    slow = rc.MoveToRequest(target=down(start.x, start.y + 0.15, start.z), max_linear_speed=0.02)
     result = {}
     t = threading.Thread(target=lambda: result.setdefault("r", robot.MoveTo(slow)))
     t.start()
-    time.sleep(0.8)
+    # Under way (reads are answered between its control steps): the hand has moved 5 mm.
+    deadline = time.monotonic() + 30
+    while robot.GetState(rc.GetStateRequest()).ee_pose.position.y < start.y + 0.005:
+        assert time.monotonic() < deadline, "the first motion never started"
+        time.sleep(0.02)
+    assert "r" not in result, "the first motion ended before it was under way"
     second = rc.MoveToRequest(target=down(start.x, start.y, start.z))
     assert code_of(lambda: robot.MoveTo(second)) == grpc.StatusCode.FAILED_PRECONDITION
     during = robot.GetState(rc.GetStateRequest())
