@@ -441,16 +441,12 @@ struct RunOptions {
 async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
     let RunOptions {
         seeds,
-        trajectories,
-        epochs,
         data,
         models,
-        bin_dir,
-        robot,
-        json,
-    } = opts;
+        ..
+    } = &opts;
     let t0 = Instant::now();
-    let bin_dir = match bin_dir {
+    let bin_dir = match opts.bin_dir.clone() {
         Some(d) => d,
         None => std::env::current_exe()?
             .parent()
@@ -471,11 +467,11 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
         "{} lacks the ONNX Runtime library or the DINO model: run scripts/fetch-models.sh",
         models.display()
     );
-    std::fs::create_dir_all(&data)?;
+    std::fs::create_dir_all(data)?;
     let models_s = models.to_string_lossy().to_string();
     let data_s = data.to_string_lossy().to_string();
     let mut job = job;
-    let (server, robot_addr) = robot;
+    let (server, robot_addr) = opts.robot.clone();
     let sim = match (&robot_addr, server) {
         (Some(_), _) => None,
         (None, RobotServer::Sim) => Some(spawn_service(
@@ -533,11 +529,11 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
         extra["evaluation"]["variation"] =
             serde_json::to_value(miles_orchestrator::config::Variation::default())?;
     }
-    if let Some(e) = epochs {
+    if let Some(e) = opts.epochs {
         extra["train_args"] =
             serde_json::json!(["--epochs", e.to_string(), "--steps-per-epoch", "50"]);
     }
-    if let Some(z) = trajectories {
+    if let Some(z) = opts.trajectories {
         extra["collection"] = serde_json::json!({ "trajectories_per_waypoint": z });
     }
     let j = start(&mut c, v1::JobKind::Pipeline, &job, extra).await?;
@@ -554,7 +550,7 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
             return Err(exit::Failed { status: exit::INTERRUPTED, message: format!("{sig}: job {} cancelled", j.id) }.into());
         }
     };
-    let result = finish(&j, json)?;
+    let result = finish(&j, opts.json)?;
     let out = data.join("runs").join(&j.run).join("pipeline.json");
     std::fs::write(&out, serde_json::to_vec_pretty(&result)?)?;
     eprintln!(
@@ -631,11 +627,8 @@ fn parse_seeds(s: &str) -> Result<Vec<u64>> {
 
 #[tokio::main]
 async fn main() -> ExitCode {
-    let cli = match Cli::try_parse() {
-        Ok(cli) => cli,
-        // --help and --version print and exit 0; a usage error exits 2.
-        Err(e) => e.exit(),
-    };
+    // clap's own: --help and --version print and exit 0, a usage error exits 2.
+    let cli = Cli::parse();
     miles_proto::server::init_logging("warn", cli.log.log_format);
     match command(cli).await {
         Ok(()) => ExitCode::SUCCESS,

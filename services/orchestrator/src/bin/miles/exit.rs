@@ -89,9 +89,6 @@ pub fn status_of(e: &anyhow::Error) -> u8 {
                 ConnectError::Header | ConnectError::Tls { .. } => OTHER,
             };
         }
-        if let Some(c) = cause.downcast_ref::<clap::Error>() {
-            return c.exit_code().clamp(0, 255) as u8;
-        }
     }
     OTHER
 }
