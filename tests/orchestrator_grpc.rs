@@ -360,6 +360,7 @@ fn the_pipeline_left_its_files(
         "evaluation.json",
         "evaluation.md",
         "evaluation.png",
+        "evaluation.svg",
         "collection.json",
     ] {
         assert!(run.join(f).is_file(), "{f}");

@@ -15,6 +15,7 @@ pub mod v1 {
 }
 
 pub mod client;
+pub mod metrics;
 pub mod security;
 pub mod server;
 

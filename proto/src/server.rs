@@ -137,7 +137,9 @@ pub async fn serve(
     if let Some(tls) = security.tls() {
         builder = builder.tls_config(tls)?;
     }
+    // Outermost first: the metrics see the token's refusals too.
     let result = builder
+        .layer(crate::metrics::RpcMetrics)
         .layer(security.layer())
         .add_routes(services)
         .add_service(health)

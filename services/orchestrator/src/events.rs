@@ -57,6 +57,7 @@ impl Reporter {
         detail: serde_json::Value,
     ) {
         let message = message.into();
+        record_metrics(&self.stage, kind, (current, total));
         match kind {
             "kept" | "episode_step" => tracing::debug!(stage = %self.stage, "{message}"),
             _ => tracing::info!(stage = %self.stage, "{message}"),
@@ -75,5 +76,20 @@ impl Reporter {
 
     pub fn log(&self, message: impl Into<String>) {
         self.emit("log", message, (0, 0), serde_json::Value::Null);
+    }
+}
+
+/// Prometheus series (when `--metrics-listen` is on): events by stage and kind — collection's
+/// kept / unreachable / disturbed trajectories, training's epochs, evaluation's episodes — and
+/// each stage's progress (current / total of its last counted event).
+fn record_metrics(stage: &str, kind: &str, (current, total): (usize, usize)) {
+    if kind == "log" {
+        return;
+    }
+    metrics::counter!("miles_job_events_total", "stage" => stage.to_owned(), "kind" => kind.to_owned())
+        .increment(1);
+    if total > 0 {
+        metrics::gauge!("miles_stage_progress_ratio", "stage" => stage.to_owned())
+            .set(current as f64 / total as f64);
     }
 }

@@ -26,6 +26,8 @@ struct Cli {
 
 #[derive(clap::Args)]
 struct ServeArgs {
+    #[command(flatten)]
+    metrics: miles_proto::metrics::MetricsArgs,
     #[arg(long, default_value = "127.0.0.1:50053")]
     listen: String,
     /// The RobotControl (+ SimControl for the simulator) server.
@@ -105,6 +107,7 @@ async fn main() -> Result<()> {
             let shutdown = CancellationToken::new();
             let why = "shutting down; running jobs resume on the next start";
             miles_proto::server::cancel_on_signal(shutdown.clone(), why);
+            miles_proto::metrics::init_metrics(args.metrics)?;
             let (listener, security) =
                 miles_proto::server::bind("miles-orchestrator", &args.listen, &args.security)
                     .await

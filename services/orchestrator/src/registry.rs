@@ -31,8 +31,26 @@ pub enum JobState {
 }
 
 impl JobState {
+    const ALL: [Self; 5] = [
+        Self::Queued,
+        Self::Running,
+        Self::Succeeded,
+        Self::Failed,
+        Self::Cancelled,
+    ];
+
     pub fn terminal(self) -> bool {
         matches!(self, Self::Succeeded | Self::Failed | Self::Cancelled)
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Queued => "queued",
+            Self::Running => "running",
+            Self::Succeeded => "succeeded",
+            Self::Failed => "failed",
+            Self::Cancelled => "cancelled",
+        }
     }
 }
 
@@ -301,10 +319,23 @@ impl Registry {
         }
     }
 
+    /// `miles_jobs{state}`: how many of this daemon's jobs are in each state (Prometheus).
+    fn count_states(&self) {
+        for state in JobState::ALL {
+            let n = self
+                .jobs
+                .values()
+                .filter(|e| e.record.state == state)
+                .count();
+            metrics::gauge!("miles_jobs", "state" => state.name()).set(n as f64);
+        }
+    }
+
     fn state_event(&mut self, id: &str, state: JobState, message: String) {
         if let Some(e) = self.jobs.get_mut(id) {
             e.record.state = state;
             let stage = e.record.stage.clone();
+            self.count_states();
             self.record_event(
                 id,
                 Event {

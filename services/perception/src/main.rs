@@ -21,6 +21,8 @@ use tokio_util::sync::CancellationToken;
 struct Cli {
     #[command(flatten)]
     log: miles_proto::server::LogArgs,
+    #[command(flatten)]
+    metrics: miles_proto::metrics::MetricsArgs,
     /// Address to serve on (port 0 picks a free port and prints it).
     #[arg(long, default_value = "127.0.0.1:50052")]
     listen: String,
@@ -69,6 +71,7 @@ fn main() -> Result<()> {
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async {
         miles_proto::server::cancel_on_signal(cancel.clone(), "shutting down");
+        miles_proto::metrics::init_metrics(cli.metrics)?;
         let (listener, security) =
             miles_proto::server::bind("miles-perception", &cli.listen, &cli.security)
                 .await

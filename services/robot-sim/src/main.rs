@@ -31,6 +31,8 @@ mod bench;
 struct Cli {
     #[command(flatten)]
     log: miles_proto::server::LogArgs,
+    #[command(flatten)]
+    metrics: miles_proto::metrics::MetricsArgs,
     /// Address to serve on (port 0 picks a free port and prints it).
     #[arg(long, default_value = "127.0.0.1:50051")]
     listen: String,
@@ -126,7 +128,10 @@ fn main() -> Result<()> {
                 seed: cli.seed,
                 realtime: cli.realtime,
             };
-            tokio::runtime::Runtime::new()?.block_on(listen(&cli.listen, cfg, &cli.security))
+            tokio::runtime::Runtime::new()?.block_on(async {
+                miles_proto::metrics::init_metrics(cli.metrics)?;
+                listen(&cli.listen, cfg, &cli.security).await
+            })
         }
         Some(Command::Render {
             task: t,

@@ -393,13 +393,14 @@ fn register_keypoints(
     inference: Dsae,
 ) -> Result<(), TrainError> {
     let manifest = keypoint_manifest(cfg, report, onnx, norm);
-    let loss_png = crate::report::loss_plot(&report.train_loss, &[]);
+    let loss_plot = crate::report::loss_plot(&report.train_loss, &[])
+        .map_err(|e| TrainError::Io(e.to_string()))?;
     let version_files = VersionFiles {
         onnx,
         manifest: &manifest,
         report,
         config: cfg,
-        loss_png: &loss_png,
+        loss_plot: &loss_plot,
         extra: &[("keypoints.png", picture)],
     };
     version_files.register(&report.dir, |staging| {

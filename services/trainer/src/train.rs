@@ -380,13 +380,14 @@ fn register_policy(
     inference: BcPolicy,
 ) -> Result<(), TrainError> {
     let manifest = policy_manifest(cfg, report, onnx, norm, hidden);
-    let loss_png = report::loss_plot(&report.train_loss, &report.validation_loss);
+    let loss_plot = report::loss_plot(&report.train_loss, &report.validation_loss)
+        .map_err(|e| TrainError::Io(e.to_string()))?;
     let version_files = VersionFiles {
         onnx,
         manifest: &manifest,
         report,
         config: cfg,
-        loss_png: &loss_png,
+        loss_plot: &loss_plot,
         extra: &[],
     };
     version_files.register(&report.dir, |staging| {
@@ -623,13 +624,13 @@ fn policy_manifest(
 }
 
 /// The files of a model version every training job registers — the ONNX graph, its manifest,
-/// the job's report and config, the loss plot — plus any `extra` of its own.
+/// the job's report and config, the loss plot (PNG and SVG) — plus any `extra` of its own.
 pub(crate) struct VersionFiles<'a, R: Serialize, C: Serialize> {
     pub onnx: &'a [u8],
     pub manifest: &'a PolicyManifest,
     pub report: &'a R,
     pub config: &'a C,
-    pub loss_png: &'a [u8],
+    pub loss_plot: &'a report::LossPlot,
     pub extra: &'a [(&'a str, &'a [u8])],
 }
 
@@ -649,7 +650,8 @@ impl<R: Serialize, C: Serialize> VersionFiles<'_, R, C> {
             ("policy.json", manifest.as_bytes()),
             ("report.json", report.as_bytes()),
             ("config.json", config.as_bytes()),
-            ("loss.png", self.loss_png),
+            ("loss.png", &self.loss_plot.png),
+            ("loss.svg", self.loss_plot.svg.as_bytes()),
         ];
         files.extend_from_slice(self.extra);
         register(dir, &files, save_weights)

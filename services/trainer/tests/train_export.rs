@@ -306,6 +306,7 @@ fn training_registers_a_policy_the_perception_service_loads_and_resumes_after_a_
         "policy.json",
         "report.json",
         "loss.png",
+        "loss.svg",
         "weights.bpk",
     ] {
         assert!(report.dir.join(f).is_file(), "{f} missing");

@@ -1,425 +1,164 @@
-//! The evaluation's picture, drawn straight into a PNG (no plotting stack): one bar per method
-//! (success rate; MILES blue, replay grey, demo-only BC orange, in the table's order), its 95%
-//! Wilson interval as a black whisker, mean ground-truth progress as a dark tick. Grid lines
-//! every 20 %, labelled; the task and episode count on top, each method and its successes
-//! under its bar. The numbers are in evaluation.md/json.
+//! The evaluation's picture, drawn with plotters as PNG (its bitmap backend, DejaVu Sans
+//! bundled so no system font is needed) and as SVG: one horizontal bar per method, in the
+//! table's order (success rate; MILES blue, replay grey, demo-only BC orange, others green),
+//! its 95% Wilson interval as a black error bar, the mean ground-truth progress as a dark
+//! tick, a legend saying which is which. The numbers are in evaluation.md/json.
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
 
 use super::EvaluationReport;
 
-const W: usize = 480;
-const H: usize = 300;
-const MARGIN: usize = 30;
-/// Below the plot: two lines of labels per bar.
-const BOTTOM: usize = 40;
+const WIDTH: u32 = 760;
+const INTERVAL: RGBColor = RGBColor(0, 0, 0);
+const PROGRESS: RGBColor = RGBColor(40, 40, 40);
 
-fn fill(img: &mut [u8], x0: usize, y0: usize, x1: usize, y1: usize, c: [u8; 3]) {
-    for y in y0.min(H)..y1.min(H) {
-        for x in x0.min(W)..x1.min(W) {
-            img[(y * W + x) * 3..(y * W + x) * 3 + 3].copy_from_slice(&c);
-        }
-    }
+/// The chart in both formats.
+pub struct Chart {
+    pub png: Vec<u8>,
+    pub svg: String,
 }
 
-/// A 5 × 7 bitmap font for the labels (upper case, digits, a few signs); other characters draw
-/// as a box.
-const FONT: [(char, [&str; 7]); 47] = [
-    (
-        'A',
-        [
-            ".###.", "#...#", "#...#", "#####", "#...#", "#...#", "#...#",
-        ],
-    ),
-    (
-        'B',
-        [
-            "####.", "#...#", "#...#", "####.", "#...#", "#...#", "####.",
-        ],
-    ),
-    (
-        'C',
-        [
-            ".###.", "#...#", "#....", "#....", "#....", "#...#", ".###.",
-        ],
-    ),
-    (
-        'D',
-        [
-            "####.", "#...#", "#...#", "#...#", "#...#", "#...#", "####.",
-        ],
-    ),
-    (
-        'E',
-        [
-            "#####", "#....", "#....", "####.", "#....", "#....", "#####",
-        ],
-    ),
-    (
-        'F',
-        [
-            "#####", "#....", "#....", "####.", "#....", "#....", "#....",
-        ],
-    ),
-    (
-        'G',
-        [
-            ".###.", "#...#", "#....", "#.###", "#...#", "#...#", ".####",
-        ],
-    ),
-    (
-        'H',
-        [
-            "#...#", "#...#", "#...#", "#####", "#...#", "#...#", "#...#",
-        ],
-    ),
-    (
-        'I',
-        [
-            ".###.", "..#..", "..#..", "..#..", "..#..", "..#..", ".###.",
-        ],
-    ),
-    (
-        'J',
-        [
-            "..###", "...#.", "...#.", "...#.", "...#.", "#..#.", ".##..",
-        ],
-    ),
-    (
-        'K',
-        [
-            "#...#", "#..#.", "#.#..", "##...", "#.#..", "#..#.", "#...#",
-        ],
-    ),
-    (
-        'L',
-        [
-            "#....", "#....", "#....", "#....", "#....", "#....", "#####",
-        ],
-    ),
-    (
-        'M',
-        [
-            "#...#", "##.##", "#.#.#", "#.#.#", "#...#", "#...#", "#...#",
-        ],
-    ),
-    (
-        'N',
-        [
-            "#...#", "#...#", "##..#", "#.#.#", "#..##", "#...#", "#...#",
-        ],
-    ),
-    (
-        'O',
-        [
-            ".###.", "#...#", "#...#", "#...#", "#...#", "#...#", ".###.",
-        ],
-    ),
-    (
-        'P',
-        [
-            "####.", "#...#", "#...#", "####.", "#....", "#....", "#....",
-        ],
-    ),
-    (
-        'Q',
-        [
-            ".###.", "#...#", "#...#", "#...#", "#.#.#", "#..#.", ".##.#",
-        ],
-    ),
-    (
-        'R',
-        [
-            "####.", "#...#", "#...#", "####.", "#.#..", "#..#.", "#...#",
-        ],
-    ),
-    (
-        'S',
-        [
-            ".####", "#....", "#....", ".###.", "....#", "....#", "####.",
-        ],
-    ),
-    (
-        'T',
-        [
-            "#####", "..#..", "..#..", "..#..", "..#..", "..#..", "..#..",
-        ],
-    ),
-    (
-        'U',
-        [
-            "#...#", "#...#", "#...#", "#...#", "#...#", "#...#", ".###.",
-        ],
-    ),
-    (
-        'V',
-        [
-            "#...#", "#...#", "#...#", "#...#", "#...#", ".#.#.", "..#..",
-        ],
-    ),
-    (
-        'W',
-        [
-            "#...#", "#...#", "#...#", "#.#.#", "#.#.#", "#.#.#", ".#.#.",
-        ],
-    ),
-    (
-        'X',
-        [
-            "#...#", "#...#", ".#.#.", "..#..", ".#.#.", "#...#", "#...#",
-        ],
-    ),
-    (
-        'Y',
-        [
-            "#...#", "#...#", ".#.#.", "..#..", "..#..", "..#..", "..#..",
-        ],
-    ),
-    (
-        'Z',
-        [
-            "#####", "....#", "...#.", "..#..", ".#...", "#....", "#####",
-        ],
-    ),
-    (
-        '0',
-        [
-            ".###.", "#...#", "#..##", "#.#.#", "##..#", "#...#", ".###.",
-        ],
-    ),
-    (
-        '1',
-        [
-            "..#..", ".##..", "..#..", "..#..", "..#..", "..#..", ".###.",
-        ],
-    ),
-    (
-        '2',
-        [
-            ".###.", "#...#", "....#", "...#.", "..#..", ".#...", "#####",
-        ],
-    ),
-    (
-        '3',
-        [
-            "#####", "...#.", "..#..", "...#.", "....#", "#...#", ".###.",
-        ],
-    ),
-    (
-        '4',
-        [
-            "...#.", "..##.", ".#.#.", "#..#.", "#####", "...#.", "...#.",
-        ],
-    ),
-    (
-        '5',
-        [
-            "#####", "#....", "####.", "....#", "....#", "#...#", ".###.",
-        ],
-    ),
-    (
-        '6',
-        [
-            "..##.", ".#...", "#....", "####.", "#...#", "#...#", ".###.",
-        ],
-    ),
-    (
-        '7',
-        [
-            "#####", "....#", "...#.", "..#..", ".#...", ".#...", ".#...",
-        ],
-    ),
-    (
-        '8',
-        [
-            ".###.", "#...#", "#...#", ".###.", "#...#", "#...#", ".###.",
-        ],
-    ),
-    (
-        '9',
-        [
-            ".###.", "#...#", "#...#", ".####", "....#", "...#.", ".##..",
-        ],
-    ),
-    (
-        '%',
-        [
-            "##...", "##..#", "...#.", "..#..", ".#...", "#..##", "...##",
-        ],
-    ),
-    (
-        '/',
-        [
-            ".....", "....#", "...#.", "..#..", ".#...", "#....", ".....",
-        ],
-    ),
-    (
-        '-',
-        [
-            ".....", ".....", ".....", "#####", ".....", ".....", ".....",
-        ],
-    ),
-    (
-        '_',
-        [
-            ".....", ".....", ".....", ".....", ".....", ".....", "#####",
-        ],
-    ),
-    (
-        '.',
-        [
-            ".....", ".....", ".....", ".....", ".....", ".##..", ".##..",
-        ],
-    ),
-    (
-        ',',
-        [
-            ".....", ".....", ".....", ".....", ".##..", "..#..", ".#...",
-        ],
-    ),
-    (
-        '(',
-        [
-            "...#.", "..#..", ".#...", ".#...", ".#...", "..#..", "...#.",
-        ],
-    ),
-    (
-        ')',
-        [
-            ".#...", "..#..", "...#.", "...#.", "...#.", "..#..", ".#...",
-        ],
-    ),
-    (
-        '=',
-        [
-            ".....", ".....", "#####", ".....", "#####", ".....", ".....",
-        ],
-    ),
-    (
-        ':',
-        [
-            ".....", ".##..", ".##..", ".....", ".##..", ".##..", ".....",
-        ],
-    ),
-    (
-        ' ',
-        [
-            ".....", ".....", ".....", ".....", ".....", ".....", ".....",
-        ],
-    ),
-];
+/// Drawing failed (a backend error, as text).
+#[derive(Debug, thiserror::Error)]
+#[error("drawing the evaluation chart: {0}")]
+pub struct PlotError(String);
 
-fn glyph(c: char) -> [&'static str; 7] {
-    let c = c.to_ascii_uppercase();
-    FONT.iter().find(|(k, _)| *k == c).map_or(
-        [
-            "#####", "#...#", "#...#", "#...#", "#...#", "#...#", "#####",
-        ],
-        |(_, g)| *g,
-    )
+/// Success rates with their confidence intervals.
+pub fn success_bars(r: &EvaluationReport) -> Result<Chart, PlotError> {
+    register_font();
+    let size = (WIDTH, height(r.methods.len()));
+    let mut rgb = vec![0u8; (size.0 * size.1 * 3) as usize];
+    draw(
+        &BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area(),
+        r,
+    )?;
+    let mut svg = String::new();
+    draw(
+        &SVGBackend::with_string(&mut svg, size).into_drawing_area(),
+        r,
+    )?;
+    Ok(Chart {
+        png: miles::codec::encode_png(&rgb, size.0, size.1),
+        svg,
+    })
 }
 
-/// Width in pixels of `text` drawn at `scale` (6 columns per character, the last one blank).
-fn text_width(text: &str, scale: usize) -> usize {
-    text.chars().count() * 6 * scale
+/// Title, axis and legend, and a row per method (one row more holds the legend).
+fn height(methods: usize) -> u32 {
+    110 + 40 * (methods.max(1) as u32 + 1)
 }
 
-/// Draws `text` with its top-left corner at (x, y), each font pixel `scale` pixels wide.
-fn draw_text(img: &mut [u8], x: usize, y: usize, text: &str, scale: usize, c: [u8; 3]) {
-    for (i, ch) in text.chars().enumerate() {
-        for (row, bits) in glyph(ch).iter().enumerate() {
-            for (col, b) in bits.bytes().enumerate() {
-                if b == b'#' {
-                    let (px, py) = (x + (i * 6 + col) * scale, y + row * scale);
-                    fill(img, px, py, px + scale, py + scale, c);
-                }
-            }
-        }
-    }
+/// The bitmap backend draws text only with a registered font; DejaVu Sans comes with the binary.
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular())
+            .unwrap_or_else(|_| panic!("the bundled DejaVu Sans is a valid font"));
+    });
 }
 
-fn colour(method: &str) -> [u8; 3] {
+fn colour(method: &str) -> RGBColor {
     match method {
-        "miles" => [31, 119, 180],
-        "replay" => [150, 150, 150],
-        "bc-demo" => [255, 127, 14],
-        _ => [44, 160, 44],
+        "miles" => RGBColor(31, 119, 180),
+        "replay" => RGBColor(150, 150, 150),
+        "bc-demo" => RGBColor(255, 127, 14),
+        _ => RGBColor(44, 160, 44),
     }
 }
 
-/// A PNG of success rates with confidence intervals.
-pub fn success_bars(r: &EvaluationReport) -> Vec<u8> {
-    miles::codec::encode_png(&draw(r), W as u32, H as u32)
+/// A method's row label: its name and successes.
+fn label(m: &super::MethodResult) -> String {
+    format!("{} {}/{}", m.method, m.successes, m.episodes)
 }
 
-/// The picture as RGB8 rows, W × H.
-fn draw(r: &EvaluationReport) -> Vec<u8> {
-    let mut img = vec![255u8; W * H * 3];
-    let plot_h = (H - MARGIN - BOTTOM) as f64;
-    let y_of = |v: f64| (H - BOTTOM) - (v.clamp(0.0, 1.0) * plot_h) as usize;
-    for g in 0..=5 {
-        let y = y_of(g as f64 * 0.2);
-        fill(&mut img, MARGIN, y, W - MARGIN, y + 1, [215, 215, 215]);
-        let label = format!("{}%", g * 20);
-        let x = MARGIN.saturating_sub(text_width(&label, 1) + 2);
-        draw_text(&mut img, x, y.saturating_sub(3), &label, 1, [90, 90, 90]);
-    }
-    let episodes = r.methods.first().map_or(0, |m| m.episodes);
-    let title = format!("{}: success, {episodes} episodes", r.task);
-    let scale = if text_width(&title, 2) <= W - 2 * MARGIN {
-        2
-    } else {
-        1
-    };
-    draw_text(&mut img, MARGIN, 8, &title, scale, [0, 0, 0]);
-    let n = r.methods.len().max(1);
-    let slot = (W - 2 * MARGIN) / n;
-    for (i, m) in r.methods.iter().enumerate() {
-        let x0 = MARGIN + i * slot + slot / 5;
-        let x1 = MARGIN + (i + 1) * slot - slot / 5;
-        fill(
-            &mut img,
-            x0,
-            y_of(m.rate),
-            x1,
-            H - BOTTOM,
-            colour(&m.method),
-        );
-        let xc = (x0 + x1) / 2;
-        let (lo, hi) = (y_of(m.wilson95.0), y_of(m.wilson95.1));
-        fill(&mut img, xc - 1, hi, xc + 2, lo + 1, [0, 0, 0]);
-        fill(&mut img, xc - 8, hi, xc + 9, hi + 2, [0, 0, 0]);
-        fill(&mut img, xc - 8, lo, xc + 9, lo + 2, [0, 0, 0]);
-        let yp = y_of(m.mean_progress);
-        fill(&mut img, x0, yp, x1, yp + 3, [40, 40, 40]);
-        let centre = MARGIN + i * slot + slot / 2;
-        let count = format!("{}/{}", m.successes, m.episodes);
-        for (line, text) in [m.method.as_str(), count.as_str()].into_iter().enumerate() {
-            let scale = if text_width(text, 2) + 8 <= slot {
-                2
-            } else {
-                1
-            };
-            let fits: String = text.chars().take(slot / (6 * scale)).collect();
-            let x = centre.saturating_sub(text_width(&fits, scale) / 2);
-            draw_text(
-                &mut img,
-                x,
-                H - BOTTOM + 5 + line * 17,
-                &fits,
-                scale,
-                [0, 0, 0],
-            );
+fn draw<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    r: &EvaluationReport,
+) -> Result<(), PlotError> {
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| PlotError(e.to_string());
+    root.fill(&WHITE).map_err(err)?;
+    let n = r.methods.len();
+    let labels: Vec<String> = r.methods.iter().map(label).collect();
+    // Method i sits on row n - 1 - i (the first on top); row -1 is the legend's.
+    let row = |i: usize| (n - 1 - i) as f64;
+    let label_at = |y: &f64| {
+        let i = n as f64 - 1.0 - y.round();
+        if (y - y.round()).abs() < 1e-6 && i >= 0.0 && (i as usize) < n {
+            labels[i as usize].clone()
+        } else {
+            String::new()
         }
-    }
-    fill(&mut img, MARGIN, MARGIN, MARGIN + 1, H - BOTTOM, [0, 0, 0]);
-    fill(
-        &mut img,
-        MARGIN,
-        H - BOTTOM,
-        W - MARGIN,
-        H - BOTTOM + 1,
-        [0, 0, 0],
-    );
-    img
+    };
+    let widest = labels.iter().map(|l| l.chars().count()).max().unwrap_or(0);
+    let episodes = r.methods.first().map_or(0, |m| m.episodes);
+    let mut chart = ChartBuilder::on(root)
+        .caption(
+            format!("{}: success, {episodes} episodes per method", r.task),
+            ("sans-serif", 20),
+        )
+        .margin(14)
+        .margin_right(28)
+        .x_label_area_size(48)
+        .y_label_area_size(24 + 8 * widest as u32)
+        .build_cartesian_2d(0f64..100f64, -1.5f64..(n as f64 - 0.5))
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .light_line_style(WHITE)
+        .x_labels(11)
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .x_desc("success rate (%)")
+        .y_labels(2 * n + 2)
+        .y_label_formatter(&label_at)
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(err)?;
+    chart
+        .draw_series(r.methods.iter().enumerate().map(|(i, m)| {
+            let y = row(i);
+            Rectangle::new(
+                [(0.0, y - 0.32), (100.0 * m.rate, y + 0.32)],
+                colour(&m.method).filled(),
+            )
+        }))
+        .map_err(err)?;
+    let whisker = |y: f64, (lo, hi): (f64, f64)| {
+        let (lo, hi) = (100.0 * lo, 100.0 * hi);
+        [
+            vec![(lo, y), (hi, y)],
+            vec![(lo, y - 0.15), (lo, y + 0.15)],
+            vec![(hi, y - 0.15), (hi, y + 0.15)],
+        ]
+    };
+    chart
+        .draw_series(r.methods.iter().enumerate().flat_map(|(i, m)| {
+            whisker(row(i), m.wilson95)
+                .map(|points| PathElement::new(points, INTERVAL.stroke_width(2)))
+        }))
+        .map_err(err)?
+        .label("95% Wilson interval")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], INTERVAL.stroke_width(2)));
+    chart
+        .draw_series(r.methods.iter().enumerate().map(|(i, m)| {
+            let (x, y) = (100.0 * m.mean_progress.clamp(0.0, 1.0), row(i));
+            PathElement::new([(x, y - 0.4), (x, y + 0.4)], PROGRESS.stroke_width(4))
+        }))
+        .map_err(err)?
+        .label("mean task progress (judge)")
+        .legend(|(x, y)| {
+            PathElement::new([(x + 10, y - 7), (x + 10, y + 7)], PROGRESS.stroke_width(4))
+        });
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .label_font(("sans-serif", 14))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)
 }
 
 #[cfg(test)]
@@ -451,15 +190,8 @@ mod tests {
         }
     }
 
-    fn ink(img: &[u8], x0: usize, y0: usize, x1: usize, y1: usize) -> usize {
-        (y0..y1)
-            .flat_map(|y| (x0..x1).map(move |x| (x, y)))
-            .filter(|&(x, y)| img[(y * W + x) * 3] < 100)
-            .count()
-    }
-
     #[test]
-    fn the_plot_is_labelled_and_long_names_stay_inside() {
+    fn every_method_is_labelled_and_drawn_in_its_colour() {
         let report = EvaluationReport {
             task: "usb_insertion".into(),
             seeds: (10000..10010).collect(),
@@ -470,24 +202,31 @@ mod tests {
             methods: vec![
                 method("miles", 10),
                 method("replay", 0),
-                method("a-method-with-a-very-long-name", 3),
+                method("bc-demo+align+search-with-a-long-name", 3),
             ],
             wall_s: 1.0,
         };
-        let img = draw(&report);
-        assert_eq!(img.len(), W * H * 3);
-        // Title above the plot, tick labels left of the axis, a label under every bar.
-        assert!(ink(&img, MARGIN, 0, W, MARGIN) > 100);
-        assert!(ink(&img, 0, MARGIN, MARGIN - 1, H - BOTTOM) > 40);
-        let slot = (W - 2 * MARGIN) / 3;
-        for i in 0..3 {
-            let (x0, x1) = (MARGIN + i * slot, MARGIN + (i + 1) * slot);
-            assert!(ink(&img, x0, H - BOTTOM + 2, x1, H) > 20, "bar {i}");
+        let chart = success_bars(&report).unwrap();
+        for text in [
+            "usb_insertion: success, 10 episodes per method",
+            "miles 10/10",
+            "replay 0/10",
+            "bc-demo+align+search-with-a-long-name 3/10",
+            "success rate (%)",
+            "95% Wilson interval",
+            "mean task progress",
+        ] {
+            assert!(chart.svg.contains(text), "{text} missing from the SVG");
         }
-        let png = success_bars(&report);
-        assert_eq!(&png[1..4], b"PNG");
+        let (rgb, w, h) = miles::codec::decode_png(&chart.png).unwrap();
+        assert_eq!((w, h), (WIDTH, height(3)));
+        let count = |c: RGBColor| rgb.chunks(3).filter(|p| *p == [c.0, c.1, c.2]).count();
+        // MILES' full bar is wider than the third method's 30%.
+        let (full, third) = (count(colour("miles")), count(colour("other")));
+        assert!(third > 500 && full > 2 * third, "{full} vs {third} pixels");
         if let Ok(dir) = std::env::var("MILES_PLOT_DUMP") {
-            std::fs::write(format!("{dir}/plot.png"), png).unwrap();
+            std::fs::write(format!("{dir}/evaluation.png"), &chart.png).unwrap();
+            std::fs::write(format!("{dir}/evaluation.svg"), &chart.svg).unwrap();
         }
     }
 }

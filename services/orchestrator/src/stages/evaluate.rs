@@ -106,6 +106,7 @@ async fn episode(
                 .await
                 .map_err(JobError::from)?;
             (steps, loop_hz) = (phase.steps, phase.loop_hz);
+            metrics::histogram!("miles_policy_loop_hz").record(loop_hz);
             let here = robot.observe().await?.state.ee_pose;
             let against_w_r = |p: &miles::se3::Pose| {
                 stop_error_vs_demo(&demo_objects.start, &start_objects, &demo.waypoints[r], p)
@@ -325,7 +326,14 @@ pub async fn evaluate(
     };
     write_json(&run.evaluation("json"), &report)?;
     std::fs::write(run.evaluation("md"), evaluation_markdown(&report))?;
-    std::fs::write(run.evaluation("png"), report::plot::success_bars(&report))?;
+    // The chart is a convenience: the numbers are written above, a drawing error only warns.
+    match report::plot::success_bars(&report) {
+        Ok(chart) => {
+            std::fs::write(run.evaluation("png"), chart.png)?;
+            std::fs::write(run.evaluation("svg"), chart.svg)?;
+        }
+        Err(e) => tracing::warn!("{e}"),
+    }
     Ok(report)
 }
 
