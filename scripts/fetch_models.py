@@ -14,6 +14,10 @@ writes them with their manifests into the models directory (default .cache/model
 - DINO int8: the same backbone with its MatMul weights dynamically quantised to int8 by
   onnxruntime.quantization (QInt8, per tensor): ~1.5x faster on CPU, patch features within
   cosine 0.998 of the fp32 model. The perception service uses it by default.
+- DINO int8 at 168 (`dino-int8-168`): the same file with symbolic input height and width, run at
+  168x168 (12x12 patches, 145 tokens): the graph interpolates the position embeddings from the
+  input's shape. About half the work of 224; `miles calibrate` judges whether it separates
+  disturbances as well (docs/benchmarks.md).
 
 Idempotent: files whose checksums already match are left alone.
 """
@@ -156,7 +160,47 @@ def quantise_dino():
     print(f"dino-int8: {out}")
 
 
+def resize_dino(size):
+    """The int8 model at a smaller input: the exported graph interpolates DINOv2's position
+    embeddings from the input's shape, so only the declared input dims change (symbolic). size
+    must be a multiple of the 14-pixel patch; the grid is size / 14."""
+    import onnx
+
+    src_dir = os.path.join(MODELS, "dino-int8")
+    src_manifest = json.load(open(os.path.join(src_dir, "manifest.json")))
+    d = os.path.join(MODELS, f"dino-int8-{size}")
+    os.makedirs(d, exist_ok=True)
+    out = os.path.join(d, f"dinov2_vits14_focus_backbone_int8_{size}.onnx")
+    manifest_path = os.path.join(d, "manifest.json")
+    if os.path.exists(manifest_path):
+        m = json.load(open(manifest_path))
+        if ok(out, m.get("sha256", "")) and m.get("source", {}).get("sha256") == src_manifest["sha256"]:
+            print(f"dino-int8-{size}: {out}")
+            return
+    model = onnx.load(os.path.join(src_dir, src_manifest["file"]))
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    dims[2].dim_param, dims[3].dim_param = "height", "width"
+    onnx.save(model, out + ".part")
+    os.replace(out + ".part", out)
+    manifest = dict(src_manifest)
+    manifest.update(
+        name=f"{src_manifest['name']}-{size}",
+        description=src_manifest["description"] + f" Run at {size}x{size} input ({size // 14}x{size // 14} patches).",
+        file=os.path.basename(out),
+        sha256=sha256(out),
+        source={"model": src_manifest["file"], "sha256": src_manifest["sha256"],
+                "change": "input height and width made symbolic"},
+    )
+    manifest["input"] = dict(src_manifest["input"], size=size, resize=size)
+    manifest["output"] = dict(src_manifest["output"], grid=size // 14)
+    with open(manifest_path + ".part", "w") as f:
+        json.dump(manifest, f, indent=2)
+    os.replace(manifest_path + ".part", manifest_path)
+    print(f"dino-int8-{size}: {out}")
+
+
 if __name__ == "__main__":
     fetch_onnxruntime()
     fetch_dino()
     quantise_dino()
+    resize_dino(168)

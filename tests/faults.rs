@@ -85,7 +85,7 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     let models = root.join("models");
     std::fs::create_dir_all(&models).unwrap();
     let real = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.cache/models");
-    for d in ["onnxruntime", "dino-int8"] {
+    for d in ["onnxruntime", "dino-int8-168"] {
         std::os::unix::fs::symlink(real.join(d), models.join(d)).unwrap();
     }
     let defaults = root.join("defaults.json");

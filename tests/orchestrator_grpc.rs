@@ -46,7 +46,7 @@ fn root(name: &str) -> (PathBuf, PathBuf) {
     let _ = std::fs::remove_dir_all(&root);
     let models = root.join("models");
     std::fs::create_dir_all(&models).unwrap();
-    for d in ["onnxruntime", "dino-int8"] {
+    for d in ["onnxruntime", "dino-int8-168"] {
         std::os::unix::fs::symlink(real_models().join(d), models.join(d)).unwrap();
     }
     (root, models)

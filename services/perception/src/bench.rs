@@ -56,7 +56,66 @@ fn observation(size: u32) -> v1::Observation {
     }
 }
 
-pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Result<()> {
+/// The peer's figures for the same ONNX file (benches/reference/ort_bench.py).
+#[derive(serde::Deserialize)]
+struct Reference {
+    framework: String,
+    model_p50_ms: f64,
+    check_p50_ms: f64,
+    /// The mean patch similarity of the bench's two images, preprocessed by torch.
+    similarity: f64,
+}
+
+/// Runs benches/reference/ort_bench.py on the feature model's manifest with `python`.
+fn runtime_reference(
+    python: &std::path::Path,
+    config: &PerceptionConfig,
+    runs: usize,
+) -> Result<Reference> {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../benches/reference/ort_bench.py");
+    let manifest = config
+        .models
+        .join(&config.feature_model)
+        .join("manifest.json");
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .arg("--manifest")
+        .arg(&manifest)
+        .args([
+            "--threads",
+            &config.threads.to_string(),
+            "--runs",
+            &runs.to_string(),
+        ])
+        .output()
+        .with_context(|| {
+            format!(
+                "running {} (bash scripts/torch-env.sh installs it)",
+                python.display()
+            )
+        })?;
+    anyhow::ensure!(
+        out.status.success(),
+        "{} failed ({}): {}",
+        script.display(),
+        out.status,
+        String::from_utf8_lossy(&out.stderr).trim()
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout
+        .lines()
+        .rfind(|l| l.starts_with('{'))
+        .context("the reference printed no JSON")?;
+    Ok(serde_json::from_str(line)?)
+}
+
+pub fn run(
+    config: PerceptionConfig,
+    quick: bool,
+    json: Option<PathBuf>,
+    compare: Option<PathBuf>,
+) -> Result<()> {
     let loaded = load(&config, CancellationToken::new()).map_err(anyhow::Error::msg)?;
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
@@ -78,12 +137,13 @@ pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Resu
             c.check_disturbance(req()).await?;
         }
         let n = if quick { 10 } else { 60 };
-        let (mut wall, mut model) = (Vec::new(), Vec::new());
+        let (mut wall, mut model, mut similarity) = (Vec::new(), Vec::new(), 0.0);
         for _ in 0..n {
             let t = Instant::now();
             let r = c.check_disturbance(req()).await?.into_inner();
             wall.push(t.elapsed().as_secs_f64() * 1e3);
             model.push(r.elapsed_ms);
+            similarity = r.mean_similarity;
         }
         wall.sort_by(f64::total_cmp);
         model.sort_by(f64::total_cmp);
@@ -94,6 +154,23 @@ pub fn run(config: PerceptionConfig, quick: bool, json: Option<PathBuf>) -> Resu
             pct(&model, 0.5)
         );
         report.insert("check_224_ms".into(), serde_json::json!({"p50": pct(&wall, 0.5), "p99": pct(&wall, 0.99), "model_p50": pct(&model, 0.5)}));
+        if let Some(python) = &compare {
+            let r = runtime_reference(python, &config, n)?;
+            println!(
+                "  the same file in {} ({} threads): session.run p50 {:.1} ms, whole check in numpy p50 {:.1} ms; service/runtime {:.2}",
+                r.framework,
+                config.threads,
+                r.model_p50_ms,
+                r.check_p50_ms,
+                pct(&wall, 0.5) / r.model_p50_ms
+            );
+            println!(
+                "  mean similarity of the two images: service {similarity:.5}, torch-preprocessed {:.5} (difference {:.1e})",
+                r.similarity,
+                (similarity - r.similarity).abs()
+            );
+            report.insert("reference".into(), serde_json::json!({"framework": r.framework, "model_p50": r.model_p50_ms, "check_p50": r.check_p50_ms, "similarity": r.similarity, "service_similarity": similarity}));
+        }
 
         let clients = 4;
         let t = Instant::now();

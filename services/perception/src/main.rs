@@ -29,8 +29,9 @@ struct Cli {
     /// Models directory (onnxruntime/ and dino/); default $MILES_MODELS or the workspace's .cache/models.
     #[arg(long)]
     models: Option<PathBuf>,
-    /// Feature model directory under the models directory: dino-int8 (default) or dino (fp32).
-    #[arg(long, default_value = "dino-int8")]
+    /// Feature model directory under the models directory: dino-int8-168 (int8 at 168², the
+    /// default), dino-int8 (int8 at 224²) or dino (fp32 at 224²).
+    #[arg(long, default_value = miles_perception::server::DEFAULT_FEATURE_MODEL)]
     feature_model: String,
     /// ONNX Runtime intra-op threads.
     #[arg(long, default_value_t = 2)]
@@ -49,6 +50,17 @@ enum Command {
         quick: bool,
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Also run the same ONNX file through ONNX Runtime's Python API
+        /// (benches/reference/ort_bench.py, same threads) and print both side by side.
+        #[arg(long)]
+        compare: bool,
+        /// The Python that imports onnxruntime (`bash scripts/torch-env.sh` installs one).
+        #[arg(
+            long,
+            env = "MILES_TORCH_PYTHON",
+            default_value = ".cache/torch-venv/bin/python"
+        )]
+        python: PathBuf,
     },
 }
 
@@ -63,8 +75,14 @@ fn main() -> Result<()> {
         feature_model: cli.feature_model,
         ..Default::default()
     };
-    if let Some(Command::Bench { quick, json }) = cli.command {
-        return bench::run(config, quick, json);
+    if let Some(Command::Bench {
+        quick,
+        json,
+        compare,
+        python,
+    }) = cli.command
+    {
+        return bench::run(config, quick, json, compare.then_some(python));
     }
     let cancel = CancellationToken::new();
     let loaded = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;

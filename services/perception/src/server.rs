@@ -19,8 +19,9 @@ use crate::features::FeatureModel;
 use crate::policy_actor::{ModelEntry, PolicyHandle};
 use crate::{PerceptionError, runtime};
 
-/// The int8 DINO backbone: features within cosine 0.998 of fp32, ~1.5x faster on CPU.
-pub const DEFAULT_FEATURE_MODEL: &str = "dino-int8";
+/// The int8 DINO backbone at 168² (12×12 patches): features within cosine 0.998 of fp32 at the
+/// same size, about half the work of 224², and it separates the calibration checks as well.
+pub const DEFAULT_FEATURE_MODEL: &str = "dino-int8-168";
 /// The MILES paper's similarity threshold θ.
 pub const DEFAULT_THRESHOLD: f64 = 0.94;
 /// Images larger than this are refused rather than resampled.
@@ -33,7 +34,8 @@ pub const MAX_MESSAGE_BYTES: usize =
 pub struct PerceptionConfig {
     /// Directory with `onnxruntime/` and `dino/manifest.json` (scripts/fetch-models.sh fills it).
     pub models: PathBuf,
-    /// Feature model directory under `models` (`dino-int8` by default, `dino` for fp32).
+    /// Feature model directory under `models`: `dino-int8-168` by default (int8 at 168²), `dino-int8`
+    /// (int8 at 224²) or `dino` (fp32 at 224²).
     pub feature_model: String,
     /// ONNX Runtime intra-op threads per session.
     pub threads: usize,

@@ -43,7 +43,7 @@ fn model() -> FeatureModel {
 #[test]
 fn the_same_image_scores_one() {
     let mut m = model();
-    assert_eq!(m.manifest.patches(), 256);
+    assert_eq!(m.manifest.patches(), 144);
     let ep = reset(TaskKind::UsbInsertion, 3, Variation::default());
     let a = wrist(&ep);
     let s = sim(&mut m, &a, &a);
@@ -65,7 +65,7 @@ fn int8_features_match_fp32() {
 
 #[test]
 fn lighting_changes_stay_above_threshold_and_disturbances_fall_below() {
-    for name in ["dino", "dino-int8"] {
+    for name in ["dino", "dino-int8", "dino-int8-168"] {
         check_separation(name);
     }
 }

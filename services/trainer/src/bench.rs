@@ -59,3 +59,58 @@ pub fn throughput(arch: Architecture, size: u32, steps: usize) -> Result<Through
         parameters: model.num_params(),
     })
 }
+
+/// One network's figures from the PyTorch reference (`benches/reference/torch_bench.py`).
+#[derive(Debug, Clone, serde::Deserialize)]
+pub struct Reference {
+    pub network: String,
+    pub frames_per_s: f64,
+    pub seconds_per_step: f64,
+    pub parameters: usize,
+    pub framework: String,
+    pub threads: usize,
+}
+
+/// The PyTorch reference script, where this source tree keeps it.
+pub fn reference_script() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/reference/torch_bench.py")
+}
+
+/// Runs the same networks and step in PyTorch (`python` must import torch) with `threads`
+/// intra-op threads and parses its JSON lines.
+pub fn pytorch_reference(
+    python: &std::path::Path,
+    networks: &[&str],
+    image_size: u32,
+    steps: usize,
+    threads: usize,
+) -> Result<Vec<Reference>, String> {
+    let mut cmd = std::process::Command::new(python);
+    cmd.arg(reference_script())
+        .args(["--image-size", &image_size.to_string()])
+        .args(["--steps", &steps.to_string()])
+        .args(["--threads", &threads.to_string()]);
+    for n in networks {
+        cmd.args(["--network", n]);
+    }
+    let out = cmd.output().map_err(|e| {
+        format!(
+            "cannot run {}: {e} (bash scripts/torch-env.sh installs PyTorch and prints its python)",
+            python.display()
+        )
+    })?;
+    if !out.status.success() {
+        return Err(format!(
+            "{} {} failed ({}): {}",
+            python.display(),
+            reference_script().display(),
+            out.status,
+            String::from_utf8_lossy(&out.stderr).trim()
+        ));
+    }
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter(|l| l.starts_with('{'))
+        .map(|l| serde_json::from_str(l).map_err(|e| format!("bad reference line {l:?}: {e}")))
+        .collect()
+}

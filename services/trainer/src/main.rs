@@ -39,6 +39,17 @@ enum Command {
         steps: usize,
         #[arg(long, value_enum)]
         architecture: Option<Architecture>,
+        /// Also run the same networks and step in PyTorch (benches/reference/torch_bench.py)
+        /// with as many threads, and print both side by side with the ratio.
+        #[arg(long)]
+        compare: bool,
+        /// The Python that imports torch (`bash scripts/torch-env.sh` installs one).
+        #[arg(
+            long,
+            env = "MILES_TORCH_PYTHON",
+            default_value = ".cache/torch-venv/bin/python"
+        )]
+        python: PathBuf,
     },
 }
 
@@ -123,42 +134,86 @@ fn main() -> Result<()> {
             image_size,
             steps,
             architecture,
-        } => {
-            let archs = match architecture {
-                Some(a) => vec![a],
-                None => vec![Architecture::Compact, Architecture::MilesResnet18],
-            };
-            for a in archs {
-                let r = miles_trainer::bench::throughput(a, image_size, steps)?;
-                println!(
-                    "{:<15} {}²  batch {}×{}  {:>8.1} frames/s  ({:.3} s/step, {} params)",
-                    a.name(),
-                    image_size,
-                    r.batch,
-                    r.seq,
-                    r.frames_per_s,
-                    r.seconds_per_step,
-                    r.parameters
-                );
-            }
-            let d = miles_trainer::nets::DsaeConfig {
-                keypoints: 16,
-                ..Default::default()
-            };
-            let r = keypoints::throughput(&d, 32, steps)?;
-            println!(
-                "{:<15} {}²  batch {}      {:>8.1} frames/s  ({:.3} s/step, {} params, {} keypoints)",
-                "self-replay-dsae",
-                d.image_size,
-                r.batch,
-                r.frames_per_s,
-                r.seconds_per_step,
-                r.parameters,
-                d.keypoints
-            );
-            Ok(())
-        }
+            compare,
+            python,
+        } => bench_cmd(
+            image_size,
+            steps,
+            architecture,
+            compare.then_some(python.as_path()),
+        ),
     }
+}
+
+/// `miles-trainer bench`: burn's frames/s per network, and PyTorch's beside them with
+/// `--compare`.
+fn bench_cmd(
+    image_size: u32,
+    steps: usize,
+    architecture: Option<Architecture>,
+    compare: Option<&std::path::Path>,
+) -> Result<()> {
+    let archs = match architecture {
+        Some(a) => vec![a],
+        None => vec![Architecture::Compact, Architecture::MilesResnet18],
+    };
+    let mut burn = Vec::new();
+    for a in &archs {
+        let r = miles_trainer::bench::throughput(*a, image_size, steps)?;
+        println!(
+            "{:<16} {}²  batch {}×{}  {:>8.1} frames/s  ({:.3} s/step, {} params)",
+            a.name(),
+            image_size,
+            r.batch,
+            r.seq,
+            r.frames_per_s,
+            r.seconds_per_step,
+            r.parameters
+        );
+        burn.push((a.name(), r.frames_per_s));
+    }
+    let d = miles_trainer::nets::DsaeConfig {
+        keypoints: 16,
+        ..Default::default()
+    };
+    if architecture.is_none() {
+        let r = keypoints::throughput(&d, 32, steps)?;
+        println!(
+            "{:<16} {}²  batch {}      {:>8.1} frames/s  ({:.3} s/step, {} params, {} keypoints)",
+            "self-replay-dsae",
+            d.image_size,
+            r.batch,
+            r.frames_per_s,
+            r.seconds_per_step,
+            r.parameters,
+            d.keypoints
+        );
+        burn.push(("self-replay-dsae", r.frames_per_s));
+    }
+    let Some(python) = compare else {
+        return Ok(());
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let names: Vec<&str> = burn.iter().map(|(n, _)| *n).collect();
+    let torch = miles_trainer::bench::pytorch_reference(python, &names, image_size, steps, threads)
+        .map_err(anyhow::Error::msg)?;
+    let framework = torch.first().map_or("pytorch", |r| r.framework.as_str());
+    println!("\nthe same step in {framework} ({threads} threads), frames/s:");
+    println!(
+        "{:<16} {:>10} {:>10} {:>13}",
+        "network", "burn", "pytorch", "burn/pytorch"
+    );
+    for (name, fps) in burn {
+        let Some(t) = torch.iter().find(|t| t.network == name) else {
+            anyhow::bail!("the reference printed nothing for {name}");
+        };
+        println!(
+            "{name:<16} {fps:>10.1} {:>10.1} {:>13.2}",
+            t.frames_per_s,
+            fps / t.frames_per_s
+        );
+    }
+    Ok(())
 }
 
 fn train_cmd(a: TrainArgs) -> Result<()> {

@@ -463,7 +463,7 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
         Ok(p)
     };
     anyhow::ensure!(
-        models.join("dino-int8").is_dir() && models.join("onnxruntime").is_dir(),
+        models.join("dino-int8-168").is_dir() && models.join("onnxruntime").is_dir(),
         "{} lacks the ONNX Runtime library or the DINO model: run scripts/fetch-models.sh",
         models.display()
     );
