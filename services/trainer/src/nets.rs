@@ -78,6 +78,43 @@ fn conv(
         .init(d)
 }
 
+/// A 2-D convolution, the same computation as `conv.forward`; a patchify convolution (kernel
+/// = stride, no padding) goes as one matrix product over the permuted input instead. Its
+/// backward pass is then two matrix products, where burn flex's own convolution backward
+/// computes the weight gradient as a convolution with the batch as channels. (The general
+/// im2col by strided slices was measured no faster than burn's convolution: the slices'
+/// backward costs what the products save.)
+pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [cout, cin, kh, kw] = conv.weight.dims();
+    let [n, _, h, w] = x.dims();
+    let patchify = matches!(
+        conv.padding,
+        PaddingConfig2d::Valid | PaddingConfig2d::Explicit(0, 0, 0, 0)
+    ) && conv.stride == [kh, kw]
+        && conv.dilation == [1, 1]
+        && conv.groups == 1
+        && h % kh == 0
+        && w % kw == 0;
+    if !patchify {
+        return conv.forward(x);
+    }
+    let (ho, wo) = (h / kh, w / kw);
+    // Rows in the weight's (cin, kh, kw) order, one column per output pixel of the batch.
+    let cols = x
+        .reshape([n, cin, ho, kh, wo, kw])
+        .permute([1, 3, 5, 0, 2, 4])
+        .reshape([cin * kh * kw, n * ho * wo]);
+    let mut out = conv
+        .weight
+        .val()
+        .reshape([cout, cin * kh * kw])
+        .matmul(cols);
+    if let Some(b) = &conv.bias {
+        out = out + b.val().reshape([cout, 1]);
+    }
+    out.reshape([cout, n, ho, wo]).swap_dims(0, 1)
+}
+
 /// Conv → batch norm → ReLU.
 #[derive(Module, Debug)]
 pub struct ConvBn {
@@ -95,7 +132,7 @@ impl ConvBn {
 
     /// Without the ReLU (ResNet adds the shortcut first).
     pub fn forward_linear(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv.forward(x))
+        self.bn.forward(conv_forward(&self.conv, x))
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
