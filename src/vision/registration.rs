@@ -2,7 +2,10 @@
 //! carries a reference image onto the live one, by colour zero-mean normalised
 //! cross-correlation over a pyramid, and the mask of pixels that move with the camera.
 
+use std::collections::HashMap;
+
 use nalgebra::Vector3;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::VisionError;
@@ -40,28 +43,6 @@ impl ServoImage {
     fn px(&self, x: usize, y: usize) -> [f32; 3] {
         let i = (y * self.width + x) * 3;
         [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]
-    }
-
-    /// Bilinear sample at a continuous pixel position (pixel centres at integers); `None`
-    /// outside the image.
-    fn sample(&self, x: f32, y: f32) -> Option<[f32; 3]> {
-        if x < 0.0 || y < 0.0 {
-            return None;
-        }
-        let (x0, y0) = (x as usize, y as usize);
-        if x0 + 1 >= self.width || y0 + 1 >= self.height {
-            return None;
-        }
-        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        let (a, b) = (self.px(x0, y0), self.px(x0 + 1, y0));
-        let (c, d) = (self.px(x0, y0 + 1), self.px(x0 + 1, y0 + 1));
-        let mut out = [0.0; 3];
-        for k in 0..3 {
-            let top = a[k] + (b[k] - a[k]) * fx;
-            let bottom = c[k] + (d[k] - c[k]) * fx;
-            out[k] = top + (bottom - top) * fy;
-        }
-        Some(out)
     }
 
     /// 2×2 box downsampling.
@@ -147,50 +128,144 @@ struct Level {
     weights: Vec<f32>,
     /// Full-size pixels per pixel of this level.
     scale: f64,
+    /// The reference pixels of positive weight, row-major, as [`score_at`] reads them.
+    active: Vec<ActivePixel>,
 }
 
-fn score_at(l: &Level, s: &ImageShift) -> Option<f64> {
+/// Scores already computed at one level, by the shift's bits: the hill climb revisits most of
+/// its neighbourhood after every step, and at the coarsest level the exhaustive search has
+/// scored every shift it visits.
+#[derive(Default)]
+struct Scores {
+    known: HashMap<[u64; 3], Option<f64>>,
+}
+
+impl Scores {
+    fn key(s: &ImageShift) -> [u64; 3] {
+        [s.u.to_bits(), s.v.to_bits(), s.theta.to_bits()]
+    }
+
+    /// [`score_at`], from `shared` or this cache when already computed.
+    fn score(&mut self, shared: &Scores, l: &Level, s: &ImageShift) -> Option<f64> {
+        let key = Self::key(s);
+        if let Some(&known) = shared.known.get(&key).or_else(|| self.known.get(&key)) {
+            return known;
+        }
+        let score = score_at(l, s);
+        self.known.insert(key, score);
+        score
+    }
+}
+
+/// A reference pixel of positive weight: its offset from the image centre, weight and colour.
+struct ActivePixel {
+    dx: f32,
+    dy: f32,
+    weight: f64,
+    rgb: [f64; 3],
+}
+
+impl Level {
+    fn new(
+        reference: ServoImage,
+        current: ServoImage,
+        mask: Vec<bool>,
+        weights: Vec<f32>,
+        scale: f64,
+    ) -> Self {
+        let (w, h) = (reference.width, reference.height);
+        let (cx, cy) = ((w as f32 - 1.0) / 2.0, (h as f32 - 1.0) / 2.0);
+        let active = (0..w * h)
+            .filter(|&i| weights[i] > 0.0)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let a = reference.px(x, y);
+                ActivePixel {
+                    dx: x as f32 - cx,
+                    dy: y as f32 - cy,
+                    weight: f64::from(weights[i]),
+                    rgb: a.map(f64::from),
+                }
+            })
+            .collect();
+        Self {
+            reference,
+            current,
+            mask,
+            weights,
+            scale,
+            active,
+        }
+    }
+}
+
+/// `t.round()` for `t ≥ 0` (half away from zero), without the libm call: `t − ⌊t⌋` is exact.
+fn round_non_negative(t: f32) -> usize {
+    let whole = t as usize;
+    whole + usize::from(t - whole as f32 >= 0.5)
+}
+
+/// The reference's active pixels turned by `theta` about the image centre, in the current
+/// image's pixel coordinates before the shift: what every shift at one turn shares.
+fn rotated(l: &Level, theta: f64) -> Vec<(f32, f32)> {
     let (w, h) = (l.reference.width, l.reference.height);
     let (cx, cy) = ((w as f32 - 1.0) / 2.0, (h as f32 - 1.0) / 2.0);
-    let (sin, cos) = (s.theta as f32).sin_cos();
+    let (sin, cos) = (theta as f32).sin_cos();
+    l.active
+        .iter()
+        .map(|p| (cos * p.dx - sin * p.dy + cx, sin * p.dx + cos * p.dy + cy))
+        .collect()
+}
+
+/// The weighted colour ZNCC of the reference's active pixels against the current image carried
+/// by `s` (bilinear samples; a pixel counts where its nearest current pixel is unmasked).
+fn score_at(l: &Level, s: &ImageShift) -> Option<f64> {
+    score_rotated(l, &rotated(l, s.theta), s)
+}
+
+/// [`score_at`] with the turn already applied (`rot` from [`rotated`] at `s.theta`).
+fn score_rotated(l: &Level, rot: &[(f32, f32)], s: &ImageShift) -> Option<f64> {
+    let (w, h) = (l.reference.width, l.reference.height);
     let (u, v) = ((s.u / l.scale) as f32, (s.v / l.scale) as f32);
     let mut n = 0usize;
     let mut sw = 0f64;
     let (mut sa, mut sb) = ([0f64; 3], [0f64; 3]);
     let (mut saa, mut sbb, mut sab) = (0f64, 0f64, 0f64);
-    for y in 0..h {
-        for x in 0..w {
-            let wt = f64::from(l.weights[y * w + x]);
-            if wt <= 0.0 {
-                continue;
-            }
-            let (dx, dy) = (x as f32 - cx, y as f32 - cy);
-            let tx = cos * dx - sin * dy + cx + u;
-            let ty = sin * dx + cos * dy + cy + v;
-            let (ix, iy) = (tx.round(), ty.round());
-            if ix < 0.0 || iy < 0.0 || ix as usize >= w || iy as usize >= h {
-                continue;
-            }
-            if !l.mask[iy as usize * w + ix as usize] {
-                continue;
-            }
-            let Some(b) = l.current.sample(tx, ty) else {
-                continue;
-            };
-            let a = l.reference.px(x, y);
-            n += 1;
-            sw += wt;
-            for k in 0..3 {
-                let (a, b) = (f64::from(a[k]), f64::from(b[k]));
-                sa[k] += wt * a;
-                sb[k] += wt * b;
-                saa += wt * a * a;
-                sbb += wt * b * b;
-                sab += wt * a * b;
-            }
+    let current = &l.current.rgb;
+    for (p, &(rx, ry)) in l.active.iter().zip(rot) {
+        let (tx, ty) = (rx + u, ry + v);
+        // Left of or above the image: no bilinear sample there.
+        if tx < 0.0 || ty < 0.0 {
+            continue;
+        }
+        let (ix, iy) = (round_non_negative(tx), round_non_negative(ty));
+        if ix >= w || iy >= h || !l.mask[iy * w + ix] {
+            continue;
+        }
+        // The bilinear sample (pixel centres at integers), as `ServoImage::sample`.
+        let (x0, y0) = (tx as usize, ty as usize);
+        if x0 + 1 >= w || y0 + 1 >= h {
+            continue;
+        }
+        let (fx, fy) = (tx - x0 as f32, ty - y0 as f32);
+        let (i00, i01) = ((y0 * w + x0) * 3, ((y0 + 1) * w + x0) * 3);
+        let wt = p.weight;
+        n += 1;
+        sw += wt;
+        for k in 0..3 {
+            let (pa, pb) = (current[i00 + k], current[i00 + 3 + k]);
+            let (pc, pd) = (current[i01 + k], current[i01 + 3 + k]);
+            let top = pa + (pb - pa) * fx;
+            let bottom = pc + (pd - pc) * fx;
+            let (a, b) = (p.rgb[k], f64::from(top + (bottom - top) * fy));
+            sa[k] += wt * a;
+            sb[k] += wt * b;
+            saa += wt * a * a;
+            sbb += wt * b * b;
+            sab += wt * a * b;
         }
     }
-    let used = l.weights.iter().filter(|&&m| m > 0.0).count();
+    let used = l.active.len();
     if n < 16 || (n as f64) < 0.3 * used as f64 {
         return None;
     }
@@ -255,7 +330,13 @@ fn half_mask(mask: &[bool], w: usize, h: usize) -> Vec<bool> {
 }
 
 /// Hill-climbs the score from `start` in steps of `step_px` (full-size pixels) and `step_rad`.
-fn refine(l: &Level, start: Registration, step_px: f64, step_rad: f64) -> Registration {
+fn refine(
+    l: &Level,
+    (shared, scores): (&Scores, &mut Scores),
+    start: Registration,
+    step_px: f64,
+    step_rad: f64,
+) -> Registration {
     let mut best = start;
     for _ in 0..32 {
         let mut moved = false;
@@ -270,7 +351,7 @@ fn refine(l: &Level, start: Registration, step_px: f64, step_rad: f64) -> Regist
                         v: best.shift.v + dv * step_px,
                         theta: best.shift.theta + dt * step_rad,
                     };
-                    if let Some(score) = score_at(l, &s)
+                    if let Some(score) = scores.score(shared, l, &s)
                         && score > best.score + 1e-9
                     {
                         best = Registration { shift: s, score };
@@ -304,24 +385,24 @@ pub fn register(
         <[bool]>::to_vec,
     );
     let weights = reference_weights(reference, &full_mask, cfg);
-    let mut levels = vec![Level {
-        reference: reference.clone(),
-        current: current.clone(),
-        mask: full_mask,
+    let mut levels = vec![Level::new(
+        reference.clone(),
+        current.clone(),
+        full_mask,
         weights,
-        scale: 1.0,
-    }];
+        1.0,
+    )];
     while levels.last().is_some_and(|l| {
         l.reference.width / 2 >= cfg.coarse_width.max(8) && l.reference.height / 2 >= 8
     }) {
         let l = levels.last().expect("a level");
-        let next = Level {
-            mask: half_mask(&l.mask, l.reference.width, l.reference.height),
-            weights: half_weights(&l.weights, l.reference.width, l.reference.height),
-            reference: l.reference.half(),
-            current: l.current.half(),
-            scale: l.scale * 2.0,
-        };
+        let next = Level::new(
+            l.reference.half(),
+            l.current.half(),
+            half_mask(&l.mask, l.reference.width, l.reference.height),
+            half_weights(&l.weights, l.reference.width, l.reference.height),
+            l.scale * 2.0,
+        );
         levels.push(next);
     }
     let coarse = levels.last().expect("a level");
@@ -330,19 +411,33 @@ pub fn register(
     let step_rad = 1.0 / radius;
     let reach = (cfg.max_shift * coarse.reference.width as f64).ceil() as i64;
     let turns = (cfg.max_rotation_rad / step_rad).ceil() as i64;
-    let mut found: Vec<Registration> = Vec::new();
-    for t in -turns..=turns {
-        for v in -reach..=reach {
-            for u in -reach..=reach {
-                let s = ImageShift {
-                    u: u as f64 * coarse.scale,
-                    v: v as f64 * coarse.scale,
-                    theta: t as f64 * step_rad,
-                };
-                if let Some(score) = score_at(coarse, &s) {
-                    found.push(Registration { shift: s, score });
+    // Every turn on its own core; collected in turn order, so the result does not depend on
+    // the number of threads.
+    let per_turn: Vec<Vec<(ImageShift, Option<f64>)>> = (-turns..=turns)
+        .into_par_iter()
+        .map(|t| {
+            let theta = t as f64 * step_rad;
+            let rot = rotated(coarse, theta);
+            let mut out = Vec::with_capacity(((2 * reach + 1) * (2 * reach + 1)) as usize);
+            for v in -reach..=reach {
+                for u in -reach..=reach {
+                    let s = ImageShift {
+                        u: u as f64 * coarse.scale,
+                        v: v as f64 * coarse.scale,
+                        theta,
+                    };
+                    out.push((s, score_rotated(coarse, &rot, &s)));
                 }
             }
+            out
+        })
+        .collect();
+    let mut coarse_scores = Scores::default();
+    let mut found: Vec<Registration> = Vec::new();
+    for (s, score) in per_turn.into_iter().flatten() {
+        coarse_scores.known.insert(Scores::key(&s), score);
+        if let Some(score) = score {
+            found.push(Registration { shift: s, score });
         }
     }
     found.sort_by(|a, b| b.score.total_cmp(&a.score));
@@ -359,17 +454,29 @@ pub fn register(
             break;
         }
     }
+    // The candidates refined side by side, each with its own caches (the coarse scores shared);
+    // the best picked in candidate order as before.
+    let none = Scores::default();
+    let refined: Vec<Registration> = seeds
+        .into_par_iter()
+        .map(|seed| {
+            let mut r = seed;
+            let mut caches: Vec<Scores> = levels.iter().map(|_| Scores::default()).collect();
+            let coarsest = levels.len() - 1;
+            for (i, l) in levels.iter().enumerate().rev() {
+                let shared = if i == coarsest { &coarse_scores } else { &none };
+                r.score = caches[i].score(shared, l, &r.shift).unwrap_or(r.score);
+                let rad = (l.reference.width as f64 / 2.0).max(1.0);
+                r = refine(l, (shared, &mut caches[i]), r, l.scale, 1.0 / rad);
+            }
+            let finest = &levels[0];
+            let shared = if coarsest == 0 { &coarse_scores } else { &none };
+            let rad = (finest.reference.width as f64 / 2.0).max(1.0);
+            refine(finest, (shared, &mut caches[0]), r, 0.5, 0.5 / rad)
+        })
+        .collect();
     let mut best: Option<Registration> = None;
-    for seed in seeds {
-        let mut r = seed;
-        for l in levels.iter().rev() {
-            r.score = score_at(l, &r.shift).unwrap_or(r.score);
-            let rad = (l.reference.width as f64 / 2.0).max(1.0);
-            r = refine(l, r, l.scale, 1.0 / rad);
-        }
-        let finest = &levels[0];
-        let rad = (finest.reference.width as f64 / 2.0).max(1.0);
-        r = refine(finest, r, 0.5, 0.5 / rad);
+    for r in refined {
         if best.is_none_or(|b| r.score > b.score) {
             best = Some(r);
         }
@@ -419,4 +526,125 @@ pub fn static_mask(still: &ServoImage, moved: &[ServoImage]) -> Vec<bool> {
         }
     }
     mask
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The score as first written: every pixel, `round`, a bilinear sample; the fast path must
+    /// return the same bits.
+    fn score_naive(l: &Level, s: &ImageShift) -> Option<f64> {
+        let (w, h) = (l.reference.width, l.reference.height);
+        let (cx, cy) = ((w as f32 - 1.0) / 2.0, (h as f32 - 1.0) / 2.0);
+        let (sin, cos) = (s.theta as f32).sin_cos();
+        let (u, v) = ((s.u / l.scale) as f32, (s.v / l.scale) as f32);
+        let sample = |x: f32, y: f32| -> Option<[f32; 3]> {
+            if x < 0.0 || y < 0.0 {
+                return None;
+            }
+            let (x0, y0) = (x as usize, y as usize);
+            if x0 + 1 >= w || y0 + 1 >= h {
+                return None;
+            }
+            let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+            let c = &l.current;
+            let (a, b, cc, d) = (
+                c.px(x0, y0),
+                c.px(x0 + 1, y0),
+                c.px(x0, y0 + 1),
+                c.px(x0 + 1, y0 + 1),
+            );
+            Some(std::array::from_fn(|k| {
+                let top = a[k] + (b[k] - a[k]) * fx;
+                let bottom = cc[k] + (d[k] - cc[k]) * fx;
+                top + (bottom - top) * fy
+            }))
+        };
+        let (mut n, mut sw) = (0usize, 0f64);
+        let (mut sa, mut sb) = ([0f64; 3], [0f64; 3]);
+        let (mut saa, mut sbb, mut sab) = (0f64, 0f64, 0f64);
+        for y in 0..h {
+            for x in 0..w {
+                let wt = f64::from(l.weights[y * w + x]);
+                if wt <= 0.0 {
+                    continue;
+                }
+                let (dx, dy) = (x as f32 - cx, y as f32 - cy);
+                let tx = cos * dx - sin * dy + cx + u;
+                let ty = sin * dx + cos * dy + cy + v;
+                let (ix, iy) = (tx.round(), ty.round());
+                if ix < 0.0 || iy < 0.0 || ix as usize >= w || iy as usize >= h {
+                    continue;
+                }
+                if !l.mask[iy as usize * w + ix as usize] {
+                    continue;
+                }
+                let Some(b) = sample(tx, ty) else { continue };
+                let a = l.reference.px(x, y);
+                n += 1;
+                sw += wt;
+                for k in 0..3 {
+                    let (a, b) = (f64::from(a[k]), f64::from(b[k]));
+                    sa[k] += wt * a;
+                    sb[k] += wt * b;
+                    saa += wt * a * a;
+                    sbb += wt * b * b;
+                    sab += wt * a * b;
+                }
+            }
+        }
+        let used = l.weights.iter().filter(|&&m| m > 0.0).count();
+        if n < 16 || (n as f64) < 0.3 * used as f64 {
+            return None;
+        }
+        let (mut va, mut vb, mut cov) = (saa, sbb, sab);
+        for k in 0..3 {
+            va -= sa[k] * sa[k] / sw;
+            vb -= sb[k] * sb[k] / sw;
+            cov -= sa[k] * sb[k] / sw;
+        }
+        if va <= 1e-9 || vb <= 1e-9 {
+            return None;
+        }
+        Some(cov / (va * vb).sqrt())
+    }
+
+    fn noise(w: usize, h: usize, rng: &mut impl Rng) -> ServoImage {
+        ServoImage {
+            width: w,
+            height: h,
+            rgb: (0..w * h * 3).map(|_| rng.random_range(0.0..1.0)).collect(),
+        }
+    }
+
+    #[test]
+    fn the_fast_score_returns_the_naive_scores_bits() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for (w, h) in [(32, 32), (48, 40)] {
+            let (a, b) = (noise(w, h, &mut rng), noise(w, h, &mut rng));
+            let mask: Vec<bool> = (0..w * h).map(|_| rng.random_bool(0.9)).collect();
+            let weights = reference_weights(&a, &mask, &RegisterConfig::default());
+            let l = Level::new(a, b, mask, weights, 2.0);
+            for _ in 0..300 {
+                let s = ImageShift {
+                    u: rng.random_range(-20.0..20.0),
+                    v: rng.random_range(-20.0..20.0),
+                    theta: rng.random_range(-0.3..0.3),
+                };
+                let (fast, naive) = (score_at(&l, &s), score_naive(&l, &s));
+                assert_eq!(fast.map(f64::to_bits), naive.map(f64::to_bits), "{s:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn round_non_negative_is_round() {
+        for t in [
+            0.0f32, 0.49999997, 0.5, 1.5, 2.4999998, 2.5, 63.5, 127.49999,
+        ] {
+            assert_eq!(round_non_negative(t), t.round() as usize, "{t}");
+        }
+    }
 }
