@@ -13,11 +13,11 @@ writes them with their manifests into the models directory (default .cache/model
 
 - DINO int8: the same backbone with its MatMul weights dynamically quantised to int8 by
   onnxruntime.quantization (QInt8, per tensor): ~1.5x faster on CPU, patch features within
-  cosine 0.998 of the fp32 model. The perception service uses it by default.
+  cosine 0.998 of the fp32 model.
 - DINO int8 at 168 (`dino-int8-168`): the same file with symbolic input height and width, run at
   168x168 (12x12 patches, 145 tokens): the graph interpolates the position embeddings from the
-  input's shape. About half the work of 224; `miles calibrate` judges whether it separates
-  disturbances as well (docs/benchmarks.md).
+  input's shape. About half the work of 224, and it separates the calibration's disturbances as
+  well (docs/results.md): the perception service uses it by default.
 
 Idempotent: files whose checksums already match are left alone.
 """

@@ -8,7 +8,7 @@ pixel centres, by torch's interpolate) and normalised, then per check run, the p
 against a reference's tokens and their mean, whose value (`similarity`, the bench's two images) tells
 whether the service preprocesses as torch does. Prints one JSON object on stdout.
 
-  python benches/reference/ort_bench.py --manifest .cache/models/dino-int8/manifest.json --threads 2
+  python benches/reference/ort_bench.py --manifest .cache/models/dino-int8-168/manifest.json --threads 2
 """
 
 import argparse
@@ -21,8 +21,9 @@ import onnxruntime as ort
 
 
 def percentile(xs, p):
+    """The bench's percentile: the sorted sample at (n - 1) p rounded half up."""
     xs = sorted(xs)
-    return xs[round((len(xs) - 1) * p)]
+    return xs[int((len(xs) - 1) * p + 0.5)]
 
 
 def bench_image(size, seed):
@@ -43,7 +44,8 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=60)
     a = ap.parse_args()
-    m = json.load(open(a.manifest))
+    with open(a.manifest) as f:
+        m = json.load(f)
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.intra_op_num_threads = a.threads

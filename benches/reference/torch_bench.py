@@ -1,7 +1,8 @@
 """The peer of `miles-trainer bench`: the same three networks and the same training step in PyTorch.
 
-One step = forward, masked MSE (the BC policies) or the keypoint network's four-part loss, backward
-and an AdamW update (lr 1e-3), on synthetic data of the shapes `miles-trainer bench` uses: 16
+One step = forward, masked MSE (the BC policies) or the keypoint network's four-part loss (weights
+1, 1, 0.3, 0.3 as the trainer's defaults), backward and an AdamW update (lr 1e-3 and burn's
+defaults: weight decay 1e-4, eps 1e-5), on synthetic data of the shapes `miles-trainer bench` uses: 16
 sequences x 8 frames at S x S for the BC policies, 32 frames at 64 x 64 with 16 keypoints for
 Self-Replay's network. The LSTM is `torch.nn.LSTM`, what a PyTorch user would write.
 
@@ -103,7 +104,9 @@ class Dsae(nn.Module):
         self.c2 = conv_bn(32, 32, 3, 2, 1)
         self.c3 = nn.Conv2d(32, keypoints, 3, 1, 1)
         self.decoder = nn.Linear(2 * keypoints, recon * recon)
-        head = lambda n: nn.Sequential(nn.Linear(2 * keypoints, 64), nn.ReLU(), nn.Linear(64, n))
+        def head(n):
+            return nn.Sequential(nn.Linear(2 * keypoints, 64), nn.ReLU(), nn.Linear(64, n))
+
         self.action, self.stage, self.reached = head(7), head(stages), head(1)
 
     def forward(self, x):
@@ -117,6 +120,11 @@ class Dsae(nn.Module):
         return self.decoder(kp), self.action(kp), self.stage(kp), self.reached(kp)
 
 
+def adamw(model):
+    """burn's AdamWConfig::new() with the bench's learning rate."""
+    return torch.optim.AdamW(model.parameters(), lr=1e-3, betas=(0.9, 0.999), eps=1e-5, weight_decay=1e-4)
+
+
 def seconds_per_step(step, steps):
     step()  # warm-up: allocations, kernel selection
     t0 = time.perf_counter()
@@ -128,7 +136,7 @@ def seconds_per_step(step, steps):
 def bench_policy(architecture, size, steps):
     b, t = 16, 8
     model = BcPolicy(architecture).train()
-    optim = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    optim = adamw(model)
     images = torch.randn(b, t, 3, size, size)
     wrench = torch.randn(b, t, 6)
     action = torch.rand(b, t, 7) * 2 - 1
@@ -149,7 +157,7 @@ def bench_policy(architecture, size, steps):
 def bench_dsae(steps):
     b, size, k = 32, 64, 16
     model = Dsae(keypoints=k).train()
-    optim = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    optim = adamw(model)
     images = torch.rand(b, 3, size, size) * 4 - 2
     target = torch.rand(b, 16 * 16)
     action = torch.full((b, 7), 0.1)
@@ -159,8 +167,8 @@ def bench_dsae(steps):
     def step():
         optim.zero_grad(set_to_none=True)
         recon, act, stage_logits, reached_logit = model(images)
-        loss = (F.mse_loss(recon, target) + F.mse_loss(act, action) + F.cross_entropy(stage_logits, stage)
-                + F.binary_cross_entropy_with_logits(reached_logit, reached, pos_weight=torch.tensor(4.0)))
+        loss = (F.mse_loss(recon, target) + F.mse_loss(act, action) + 0.3 * F.cross_entropy(stage_logits, stage)
+                + 0.3 * F.binary_cross_entropy_with_logits(reached_logit, reached, pos_weight=torch.tensor(4.0)))
         loss.backward()
         optim.step()
 

@@ -234,8 +234,8 @@ fn score_rotated(l: &Level, rot: &[(f32, f32)], s: &ImageShift) -> Option<f64> {
     let current = &l.current.rgb;
     for (p, &(rx, ry)) in l.active.iter().zip(rot) {
         let (tx, ty) = (rx + u, ry + v);
-        // Left of or above the image: no bilinear sample there.
-        if tx < 0.0 || ty < 0.0 {
+        // Outside the image: no bilinear sample there (and the rounding below stays in range).
+        if tx < 0.0 || ty < 0.0 || tx >= w as f32 || ty >= h as f32 {
             continue;
         }
         let (ix, iy) = (round_non_negative(tx), round_non_negative(ty));
@@ -332,7 +332,8 @@ fn half_mask(mask: &[bool], w: usize, h: usize) -> Vec<bool> {
 /// Hill-climbs the score from `start` in steps of `step_px` (full-size pixels) and `step_rad`.
 fn refine(
     l: &Level,
-    (shared, scores): (&Scores, &mut Scores),
+    shared: &Scores,
+    scores: &mut Scores,
     start: Registration,
     step_px: f64,
     step_rad: f64,
@@ -456,7 +457,7 @@ pub fn register(
     }
     // The candidates refined side by side, each with its own caches (the coarse scores shared);
     // the best picked in candidate order as before.
-    let none = Scores::default();
+    let no_shared = Scores::default();
     let refined: Vec<Registration> = seeds
         .into_par_iter()
         .map(|seed| {
@@ -464,15 +465,23 @@ pub fn register(
             let mut caches: Vec<Scores> = levels.iter().map(|_| Scores::default()).collect();
             let coarsest = levels.len() - 1;
             for (i, l) in levels.iter().enumerate().rev() {
-                let shared = if i == coarsest { &coarse_scores } else { &none };
+                let shared = if i == coarsest {
+                    &coarse_scores
+                } else {
+                    &no_shared
+                };
                 r.score = caches[i].score(shared, l, &r.shift).unwrap_or(r.score);
                 let rad = (l.reference.width as f64 / 2.0).max(1.0);
-                r = refine(l, (shared, &mut caches[i]), r, l.scale, 1.0 / rad);
+                r = refine(l, shared, &mut caches[i], r, l.scale, 1.0 / rad);
             }
             let finest = &levels[0];
-            let shared = if coarsest == 0 { &coarse_scores } else { &none };
+            let shared = if coarsest == 0 {
+                &coarse_scores
+            } else {
+                &no_shared
+            };
             let rad = (finest.reference.width as f64 / 2.0).max(1.0);
-            refine(finest, (shared, &mut caches[0]), r, 0.5, 0.5 / rad)
+            refine(finest, shared, &mut caches[0], r, 0.5, 0.5 / rad)
         })
         .collect();
     let mut best: Option<Registration> = None;

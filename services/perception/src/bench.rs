@@ -153,6 +153,7 @@ pub fn run(
             pct(&wall, 0.99),
             pct(&model, 0.5)
         );
+        // "224": the image sent; the model's own input size is in its manifest.
         report.insert("check_224_ms".into(), serde_json::json!({"p50": pct(&wall, 0.5), "p99": pct(&wall, 0.99), "model_p50": pct(&model, 0.5)}));
         if let Some(python) = &compare {
             let r = runtime_reference(python, &config, n)?;

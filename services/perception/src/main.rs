@@ -58,7 +58,7 @@ enum Command {
         #[arg(
             long,
             env = "MILES_TORCH_PYTHON",
-            default_value = ".cache/torch-venv/bin/python"
+            default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../../.cache/torch-venv/bin/python")
         )]
         python: PathBuf,
     },

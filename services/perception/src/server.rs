@@ -19,8 +19,8 @@ use crate::features::FeatureModel;
 use crate::policy_actor::{ModelEntry, PolicyHandle};
 use crate::{PerceptionError, runtime};
 
-/// The int8 DINO backbone at 168² (12×12 patches): features within cosine 0.998 of fp32 at the
-/// same size, about half the work of 224², and it separates the calibration checks as well.
+/// The int8 DINO backbone at 168² (12×12 patches): about half the work of 224², and it separates
+/// the calibration's disturbances as well (docs/results.md).
 pub const DEFAULT_FEATURE_MODEL: &str = "dino-int8-168";
 /// The MILES paper's similarity threshold θ.
 pub const DEFAULT_THRESHOLD: f64 = 0.94;

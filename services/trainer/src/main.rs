@@ -47,7 +47,7 @@ enum Command {
         #[arg(
             long,
             env = "MILES_TORCH_PYTHON",
-            default_value = ".cache/torch-venv/bin/python"
+            default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../../.cache/torch-venv/bin/python")
         )]
         python: PathBuf,
     },
@@ -176,24 +176,27 @@ fn bench_cmd(
         keypoints: 16,
         ..Default::default()
     };
-    if architecture.is_none() {
-        let r = keypoints::throughput(&d, 32, steps)?;
-        println!(
-            "{:<16} {}²  batch {}      {:>8.1} frames/s  ({:.3} s/step, {} params, {} keypoints)",
-            "self-replay-dsae",
-            d.image_size,
-            r.batch,
-            r.frames_per_s,
-            r.seconds_per_step,
-            r.parameters,
-            d.keypoints
-        );
-        burn.push(("self-replay-dsae", r.frames_per_s));
-    }
+    let r = keypoints::throughput(&d, 32, steps)?;
+    println!(
+        "{:<16} {}²  batch {}      {:>8.1} frames/s  ({:.3} s/step, {} params, {} keypoints)",
+        "self-replay-dsae",
+        d.image_size,
+        r.batch,
+        r.frames_per_s,
+        r.seconds_per_step,
+        r.parameters,
+        d.keypoints
+    );
+    burn.push(("self-replay-dsae", r.frames_per_s));
     let Some(python) = compare else {
         return Ok(());
     };
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    // burn's rayon pool: RAYON_NUM_THREADS, else one thread per core.
+    let threads = std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let names: Vec<&str> = burn.iter().map(|(n, _)| *n).collect();
     let torch = miles_trainer::bench::pytorch_reference(python, &names, image_size, steps, threads)
         .map_err(anyhow::Error::msg)?;

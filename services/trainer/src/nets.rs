@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 pub enum Architecture {
     /// The paper's: ResNet-18 (1000-d output), force MLP (100-d), LSTM 1000.
     MilesResnet18,
-    /// The same interface with a four-layer CNN, sized for CPU training in minutes.
+    /// The same interface with a three-layer CNN, sized for CPU training in minutes.
     Compact,
 }
 
@@ -140,7 +140,8 @@ impl ConvBn {
     }
 }
 
-/// Four stride-2 conv layers, global average pool, a linear layer.
+/// Three strided conv layers (a 4×4/4 patchify stem, two 3×3/2), 2×2 average pooling, a linear
+/// layer.
 #[derive(Module, Debug)]
 pub struct CompactCnn {
     pub layers: Vec<ConvBn>,
