@@ -1,42 +1,46 @@
-//! The on-disk dataset: LeRobot's v2.1 layout, so the ecosystem's tools read what miles collects.
+//! The on-disk dataset: LeRobot's v3.0 format, so LeRobot loads what miles collects and miles
+//! trains on datasets recorded elsewhere.
 //!
 //! ```text
-//! <root>/meta/info.json        fps, image size, features, totals (rewritten atomically)
-//! <root>/meta/episodes.jsonl   the catalog: one line per complete episode (appended last)
-//! <root>/meta/tasks.jsonl      task index → task name
-//! <root>/data/chunk-000/episode_000000.parquet   one row per frame
+//! <root>/meta/info.json                          fps, features, totals, path templates
+//! <root>/meta/stats.json                         per-feature statistics over the dataset
+//! <root>/meta/tasks.parquet                      task → task_index
+//! <root>/meta/episodes/chunk-000/file-000.parquet  the catalog: one row per complete episode
+//! <root>/data/chunk-000/file-000.parquet         frames of many episodes, one row per frame
 //! ```
 //!
-//! Frame columns: `index, episode_index, frame_index, timestamp, task_index` (int64 / float),
-//! `observation.images.wrist` (struct of PNG `bytes` and `path`, as Hugging Face `datasets`
-//! stores images), `observation.state` (7 floats: EE position + quaternion xyzw),
-//! `observation.wrench` (6), `action` (7: relative EE translation, rotation vector, gripper),
-//! `stage` (int32), `reached` (bool).
+//! Frames are arrow record batches written through parquet's `ArrowWriter` (columns in
+//! [`frames`]); the catalog row of an episode says which data file holds it and its
+//! `dataset_from_index .. dataset_to_index` rows, with its statistics (`stats/<feature>/…`) and
+//! miles' provenance (`miles/kind`, `miles/waypoint`). A data file takes episodes until it
+//! reaches [`layout::DATA_FILES_SIZE_IN_MB`].
 //!
-//! Crash safety: an episode's parquet file is written to a temporary name, synced and renamed,
-//! and only then is its catalog line appended. A crash mid-episode leaves at most an orphan file
-//! that no catalog line names; [`DatasetStore::open`] deletes it, and a torn last catalog line is
-//! dropped. This crate is the only place a dataset touches disk; the library's algorithms never see it.
+//! Crash safety (no half episode is ever part of the dataset): parquet files cannot be
+//! appended to, so an append writes the open data file anew with the episode's rows at its
+//! end — to a temporary name, synced, renamed — and only then replaces the catalog the same
+//! way. The catalog's rename is the commit. A crash before it leaves rows at a data file's end
+//! that no catalog row names (or a file none names, or a temporary file); [`DatasetStore::open`]
+//! cuts them off, and read-only readers never look past the catalog's ranges. `stats.json`,
+//! `tasks.parquet` and `info.json` are derived from the catalog and rewritten by `open`.
+//! This crate is the only place a dataset touches disk; the library's algorithms never see it.
 
-use std::fs::{self, File, OpenOptions};
-use std::io::{BufRead, BufReader, Write};
+mod catalog;
+pub mod frames;
+pub mod layout;
+pub mod stats;
+
+use std::collections::BTreeMap;
+use std::fs::{self, File};
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
-use parquet::basic::{ConvertedType, LogicalType, Repetition, Type as PhysicalType};
-use parquet::data_type::{BoolType, ByteArray, ByteArrayType, FloatType, Int32Type, Int64Type};
-use parquet::file::properties::WriterProperties;
-use parquet::file::reader::{FileReader, SerializedFileReader};
-use parquet::file::writer::SerializedFileWriter;
-use parquet::record::{ListAccessor, RowAccessor};
-use parquet::schema::types::{Type, TypePtr};
-use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use miles::codec::{decode_png, encode_png};
-use miles::dataset::{Episode, EpisodeKind, Frame};
+use miles::dataset::{Episode, Frame};
 
-const CHUNK_SIZE: u64 = 1000;
+pub use catalog::EpisodeEntry;
+pub use layout::{FileId, Info};
+pub use stats::{EpisodeStats, FeatureStats};
 
 #[derive(Debug, Error)]
 pub enum StoreError {
@@ -65,47 +69,6 @@ fn format(path: &Path, message: impl ToString) -> StoreError {
     }
 }
 
-/// One catalog line (LeRobot's `episodes.jsonl`, plus miles' provenance fields).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeEntry {
-    pub episode_index: u64,
-    pub tasks: Vec<String>,
-    pub length: u64,
-    pub kind: EpisodeKind,
-    #[serde(default)]
-    pub waypoint: Option<u32>,
-}
-
-/// `meta/info.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Info {
-    pub codebase_version: String,
-    pub robot_type: String,
-    pub fps: f32,
-    pub total_episodes: u64,
-    pub total_frames: u64,
-    pub total_tasks: u64,
-    pub chunks_size: u64,
-    pub data_path: String,
-    pub features: serde_json::Value,
-}
-
-fn features(width: u32, height: u32) -> serde_json::Value {
-    serde_json::json!({
-        "observation.images.wrist": {"dtype": "image", "shape": [height, width, 3], "names": ["height", "width", "channel"]},
-        "observation.state": {"dtype": "float32", "shape": [7], "names": ["x", "y", "z", "qx", "qy", "qz", "qw"]},
-        "observation.wrench": {"dtype": "float32", "shape": [6], "names": ["fx", "fy", "fz", "tx", "ty", "tz"]},
-        "action": {"dtype": "float32", "shape": [7], "names": ["dx", "dy", "dz", "rx", "ry", "rz", "gripper"]},
-        "stage": {"dtype": "int32", "shape": [1]},
-        "reached": {"dtype": "bool", "shape": [1]},
-        "timestamp": {"dtype": "float32", "shape": [1]},
-        "frame_index": {"dtype": "int64", "shape": [1]},
-        "episode_index": {"dtype": "int64", "shape": [1]},
-        "index": {"dtype": "int64", "shape": [1]},
-        "task_index": {"dtype": "int64", "shape": [1]},
-    })
-}
-
 /// A dataset directory: append episodes, list them, read them back.
 #[derive(Debug)]
 pub struct DatasetStore {
@@ -113,86 +76,88 @@ pub struct DatasetStore {
     entries: Vec<EpisodeEntry>,
     tasks: Vec<String>,
     size: Option<(u32, u32)>,
-    fps: f32,
+    fps: Option<u32>,
+    /// The image feature read back (miles' wrist camera, or a foreign dataset's first image).
+    image_key: String,
     /// Opened with [`open_read_only`](Self::open_read_only): appends are refused.
     read_only: bool,
 }
 
 impl DatasetStore {
-    /// Opens (or creates) a dataset to append to, dropping what a crash left half-written.
+    /// Opens (or creates) a miles dataset to append to, cutting off what a crash left
+    /// half-written. A dataset recorded elsewhere opens with [`open_read_only`](Self::open_read_only).
     pub fn open(root: impl Into<PathBuf>) -> Result<Self, StoreError> {
         let root = root.into();
         for d in ["meta", "data"] {
             fs::create_dir_all(root.join(d)).map_err(io(&root))?;
         }
+        remove_temporaries(&root)?;
         let store = Self::read_meta(root, false)?;
-        store.remove_orphans()?;
-        // Rewrite the catalog without a torn tail so the next append starts on a clean line.
-        store.rewrite_meta()?;
+        if store.image_key != frames::IMAGE {
+            return Err(format(
+                &store.root,
+                "not a miles dataset (no observation.images.wrist): open it read-only",
+            ));
+        }
+        store.cut_uncommitted_rows()?;
+        store.write_derived()?;
         Ok(store)
     }
 
-    /// Opens an existing dataset for reading only: nothing on disk is created, removed or
-    /// rewritten (a dataset being written by a collection stays exactly as it is), and
-    /// [`append`](Self::append) is refused. A torn catalog line is still passed over.
+    /// Opens an existing dataset (miles' or any LeRobot v3.0 dataset with embedded images) for
+    /// reading only: nothing on disk is created, removed or rewritten (a dataset being written
+    /// by a collection stays exactly as it is), and [`append`](Self::append) is refused.
     pub fn open_read_only(root: impl Into<PathBuf>) -> Result<Self, StoreError> {
         let root = root.into();
-        let info = root.join("meta/info.json");
-        if !info.is_file() {
+        if !root.join(layout::INFO).is_file() {
             return Err(format(&root, "not a dataset (no meta/info.json)"));
         }
         Self::read_meta(root, true)
     }
 
     fn read_meta(root: PathBuf, read_only: bool) -> Result<Self, StoreError> {
-        let catalog = root.join("meta/episodes.jsonl");
+        let info_path = root.join(layout::INFO);
+        let info = match fs::read_to_string(&info_path) {
+            Ok(text) => Some(parse_info(&info_path, &text)?),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(io(&info_path)(e)),
+        };
         let mut entries = Vec::new();
-        if catalog.exists() {
-            let f = File::open(&catalog).map_err(io(&catalog))?;
-            for line in BufReader::new(f).lines() {
-                let line = line.map_err(io(&catalog))?;
-                if line.trim().is_empty() {
-                    continue;
-                }
-                match serde_json::from_str::<EpisodeEntry>(&line) {
-                    Ok(e) => entries.push(e),
-                    // A torn final line from a crash mid-append: the episode it announced is
-                    // not part of the dataset.
-                    Err(_) => break,
-                }
+        let episodes_dir = root.join(layout::EPISODES_DIR);
+        for (_, path) in layout::parquet_files(&episodes_dir).map_err(io(&episodes_dir))? {
+            for b in frames::read_rows(&path, 0, None).map_err(|e| format(&path, e))? {
+                entries.extend(catalog::entries_of(&b).map_err(|e| format(&path, e))?);
             }
         }
-        let tasks_path = root.join("meta/tasks.jsonl");
-        let mut tasks = Vec::new();
-        if tasks_path.exists() {
-            let text = fs::read_to_string(&tasks_path).map_err(io(&tasks_path))?;
-            for line in text.lines().filter(|l| !l.trim().is_empty()) {
-                #[derive(Deserialize)]
-                struct T {
-                    task: String,
-                }
-                if let Ok(t) = serde_json::from_str::<T>(line) {
-                    tasks.push(t.task);
-                }
+        entries.sort_by_key(|e| e.episode_index);
+        let tasks_path = root.join(layout::TASKS);
+        let mut tasks = if tasks_path.is_file() {
+            catalog::read_tasks(&tasks_path).map_err(|e| format(&tasks_path, e))?
+        } else {
+            Vec::new()
+        };
+        // A task first named by the episode whose commit the crash interrupted the rewrite of
+        // tasks.parquet after: rebuilt from the catalog, in order of first appearance.
+        for t in entries.iter().flat_map(|e| &e.tasks) {
+            if !tasks.contains(t) {
+                tasks.push(t.clone());
             }
         }
-        let info_path = root.join("meta/info.json");
-        let (size, fps) = match fs::read_to_string(&info_path) {
-            Ok(text) => {
-                let info: Info = serde_json::from_str(&text).map_err(|e| format(&info_path, e))?;
-                let shape = &info.features["observation.images.wrist"]["shape"];
-                let h = shape[0].as_u64().unwrap_or(0) as u32;
-                let w = shape[1].as_u64().unwrap_or(0) as u32;
-                ((w > 0).then_some((w, h)), info.fps)
+        let (image_key, size, fps) = match &info {
+            Some(info) => {
+                let key = info.image_key().map_err(|e| format(&info_path, e))?;
+                let size = info.image_size(&key);
+                (key, size, Some(info.fps))
             }
-            Err(_) => (None, 10.0),
+            None => (frames::IMAGE.to_string(), None, None),
         };
         Ok(Self {
             root,
             entries,
             tasks,
-            size,
+            size: size.filter(|_| info.as_ref().is_some_and(|i| i.total_episodes > 0)),
             fps,
+            image_key,
             read_only,
         })
     }
@@ -206,71 +171,73 @@ impl DatasetStore {
     }
 
     pub fn total_frames(&self) -> u64 {
-        self.entries.iter().map(|e| e.length).sum()
+        self.entries.last().map_or(0, |e| e.to)
     }
 
     pub fn image_size(&self) -> Option<(u32, u32)> {
         self.size
     }
 
-    fn episode_path(&self, index: u64) -> PathBuf {
-        self.root.join(format!(
-            "data/chunk-{:03}/episode_{:06}.parquet",
-            index / CHUNK_SIZE,
-            index
-        ))
-    }
-
-    fn remove_orphans(&self) -> Result<(), StoreError> {
+    /// Drops the rows and files a crash left past the catalog: the catalog's commit comes
+    /// after its data file's, so uncommitted rows sit at a file's end.
+    fn cut_uncommitted_rows(&self) -> Result<(), StoreError> {
         let data = self.root.join("data");
-        for chunk in fs::read_dir(&data).map_err(io(&data))? {
-            let chunk = chunk.map_err(io(&data))?.path();
-            if !chunk.is_dir() {
+        let mut committed: BTreeMap<FileId, u64> = BTreeMap::new();
+        for e in &self.entries {
+            *committed.entry(e.data).or_default() += e.length;
+        }
+        let on_disk = layout::parquet_files(&data).map_err(io(&data))?;
+        for (id, path) in &on_disk {
+            let Some(&rows) = committed.get(id) else {
+                fs::remove_file(path).map_err(io(path))?;
                 continue;
+            };
+            let held = frames::row_count(path).map_err(|e| format(path, e))?;
+            if held < rows {
+                return Err(format(
+                    path,
+                    format!("holds {held} frames, the catalog says {rows}"),
+                ));
             }
-            for f in fs::read_dir(&chunk).map_err(io(&chunk))? {
-                let f = f.map_err(io(&chunk))?.path();
-                let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("");
-                let known = name
-                    .strip_prefix("episode_")
-                    .and_then(|n| n.strip_suffix(".parquet"))
-                    .and_then(|n| n.parse::<u64>().ok())
-                    .is_some_and(|i| self.entries.iter().any(|e| e.episode_index == i));
-                if !known {
-                    fs::remove_file(&f).map_err(io(&f))?;
-                }
+            if held > rows {
+                let keep =
+                    frames::read_rows(path, 0, Some(rows as usize)).map_err(|e| format(path, e))?;
+                write_parquet(path, frames::schema(), &keep)?;
             }
+        }
+        if let Some(id) = committed
+            .keys()
+            .find(|id| !on_disk.iter().any(|(d, _)| d == *id))
+        {
+            return Err(format(
+                &id.data_path(&self.root),
+                "missing, but the catalog names it",
+            ));
         }
         Ok(())
     }
 
-    fn rewrite_meta(&self) -> Result<(), StoreError> {
-        let mut catalog = String::new();
-        for e in &self.entries {
-            catalog.push_str(&serde_json::to_string(e).expect("entry serialises"));
-            catalog.push('\n');
-        }
-        write_atomic(&self.root.join("meta/episodes.jsonl"), catalog.as_bytes())?;
-        let mut tasks = String::new();
-        for (i, t) in self.tasks.iter().enumerate() {
-            tasks.push_str(&serde_json::json!({"task_index": i, "task": t}).to_string());
-            tasks.push('\n');
-        }
-        write_atomic(&self.root.join("meta/tasks.jsonl"), tasks.as_bytes())?;
-        let (w, h) = self.size.unwrap_or((0, 0));
-        let info = Info {
-            codebase_version: "v2.1".into(),
-            robot_type: "miles".into(),
-            fps: self.fps,
-            total_episodes: self.entries.len() as u64,
-            total_frames: self.total_frames(),
-            total_tasks: self.tasks.len() as u64,
-            chunks_size: CHUNK_SIZE,
-            data_path: "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet".into(),
-            features: features(w, h),
-        };
+    /// Rewrites what is derived from the catalog: the tasks table, stats.json and info.json.
+    fn write_derived(&self) -> Result<(), StoreError> {
+        let tasks = self.root.join(layout::TASKS);
+        let (schema, batch) = catalog::tasks_batch(&self.tasks).map_err(|e| format(&tasks, e))?;
+        write_parquet(&tasks, schema, &[batch])?;
+        let stats = stats::dataset_stats(self.entries.iter().filter_map(|e| e.stats.as_ref()));
         write_atomic(
-            &self.root.join("meta/info.json"),
+            &self.root.join(layout::STATS),
+            serde_json::to_string_pretty(&stats)
+                .expect("stats serialise")
+                .as_bytes(),
+        )?;
+        let info = Info::new(
+            self.entries.len() as u64,
+            self.total_frames(),
+            self.tasks.len() as u64,
+            self.fps.unwrap_or(10),
+            self.size.unwrap_or((0, 0)),
+        );
+        write_atomic(
+            &self.root.join(layout::INFO),
             serde_json::to_string_pretty(&info)
                 .expect("info serialises")
                 .as_bytes(),
@@ -279,6 +246,46 @@ impl DatasetStore {
 
     /// Appends a complete episode (its `index` is assigned here) and returns its index.
     pub fn append(&mut self, episode: &Episode) -> Result<u64, StoreError> {
+        let fps = self.check_appendable(episode)?;
+        let index = self.entries.last().map_or(0, |e| e.episode_index + 1);
+        let task_index = match self.tasks.iter().position(|t| *t == episode.task) {
+            Some(i) => i,
+            None => {
+                self.tasks.push(episode.task.clone());
+                let tasks = self.root.join(layout::TASKS);
+                let (schema, batch) =
+                    catalog::tasks_batch(&self.tasks).map_err(|e| format(&tasks, e))?;
+                write_parquet(&tasks, schema, &[batch])?;
+                self.tasks.len() - 1
+            }
+        } as i64;
+        let from = self.total_frames();
+        let data = self.write_frames(episode, index, task_index, from)?;
+        let entry = EpisodeEntry {
+            episode_index: index,
+            tasks: vec![episode.task.clone()],
+            length: episode.frames.len() as u64,
+            kind: episode.kind,
+            waypoint: episode.waypoint,
+            data,
+            from,
+            to: from + episode.frames.len() as u64,
+            stats: Some(stats::episode_stats(episode, index, task_index, from)),
+        };
+        self.entries.push(entry);
+        if let Err(e) = self.write_catalog() {
+            self.entries.pop();
+            return Err(e);
+        }
+        self.size = Some((episode.width, episode.height));
+        self.fps = Some(fps);
+        // stats.json and info.json are derived; a crash before this line is repaired by `open`.
+        self.write_derived()?;
+        Ok(index)
+    }
+
+    /// Refuses what cannot join this dataset; returns the episode's integer fps.
+    fn check_appendable(&self, episode: &Episode) -> Result<u32, StoreError> {
         if self.read_only {
             return Err(StoreError::Invalid(format!(
                 "{} was opened read-only",
@@ -306,44 +313,69 @@ impl DatasetStore {
                 episode.frames[i].rgb.len()
             )));
         }
-        let index = self.entries.last().map_or(0, |e| e.episode_index + 1);
-        let task_index = match self.tasks.iter().position(|t| *t == episode.task) {
-            Some(i) => i,
-            None => {
-                self.tasks.push(episode.task.clone());
-                self.tasks.len() - 1
+        if episode.fps < 1.0 || episode.fps.fract() != 0.0 {
+            return Err(StoreError::Invalid(format!(
+                "the episode is recorded at {} fps; LeRobot datasets need a whole number",
+                episode.fps
+            )));
+        }
+        let fps = episode.fps as u32;
+        if let Some(have) = self.fps.filter(|_| !self.entries.is_empty())
+            && have != fps
+        {
+            return Err(StoreError::Invalid(format!(
+                "the episode is recorded at {fps} fps, the dataset at {have}"
+            )));
+        }
+        Ok(fps)
+    }
+
+    /// Writes the episode's rows at the end of the open data file (or into a new one once it
+    /// is full) and returns the file.
+    fn write_frames(
+        &self,
+        episode: &Episode,
+        index: u64,
+        task_index: i64,
+        from: u64,
+    ) -> Result<FileId, StoreError> {
+        let batch = frames::episode_batch(episode, index, task_index, from)
+            .map_err(|e| StoreError::Invalid(e.to_string()))?;
+        let full = layout::DATA_FILES_SIZE_IN_MB * 1024 * 1024;
+        let (id, mut batches) = match self.entries.last() {
+            None => (FileId::FIRST, Vec::new()),
+            Some(last) => {
+                let path = last.data.data_path(&self.root);
+                let len = fs::metadata(&path).map_err(io(&path))?.len();
+                if len >= full {
+                    (last.data.next(layout::CHUNKS_SIZE), Vec::new())
+                } else {
+                    let old = frames::read_rows(&path, 0, None).map_err(|e| format(&path, e))?;
+                    let old = old
+                        .into_iter()
+                        .map(|b| b.with_schema(frames::schema()))
+                        .collect::<Result<Vec<_>, _>>()
+                        .map_err(|e| format(&path, e))?;
+                    (last.data, old)
+                }
             }
-        } as i64;
-        let first_global = self.total_frames();
-        let path = self.episode_path(index);
+        };
+        batches.push(batch);
+        let path = id.data_path(&self.root);
         let dir = path.parent().expect("chunk dir");
         fs::create_dir_all(dir).map_err(io(dir))?;
-        let bytes = encode_episode(episode, index, task_index, first_global)
-            .map_err(|e| format(&path, e))?;
-        write_atomic(&path, &bytes)?;
-        self.size = Some(size);
-        self.fps = episode.fps;
-        let entry = EpisodeEntry {
-            episode_index: index,
-            tasks: vec![episode.task.clone()],
-            length: episode.frames.len() as u64,
-            kind: episode.kind,
-            waypoint: episode.waypoint,
-        };
-        let catalog = self.root.join("meta/episodes.jsonl");
-        let mut f = OpenOptions::new()
-            .append(true)
-            .create(true)
-            .open(&catalog)
-            .map_err(io(&catalog))?;
-        let mut line = serde_json::to_string(&entry).expect("entry serialises");
-        line.push('\n');
-        f.write_all(line.as_bytes()).map_err(io(&catalog))?;
-        f.sync_all().map_err(io(&catalog))?;
-        self.entries.push(entry);
-        // info.json and tasks.jsonl are derived; a crash before this line is repaired by `open`.
-        self.rewrite_meta()?;
-        Ok(index)
+        write_parquet(&path, frames::schema(), &batches)?;
+        Ok(id)
+    }
+
+    /// Replaces the catalog: the commit point of an append.
+    fn write_catalog(&self) -> Result<(), StoreError> {
+        let path = FileId::FIRST.episodes_path(&self.root);
+        let dir = path.parent().expect("chunk dir");
+        fs::create_dir_all(dir).map_err(io(dir))?;
+        let (schema, batch) =
+            catalog::episodes_batch(&self.entries).map_err(|e| format(&path, e))?;
+        write_parquet(&path, schema, &[batch])
     }
 
     /// Reads one episode back (images decoded to RGB8).
@@ -353,69 +385,135 @@ impl DatasetStore {
             .iter()
             .find(|e| e.episode_index == index)
             .ok_or_else(|| StoreError::Invalid(format!("no episode {index}")))?;
-        let path = self.episode_path(index);
-        let file = File::open(&path).map_err(io(&path))?;
-        let reader = SerializedFileReader::new(file).map_err(|e| format(&path, e))?;
-        let mut frames = Vec::with_capacity(entry.length as usize);
-        let mut size = (0, 0);
-        let mut fps_t = Vec::new();
-        for row in reader.get_row_iter(None).map_err(|e| format(&path, e))? {
-            let row = row.map_err(|e| format(&path, e))?;
-            let f = |e: parquet::errors::ParquetError| format(&path, e);
-            let timestamp = row.get_float(3).map_err(f)?;
-            fps_t.push(timestamp);
-            let png = row.get_group(5).map_err(f)?.get_bytes(0).map_err(f)?;
-            let (rgb, w, h) = decode_png(png.data()).map_err(|e| format(&path, e))?;
-            size = (w, h);
-            frames.push(Frame {
-                rgb,
-                ee_pose: floats::<7>(row.get_list(6).map_err(f)?).map_err(|e| format(&path, e))?,
-                wrench: floats::<6>(row.get_list(7).map_err(f)?).map_err(|e| format(&path, e))?,
-                action: floats::<7>(row.get_list(8).map_err(f)?).map_err(|e| format(&path, e))?,
-                stage: row.get_int(9).map_err(f)? as u32,
-                reached: row.get_bool(10).map_err(f)?,
-            });
+        let start = self.file_start(entry.data);
+        let path = entry.data.data_path(&self.root);
+        let batches = frames::read_rows(
+            &path,
+            (entry.from - start) as usize,
+            Some(entry.length as usize),
+        )
+        .map_err(|e| format(&path, e))?;
+        let (frames, size) = self.decode(&path, &batches)?;
+        self.episode(entry, frames, size, &path)
+    }
+
+    /// Every episode, in catalog order; each data file is read once.
+    pub fn read_all(&self) -> Result<Vec<Episode>, StoreError> {
+        let mut out = Vec::with_capacity(self.entries.len());
+        let mut files: Vec<FileId> = self.entries.iter().map(|e| e.data).collect();
+        files.dedup();
+        for id in files {
+            let path = id.data_path(&self.root);
+            let batches = frames::read_rows(&path, 0, None).map_err(|e| format(&path, e))?;
+            let (frames, size) = self.decode(&path, &batches)?;
+            // A file's episodes are contiguous and in catalog order.
+            let mut rows = frames.into_iter();
+            for e in self.entries.iter().filter(|e| e.data == id) {
+                let mine: Vec<Frame> = rows.by_ref().take(e.length as usize).collect();
+                out.push(self.episode(e, mine, size, &path)?);
+            }
         }
+        Ok(out)
+    }
+
+    /// The dataset-wide index of a data file's first row.
+    fn file_start(&self, id: FileId) -> u64 {
+        self.entries
+            .iter()
+            .filter(|e| e.data == id)
+            .map(|e| e.from)
+            .min()
+            .unwrap_or(0)
+    }
+
+    fn decode(
+        &self,
+        path: &Path,
+        batches: &[arrow_array::RecordBatch],
+    ) -> Result<(Vec<Frame>, (u32, u32)), StoreError> {
+        let mut all = Vec::new();
+        let mut size = self.size.unwrap_or((0, 0));
+        for b in batches {
+            let (f, s) = frames::frames_of(b, &self.image_key).map_err(|e| format(path, e))?;
+            if !f.is_empty() {
+                size = s;
+            }
+            all.extend(f);
+        }
+        Ok((all, size))
+    }
+
+    fn episode(
+        &self,
+        entry: &EpisodeEntry,
+        frames: Vec<Frame>,
+        size: (u32, u32),
+        path: &Path,
+    ) -> Result<Episode, StoreError> {
         if frames.len() as u64 != entry.length {
             return Err(format(
-                &path,
+                path,
                 format!(
-                    "holds {} frames, the catalog says {}",
+                    "episode {} holds {} frames, the catalog says {}",
+                    entry.episode_index,
                     frames.len(),
                     entry.length
                 ),
             ));
         }
         Ok(Episode {
-            index,
+            index: entry.episode_index,
             kind: entry.kind,
             task: entry.tasks.first().cloned().unwrap_or_default(),
             waypoint: entry.waypoint,
             width: size.0,
             height: size.1,
-            fps: self.fps,
+            fps: self.fps.unwrap_or(10) as f32,
             frames,
         })
     }
-
-    /// Every episode, in catalog order.
-    pub fn read_all(&self) -> Result<Vec<Episode>, StoreError> {
-        self.entries
-            .iter()
-            .map(|e| self.read(e.episode_index))
-            .collect()
-    }
 }
 
-fn floats<const N: usize>(list: &parquet::record::List) -> Result<[f32; N], String> {
-    if list.len() != N {
-        return Err(format!("list of {} values, expected {N}", list.len()));
+/// `info.json`, refusing other format versions with what to do about them.
+fn parse_info(path: &Path, text: &str) -> Result<Info, StoreError> {
+    let value: serde_json::Value = serde_json::from_str(text).map_err(|e| format(path, e))?;
+    let version = value["codebase_version"].as_str().unwrap_or("unknown");
+    if !version.starts_with("v3.") {
+        return Err(format(
+            path,
+            format!(
+                "a LeRobot {version} dataset; miles reads v3.0 (LeRobot converts v2.1 with \
+                 `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`)"
+            ),
+        ));
     }
-    let mut out = [0f32; N];
-    for (i, o) in out.iter_mut().enumerate() {
-        *o = list.get_float(i).map_err(|e| e.to_string())?;
+    serde_json::from_value(value).map_err(|e| format(path, e))
+}
+
+/// Removes the temporary files an interrupted [`write_atomic`] leaves.
+fn remove_temporaries(root: &Path) -> Result<(), StoreError> {
+    let mut dirs = vec![root.join("meta"), root.join("data")];
+    while let Some(dir) = dirs.pop() {
+        for f in fs::read_dir(&dir).map_err(io(&dir))? {
+            let f = f.map_err(io(&dir))?.path();
+            let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            if f.is_dir() {
+                dirs.push(f);
+            } else if name.starts_with('.') && name.ends_with(".tmp") {
+                fs::remove_file(&f).map_err(io(&f))?;
+            }
+        }
     }
-    Ok(out)
+    Ok(())
+}
+
+fn write_parquet(
+    path: &Path,
+    schema: arrow_schema::SchemaRef,
+    batches: &[arrow_array::RecordBatch],
+) -> Result<(), StoreError> {
+    let bytes = frames::encode(schema, batches).map_err(|e| format(path, e))?;
+    write_atomic(path, &bytes)
 }
 
 /// Writes `bytes` to `path` so that readers see the old file or the new one, never half.
@@ -436,276 +534,5 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
     Ok(())
 }
 
-fn schema() -> TypePtr {
-    let prim = |name: &str, t: PhysicalType| {
-        Arc::new(
-            Type::primitive_type_builder(name, t)
-                .with_repetition(Repetition::REQUIRED)
-                .build()
-                .expect("schema"),
-        )
-    };
-    let list = |name: &str| {
-        let element = Arc::new(
-            Type::primitive_type_builder("element", PhysicalType::FLOAT)
-                .with_repetition(Repetition::REQUIRED)
-                .build()
-                .expect("schema"),
-        );
-        let repeated = Arc::new(
-            Type::group_type_builder("list")
-                .with_repetition(Repetition::REPEATED)
-                .with_fields(vec![element])
-                .build()
-                .expect("schema"),
-        );
-        Arc::new(
-            Type::group_type_builder(name)
-                .with_repetition(Repetition::REQUIRED)
-                .with_logical_type(Some(LogicalType::List))
-                .with_fields(vec![repeated])
-                .build()
-                .expect("schema"),
-        )
-    };
-    let image = Arc::new(
-        Type::group_type_builder("observation.images.wrist")
-            .with_repetition(Repetition::REQUIRED)
-            .with_fields(vec![
-                prim("bytes", PhysicalType::BYTE_ARRAY),
-                Arc::new(
-                    Type::primitive_type_builder("path", PhysicalType::BYTE_ARRAY)
-                        .with_repetition(Repetition::OPTIONAL)
-                        .with_converted_type(ConvertedType::UTF8)
-                        .build()
-                        .expect("schema"),
-                ),
-            ])
-            .build()
-            .expect("schema"),
-    );
-    Arc::new(
-        Type::group_type_builder("schema")
-            .with_fields(vec![
-                prim("index", PhysicalType::INT64),
-                prim("episode_index", PhysicalType::INT64),
-                prim("frame_index", PhysicalType::INT64),
-                prim("timestamp", PhysicalType::FLOAT),
-                prim("task_index", PhysicalType::INT64),
-                image,
-                list("observation.state"),
-                list("observation.wrench"),
-                list("action"),
-                prim("stage", PhysicalType::INT32),
-                prim("reached", PhysicalType::BOOLEAN),
-            ])
-            .build()
-            .expect("schema"),
-    )
-}
-
-fn encode_episode(
-    e: &Episode,
-    episode_index: u64,
-    task_index: i64,
-    first_global: u64,
-) -> Result<Vec<u8>, parquet::errors::ParquetError> {
-    let n = e.frames.len();
-    let props = Arc::new(
-        WriterProperties::builder()
-            .set_compression(parquet::basic::Compression::SNAPPY)
-            .build(),
-    );
-    let mut out = Vec::new();
-    let mut writer = SerializedFileWriter::new(&mut out, schema(), props)?;
-    let mut rg = writer.next_row_group()?;
-    let ints = |f: &dyn Fn(usize) -> i64| (0..n).map(f).collect::<Vec<i64>>();
-    let list = |get: &dyn Fn(&Frame) -> Vec<f32>| {
-        let mut values = Vec::new();
-        let mut rep = Vec::new();
-        for f in &e.frames {
-            let v = get(f);
-            rep.extend((0..v.len()).map(|i| if i == 0 { 0i16 } else { 1 }));
-            values.extend(v);
-        }
-        let def = vec![1i16; values.len()];
-        (values, def, rep)
-    };
-    let mut column = 0;
-    while let Some(mut col) = rg.next_column()? {
-        match column {
-            0 => {
-                col.typed::<Int64Type>().write_batch(
-                    &ints(&|i| (first_global + i as u64) as i64),
-                    None,
-                    None,
-                )?;
-            }
-            1 => {
-                col.typed::<Int64Type>().write_batch(
-                    &ints(&|_| episode_index as i64),
-                    None,
-                    None,
-                )?;
-            }
-            2 => {
-                col.typed::<Int64Type>()
-                    .write_batch(&ints(&|i| i as i64), None, None)?;
-            }
-            3 => {
-                let t: Vec<f32> = (0..n).map(|i| i as f32 / e.fps.max(1e-6)).collect();
-                col.typed::<FloatType>().write_batch(&t, None, None)?;
-            }
-            4 => {
-                col.typed::<Int64Type>()
-                    .write_batch(&ints(&|_| task_index), None, None)?;
-            }
-            5 => {
-                let pngs: Vec<ByteArray> = e
-                    .frames
-                    .iter()
-                    .map(|f| ByteArray::from(encode_png(&f.rgb, e.width, e.height)))
-                    .collect();
-                col.typed::<ByteArrayType>()
-                    .write_batch(&pngs, None, None)?;
-            }
-            6 => {
-                // path: null for every row (the bytes are embedded).
-                col.typed::<ByteArrayType>()
-                    .write_batch(&[], Some(&vec![0i16; n]), None)?;
-            }
-            7..=9 => {
-                let (v, d, r) = match column {
-                    7 => list(&|f| f.ee_pose.to_vec()),
-                    8 => list(&|f| f.wrench.to_vec()),
-                    _ => list(&|f| f.action.to_vec()),
-                };
-                col.typed::<FloatType>()
-                    .write_batch(&v, Some(&d), Some(&r))?;
-            }
-            10 => {
-                let s: Vec<i32> = e.frames.iter().map(|f| f.stage as i32).collect();
-                col.typed::<Int32Type>().write_batch(&s, None, None)?;
-            }
-            _ => {
-                let s: Vec<bool> = e.frames.iter().map(|f| f.reached).collect();
-                col.typed::<BoolType>().write_batch(&s, None, None)?;
-            }
-        }
-        col.close()?;
-        column += 1;
-    }
-    rg.close()?;
-    writer.close()?;
-    Ok(out)
-}
-
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use miles::testing::test_episode;
-
-    fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("miles-store-{name}-{}", std::process::id()));
-        let _ = fs::remove_dir_all(&d);
-        d
-    }
-
-    #[test]
-    fn episodes_round_trip_through_parquet() {
-        let root = tmp("roundtrip");
-        let mut store = DatasetStore::open(&root).unwrap();
-        let a = test_episode(0, 5, 8);
-        let mut b = test_episode(0, 3, 8);
-        b.task = "other".into();
-        b.kind = EpisodeKind::Demo;
-        b.waypoint = None;
-        assert_eq!(store.append(&a).unwrap(), 0);
-        assert_eq!(store.append(&b).unwrap(), 1);
-        let store = DatasetStore::open(&root).unwrap();
-        assert_eq!(store.total_frames(), 8);
-        assert_eq!(store.image_size(), Some((8, 8)));
-        let back = store.read_all().unwrap();
-        assert_eq!(back[0].frames, a.frames);
-        assert_eq!(back[1].frames, b.frames);
-        assert_eq!(back[1].task, "other");
-        assert_eq!(back[1].kind, EpisodeKind::Demo);
-        assert_eq!(back[0].waypoint, Some(3));
-        let info: Info =
-            serde_json::from_str(&fs::read_to_string(root.join("meta/info.json")).unwrap())
-                .unwrap();
-        assert_eq!(
-            (info.total_episodes, info.total_frames, info.total_tasks),
-            (2, 8, 2)
-        );
-        fs::remove_dir_all(root).unwrap();
-    }
-
-    #[test]
-    fn a_crash_never_leaves_half_an_episode() {
-        let root = tmp("crash");
-        let mut store = DatasetStore::open(&root).unwrap();
-        store.append(&test_episode(0, 4, 8)).unwrap();
-        drop(store);
-        // A crash after the parquet rename but before the catalog line, and a torn line.
-        fs::write(root.join("data/chunk-000/episode_000001.parquet"), b"half").unwrap();
-        fs::write(
-            root.join("data/chunk-000/.episode_000002.parquet.tmp"),
-            b"x",
-        )
-        .unwrap();
-        let mut f = OpenOptions::new()
-            .append(true)
-            .open(root.join("meta/episodes.jsonl"))
-            .unwrap();
-        f.write_all(b"{\"episode_index\": 1, \"tas").unwrap();
-        drop(f);
-        let mut store = DatasetStore::open(&root).unwrap();
-        assert_eq!(store.episodes().len(), 1);
-        assert!(!root.join("data/chunk-000/episode_000001.parquet").exists());
-        assert_eq!(store.append(&test_episode(0, 2, 8)).unwrap(), 1);
-        let store = DatasetStore::open(&root).unwrap();
-        assert_eq!(store.read(1).unwrap().frames.len(), 2);
-        fs::remove_dir_all(root).unwrap();
-    }
-
-    #[test]
-    fn bad_episodes_are_refused() {
-        let root = tmp("bad");
-        let mut store = DatasetStore::open(&root).unwrap();
-        store.append(&test_episode(0, 2, 8)).unwrap();
-        let err = store.append(&test_episode(0, 2, 16)).unwrap_err();
-        assert!(err.to_string().contains("16x16"), "{err}");
-        let mut e = test_episode(0, 0, 8);
-        assert!(store.append(&e).is_err());
-        e = test_episode(0, 2, 8);
-        e.frames[0].rgb.truncate(5);
-        assert!(store.append(&e).is_err());
-        fs::remove_dir_all(root).unwrap();
-    }
-
-    #[test]
-    fn a_read_only_open_changes_nothing_and_refuses_appends() {
-        let dir = tmp("read-only");
-        let mut store = DatasetStore::open(&dir).unwrap();
-        store.append(&test_episode(0, 2, 8)).unwrap();
-        // A torn line, as a crash mid-append leaves it.
-        let catalog = dir.join("meta/episodes.jsonl");
-        let mut f = OpenOptions::new().append(true).open(&catalog).unwrap();
-        f.write_all(b"{\"episode_index\": 1, \"tas").unwrap();
-        drop(f);
-        let before = std::fs::read(&catalog).unwrap();
-        let mut ro = DatasetStore::open_read_only(&dir).unwrap();
-        assert_eq!(ro.episodes().len(), 1);
-        assert_eq!(ro.read_all().unwrap().len(), 1);
-        assert!(ro.append(&test_episode(0, 2, 8)).is_err());
-        assert_eq!(
-            std::fs::read(&catalog).unwrap(),
-            before,
-            "the catalog was rewritten"
-        );
-        assert!(DatasetStore::open_read_only(dir.join("nowhere")).is_err());
-        assert!(!dir.join("nowhere").exists());
-        let _ = std::fs::remove_dir_all(&dir);
-    }
-}
+mod tests;

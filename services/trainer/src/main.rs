@@ -51,6 +51,15 @@ enum Command {
         )]
         python: PathBuf,
     },
+    /// Print what a dataset holds (miles' or any LeRobot v3.0 dataset with embedded images)
+    /// as JSON: its totals and episodes; with `--frames`, every frame's image digest
+    /// (SHA-256 of the RGB bytes) and vectors, for comparing readers.
+    Inspect {
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        frames: bool,
+    },
 }
 
 #[derive(clap::Args)]
@@ -115,6 +124,57 @@ struct KeypointArgs {
     json: bool,
 }
 
+fn inspect_cmd(dataset: &std::path::Path, frames: bool) -> Result<()> {
+    use sha2::Digest;
+    let store = miles_store::DatasetStore::open_read_only(dataset)?;
+    let mut episodes = Vec::new();
+    let all = if frames {
+        store.read_all()?
+    } else {
+        Vec::new()
+    };
+    for (i, e) in store.episodes().iter().enumerate() {
+        let mut j = serde_json::json!({
+            "episode_index": e.episode_index,
+            "tasks": e.tasks,
+            "kind": e.kind,
+            "waypoint": e.waypoint,
+            "length": e.length,
+            "dataset_from_index": e.from,
+            "dataset_to_index": e.to,
+        });
+        if let Some(ep) = all.get(i) {
+            j["width"] = ep.width.into();
+            j["height"] = ep.height.into();
+            j["fps"] = ep.fps.into();
+            j["frames"] = ep
+                .frames
+                .iter()
+                .map(|f| {
+                    serde_json::json!({
+                        "rgb_sha256": format!("{:x}", sha2::Sha256::digest(&f.rgb)),
+                        "action": f.action,
+                        "state": f.ee_pose,
+                        "wrench": f.wrench,
+                        "stage": f.stage,
+                        "reached": f.reached,
+                    })
+                })
+                .collect();
+        }
+        episodes.push(j);
+    }
+    let out = serde_json::json!({
+        "root": store.root(),
+        "image_size": store.image_size(),
+        "total_episodes": store.episodes().len(),
+        "total_frames": store.total_frames(),
+        "episodes": episodes,
+    });
+    println!("{}", serde_json::to_string(&out)?);
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // The daemon that spawns it passes its own MILES_LOG_FORMAT on (text, or json lines).
     let fmt = tracing_subscriber::fmt()
@@ -130,6 +190,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(a) => train_cmd(*a),
         Command::TrainKeypoints(a) => keypoints_cmd(*a),
+        Command::Inspect { dataset, frames } => inspect_cmd(&dataset, frames),
         Command::Bench {
             image_size,
             steps,
