@@ -15,6 +15,12 @@ cargo test --workspace --locked 2>&1 | tee "$log"
 rust_passed=$(awk '/^test result: ok\./ { s += $4 } END { print s + 0 }' "$log")
 
 py="$(bash scripts/python-env.sh)"
+# A dataset miles records (real simulator demos), read the way LeRobot v3.0 reads it.
+ds="$(mktemp -d)"
+target/debug/miles-sim demo --task plug_in_socket --seed 4 --episodes 2 --dataset "$ds/d" > /dev/null
+target/debug/miles-trainer inspect --dataset "$ds/d" --frames > "$ds/dump.json"
+HF_HUB_OFFLINE=1 HF_DATASETS_CACHE="$ds/cache" "$py" scripts/lerobot_check.py check "$ds/d" "$ds/dump.json" 2>&1 | grep -v 'examples/s'
+rm -rf "$ds"
 out="$(mktemp -d)"
 bash scripts/with-service.sh MILES_SIM_ADDR target/debug/miles-sim -- \
   bash -c '"$0" examples/python/client.py --addr "$MILES_SIM_ADDR" --out "$1" --demo --task plug_in_socket --seed 4' "$py" "$out"
@@ -36,4 +42,4 @@ echo "python orchestrator client (a demo job, watched) against live miles-orches
 (cd services/robosuite-bridge && "$rs_py" -m pytest -q -p no:cacheprovider tests) 2>&1 | grep -v 'robosuite WARNING' | tee "$log"
 bridge_passed=$(sed -n 's/^\([0-9][0-9]*\) passed.*/\1/p' "$log" | tail -n 1)
 echo "robosuite bridge's pytest suite: ${bridge_passed:?no pytest summary} passed"
-echo "$((rust_passed + bridge_passed + 4)) passed, 0 failed"
+echo "$((rust_passed + bridge_passed + 5)) passed, 0 failed"
