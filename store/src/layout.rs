@@ -9,8 +9,10 @@ pub const CODEBASE_VERSION: &str = "v3.0";
 /// Files per chunk directory (LeRobot's default).
 pub const CHUNKS_SIZE: u64 = 1000;
 /// A data file takes episodes until it reaches this size. LeRobot's default is 100 MB; miles
-/// keeps its files smaller because an append rewrites the open file (see the crate docs).
-pub const DATA_FILES_SIZE_IN_MB: u64 = 8;
+/// keeps its files small because an append rewrites the open file (see the crate docs): at 4 MB
+/// an append of a 57-frame 128² episode costs ~70 ms against ~80 ms at 8 MB
+/// (`docs/benchmarks.md`, dataset store).
+pub const DATA_FILES_SIZE_IN_MB: u64 = 4;
 /// Unused (miles embeds images rather than encoding video), recorded as LeRobot's default.
 const VIDEO_FILES_SIZE_IN_MB: u64 = 500;
 pub const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
