@@ -117,4 +117,12 @@ async fn every_call_is_counted_by_method_and_code() {
         value(&format!("grpc_server_handled_total{{{stream}}}")),
         1.0
     );
+    // The simulator actor's mailbox: the three captures and the subscription went through it
+    // (the refused capture did not), and nothing waits in it now.
+    let actor = r#"{actor="miles-sim"}"#;
+    assert!(
+        value(&format!("miles_actor_requests_total{actor}")) >= 4.0,
+        "{text}"
+    );
+    assert_eq!(value(&format!("miles_actor_queue_depth{actor}")), 0.0);
 }

@@ -51,6 +51,32 @@ pub fn init_metrics(args: MetricsArgs) -> Result<(), BuildError> {
     Ok(())
 }
 
+/// An actor's mailbox in the metrics: `miles_actor_queue_depth{actor}` (requests sent and not
+/// yet taken: the wait a new request joins), `miles_actor_requests_total{actor}` (requests
+/// taken) and `miles_actor_rejected_total{actor}` (requests refused because the mailbox was
+/// full). Each call looks the series up, so a mailbox made before the recorder is installed
+/// still reports; without `--metrics-listen` they cost a no-op.
+#[derive(Debug, Clone, Copy)]
+pub struct Mailbox(pub &'static str);
+
+impl Mailbox {
+    /// A request entered the mailbox.
+    pub fn sent(self) {
+        metrics::gauge!("miles_actor_queue_depth", "actor" => self.0).increment(1.0);
+    }
+
+    /// The actor took a request out.
+    pub fn taken(self) {
+        metrics::gauge!("miles_actor_queue_depth", "actor" => self.0).decrement(1.0);
+        metrics::counter!("miles_actor_requests_total", "actor" => self.0).increment(1);
+    }
+
+    /// A request was refused: the mailbox was full.
+    pub fn rejected(self) {
+        metrics::counter!("miles_actor_rejected_total", "actor" => self.0).increment(1);
+    }
+}
+
 /// The tower layer recording every call (see the module's doc).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RpcMetrics;

@@ -8,6 +8,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
+use miles_proto::metrics::Mailbox;
 use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
@@ -511,6 +512,7 @@ impl Registry {
                 m = self.rx.recv() => match m { Some(m) => m, None => return },
                 _ = self.shutdown.cancelled() => return,
             };
+            MAILBOX.taken();
             match msg {
                 Msg::Start {
                     kind,
@@ -565,6 +567,9 @@ impl Registry {
     }
 }
 
+/// The registry's mailbox in the metrics.
+const MAILBOX: Mailbox = Mailbox("miles-orchestrator-registry");
+
 /// Cloneable handle to the registry.
 #[derive(Clone)]
 pub struct RegistryHandle {
@@ -589,11 +594,20 @@ impl RegistryHandle {
         handle
     }
 
+    /// Queues a message for the registry; false once it has stopped.
+    fn send(&self, msg: Msg) -> bool {
+        let sent = self.tx.send(msg).is_ok();
+        if sent {
+            MAILBOX.sent();
+        }
+        sent
+    }
+
     async fn call<T>(&self, make: impl FnOnce(oneshot::Sender<T>) -> Msg) -> Result<T, JobError> {
         let (reply, rx) = oneshot::channel();
-        self.tx
-            .send(make(reply))
-            .map_err(|_| JobError::Unavailable("the daemon is shutting down".into()))?;
+        if !self.send(make(reply)) {
+            return Err(JobError::Unavailable("the daemon is shutting down".into()));
+        }
         rx.await
             .map_err(|_| JobError::Unavailable("the daemon is shutting down".into()))
     }
@@ -644,14 +658,14 @@ impl RegistryHandle {
     }
 
     pub(crate) fn event(&self, id: &str, event: Event) {
-        let _ = self.tx.send(Msg::Event {
+        self.send(Msg::Event {
             id: id.into(),
             event,
         });
     }
 
     pub(crate) fn update(&self, id: &str, update: Update) {
-        let _ = self.tx.send(Msg::Update {
+        self.send(Msg::Update {
             id: id.into(),
             update,
         });

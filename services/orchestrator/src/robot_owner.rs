@@ -13,6 +13,7 @@ use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
 use miles::interfaces::InterfaceError;
+use miles_proto::metrics::Mailbox;
 
 use crate::clients::{GrpcRobot, Services};
 use crate::error::JobError;
@@ -80,11 +81,20 @@ impl ArmLease {
 
 impl Drop for Lease {
     fn drop(&mut self) {
-        let _ = self.tx.send(Msg::Release {
-            job: std::mem::take(&mut self.job),
-        });
+        if self
+            .tx
+            .send(Msg::Release {
+                job: std::mem::take(&mut self.job),
+            })
+            .is_ok()
+        {
+            MAILBOX.sent();
+        }
     }
 }
+
+/// The robot owner's mailbox in the metrics.
+const MAILBOX: Mailbox = Mailbox("miles-orchestrator-robot");
 
 struct RobotOwner {
     rx: mpsc::UnboundedReceiver<Msg>,
@@ -101,6 +111,7 @@ impl RobotOwner {
                 m = self.rx.recv() => match m { Some(m) => m, None => return },
                 _ = cancel.cancelled() => return,
             };
+            MAILBOX.taken();
             match msg {
                 Msg::Acquire { job, reply } => {
                     self.waiting.push_back((job, reply));
@@ -177,6 +188,7 @@ impl RobotHandle {
                 reply,
             })
             .map_err(|_| JobError::Failed("the robot owner has stopped".into()))?;
+        MAILBOX.sent();
         let mut lease = rx
             .await
             .map_err(|_| JobError::Failed("the robot owner has stopped".into()))?;
@@ -199,6 +211,7 @@ impl RobotHandle {
     pub async fn holder(&self) -> Option<String> {
         let (reply, rx) = oneshot::channel();
         self.tx.send(Msg::Holder { reply }).ok()?;
+        MAILBOX.sent();
         rx.await.ok().flatten()
     }
 }

@@ -80,7 +80,9 @@ pub async fn run_trainer(
                 validation_loss,
                 frames_per_s,
                 ..
-            } => rep.emit(
+            } => {
+                record_epoch(name, *epoch, *train_loss, *validation_loss, *frames_per_s);
+                rep.emit(
                 "epoch",
                 format!(
                     "{name}: epoch {epoch}/{epochs} loss {train_loss:.4} validation {} ({frames_per_s:.0} frames/s)",
@@ -88,7 +90,8 @@ pub async fn run_trainer(
                 ),
                 (*epoch, *epochs),
                 serde_json::to_value(&p)?,
-            ),
+            );
+            }
             TrainingProgress::Finished { version: v, .. } => version = Some(*v),
             _ => {}
         }
@@ -114,4 +117,24 @@ pub async fn run_trainer(
         dataset: dataset.into(),
         wall_s: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// The trainer's progress in the metrics: `miles_train_epoch`, `miles_train_loss` (split
+/// `train` / `validation`) and `miles_train_frames_per_second`, labelled by policy.
+fn record_epoch(
+    policy: &str,
+    epoch: usize,
+    train_loss: f64,
+    validation_loss: Option<f64>,
+    frames_per_s: f64,
+) {
+    let policy = policy.to_string();
+    metrics::gauge!("miles_train_epoch", "policy" => policy.clone()).set(epoch as f64);
+    metrics::gauge!("miles_train_loss", "policy" => policy.clone(), "split" => "train")
+        .set(train_loss);
+    if let Some(v) = validation_loss {
+        metrics::gauge!("miles_train_loss", "policy" => policy.clone(), "split" => "validation")
+            .set(v);
+    }
+    metrics::gauge!("miles_train_frames_per_second", "policy" => policy).set(frames_per_s);
 }

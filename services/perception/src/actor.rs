@@ -8,6 +8,7 @@ use lru::LruCache;
 use std::sync::mpsc;
 
 use miles::vision::{self, PatchSimilarity};
+use miles_proto::metrics::Mailbox;
 use tokio::sync::oneshot;
 use tokio_util::sync::CancellationToken;
 
@@ -53,15 +54,23 @@ pub(crate) type Reply<T> = oneshot::Sender<Result<T, PerceptionError>>;
 /// Sends an actor a request built around a reply channel and awaits the answer.
 pub(crate) async fn ask<R, T>(
     tx: &mpsc::SyncSender<R>,
+    mailbox: Mailbox,
     make: impl FnOnce(Reply<T>) -> R,
 ) -> Result<T, PerceptionError> {
     let (reply, rx) = oneshot::channel();
     tx.try_send(make(reply)).map_err(|e| match e {
-        mpsc::TrySendError::Full(_) => PerceptionError::Busy(QUEUE),
+        mpsc::TrySendError::Full(_) => {
+            mailbox.rejected();
+            PerceptionError::Busy(QUEUE)
+        }
         mpsc::TrySendError::Disconnected(_) => PerceptionError::Unavailable,
     })?;
+    mailbox.sent();
     rx.await.map_err(|_| PerceptionError::Unavailable)?
 }
+
+/// The feature model's mailbox in the metrics.
+pub(crate) const MAILBOX: Mailbox = Mailbox("miles-perception");
 
 enum Request {
     Info(Reply<Info>),
@@ -97,7 +106,7 @@ impl PerceptionHandle {
     }
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, PerceptionError> {
-        ask(&self.tx, make).await
+        ask(&self.tx, MAILBOX, make).await
     }
 
     pub async fn info(&self) -> Result<Info, PerceptionError> {
@@ -141,6 +150,7 @@ impl PerceptionActor {
     fn run(mut self) {
         tracing::info!(model = %self.model.manifest.name, "perception ready");
         while let Ok(req) = self.rx.recv() {
+            MAILBOX.taken();
             if self.cancel.is_cancelled() {
                 break;
             }

@@ -13,6 +13,7 @@ use ort::environment::Environment;
 use crate::PerceptionError;
 use crate::actor::{Reply, Rgb, ask};
 use crate::policy::{PolicyModel, PolicyOutput, manifest_path, scan_registry};
+use miles_proto::metrics::Mailbox;
 
 #[derive(Debug, Clone)]
 pub struct ModelEntry {
@@ -54,6 +55,9 @@ enum Request {
     Close(u64, Reply<bool>),
 }
 
+/// The policies' mailbox in the metrics.
+const MAILBOX: Mailbox = Mailbox("miles-policies");
+
 #[derive(Clone)]
 pub struct PolicyHandle {
     tx: mpsc::SyncSender<Request>,
@@ -84,7 +88,7 @@ impl PolicyHandle {
     }
 
     async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Request) -> Result<T, PerceptionError> {
-        ask(&self.tx, make).await
+        ask(&self.tx, MAILBOX, make).await
     }
 
     pub async fn list(&self) -> Result<Vec<ModelEntry>, PerceptionError> {
@@ -157,6 +161,7 @@ fn check_name(name: &str) -> Result<(), PerceptionError> {
 impl PolicyActor {
     fn run(mut self) {
         while let Ok(req) = self.rx.recv() {
+            MAILBOX.taken();
             match req {
                 Request::List(r) => {
                     let _ = r.send(Ok(self.list()));

@@ -18,6 +18,7 @@ use crate::episode::{Episode, GroundTruth, Variation};
 use crate::motion::{Motion, MotionResult, MoveSpec};
 use crate::tasks::{TaskInfo, TaskKind};
 use crate::world::{DT, RobotConfig};
+use miles_proto::metrics::Mailbox;
 
 /// Physics steps between two looks at the request queue while something is moving (≈ 33 ms of
 /// robot time, well under a millisecond of wall time).
@@ -25,6 +26,9 @@ const STEPS_PER_POLL: usize = 8;
 
 /// Requests the actor holds before callers get RESOURCE_EXHAUSTED.
 const QUEUE: usize = 256;
+
+/// The simulator's mailbox in the metrics.
+const MAILBOX: Mailbox = Mailbox("miles-sim");
 
 /// How long the actor sleeps between tries when a demonstration's reader is behind.
 const READER_WAIT: Duration = Duration::from_micros(200);
@@ -166,9 +170,14 @@ impl SimHandle {
     /// Queues a request; a full queue is `Overloaded`, never a wait.
     fn send(&self, req: Request) -> Result<(), SimError> {
         self.tx.try_send(req).map_err(|e| match e {
-            mpsc::TrySendError::Full(_) => SimError::Overloaded(QUEUE),
+            mpsc::TrySendError::Full(_) => {
+                MAILBOX.rejected();
+                SimError::Overloaded(QUEUE)
+            }
             mpsc::TrySendError::Disconnected(_) => SimError::Unavailable,
-        })
+        })?;
+        MAILBOX.sent();
+        Ok(())
     }
 
     pub async fn state(&self) -> Result<RobotState, SimError> {
@@ -402,6 +411,7 @@ impl SimActor {
     }
 
     fn handle(&mut self, req: Request) {
+        MAILBOX.taken();
         let busy = self.busy();
         let world = &mut self.episode.world;
         match req {
