@@ -1,12 +1,11 @@
 //! `miles-trainer`: train a policy from a dataset directory as a batch job (this machine or
 //! another one), or measure training throughput.
 
-use std::io::Write;
 use std::path::PathBuf;
-use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
 use miles_trainer::keypoints::{self, KeypointTrainConfig};
 use miles_trainer::nets::Architecture;
 use miles_trainer::train::{self, Progress, TrainConfig};
@@ -369,12 +368,25 @@ fn keypoints_cmd(a: KeypointArgs) -> Result<()> {
     Ok(())
 }
 
-/// Progress as JSON lines on stdout (`json`), or a progress bar and epoch lines on stderr.
+/// Progress as JSON lines on stdout (`json`), or an indicatif progress bar (on a terminal) and
+/// epoch lines on stderr.
 fn printer(json: bool, network: &str) -> impl FnMut(Progress) + '_ {
-    let started = Instant::now();
+    let bar = ProgressBar::new(1);
+    bar.set_style(
+        ProgressStyle::with_template("[{bar:30}] {msg} ETA {eta}")
+            .expect("template")
+            .progress_chars("#>-"),
+    );
     let mut steps_per_epoch = 1;
     let mut epochs = 1;
-    let mut last_line = String::new();
+    // A hidden bar (stderr is not a terminal) drops its println: print those lines directly.
+    let line = |bar: &ProgressBar, text: String| {
+        if bar.is_hidden() {
+            eprintln!("{text}");
+        } else {
+            bar.println(text);
+        }
+    };
     move |p| {
         if json {
             println!(
@@ -395,31 +407,27 @@ fn printer(json: bool, network: &str) -> impl FnMut(Progress) + '_ {
             } => {
                 steps_per_epoch = *s;
                 epochs = *e;
-                eprintln!(
-                    "training {} on {episodes} episodes ({frames} frames, {validation_episodes} held out), {parameters} parameters, {e} epochs × {s} steps{}",
-                    network,
-                    if *resumed_from_epoch > 0 {
-                        format!(", resuming after epoch {resumed_from_epoch}")
-                    } else {
-                        String::new()
-                    }
+                bar.set_length((*e * *s) as u64);
+                bar.set_position((*resumed_from_epoch * *s) as u64);
+                bar.reset_eta();
+                line(
+                    &bar,
+                    format!(
+                        "training {network} on {episodes} episodes ({frames} frames, {validation_episodes} held out), {parameters} parameters, {e} epochs × {s} steps{}",
+                        if *resumed_from_epoch > 0 {
+                            format!(", resuming after epoch {resumed_from_epoch}")
+                        } else {
+                            String::new()
+                        }
+                    ),
                 );
             }
             Progress::Step { epoch, step, loss } => {
-                let done = (epoch - 1) * steps_per_epoch + step + 1;
-                let total = epochs * steps_per_epoch;
-                let frac = done as f64 / total as f64;
-                let bar: String = (0..30)
-                    .map(|i| if (i as f64) < frac * 30.0 { '#' } else { '-' })
-                    .collect();
-                let el = started.elapsed().as_secs_f64();
-                let eta = el / frac.max(1e-9) * (1.0 - frac);
-                last_line = format!(
-                    "\r[{bar}] epoch {epoch}/{epochs} step {}/{steps_per_epoch} loss {loss:.4} ETA {eta:.0}s ",
+                bar.set_position(((epoch - 1) * steps_per_epoch + step + 1) as u64);
+                bar.set_message(format!(
+                    "epoch {epoch}/{epochs} step {}/{steps_per_epoch} loss {loss:.4}",
                     step + 1
-                );
-                eprint!("{last_line}");
-                let _ = std::io::stderr().flush();
+                ));
             }
             Progress::Epoch {
                 epoch,
@@ -427,15 +435,16 @@ fn printer(json: bool, network: &str) -> impl FnMut(Progress) + '_ {
                 validation_loss,
                 frames_per_s,
                 ..
-            } => {
-                eprintln!(
-                    "\repoch {epoch}/{epochs}: train {train_loss:.5}{}  {frames_per_s:.0} frames/s{}",
+            } => line(
+                &bar,
+                format!(
+                    "epoch {epoch}/{epochs}: train {train_loss:.5}{}  {frames_per_s:.0} frames/s",
                     validation_loss.map_or(String::new(), |v| format!("  validation {v:.5}")),
-                    " ".repeat(last_line.len().saturating_sub(40))
-                );
-            }
+                ),
+            ),
             Progress::Checkpoint { .. } => {}
             Progress::Finished { version, dir } => {
+                bar.finish_and_clear();
                 eprintln!("registered version {version} in {}", dir.display());
             }
         }
