@@ -479,12 +479,16 @@ fn parse_info(path: &Path, text: &str) -> Result<Info, StoreError> {
     let value: serde_json::Value = serde_json::from_str(text).map_err(|e| format(path, e))?;
     let version = value["codebase_version"].as_str().unwrap_or("unknown");
     if !version.starts_with("v3.") {
+        // miles wrote v2.1 until 2026-12-17, without the episode statistics LeRobot's
+        // converter needs.
+        let what_to_do = if value["robot_type"] == "miles" {
+            "written by an older miles: record it again"
+        } else {
+            "LeRobot converts v2.1 with `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`"
+        };
         return Err(format(
             path,
-            format!(
-                "a LeRobot {version} dataset; miles reads v3.0 (LeRobot converts v2.1 with \
-                 `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`)"
-            ),
+            format!("a LeRobot {version} dataset; miles reads v3.0 ({what_to_do})"),
         ));
     }
     serde_json::from_value(value).map_err(|e| format(path, e))

@@ -217,6 +217,13 @@ fn an_older_format_is_refused_with_what_to_do() {
     .unwrap();
     let err = DatasetStore::open_read_only(&dir).unwrap_err().to_string();
     assert!(err.contains("v2.1") && err.contains("convert"), "{err}");
+    fs::write(
+        dir.join(layout::INFO),
+        r#"{"codebase_version": "v2.1", "robot_type": "miles", "fps": 10.0}"#,
+    )
+    .unwrap();
+    let err = DatasetStore::open(&dir).unwrap_err().to_string();
+    assert!(err.contains("older miles"), "{err}");
     let _ = fs::remove_dir_all(&dir);
 }
 
