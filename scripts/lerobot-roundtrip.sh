@@ -2,7 +2,8 @@
 # The LeRobot round trip with the `lerobot` package itself (too heavy for the test command, which
 # runs the torch-free `lerobot_check.py check`): LeRobotDataset loads a dataset miles recorded
 # from real simulator demos (every frame, action, state, wrench, task and episode boundary equal
-# to miles' own reading); LeRobot's writer records a dataset that miles reads back equal and that
+# to miles' own reading); LeRobot's `aggregate_datasets` merges two miles datasets into one that
+# both read equal; LeRobot's writer records a dataset that miles reads back equal and that
 # `miles-trainer train` trains a policy on. Needs the workspace's binaries built.
 #
 # lerobot 0.4.4 is the newest release for Python 3.11 (0.5+ need 3.12); it is installed without
@@ -22,12 +23,18 @@ fi
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
 export HF_HUB_OFFLINE=1 HF_DATASETS_CACHE="$work/cache" HF_LEROBOT_HOME="$work/home"
-quiet() { grep -v 'examples/s\|^Map\|torchcodec' || true; }
+quiet() { grep -v 'examples/s\|^Map\|torchcodec\|Copy data\|Creating parquet\|Validate all\|^$' || true; }
 
 # miles → LeRobot
 target/debug/miles-sim demo --task plug_in_socket --seed 4 --episodes 3 --dataset "$work/miles" > /dev/null
 target/debug/miles-trainer inspect --dataset "$work/miles" --frames > "$work/miles.json"
 "$py" scripts/lerobot_check.py lerobot "$work/miles" "$work/miles.json" 2>&1 | quiet
+
+# LeRobot's aggregation of two miles datasets: miles reads the result, LeRobot loads it.
+target/debug/miles-sim demo --task usb_insertion --seed 5 --episodes 1 --dataset "$work/miles2" > /dev/null
+"$py" scripts/lerobot_check.py aggregate "$work/merged" "$work/miles,$work/miles2" 2>&1 | quiet
+target/debug/miles-trainer inspect --dataset "$work/merged" --frames > "$work/merged.json"
+"$py" scripts/lerobot_check.py lerobot "$work/merged" "$work/merged.json" 2>&1 | quiet
 
 # LeRobot → miles
 "$py" scripts/lerobot_check.py write "$work/lerobot" "$work/written.json" 2>&1 | quiet

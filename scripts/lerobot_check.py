@@ -9,6 +9,7 @@
                        what it wrote, in `inspect --frames`' form.
   compare A B          Two dumps hold the same episodes and frames (miles' read of a LeRobot
                        dataset against what LeRobot wrote).
+  aggregate OUT A,B    LeRobot's `aggregate_datasets` merges datasets A and B into OUT.
 
 Exits non-zero naming the first difference.
 """
@@ -216,6 +217,16 @@ def write_with_lerobot(out, dump_path):
     print(f"lerobot {lerobot.__version__} wrote {start} frames in 3 episodes to {out}")
 
 
+def aggregate(out, roots):
+    from pathlib import Path
+
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    roots = [Path(r) for r in roots.split(",")]
+    aggregate_datasets([r.name for r in roots], "miles/aggregated", roots=roots, aggr_root=Path(out))
+    print(f"lerobot's aggregate_datasets merged {len(roots)} miles datasets into {out}")
+
+
 def compare(a_path, b_path):
     a, b = load_dump(a_path), load_dump(b_path)
     if (a["total_episodes"], a["total_frames"]) != (b["total_episodes"], b["total_frames"]):
@@ -232,7 +243,7 @@ def compare(a_path, b_path):
 
 
 def main():
-    if len(sys.argv) != 4 or sys.argv[1] not in ("check", "lerobot", "write", "compare"):
+    if len(sys.argv) != 4 or sys.argv[1] not in ("check", "lerobot", "write", "compare", "aggregate"):
         sys.exit(__doc__)
     cmd, x, y = sys.argv[1:]
     if cmd == "check":
@@ -241,6 +252,8 @@ def main():
         check_with_lerobot(x, load_dump(y))
     elif cmd == "write":
         write_with_lerobot(x, y)
+    elif cmd == "aggregate":
+        aggregate(x, y)
     else:
         compare(x, y)
 

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::cast::AsArray;
-use arrow_array::types::Float64Type;
+use arrow_array::types::{Float64Type, Int32Type, Int64Type};
 use arrow_array::{Array, ArrayRef, Int64Array, ListArray, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 
@@ -150,8 +150,7 @@ pub fn entries_of(batch: &RecordBatch) -> Result<Vec<EpisodeEntry>, String> {
     let kinds = batch
         .column_by_name(KIND)
         .and_then(|c| c.as_string_opt::<i32>());
-    let waypoints = batch.column_by_name(WAYPOINT);
-    let waypoint = ints(batch, WAYPOINT)?;
+    let waypoint = optional_ints(batch, WAYPOINT)?;
     let stats_columns: HashMap<&str, &ArrayRef> = batch
         .schema_ref()
         .fields()
@@ -186,10 +185,7 @@ pub fn entries_of(batch: &RecordBatch) -> Result<Vec<EpisodeEntry>, String> {
                 .collect(),
             length: length[i] as u64,
             kind,
-            waypoint: waypoint
-                .as_ref()
-                .filter(|_| waypoints.is_some_and(|w| !w.is_null(i)))
-                .map(|w| w[i] as u32),
+            waypoint: waypoint.as_ref().and_then(|w| w[i]).map(|w| w as u32),
             data: FileId {
                 chunk: chunk[i] as u64,
                 file: file[i] as u64,
@@ -200,6 +196,35 @@ pub fn entries_of(batch: &RecordBatch) -> Result<Vec<EpisodeEntry>, String> {
         });
     }
     Ok(out)
+}
+
+/// A nullable integer column, also as pandas writes one after a round trip (float64, NaN for
+/// missing: LeRobot's aggregation does this to `miles/waypoint`); `None` when absent.
+fn optional_ints(batch: &RecordBatch, name: &str) -> Result<Option<Vec<Option<i64>>>, String> {
+    let Some(col) = batch.column_by_name(name) else {
+        return Ok(None);
+    };
+    let present = |i: usize| !col.is_null(i);
+    let values: Vec<Option<i64>> = if let Some(a) = col.as_primitive_opt::<Int64Type>() {
+        (0..a.len())
+            .map(|i| present(i).then(|| a.value(i)))
+            .collect()
+    } else if let Some(a) = col.as_primitive_opt::<Int32Type>() {
+        (0..a.len())
+            .map(|i| present(i).then(|| i64::from(a.value(i))))
+            .collect()
+    } else if let Some(a) = col.as_primitive_opt::<Float64Type>() {
+        (0..a.len())
+            .map(|i| {
+                Some(a.value(i))
+                    .filter(|v| present(i) && v.is_finite())
+                    .map(|v| v as i64)
+            })
+            .collect()
+    } else {
+        return Err(format!("`{name}` is {}, not an integer", col.data_type()));
+    };
+    Ok(Some(values))
 }
 
 fn episode_stats_at(

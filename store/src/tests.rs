@@ -336,3 +336,35 @@ fn a_dataset_recorded_elsewhere_reads_by_column_name() {
     assert!(err.contains("read-only"), "{err}");
     let _ = fs::remove_dir_all(&dir);
 }
+
+/// LeRobot's aggregation rewrites the episodes table through pandas: a nullable integer comes
+/// back as float64 with NaN for the missing ones.
+#[test]
+fn a_waypoint_pandas_turned_into_floats_reads_back() {
+    use arrow_array::{ArrayRef, Float64Array, RecordBatch};
+    use arrow_schema::{DataType, Field, Schema};
+    use std::sync::Arc;
+
+    let entry = |i: u64, waypoint| EpisodeEntry {
+        episode_index: i,
+        tasks: vec!["t".into()],
+        length: 2,
+        kind: EpisodeKind::Augmentation,
+        waypoint,
+        data: FileId::FIRST,
+        from: 2 * i,
+        to: 2 * i + 2,
+        stats: None,
+    };
+    let (schema, batch) = catalog::episodes_batch(&[entry(0, Some(3)), entry(1, None)]).unwrap();
+    let at = schema.index_of("miles/waypoint").unwrap();
+    let mut fields: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields[at] = Field::new("miles/waypoint", DataType::Float64, true);
+    let mut columns: Vec<ArrayRef> = batch.columns().to_vec();
+    columns[at] = Arc::new(Float64Array::from(vec![3.0, f64::NAN]));
+    let floats = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
+    let back = catalog::entries_of(&floats).unwrap();
+    assert_eq!(back[0].waypoint, Some(3));
+    assert_eq!(back[1].waypoint, None);
+    assert_eq!(back[0].kind, EpisodeKind::Augmentation);
+}
