@@ -343,14 +343,14 @@ fn the_pipeline_left_its_files(
 ) {
     let run = data.join("runs/usb_insertion");
     assert_eq!(
-        DatasetStore::open(run.join("augmentations"))
+        DatasetStore::open_read_only(run.join("augmentations"))
             .unwrap()
             .episodes()
             .len() as u64,
         kept
     );
     assert_eq!(
-        DatasetStore::open(run.join("dataset"))
+        DatasetStore::open_read_only(run.join("dataset"))
             .unwrap()
             .episodes()
             .len() as u64,
@@ -546,7 +546,7 @@ async fn collection_resumes_after_a_daemon_restart_and_a_simulator_restart() {
     assert_eq!(done.resumes, 1);
     let result: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
     let kept = result["collection"]["outcome"]["kept"].as_u64().unwrap();
-    let aug = DatasetStore::open(data.join("runs/usb_insertion/augmentations")).unwrap();
+    let aug = DatasetStore::open_read_only(data.join("runs/usb_insertion/augmentations")).unwrap();
     assert_eq!(aug.episodes().len() as u64, kept);
     let waypoints: std::collections::BTreeSet<u32> =
         aug.episodes().iter().filter_map(|e| e.waypoint).collect();
@@ -634,7 +634,7 @@ fn the_self_replay_collection_is_labelled(run: &Path) {
     let stages: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("stages.json")).unwrap()).unwrap();
     assert_eq!(stages.as_array().unwrap().len(), 2);
-    let episodes = DatasetStore::open(run.join("dataset"))
+    let episodes = DatasetStore::open_read_only(run.join("dataset"))
         .unwrap()
         .read_all()
         .unwrap();
@@ -734,7 +734,7 @@ async fn the_orchestrator_runs_a_demonstration_and_a_collection_on_robosuites_pa
     watch_until(&mut c, &demo.id, |_| false).await;
     let done = get(&mut c, &demo.id).await;
     assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
-    let demos = DatasetStore::open(data.join("runs/lift/demo")).unwrap();
+    let demos = DatasetStore::open_read_only(data.join("runs/lift/demo")).unwrap();
     let frames = demos.episodes()[0].length;
     assert!(frames > 20, "a demonstration of {frames} frames");
 
@@ -753,7 +753,7 @@ async fn the_orchestrator_runs_a_demonstration_and_a_collection_on_robosuites_pa
     let result: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
     let outcome = &result["collection"]["outcome"];
     let kept = outcome["kept"].as_u64().unwrap();
-    let aug = DatasetStore::open(data.join("runs/lift/augmentations")).unwrap();
+    let aug = DatasetStore::open_read_only(data.join("runs/lift/augmentations")).unwrap();
     assert_eq!(aug.episodes().len() as u64, kept, "{outcome}");
     assert!(kept >= 1, "no trajectory kept on robosuite: {outcome}");
     cancel.cancel();

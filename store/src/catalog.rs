@@ -147,9 +147,7 @@ pub fn entries_of(batch: &RecordBatch) -> Result<Vec<EpisodeEntry>, String> {
         .column_by_name("tasks")
         .and_then(|c| c.as_list_opt::<i32>())
         .ok_or("no `tasks` list column")?;
-    let kinds = batch
-        .column_by_name(KIND)
-        .and_then(|c| c.as_string_opt::<i32>());
+    let kinds = batch.column_by_name(KIND);
     let waypoint = optional_ints(batch, WAYPOINT)?;
     let stats_columns: HashMap<&str, &ArrayRef> = batch
         .schema_ref()
@@ -168,21 +166,23 @@ pub fn entries_of(batch: &RecordBatch) -> Result<Vec<EpisodeEntry>, String> {
     let mut out = Vec::with_capacity(batch.num_rows());
     for i in 0..batch.num_rows() {
         let list = tasks.value(i);
-        let names = list
-            .as_string_opt::<i32>()
-            .ok_or("`tasks` is not a list of strings")?;
-        let kind = match kinds.filter(|k| !k.is_null(i)) {
-            Some(k) => serde_json::from_value(serde_json::json!(k.value(i)))
-                .map_err(|_| format!("unknown episode kind `{}`", k.value(i)))?,
+        let names: Vec<String> = (0..list.len())
+            .map(|j| frames::string_at(list.as_ref(), j).ok_or("`tasks` is not a list of strings"))
+            .collect::<Result<_, _>>()?;
+        let kind = match kinds {
+            Some(k) if !k.is_null(i) => {
+                let name = frames::string_at(k.as_ref(), i)
+                    .ok_or_else(|| format!("`{KIND}` is {}, not strings", k.data_type()))?;
+                serde_json::from_value(serde_json::json!(name))
+                    .map_err(|_| format!("unknown episode kind `{name}`"))?
+            }
             // An episode recorded elsewhere: a demonstration.
-            None => EpisodeKind::Demo,
+            _ => EpisodeKind::Demo,
         };
         let stats = episode_stats_at(&stats_columns, &features, i);
         out.push(EpisodeEntry {
             episode_index: index[i] as u64,
-            tasks: (0..names.len())
-                .map(|j| names.value(j).to_string())
-                .collect(),
+            tasks: names,
             length: length[i] as u64,
             kind,
             waypoint: waypoint.as_ref().and_then(|w| w[i]).map(|w| w as u32),
@@ -236,19 +236,33 @@ fn episode_stats_at(
     for feature in features {
         let get = |stat: &str| -> Option<Vec<f64>> {
             let col = columns.get(format!("stats/{feature}/{stat}").as_str())?;
-            let list = col.as_list_opt::<i32>()?;
-            if list.is_null(row) {
+            if col.is_null(row) {
                 return None;
             }
-            let v = list.value(row);
-            let f = v.as_primitive_opt::<Float64Type>()?;
-            Some(f.values().to_vec())
+            let list = col.as_list_opt::<i32>()?;
+            flat_floats(list.value(row).as_ref())
         };
         if let Some(s) = FeatureStats::from_named(get) {
             out.insert(feature.to_string(), s);
         }
     }
     (!out.is_empty()).then_some(out)
+}
+
+/// The numbers of a (possibly nested, as LeRobot writes image statistics) list, flattened.
+fn flat_floats(values: &dyn Array) -> Option<Vec<f64>> {
+    if let Some(f) = values.as_primitive_opt::<Float64Type>() {
+        return Some(f.values().to_vec());
+    }
+    if let Some(f) = values.as_primitive_opt::<Int64Type>() {
+        return Some(f.values().iter().map(|v| *v as f64).collect());
+    }
+    let inner = values.as_list_opt::<i32>()?;
+    let mut out = Vec::new();
+    for i in 0..inner.len() {
+        out.extend(flat_floats(inner.value(i).as_ref())?);
+    }
+    Some(out)
 }
 
 /// `meta/tasks.parquet`: columns `task_index` and `task`, with pandas' metadata naming `task` the
@@ -295,16 +309,7 @@ pub fn read_tasks(path: &Path) -> Result<Vec<String>, String> {
             .iter()
             .find_map(|n| b.column_by_name(n))
             .ok_or("no `task` column")?;
-        let name = |i: usize| -> Option<String> {
-            column
-                .as_string_opt::<i32>()
-                .map(|s| s.value(i).to_string())
-                .or_else(|| {
-                    column
-                        .as_string_opt::<i64>()
-                        .map(|s| s.value(i).to_string())
-                })
-        };
+        let name = |i: usize| frames::string_at(column.as_ref(), i);
         for (i, t) in index.iter().enumerate() {
             out.push((*t, name(i).ok_or("the `task` column is not strings")?));
         }

@@ -241,7 +241,25 @@ fn binary_at(col: &ArrayRef, i: usize) -> Option<&[u8]> {
     if let Some(b) = col.as_binary_opt::<i32>() {
         return Some(b.value(i));
     }
+    if let Some(b) = col.as_binary_view_opt() {
+        return Some(b.value(i));
+    }
     col.as_binary_opt::<i64>().map(|b| b.value(i))
+}
+
+/// Row `i` of a string column of any arrow string type (pandas 3 writes `large_string`, newer
+/// pyarrow may write string views); `None` for a null or a column that holds no strings.
+pub fn string_at(col: &dyn Array, i: usize) -> Option<String> {
+    if col.is_null(i) {
+        return None;
+    }
+    if let Some(s) = col.as_string_opt::<i32>() {
+        return Some(s.value(i).to_string());
+    }
+    if let Some(s) = col.as_string_opt::<i64>() {
+        return Some(s.value(i).to_string());
+    }
+    col.as_string_view_opt().map(|s| s.value(i).to_string())
 }
 
 /// A vector column as `[f32; N]` rows, from fixed-size or variable lists of float32 / float64;
@@ -265,6 +283,9 @@ fn vectors<const N: usize>(
             format!("`{name}` has {} values per frame, miles needs {N}", v.len())
         })
     };
+    if let Some(i) = (0..col.len()).find(|i| col.is_null(*i)) {
+        return Err(format!("`{name}` is null in row {i}"));
+    }
     let rows = if let Some(l) = col.as_fixed_size_list_opt() {
         (0..l.len()).map(|i| row(l.value(i))).collect()
     } else if let Some(l) = col.as_list_opt::<i32>() {
@@ -292,4 +313,18 @@ pub fn ints(batch: &RecordBatch, name: &str) -> Result<Option<Vec<i64>>, String>
         return Ok(Some(a.values().iter().map(|x| i64::from(*x)).collect()));
     }
     Err(format!("`{name}` is {}, not an integer", col.data_type()))
+}
+
+/// Checks that every row of `batches` belongs to episode `index` (when the column exists).
+pub fn check_episode(batches: &[RecordBatch], index: u64) -> Result<(), String> {
+    for b in batches {
+        if let Some(rows) = ints(b, "episode_index")?
+            && let Some(other) = rows.iter().find(|r| **r != index as i64)
+        {
+            return Err(format!(
+                "rows of episode {other} where the catalog puts episode {index}"
+            ));
+        }
+    }
+    Ok(())
 }

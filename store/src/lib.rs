@@ -21,7 +21,12 @@
 //! way. The catalog's rename is the commit. A crash before it leaves rows at a data file's end
 //! that no catalog row names (or a file none names, or a temporary file); [`DatasetStore::open`]
 //! cuts them off, and read-only readers never look past the catalog's ranges. `stats.json`,
-//! `tasks.parquet` and `info.json` are derived from the catalog and rewritten by `open`.
+//! `tasks.parquet` and `info.json` are derived from the catalog and rewritten by `open`
+//! (`info.json` is also written before the first commit: it holds the fps and image size).
+//! One writer at a time: [`DatasetStore::open`] holds an exclusive lock on `meta/.lock` for
+//! the store's life (a second writer's repair would cut the first one's append in flight);
+//! readers take no lock. An append reads back only its file's committed rows, so one that
+//! failed before its commit leaves nothing the next one keeps.
 //! This crate is the only place a dataset touches disk; the library's algorithms never see it.
 
 mod catalog;
@@ -81,6 +86,9 @@ pub struct DatasetStore {
     image_key: String,
     /// Opened with [`open_read_only`](Self::open_read_only): appends are refused.
     read_only: bool,
+    /// The writer's exclusive lock on `meta/.lock`, held while the store lives: a second
+    /// writer would cut the rows of this one's append in flight.
+    _lock: Option<File>,
 }
 
 impl DatasetStore {
@@ -91,8 +99,10 @@ impl DatasetStore {
         for d in ["meta", "data"] {
             fs::create_dir_all(root.join(d)).map_err(io(&root))?;
         }
+        let lock = lock_for_writing(&root)?;
         remove_temporaries(&root)?;
-        let store = Self::read_meta(root, false)?;
+        let mut store = Self::read_meta(root, false)?;
+        store._lock = Some(lock);
         if store.image_key != frames::IMAGE {
             return Err(format(
                 &store.root,
@@ -130,6 +140,9 @@ impl DatasetStore {
             }
         }
         entries.sort_by_key(|e| e.episode_index);
+        // Two catalog files naming one episode: a crash between the commit and the removal of
+        // the files it replaced (see `write_catalog`).
+        entries.dedup_by_key(|e| e.episode_index);
         let tasks_path = root.join(layout::TASKS);
         let mut tasks = if tasks_path.is_file() {
             catalog::read_tasks(&tasks_path).map_err(|e| format(&tasks_path, e))?
@@ -143,6 +156,7 @@ impl DatasetStore {
                 tasks.push(t.clone());
             }
         }
+        let has_episodes = !entries.is_empty();
         let (image_key, size, fps) = match &info {
             Some(info) => {
                 let key = info.image_key().map_err(|e| format(&info_path, e))?;
@@ -155,10 +169,11 @@ impl DatasetStore {
             root,
             entries,
             tasks,
-            size: size.filter(|_| info.as_ref().is_some_and(|i| i.total_episodes > 0)),
+            size: size.filter(|_| has_episodes),
             fps,
             image_key,
             read_only,
+            _lock: None,
         })
     }
 
@@ -202,7 +217,8 @@ impl DatasetStore {
             if held > rows {
                 let keep =
                     frames::read_rows(path, 0, Some(rows as usize)).map_err(|e| format(path, e))?;
-                write_parquet(path, frames::schema(), &keep)?;
+                let schema = keep.first().map_or_else(frames::schema, |b| b.schema());
+                write_parquet(path, schema, &keep)?;
             }
         }
         if let Some(id) = committed
@@ -259,6 +275,13 @@ impl DatasetStore {
                 self.tasks.len() - 1
             }
         } as i64;
+        if self.entries.is_empty() {
+            // info.json is where a reopen finds the fps and image size: written before the
+            // first commit so that a committed episode always has them.
+            self.fps = Some(fps);
+            self.size = Some((episode.width, episode.height));
+            self.write_derived()?;
+        }
         let from = self.total_frames();
         let data = self.write_frames(episode, index, task_index, from)?;
         let entry = EpisodeEntry {
@@ -277,10 +300,11 @@ impl DatasetStore {
             self.entries.pop();
             return Err(e);
         }
-        self.size = Some((episode.width, episode.height));
-        self.fps = Some(fps);
-        // stats.json and info.json are derived; a crash before this line is repaired by `open`.
-        self.write_derived()?;
+        // The episode is committed: an error from here on must not make a caller record it
+        // twice. stats.json and info.json are derived; `open` rewrites them.
+        if let Err(e) = self.write_derived() {
+            tracing::warn!(dataset = %self.root.display(), "episode {index} committed, its statistics not yet written: {e}");
+        }
         Ok(index)
     }
 
@@ -347,16 +371,24 @@ impl DatasetStore {
             Some(last) => {
                 let path = last.data.data_path(&self.root);
                 let len = fs::metadata(&path).map_err(io(&path))?.len();
+                let next = (last.data.next(layout::CHUNKS_SIZE), Vec::new());
                 if len >= full {
-                    (last.data.next(layout::CHUNKS_SIZE), Vec::new())
+                    next
                 } else {
-                    let old = frames::read_rows(&path, 0, None).map_err(|e| format(&path, e))?;
-                    let old = old
+                    // Only the committed rows: a failed append before this one may have left
+                    // its rows at the end.
+                    let committed = self.rows_in(last.data);
+                    let old = frames::read_rows(&path, 0, Some(committed as usize))
+                        .map_err(|e| format(&path, e))?;
+                    // A file another writer rewrote under its own schema is left as it is.
+                    match old
                         .into_iter()
                         .map(|b| b.with_schema(frames::schema()))
                         .collect::<Result<Vec<_>, _>>()
-                        .map_err(|e| format(&path, e))?;
-                    (last.data, old)
+                    {
+                        Ok(old) => (last.data, old),
+                        Err(_) => next,
+                    }
                 }
             }
         };
@@ -368,14 +400,31 @@ impl DatasetStore {
         Ok(id)
     }
 
-    /// Replaces the catalog: the commit point of an append.
+    /// Replaces the catalog: the commit point of an append. The whole catalog goes into the
+    /// first episodes file; others (a dataset LeRobot split) are removed after the commit.
     fn write_catalog(&self) -> Result<(), StoreError> {
         let path = FileId::FIRST.episodes_path(&self.root);
         let dir = path.parent().expect("chunk dir");
         fs::create_dir_all(dir).map_err(io(dir))?;
         let (schema, batch) =
             catalog::episodes_batch(&self.entries).map_err(|e| format(&path, e))?;
-        write_parquet(&path, schema, &[batch])
+        write_parquet(&path, schema, &[batch])?;
+        let episodes = self.root.join(layout::EPISODES_DIR);
+        for (id, other) in layout::parquet_files(&episodes).map_err(io(&episodes))? {
+            if id != FileId::FIRST {
+                fs::remove_file(&other).map_err(io(&other))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The committed rows of a data file.
+    fn rows_in(&self, id: FileId) -> u64 {
+        self.entries
+            .iter()
+            .filter(|e| e.data == id)
+            .map(|e| e.length)
+            .sum()
     }
 
     /// Reads one episode back (images decoded to RGB8).
@@ -393,27 +442,37 @@ impl DatasetStore {
             Some(entry.length as usize),
         )
         .map_err(|e| format(&path, e))?;
+        frames::check_episode(&batches, index).map_err(|e| format(&path, e))?;
         let (frames, size) = self.decode(&path, &batches)?;
         self.episode(entry, frames, size, &path)
     }
 
     /// Every episode, in catalog order; each data file is read once.
     pub fn read_all(&self) -> Result<Vec<Episode>, StoreError> {
-        let mut out = Vec::with_capacity(self.entries.len());
-        let mut files: Vec<FileId> = self.entries.iter().map(|e| e.data).collect();
-        files.dedup();
+        let files: std::collections::BTreeSet<FileId> =
+            self.entries.iter().map(|e| e.data).collect();
+        let mut by_index = BTreeMap::new();
         for id in files {
             let path = id.data_path(&self.root);
             let batches = frames::read_rows(&path, 0, None).map_err(|e| format(&path, e))?;
-            let (frames, size) = self.decode(&path, &batches)?;
-            // A file's episodes are contiguous and in catalog order.
-            let mut rows = frames.into_iter();
+            let rows = concat(&batches).map_err(|e| format(&path, e))?;
+            let start = self.file_start(id);
             for e in self.entries.iter().filter(|e| e.data == id) {
-                let mine: Vec<Frame> = rows.by_ref().take(e.length as usize).collect();
-                out.push(self.episode(e, mine, size, &path)?);
+                let lo = (e.from - start) as usize;
+                let n = e.length as usize;
+                if lo + n > rows.num_rows() {
+                    return Err(format(
+                        &path,
+                        format!("episode {} lies past the file's end", e.episode_index),
+                    ));
+                }
+                let mine = [rows.slice(lo, n)];
+                frames::check_episode(&mine, e.episode_index).map_err(|x| format(&path, x))?;
+                let (frames, size) = self.decode(&path, &mine)?;
+                by_index.insert(e.episode_index, self.episode(e, frames, size, &path)?);
             }
         }
-        Ok(out)
+        Ok(by_index.into_values().collect())
     }
 
     /// The dataset-wide index of a data file's first row.
@@ -471,6 +530,33 @@ impl DatasetStore {
             fps: self.fps.unwrap_or(10) as f32,
             frames,
         })
+    }
+}
+
+/// One record batch of `batches`' rows (a file's batches share its schema).
+fn concat(batches: &[arrow_array::RecordBatch]) -> Result<arrow_array::RecordBatch, String> {
+    let Some(first) = batches.first() else {
+        return Ok(arrow_array::RecordBatch::new_empty(frames::schema()));
+    };
+    arrow_select::concat::concat_batches(&first.schema(), batches).map_err(|e| e.to_string())
+}
+
+/// Takes the writer's lock on `<root>/meta/.lock`, or says another writer holds it.
+fn lock_for_writing(root: &Path) -> Result<File, StoreError> {
+    let path = root.join("meta/.lock");
+    let file = File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(io(&path))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(fs::TryLockError::WouldBlock) => Err(StoreError::Invalid(format!(
+            "{} is open for writing elsewhere (a collection still running?)",
+            root.display()
+        ))),
+        Err(fs::TryLockError::Error(e)) => Err(io(&path)(e)),
     }
 }
 

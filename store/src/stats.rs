@@ -124,7 +124,14 @@ impl FeatureStats {
     pub fn aggregate(parts: &[&FeatureStats]) -> Option<Self> {
         let first = parts.first()?;
         let dim = first.mean.len();
-        if parts.iter().any(|p| p.mean.len() != dim) {
+        let shaped = |p: &FeatureStats| {
+            [&p.min, &p.max, &p.mean, &p.std]
+                .into_iter()
+                .chain(&p.quantiles)
+                .all(|v| v.len() == dim)
+                && p.quantiles.len() == QUANTILES.len()
+        };
+        if !parts.iter().all(|p| shaped(p)) {
             return None;
         }
         let total: u64 = parts.iter().map(|p| p.count).sum();
@@ -175,8 +182,9 @@ impl FeatureStats {
     }
 
     /// Rebuilds statistics from [`named`](Self::named) lists; `None` when one is missing.
+    /// Lists of unequal lengths are `None` too.
     pub fn from_named(get: impl Fn(&str) -> Option<Vec<f64>>) -> Option<Self> {
-        Some(Self {
+        let s = Self {
             min: get("min")?,
             max: get("max")?,
             mean: get("mean")?,
@@ -186,7 +194,13 @@ impl FeatureStats {
                 .iter()
                 .map(|(_, name)| get(name))
                 .collect::<Option<_>>()?,
-        })
+        };
+        let n = s.mean.len();
+        let equal = [&s.min, &s.max, &s.std]
+            .into_iter()
+            .chain(&s.quantiles)
+            .all(|v| v.len() == n);
+        equal.then_some(s)
     }
 
     /// `meta/stats.json`'s entry: images as `[3, 1, 1]` nested lists, other features flat.

@@ -27,6 +27,7 @@ fn episodes_round_trip_through_one_data_file() {
     b.waypoint = None;
     assert_eq!(store.append(&a).unwrap(), 0);
     assert_eq!(store.append(&b).unwrap(), 1);
+    drop(store);
     let store = DatasetStore::open(&root).unwrap();
     assert_eq!(store.total_frames(), 8);
     assert_eq!(store.image_size(), Some((8, 8)));
@@ -115,6 +116,7 @@ fn a_full_data_file_is_followed_by_a_new_one() {
     let next = FileId { chunk: 0, file: 1 };
     assert_eq!(store.episodes()[1].data, next);
     assert_eq!(frames::row_count(&next.data_path(&root)).unwrap(), 3);
+    drop(store);
     let back = DatasetStore::open(&root).unwrap().read_all().unwrap();
     assert_eq!(
         back.iter().map(|e| e.frames.len()).collect::<Vec<_>>(),
@@ -158,6 +160,7 @@ fn a_crash_never_leaves_half_an_episode() {
     );
     assert!(!orphan.exists() && !torn.exists());
     assert_eq!(store.append(&test_episode(0, 2, 8)).unwrap(), 1);
+    drop(store);
     let store = DatasetStore::open(&root).unwrap();
     assert_eq!(store.read(1).unwrap().frames.len(), 2);
     assert_eq!(store.read(0).unwrap().frames, a.frames);
@@ -183,6 +186,7 @@ fn bad_episodes_are_refused() {
     e.fps = 20.0;
     let err = store.append(&e).unwrap_err();
     assert!(err.to_string().contains("at 10"), "{err}");
+    drop(store);
     assert_eq!(DatasetStore::open(&root).unwrap().episodes().len(), 1);
     fs::remove_dir_all(root).unwrap();
 }
@@ -367,4 +371,51 @@ fn a_waypoint_pandas_turned_into_floats_reads_back() {
     assert_eq!(back[0].waypoint, Some(3));
     assert_eq!(back[1].waypoint, None);
     assert_eq!(back[0].kind, EpisodeKind::Augmentation);
+}
+
+#[test]
+fn one_writer_at_a_time() {
+    let root = tmp("lock");
+    let mut store = DatasetStore::open(&root).unwrap();
+    store.append(&test_episode(0, 2, 8)).unwrap();
+    let err = DatasetStore::open(&root).unwrap_err().to_string();
+    assert!(err.contains("open for writing elsewhere"), "{err}");
+    // Readers are not kept out.
+    assert_eq!(
+        DatasetStore::open_read_only(&root)
+            .unwrap()
+            .episodes()
+            .len(),
+        1
+    );
+    drop(store);
+    assert_eq!(DatasetStore::open(&root).unwrap().episodes().len(), 1);
+    fs::remove_dir_all(root).unwrap();
+}
+
+/// An append whose data file was written but whose catalog was not (the disk filled up, say)
+/// leaves rows at the file's end; the next append in the same process must not keep them.
+#[test]
+fn a_failed_append_leaves_nothing_for_the_next() {
+    let root = tmp("failed-append");
+    let mut store = DatasetStore::open(&root).unwrap();
+    let a = test_episode(0, 3, 8);
+    store.append(&a).unwrap();
+    let path = FileId::FIRST.data_path(&root);
+    let ghost = frames::episode_batch(&test_episode(0, 5, 8), 1, 0, 3).unwrap();
+    let with_ghost = vec![frames::episode_batch(&a, 0, 0, 0).unwrap(), ghost];
+    fs::write(
+        &path,
+        frames::encode(frames::schema(), &with_ghost).unwrap(),
+    )
+    .unwrap();
+    let mut b = test_episode(0, 2, 8);
+    b.frames[0].wrench[0] = 42.0;
+    assert_eq!(store.append(&b).unwrap(), 1);
+    assert_eq!(frames::row_count(&path).unwrap(), 5);
+    assert_eq!(store.read(1).unwrap().frames, b.frames);
+    drop(store);
+    let back = DatasetStore::open(&root).unwrap().read_all().unwrap();
+    assert_eq!(back[1].frames, b.frames);
+    fs::remove_dir_all(root).unwrap();
 }
