@@ -420,11 +420,7 @@ impl DatasetStore {
 
     /// The committed rows of a data file.
     fn rows_in(&self, id: FileId) -> u64 {
-        self.entries
-            .iter()
-            .filter(|e| e.data == id)
-            .map(|e| e.length)
-            .sum()
+        self.in_file(id).map(|e| e.length).sum()
     }
 
     /// Reads one episode back (images decoded to RGB8).
@@ -457,7 +453,7 @@ impl DatasetStore {
             let batches = frames::read_rows(&path, 0, None).map_err(|e| format(&path, e))?;
             let rows = concat(&batches).map_err(|e| format(&path, e))?;
             let start = self.file_start(id);
-            for e in self.entries.iter().filter(|e| e.data == id) {
+            for e in self.in_file(id) {
                 let lo = (e.from - start) as usize;
                 let n = e.length as usize;
                 if lo + n > rows.num_rows() {
@@ -477,12 +473,12 @@ impl DatasetStore {
 
     /// The dataset-wide index of a data file's first row.
     fn file_start(&self, id: FileId) -> u64 {
-        self.entries
-            .iter()
-            .filter(|e| e.data == id)
-            .map(|e| e.from)
-            .min()
-            .unwrap_or(0)
+        self.in_file(id).map(|e| e.from).min().unwrap_or(0)
+    }
+
+    /// The catalog's episodes whose frames are in data file `id`.
+    fn in_file(&self, id: FileId) -> impl Iterator<Item = &EpisodeEntry> {
+        self.entries.iter().filter(move |e| e.data == id)
     }
 
     fn decode(

@@ -12,6 +12,28 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// A catalog row of episode `index`: `length` frames from row `from` of the first data file.
+fn entry(
+    index: u64,
+    from: u64,
+    length: u64,
+    task: &str,
+    kind: EpisodeKind,
+    waypoint: Option<u32>,
+) -> EpisodeEntry {
+    EpisodeEntry {
+        episode_index: index,
+        tasks: vec![task.into()],
+        length,
+        kind,
+        waypoint,
+        data: FileId::FIRST,
+        from,
+        to: from + length,
+        stats: None,
+    }
+}
+
 fn info(root: &Path) -> Info {
     serde_json::from_str(&fs::read_to_string(root.join(layout::INFO)).unwrap()).unwrap()
 }
@@ -291,17 +313,7 @@ fn a_dataset_recorded_elsewhere_reads_by_column_name() {
     let data = FileId::FIRST.data_path(&dir);
     fs::create_dir_all(data.parent().unwrap()).unwrap();
     fs::write(&data, frames::encode(schema, &[batch]).unwrap()).unwrap();
-    let entry = EpisodeEntry {
-        episode_index: 0,
-        tasks: vec!["pick".into()],
-        length: n as u64,
-        kind: EpisodeKind::Demo,
-        waypoint: None,
-        data: FileId::FIRST,
-        from: 0,
-        to: n as u64,
-        stats: None,
-    };
+    let entry = entry(0, 0, n as u64, "pick", EpisodeKind::Demo, None);
     let (schema, batch) = catalog::episodes_batch(&[entry]).unwrap();
     // Without miles' own columns, as LeRobot writes it.
     let keep: Vec<usize> = (0..schema.fields().len())
@@ -349,18 +361,12 @@ fn a_waypoint_pandas_turned_into_floats_reads_back() {
     use arrow_schema::{DataType, Field, Schema};
     use std::sync::Arc;
 
-    let entry = |i: u64, waypoint| EpisodeEntry {
-        episode_index: i,
-        tasks: vec!["t".into()],
-        length: 2,
-        kind: EpisodeKind::Augmentation,
-        waypoint,
-        data: FileId::FIRST,
-        from: 2 * i,
-        to: 2 * i + 2,
-        stats: None,
-    };
-    let (schema, batch) = catalog::episodes_batch(&[entry(0, Some(3)), entry(1, None)]).unwrap();
+    let kind = EpisodeKind::Augmentation;
+    let (schema, batch) = catalog::episodes_batch(&[
+        entry(0, 0, 2, "t", kind, Some(3)),
+        entry(1, 2, 2, "t", kind, None),
+    ])
+    .unwrap();
     let at = schema.index_of("miles/waypoint").unwrap();
     let mut fields: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
     fields[at] = Field::new("miles/waypoint", DataType::Float64, true);
