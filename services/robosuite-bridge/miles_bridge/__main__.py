@@ -1,4 +1,8 @@
-"""`python -m miles_bridge --listen 127.0.0.1:0 [--task Lift] [--task-module FILE ...]`"""
+"""`python -m miles_bridge --listen 127.0.0.1:0 [--task Lift] [--task-module FILE ...]`
+
+Off loopback it needs TLS and a token, as the Rust servers do: `--tls-cert/--tls-key` (plus
+`--client-ca` for mutual TLS) and `--token-file` or `MILES_TOKEN`; `--insecure` waives that on a
+trusted network."""
 
 import argparse
 import logging
@@ -9,6 +13,7 @@ import threading
 
 from . import tasks
 from .arm import DEFAULT_KP
+from .security import Security, load_credentials, load_token, refusal
 from .server import Bridge, serve
 
 VERSION = "0.1.0"
@@ -35,20 +40,35 @@ def main() -> int:
         f"$MILES_BRIDGE_KP or {DEFAULT_KP:g}; robosuite's own is 150); `python -m "
         "miles_bridge.tracking` measures what it changes",
     )
+    ap.add_argument("--token-file", help="file with the bearer token calls must carry (else $MILES_TOKEN)")
+    ap.add_argument("--tls-cert", help="PEM certificate chain to serve TLS with")
+    ap.add_argument("--tls-key", help="PEM private key of --tls-cert")
+    ap.add_argument("--client-ca", help="PEM CA client certificates must chain to (mutual TLS)")
+    ap.add_argument(
+        "--insecure",
+        action="store_true",
+        help="serve a non-loopback address without TLS or without a token",
+    )
     args = ap.parse_args()
     if not 10.0 <= args.kp <= 2000.0:
         ap.error(f"--kp {args.kp}: the stiffness must lie in [10, 2000]")
-    host = args.listen.rsplit(":", 1)[0].strip("[]")
-    if host not in ("127.0.0.1", "localhost", "::1"):
-        # No TLS or token here yet (the Rust servers have both): loopback only.
-        ap.error(f"--listen {args.listen}: the bridge serves on loopback only (127.0.0.1, ::1)")
+    try:
+        security = Security(
+            token=load_token(args.token_file),
+            credentials=load_credentials(args.tls_cert, args.tls_key, args.client_ca),
+        )
+    except (OSError, ValueError) as e:
+        ap.error(str(e))
+    why = refusal(args.listen, security, args.insecure)
+    if why:
+        ap.error(why)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     found = tasks.builtin()
     for path in args.task_module:
         found += tasks.load_module(path)
     logging.getLogger("miles_bridge").info("arm stiffness: OSC kp %g", args.kp)
     bridge = Bridge(found, args.task, args.seed, args.kp)
-    server, port = serve(bridge, args.listen)
+    server, port = serve(bridge, args.listen, security)
     print(f"miles-robosuite-bridge listening on {args.listen.rsplit(':', 1)[0]}:{port}", flush=True)
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

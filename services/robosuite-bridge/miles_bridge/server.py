@@ -36,6 +36,7 @@ from miles.v1 import (
 from . import arm as A
 from .frames import InvalidPose, Pose, pose_from_wire, quaternion_to_wire
 from .lease import LEASE_METADATA, LeaseHeld, LeaseInvalid, Leases
+from .security import Security, TokenInterceptor
 from .tasks import Grip, Move, Stage, TaskSpec
 from .worker import Worker
 
@@ -598,9 +599,15 @@ class _Scene:
 # --- serving ---------------------------------------------------------------------------------
 
 
-def serve(bridge: Bridge, listen: str) -> tuple[grpc.Server, int]:
+def serve(
+    bridge: Bridge, listen: str, security: Security | None = None
+) -> tuple[grpc.Server, int]:
+    """Serves RobotControl, SimControl, health and reflection on `listen`, with `security`'s
+    token and TLS (none: plaintext, no token — loopback only, `__main__` checks)."""
+    security = security or Security()
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=16),
+        interceptors=[TokenInterceptor(security.token)] if security.token else [],
         options=[
             ("grpc.max_send_message_length", 64 << 20),
             ("grpc.max_receive_message_length", 64 << 20),
@@ -619,7 +626,10 @@ def serve(bridge: Bridge, listen: str) -> tuple[grpc.Server, int]:
         reflection.SERVICE_NAME,
     )
     reflection.enable_server_reflection(names, server)
-    port = server.add_insecure_port(listen)
+    if security.credentials is not None:
+        port = server.add_secure_port(listen, security.credentials)
+    else:
+        port = server.add_insecure_port(listen)
     if port == 0:
         raise OSError(f"cannot listen on {listen}")
     server.start()
