@@ -9,6 +9,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/fetch-models.sh
-# The dev profile optimises every dependency (Cargo.toml), so one build serves run and test.
-cargo build --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator
+# The dev profile optimises every dependency (Cargo.toml), so one build serves run and test;
+# the orchestrator with its Rerun recorder (`--rerun DIR`), as the test command builds it.
+cargo build --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator \
+  --features miles-orchestrator/rerun
 exec target/debug/miles run --models .cache/models "$@"

@@ -10,8 +10,9 @@ bash scripts/fetch-models.sh   # ONNX Runtime + the DINO model, for the percepti
 "$(bash scripts/python-env.sh)" scripts/make_test_policy.py   # a small ONNX policy in the registry
 rs_py="$(bash scripts/robosuite-env.sh)"   # robosuite + MuJoCo for the bridge (its tests, the e2e test)
 # Every binary first: the end-to-end tests run miles-trainer, the live checks below the services.
-cargo build --workspace --locked --bins
-cargo test --workspace --locked 2>&1 | tee "$log"
+# With the Rerun recorder (`--rerun`), which the end-to-end tests read back.
+cargo build --workspace --locked --bins --features miles-orchestrator/rerun
+cargo test --workspace --locked --features miles-orchestrator/rerun 2>&1 | tee "$log"
 rust_passed=$(awk '/^test result: ok\./ { s += $4 } END { print s + 0 }' "$log")
 
 py="$(bash scripts/python-env.sh)"

@@ -2,13 +2,15 @@
 //! real DINO model on ONNX Runtime in the perception service, real training jobs of the
 //! `miles-trainer` binary. A pipeline job from demonstration to evaluation watched through
 //! `WatchJob`; bad requests; cancelling; a collection that survives a daemon restart and a
-//! simulator restart under it; a small Self-Replay job on a two-stage task.
+//! simulator restart under it; a small Self-Replay job on a two-stage task; the pipeline
+//! recorded with Rerun and read back.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use miles_orchestrator::config::JobConfig;
+use miles_orchestrator::recording::RerunTarget;
 use miles_orchestrator::{DaemonConfig, serve};
 use miles_perception::PerceptionConfig;
 use miles_proto::client::{ClientSecurity, Conn};
@@ -111,6 +113,18 @@ async fn start_daemon(
     defaults: JobConfig,
     cancel: CancellationToken,
 ) -> OrchestratorClient<Conn> {
+    start_recording_daemon(data, robot, perception, defaults, None, cancel).await
+}
+
+/// A daemon that records its jobs with Rerun when `rerun` says where.
+async fn start_recording_daemon(
+    data: &Path,
+    robot: SocketAddr,
+    perception: SocketAddr,
+    defaults: JobConfig,
+    rerun: Option<RerunTarget>,
+    cancel: CancellationToken,
+) -> OrchestratorClient<Conn> {
     let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let a = l.local_addr().unwrap();
     tokio::spawn(serve(
@@ -123,6 +137,7 @@ async fn start_daemon(
             resume: true,
             security: Default::default(),
             client: Default::default(),
+            rerun,
         },
         cancel,
     ));
@@ -192,17 +207,20 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
     let sim = start_sim("127.0.0.1:0", cancel.clone()).await;
     let perception = start_perception(&models, cancel.clone()).await;
     let data = root.join("data");
-    let mut c = start_daemon(
+    let recordings = root.join("rerun");
+    let mut c = start_recording_daemon(
         &data,
         sim,
         perception,
         small_defaults(&models),
+        Some(RerunTarget::Dir(recordings.clone())),
         cancel.clone(),
     )
     .await;
     bad_requests_are_refused(&mut c).await;
     let (job, events, kept) = a_pipeline_runs_to_its_end(&mut c).await;
     the_pipeline_left_its_files(&data, &models, &job, events.len(), kept);
+    the_pipeline_was_recorded(&recordings.join(format!("{}.rrd", job.id)), &events);
     // Watching a finished job replays its history and ends.
     let again = watch_until(&mut c, &job.id, |_| false).await;
     assert_eq!(again.len(), events.len());
@@ -331,6 +349,46 @@ async fn a_pipeline_runs_to_its_end(
         assert!(mm < 10.0, "B.1 start error {mm} mm: {m}");
     }
     (job, events, kept)
+}
+
+/// The job's Rerun recording, read back with Rerun's own decoder: the hand, its trajectory,
+/// the wrist camera and wrench, DINO similarity during collection, the policy's actions, and
+/// the job's events as a text log.
+fn the_pipeline_was_recorded(rrd: &Path, events: &[v1::JobEvent]) {
+    use rerun::log::{Chunk, LogMsg};
+    let file = std::io::BufReader::new(std::fs::File::open(rrd).expect("a recording per job"));
+    let mut rows = std::collections::BTreeMap::<String, usize>::new();
+    for msg in re_log_encoding::Decoder::<LogMsg>::decode_eager(file).unwrap() {
+        if let LogMsg::ArrowMsg(_, arrow) = msg.unwrap() {
+            let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+            *rows.entry(chunk.entity_path().to_string()).or_default() += chunk.num_rows();
+        }
+    }
+    for entity in [
+        "/world/hand",
+        "/world/trajectory",
+        "/world/target",
+        "/wrist/rgb",
+        "/wrist/force",
+        "/gripper/width",
+        "/dino/similarity",
+        "/policy/translation_mm",
+        "/events",
+    ] {
+        assert!(
+            rows.get(entity).is_some_and(|&n| n > 0),
+            "no {entity} in {rows:?}"
+        );
+    }
+    // Every event the job's stages emitted is in the text log (the registry's own state
+    // changes are not stage events).
+    let stage_events = events.iter().filter(|e| !e.stage.is_empty()).count();
+    assert!(
+        rows["/events"] >= stage_events,
+        "{} of {stage_events} events",
+        rows["/events"]
+    );
+    assert!(rows["/wrist/rgb"] >= 20, "{rows:?}");
 }
 
 /// On disk: the run's data, the evaluation files, the policies, the job's record and events.

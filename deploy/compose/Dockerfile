@@ -3,7 +3,8 @@
 FROM rust:1-bookworm AS build
 WORKDIR /src
 COPY . .
-RUN cargo build --release --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator
+RUN cargo build --release --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator \
+    --features miles-orchestrator/rerun
 
 FROM debian:bookworm-slim AS models
 RUN apt-get update && apt-get install -y --no-install-recommends python3 python3-pip python3-venv ca-certificates curl unzip && rm -rf /var/lib/apt/lists/*

@@ -21,6 +21,7 @@ use miles_proto::{
 use tokio_stream::StreamExt;
 
 use crate::error::JobError;
+use crate::recording::{Sample, Tap};
 
 /// The connections a stage drives. The robot part is handed out by the robot owner, one job
 /// at a time.
@@ -30,6 +31,21 @@ pub struct Services {
     /// Simulator-only: scene resets, the demonstrator as the human, the judge's ground truth.
     pub sim: SimEnv,
     pub perception: GrpcPerception,
+}
+
+impl Services {
+    /// From now on, what the robot, perception and policies report also goes to `tap`.
+    pub fn record_to(&mut self, tap: &Tap) {
+        self.robot.tap = Some(tap.clone());
+        self.perception.tap = Some(tap.clone());
+    }
+}
+
+/// Sends a sample to the tap, if there is one (the sample is built only then).
+fn tapped(tap: &Option<Tap>, sample: impl FnOnce() -> Sample) {
+    if let Some(t) = tap {
+        t.send(sample());
+    }
 }
 
 /// Loads the newest version of a policy into the perception service (a missing policy is a
@@ -99,6 +115,7 @@ fn image_request(size: u32) -> Option<v1::ImageRequest> {
 pub struct GrpcRobot {
     client: RobotControlClient<Conn>,
     image_size: u32,
+    tap: Option<Tap>,
 }
 
 impl GrpcRobot {
@@ -106,6 +123,7 @@ impl GrpcRobot {
         Self {
             client: RobotControlClient::new(channel).max_decoding_message_size(BIG),
             image_size,
+            tap: None,
         }
     }
 }
@@ -193,7 +211,9 @@ impl Robot for GrpcRobot {
             .await
             .map_err(status)?
             .into_inner();
-        observation_from_pb(&o).map_err(invalid)
+        let o = observation_from_pb(&o).map_err(invalid)?;
+        tapped(&self.tap, || Sample::Observation(Box::new(o.clone())));
+        Ok(o)
     }
 
     async fn move_to(
@@ -202,6 +222,10 @@ impl Robot for GrpcRobot {
         gripper: Gripper,
         speed: f64,
     ) -> Result<MoveResult, InterfaceError> {
+        tapped(&self.tap, || Sample::Target {
+            pose: target,
+            gripper,
+        });
         let r = self
             .client
             .move_to(v1::MoveToRequest {
@@ -216,11 +240,13 @@ impl Robot for GrpcRobot {
             .into_inner();
         let state =
             state_from_pb(r.state.as_ref().ok_or_else(|| invalid("no state"))?).map_err(invalid)?;
-        Ok(MoveResult {
+        let moved = MoveResult {
             outcome: motion_outcome_from_pb("outcome", r.outcome).map_err(invalid)?,
             pose: state.ee_pose,
             peak_force_n: r.peak_force_n,
-        })
+        };
+        tapped(&self.tap, || Sample::Moved(moved.clone()));
+        Ok(moved)
     }
 
     async fn apply_action(
@@ -246,6 +272,7 @@ impl Robot for GrpcRobot {
                 .ok_or_else(|| invalid("no observation"))?,
         )
         .map_err(invalid)?;
+        tapped(&self.tap, || Sample::Observation(Box::new(o.clone())));
         Ok((
             MoveResult {
                 outcome: motion_outcome_from_pb("outcome", r.outcome).map_err(invalid)?,
@@ -294,12 +321,14 @@ impl RgbdCamera for GrpcRobot {
 #[derive(Clone)]
 pub struct GrpcPerception {
     client: PerceptionClient<Conn>,
+    tap: Option<Tap>,
 }
 
 impl GrpcPerception {
     pub fn new(channel: Conn) -> Self {
         Self {
             client: PerceptionClient::new(channel).max_decoding_message_size(BIG),
+            tap: None,
         }
     }
 
@@ -361,14 +390,19 @@ impl Perception for GrpcPerception {
             .await
             .map_err(status)?
             .into_inner();
-        Ok(PatchSimilarity {
+        let similarity = PatchSimilarity {
             mean: r.mean_similarity,
             min: r.min_similarity,
             p05: r.p05_similarity,
             fraction_below: r.fraction_below_threshold,
             threshold: 0.94,
             patches: 0,
-        })
+        };
+        tapped(&self.tap, || Sample::Similarity {
+            reference: id.into(),
+            similarity,
+        });
+        Ok(similarity)
     }
 }
 
@@ -377,6 +411,7 @@ pub struct GrpcPolicy {
     client: PerceptionClient<Conn>,
     model: String,
     session: Option<u64>,
+    tap: Option<Tap>,
 }
 
 impl GrpcPolicy {
@@ -385,6 +420,7 @@ impl GrpcPolicy {
             client: perception.client(),
             model: model.into(),
             session: None,
+            tap: perception.tap.clone(),
         }
     }
 }
@@ -435,6 +471,7 @@ impl Policy for GrpcPolicy {
         let g = gripper_from_pb("gripper", r.gripper)
             .map_err(invalid)?
             .unwrap_or(Gripper::Open);
+        tapped(&self.tap, || Sample::Action { delta, gripper: g });
         Ok((delta, g))
     }
 }

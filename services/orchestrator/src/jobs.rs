@@ -13,6 +13,7 @@ use crate::clients::{GrpcPerception, Services};
 use crate::config::JobConfig;
 use crate::error::JobError;
 use crate::events::{Event, Reporter};
+use crate::recording::{Recorder, RerunTarget, Sample, Tap};
 use crate::robot_owner::{Lease, RobotHandle};
 use crate::run_dir::RunDir;
 use crate::stages::{calibrate, collect, demo, evaluate, self_replay, train};
@@ -64,6 +65,8 @@ pub struct JobCtx {
     pub data_root: PathBuf,
     pub robot: RobotHandle,
     pub perception: GrpcPerception,
+    /// Record the job with Rerun (when it moves the robot).
+    pub rerun: Option<RerunTarget>,
     /// Continue what an earlier attempt of this job left (after a daemon restart).
     pub resume: bool,
     pub stages_done: Vec<String>,
@@ -73,14 +76,24 @@ pub struct JobCtx {
 
 /// Runs the job to its end and reports it to the registry.
 pub async fn run(ctx: JobCtx, registry: impl JobSink) {
+    let recorder = match start_recording(&ctx) {
+        Ok(r) => r,
+        Err(e) => return registry.update(&ctx.id, Update::Finished(Err(e))),
+    };
+    let tap = recorder.as_ref().map(Recorder::tap);
     let rep = {
-        let (registry, id) = (registry.clone(), ctx.id.clone());
-        Reporter::new(move |e| registry.event(&id, e))
+        let (registry, id, tap) = (registry.clone(), ctx.id.clone(), tap.clone());
+        Reporter::new(move |e| {
+            if let Some(t) = &tap {
+                t.send(Sample::Event(e.clone()));
+            }
+            registry.event(&id, e)
+        })
     };
     let cancel = ctx.cancel.clone();
     let robot = ctx.robot.clone();
     let result = tokio::select! {
-        r = run_kind(&ctx, &registry, &rep) => r,
+        r = run_kind(&ctx, &registry, &rep, tap) => r,
         _ = cancel.cancelled() => Err(JobError::Cancelled),
     };
     if matches!(result, Err(JobError::Cancelled)) && !ctx.shutdown.is_cancelled() {
@@ -98,7 +111,22 @@ pub async fn run(ctx: JobCtx, registry: impl JobSink) {
             }
         }
     }
+    if let Some(r) = recorder {
+        r.finish().await;
+    }
     registry.update(&ctx.id, Update::Finished(result));
+}
+
+/// The job's Rerun recording, if the daemon records and the job moves the robot.
+fn start_recording(ctx: &JobCtx) -> Result<Option<Recorder>, JobError> {
+    match &ctx.rerun {
+        Some(target) if ctx.kind != JobKind::Train => {
+            Recorder::start(target, &ctx.id, ctx.kind.name())
+                .map(Some)
+                .map_err(|e| JobError::Failed(e.to_string()))
+        }
+        _ => Ok(None),
+    }
 }
 
 /// Takes the robot if the kind moves it, then runs the kind's stages.
@@ -106,6 +134,7 @@ async fn run_kind(
     ctx: &JobCtx,
     sink: &impl JobSink,
     rep: &Reporter,
+    tap: Option<Tap>,
 ) -> Result<serde_json::Value, JobError> {
     std::fs::create_dir_all(&ctx.run.0)?;
     let lease = if ctx.kind == JobKind::Train {
@@ -115,7 +144,12 @@ async fn run_kind(
         Some(ctx.robot.acquire(&ctx.id).await?)
     };
     sink.update(&ctx.id, Update::Running);
-    let job = Job { ctx, sink, rep };
+    let job = Job {
+        ctx,
+        sink,
+        rep,
+        tap,
+    };
     match ctx.kind {
         JobKind::Demo => job.demo(leased(lease)).await,
         JobKind::Collect => job.collect(leased(lease)).await,
@@ -136,6 +170,8 @@ struct Job<'a, S> {
     ctx: &'a JobCtx,
     sink: &'a S,
     rep: &'a Reporter,
+    /// The job's Rerun recording, fed by the services it drives.
+    tap: Option<Tap>,
 }
 
 impl<S: JobSink> Job<'_, S> {
@@ -149,20 +185,29 @@ impl<S: JobSink> Job<'_, S> {
             .update(&self.ctx.id, Update::StageDone(stage.into()));
     }
 
+    /// The leased services, recorded when the job is.
+    fn services(&self, lease: &Lease) -> Services {
+        let mut svc = lease.services.clone();
+        if let Some(t) = &self.tap {
+            svc.record_to(t);
+        }
+        svc
+    }
+
     async fn reacquire(&self) -> Result<Lease, JobError> {
         self.rep.log("waiting for the robot");
         self.ctx.robot.acquire(&self.ctx.id).await
     }
 
     async fn demo(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
-        let mut svc = lease.services.clone();
+        let mut svc = self.services(&lease);
         let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
         let d = demo::record_demo(cfg, run, &mut svc, &self.rep.stage("demo")).await?;
         Ok(serde_json::to_value(d)?)
     }
 
     async fn collect(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
-        let mut svc = lease.services.clone();
+        let mut svc = self.services(&lease);
         let s = self.run_collection(&mut svc, self.ctx.resume).await?;
         Ok(serde_json::json!({
             "collection": s,
@@ -187,7 +232,7 @@ impl<S: JobSink> Job<'_, S> {
     }
 
     async fn evaluate(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
-        let mut svc = lease.services.clone();
+        let mut svc = self.services(&lease);
         let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
         let rep = self.rep.stage("evaluate");
         // Self-Replay's evaluation (its own methods and conditions) when asked for.
@@ -207,7 +252,7 @@ impl<S: JobSink> Job<'_, S> {
     }
 
     async fn calibrate(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
-        let mut svc = lease.services.clone();
+        let mut svc = self.services(&lease);
         let ctx = self.ctx;
         let r = calibrate::calibrate(&ctx.cfg, &mut svc, &self.rep.stage("calibrate")).await?;
         let md = calibrate::markdown(&r);
@@ -234,7 +279,7 @@ impl<S: JobSink> Job<'_, S> {
         let t0 = std::time::Instant::now();
         let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
         if !self.done("demo") {
-            let mut svc = lease.as_ref().expect("leased").services.clone();
+            let mut svc = self.services(lease.as_ref().expect("leased"));
             demo::record_demo(cfg, run, &mut svc, &self.rep.stage("demo")).await?;
             self.stage_done("demo");
         }
@@ -247,7 +292,7 @@ impl<S: JobSink> Job<'_, S> {
                     Some(l) => l,
                     None => self.reacquire().await?,
                 };
-                let mut svc = held.services.clone();
+                let mut svc = self.services(&held);
                 let rep = self.rep.stage("collect");
                 collections.push(self_replay::collect(cfg, run, &mut svc, &rep, it).await?);
                 self.stage_done(&collect);
@@ -261,7 +306,7 @@ impl<S: JobSink> Job<'_, S> {
         }
         let network = network.expect("the last iteration trains");
         let lease = self.reacquire().await?;
-        let mut svc = lease.services.clone();
+        let mut svc = self.services(&lease);
         let e = self_replay::evaluate(cfg, run, &mut svc, &self.rep.stage("evaluate")).await?;
         Ok(serde_json::json!({
             "collections": collections,
@@ -278,7 +323,7 @@ impl<S: JobSink> Job<'_, S> {
     async fn pipeline(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
         let t0 = std::time::Instant::now();
         let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
-        let mut svc = lease.services.clone();
+        let mut svc = self.services(&lease);
         let demo = if self.done("demo") {
             serde_json::Value::Null
         } else {
@@ -294,7 +339,7 @@ impl<S: JobSink> Job<'_, S> {
         let training = train::train_policies(cfg, run, &self.rep.stage("train")).await?;
         self.stage_done("train");
         let lease = self.reacquire().await?;
-        let mut svc = lease.services.clone();
+        let mut svc = self.services(&lease);
         let rep = self.rep.stage("evaluate");
         let evaluation = evaluate::evaluate(cfg, run, &mut svc, &rep).await?;
         let markdown = format!(

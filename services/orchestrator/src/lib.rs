@@ -14,6 +14,7 @@
 //!   [`trainer_child`]: the trainer process.
 //! - [`clients`]: the library's Robot / Perception / Policy traits over gRPC, and the
 //!   simulator-only SimControl calls (demonstrator, resets, ground truth for the judge).
+//! - [`recording`]: Rerun recordings of jobs, fed by the clients (the `rerun` feature).
 
 pub mod clients;
 pub mod config;
@@ -21,6 +22,7 @@ pub mod error;
 pub mod events;
 pub mod jobs;
 pub mod judge;
+pub mod recording;
 pub mod registry;
 pub mod report;
 pub mod robot_owner;

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use miles_orchestrator::config::JobConfig;
+use miles_orchestrator::recording::{RecordingError, RerunTarget};
 use miles_orchestrator::{DaemonConfig, serve};
 use tokio_util::sync::CancellationToken;
 
@@ -50,6 +51,10 @@ struct ServeArgs {
     /// Do not restart the jobs a previous daemon left queued or running (mark them failed).
     #[arg(long)]
     no_resume: bool,
+    /// Record every job that moves the robot with Rerun: a directory (one `<job>.rrd` each) or
+    /// a viewer's address (`rerun+http://127.0.0.1:9876/proxy`). Needs the `rerun` feature.
+    #[arg(long, value_name = "DIR|URL")]
+    rerun: Option<String>,
     #[command(flatten)]
     security: miles_proto::security::ServerSecurityArgs,
     /// How the daemon reaches the robot and perception services.
@@ -103,6 +108,10 @@ async fn main() -> Result<()> {
             Ok(())
         }
         Command::Serve => {
+            let rerun = args.rerun.as_deref().map(RerunTarget::parse);
+            if rerun.is_some() && !miles_orchestrator::recording::AVAILABLE {
+                return Err(RecordingError::NotBuilt.into());
+            }
             let _lock = miles_orchestrator::run_dir::lock_data_dir(&args.data)?;
             let shutdown = CancellationToken::new();
             let why = "shutting down; running jobs resume on the next start";
@@ -120,6 +129,7 @@ async fn main() -> Result<()> {
                 resume: !args.no_resume,
                 security,
                 client: args.client.load()?,
+                rerun,
             };
             serve(listener, cfg, shutdown)
                 .await

@@ -18,6 +18,7 @@ use crate::config::JobConfig;
 use crate::error::JobError;
 use crate::events::Event;
 use crate::jobs::{self, JobCtx, JobKind, JobSink, Update};
+use crate::recording::RerunTarget;
 use crate::robot_owner::RobotHandle;
 use crate::run_dir::RunDir;
 
@@ -103,6 +104,8 @@ pub struct Environment {
     pub defaults: JobConfig,
     pub robot: RobotHandle,
     pub perception: GrpcPerception,
+    /// Where the jobs that move the robot are recorded (`--rerun`), if anywhere.
+    pub rerun: Option<RerunTarget>,
 }
 
 enum Msg {
@@ -281,6 +284,7 @@ impl Registry {
             data_root: self.env.data_root.clone(),
             robot: self.env.robot.clone(),
             perception: self.env.perception.clone(),
+            rerun: self.env.rerun.clone(),
             resume,
             stages_done: r.stages_done.clone(),
             cancel: entry.cancel.clone(),

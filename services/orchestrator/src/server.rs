@@ -36,6 +36,8 @@ pub struct DaemonConfig {
     pub security: miles_proto::security::Security,
     /// How it reaches the robot and perception (token, CA, deadlines).
     pub client: miles_proto::client::ClientSecurity,
+    /// Record every job that moves the robot with Rerun (`--rerun`).
+    pub rerun: Option<crate::recording::RerunTarget>,
 }
 
 pub fn kind_from_pb(k: i32) -> Result<JobKind, Status> {
@@ -267,6 +269,7 @@ pub async fn serve(
             defaults: cfg.defaults.clone(),
             robot,
             perception,
+            rerun: cfg.rerun.clone(),
         },
         cfg.resume,
         shutdown.clone(),

@@ -120,6 +120,11 @@ enum Cmd {
         /// A robot server already running (any miles.v1 RobotControl + SimControl) instead.
         #[arg(long)]
         robot: Option<String>,
+        /// Record the jobs with Rerun: a directory (one `<job>.rrd` each) or a viewer's
+        /// address (`rerun+http://127.0.0.1:9876/proxy`); needs a daemon built with the
+        /// `rerun` feature.
+        #[arg(long, value_name = "DIR|URL")]
+        rerun: Option<String>,
     },
     /// Start a job: pipeline, demo, collect, train, evaluate, calibrate or self-replay.
     Start {
@@ -435,6 +440,7 @@ struct RunOptions {
     models: PathBuf,
     bin_dir: Option<PathBuf>,
     robot: (RobotServer, Option<String>),
+    rerun: Option<String>,
     json: bool,
 }
 
@@ -494,22 +500,26 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
         &["--models", &models_s],
         &data.join("miles-perception.log"),
     )?;
-    let trainer = bin("miles-trainer")?;
+    let trainer = bin("miles-trainer")?.to_string_lossy().to_string();
+    let mut daemon_args = vec![
+        "--robot",
+        &robot_addr,
+        "--perception",
+        &perception.addr,
+        "--data",
+        &data_s,
+        "--models",
+        &models_s,
+        "--trainer",
+        &trainer,
+        "--no-resume",
+    ];
+    if let Some(r) = &opts.rerun {
+        daemon_args.extend(["--rerun", r]);
+    }
     let daemon = spawn_service(
         &bin("miles-orchestrator")?,
-        &[
-            "--robot",
-            &robot_addr,
-            "--perception",
-            &perception.addr,
-            "--data",
-            &data_s,
-            "--models",
-            &models_s,
-            "--trainer",
-            &trainer.to_string_lossy(),
-            "--no-resume",
-        ],
+        &daemon_args,
         &data.join("miles-orchestrator.log"),
     )?;
     eprintln!(
@@ -653,6 +663,7 @@ async fn command(cli: Cli) -> Result<()> {
         bin_dir,
         robot_server,
         robot,
+        rerun,
     } = cli.command
     {
         let seeds = evaluation_seeds(episodes, test_block)?;
@@ -665,6 +676,7 @@ async fn command(cli: Cli) -> Result<()> {
             models,
             bin_dir,
             robot,
+            rerun,
             json,
         };
         return run(job, opts).await;
