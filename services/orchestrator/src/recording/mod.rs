@@ -3,7 +3,7 @@
 //! similarity, the policy's actions — and the job's events, one recording per job, to a `.rrd`
 //! file or a live viewer.
 //!
-//! The gRPC clients ([`crate::clients`]) hold an optional [`Tap`] and send it a [`Sample`] after
+//! The gRPC clients (`clients.rs`) hold an optional [`Tap`] and send it a [`Sample`] after
 //! every call that succeeded; the recorder task turns samples into Rerun archetypes. A tap never
 //! blocks the control loop: when the recorder falls behind, sensor samples are dropped and
 //! counted (`miles_recording_dropped_total`); job events never are. The recorder itself is compiled only with the `rerun`
