@@ -7,5 +7,6 @@ cd "$(dirname "$0")/.."
 task="${1:-usb_insertion}"
 shift || true
 bash scripts/fetch-models.sh
-cargo build --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator
+cargo build --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator \
+  --features miles-orchestrator/rerun   # the same build as run.sh and the test command
 exec target/debug/miles run --models .cache/models --task "$task" --data "out/pipeline-$task" "$@"

@@ -17,7 +17,8 @@ cd "$(dirname "$0")/.."
 : "${BLOCK:?set BLOCK, the test block these tables spend (docs/results.md lists the spent ones)}"
 export BLOCK EPISODES="${EPISODES:-50}"
 bash scripts/fetch-models.sh
-cargo build --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator
+cargo build --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator \
+  --features miles-orchestrator/rerun   # the same build as run.sh and the test command
 mkdir -p out/v2/bin
 cp target/debug/miles target/debug/miles-sim target/debug/miles-perception \
   target/debug/miles-trainer target/debug/miles-orchestrator out/v2/bin/

@@ -15,7 +15,8 @@ cd "$(dirname "$0")/.."
 export BLOCK EPISODES="${EPISODES:-50}"
 py="$(bash scripts/robosuite-env.sh)"
 bash scripts/fetch-models.sh
-cargo build --locked -p miles-perception -p miles-trainer -p miles-orchestrator
+cargo build --locked -p miles-perception -p miles-trainer -p miles-orchestrator \
+  --features miles-orchestrator/rerun   # the same build as run.sh and the test command
 mkdir -p out/robosuite/bin
 cp target/debug/miles target/debug/miles-perception target/debug/miles-trainer \
   target/debug/miles-orchestrator out/robosuite/bin/
