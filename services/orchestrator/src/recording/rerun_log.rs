@@ -39,7 +39,7 @@ impl RerunLog {
             .recording_name(format!("{job} ({kind})"))
             .with_default_blueprint(layout());
         let rec = match target {
-            RerunTarget::Dir(dir) => builder.save(dir.join(format!("{job}.rrd"))),
+            RerunTarget::Dir(dir) => builder.save(free_path(dir, job)),
             RerunTarget::Viewer(url) => builder.connect_grpc_opts(url.clone()),
         }
         .map_err(|e| RecordingError::Rerun(e.to_string()))?;
@@ -189,6 +189,15 @@ impl RerunLog {
     }
 }
 
+/// `<dir>/<job>.rrd`, or `<job>.2.rrd`, `<job>.3.rrd`, … when a resumed job (a daemon restart)
+/// already left one: an earlier attempt's recording is never overwritten.
+fn free_path(dir: &std::path::Path, job: &str) -> std::path::PathBuf {
+    std::iter::once(dir.join(format!("{job}.rrd")))
+        .chain((2..).map(|n| dir.join(format!("{job}.{n}.rrd"))))
+        .find(|p| !p.exists())
+        .expect("an unused name")
+}
+
 /// Where each entity is shown unless the viewer's user rearranges it.
 fn layout() -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{
@@ -235,5 +244,27 @@ fn wrist_image(img: &Image) -> Box<dyn rerun::AsComponents> {
             [img.width, img.height],
         )),
         ImageEncoding::Png => Box::new(rerun::EncodedImage::from_file_contents(img.data.clone())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_resumed_job_records_beside_its_earlier_recording() {
+        let dir = std::env::temp_dir().join(format!("miles-rrd-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for name in [
+            "collect-0001.rrd",
+            "collect-0001.2.rrd",
+            "collect-0001.3.rrd",
+        ] {
+            let path = free_path(&dir, "collect-0001");
+            assert_eq!(path, dir.join(name));
+            std::fs::write(&path, b"earlier").unwrap();
+        }
+        assert_eq!(free_path(&dir, "demo-0002"), dir.join("demo-0002.rrd"));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
