@@ -160,6 +160,7 @@ impl ClientSecurity {
             .timeout(self.call_timeout)
             .connect_timeout(Duration::from_secs(5));
         if tls {
+            crate::security::use_ring_for_tls();
             e = e
                 .tls_config(self.tls.clone().unwrap_or_default())
                 .map_err(|source| ConnectError::Tls {

@@ -14,6 +14,16 @@ use std::task::{Context, Poll};
 use subtle::ConstantTimeEq;
 use tonic::transport::{Certificate, Identity, ServerTlsConfig};
 
+/// Makes ring rustls' process-wide crypto provider (what tonic's `tls-ring` uses) before any TLS
+/// handshake: with both of rustls' providers compiled in (rerun brings aws-lc-rs), rustls
+/// would otherwise panic choosing between them. Idempotent. (rustls 0.23.48 deprecates ring's
+/// provider for lacking post-quantum key exchange; moving tonic to `tls-aws-lc` is the way
+/// forward, ring stays until then.)
+#[allow(deprecated)]
+pub fn use_ring_for_tls() {
+    let _ = rustls::crypto::ring::default_provider().install_default();
+}
+
 /// Environment variable holding the bearer token (servers and clients alike).
 pub const TOKEN_ENV: &str = "MILES_TOKEN";
 

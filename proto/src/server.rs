@@ -135,6 +135,7 @@ pub async fn serve(
     });
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = security.tls() {
+        crate::security::use_ring_for_tls();
         builder = builder.tls_config(tls)?;
     }
     // Outermost first: the metrics see the token's refusals too.
