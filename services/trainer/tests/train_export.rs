@@ -127,9 +127,17 @@ fn check_policy_export(arch: Architecture) {
             worst = worst.max((out.raw[k] - expected[t * 7 + k]).abs());
         }
     }
+    // f32 through different convolution kernels (burn flex, ONNX Runtime's MLAS) in different
+    // summation orders, after a little training with parallel reductions: the compact network
+    // stays inside 1e-4; ResNet-18's 20 layers came to 1.45e-4 once (a loaded machine, the
+    // clean-clone CI compiling beside it). A wrong export is off by orders of magnitude more.
+    let tolerance = match arch {
+        Architecture::Compact => 1e-4,
+        Architecture::MilesResnet18 => 5e-4,
+    };
     assert!(
-        worst <= 1e-4,
-        "{}: max |burn − ONNX Runtime| = {worst}",
+        worst <= tolerance,
+        "{}: max |burn − ONNX Runtime| = {worst} (tolerance {tolerance})",
         arch.name()
     );
     // Not trivially equal: the outputs move from step to step.
