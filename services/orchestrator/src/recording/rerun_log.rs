@@ -75,7 +75,7 @@ impl RerunLog {
 
     fn record(&mut self, sample: Sample) {
         let logged = match sample {
-            Sample::Observation(o) => self.observation(&o),
+            Sample::Observation(o) => self.observation(*o),
             Sample::Target { pose, gripper } => self.target(&pose, gripper),
             Sample::Moved(m) => self.hand(&m.pose),
             Sample::Similarity {
@@ -107,13 +107,13 @@ impl RerunLog {
         let _ = series("policy/translation_mm", &["dx", "dy", "dz"]);
     }
 
-    fn observation(&mut self, o: &Observation) -> rerun::RecordingStreamResult<()> {
+    fn observation(&mut self, o: Observation) -> rerun::RecordingStreamResult<()> {
         self.step += 1;
         self.rec.set_time_sequence("step", self.step);
         self.rec.set_duration_secs("robot_time", o.state.time_s);
         self.hand(&o.state.ee_pose)?;
         self.rec
-            .log("wrist/rgb", wrist_image(&o.wrist_rgb).as_ref())?;
+            .log("wrist/rgb", wrist_image(o.wrist_rgb).as_ref())?;
         let w = &o.state.wrench;
         self.rec.log("wrist/force", &scalars(w.force.iter()))?;
         self.rec.log("wrist/torque", &scalars(w.torque.iter()))?;
@@ -237,13 +237,13 @@ fn scalars<'a>(v: impl Iterator<Item = &'a f64>) -> rerun::Scalars {
     rerun::Scalars::new(v.copied())
 }
 
-fn wrist_image(img: &Image) -> Box<dyn rerun::AsComponents> {
+/// The wrist image as Rerun takes it, its bytes moved rather than copied a second time.
+fn wrist_image(img: Image) -> Box<dyn rerun::AsComponents> {
     match img.encoding {
-        ImageEncoding::Rgb8 => Box::new(rerun::Image::from_rgb24(
-            img.data.clone(),
-            [img.width, img.height],
-        )),
-        ImageEncoding::Png => Box::new(rerun::EncodedImage::from_file_contents(img.data.clone())),
+        ImageEncoding::Rgb8 => {
+            Box::new(rerun::Image::from_rgb24(img.data, [img.width, img.height]))
+        }
+        ImageEncoding::Png => Box::new(rerun::EncodedImage::from_file_contents(img.data)),
     }
 }
 
