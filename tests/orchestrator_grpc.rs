@@ -131,7 +131,7 @@ async fn start_recording_daemon(
         l,
         DaemonConfig {
             data_root: data.into(),
-            robot_addr: robot.to_string(),
+            robot_addrs: vec![robot.to_string()],
             perception_addr: perception.to_string(),
             defaults,
             resume: true,

@@ -194,6 +194,29 @@ impl<S: JobSink> Job<'_, S> {
         svc
     }
 
+    /// The leased robot and every other robot of the pool idle now, for work that spreads
+    /// across robots (evaluation episodes).
+    async fn with_idle_robots(&self, lease: Lease) -> Vec<Lease> {
+        let mut all = vec![lease];
+        all.extend(self.ctx.robot.acquire_idle(&self.ctx.id).await);
+        if all.len() > 1 {
+            let which: Vec<usize> = all.iter().map(|l| l.robot).collect();
+            self.rep
+                .log(format!("across {} robots: {which:?}", all.len()));
+        }
+        all
+    }
+
+    /// The services of each lease; the recording follows the first robot (the other robots'
+    /// episodes are in the recorded events).
+    fn pool_services(&self, leases: &[Lease]) -> Vec<Services> {
+        let mut pool: Vec<Services> = leases.iter().map(|l| l.services.clone()).collect();
+        if let (Some(first), Some(l)) = (pool.first_mut(), leases.first()) {
+            *first = self.services(l);
+        }
+        pool
+    }
+
     async fn reacquire(&self) -> Result<Lease, JobError> {
         self.rep.log("waiting for the robot");
         self.ctx.robot.acquire(&self.ctx.id).await
@@ -232,18 +255,19 @@ impl<S: JobSink> Job<'_, S> {
     }
 
     async fn evaluate(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
-        let mut svc = self.services(&lease);
+        let leases = self.with_idle_robots(lease).await;
+        let pool = self.pool_services(&leases);
         let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
         let rep = self.rep.stage("evaluate");
         // Self-Replay's evaluation (its own methods and conditions) when asked for.
         if cfg.evaluation.methods.iter().any(|m| m == "self-replay") {
-            let e = self_replay::evaluate(cfg, run, &mut svc, &rep).await?;
+            let e = self_replay::evaluate(cfg, run, &pool, &rep).await?;
             return Ok(serde_json::json!({
                 "evaluation": e,
                 "markdown": self_replay::markdown(&e),
             }));
         }
-        let e = evaluate::evaluate(cfg, run, &mut svc, &rep).await?;
+        let e = evaluate::evaluate(cfg, run, &pool, &rep).await?;
         Ok(serde_json::json!({
             "evaluation": e,
             "markdown": crate::report::evaluation_markdown(&e),
@@ -305,9 +329,9 @@ impl<S: JobSink> Job<'_, S> {
             }
         }
         let network = network.expect("the last iteration trains");
-        let lease = self.reacquire().await?;
-        let mut svc = self.services(&lease);
-        let e = self_replay::evaluate(cfg, run, &mut svc, &self.rep.stage("evaluate")).await?;
+        let leases = self.with_idle_robots(self.reacquire().await?).await;
+        let pool = self.pool_services(&leases);
+        let e = self_replay::evaluate(cfg, run, &pool, &self.rep.stage("evaluate")).await?;
         Ok(serde_json::json!({
             "collections": collections,
             "network": network,
@@ -338,10 +362,10 @@ impl<S: JobSink> Job<'_, S> {
         drop(lease);
         let training = train::train_policies(cfg, run, &self.rep.stage("train")).await?;
         self.stage_done("train");
-        let lease = self.reacquire().await?;
-        let mut svc = self.services(&lease);
+        let leases = self.with_idle_robots(self.reacquire().await?).await;
+        let pool = self.pool_services(&leases);
         let rep = self.rep.stage("evaluate");
-        let evaluation = evaluate::evaluate(cfg, run, &mut svc, &rep).await?;
+        let evaluation = evaluate::evaluate(cfg, run, &pool, &rep).await?;
         let markdown = format!(
             "{}\n{}, training {:.0} s, total {:.0} s\n\n{}",
             collect::collection_markdown(&collection),

@@ -31,9 +31,10 @@ struct ServeArgs {
     metrics: miles_proto::metrics::MetricsArgs,
     #[arg(long, default_value = "127.0.0.1:50053")]
     listen: String,
-    /// The RobotControl (+ SimControl for the simulator) server.
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    robot: String,
+    /// The RobotControl (+ SimControl for the simulator) server; repeat it for a pool of
+    /// robots of one kind (jobs take a free one; evaluation episodes spread over all free).
+    #[arg(long = "robot", value_name = "ADDR", default_value = "127.0.0.1:50051")]
+    robots: Vec<String>,
     #[arg(long, default_value = "127.0.0.1:50052")]
     perception: String,
     /// Runs, job records and calibration.
@@ -123,7 +124,7 @@ async fn main() -> Result<()> {
                     .map_err(|e| anyhow::anyhow!(e))?;
             let cfg = DaemonConfig {
                 data_root: args.data.clone(),
-                robot_addr: args.robot.clone(),
+                robot_addrs: args.robots.clone(),
                 perception_addr: args.perception.clone(),
                 defaults: defaults(&args)?,
                 resume: !args.no_resume,

@@ -26,7 +26,9 @@ use crate::robot_owner::{ArmLease, RobotHandle};
 pub struct DaemonConfig {
     /// Runs, jobs and calibration live here.
     pub data_root: PathBuf,
-    pub robot_addr: String,
+    /// The robot pool: each a RobotControl (+ SimControl for a simulator) server, all of one
+    /// kind (at least one).
+    pub robot_addrs: Vec<String>,
     pub perception_addr: String,
     /// Defaults every job's `config_json` is merged over.
     pub defaults: JobConfig,
@@ -251,18 +253,24 @@ pub async fn serve(
     shutdown: CancellationToken,
 ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let arm = ArmLease::for_data_dir(&cfg.data_root)?;
-    let robot_channel = cfg
-        .client
-        .clone()
-        .with_lease(arm.id.clone())
-        .connect_lazy(&cfg.robot_addr)?;
+    if cfg.robot_addrs.is_empty() {
+        return Err("the daemon needs at least one --robot".into());
+    }
     let perception = GrpcPerception::new(cfg.client.connect_lazy(&cfg.perception_addr)?);
-    let services = Services {
-        robot: GrpcRobot::new(robot_channel.clone(), cfg.defaults.image_size),
-        sim: SimEnv::new(robot_channel),
-        perception: perception.clone(),
-    };
-    let robot = RobotHandle::spawn(services, arm, shutdown.clone());
+    let mut pool = vec![];
+    for addr in &cfg.robot_addrs {
+        let channel = cfg
+            .client
+            .clone()
+            .with_lease(arm.id.clone())
+            .connect_lazy(addr)?;
+        pool.push(Services {
+            robot: GrpcRobot::new(channel.clone(), cfg.defaults.image_size),
+            sim: SimEnv::new(channel),
+            perception: perception.clone(),
+        });
+    }
+    let robot = RobotHandle::spawn(pool, arm, shutdown.clone());
     let registry = RegistryHandle::spawn(
         Environment {
             data_root: cfg.data_root.clone(),
@@ -274,7 +282,7 @@ pub async fn serve(
         cfg.resume,
         shutdown.clone(),
     );
-    tracing::info!(data = %cfg.data_root.display(), robot = cfg.robot_addr, perception = cfg.perception_addr, "miles-orchestrator serving");
+    tracing::info!(data = %cfg.data_root.display(), robots = ?cfg.robot_addrs, perception = cfg.perception_addr, "miles-orchestrator serving");
     let services = Routes::new(OrchestratorServer::new(OrchestratorService { registry }));
     let names = [OrchestratorServer::<OrchestratorService>::NAME];
     miles_proto::server::serve(

@@ -117,9 +117,14 @@ enum Cmd {
         /// robosuite bridge, services/robosuite-bridge: its venv from scripts/robosuite-env.sh).
         #[arg(long, value_enum, default_value_t = RobotServer::Sim, conflicts_with = "robot")]
         robot_server: RobotServer,
-        /// A robot server already running (any miles.v1 RobotControl + SimControl) instead.
-        #[arg(long)]
-        robot: Option<String>,
+        /// A robot server already running (any miles.v1 RobotControl + SimControl) instead;
+        /// repeat it for a pool of robots.
+        #[arg(long, value_name = "ADDR")]
+        robot: Vec<String>,
+        /// How many robot servers to start on loopback: a pool that the evaluation's episodes
+        /// spread across (on this machine's cores).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64), conflicts_with = "robot")]
+        robots: u16,
         /// Record the jobs with Rerun: a directory (one `<job>.rrd` each) or a viewer's
         /// address (`rerun+http://127.0.0.1:9876/proxy`); needs a daemon built with the
         /// `rerun` feature.
@@ -439,9 +444,17 @@ struct RunOptions {
     data: PathBuf,
     models: PathBuf,
     bin_dir: Option<PathBuf>,
-    robot: (RobotServer, Option<String>),
+    robot: RobotPool,
     rerun: Option<String>,
     json: bool,
+}
+
+/// The robots of a `miles run`: servers already running (`addrs`), or `start` of `server`'s
+/// kind started on loopback.
+struct RobotPool {
+    server: RobotServer,
+    addrs: Vec<String>,
+    start: usize,
 }
 
 async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
@@ -478,32 +491,39 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
     let models_s = models.to_string_lossy().to_string();
     let data_s = data.to_string_lossy().to_string();
     let mut job = job;
-    let (server, robot_addr) = opts.robot.clone();
-    let sim = match (&robot_addr, server) {
-        (Some(_), _) => None,
-        (None, RobotServer::Sim) => Some(spawn_service(
-            &bin("miles-sim")?,
-            &[],
-            &data.join("miles-sim.log"),
-        )?),
-        (None, RobotServer::Robosuite) => {
-            let task = job.task.get_or_insert_with(|| "lift".into()).clone();
-            Some(spawn_robosuite_bridge(
-                &task,
-                &data.join("miles-robosuite-bridge.log"),
-            )?)
+    let server = opts.robot.server;
+    let mut robot_servers = vec![];
+    if opts.robot.addrs.is_empty() {
+        for k in 0..opts.robot.start {
+            // One log per robot server: miles-sim.log, or miles-sim-0.log, miles-sim-1.log, …
+            let log = |name: &str| match opts.robot.start {
+                1 => data.join(format!("{name}.log")),
+                _ => data.join(format!("{name}-{k}.log")),
+            };
+            robot_servers.push(match server {
+                RobotServer::Sim => spawn_service(&bin("miles-sim")?, &[], &log("miles-sim"))?,
+                RobotServer::Robosuite => {
+                    let task = job.task.get_or_insert_with(|| "lift".into()).clone();
+                    spawn_robosuite_bridge(&task, &log("miles-robosuite-bridge"))?
+                }
+            });
         }
+    }
+    let robot_addrs: Vec<String> = match opts.robot.addrs.is_empty() {
+        true => robot_servers.iter().map(|s| s.addr.clone()).collect(),
+        false => opts.robot.addrs.clone(),
     };
-    let robot_addr = robot_addr.unwrap_or_else(|| sim.as_ref().expect("started").addr.clone());
     let perception = spawn_service(
         &bin("miles-perception")?,
         &["--models", &models_s],
         &data.join("miles-perception.log"),
     )?;
     let trainer = bin("miles-trainer")?.to_string_lossy().to_string();
-    let mut daemon_args = vec![
-        "--robot",
-        &robot_addr,
+    let mut daemon_args: Vec<&str> = robot_addrs
+        .iter()
+        .flat_map(|a| ["--robot", a.as_str()])
+        .collect();
+    daemon_args.extend([
         "--perception",
         &perception.addr,
         "--data",
@@ -513,7 +533,7 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
         "--trainer",
         &trainer,
         "--no-resume",
-    ];
+    ]);
     if let Some(r) = &opts.rerun {
         daemon_args.extend(["--rerun", r]);
     }
@@ -525,7 +545,7 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
     eprintln!(
         "services up in {:.1} s: robot {}, perception {}, orchestrator {} (logs in {})",
         t0.elapsed().as_secs_f64(),
-        robot_addr,
+        robot_addrs.join(", "),
         perception.addr,
         daemon.addr,
         data.display()
@@ -557,7 +577,7 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
             eprintln!("{sig}: cancelling {} and stopping the services", j.id);
             let _ = c.cancel_job(v1::CancelJobRequest { id: j.id.clone() }).await;
             let _ = tokio::time::timeout(Duration::from_secs(30), watch(&mut c, &j.id)).await;
-            drop((daemon, perception, sim));
+            drop((daemon, perception, robot_servers));
             return Err(exit::Failed { status: exit::INTERRUPTED, message: format!("{sig}: job {} cancelled", j.id) }.into());
         }
     };
@@ -569,7 +589,7 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
         t0.elapsed().as_secs_f64(),
         out.display()
     );
-    drop((daemon, perception, sim));
+    drop((daemon, perception, robot_servers));
     Ok(())
 }
 
@@ -663,11 +683,16 @@ async fn command(cli: Cli) -> Result<()> {
         bin_dir,
         robot_server,
         robot,
+        robots,
         rerun,
     } = cli.command
     {
         let seeds = evaluation_seeds(episodes, test_block)?;
-        let robot = (robot_server, robot);
+        let robot = RobotPool {
+            server: robot_server,
+            addrs: robot,
+            start: robots.into(),
+        };
         let opts = RunOptions {
             seeds,
             trajectories,

@@ -63,6 +63,13 @@ pub struct EvaluationReport {
     pub demo_waypoints: usize,
     pub methods: Vec<MethodResult>,
     pub wall_s: f64,
+    /// Robots the episodes ran across (at once).
+    #[serde(default = "one")]
+    pub robots: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// 95% Wilson score interval.
@@ -119,7 +126,7 @@ pub fn start_words(start: StartMode) -> &'static str {
 pub fn evaluation_markdown(r: &EvaluationReport) -> String {
     let start = start_words(r.start);
     let mut s = format!(
-        "task `{}`, {} held-out seeds ({}–{}), {start}, R = {} of {} waypoints{}\n\n| method | success | 95% CI | progress | B.1 start vs demo start mm (median) | policy stop vs w_R mm (median) | aligned vs w_R mm (median) | contact probes (mean) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "task `{}`, {} held-out seeds ({}–{}), {start}, R = {} of {} waypoints{}, {:.0} s on {} robot{}\n\n| method | success | 95% CI | progress | B.1 start vs demo start mm (median) | policy stop vs w_R mm (median) | aligned vs w_R mm (median) | contact probes (mean) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         r.task,
         r.seeds.len(),
         r.seeds.first().copied().unwrap_or(0),
@@ -130,7 +137,10 @@ pub fn evaluation_markdown(r: &EvaluationReport) -> String {
             String::new()
         } else {
             format!(", variation {:?}", r.variation)
-        }
+        },
+        r.wall_s,
+        r.robots,
+        if r.robots == 1 { "" } else { "s" }
     );
     for m in &r.methods {
         s.push_str(&format!(

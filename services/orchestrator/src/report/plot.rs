@@ -205,6 +205,7 @@ mod tests {
                 method("bc-demo+align+search-with-a-long-name", 3),
             ],
             wall_s: 1.0,
+            robots: 1,
         };
         let chart = success_bars(&report).unwrap();
         for text in [

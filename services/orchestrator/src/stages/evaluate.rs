@@ -3,6 +3,7 @@
 //! with the judge measuring between the policy's phase and the replay. Writes
 //! `<run>/evaluation.{json,md,png}`.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use miles::demonstration::Demonstration;
@@ -18,6 +19,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::collect::CollectionSummary;
 use super::demo::load_demo;
+use super::fan_out::across_robots;
 use crate::clients::{GrpcPolicy, GrpcRobot, Services, load_model};
 use crate::config::StartMode;
 use crate::config::{JobConfig, Variation};
@@ -238,12 +240,13 @@ pub(crate) async fn replay_baseline(
     Ok(())
 }
 
-/// MILES Algorithm 8 on held-out seeds: every method on the same episodes. Writes
-/// `<run>/evaluation.{json,md,png}`.
+/// MILES Algorithm 8 on held-out seeds: every method on the same episodes, spread across
+/// `robots` (each episode resets its robot to its seed, so which robot runs it does not
+/// matter). Writes `<run>/evaluation.{json,md,png}`.
 pub async fn evaluate(
     cfg: &JobConfig,
     run: &RunDir,
-    svc: &mut Services,
+    robots: &[Services],
     rep: &Reporter,
 ) -> Result<EvaluationReport, JobError> {
     let t0 = Instant::now();
@@ -278,42 +281,51 @@ pub async fn evaluate(
         };
         match method {
             Method::Policy(model, ..) | Method::BcDemo(model) => {
-                load_model(&svc.perception, model).await?
+                load_model(&robots[0].perception, model).await?
             }
             Method::Replay(_) => {}
         }
         methods.push((m.as_str(), method));
     }
     let seeds = &cfg.evaluation.seeds;
-    let total = seeds.len() * methods.len();
-    let mut results = Vec::new();
-    for (mi, (label, m)) in methods.into_iter().enumerate() {
-        let mut episodes = vec![];
-        for (si, &seed) in seeds.iter().enumerate() {
-            let e =
-                match episode(cfg, svc, &demo, &demo_objects, m, seed, demo_start.as_ref()).await {
-                    Ok(e) => e,
-                    // A lost connection ends the evaluation; anything else fails the episode.
-                    Err(e @ (JobError::Unavailable(_) | JobError::Cancelled)) => return Err(e),
-                    Err(e) => {
-                        rep.log(format!("{label} seed {seed}: episode failed: {e}"));
-                        EpisodeResult::default()
-                    }
-                };
-            rep.emit(
-                "episode",
-                episode_message(label, seed, &e),
-                (mi * seeds.len() + si + 1, total),
-                serde_json::json!({"method": label, "seed": seed, "success": e.success,
-                    "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
-                    "object_error": e.object_error, "stop_error": e.stop_error,
-                    "aligned_error": e.aligned_error, "probes": e.probes,
-                    "start_error": e.start_error}),
-            );
-            episodes.push(e);
-        }
-        results.push(method_result(label, &episodes));
-    }
+    let items: Vec<(usize, usize)> = (0..methods.len())
+        .flat_map(|mi| (0..seeds.len()).map(move |si| (mi, si)))
+        .collect();
+    let total = items.len();
+    let done = AtomicUsize::new(0);
+    let pool: Vec<(usize, Services)> = robots.iter().cloned().enumerate().collect();
+    let (demo, demo_objects, demo_start) = (&demo, &demo_objects, demo_start.as_ref());
+    let (methods, done) = (&methods, &done);
+    let episodes = across_robots(&pool, &items, |(robot, mut svc), (mi, si)| async move {
+        let (label, m) = methods[mi];
+        let seed = seeds[si];
+        let e = match episode(cfg, &mut svc, demo, demo_objects, m, seed, demo_start).await {
+            Ok(e) => e,
+            // A lost connection ends the evaluation; anything else fails the episode.
+            Err(e @ (JobError::Unavailable(_) | JobError::Cancelled)) => return Err(e),
+            Err(e) => {
+                rep.log(format!("{label} seed {seed}: episode failed: {e}"));
+                EpisodeResult::default()
+            }
+        };
+        rep.emit(
+            "episode",
+            episode_message(label, seed, &e),
+            (done.fetch_add(1, Ordering::Relaxed) + 1, total),
+            serde_json::json!({"method": label, "seed": seed, "success": e.success,
+                "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
+                "object_error": e.object_error, "stop_error": e.stop_error,
+                "aligned_error": e.aligned_error, "probes": e.probes,
+                "start_error": e.start_error, "robot": robot}),
+        );
+        Ok(e)
+    })
+    .await?;
+    let results = methods
+        .iter()
+        .zip(episodes.chunks(seeds.len().max(1)))
+        .map(|((label, _), eps)| method_result(label, eps))
+        .collect();
     let report = EvaluationReport {
         task: cfg.task.clone(),
         seeds: seeds.clone(),
@@ -323,6 +335,7 @@ pub async fn evaluate(
         demo_waypoints: demo.len(),
         methods: results,
         wall_s: t0.elapsed().as_secs_f64(),
+        robots: robots.len(),
     };
     write_json(&run.evaluation("json"), &report)?;
     std::fs::write(run.evaluation("md"), evaluation_markdown(&report))?;

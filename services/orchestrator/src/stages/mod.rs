@@ -6,11 +6,13 @@
 //! - [`evaluate`]: MILES Algorithm 8 on held-out seeds against replay and demo-only BC;
 //! - [`self_replay`]: Self-Replay's stages (segmentation, collection, keypoint training,
 //!   evaluation);
-//! - [`calibrate`]: θ calibration of the disturbance check (evaluation tooling).
+//! - [`calibrate`]: θ calibration of the disturbance check (evaluation tooling);
+//! - [`fan_out`]: independent work (evaluation episodes) spread over the robots a job holds.
 
 pub mod calibrate;
 pub mod collect;
 pub mod demo;
 pub mod evaluate;
+pub mod fan_out;
 pub mod self_replay;
 pub mod train;

@@ -9,6 +9,7 @@
 //! `self-replay/training.json`, `self-replay/evaluation.{json,md}`.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use miles::dataset::{Episode, observations_from_episode};
@@ -26,6 +27,7 @@ use tokio::task::JoinHandle;
 
 use super::demo::{load_demo, load_demo_start};
 use super::evaluate::{replay_baseline, start_episode};
+use super::fan_out::across_robots;
 use crate::clients::{GrpcStageNetworks, SimEnv};
 use crate::clients::{Services, load_model};
 use crate::config::StartMode;
@@ -536,6 +538,13 @@ pub struct SelfReplayEvaluation {
     pub stages: usize,
     pub results: Vec<ConditionResult>,
     pub wall_s: f64,
+    /// Robots the episodes ran across (at once).
+    #[serde(default = "one")]
+    pub robots: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// Reports written before the start was recorded used the oracle start.
@@ -566,7 +575,7 @@ fn distractor_conditions(cfg: &JobConfig) -> Vec<Variation> {
 pub async fn evaluate(
     cfg: &JobConfig,
     run: &RunDir,
-    svc: &mut Services,
+    robots: &[Services],
     rep: &Reporter,
 ) -> Result<SelfReplayEvaluation, JobError> {
     let t0 = Instant::now();
@@ -581,7 +590,7 @@ pub async fn evaluate(
             .start,
         stages,
     };
-    load_model(&svc.perception, &solver.name).await?;
+    load_model(&robots[0].perception, &solver.name).await?;
     let mode = cfg.evaluation.start.mode;
     let demo_start = match mode {
         StartMode::Anywhere => Some(load_demo_start(run)?),
@@ -589,60 +598,82 @@ pub async fn evaluate(
     };
     let conditions = distractor_conditions(cfg);
     let seeds = &cfg.evaluation.seeds;
-    let total = conditions.len() * seeds.len() * 2;
-    let mut done = 0;
+    const METHODS: [&str; 2] = ["self-replay", "replay"];
+    let items: Vec<(usize, usize, usize)> = (0..conditions.len())
+        .flat_map(|ci| (0..METHODS.len()).map(move |mi| (ci, mi)))
+        .flat_map(|(ci, mi)| (0..seeds.len()).map(move |si| (ci, mi, si)))
+        .collect();
+    let total = items.len();
+    let done = AtomicUsize::new(0);
+    let pool: Vec<(usize, Services)> = robots.iter().cloned().enumerate().collect();
+    let (solver, demo, demo_start) = (&solver, &demo, demo_start.as_ref());
+    let (conditions_ref, done) = (&conditions, &done);
+    let outcomes = across_robots(&pool, &items, |(robot, mut svc), (ci, mi, si)| async move {
+        let (variation, method, seed) = (conditions_ref[ci], METHODS[mi], seeds[si]);
+        let svc = &mut svc;
+        let begin = start_episode(
+            cfg,
+            svc,
+            seed,
+            variation,
+            mode,
+            demo_start,
+            demo.grippers[0],
+        )
+        .await?;
+        let (objects, mut rng) = (begin.objects, begin.rng);
+        let solved = if method == "self-replay" {
+            solver.episode(svc, &objects, &mut rng).await?
+        } else {
+            replay_baseline(cfg, &mut svc.robot, demo).await?;
+            SolvedEpisode::default()
+        };
+        let gt = svc.sim.ground_truth().await?;
+        rep.emit(
+            "episode",
+            format!(
+                "{method} (distractors {}) seed {seed}: {}{}{}",
+                variation.distractors,
+                if gt.success { "success" } else { "failure" },
+                solved
+                    .attempts
+                    .iter()
+                    .map(|(n, e)| format!(", stage {n} from {e:.1} mm"))
+                    .collect::<String>(),
+                solved
+                    .ended
+                    .as_ref()
+                    .map_or(String::new(), |w| format!(" ({w})"))
+            ),
+            (done.fetch_add(1, Ordering::Relaxed) + 1, total),
+            serde_json::json!({"method": method, "seed": seed, "success": gt.success,
+                "distractors": variation.distractors, "progress": gt.progress,
+                "interactions": solved.attempts, "interactions_world_mm": solved.world_mm,
+                "retries": solved.retries, "aligned": solved.aligned, "ended": solved.ended,
+                "robot": robot}),
+        );
+        Ok::<_, JobError>((solved, gt.success, gt.progress))
+    })
+    .await?;
     let mut results = vec![];
-    for variation in &conditions {
-        for method in ["self-replay", "replay"] {
+    for (ci, variation) in conditions.iter().enumerate() {
+        for (mi, method) in METHODS.iter().enumerate() {
             let mut r = ConditionResult::new(method, variation.distractors);
             let mut errors: Vec<Vec<f64>> = vec![vec![]; solver.stages.len()];
-            for &seed in seeds {
-                let begin = start_episode(
-                    cfg,
-                    svc,
-                    seed,
-                    *variation,
-                    mode,
-                    demo_start.as_ref(),
-                    demo.grippers[0],
-                )
-                .await?;
-                let (objects, mut rng) = (begin.objects, begin.rng);
-                let solved = if method == "self-replay" {
-                    let e = solver.episode(svc, &objects, &mut rng).await?;
-                    for &(n, mm) in &e.attempts {
+            let of_this = items
+                .iter()
+                .zip(&outcomes)
+                .filter(|((c, m, _), _)| (*c, *m) == (ci, mi));
+            for (_, (solved, success, progress)) in of_this {
+                if *method == "self-replay" {
+                    for &(n, mm) in &solved.attempts {
                         errors[n as usize].push(mm);
                     }
-                    r.add_solved(&e);
-                    e
-                } else {
-                    replay_baseline(cfg, &mut svc.robot, &demo).await?;
-                    SolvedEpisode::default()
-                };
-                let gt = svc.sim.ground_truth().await?;
+                    r.add_solved(solved);
+                }
                 r.episodes += 1;
-                r.successes += usize::from(gt.success);
-                r.mean_progress += gt.progress;
-                done += 1;
-                rep.emit(
-                    "episode",
-                    format!(
-                        "{method} (distractors {}) seed {seed}: {}{}{}",
-                        variation.distractors,
-                        if gt.success { "success" } else { "failure" },
-                        solved
-                            .attempts
-                            .iter()
-                            .map(|(n, e)| format!(", stage {n} from {e:.1} mm"))
-                            .collect::<String>(),
-                        solved.ended.as_ref().map_or(String::new(), |w| format!(" ({w})"))
-                    ),
-                    (done, total),
-                    serde_json::json!({"method": method, "seed": seed, "success": gt.success,
-                        "distractors": variation.distractors, "progress": gt.progress,
-                        "interactions": solved.attempts, "interactions_world_mm": solved.world_mm,
-                        "retries": solved.retries, "aligned": solved.aligned, "ended": solved.ended}),
-                );
+                r.successes += usize::from(*success);
+                r.mean_progress += progress;
             }
             r.finish(errors);
             results.push(r);
@@ -655,6 +686,7 @@ pub async fn evaluate(
         stages: solver.stages.len(),
         results,
         wall_s: t0.elapsed().as_secs_f64(),
+        robots: robots.len(),
     };
     write_json(&run.self_replay().join("evaluation.json"), &e)?;
     std::fs::write(run.self_replay().join("evaluation.md"), markdown(&e))?;
@@ -800,13 +832,16 @@ fn upper_median(mut v: Vec<f64>) -> f64 {
 
 pub fn markdown(e: &SelfReplayEvaluation) -> String {
     let mut s = format!(
-        "task `{}` ({} stages), {} held-out seeds ({}–{}), {}\n\n| method | distractors | success | 95% CI | progress | all stages replayed | bottleneck error mm (median per stage) | mean steps | loop Hz |\n|---|---|---|---|---|---|---|---|---|\n",
+        "task `{}` ({} stages), {} held-out seeds ({}–{}), {}, {:.0} s on {} robot{}\n\n| method | distractors | success | 95% CI | progress | all stages replayed | bottleneck error mm (median per stage) | mean steps | loop Hz |\n|---|---|---|---|---|---|---|---|---|\n",
         e.task,
         e.stages,
         e.seeds.len(),
         e.seeds.first().unwrap_or(&0),
         e.seeds.last().unwrap_or(&0),
-        crate::report::start_words(e.start)
+        crate::report::start_words(e.start),
+        e.wall_s,
+        e.robots,
+        if e.robots == 1 { "" } else { "s" }
     );
     for r in &e.results {
         let replay = r.method == "replay";
@@ -864,6 +899,7 @@ mod tests {
             stages: 2,
             results: vec![replay],
             wall_s: 1.0,
+            robots: 1,
         };
         let md = markdown(&e);
         assert!(!md.contains("NaN"), "{md}");
