@@ -113,13 +113,14 @@ async fn start_daemon(
     defaults: JobConfig,
     cancel: CancellationToken,
 ) -> OrchestratorClient<Conn> {
-    start_recording_daemon(data, robot, perception, defaults, None, cancel).await
+    start_recording_daemon(data, &[robot], perception, defaults, None, cancel).await
 }
 
-/// A daemon that records its jobs with Rerun when `rerun` says where.
+/// A daemon over the robot pool `robots` that records its jobs with Rerun when `rerun` says
+/// where.
 async fn start_recording_daemon(
     data: &Path,
-    robot: SocketAddr,
+    robots: &[SocketAddr],
     perception: SocketAddr,
     defaults: JobConfig,
     rerun: Option<RerunTarget>,
@@ -131,7 +132,7 @@ async fn start_recording_daemon(
         l,
         DaemonConfig {
             data_root: data.into(),
-            robot_addrs: vec![robot.to_string()],
+            robot_addrs: robots.iter().map(|r| r.to_string()).collect(),
             perception_addr: perception.to_string(),
             defaults,
             resume: true,
@@ -204,13 +205,17 @@ async fn get(c: &mut OrchestratorClient<Conn>, id: &str) -> v1::Job {
 async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refused() {
     let (root, models) = root("daemon");
     let cancel = CancellationToken::new();
-    let sim = start_sim("127.0.0.1:0", cancel.clone()).await;
+    // A pool of two simulators: the pipeline takes one, evaluations spread over both.
+    let sims = [
+        start_sim("127.0.0.1:0", cancel.clone()).await,
+        start_sim("127.0.0.1:0", cancel.clone()).await,
+    ];
     let perception = start_perception(&models, cancel.clone()).await;
     let data = root.join("data");
     let recordings = root.join("rerun");
     let mut c = start_recording_daemon(
         &data,
-        sim,
+        &sims,
         perception,
         small_defaults(&models),
         Some(RerunTarget::Dir(recordings.clone())),
@@ -442,17 +447,18 @@ fn the_pipeline_left_its_files(
 }
 
 /// The methods that isolate what MILES contributes, on the pipeline's run: the paper's
-/// deployment alone, and the add-ons given to replay and to BC on the demo.
+/// deployment alone, and the add-ons given to replay and to BC on the demo. The episodes spread
+/// over the daemon's two simulators; one seed twice in a row runs on both, with one result.
 async fn the_ablations_evaluate(c: &mut OrchestratorClient<Conn>) {
     let methods = ["miles-paper", "replay+align+search", "bc-demo+align+search"];
     let job = start_job(
         c,
         v1::JobKind::Evaluate,
-        serde_json::json!({"evaluation": {"methods": methods}}),
+        serde_json::json!({"evaluation": {"methods": methods, "seeds": [11000, 11000]}}),
     )
     .await
     .unwrap();
-    watch_until(c, &job.id, |_| false).await;
+    let events = watch_until(c, &job.id, |_| false).await;
     let done = get(c, &job.id).await;
     assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
     let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
@@ -463,6 +469,24 @@ async fn the_ablations_evaluate(c: &mut OrchestratorClient<Conn>) {
         .map(|m| m["method"].as_str().unwrap())
         .collect();
     assert_eq!(rows, methods, "{r}");
+    assert_eq!(r["evaluation"]["robots"], 2, "{r}");
+    let episodes: Vec<serde_json::Value> = events
+        .iter()
+        .filter(|e| e.kind == "episode")
+        .map(|e| serde_json::from_str(&e.detail_json).unwrap())
+        .collect();
+    assert_eq!(episodes.len(), 6);
+    let on = |robot: u64| episodes.iter().filter(|e| e["robot"] == robot).count();
+    assert!(on(0) > 0 && on(1) > 0, "both robots ran episodes: {episodes:?}");
+    for m in methods {
+        let runs: Vec<_> = episodes.iter().filter(|e| e["method"] == m).collect();
+        assert_eq!(runs.len(), 2);
+        assert_eq!(
+            (&runs[0]["success"], &runs[0]["progress"]),
+            (&runs[1]["success"], &runs[1]["progress"]),
+            "the same seed gives the same episode on either robot: {runs:?}"
+        );
+    }
 }
 
 /// θ calibration, small: one task, collection over a 4-waypoint demonstration in its own
