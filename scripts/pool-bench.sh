@@ -4,7 +4,10 @@
 # methods miles and replay — by a daemon over 1 and then 2 simulators, each in its own process.
 #
 #   bash scripts/pool-bench.sh            # usb_insertion, 20 seeds × 2 methods = 40 episodes
+#   REUSE=1 THREADS=1 bash scripts/pool-bench.sh   # the same policy; one core per service
 #
+# THREADS sets each simulator's rayon threads and the perception service's ONNX Runtime
+# threads (default: theirs, all cores); REUSE=1 evaluates the policy an earlier run trained.
 # Prints each evaluation's wall time (its report's wall_s) and the success table, which must
 # be the same on 1 and 2 robots (an episode depends on its seed, not on the robot).
 set -euo pipefail
@@ -14,18 +17,48 @@ export DATA="${DATA:-out/pool-bench}"
 bash scripts/fetch-models.sh
 cargo build --locked --workspace --bins --features miles-orchestrator/rerun  # the test command's build
 export BIN="$PWD/target/debug"
-rm -rf "$DATA"
-echo "== training a small MILES policy on $TASK ($(git rev-parse --short HEAD))"
-"$BIN/miles" run --task "$TASK" --episodes 1 --trajectories "${Z:-3}" --epochs "${EPOCHS:-6}" \
-  --data "$DATA" --set 'evaluation.methods=["replay"]' >"$DATA.run.log" 2>&1
+if [ -z "${REUSE:-}" ] || [ ! -d "$DATA/runs/$TASK" ]; then
+  rm -rf "$DATA"
+  echo "== training a small MILES policy on $TASK ($(git rev-parse --short HEAD))"
+  "$BIN/miles" run --task "$TASK" --episodes 1 --trajectories "${Z:-3}" --epochs "${EPOCHS:-6}" \
+    --data "$DATA" --set 'evaluation.methods=["replay"]' >"$DATA.run.log" 2>&1
+fi
+perception_threads=()
+if [ -n "${THREADS:-}" ]; then
+  export RAYON_NUM_THREADS="$THREADS"
+  perception_threads=(--threads "$THREADS")
+fi
+echo "== evaluations ($(git rev-parse --short HEAD)): threads per service ${THREADS:-default}"
 export SEEDS="[$(seq -s, 11000 $((11000 + EPISODES - 1)))]"
 eval_on() {  # the evaluation against the daemon at MILES_ADDR, its wall time and table
+  local before after cpu0 cpu1
+  cpu() {  # CPU time so far of each service process: NAME CLOCK-TICKS per line
+    for n in miles-sim miles-perception miles-orchestrator; do
+      pgrep -f "^$BIN/$n " | while read -r p; do
+        echo "$n $(awk '{print $14 + $15}' "/proc/$p/stat")"
+      done
+    done
+  }
+  before="$(head -n1 /proc/stat)"; cpu0="$(cpu)"
   "$BIN/miles" eval --task "$TASK" --methods miles,replay --set "evaluation.seeds=$SEEDS" >/dev/null
-  python3 - "$DATA/runs/$TASK/evaluation.json" "$1" <<'PY'
-import json, sys
+  after="$(head -n1 /proc/stat)"; cpu1="$(cpu)"
+  python3 - "$DATA/runs/$TASK/evaluation.json" "$before" "$after" "$cpu0" "$cpu1" <<'PY'
+import collections, json, os, sys
 r = json.load(open(sys.argv[1]))
+# CPU seconds per service over the evaluation, summed over its processes.
+spent = collections.Counter()
+for sign, text in ((-1, sys.argv[4]), (1, sys.argv[5])):
+    for line in text.splitlines():
+        name, ticks = line.split()
+        spent[name] += sign * int(ticks) / os.sysconf("SC_CLK_TCK")
+# The machine's CPU time over the evaluation (/proc/stat): how busy its cores were.
+t0, t1 = ([int(x) for x in a.split()[1:]] for a in sys.argv[2:4])
+d = [b - a for a, b in zip(t0, t1)]
+busy = 1 - (d[3] + d[4]) / sum(d)
 n = sum(m["episodes"] for m in r["methods"])
-print(f"robots {r['robots']}: {n} episodes in {r['wall_s']:.1f} s ({r['wall_s'] / n:.2f} s per episode)")
+print(f"robots {r['robots']}: {n} episodes in {r['wall_s']:.1f} s ({r['wall_s'] / n:.2f} s per episode), "
+      f"CPU busy {busy * 100:.0f}% of {os.cpu_count()} cores")
+print("  CPU s per episode: " + ", ".join(f"{k} {v / n:.2f}" for k, v in sorted(spent.items())))
 for m in r["methods"]:
     print(f"  {m['method']}: {m['successes']}/{m['episodes']}, mean episode wall {m['mean_wall_s']:.2f} s")
 PY
@@ -40,10 +73,10 @@ daemon() {  # daemon ROBOT... : the orchestrator over these robots, then eval_on
     --trainer "$BIN/miles-trainer" --no-resume -- bash -c "eval_on $#"
 }
 export -f daemon
-bash scripts/with-service.sh MILES_PERCEPTION "$BIN/miles-perception" --models .cache/models -- \
+bash scripts/with-service.sh MILES_PERCEPTION "$BIN/miles-perception" --models .cache/models "${perception_threads[@]}" -- \
   bash scripts/with-service.sh SIM0 "$BIN/miles-sim" -- \
   bash -c 'daemon "$SIM0"'
-bash scripts/with-service.sh MILES_PERCEPTION "$BIN/miles-perception" --models .cache/models -- \
+bash scripts/with-service.sh MILES_PERCEPTION "$BIN/miles-perception" --models .cache/models "${perception_threads[@]}" -- \
   bash scripts/with-service.sh SIM0 "$BIN/miles-sim" -- \
   bash scripts/with-service.sh SIM1 "$BIN/miles-sim" -- \
   bash -c 'daemon "$SIM0" "$SIM1"'

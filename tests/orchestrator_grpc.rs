@@ -477,7 +477,10 @@ async fn the_ablations_evaluate(c: &mut OrchestratorClient<Conn>) {
         .collect();
     assert_eq!(episodes.len(), 6);
     let on = |robot: u64| episodes.iter().filter(|e| e["robot"] == robot).count();
-    assert!(on(0) > 0 && on(1) > 0, "both robots ran episodes: {episodes:?}");
+    assert!(
+        on(0) > 0 && on(1) > 0,
+        "both robots ran episodes: {episodes:?}"
+    );
     for m in methods {
         let runs: Vec<_> = episodes.iter().filter(|e| e["method"] == m).collect();
         assert_eq!(runs.len(), 2);

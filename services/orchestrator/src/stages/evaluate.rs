@@ -3,6 +3,7 @@
 //! with the judge measuring between the policy's phase and the replay. Writes
 //! `<run>/evaluation.{json,md,png}`.
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
@@ -33,16 +34,16 @@ use crate::run_dir::{RunDir, read_json, write_json};
 use crate::stages::demo::{DemoStart, load_demo_start};
 use miles::miles::{ReachError, reach_demo_start};
 
-#[derive(Clone, Copy)]
-enum Method<'a> {
+#[derive(Clone)]
+enum Method {
     /// A policy until it predicts identity, then the demonstration from waypoint R with these
     /// deployment settings (MILES Algorithm 8; its add-ons as the settings say).
-    Policy(&'a str, usize, &'a DeployConfig),
+    Policy(String, usize, DeployConfig),
     /// BC on the demo alone, run to the demo's end: nothing to replay after it.
-    BcDemo(&'a str),
+    BcDemo(String),
     /// Open-loop replay of the demonstration from its start; with settings, aligned at the
     /// first waypoint and replayed with the contact search (the add-ons without a policy).
-    Replay(Option<&'a DeployConfig>),
+    Replay(Option<DeployConfig>),
 }
 
 #[derive(Default)]
@@ -69,7 +70,7 @@ async fn episode(
     svc: &mut Services,
     demo: &Demonstration,
     demo_objects: &DemoGroundTruth,
-    method: Method<'_>,
+    method: &Method,
     seed: u64,
     demo_start: Option<&DemoStart>,
 ) -> Result<EpisodeResult, JobError> {
@@ -93,7 +94,7 @@ async fn episode(
     let robot = &mut svc.robot;
     let t0 = Instant::now();
     let policy_run = match method {
-        Method::Policy(model, r, deploy) => Some((model, r, deploy)),
+        Method::Policy(model, r, deploy) => Some((model, *r, deploy)),
         // BC on the demo alone: no collection, so nothing to replay after it.
         Method::BcDemo(model) => Some((model, demo.len() - 1, &cfg.deploy)),
         Method::Replay(_) => None,
@@ -265,67 +266,57 @@ pub async fn evaluate(
     let mut methods = vec![];
     for m in &cfg.evaluation.methods {
         let method = match m.as_str() {
-            "miles" => Method::Policy(&miles_name, r, &cfg.deploy),
-            "miles-paper" => Method::Policy(&miles_name, r, &paper),
-            "bc-demo" => Method::BcDemo(&bc_name),
+            "miles" => Method::Policy(miles_name.clone(), r, cfg.deploy.clone()),
+            "miles-paper" => Method::Policy(miles_name.clone(), r, paper.clone()),
+            "bc-demo" => Method::BcDemo(bc_name.clone()),
             // The same deployment as MILES (hand-over at R, the add-ons): what the policy's
             // training data adds, with everything else equal.
-            "bc-demo+align+search" => Method::Policy(&bc_name, r, &cfg.deploy),
+            "bc-demo+align+search" => Method::Policy(bc_name.clone(), r, cfg.deploy.clone()),
             "replay" => Method::Replay(None),
-            "replay+align+search" => Method::Replay(Some(&cfg.deploy)),
+            "replay+align+search" => Method::Replay(Some(cfg.deploy.clone())),
             other => {
                 return Err(JobError::Invalid(format!(
                     "unknown method {other:?}: miles, miles-paper, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
                 )));
             }
         };
-        match method {
+        match &method {
             Method::Policy(model, ..) | Method::BcDemo(model) => {
                 load_model(&robots[0].perception, model).await?
             }
             Method::Replay(_) => {}
         }
-        methods.push((m.as_str(), method));
+        methods.push((m.clone(), method));
     }
     let seeds = &cfg.evaluation.seeds;
     let items: Vec<(usize, usize)> = (0..methods.len())
         .flat_map(|mi| (0..seeds.len()).map(move |si| (mi, si)))
         .collect();
-    let total = items.len();
-    let done = AtomicUsize::new(0);
+    let ctx = Arc::new(Episodes {
+        cfg: cfg.clone(),
+        demo,
+        demo_objects,
+        demo_start,
+        methods,
+        rep: rep.clone(),
+        done: AtomicUsize::new(0),
+        total: items.len(),
+    });
     let pool: Vec<(usize, Services)> = robots.iter().cloned().enumerate().collect();
-    let (demo, demo_objects, demo_start) = (&demo, &demo_objects, demo_start.as_ref());
-    let (methods, done) = (&methods, &done);
-    let episodes = across_robots(&pool, &items, |(robot, mut svc), (mi, si)| async move {
-        let (label, m) = methods[mi];
-        let seed = seeds[si];
-        let e = match episode(cfg, &mut svc, demo, demo_objects, m, seed, demo_start).await {
-            Ok(e) => e,
-            // A lost connection ends the evaluation; anything else fails the episode.
-            Err(e @ (JobError::Unavailable(_) | JobError::Cancelled)) => return Err(e),
-            Err(e) => {
-                rep.log(format!("{label} seed {seed}: episode failed: {e}"));
-                EpisodeResult::default()
-            }
-        };
-        rep.emit(
-            "episode",
-            episode_message(label, seed, &e),
-            (done.fetch_add(1, Ordering::Relaxed) + 1, total),
-            serde_json::json!({"method": label, "seed": seed, "success": e.success,
-                "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
-                "object_error": e.object_error, "stop_error": e.stop_error,
-                "aligned_error": e.aligned_error, "probes": e.probes,
-                "start_error": e.start_error, "robot": robot}),
-        );
-        Ok(e)
-    })
-    .await?;
-    let results = methods
+    let episodes = {
+        let ctx = ctx.clone();
+        across_robots(pool, items, move |(robot, svc), (mi, si)| {
+            ctx.clone().run(robot, svc, mi, si)
+        })
+        .await?
+    };
+    let results = ctx
+        .methods
         .iter()
         .zip(episodes.chunks(seeds.len().max(1)))
         .map(|((label, _), eps)| method_result(label, eps))
         .collect();
+    let demo = &ctx.demo;
     let report = EvaluationReport {
         task: cfg.task.clone(),
         seeds: seeds.clone(),
@@ -348,6 +339,58 @@ pub async fn evaluate(
         Err(e) => tracing::warn!("{e}"),
     }
     Ok(report)
+}
+
+/// What every episode of an evaluation shares, owned so that each robot's worker is a task of
+/// its own.
+struct Episodes {
+    cfg: JobConfig,
+    demo: Demonstration,
+    demo_objects: DemoGroundTruth,
+    demo_start: Option<DemoStart>,
+    /// (label, method), in the order of `evaluation.methods`.
+    methods: Vec<(String, Method)>,
+    rep: Reporter,
+    /// Episodes ended so far, of `total`.
+    done: AtomicUsize,
+    total: usize,
+}
+
+impl Episodes {
+    /// Method `mi` on seed `si` on `robot`, reported as it ends.
+    async fn run(
+        self: Arc<Self>,
+        robot: usize,
+        mut svc: Services,
+        mi: usize,
+        si: usize,
+    ) -> Result<EpisodeResult, JobError> {
+        let (label, method) = &self.methods[mi];
+        let seed = self.cfg.evaluation.seeds[si];
+        let (demo, objects) = (&self.demo, &self.demo_objects);
+        let start = self.demo_start.as_ref();
+        let e = match episode(&self.cfg, &mut svc, demo, objects, method, seed, start).await {
+            Ok(e) => e,
+            // A lost connection ends the evaluation; anything else fails the episode.
+            Err(e @ (JobError::Unavailable(_) | JobError::Cancelled)) => return Err(e),
+            Err(e) => {
+                self.rep
+                    .log(format!("{label} seed {seed}: episode failed: {e}"));
+                EpisodeResult::default()
+            }
+        };
+        self.rep.emit(
+            "episode",
+            episode_message(label, seed, &e),
+            (self.done.fetch_add(1, Ordering::Relaxed) + 1, self.total),
+            serde_json::json!({"method": label, "seed": seed, "success": e.success,
+                "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
+                "object_error": e.object_error, "stop_error": e.stop_error,
+                "aligned_error": e.aligned_error, "probes": e.probes,
+                "start_error": e.start_error, "robot": robot}),
+        );
+        Ok(e)
+    }
 }
 
 /// R, where collection stopped (the MILES policy hands over to the replay there); without a

@@ -9,10 +9,12 @@
 //! `self-replay/training.json`, `self-replay/evaluation.{json,md}`.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use miles::dataset::{Episode, observations_from_episode};
+use miles::demonstration::Demonstration;
 use miles::se3::{Pose, pose_error};
 use miles::self_replay::{
     Collector, Resume, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
@@ -25,7 +27,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tokio::task::JoinHandle;
 
-use super::demo::{load_demo, load_demo_start};
+use super::demo::{DemoStart, load_demo, load_demo_start};
 use super::evaluate::{replay_baseline, start_episode};
 use super::fan_out::across_robots;
 use crate::clients::{GrpcStageNetworks, SimEnv};
@@ -582,7 +584,7 @@ pub async fn evaluate(
     let stages = saved_stages(cfg, run)?;
     let demo = load_demo(cfg, run)?;
     let solver = Solver {
-        cfg,
+        cfg: cfg.clone(),
         name: network_name(cfg),
         references: bottleneck_images(&stages, run)?,
         demo_objects: read_json::<DemoGroundTruth>(&run.demo_ground_truth())?
@@ -598,63 +600,29 @@ pub async fn evaluate(
     };
     let conditions = distractor_conditions(cfg);
     let seeds = &cfg.evaluation.seeds;
-    const METHODS: [&str; 2] = ["self-replay", "replay"];
     let items: Vec<(usize, usize, usize)> = (0..conditions.len())
         .flat_map(|ci| (0..METHODS.len()).map(move |mi| (ci, mi)))
         .flat_map(|(ci, mi)| (0..seeds.len()).map(move |si| (ci, mi, si)))
         .collect();
-    let total = items.len();
-    let done = AtomicUsize::new(0);
+    let ctx = Arc::new(Episodes {
+        solver,
+        demo,
+        demo_start,
+        conditions,
+        rep: rep.clone(),
+        done: AtomicUsize::new(0),
+        total: items.len(),
+    });
     let pool: Vec<(usize, Services)> = robots.iter().cloned().enumerate().collect();
-    let (solver, demo, demo_start) = (&solver, &demo, demo_start.as_ref());
-    let (conditions_ref, done) = (&conditions, &done);
-    let outcomes = across_robots(&pool, &items, |(robot, mut svc), (ci, mi, si)| async move {
-        let (variation, method, seed) = (conditions_ref[ci], METHODS[mi], seeds[si]);
-        let svc = &mut svc;
-        let begin = start_episode(
-            cfg,
-            svc,
-            seed,
-            variation,
-            mode,
-            demo_start,
-            demo.grippers[0],
-        )
-        .await?;
-        let (objects, mut rng) = (begin.objects, begin.rng);
-        let solved = if method == "self-replay" {
-            solver.episode(svc, &objects, &mut rng).await?
-        } else {
-            replay_baseline(cfg, &mut svc.robot, demo).await?;
-            SolvedEpisode::default()
-        };
-        let gt = svc.sim.ground_truth().await?;
-        rep.emit(
-            "episode",
-            format!(
-                "{method} (distractors {}) seed {seed}: {}{}{}",
-                variation.distractors,
-                if gt.success { "success" } else { "failure" },
-                solved
-                    .attempts
-                    .iter()
-                    .map(|(n, e)| format!(", stage {n} from {e:.1} mm"))
-                    .collect::<String>(),
-                solved
-                    .ended
-                    .as_ref()
-                    .map_or(String::new(), |w| format!(" ({w})"))
-            ),
-            (done.fetch_add(1, Ordering::Relaxed) + 1, total),
-            serde_json::json!({"method": method, "seed": seed, "success": gt.success,
-                "distractors": variation.distractors, "progress": gt.progress,
-                "interactions": solved.attempts, "interactions_world_mm": solved.world_mm,
-                "retries": solved.retries, "aligned": solved.aligned, "ended": solved.ended,
-                "robot": robot}),
-        );
-        Ok::<_, JobError>((solved, gt.success, gt.progress))
-    })
-    .await?;
+    let outcomes = {
+        let ctx = ctx.clone();
+        let episodes = items.clone();
+        across_robots(pool, episodes, move |(robot, svc), item| {
+            ctx.clone().run(robot, svc, item)
+        })
+        .await?
+    };
+    let (solver, conditions) = (&ctx.solver, &ctx.conditions);
     let mut results = vec![];
     for (ci, variation) in conditions.iter().enumerate() {
         for (mi, method) in METHODS.iter().enumerate() {
@@ -691,6 +659,72 @@ pub async fn evaluate(
     write_json(&run.self_replay().join("evaluation.json"), &e)?;
     std::fs::write(run.self_replay().join("evaluation.md"), markdown(&e))?;
     Ok(e)
+}
+
+/// Self-Replay's evaluation methods, each on every condition and seed.
+const METHODS: [&str; 2] = ["self-replay", "replay"];
+
+/// What every episode of a Self-Replay evaluation shares, owned so that each robot's worker is
+/// a task of its own.
+struct Episodes {
+    solver: Solver,
+    demo: Demonstration,
+    demo_start: Option<DemoStart>,
+    conditions: Vec<Variation>,
+    rep: Reporter,
+    /// Episodes ended so far, of `total`.
+    done: AtomicUsize,
+    total: usize,
+}
+
+impl Episodes {
+    /// Method `mi` under condition `ci` on seed `si`, on `robot`, reported as it ends: what
+    /// the solver measured, the judge's success and progress.
+    async fn run(
+        self: Arc<Self>,
+        robot: usize,
+        mut svc: Services,
+        (ci, mi, si): (usize, usize, usize),
+    ) -> Result<(SolvedEpisode, bool, f64), JobError> {
+        let cfg = &self.solver.cfg;
+        let (variation, method) = (self.conditions[ci], METHODS[mi]);
+        let seed = cfg.evaluation.seeds[si];
+        let (mode, gripper) = (cfg.evaluation.start.mode, self.demo.grippers[0]);
+        let start = self.demo_start.as_ref();
+        let begin = start_episode(cfg, &mut svc, seed, variation, mode, start, gripper).await?;
+        let (objects, mut rng) = (begin.objects, begin.rng);
+        let solved = if method == "self-replay" {
+            self.solver.episode(&mut svc, &objects, &mut rng).await?
+        } else {
+            replay_baseline(cfg, &mut svc.robot, &self.demo).await?;
+            SolvedEpisode::default()
+        };
+        let gt = svc.sim.ground_truth().await?;
+        self.rep.emit(
+            "episode",
+            format!(
+                "{method} (distractors {}) seed {seed}: {}{}{}",
+                variation.distractors,
+                if gt.success { "success" } else { "failure" },
+                solved
+                    .attempts
+                    .iter()
+                    .map(|(n, e)| format!(", stage {n} from {e:.1} mm"))
+                    .collect::<String>(),
+                solved
+                    .ended
+                    .as_ref()
+                    .map_or(String::new(), |w| format!(" ({w})"))
+            ),
+            (self.done.fetch_add(1, Ordering::Relaxed) + 1, self.total),
+            serde_json::json!({"method": method, "seed": seed, "success": gt.success,
+                "distractors": variation.distractors, "progress": gt.progress,
+                "interactions": solved.attempts, "interactions_world_mm": solved.world_mm,
+                "retries": solved.retries, "aligned": solved.aligned, "ended": solved.ended,
+                "robot": robot}),
+        );
+        Ok((solved, gt.success, gt.progress))
+    }
 }
 
 impl ConditionResult {
@@ -731,8 +765,8 @@ impl ConditionResult {
 }
 
 /// What the test-time loop needs for every episode, and the judge's record of the demo scene.
-struct Solver<'a> {
-    cfg: &'a JobConfig,
+struct Solver {
+    cfg: JobConfig,
     name: String,
     stages: Vec<Stage>,
     references: Vec<ServoImage>,
@@ -758,7 +792,7 @@ struct SolvedEpisode {
     loop_hz: f64,
 }
 
-impl Solver<'_> {
+impl Solver {
     /// Self-Replay Algorithm 3 from where the episode's start left the arm, then the judge's
     /// measures against the scene's `objects` as placed.
     async fn episode(
