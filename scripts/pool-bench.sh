@@ -4,7 +4,8 @@
 # methods miles and replay — by a daemon over 1 and then 2 simulators, each in its own process.
 #
 #   bash scripts/pool-bench.sh            # usb_insertion, 20 seeds × 2 methods = 40 episodes
-#   REUSE=1 THREADS=1 bash scripts/pool-bench.sh   # the same policy; one core per service
+#   REUSE=1 ROUNDS=3 bash scripts/pool-bench.sh     # the same policy, 1 and 2 robots 3 times
+#   REUSE=1 THREADS=1 bash scripts/pool-bench.sh    # one core per service
 #
 # THREADS sets each simulator's rayon threads and the perception service's ONNX Runtime
 # threads (default: theirs, all cores); REUSE=1 evaluates the policy an earlier run trained.
@@ -73,13 +74,16 @@ daemon() {  # daemon ROBOT... : the orchestrator over these robots, then eval_on
     --trainer "$BIN/miles-trainer" --no-resume -- bash -c "eval_on $#"
 }
 export -f daemon
-bash scripts/with-service.sh MILES_PERCEPTION "$BIN/miles-perception" --models .cache/models "${perception_threads[@]}" -- \
-  bash scripts/with-service.sh SIM0 "$BIN/miles-sim" -- \
-  bash -c 'daemon "$SIM0"'
-bash scripts/with-service.sh MILES_PERCEPTION "$BIN/miles-perception" --models .cache/models "${perception_threads[@]}" -- \
-  bash scripts/with-service.sh SIM0 "$BIN/miles-sim" -- \
-  bash scripts/with-service.sh SIM1 "$BIN/miles-sim" -- \
-  bash -c 'daemon "$SIM0" "$SIM1"'
+for round in $(seq 1 "${ROUNDS:-1}"); do  # alternated, so that a busy spell hits both
+  echo "-- round $round"
+  bash scripts/with-service.sh MILES_PERCEPTION "$BIN/miles-perception" --models .cache/models "${perception_threads[@]}" -- \
+    bash scripts/with-service.sh SIM0 "$BIN/miles-sim" -- \
+    bash -c 'daemon "$SIM0"'
+  bash scripts/with-service.sh MILES_PERCEPTION "$BIN/miles-perception" --models .cache/models "${perception_threads[@]}" -- \
+    bash scripts/with-service.sh SIM0 "$BIN/miles-sim" -- \
+    bash scripts/with-service.sh SIM1 "$BIN/miles-sim" -- \
+    bash -c 'daemon "$SIM0" "$SIM1"'
+done
 diff <(sed 1d "$DATA/evaluation-1-robots.md" | cut -d'|' -f2-4) \
      <(sed 1d "$DATA/evaluation-2-robots.md" | cut -d'|' -f2-4) \
   && echo "the same successes on 1 and 2 robots"
