@@ -6,6 +6,10 @@
   one the image copies to /usr/local/bin.
 - compose.yaml and the Kubernetes manifests parse; each compose build's context and Dockerfile
   exist.
+- Every Kubernetes document is valid against Kubernetes' own schemas (kubernetes-validate,
+  strict: an unknown field is an error), and every miles binary a container runs accepts its
+  arguments (the binary built in target/debug, run with them and `--version`, which clap
+  answers only after every flag before it parsed).
 
 Exits non-zero naming every problem. Usage: python scripts/check_deploy.py [ROOT]
 """
@@ -14,9 +18,11 @@ from __future__ import annotations
 
 import fnmatch
 import shlex
+import subprocess
 import sys
 from pathlib import Path
 
+import kubernetes_validate
 import yaml
 
 
@@ -112,16 +118,50 @@ def main() -> int:
                 problems.append(
                     f"{compose.relative_to(root)}: {name} runs {command[0]}, which the image does not copy"
                 )
+    checked = 0
     for manifest in sorted((root / "deploy" / "k8s").glob("*.yaml")):
         docs = [d for d in yaml.safe_load_all(manifest.read_text()) if d]
         if not docs or not all("kind" in d for d in docs):
             problems.append(f"{manifest.relative_to(root)}: a document without a kind")
+            continue
+        for doc in docs:
+            checked += check_k8s_document(root, manifest, doc, binaries, problems)
     for p in problems:
         print(f"deploy check: {p}", file=sys.stderr)
     if problems:
         return 1
-    print(f"deploy check: ok ({len(binaries)} binaries in the image, compose and k8s parse)")
+    print(
+        f"deploy check: ok ({len(binaries)} binaries in the image, compose parses, k8s valid "
+        f"against Kubernetes {kubernetes_validate.latest_version()}'s schemas, "
+        f"{checked} container command lines accepted)"
+    )
     return 0
+
+
+def check_k8s_document(
+    root: Path, manifest: Path, doc: dict, binaries: set[str], problems: list[str]
+) -> int:
+    """Schema-checks one document and runs its containers' miles command lines; returns how
+    many command lines it ran."""
+    where = f"{manifest.relative_to(root)}: {doc['kind']} {doc.get('metadata', {}).get('name')}"
+    try:
+        kubernetes_validate.validate(doc, kubernetes_validate.latest_version(), strict=True)
+    except kubernetes_validate.ValidationError as e:
+        problems.append(f"{where}: {e.message} at {'/'.join(map(str, e.path))}")
+    spec = doc.get("spec", {}).get("template", {}).get("spec", {})
+    ran = 0
+    for c in spec.get("containers", []) + spec.get("initContainers", []):
+        line = c.get("args") or c.get("command") or []
+        if not line or line[0] not in binaries:
+            continue
+        exe = root / "target" / "debug" / line[0]
+        if not exe.is_file():
+            continue
+        r = subprocess.run([exe, *line[1:], "--version"], capture_output=True, text=True)
+        ran += 1
+        if r.returncode != 0:
+            problems.append(f"{where}: container {c['name']}: {r.stderr.strip()[:300]}")
+    return ran
 
 
 if __name__ == "__main__":

@@ -37,8 +37,10 @@ data="$(mktemp -d)"
 bash scripts/with-service.sh MILES_SIM_ADDR target/debug/miles-sim -- bash scripts/orchestrator-client-check.sh "$py" "$data"
 rm -rf "$data"
 echo "python orchestrator client (a demo job, watched) against live miles-orchestrator + miles-sim: ok"
-# deploy/ without a container runtime: COPY sources, .dockerignore, compose and k8s parse.
-"$py" -c "import yaml" 2>/dev/null || "$py" -m pip install --quiet --disable-pip-version-check pyyaml==6.0.3
+# deploy/ without a container runtime: COPY sources, .dockerignore, compose parses, the k8s
+# manifests against Kubernetes' schemas, the containers' command lines against the binaries.
+"$py" -c "import yaml, kubernetes_validate" 2>/dev/null || "$py" -m pip install --quiet \
+  --disable-pip-version-check pyyaml==6.0.3 kubernetes-validate==1.37.0
 "$py" scripts/check_deploy.py
 (cd services/robosuite-bridge && "$rs_py" -m pytest -q -p no:cacheprovider tests) 2>&1 | grep -v 'robosuite WARNING' | tee "$log"
 bridge_passed=$(sed -n 's/^\([0-9][0-9]*\) passed.*/\1/p' "$log" | tail -n 1)
