@@ -35,7 +35,7 @@ eval_on() {  # the evaluation against the daemon at MILES_ADDR, its wall time an
   local before after cpu0 cpu1
   cpu() {  # CPU time so far of each service process: NAME CLOCK-TICKS per line
     for n in miles-sim miles-perception miles-orchestrator; do
-      pgrep -f "^$BIN/$n " | while read -r p; do
+      pgrep -f "/$n --" | while read -r p; do
         echo "$n $(awk '{print $14 + $15}' "/proc/$p/stat")"
       done
     done
@@ -69,7 +69,7 @@ export -f eval_on
 daemon() {  # daemon ROBOT... : the orchestrator over these robots, then eval_on
   local args=()
   for r in "$@"; do args+=(--robot "$r"); done
-  bash scripts/with-service.sh MILES_ADDR "$BIN/miles-orchestrator" "${args[@]}" \
+  bash scripts/with-service.sh MILES_ADDR "${DAEMON:-$BIN/miles-orchestrator}" "${args[@]}" \
     --perception "$MILES_PERCEPTION" --data "$DATA" --models .cache/models \
     --trainer "$BIN/miles-trainer" --no-resume -- bash -c "eval_on $#"
 }
