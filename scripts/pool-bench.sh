@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The robot pool's speed-up (docs/benchmarks.md#robot-pool): one small MILES run (demo,
 # collection, training) on TASK, then the same evaluation — EPISODES validation seeds × the
-# methods miles and replay — by a daemon over 1 and then 2 simulators, each in its own process.
+# methods miles and replay — by a daemon over 1 and then 2 simulators, each in its own process,
+# and one collection (Z = 3) around the run's demonstration by each (NO_COLLECT=1 skips it).
 #
 #   bash scripts/pool-bench.sh            # usb_insertion, 20 seeds × 2 methods = 40 episodes
 #   REUSE=1 ROUNDS=3 bash scripts/pool-bench.sh     # the same policy, 1 and 2 robots 3 times
@@ -10,7 +11,9 @@
 # THREADS sets each simulator's rayon threads and the perception service's ONNX Runtime
 # threads (default: theirs, all cores); REUSE=1 evaluates the policy an earlier run trained.
 # Prints each evaluation's wall time (its report's wall_s) and the success table, which must
-# be the same on 1 and 2 robots (an episode depends on its seed, not on the robot).
+# be the same on 1 and 2 robots (an episode depends on its seed, not on the robot), and each
+# collection's wall and robot time, R and what it kept (these differ: on 2 robots each segment
+# of the demonstration starts in a freshly reset scene).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export TASK="${TASK:-usb_insertion}" EPISODES="${EPISODES:-20}"
@@ -64,8 +67,21 @@ for m in r["methods"]:
     print(f"  {m['method']}: {m['successes']}/{m['episodes']}, mean episode wall {m['mean_wall_s']:.2f} s")
 PY
   cp "$DATA/runs/$TASK/evaluation.md" "$DATA/evaluation-$1-robots.md"
+  [ -n "${NO_COLLECT:-}" ] || collect_on "$1"
 }
 export -f eval_on
+collect_on() {  # one MILES collection (Z = ${Z:-3}) around the run's demo, its wall time and R
+  "$BIN/miles" collect --task "$TASK" --set "collection.trajectories_per_waypoint=${Z:-3}" >/dev/null
+  python3 - "$DATA/runs/$TASK/collection.json" "$1" <<'PY'
+import json, sys
+c = json.load(open(sys.argv[1]))
+o = c["outcome"]
+print(f"robots {sys.argv[2]}: collection {c['wall_s']:.1f} s wall, {c['robot_s']:.1f} s robot time, "
+      f"R = {o['r']}/{c['waypoints']}{' (disturbed)' if o['disturbed'] else ''}, kept {o['kept']}, "
+      f"unreachable {o['unreachable']}, fused {c['fused_episodes']} episodes")
+PY
+}
+export -f collect_on
 daemon() {  # daemon ROBOT... : the orchestrator over these robots, then eval_on
   local args=()
   for r in "$@"; do args+=(--robot "$r"); done

@@ -8,7 +8,7 @@ venv="$root/.cache/venv"
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv" >&2
 fi
-if ! "$venv/bin/python" -c "import grpc, grpc_tools, grpc_health, onnx, onnxruntime, datasets, pyarrow, pandas, PIL" 2>/dev/null; then
+if ! "$venv/bin/python" -c "import grpc, grpc_tools, grpc_health, onnx, onnxruntime, datasets, pyarrow, pandas, PIL, moto.server" 2>/dev/null; then
   "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$root/examples/python/requirements.txt" >&2
 fi
 stamp="$venv/.miles-client"

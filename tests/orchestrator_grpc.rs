@@ -100,6 +100,7 @@ fn small_defaults(models: &Path) -> JobConfig {
     };
     cfg.collection.trajectories_per_waypoint = 1;
     cfg.collection.max_waypoints = 6;
+    cfg.collection_segment_waypoints = 3;
     cfg.deploy.max_steps = 20;
     cfg.evaluation.seeds = vec![11000];
     cfg.reconnect.initial_backoff_s = 0.2;
@@ -139,6 +140,7 @@ async fn start_recording_daemon(
             security: Default::default(),
             client: Default::default(),
             rerun,
+            store: None,
         },
         cancel,
     ));
@@ -205,7 +207,8 @@ async fn get(c: &mut OrchestratorClient<Conn>, id: &str) -> v1::Job {
 async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refused() {
     let (root, models) = root("daemon");
     let cancel = CancellationToken::new();
-    // A pool of two simulators: the pipeline takes one, evaluations spread over both.
+    // A pool of two simulators: the pipeline takes one; collection segments and evaluation
+    // episodes spread over both.
     let sims = [
         start_sim("127.0.0.1:0", cancel.clone()).await,
         start_sim("127.0.0.1:0", cancel.clone()).await,
@@ -328,9 +331,23 @@ async fn a_pipeline_runs_to_its_end(
             .enumerate()
             .all(|(i, e)| e.seq == i as u64 + 1)
     );
-    for kind in ["waypoint", "kept", "epoch", "registered", "episode"] {
+    for kind in [
+        "waypoint",
+        "kept",
+        "segment",
+        "epoch",
+        "registered",
+        "episode",
+    ] {
         assert!(events.iter().any(|e| e.kind == kind), "no {kind} event");
     }
+    // Collection ran in segments of the demonstration across the two simulators.
+    let segments: std::collections::BTreeSet<String> = events
+        .iter()
+        .filter(|e| e.kind == "segment")
+        .map(|e| e.message.clone())
+        .collect();
+    assert!(segments.len() >= 2, "{segments:?}");
     let stages: Vec<&str> = events.iter().map(|e| e.stage.as_str()).collect();
     for s in ["demo", "collect", "train", "evaluate"] {
         assert!(stages.contains(&s), "{s} missing from {stages:?}");

@@ -78,6 +78,9 @@ spec:
         - name: perception
           image: miles:latest
           args: ["miles-perception", "--listen", "127.0.0.1:50052", "--models", "/state/models"]
+          # Optional object store (Secret miles-store: MILES_REGISTRY, MILES_STORE, AWS_* …):
+          # policies come from there, runs and new versions go there.
+          envFrom: [{ secretRef: { name: miles-store, optional: true } }]
           volumeMounts: [{ name: state, mountPath: /state }]
           resources: { requests: { cpu: "2", memory: 1Gi } }
         - name: orchestrator
@@ -91,6 +94,7 @@ spec:
                  "--tls-cert", "/tls/server.pem", "--tls-key", "/tls/server.key",
                  "--token-file", "/tls/token",
                  "--ca-cert", "/tls/ca.pem", "--client-token-file", "/tls/token"]
+          envFrom: [{ secretRef: { name: miles-store, optional: true } }]
           ports: [{ name: orchestrator, containerPort: 50053 }]
           readinessProbe: { tcpSocket: { port: orchestrator } }
           livenessProbe: { tcpSocket: { port: orchestrator }, periodSeconds: 20 }

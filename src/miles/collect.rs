@@ -3,6 +3,8 @@
 //! and runs unchanged against the simulator, a real arm, or the in-memory robot of the tests.
 //! Algorithm 6 (fusing the trajectories with the demonstration) is [`super::fuse`].
 
+use std::ops::Range;
+
 use nalgebra::Vector3;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -280,15 +282,17 @@ pub trait CollectionSink {
     fn keep(&mut self, trajectory: AugmentationTrajectory) -> Result<(), CollectError>;
 }
 
-/// Algorithm 1 (collection part): for each waypoint from `start`, Z augmentation trajectories,
-/// each kept only when reachable and undisturbed; an unreachable one returns to the demo and
-/// moves on; a disturbance (or a force over the limit) stops collection at R = k.
+/// Algorithm 1 (collection part): for each waypoint of `waypoints` (all of them from the one
+/// to start or resume at, or one segment of the demonstration when several simulators share the
+/// work), Z augmentation trajectories, each kept only when reachable and undisturbed; an
+/// unreachable one returns to the demo and moves on; a disturbance (or a force over the limit)
+/// stops collection at R = k. The arm first returns to the demo at the range's start by replay.
 pub async fn collect_augmentations<R: Robot, P: Perception>(
     robot_: &mut R,
     perception: &mut P,
     demo: &Demonstration,
     cfg: &CollectionConfig,
-    start: usize,
+    waypoints: Range<usize>,
     rng: &mut impl Rng,
     sink: &mut impl CollectionSink,
 ) -> Result<CollectionOutcome, CollectError> {
@@ -298,12 +302,13 @@ pub async fn collect_augmentations<R: Robot, P: Perception>(
             "a demonstration needs at least two waypoints".into(),
         ));
     }
-    if start >= n {
+    let Range { start, end } = waypoints;
+    if start >= end || end > n {
         return Err(CollectError::Invalid(format!(
-            "start waypoint {start} is past the demonstration's {n}"
+            "waypoints {start}..{end} are not inside the demonstration's 0..{n}"
         )));
     }
-    for k in start..n {
+    for k in start..end {
         perception
             .set_reference(&demo.reference_id(k), &demo.observations[k].wrist_rgb)
             .await
@@ -313,7 +318,7 @@ pub async fn collect_augmentations<R: Robot, P: Perception>(
     let (mut kept, mut unreachable) = (0, 0);
     let mut r = n - 1;
     let mut disturbed = false;
-    'waypoints: for k in start..n {
+    'waypoints: for k in start..end {
         sink.event(CollectionEvent::Waypoint { k, n });
         let mut j = 0;
         while j < cfg.trajectories_per_waypoint {
@@ -600,7 +605,7 @@ mod tests {
             &mut dino,
             d,
             &cfg(),
-            0,
+            0..d.len(),
             &mut rng,
             &mut sink,
         ))
@@ -654,6 +659,46 @@ mod tests {
             );
         }
         assert_eq!(fused.last().unwrap().kind, EpisodeKind::Demo);
+    }
+
+    /// One segment of the demonstration (as a robot of a pool collects it): only its waypoints,
+    /// reached by replay from w_0, and its last move into the next segment checked for force.
+    #[test]
+    fn a_segment_collects_only_its_waypoints() {
+        let mut arm = FakeArm::new();
+        let d = demo(&mut arm, 6);
+        let mut sink = Recorder::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let out = block_on(collect_augmentations(
+            &mut arm,
+            &mut ImageDino::default(),
+            &d,
+            &cfg(),
+            2..4,
+            &mut rng,
+            &mut sink,
+        ))
+        .unwrap();
+        assert_eq!(out.kept, 6);
+        assert!(!out.disturbed);
+        let mut seen: Vec<usize> = sink.kept.iter().map(|t| t.waypoint).collect();
+        seen.dedup();
+        assert_eq!(seen, [2, 3]);
+        // It ends at the next segment's first waypoint, as the demonstration goes on there.
+        let at = block_on(arm.observe()).unwrap().state.ee_pose;
+        assert!(check_reachability(&at, &d.waypoints[4], &cfg()));
+        for bad in [4..4, 5..7] {
+            let e = block_on(collect_augmentations(
+                &mut arm,
+                &mut ImageDino::default(),
+                &d,
+                &cfg(),
+                bad,
+                &mut rng,
+                &mut sink,
+            ));
+            assert!(matches!(e, Err(CollectError::Invalid(_))), "{e:?}");
+        }
     }
 
     #[test]

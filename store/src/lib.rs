@@ -32,6 +32,8 @@
 mod catalog;
 pub mod frames;
 pub mod layout;
+#[cfg(feature = "remote")]
+pub mod remote;
 pub mod stats;
 
 use std::collections::BTreeMap;
@@ -58,6 +60,9 @@ pub enum StoreError {
     Format { path: PathBuf, message: String },
     #[error("{0}")]
     Invalid(String),
+    /// An object store refused or failed (its URL and what it said).
+    #[error("object store {0}")]
+    Remote(String),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {

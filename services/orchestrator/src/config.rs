@@ -25,6 +25,10 @@ pub struct JobConfig {
     /// raised false alarms near contact), the policy's manifest resizes to its own.
     pub image_size: u32,
     pub collection: CollectionConfig,
+    /// With several simulators in the pool, collection splits the demonstration into segments
+    /// of this many waypoints, each collected on whichever robot is free (smaller segments
+    /// share the work more evenly; each costs a scene reset and a replay to its start).
+    pub collection_segment_waypoints: usize,
     /// Use θ from `<data>/calibration.json` (written by a calibrate job) instead of
     /// `collection.theta`.
     pub use_calibrated_theta: bool,
@@ -49,6 +53,7 @@ impl Default for JobConfig {
             models_dir: PathBuf::from(".cache/models"),
             image_size: 128,
             collection: CollectionConfig::default(),
+            collection_segment_waypoints: 6,
             use_calibrated_theta: false,
             deploy: DeployConfig::default(),
             trainer: PathBuf::from("miles-trainer"),

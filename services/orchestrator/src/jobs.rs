@@ -67,6 +67,8 @@ pub struct JobCtx {
     pub perception: GrpcPerception,
     /// Record the job with Rerun (when it moves the robot).
     pub rerun: Option<RerunTarget>,
+    /// Publish what the job leaves to this object store when it ends.
+    pub store: Option<miles_store::remote::Remote>,
     /// Continue what an earlier attempt of this job left (after a daemon restart).
     pub resume: bool,
     pub stages_done: Vec<String>,
@@ -114,7 +116,38 @@ pub async fn run(ctx: JobCtx, registry: impl JobSink) {
     if let Some(r) = recorder {
         r.finish().await;
     }
+    if let Some(store) = &ctx.store
+        && !matches!(result, Err(JobError::Cancelled))
+    {
+        publish_results(&ctx, store, &rep).await;
+    }
     registry.update(&ctx.id, Update::Finished(result));
+}
+
+/// Publishes the job's run and new policy versions; a store that fails is reported, not fatal
+/// (everything is still in the data directory, and the next job publishes it again).
+async fn publish_results(ctx: &JobCtx, store: &miles_store::remote::Remote, rep: &Reporter) {
+    let rep = rep.stage("publish");
+    let policies = ctx.cfg.models_dir.join("policies");
+    match crate::publish::publish(store, &ctx.run, &policies).await {
+        Ok(p) => rep.emit(
+            "published",
+            format!(
+                "published {} run files and {} policy versions to {}",
+                p.run_files,
+                p.policy_versions.len(),
+                p.store
+            ),
+            (0, 0),
+            serde_json::to_value(&p).unwrap_or_default(),
+        ),
+        Err(e) => rep.emit(
+            "publish_failed",
+            format!("could not publish to {}: {e}", store.url()),
+            (0, 0),
+            serde_json::Value::Null,
+        ),
+    }
 }
 
 /// The job's Rerun recording, if the daemon records and the job moves the robot.
@@ -195,7 +228,7 @@ impl<S: JobSink> Job<'_, S> {
     }
 
     /// The leased robot and every other robot of the pool idle now, for work that spreads
-    /// across robots (evaluation episodes).
+    /// across robots (evaluation episodes, collection segments).
     async fn with_idle_robots(&self, lease: Lease) -> Vec<Lease> {
         let mut all = vec![lease];
         all.extend(self.ctx.robot.acquire_idle(&self.ctx.id).await);
@@ -230,8 +263,10 @@ impl<S: JobSink> Job<'_, S> {
     }
 
     async fn collect(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
-        let mut svc = self.services(&lease);
-        let s = self.run_collection(&mut svc, self.ctx.resume).await?;
+        let leases = self.with_idle_robots(lease).await;
+        let s = self
+            .run_collection(self.pool_services(&leases), self.ctx.resume)
+            .await?;
         Ok(serde_json::json!({
             "collection": s,
             "markdown": collect::collection_markdown(&s),
@@ -240,12 +275,12 @@ impl<S: JobSink> Job<'_, S> {
 
     async fn run_collection(
         &self,
-        svc: &mut Services,
+        pool: Vec<Services>,
         resume: bool,
     ) -> Result<collect::CollectionSummary, JobError> {
         let ctx = self.ctx;
         let rep = self.rep.stage("collect");
-        collect::collect(&ctx.cfg, &ctx.run, &ctx.data_root, svc, &rep, resume).await
+        collect::collect(&ctx.cfg, &ctx.run, &ctx.data_root, pool, &rep, resume).await
     }
 
     async fn train(&self) -> Result<serde_json::Value, JobError> {
@@ -356,10 +391,14 @@ impl<S: JobSink> Job<'_, S> {
             serde_json::to_value(d)?
         };
         let resume = self.ctx.resume && self.done("demo");
-        let collection = self.run_collection(&mut svc, resume).await?;
+        drop(svc);
+        let leases = self.with_idle_robots(lease).await;
+        let collection = self
+            .run_collection(self.pool_services(&leases), resume)
+            .await?;
         self.stage_done("collect");
         // Training does not move the arm: let other jobs have it meanwhile.
-        drop(lease);
+        drop(leases);
         let training = train::train_policies(cfg, run, &self.rep.stage("train")).await?;
         self.stage_done("train");
         let leases = self.with_idle_robots(self.reacquire().await?).await;

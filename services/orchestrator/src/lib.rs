@@ -15,6 +15,7 @@
 //! - [`clients`]: the library's Robot / Perception / Policy traits over gRPC, and the
 //!   simulator-only SimControl calls (demonstrator, resets, ground truth for the judge).
 //! - [`recording`]: Rerun recordings of jobs, fed by the clients (the `rerun` feature).
+//! - [`publish`]: every job's run and new policy versions to an object store (`--store`).
 
 pub mod clients;
 pub mod config;
@@ -22,6 +23,7 @@ pub mod error;
 pub mod events;
 pub mod jobs;
 pub mod judge;
+pub mod publish;
 pub mod recording;
 pub mod registry;
 pub mod report;

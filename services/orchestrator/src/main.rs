@@ -56,6 +56,11 @@ struct ServeArgs {
     /// a viewer's address (`rerun+http://127.0.0.1:9876/proxy`). Needs the `rerun` feature.
     #[arg(long, value_name = "DIR|URL")]
     rerun: Option<String>,
+    /// An object store (s3://bucket/prefix, gs://…, az://…, file:///…) that every job's run and
+    /// new policy versions are published to when it ends; credentials from AWS_* / GOOGLE_* /
+    /// AZURE_* variables. `miles-perception --registry` with the same URL loads the policies.
+    #[arg(long, env = "MILES_STORE", value_name = "URL")]
+    store: Option<String>,
     #[command(flatten)]
     security: miles_proto::security::ServerSecurityArgs,
     /// How the daemon reaches the robot and perception services.
@@ -131,6 +136,11 @@ async fn main() -> Result<()> {
                 security,
                 client: args.client.load()?,
                 rerun,
+                store: args
+                    .store
+                    .as_deref()
+                    .map(miles_store::remote::Remote::open)
+                    .transpose()?,
             };
             serve(listener, cfg, shutdown)
                 .await

@@ -106,6 +106,8 @@ pub struct Environment {
     pub perception: GrpcPerception,
     /// Where the jobs that move the robot are recorded (`--rerun`), if anywhere.
     pub rerun: Option<RerunTarget>,
+    /// Where every job's results are published (`--store`), if anywhere.
+    pub store: Option<miles_store::remote::Remote>,
 }
 
 enum Msg {
@@ -285,6 +287,7 @@ impl Registry {
             robot: self.env.robot.clone(),
             perception: self.env.perception.clone(),
             rerun: self.env.rerun.clone(),
+            store: self.env.store.clone(),
             resume,
             stages_done: r.stages_done.clone(),
             cancel: entry.cancel.clone(),

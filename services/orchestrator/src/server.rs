@@ -40,6 +40,8 @@ pub struct DaemonConfig {
     pub client: miles_proto::client::ClientSecurity,
     /// Record every job that moves the robot with Rerun (`--rerun`).
     pub rerun: Option<crate::recording::RerunTarget>,
+    /// Publish every job's run and new policy versions to this object store (`--store`).
+    pub store: Option<miles_store::remote::Remote>,
 }
 
 pub fn kind_from_pb(k: i32) -> Result<JobKind, Status> {
@@ -278,6 +280,7 @@ pub async fn serve(
             robot,
             perception,
             rerun: cfg.rerun.clone(),
+            store: cfg.store.clone(),
         },
         cfg.resume,
         shutdown.clone(),

@@ -33,6 +33,11 @@ struct Cli {
     /// default), dino-int8 (int8 at 224²) or dino (fp32 at 224²).
     #[arg(long, default_value = miles_perception::server::DEFAULT_FEATURE_MODEL)]
     feature_model: String,
+    /// An object store holding the policy registry (s3://bucket/prefix, gs://…, az://…,
+    /// file:///…): versions published there are fetched into <models>/policies when models
+    /// are listed or loaded. Credentials from AWS_* / GOOGLE_* / AZURE_* variables.
+    #[arg(long, env = "MILES_REGISTRY")]
+    registry: Option<String>,
     /// ONNX Runtime intra-op threads.
     #[arg(long, default_value_t = 2)]
     threads: usize,
@@ -73,6 +78,11 @@ fn main() -> Result<()> {
         models: cli.models.unwrap_or_else(default_models_dir),
         threads: cli.threads,
         feature_model: cli.feature_model,
+        registry: cli
+            .registry
+            .as_deref()
+            .map(miles_store::remote::Remote::open)
+            .transpose()?,
         ..Default::default()
     };
     if let Some(Command::Bench {

@@ -14,6 +14,8 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
+use miles_store::remote::Remote;
+
 use crate::actor::{PerceptionHandle, Reference, Rgb};
 use crate::features::FeatureModel;
 use crate::policy_actor::{ModelEntry, PolicyHandle};
@@ -42,6 +44,10 @@ pub struct PerceptionConfig {
     pub max_cached_references: usize,
     /// Most policy sessions kept at once (the least recently used is evicted beyond it).
     pub max_sessions: usize,
+    /// An object store holding the policy registry (`<url>/policies/<name>/<version>/`): its
+    /// versions are brought into `<models>/policies` when models are listed or loaded, so a
+    /// version published there (by a daemon elsewhere) is loaded by `LoadModel(name, 0)`.
+    pub registry: Option<Remote>,
 }
 
 impl Default for PerceptionConfig {
@@ -52,6 +58,7 @@ impl Default for PerceptionConfig {
             threads: 2,
             max_cached_references: 4096,
             max_sessions: 1024,
+            registry: None,
         }
     }
 }
@@ -77,12 +84,54 @@ pub fn status(e: PerceptionError) -> Status {
     }
 }
 
-/// The loaded service: the feature-model actor, the policy actor, and where ONNX Runtime came from.
+/// The loaded service: the feature-model actor, the policy actor, where ONNX Runtime came from,
+/// and the object store the policy registry is mirrored from (if any).
 #[derive(Clone)]
 pub struct Loaded {
     pub features: PerceptionHandle,
     pub policies: PolicyHandle,
     pub library: PathBuf,
+    pub registry: Option<RegistryMirror>,
+}
+
+/// The policy registry in an object store and the local registry it fills.
+#[derive(Clone, Debug)]
+pub struct RegistryMirror {
+    pub remote: Remote,
+    pub local: PathBuf,
+}
+
+impl RegistryMirror {
+    /// Brings the store's versions of `name` (every policy's when None) that the local
+    /// registry lacks into it.
+    async fn sync(&self, name: Option<&str>) -> Result<(), Status> {
+        let names = match name {
+            Some(n) => vec![n.to_string()],
+            None => self.remote.policy_names().await.map_err(unavailable)?,
+        };
+        for n in names {
+            // Only names that stay a directory of the local registry (the actor refuses others).
+            let plain = n
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
+            if n.is_empty() || n.starts_with('.') || !plain {
+                continue;
+            }
+            let got = self
+                .remote
+                .pull_policy(&self.local, &n)
+                .await
+                .map_err(unavailable)?;
+            if !got.is_empty() {
+                tracing::info!(name = n, versions = ?got, store = self.remote.url(), "policy versions fetched");
+            }
+        }
+        Ok(())
+    }
+}
+
+fn unavailable(e: miles_store::StoreError) -> Status {
+    Status::unavailable(format!("the policy registry's store: {e}"))
 }
 
 /// Loads the runtime and the feature model and starts the policy registry; fails with a message
@@ -98,6 +147,10 @@ pub fn load(
         .join(&config.feature_model)
         .join("manifest.json");
     let model = FeatureModel::load(&env, &manifest, config.threads)?;
+    let registry = config.registry.clone().map(|remote| RegistryMirror {
+        remote,
+        local: config.models.join("policies"),
+    });
     Ok(Loaded {
         features: PerceptionHandle::spawn(model, config.max_cached_references, cancel),
         policies: PolicyHandle::spawn(
@@ -107,6 +160,7 @@ pub fn load(
             config.max_sessions,
         ),
         library,
+        registry,
     })
 }
 
@@ -125,6 +179,7 @@ pub async fn serve(
         handle: loaded.features,
         policies: loaded.policies,
         library: loaded.library,
+        registry: loaded.registry,
     };
     tracing::info!("miles-perception serving");
     let services = Routes::new(
@@ -186,6 +241,7 @@ struct PerceptionService {
     handle: PerceptionHandle,
     policies: PolicyHandle,
     library: PathBuf,
+    registry: Option<RegistryMirror>,
 }
 
 fn entry_to_pb(e: ModelEntry) -> v1::ModelEntry {
@@ -366,6 +422,9 @@ impl Perception for PerceptionService {
         &self,
         _: Request<v1::ListModelsRequest>,
     ) -> Result<Response<v1::ListModelsResponse>, Status> {
+        if let Some(r) = &self.registry {
+            r.sync(None).await?;
+        }
         let models = self.policies.list().await.map_err(status)?;
         Ok(Response::new(v1::ListModelsResponse {
             models: models.into_iter().map(entry_to_pb).collect(),
@@ -377,6 +436,9 @@ impl Perception for PerceptionService {
         req: Request<v1::LoadModelRequest>,
     ) -> Result<Response<v1::ModelEntry>, Status> {
         let r = req.into_inner();
+        if let Some(m) = &self.registry {
+            m.sync(Some(&r.name)).await?;
+        }
         let e = self
             .policies
             .load(r.name, r.version)

@@ -488,7 +488,7 @@ impl Passes<'_> {
             &mut recorder,
             &scene.demo,
             &ccfg,
-            0,
+            0..scene.demo.len(),
             rng,
             &mut Discard,
         )

@@ -8,8 +8,8 @@ use miles::dataset::{EpisodeKind, episode_from_observations, observations_from_e
 use miles::demonstration::Demonstration;
 use miles::interfaces::{InterfaceError, Robot};
 use miles::miles::{
-    AugmentationTrajectory, CollectError, CollectionEvent, CollectionOutcome, CollectionSink,
-    collect_augmentations, fuse_augmentations_with_demo,
+    AugmentationTrajectory, CollectError, CollectionConfig, CollectionEvent, CollectionOutcome,
+    CollectionSink, collect_augmentations, fuse_augmentations_with_demo,
 };
 use miles_store::DatasetStore;
 use rand::SeedableRng;
@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::demo::load_demo;
-use crate::clients::Services;
+use crate::clients::{GroundTruth, Services};
 use crate::config::{JobConfig, ReconnectConfig};
 use crate::error::JobError;
 use crate::events::Reporter;
@@ -35,6 +35,10 @@ pub struct CollectionProgress {
     /// reconnect (or a daemon restart) means the server restarted and lost the scene.
     #[serde(default)]
     pub robot_boot_id: String,
+    /// Collection across several simulators: the demonstration's segments and how far each
+    /// got (empty when one robot collects in order).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub segments: Vec<super::collect_pool::Segment>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -67,77 +71,97 @@ struct ProgressSink<'a> {
 
 impl CollectionSink for ProgressSink<'_> {
     fn event(&mut self, e: CollectionEvent) {
-        let detail = serde_json::to_value(&e).unwrap_or_default();
-        let (kind, msg, k) = match &e {
-            CollectionEvent::Waypoint { k, n } => {
+        match &e {
+            CollectionEvent::Waypoint { k, .. } => {
                 self.progress.next_waypoint = *k;
                 if let Err(err) = write_json(&self.path, &*self.progress) {
                     tracing::warn!("cannot record collection progress: {err}");
                 }
-                ("waypoint", format!("waypoint {k}/{n}"), *k)
             }
-            CollectionEvent::Kept {
-                k, j, similarity, ..
-            } => (
-                "kept",
-                format!("waypoint {k}: trajectory {j} kept (similarity {similarity:.3})"),
-                *k,
-            ),
-            CollectionEvent::Unreachable {
-                k,
-                j,
-                error_mm,
-                error_deg,
-                ..
-            } => {
-                self.progress.unreachable += 1;
-                (
-                    "unreachable",
-                    format!(
-                        "waypoint {k}: trajectory {j} unreachable ({error_mm:.2} mm, {error_deg:.2}°) — returning by replay"
-                    ),
-                    *k,
-                )
-            }
-            CollectionEvent::Returned { k } => {
-                ("returned", format!("back on the demo at waypoint {k}"), *k)
-            }
-            CollectionEvent::Disturbed {
-                k,
-                similarity,
-                peak_force_n,
-            } => (
-                "disturbed",
-                match (similarity, peak_force_n) {
-                    (Some(s), _) => {
-                        format!("waypoint {k}: scene disturbed (similarity {s:.3}): R = {k}")
-                    }
-                    (_, Some(f)) => format!("waypoint {k}: force limit ({f:.1} N): R = {k}"),
-                    _ => format!("waypoint {k}: disturbed: R = {k}"),
-                },
-                *k,
-            ),
-            CollectionEvent::Finished { r, .. } => {
-                ("finished", format!("collection finished, R = {r}"), *r)
-            }
-        };
-        self.rep.emit(kind, msg, (k, 0), detail);
+            CollectionEvent::Unreachable { .. } => self.progress.unreachable += 1,
+            _ => {}
+        }
+        let (kind, msg, k) = describe(&e);
+        self.rep.emit(
+            kind,
+            msg,
+            (k, 0),
+            serde_json::to_value(&e).unwrap_or_default(),
+        );
     }
 
     fn keep(&mut self, t: AugmentationTrajectory) -> Result<(), CollectError> {
-        let e = episode_from_observations(
-            &t.observations,
-            EpisodeKind::Augmentation,
-            &self.task,
-            Some(t.waypoint as u32),
-            self.fps,
-            &[],
-        )
-        .map_err(CollectError::Invalid)?;
-        self.store
-            .append(&e)
-            .map_err(|e| CollectError::Invalid(e.to_string()))?;
-        Ok(())
+        append_trajectory(self.store, &t, &self.task, self.fps)
+    }
+}
+
+/// A kept trajectory as one augmentation episode of the store (visible once whole).
+pub(super) fn append_trajectory(
+    store: &mut DatasetStore,
+    t: &AugmentationTrajectory,
+    task: &str,
+    fps: f32,
+) -> Result<(), CollectError> {
+    let e = episode_from_observations(
+        &t.observations,
+        EpisodeKind::Augmentation,
+        task,
+        Some(t.waypoint as u32),
+        fps,
+        &[],
+    )
+    .map_err(CollectError::Invalid)?;
+    store
+        .append(&e)
+        .map(|_| ())
+        .map_err(|e| CollectError::Invalid(e.to_string()))
+}
+
+/// A collection event as the job's event kind, message and waypoint.
+pub(super) fn describe(e: &CollectionEvent) -> (&'static str, String, usize) {
+    match e {
+        CollectionEvent::Waypoint { k, n } => ("waypoint", format!("waypoint {k}/{n}"), *k),
+        CollectionEvent::Kept {
+            k, j, similarity, ..
+        } => (
+            "kept",
+            format!("waypoint {k}: trajectory {j} kept (similarity {similarity:.3})"),
+            *k,
+        ),
+        CollectionEvent::Unreachable {
+            k,
+            j,
+            error_mm,
+            error_deg,
+            ..
+        } => (
+            "unreachable",
+            format!(
+                "waypoint {k}: trajectory {j} unreachable ({error_mm:.2} mm, {error_deg:.2}°) — returning by replay"
+            ),
+            *k,
+        ),
+        CollectionEvent::Returned { k } => {
+            ("returned", format!("back on the demo at waypoint {k}"), *k)
+        }
+        CollectionEvent::Disturbed {
+            k,
+            similarity,
+            peak_force_n,
+        } => (
+            "disturbed",
+            match (similarity, peak_force_n) {
+                (Some(s), _) => {
+                    format!("waypoint {k}: scene disturbed (similarity {s:.3}): R = {k}")
+                }
+                (_, Some(f)) => format!("waypoint {k}: force limit ({f:.1} N): R = {k}"),
+                _ => format!("waypoint {k}: disturbed: R = {k}"),
+            },
+            *k,
+        ),
+        CollectionEvent::Finished { r, .. } => {
+            ("finished", format!("collection finished, R = {r}"), *r)
+        }
     }
 }
 
@@ -156,7 +180,7 @@ pub fn effective_theta(cfg: &JobConfig, data_root: &Path) -> Result<f64, JobErro
     Ok(c.mean_rule.threshold)
 }
 
-fn unavailable(e: &CollectError) -> bool {
+pub(super) fn unavailable(e: &CollectError) -> bool {
     matches!(
         e,
         CollectError::Robot(InterfaceError::Unavailable(_))
@@ -219,35 +243,81 @@ pub async fn wait_for_services(
 /// MILES collection around the run's demonstration (MILES Algorithms 1–5), then fusion
 /// (Algorithm 6) into `<run>/dataset`. With `resume`, continues an interrupted collection
 /// from the last completed waypoint; a lost robot connection is retried with backoff and
-/// resumed the same way (the arm first returns to the demo by replay).
+/// resumed the same way (the arm first returns to the demo by replay). With several robots in
+/// `pool` (simulators: each resets to the demonstration's scene), the waypoints are split into
+/// segments collected at once ([`super::collect_pool`]); one robot collects them in order.
 pub async fn collect(
     cfg: &JobConfig,
     run: &RunDir,
     data_root: &Path,
-    svc: &mut Services,
+    mut pool: Vec<Services>,
     rep: &Reporter,
     resume: bool,
 ) -> Result<CollectionSummary, JobError> {
     let demo = load_demo(cfg, run)?;
+    let ccfg = collection_config(cfg, data_root, &mut pool[0]).await?;
+    let previous: Option<CollectionProgress> = if resume {
+        read_json(&run.collection_progress())?.filter(|p| *p != CollectionProgress::default())
+    } else {
+        None
+    };
+    // A resumed collection goes on the way it started.
+    let across = match &previous {
+        Some(p) => !p.segments.is_empty(),
+        None => pool.len() > 1,
+    };
+    let collected = if across {
+        super::collect_pool::collect_segments(cfg, run, &demo, &ccfg, pool, rep, previous).await?
+    } else {
+        collect_in_order(cfg, run, &demo, &ccfg, &mut pool[0], rep, previous).await?
+    };
+    finish(run, &demo, &ccfg, collected, rep)
+}
+
+/// The collection parameters for this job and arm: θ as configured or calibrated, starts inside
+/// the arm's workspace, reachability no finer than it settles (robosuite's OSC settles to
+/// ~2 mm, miles-sim to 1 mm).
+async fn collection_config(
+    cfg: &JobConfig,
+    data_root: &Path,
+    svc: &mut Services,
+) -> Result<CollectionConfig, JobError> {
     let mut ccfg = cfg.collection.clone();
     ccfg.theta = effective_theta(cfg, data_root)?;
-    // What this arm allows and how precisely it settles (robosuite's OSC settles to ~2 mm,
-    // miles-sim to 1 mm): starts inside its workspace, reachability no finer than it settles.
     let arm = svc.robot.limits().await?;
     ccfg.workspace = Some(arm.workspace);
     ccfg.reach_position_m = ccfg.reach_position_m.max(arm.position_tolerance_m);
     ccfg.reach_rotation_rad = ccfg.reach_rotation_rad.max(arm.rotation_tolerance_rad);
-    let mut progress = start_or_resume(cfg, run, svc, rep, resume, demo.len()).await?;
+    Ok(ccfg)
+}
+
+/// What a collection leaves behind, however it ran: the store of kept trajectories, the
+/// outcome, the progress record and the judge's word on the scene.
+pub(super) struct Collected {
+    pub store: DatasetStore,
+    pub outcome: CollectionOutcome,
+    pub progress: CollectionProgress,
+    pub ground_truth: Option<GroundTruth>,
+}
+
+/// One robot, the waypoints in order (the paper's procedure, and the only one a real arm can
+/// run: its scene is never reset).
+async fn collect_in_order(
+    cfg: &JobConfig,
+    run: &RunDir,
+    demo: &Demonstration,
+    ccfg: &CollectionConfig,
+    svc: &mut Services,
+    rep: &Reporter,
+    previous: Option<CollectionProgress>,
+) -> Result<Collected, JobError> {
+    let mut progress = start_or_resume(cfg, run, svc, rep, previous, demo.len()).await?;
     let mut store = DatasetStore::open(run.augmentations())?;
     let fps = ccfg.record_hz as f32;
     let outcome = loop {
         let t0 = Instant::now();
         let robot_t0 = svc.robot.observe().await.ok().map(|o| o.state.time_s);
-        let mut rng = ChaCha8Rng::seed_from_u64(
-            ccfg.seed
-                ^ (progress.next_waypoint as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
-                ^ u64::from(progress.resumes),
-        );
+        let mut rng = waypoint_rng(ccfg, progress.next_waypoint, progress.resumes);
         let start = progress.next_waypoint;
         let mut sink = ProgressSink {
             store: &mut store,
@@ -260,9 +330,9 @@ pub async fn collect(
         let result = collect_augmentations(
             &mut svc.robot,
             &mut svc.perception,
-            &demo,
-            &ccfg,
-            start,
+            demo,
+            ccfg,
+            start..demo.len(),
             &mut rng,
             &mut sink,
         )
@@ -279,22 +349,56 @@ pub async fn collect(
             Err(e) => return Err(e.into()),
         }
     };
-    // The store is the truth about what was kept (across every attempt).
-    let outcome = CollectionOutcome {
-        kept: store.episodes().len(),
-        unreachable: progress.unreachable,
-        ..outcome
-    };
     // The judge's word on whether the scene really was disturbed (never read by the learner).
-    let gt = svc.sim.ground_truth().await.ok();
-    let (fused_episodes, fused_frames) = fuse_into_dataset(run, &store, &demo, outcome.r, fps)?;
+    let ground_truth = svc.sim.ground_truth().await.ok();
+    Ok(Collected {
+        store,
+        outcome,
+        progress,
+        ground_truth,
+    })
+}
+
+/// The sampling stream of a collection that starts (or resumes for the `resumes`-th time) at
+/// waypoint `k`.
+pub(super) fn waypoint_rng(ccfg: &CollectionConfig, k: usize, resumes: u32) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(
+        ccfg.seed ^ (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ u64::from(resumes),
+    )
+}
+
+/// Algorithm 6 over what was kept up to R, the summary written and announced.
+fn finish(
+    run: &RunDir,
+    demo: &Demonstration,
+    ccfg: &CollectionConfig,
+    c: Collected,
+    rep: &Reporter,
+) -> Result<CollectionSummary, JobError> {
+    let fps = ccfg.record_hz as f32;
+    // The store is the truth about what was kept (across every attempt and robot); what a
+    // segment past R kept is not part of the collection.
+    let r = c.outcome.r;
+    let kept = c
+        .store
+        .episodes()
+        .iter()
+        .filter(|e| e.waypoint.is_none_or(|k| k as usize <= r))
+        .count();
+    let outcome = CollectionOutcome {
+        kept,
+        unreachable: c.progress.unreachable,
+        ..c.outcome
+    };
+    let (fused_episodes, fused_frames) = fuse_into_dataset(run, &c.store, demo, r, fps)?;
+    let gt = c.ground_truth;
     let summary = CollectionSummary {
         outcome,
         waypoints: demo.len(),
         theta: ccfg.theta,
-        wall_s: progress.wall_s,
-        robot_s: progress.robot_s,
-        resumes: progress.resumes,
+        wall_s: c.progress.wall_s,
+        robot_s: c.progress.robot_s,
+        resumes: c.progress.resumes,
         ground_truth_disturbed: gt.as_ref().map(|g| g.disturbed),
         ground_truth_disturbance: gt.map(|g| g.disturbance).unwrap_or_default(),
         fused_episodes,
@@ -329,16 +433,10 @@ async fn start_or_resume(
     run: &RunDir,
     svc: &mut Services,
     rep: &Reporter,
-    resume: bool,
+    previous: Option<CollectionProgress>,
     waypoints: usize,
 ) -> Result<CollectionProgress, JobError> {
-    let progress: CollectionProgress = if resume {
-        read_json(&run.collection_progress())?.unwrap_or_default()
-    } else {
-        CollectionProgress::default()
-    };
-    if resume && progress != CollectionProgress::default() {
-        let mut progress = progress;
+    if let Some(mut progress) = previous {
         restore_scene_after_restart(cfg, svc, rep, &mut progress).await?;
         rep.emit(
             "resumed",
@@ -348,9 +446,7 @@ async fn start_or_resume(
         );
         return Ok(progress);
     }
-    let _ = std::fs::remove_dir_all(run.augmentations());
-    let _ = std::fs::remove_file(run.collection_progress());
-    let _ = std::fs::remove_file(run.collection());
+    clear_collection(run);
     // The human resets the scene after demonstrating.
     svc.sim
         .reset(&cfg.task, cfg.demo_seed, cfg.demo_variation())
@@ -359,6 +455,13 @@ async fn start_or_resume(
         robot_boot_id: svc.robot.boot_id().await.unwrap_or_default(),
         ..CollectionProgress::default()
     })
+}
+
+/// A fresh collection forgets an earlier one's trajectories, progress and summary.
+pub(super) fn clear_collection(run: &RunDir) {
+    let _ = std::fs::remove_dir_all(run.augmentations());
+    let _ = std::fs::remove_file(run.collection_progress());
+    let _ = std::fs::remove_file(run.collection());
 }
 
 /// A robot server whose boot id changed has restarted: a simulator is back at its start-up

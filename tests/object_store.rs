@@ -1,0 +1,292 @@
+//! Object storage against a real S3-compatible server: moto in server mode (PyPI's
+//! `moto[server]`, installed by `scripts/python-env.sh`), started by the test on a free port.
+//! - Policies and a dataset go up and come back whole, and a push cut off before its commit
+//!   object (a dataset's catalog, a version's `policy.json`) leaves readers with what was
+//!   committed before it, never half an episode or half a version.
+//! - `miles-perception` with the registry in S3 loads a version published there, and a newer
+//!   one once it is published (`LoadModel(name, 0)`), from an empty local registry.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use miles::testing::test_episode;
+use miles_perception::server::{PerceptionConfig, default_models_dir, load, serve};
+use miles_proto::v1::{self, perception_client::PerceptionClient};
+use miles_store::DatasetStore;
+use miles_store::remote::Remote;
+use tokio_util::sync::CancellationToken;
+
+/// The moto server: `$MILES_MOTO_SERVER`, else the project venv's `moto_server`.
+fn moto_server() -> PathBuf {
+    std::env::var_os("MILES_MOTO_SERVER")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../.cache/venv/bin/moto_server")
+        })
+}
+
+/// A moto server on a free port; killed on drop.
+struct Moto {
+    child: Child,
+    port: u16,
+}
+
+impl Drop for Moto {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// One raw HTTP request (moto takes unsigned ones, as a bucket's creation here); the status.
+fn http(port: u16, method: &str, path: &str) -> u16 {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut reply = String::new();
+    let _ = s.read_to_string(&mut reply);
+    reply
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0)
+}
+
+/// A moto server with the bucket `bucket`.
+fn start_moto(bucket: &str) -> Moto {
+    let bin = moto_server();
+    assert!(
+        bin.is_file(),
+        "{} not found: `bash scripts/python-env.sh` installs moto[server] (or set MILES_MOTO_SERVER)",
+        bin.display()
+    );
+    let port = TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let child = Command::new(&bin)
+        .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let moto = Moto { child, port };
+    let t0 = Instant::now();
+    while TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "moto did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(http(port, "PUT", &format!("/{bucket}")), 200, "bucket");
+    moto
+}
+
+/// The store at `url` on the moto server, configured as a deployment's environment would be.
+fn s3(moto: &Moto, url: &str) -> Remote {
+    let opts = [
+        (
+            "AWS_ENDPOINT_URL",
+            format!("http://127.0.0.1:{}", moto.port),
+        ),
+        ("AWS_ALLOW_HTTP", "true".into()),
+        ("AWS_ACCESS_KEY_ID", "testing".into()),
+        ("AWS_SECRET_ACCESS_KEY", "testing".into()),
+        ("AWS_REGION", "us-east-1".into()),
+    ];
+    Remote::open_with(url, opts.map(|(k, v)| (k.to_string(), v))).unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("miles-s3-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[tokio::test]
+async fn policies_and_datasets_travel_through_s3_committed_objects_last() {
+    let moto = start_moto("miles");
+    let remote = s3(&moto, "s3://miles/lab-a");
+    let dir = tmp("roundtrip");
+
+    // A policy version: its weights alone are not a version; with its manifest it is.
+    let reg = dir.join("policies");
+    std::fs::create_dir_all(reg.join("usb-miles/1")).unwrap();
+    std::fs::write(reg.join("usb-miles/1/policy.onnx"), vec![7u8; 100_000]).unwrap();
+    remote
+        .put_file(
+            &reg.join("usb-miles/1/policy.onnx"),
+            "policies/usb-miles/1/policy.onnx",
+        )
+        .await
+        .unwrap();
+    assert!(
+        remote
+            .policy_versions("usb-miles")
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    std::fs::write(reg.join("usb-miles/1/policy.json"), b"{\"version\": 1}").unwrap();
+    remote.push_policy(&reg, "usb-miles", 1).await.unwrap();
+    assert_eq!(remote.policy_versions("usb-miles").await.unwrap(), [1]);
+    let elsewhere = dir.join("elsewhere");
+    assert_eq!(
+        remote.pull_policy(&elsewhere, "usb-miles").await.unwrap(),
+        [1]
+    );
+    assert_eq!(
+        std::fs::read(elsewhere.join("usb-miles/1/policy.onnx")).unwrap(),
+        vec![7u8; 100_000]
+    );
+
+    // A dataset: two episodes up, and back whole.
+    let local = dir.join("dataset");
+    let mut store = DatasetStore::open(&local).unwrap();
+    for i in 0..2 {
+        store.append(&test_episode(i, 5 + i as usize, 8)).unwrap();
+    }
+    let pushed = remote.push_dir(&local, "runs/r/dataset").await.unwrap();
+    assert!(pushed >= 4, "{pushed} files");
+    let copy = dir.join("copy");
+    remote.pull_dir("runs/r/dataset", &copy).await.unwrap();
+    let back = DatasetStore::open_read_only(&copy).unwrap();
+    assert_eq!(back.episodes().len(), 2);
+    assert_eq!(back.read_all().unwrap(), store.read_all().unwrap());
+
+    // A third episode whose push is cut off after the data file, before the catalog: a reader
+    // sees the two committed episodes, whole, and the third once the catalog follows.
+    store.append(&test_episode(2, 9, 8)).unwrap();
+    let data = std::fs::read_dir(local.join("data/chunk-000"))
+        .unwrap()
+        .flatten()
+        .find(|e| e.path().extension().is_some_and(|x| x == "parquet"))
+        .unwrap()
+        .path();
+    let rel = format!(
+        "runs/r/dataset/data/chunk-000/{}",
+        data.file_name().unwrap().to_string_lossy()
+    );
+    remote.put_file(&data, &rel).await.unwrap();
+    let copy2 = dir.join("copy2");
+    remote.pull_dir("runs/r/dataset", &copy2).await.unwrap();
+    let partial = DatasetStore::open_read_only(&copy2).unwrap();
+    assert_eq!(partial.episodes().len(), 2);
+    assert_eq!(partial.read_all().unwrap(), back.read_all().unwrap());
+    remote.push_dir(&local, "runs/r/dataset").await.unwrap();
+    let copy3 = dir.join("copy3");
+    remote.pull_dir("runs/r/dataset", &copy3).await.unwrap();
+    assert_eq!(
+        DatasetStore::open_read_only(&copy3)
+            .unwrap()
+            .read_all()
+            .unwrap(),
+        store.read_all().unwrap()
+    );
+    // Another prefix of the same bucket is another store.
+    let other = s3(&moto, "s3://miles/lab-b");
+    assert!(other.policy_names().await.unwrap().is_empty());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A models directory with the runtime and the feature model of the workspace's and an empty
+/// policy registry.
+fn models_without_policies(dir: &Path) -> PathBuf {
+    let models = dir.join("models");
+    std::fs::create_dir_all(models.join("policies")).unwrap();
+    let src = default_models_dir();
+    for d in [
+        "onnxruntime",
+        miles_perception::server::DEFAULT_FEATURE_MODEL,
+    ] {
+        std::os::unix::fs::symlink(src.join(d), models.join(d)).unwrap();
+    }
+    models
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn perception_loads_policies_from_the_registry_in_s3_and_swaps_to_a_new_version() {
+    let moto = start_moto("registry");
+    let remote = s3(&moto, "s3://registry/miles");
+    let dir = tmp("perception");
+    let published = default_models_dir().join("policies");
+    remote
+        .push_policy(&published, "test-compact", 1)
+        .await
+        .unwrap();
+    let config = PerceptionConfig {
+        models: models_without_policies(&dir),
+        registry: Some(remote.clone()),
+        ..Default::default()
+    };
+    let cancel = CancellationToken::new();
+    let loaded = load(&config, cancel.clone()).unwrap_or_else(|e| panic!("{e}"));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(serve(listener, loaded, Default::default(), cancel.clone()));
+    let mut c = PerceptionClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap();
+
+    let listed = c
+        .list_models(v1::ListModelsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let entry = listed
+        .models
+        .iter()
+        .find(|m| m.name == "test-compact")
+        .expect("the store's policy is listed");
+    assert_eq!(entry.versions, [1]);
+    let e = c
+        .load_model(v1::LoadModelRequest {
+            name: "test-compact".into(),
+            version: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(e.active_version, 1);
+    let s = c
+        .create_session(v1::CreateSessionRequest {
+            model: "test-compact".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(s.version, 1);
+
+    // A newer version published elsewhere: the next load takes it.
+    remote
+        .push_policy(&published, "test-compact", 2)
+        .await
+        .unwrap();
+    let e = c
+        .load_model(v1::LoadModelRequest {
+            name: "test-compact".into(),
+            version: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(e.versions, [1, 2]);
+    assert_eq!(e.active_version, 2);
+    // A name the store does not have is NOT_FOUND, as with a local registry.
+    let missing = c
+        .load_model(v1::LoadModelRequest {
+            name: "nobody".into(),
+            version: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(missing.code(), tonic::Code::NotFound, "{missing:?}");
+    cancel.cancel();
+    let _ = std::fs::remove_dir_all(&dir);
+}
