@@ -290,3 +290,107 @@ async fn perception_loads_policies_from_the_registry_in_s3_and_swaps_to_a_new_ve
     cancel.cancel();
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A daemon with `--store` on moto: a DEMO job against a real simulator ends with its run and
+/// the registry's policy versions in the bucket, readable from there by anyone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_daemon_publishes_each_ended_jobs_run_and_new_policy_versions() {
+    use miles_orchestrator::config::JobConfig;
+    use miles_orchestrator::{DaemonConfig, serve as serve_daemon};
+    use miles_proto::client::ClientSecurity;
+    use miles_proto::v1::orchestrator_client::OrchestratorClient;
+    use tokio_stream::StreamExt;
+
+    let moto = start_moto("lab");
+    let remote = s3(&moto, "s3://lab/miles");
+    let dir = tmp("daemon");
+    let cancel = CancellationToken::new();
+    let sim = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let sim_addr = sim.local_addr().unwrap();
+    tokio::spawn(miles_robot_sim::serve(
+        sim,
+        Default::default(),
+        Default::default(),
+        cancel.clone(),
+    ));
+    // The registry the daemon's trainer writes, holding one version already.
+    let models = dir.join("models");
+    let version = models.join("policies/test-compact/1");
+    std::fs::create_dir_all(&version).unwrap();
+    for f in ["policy.onnx", "policy.json"] {
+        std::fs::copy(
+            default_models_dir().join("policies/test-compact/1").join(f),
+            version.join(f),
+        )
+        .unwrap();
+    }
+    let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = l.local_addr().unwrap();
+    tokio::spawn(serve_daemon(
+        l,
+        DaemonConfig {
+            data_root: dir.join("data"),
+            robot_addrs: vec![sim_addr.to_string()],
+            // A demonstration does not need perception: nothing listens there.
+            perception_addr: "127.0.0.1:9".into(),
+            defaults: JobConfig {
+                models_dir: models.clone(),
+                ..Default::default()
+            },
+            resume: false,
+            security: Default::default(),
+            client: Default::default(),
+            rerun: None,
+            store: Some(remote.clone()),
+        },
+        cancel.clone(),
+    ));
+    let mut c = OrchestratorClient::new(
+        ClientSecurity::default()
+            .connect(&addr.to_string())
+            .await
+            .unwrap(),
+    );
+    let job = c
+        .start_job(v1::StartJobRequest {
+            kind: v1::JobKind::Demo as i32,
+            task: "usb_insertion".into(),
+            run: "lab-run".into(),
+            config_json: "{}".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut events = c
+        .watch_job(v1::WatchJobRequest {
+            id: job.id.clone(),
+            from_seq: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut seen = vec![];
+    while let Some(e) = tokio::time::timeout(Duration::from_secs(300), events.next())
+        .await
+        .expect("an event within 5 minutes")
+    {
+        seen.push(e.unwrap());
+    }
+    let last = seen.last().unwrap();
+    assert_eq!(last.state, v1::JobState::Succeeded as i32, "{seen:?}");
+    let published = seen
+        .iter()
+        .find(|e| e.kind == "published")
+        .unwrap_or_else(|| panic!("no published event: {seen:?}"));
+    assert_eq!(published.stage, "publish");
+    // The run's demonstration dataset, pulled from the bucket, is the one on the daemon's disk.
+    let copy = dir.join("pulled");
+    remote.pull_dir("runs/lab-run/demo", &copy).await.unwrap();
+    let there = DatasetStore::open_read_only(&copy).unwrap();
+    let here = DatasetStore::open_read_only(dir.join("data/runs/lab-run/demo")).unwrap();
+    assert_eq!(there.episodes().len(), 1);
+    assert_eq!(there.read_all().unwrap(), here.read_all().unwrap());
+    assert_eq!(remote.policy_versions("test-compact").await.unwrap(), [1]);
+    cancel.cancel();
+    let _ = std::fs::remove_dir_all(&dir);
+}
