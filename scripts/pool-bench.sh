@@ -2,7 +2,8 @@
 # The robot pool's speed-up (docs/benchmarks.md#robot-pool): one small MILES run (demo,
 # collection, training) on TASK, then the same evaluation — EPISODES validation seeds × the
 # methods miles and replay — by a daemon over 1 and then 2 simulators, each in its own process,
-# and one collection (Z = 3) around the run's demonstration by each (NO_COLLECT=1 skips it).
+# and one collection (Z = COLLECT_Z, default 10) around the run's demonstration by each
+# (NO_COLLECT=1 skips it).
 #
 #   bash scripts/pool-bench.sh            # usb_insertion, 20 seeds × 2 methods = 40 episodes
 #   REUSE=1 ROUNDS=3 bash scripts/pool-bench.sh     # the same policy, 1 and 2 robots 3 times
@@ -22,7 +23,7 @@ bash scripts/fetch-models.sh
 cargo build --locked --workspace --bins --features miles-orchestrator/rerun  # the test command's build
 export BIN="$PWD/target/debug"
 if [ -z "${REUSE:-}" ] || [ ! -d "$DATA/runs/$TASK" ]; then
-  rm -rf "$DATA"
+  rm -rf "$DATA"; mkdir -p "$(dirname "$DATA")"
   echo "== training a small MILES policy on $TASK ($(git rev-parse --short HEAD))"
   "$BIN/miles" run --task "$TASK" --episodes 1 --trajectories "${Z:-3}" --epochs "${EPOCHS:-6}" \
     --data "$DATA" --set 'evaluation.methods=["replay"]' >"$DATA.run.log" 2>&1
@@ -70,15 +71,25 @@ PY
   [ -n "${NO_COLLECT:-}" ] || collect_on "$1"
 }
 export -f eval_on
-collect_on() {  # one MILES collection (Z = ${Z:-3}) around the run's demo, its wall time and R
-  "$BIN/miles" collect --task "$TASK" --set "collection.trajectories_per_waypoint=${Z:-3}" >/dev/null
-  python3 - "$DATA/runs/$TASK/collection.json" "$1" <<'PY'
+collect_on() {  # one MILES collection (Z = ${COLLECT_Z:-10}) around the run's demo: wall time, R
+  # In a run of its own (a copy of the demonstration), so that the evaluated run keeps its R.
+  local run="$TASK-pool" dir="$DATA/runs/$TASK-pool"
+  rm -rf "$dir"; mkdir -p "$dir"
+  cp -r "$DATA/runs/$TASK"/demo* "$dir/"
+  "$BIN/miles" start collect --watch --task "$TASK" --run "$run" \
+    --set "collection.trajectories_per_waypoint=${COLLECT_Z:-10}" >/dev/null 2>&1
+  python3 - "$dir" "$1" <<'PY'
 import json, sys
-c = json.load(open(sys.argv[1]))
+c = json.load(open(sys.argv[1] + "/collection.json"))
+p = json.load(open(sys.argv[1] + "/collection-progress.json"))
 o = c["outcome"]
-print(f"robots {sys.argv[2]}: collection {c['wall_s']:.1f} s wall, {c['robot_s']:.1f} s robot time, "
-      f"R = {o['r']}/{c['waypoints']}{' (disturbed)' if o['disturbed'] else ''}, kept {o['kept']}, "
-      f"unreachable {o['unreachable']}, fused {c['fused_episodes']} episodes")
+segs = p.get("segments", [])
+ran = sum(1 for s in segs if s["next_waypoint"] > s["start"] or s["done"])
+print(f"robots {sys.argv[2]}: collection {c['wall_s']:.1f} s wall, {c['robot_s']:.0f} s robot time, "
+      f"R = {o['r']}/{c['waypoints']}{' (disturbed)' if o['disturbed'] else ''} "
+      f"(ground truth: {c['ground_truth_disturbance'] or 'intact'}), kept {o['kept']} up to R, "
+      f"unreachable {o['unreachable']}" + (f", {ran} of {len(segs)} segments run" if segs else ""))
+print(f"  kept per wall s {o['kept'] / c['wall_s']:.1f}, robot s per wall s {c['robot_s'] / c['wall_s']:.1f}")
 PY
 }
 export -f collect_on

@@ -27,7 +27,8 @@ pub struct JobConfig {
     pub collection: CollectionConfig,
     /// With several simulators in the pool, collection splits the demonstration into segments
     /// of this many waypoints, each collected on whichever robot is free (smaller segments
-    /// share the work more evenly; each costs a scene reset and a replay to its start).
+    /// share the work more evenly; each costs a scene reset and a replay to its start); 0
+    /// collects in order on one robot of the pool, as the paper does.
     pub collection_segment_waypoints: usize,
     /// Use θ from `<data>/calibration.json` (written by a calibrate job) instead of
     /// `collection.theta`.

@@ -122,7 +122,7 @@ enum Cmd {
         #[arg(long, value_name = "ADDR")]
         robot: Vec<String>,
         /// How many robot servers to start on loopback: a pool that the evaluation's episodes
-        /// spread across (on this machine's cores).
+        /// and the collection's demonstration segments spread across (on this machine's cores).
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64), conflicts_with = "robot")]
         robots: u16,
         /// Record the jobs with Rerun: a directory (one `<job>.rrd` each) or a viewer's

@@ -264,7 +264,7 @@ pub async fn collect(
     // A resumed collection goes on the way it started.
     let across = match &previous {
         Some(p) => !p.segments.is_empty(),
-        None => pool.len() > 1,
+        None => pool.len() > 1 && cfg.collection_segment_waypoints > 0,
     };
     let collected = if across {
         super::collect_pool::collect_segments(cfg, run, &demo, &ccfg, pool, rep, previous).await?
