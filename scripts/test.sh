@@ -42,6 +42,10 @@ echo "python orchestrator client (a demo job, watched) against live miles-orches
 "$py" -c "import yaml, kubernetes_validate" 2>/dev/null || "$py" -m pip install --quiet \
   --disable-pip-version-check pyyaml==6.0.3 kubernetes-validate==1.37.0
 "$py" scripts/check_deploy.py
+# The trainer's GPU backend compiles (burn's wgpu; no GPU here to run it on). `cuda` is not
+# checked: its build script downloads cubecl's LLVM bundle from outside the registries.
+cargo check --locked -p miles-trainer --features wgpu
+echo "miles-trainer with the wgpu backend: compiles"
 (cd services/robosuite-bridge && "$rs_py" -m pytest -q -p no:cacheprovider tests) 2>&1 | grep -v 'robosuite WARNING' | tee "$log"
 bridge_passed=$(sed -n 's/^\([0-9][0-9]*\) passed.*/\1/p' "$log" | tail -n 1)
 echo "robosuite bridge's pytest suite: ${bridge_passed:?no pytest summary} passed"
