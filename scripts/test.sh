@@ -40,7 +40,7 @@ echo "python orchestrator client (a demo job, watched) against live miles-orches
 # deploy/ without a container runtime: COPY sources, .dockerignore, compose parses, the k8s
 # manifests against Kubernetes' schemas, the containers' command lines against the binaries.
 "$py" -c "import yaml, kubernetes_validate" 2>/dev/null || "$py" -m pip install --quiet \
-  --disable-pip-version-check pyyaml==6.0.3 kubernetes-validate==1.37.0
+  --disable-pip-version-check pyyaml==6.0.5 kubernetes-validate==1.37.0
 "$py" scripts/check_deploy.py
 # The trainer's GPU backend compiles (burn's wgpu; no GPU here to run it on). `cuda` is not
 # checked: its build script downloads cubecl's LLVM bundle from outside the registries.
