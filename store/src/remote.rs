@@ -88,7 +88,7 @@ impl Remote {
     fn key(&self, rel: &str) -> Key {
         rel.split('/')
             .filter(|p| !p.is_empty())
-            .fold(self.root.clone(), |k, part| k.clone().join(part))
+            .fold(self.root.clone(), |k, part| k.join(part))
     }
 
     /// Uploads one file to `rel`.
@@ -118,7 +118,9 @@ impl Remote {
                 .await
                 .map_err(|e| io(dir, e))?;
         }
-        let tmp = file.with_extension("part");
+        let mut tmp = file.as_os_str().to_owned();
+        tmp.push(".part");
+        let tmp = PathBuf::from(tmp);
         tokio::fs::write(&tmp, &bytes)
             .await
             .map_err(|e| io(&tmp, e))?;

@@ -358,40 +358,18 @@ impl Writer {
         Ok((self.store, self.progress))
     }
 
+    /// One event of segment `seg`: the progress record first, then the job's event.
     fn record(&mut self, seg: usize, e: CollectionEvent) -> Result<(), JobError> {
-        let s = &mut self.progress.segments[seg];
-        let (start, end) = (s.start, s.end);
-        let (kind, msg) = match &e {
-            CollectionEvent::Waypoint { k, .. } => {
-                s.next_waypoint = *k;
-                write_json(&self.path, &self.progress)?;
-                let (kind, msg, _) = describe(&e);
-                (kind, msg)
-            }
-            CollectionEvent::Unreachable { .. } => {
-                self.progress.unreachable += 1;
-                let (kind, msg, _) = describe(&e);
-                (kind, msg)
-            }
-            CollectionEvent::Disturbed { k, .. } => {
-                s.disturbed_at = Some(*k);
-                let (kind, msg, _) = describe(&e);
-                (kind, msg)
-            }
-            CollectionEvent::Finished { .. } => {
-                s.done = true;
-                s.next_waypoint = end;
-                write_json(&self.path, &self.progress)?;
-                ("segment", format!("waypoints {start}..{end} done"))
-            }
-            _ => {
-                let (kind, msg, _) = describe(&e);
-                (kind, msg)
-            }
+        self.update_progress(seg, &e)?;
+        let (start, end) = {
+            let s = &self.progress.segments[seg];
+            (s.start, s.end)
         };
-        let k = match &e {
-            CollectionEvent::Finished { .. } => end,
-            _ => describe(&e).2,
+        let (kind, msg, k) = match &e {
+            CollectionEvent::Finished { .. } => {
+                ("segment", format!("waypoints {start}..{end} done"), end)
+            }
+            _ => describe(&e),
         };
         let mut detail = serde_json::to_value(&e).unwrap_or_default();
         if let Some(o) = detail.as_object_mut() {
@@ -399,6 +377,30 @@ impl Writer {
         }
         self.rep
             .emit(kind, format!("segment {seg}: {msg}"), (k, 0), detail);
+        Ok(())
+    }
+
+    /// Where segment `seg` stands after `e`, written to disk when a waypoint starts (every
+    /// waypoint before it is done, its trajectories stored) and when the segment ends.
+    fn update_progress(&mut self, seg: usize, e: &CollectionEvent) -> Result<(), JobError> {
+        let p = &mut self.progress;
+        let s = &mut p.segments[seg];
+        match e {
+            CollectionEvent::Waypoint { k, .. } => s.next_waypoint = *k,
+            CollectionEvent::Unreachable { .. } => p.unreachable += 1,
+            CollectionEvent::Disturbed { k, .. } => s.disturbed_at = Some(*k),
+            CollectionEvent::Finished { .. } => {
+                s.done = true;
+                s.next_waypoint = s.end;
+            }
+            _ => {}
+        }
+        if matches!(
+            e,
+            CollectionEvent::Waypoint { .. } | CollectionEvent::Finished { .. }
+        ) {
+            write_json(&self.path, &self.progress)?;
+        }
         Ok(())
     }
 }
@@ -414,5 +416,84 @@ mod tests {
         assert_eq!(ranges, [(0, 4), (4, 8), (8, 10)]);
         assert!(s.iter().all(|s| s.next_waypoint == s.start && !s.done));
         assert_eq!(segments(3, 0).len(), 3, "a size of 0 is read as 1");
+    }
+
+    /// What the robots send arrives in order: a trajectory is in the store before the progress
+    /// record says its waypoint is done, a segment's R and its end are recorded, and the
+    /// record on disk is the one in memory.
+    #[test]
+    fn the_writer_records_progress_after_what_was_kept() {
+        use miles::robot::Gripper;
+        use miles::testing::{observation, one_patch_similarity, pose};
+
+        let dir = std::env::temp_dir().join(format!("miles-collect-pool-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let writer = Writer {
+            store: DatasetStore::open(dir.join("augmentations")).unwrap(),
+            progress: CollectionProgress {
+                segments: segments(6, 3),
+                ..CollectionProgress::default()
+            },
+            path: dir.join("collection-progress.json"),
+            task: "usb_insertion".into(),
+            fps: 10.0,
+            rep: Reporter::log_only(),
+        };
+        let trajectory = |k| AugmentationTrajectory {
+            waypoint: k,
+            observations: vec![observation(pose(0.1, 0.0, 0.2), Gripper::Open); 3],
+            similarity: one_patch_similarity(0.97),
+        };
+        let (tx, rx) = mpsc::unbounded_channel();
+        let notes = [
+            Note::Event(1, CollectionEvent::Waypoint { k: 3, n: 6 }),
+            Note::Keep(trajectory(3)),
+            Note::Event(0, CollectionEvent::Waypoint { k: 0, n: 6 }),
+            Note::Event(1, CollectionEvent::Waypoint { k: 4, n: 6 }),
+            Note::Event(
+                1,
+                CollectionEvent::Disturbed {
+                    k: 4,
+                    similarity: Some(0.5),
+                    peak_force_n: None,
+                },
+            ),
+            Note::Event(
+                1,
+                CollectionEvent::Finished {
+                    r: 4,
+                    kept: 1,
+                    unreachable: 0,
+                },
+            ),
+            Note::RobotTime(2.5),
+            Note::Event(0, CollectionEvent::Waypoint { k: 1, n: 6 }),
+            Note::Done,
+        ];
+        for n in notes {
+            tx.send(n).unwrap();
+        }
+        let (store, progress) = writer.run(rx).unwrap();
+        assert_eq!(store.episodes().len(), 1);
+        assert_eq!(store.episodes()[0].waypoint, Some(3));
+        assert_eq!(
+            progress.segments[1],
+            Segment {
+                start: 3,
+                end: 6,
+                next_waypoint: 6,
+                done: true,
+                disturbed_at: Some(4),
+            }
+        );
+        assert_eq!(progress.segments[0].next_waypoint, 1);
+        assert!(!progress.segments[0].done);
+        assert_eq!(progress.robot_s, 2.5);
+        let on_disk: CollectionProgress = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("collection-progress.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(on_disk.segments, progress.segments);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
