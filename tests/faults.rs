@@ -222,6 +222,131 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     let _ = std::fs::remove_dir_all(&root);
 }
 
+/// Collection across two simulators (the demonstration in segments of 3) with the daemon
+/// killed once the first segment is done: the new daemon resumes the unfinished segments, and
+/// the store holds exactly what the job reports, every episode readable.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_collection_across_two_simulators_resumes_its_segments_after_a_killed_daemon() {
+    let root = std::env::temp_dir().join(format!("miles-faults-pool-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let models = root.join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    let real = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.cache/models");
+    for d in ["onnxruntime", "dino-int8-168"] {
+        std::os::unix::fs::symlink(real.join(d), models.join(d)).unwrap();
+    }
+    let defaults = root.join("defaults.json");
+    let config = serde_json::json!({
+        "collection": {"trajectories_per_waypoint": 2, "max_waypoints": 12},
+        "collection_segment_waypoints": 3,
+    });
+    std::fs::write(&defaults, config.to_string()).unwrap();
+    let data = root.join("data");
+    let log = |n: &str| root.join(format!("{n}.log"));
+    let sims = [
+        start("miles-sim", &["--listen", "127.0.0.1:0"], &log("sim0")),
+        start("miles-sim", &["--listen", "127.0.0.1:0"], &log("sim1")),
+    ];
+    let models_s = models.to_string_lossy().to_string();
+    let perception = start(
+        "miles-perception",
+        &["--listen", "127.0.0.1:0", "--models", &models_s],
+        &log("perception"),
+    );
+    let trainer = bin("miles-trainer").to_string_lossy().to_string();
+    let (data_s, defaults_s) = (
+        data.to_string_lossy().to_string(),
+        defaults.to_string_lossy().to_string(),
+    );
+    let daemon_args = |listen: &str| -> Vec<String> {
+        let mut a = vec!["--listen", listen];
+        for s in &sims {
+            a.extend(["--robot", s.addr.as_str()]);
+        }
+        a.extend([
+            "--perception",
+            &perception.addr,
+            "--data",
+            &data_s,
+            "--models",
+            &models_s,
+            "--trainer",
+            &trainer,
+            "--config",
+            &defaults_s,
+        ]);
+        a.iter().map(|s| s.to_string()).collect()
+    };
+    let args = daemon_args("127.0.0.1:0");
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut daemon = start("miles-orchestrator", &args, &log("daemon1"));
+    let mut c = client(&daemon.addr, Some(TOKEN)).await;
+    let demo = start_job(&mut c, v1::JobKind::Demo).await;
+    watch(&mut c, &demo.id, 0, |_| false).await;
+    let job = start_job(&mut c, v1::JobKind::Collect).await;
+    let mut events = watch(&mut c, &job.id, 0, |e| e.kind == "segment").await;
+    daemon.kill();
+    let daemon_addr = daemon.addr.clone();
+    let args = daemon_args(&daemon_addr);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    daemon = start("miles-orchestrator", &args, &log("daemon2"));
+    let mut c = client(&daemon.addr, Some(TOKEN)).await;
+    events.extend(watch(&mut c, &job.id, 0, |_| false).await);
+    let done = c
+        .get_job(v1::GetJobRequest { id: job.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    let messages: Vec<String> = events
+        .iter()
+        .map(|e| format!("{}: {}", e.kind, e.message))
+        .collect();
+    assert_eq!(
+        done.state,
+        v1::JobState::Succeeded as i32,
+        "{}\n{messages:#?}",
+        done.error
+    );
+    assert!(
+        messages.iter().any(|m| m.contains("resuming collection")),
+        "{messages:#?}"
+    );
+    let result: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let outcome = &result["collection"]["outcome"];
+    let (kept, r) = (
+        outcome["kept"].as_u64().unwrap(),
+        outcome["r"].as_u64().unwrap(),
+    );
+    let aug = DatasetStore::open_read_only(data.join("runs/usb_insertion/augmentations")).unwrap();
+    let up_to_r = aug
+        .episodes()
+        .iter()
+        .filter(|e| e.waypoint.is_some_and(|k| u64::from(k) <= r))
+        .count() as u64;
+    assert_eq!(up_to_r, kept);
+    assert_eq!(aug.read_all().unwrap().len(), aug.episodes().len());
+    let progress: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(data.join("runs/usb_insertion/collection-progress.json")).unwrap(),
+    )
+    .unwrap();
+    let segments = progress["segments"].as_array().unwrap();
+    assert_eq!(
+        segments.len(),
+        4,
+        "12 waypoints in segments of 3: {progress}"
+    );
+    // Every segment up to R ran to its end (segments past R may have been skipped).
+    for s in segments {
+        if s["start"].as_u64().unwrap() <= r {
+            assert_eq!(s["done"], true, "{progress}");
+        }
+    }
+    drop(daemon);
+    drop(sims);
+    drop(perception);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
 /// Every binary names itself and its version (what an operator checks first, and what a bug
 /// report needs), and exits 0 without starting anything.
 #[test]
