@@ -229,26 +229,7 @@ impl PolicyModel {
 
 /// The versions available in the registry for each policy name, sorted.
 pub fn scan_registry(root: &Path) -> Vec<(String, Vec<u32>)> {
-    let mut out = Vec::new();
-    let Ok(names) = std::fs::read_dir(root) else {
-        return out;
-    };
-    for name in names.flatten() {
-        let Ok(versions) = std::fs::read_dir(name.path()) else {
-            continue;
-        };
-        let mut vs: Vec<u32> = versions
-            .flatten()
-            .filter(|v| v.path().join("policy.json").is_file())
-            .filter_map(|v| v.file_name().to_str()?.parse().ok())
-            .collect();
-        if !vs.is_empty() {
-            vs.sort_unstable();
-            out.push((name.file_name().to_string_lossy().into_owned(), vs));
-        }
-    }
-    out.sort();
-    out
+    miles_store::remote::local_policy_versions(root)
 }
 
 /// The manifest path of a policy version in the registry.
