@@ -78,9 +78,10 @@ async fn watch(
     events
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_killed_daemon() {
-    let root = std::env::temp_dir().join(format!("miles-faults-{}", std::process::id()));
+/// A fresh scratch directory `<tmp>/<name>-<pid>` and its models directory, holding the
+/// workspace's ONNX Runtime and DINO model (an empty policy registry).
+fn scratch(name: &str) -> (PathBuf, PathBuf) {
+    let root = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let models = root.join("models");
     std::fs::create_dir_all(&models).unwrap();
@@ -88,6 +89,12 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
     for d in ["onnxruntime", "dino-int8-168"] {
         std::os::unix::fs::symlink(real.join(d), models.join(d)).unwrap();
     }
+    (root, models)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_killed_daemon() {
+    let (root, models) = scratch("miles-faults");
     let defaults = root.join("defaults.json");
     let config = serde_json::json!({
         "collection": {"trajectories_per_waypoint": 2, "max_waypoints": 12},
@@ -227,14 +234,7 @@ async fn a_collection_survives_a_frozen_perception_a_killed_simulator_and_a_kill
 /// the store holds exactly what the job reports, every episode readable.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_collection_across_two_simulators_resumes_its_segments_after_a_killed_daemon() {
-    let root = std::env::temp_dir().join(format!("miles-faults-pool-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    let models = root.join("models");
-    std::fs::create_dir_all(&models).unwrap();
-    let real = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.cache/models");
-    for d in ["onnxruntime", "dino-int8-168"] {
-        std::os::unix::fs::symlink(real.join(d), models.join(d)).unwrap();
-    }
+    let (root, models) = scratch("miles-faults-pool");
     let defaults = root.join("defaults.json");
     let config = serde_json::json!({
         "collection": {"trajectories_per_waypoint": 2, "max_waypoints": 12},

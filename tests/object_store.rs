@@ -210,6 +210,20 @@ fn models_without_policies(dir: &Path) -> PathBuf {
     models
 }
 
+/// `LoadModel(name, 0)`: the newest version the registry (and its store) holds.
+async fn load_latest(
+    c: &mut PerceptionClient<tonic::transport::Channel>,
+    name: &str,
+) -> v1::ModelEntry {
+    c.load_model(v1::LoadModelRequest {
+        name: name.into(),
+        version: 0,
+    })
+    .await
+    .unwrap()
+    .into_inner()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn perception_loads_policies_from_the_registry_in_s3_and_swaps_to_a_new_version() {
     let moto = start_moto("registry");
@@ -245,14 +259,7 @@ async fn perception_loads_policies_from_the_registry_in_s3_and_swaps_to_a_new_ve
         .find(|m| m.name == "test-compact")
         .expect("the store's policy is listed");
     assert_eq!(entry.versions, [1]);
-    let e = c
-        .load_model(v1::LoadModelRequest {
-            name: "test-compact".into(),
-            version: 0,
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let e = load_latest(&mut c, "test-compact").await;
     assert_eq!(e.active_version, 1);
     let s = c
         .create_session(v1::CreateSessionRequest {
@@ -268,14 +275,7 @@ async fn perception_loads_policies_from_the_registry_in_s3_and_swaps_to_a_new_ve
         .push_policy(&published, "test-compact", 2)
         .await
         .unwrap();
-    let e = c
-        .load_model(v1::LoadModelRequest {
-            name: "test-compact".into(),
-            version: 0,
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let e = load_latest(&mut c, "test-compact").await;
     assert_eq!(e.versions, [1, 2]);
     assert_eq!(e.active_version, 2);
     // A name the store does not have is NOT_FOUND, as with a local registry.
