@@ -10,6 +10,8 @@
   strict: an unknown field is an error), and every miles binary a container runs accepts its
   arguments (the binary built in target/debug, run with them and `--version`, which clap
   answers only after every flag before it parsed).
+- The trainer Job the orchestrator submits with a ConfigMap's `daemon.json` (`miles-orchestrator
+  train-job`), checked the same way.
 
 Exits non-zero naming every problem. Usage: python scripts/check_deploy.py [ROOT]
 """
@@ -17,9 +19,11 @@ Exits non-zero naming every problem. Usage: python scripts/check_deploy.py [ROOT
 from __future__ import annotations
 
 import fnmatch
+import json
 import shlex
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import kubernetes_validate
@@ -126,6 +130,7 @@ def main() -> int:
             continue
         for doc in docs:
             checked += check_k8s_document(root, manifest, doc, binaries, problems)
+            checked += check_training_job(root, manifest, doc, binaries, problems)
     for p in problems:
         print(f"deploy check: {p}", file=sys.stderr)
     if problems:
@@ -151,7 +156,7 @@ def check_k8s_document(
     spec = doc.get("spec", {}).get("template", {}).get("spec", {})
     ran = 0
     for c in spec.get("containers", []) + spec.get("initContainers", []):
-        line = c.get("args") or c.get("command") or []
+        line = (c.get("command") or []) + (c.get("args") or [])
         if not line or line[0] not in binaries:
             continue
         exe = root / "target" / "debug" / line[0]
@@ -162,6 +167,33 @@ def check_k8s_document(
         if r.returncode != 0:
             problems.append(f"{where}: container {c['name']}: {r.stderr.strip()[:300]}")
     return ran
+
+
+def check_training_job(
+    root: Path, manifest: Path, doc: dict, binaries: set[str], problems: list[str]
+) -> int:
+    """A ConfigMap holding the orchestrator's daemon.json with a kubernetes train_executor:
+    the Job that training submits (printed by `miles-orchestrator train-job` with it), checked
+    like any other document."""
+    daemon = (doc.get("data") or {}).get("daemon.json") if doc["kind"] == "ConfigMap" else None
+    exe = root / "target" / "debug" / "miles-orchestrator"
+    if not daemon or '"kubernetes"' not in daemon or not exe.is_file():
+        return 0
+    with tempfile.NamedTemporaryFile("w", suffix=".json") as f:
+        f.write(daemon)
+        f.flush()
+        r = subprocess.run(
+            [exe, "--config", f.name, "--store", "s3://bucket/miles", "train-job"],
+            capture_output=True,
+            text=True,
+        )
+    if r.returncode != 0:
+        problems.append(f"{manifest.relative_to(root)}: train-job: {r.stderr.strip()[:300]}")
+        return 1
+    job = json.loads(r.stdout)
+    return 1 + check_k8s_document(
+        root, manifest.with_name(manifest.name + " (train-job)"), job, binaries, problems
+    )
 
 
 if __name__ == "__main__":

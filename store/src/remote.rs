@@ -130,6 +130,14 @@ impl Remote {
         Ok(true)
     }
 
+    /// Removes the object at `rel`; one that is not there is no error.
+    pub async fn delete(&self, rel: &str) -> Result<(), StoreError> {
+        match self.store.delete(&self.key(rel)).await {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(remote_err(&self.url, format!("delete {rel}: {e}"))),
+        }
+    }
+
     /// The names directly under `rel` (its "directories").
     pub async fn children(&self, rel: &str) -> Result<Vec<String>, StoreError> {
         let prefix = self.key(rel);

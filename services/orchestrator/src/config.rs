@@ -39,6 +39,9 @@ pub struct JobConfig {
     pub trainer: PathBuf,
     pub train_args: Vec<String>,
     pub baseline_train_args: Vec<String>,
+    /// Where training runs: the trainer as a child process of the daemon (`local`), or as a
+    /// `batch/v1` Job on a Kubernetes cluster (`kubernetes`, with its pod's image and GPUs).
+    pub train_executor: TrainExecutor,
     pub evaluation: EvalConfig,
     pub calibration: CalibrationConfig,
     pub reconnect: ReconnectConfig,
@@ -64,6 +67,7 @@ impl Default for JobConfig {
             // 450 steps; 2250 steps brought that to ~3 mm.
             train_args: args(&["--epochs", "30", "--steps-per-epoch", "50"]),
             baseline_train_args: args(&["--epochs", "20", "--steps-per-epoch", "20"]),
+            train_executor: TrainExecutor::Local,
             evaluation: EvalConfig::default(),
             calibration: CalibrationConfig::default(),
             reconnect: ReconnectConfig::default(),
@@ -289,6 +293,67 @@ impl Default for CalibrationConfig {
     }
 }
 
+/// Where the trainer runs (daemon configuration: `miles-orchestrator --config FILE`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum TrainExecutor {
+    /// `trainer` as a child process on the daemon's machine, on its files.
+    Local,
+    /// A `batch/v1` Job per policy on the cluster the daemon's kubeconfig (or its pod's
+    /// service account) names; the dataset and checkpoints go through the object store.
+    Kubernetes(Box<KubernetesExecutor>),
+}
+
+/// The trainer's Job on a cluster.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct KubernetesExecutor {
+    /// The namespace of the Jobs ("" = the client's default: the pod's own, or the
+    /// kubeconfig context's).
+    pub namespace: String,
+    /// The image holding `miles-trainer` (deploy/compose/Dockerfile builds it; a GPU image needs the
+    /// trainer built with `--features cuda` or `wgpu`).
+    pub image: String,
+    /// `nvidia.com/gpu` the pod asks for (0 = a CPU pod).
+    pub gpus: u32,
+    /// CPU and memory the pod requests ("" = none).
+    pub cpu: String,
+    pub memory: String,
+    /// The object store the pod reads the dataset from and writes checkpoints and the policy
+    /// to ("" = the daemon's `--store`).
+    pub store: String,
+    /// A Secret whose keys become the pod's environment (the store's credentials); optional.
+    pub secret: String,
+    pub service_account: String,
+    pub node_selector: std::collections::BTreeMap<String, String>,
+    /// Pods Kubernetes starts again after one fails or is lost; each resumes from the last
+    /// epoch's checkpoint in the store.
+    pub backoff_limit: i32,
+    /// A finished Job (and its pods' logs) is kept this long.
+    pub ttl_seconds_after_finished: i32,
+    /// How often the Job and its pods are looked at while no log is streaming.
+    pub poll_ms: u64,
+}
+
+impl Default for KubernetesExecutor {
+    fn default() -> Self {
+        Self {
+            namespace: String::new(),
+            image: "miles:latest".into(),
+            gpus: 1,
+            cpu: String::new(),
+            memory: String::new(),
+            store: String::new(),
+            secret: "miles-store".into(),
+            service_account: String::new(),
+            node_selector: Default::default(),
+            backoff_limit: 3,
+            ttl_seconds_after_finished: 3600,
+            poll_ms: 2000,
+        }
+    }
+}
+
 /// The Self-Replay part of a job's configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -335,8 +400,8 @@ impl Default for SelfReplayJobConfig {
 }
 
 /// Fields a job's `config_json` may not set: what the daemon runs and where it writes models
-/// are the daemon's own configuration (`miles-orchestrator --trainer`, `--models`).
-const DAEMON_ONLY: [&str; 2] = ["trainer", "models_dir"];
+/// are the daemon's own configuration (`miles-orchestrator --trainer`, `--models`, `--config`).
+const DAEMON_ONLY: [&str; 3] = ["trainer", "models_dir", "train_executor"];
 
 /// Trainer flags a job may pass (`train_args`, `baseline_train_args`, `self_replay.train_args`):
 /// the training budget and hyper-parameters, each with a number — never a path, a name or a

@@ -76,6 +76,19 @@ impl From<StoreError> for JobError {
     }
 }
 
+impl From<kube::Error> for JobError {
+    fn from(e: kube::Error) -> Self {
+        match &e {
+            kube::Error::Api(s) if s.is_forbidden() => Self::Precondition(format!(
+                "the Kubernetes API refused ({}): give the daemon's service account the trainer role (deploy/k8s)",
+                s.message
+            )),
+            kube::Error::Api(_) => Self::Failed(format!("Kubernetes API: {e}")),
+            _ => Self::Unavailable(format!("Kubernetes API: {e}")),
+        }
+    }
+}
+
 impl From<std::io::Error> for JobError {
     fn from(e: std::io::Error) -> Self {
         Self::Failed(format!("i/o: {e}"))

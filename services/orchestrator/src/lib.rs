@@ -1,7 +1,7 @@
 //! miles-orchestrator: the daemon that sequences MILES and Self-Replay for a user. It drives any
 //! `RobotControl` server (the simulator or a real arm) and the perception service through the
 //! library's algorithms (`miles::miles`, `miles::self_replay`), stores data with `miles-store`,
-//! and runs the trainer as a child process.
+//! and runs the trainer as a child process or as Kubernetes Jobs.
 //!
 //! - [`server`]: `miles.v1.Orchestrator` (jobs: start, watch, cancel, list) and [`server::serve`].
 //! - [`registry`]: the job registry actor (records, event history, persistence, resume).
@@ -11,7 +11,7 @@
 //!   Self-Replay, θ calibration.
 //! - [`config`]: every job parameter; [`run_dir`]: a run's files; [`report`]: statistics,
 //!   tables, the plot; [`judge`]: simulator ground truth, for evaluation only;
-//!   [`trainer_child`]: the trainer process.
+//!   [`training`]: the trainer, as a child process or a Kubernetes Job.
 //! - [`clients`]: the library's Robot / Perception / Policy traits over gRPC, and the
 //!   simulator-only SimControl calls (demonstrator, resets, ground truth for the judge).
 //! - [`recording`]: Rerun recordings of jobs, fed by the clients (the `rerun` feature).
@@ -31,6 +31,6 @@ pub mod robot_owner;
 pub mod run_dir;
 pub mod server;
 pub mod stages;
-pub mod trainer_child;
+pub mod training;
 
 pub use server::{DaemonConfig, serve};

@@ -5,8 +5,11 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use miles_orchestrator::config::JobConfig;
+use miles_orchestrator::config::{JobConfig, TrainExecutor};
 use miles_orchestrator::recording::{RecordingError, RerunTarget};
+use miles_orchestrator::run_dir::RunDir;
+use miles_orchestrator::training::Training;
+use miles_orchestrator::training::kubernetes::job_for;
 use miles_orchestrator::{DaemonConfig, serve};
 use tokio_util::sync::CancellationToken;
 
@@ -74,6 +77,14 @@ enum Command {
     Serve,
     /// Print the job configuration with every default, as JSON.
     Config,
+    /// Print the Kubernetes Job that training a policy submits (`train_executor` kubernetes in
+    /// `--config`), as JSON: to read, or to try with `kubectl apply --dry-run=server -f -`.
+    TrainJob {
+        #[arg(long, default_value = "run-1")]
+        run: String,
+        #[arg(long, default_value = "usb_insertion-miles")]
+        policy: String,
+    },
 }
 
 fn defaults(args: &ServeArgs) -> Result<JobConfig> {
@@ -88,6 +99,12 @@ fn defaults(args: &ServeArgs) -> Result<JobConfig> {
     let mut cfg: JobConfig = serde_json::from_value(base)?;
     if let Some(m) = &args.models {
         cfg.models_dir = m.clone();
+    }
+    // The cluster's trainer pods reach the daemon's store unless the executor names its own.
+    if let (TrainExecutor::Kubernetes(k), Some(store)) = (&mut cfg.train_executor, &args.store)
+        && k.store.is_empty()
+    {
+        k.store = store.clone();
     }
     cfg.trainer = match &args.trainer {
         Some(t) => t.clone(),
@@ -111,6 +128,25 @@ async fn main() -> Result<()> {
             use std::io::Write;
             let text = serde_json::to_string_pretty(&defaults(&args)?)?;
             let _ = writeln!(std::io::stdout(), "{text}");
+            Ok(())
+        }
+        Command::TrainJob { run, policy } => {
+            let cfg = defaults(&args)?;
+            let TrainExecutor::Kubernetes(k) = &cfg.train_executor else {
+                anyhow::bail!(
+                    "train_executor is local: set {{\"train_executor\": {{\"kind\": \"kubernetes\", …}}}} in --config"
+                );
+            };
+            let run = RunDir(args.data.join("runs").join(run));
+            let t = Training {
+                subcommand: "train",
+                args: &cfg.train_args,
+                dataset: &run.dataset(),
+                work_dir: Some(&run.checkpoints().join(&policy)),
+                name: &policy,
+            };
+            let job = job_for(k, &k.store, &run, t)?;
+            println!("{}", serde_json::to_string_pretty(&job)?);
             Ok(())
         }
         Command::Serve => {

@@ -7,6 +7,7 @@
 //! - [`train`]: the job: checkpoints, resume, cancellation, progress, registration.
 //! - [`export`]: the networks as ONNX graphs.
 //! - [`report`]: the loss plot.
+//! - [`store_job`]: `--store`, a job whose dataset, checkpoints and registry are in object storage.
 
 pub mod bench;
 pub mod data;
@@ -14,6 +15,7 @@ pub mod export;
 pub mod keypoints;
 pub mod nets;
 pub mod report;
+pub mod store_job;
 pub mod train;
 
 use thiserror::Error;

@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use miles_trainer::keypoints::{self, KeypointTrainConfig};
 use miles_trainer::nets::Architecture;
+use miles_trainer::store_job::StoreJob;
 use miles_trainer::train::{self, Progress, TrainConfig};
 use tokio_util::sync::CancellationToken;
 
@@ -15,6 +16,7 @@ use tokio_util::sync::CancellationToken;
 #[command(
     name = "miles-trainer",
     version,
+    propagate_version = true,
     about = "Train MILES / Self-Replay policies and export them to ONNX"
 )]
 struct Cli {
@@ -96,6 +98,22 @@ struct TrainArgs {
     /// Progress as JSON lines on stdout instead of a progress bar.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    store: StoreArgs,
+}
+
+/// Training on a machine that shares no disk with the daemon (a cluster's pod).
+#[derive(clap::Args)]
+struct StoreArgs {
+    /// An object store (s3://…, gs://…, az://…, file:///…; credentials from AWS_* / GOOGLE_* /
+    /// AZURE_*): `--dataset` and `--work-dir` are then keys under it, pulled before training;
+    /// checkpoints are pushed after every epoch and the new version to its `policies/`.
+    #[arg(long, value_name = "URL")]
+    store: Option<String>,
+    /// The local working copy with `--store` (emptied first; the same path on every attempt,
+    /// so a retried job resumes its checkpoint).
+    #[arg(long, default_value = "/tmp/miles-trainer")]
+    scratch: PathBuf,
 }
 
 #[derive(clap::Args)]
@@ -121,6 +139,8 @@ struct KeypointArgs {
     seed: Option<u64>,
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    store: StoreArgs,
 }
 
 fn inspect_cmd(dataset: &std::path::Path, frames: bool) -> Result<()> {
@@ -312,11 +332,21 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
     if let Some(v) = a.seed {
         cfg.seed = v;
     }
+    let resumable = a.work_dir.is_some();
     if let Some(v) = a.work_dir {
         cfg.work_dir = v;
     }
     if a.no_augment {
         cfg.augment.enabled = false;
+    }
+    let mut store = open_store(&a.store)?;
+    if let Some(s) = &mut store {
+        cfg.dataset = s.pull_dataset(&key(&cfg.dataset))?;
+        if resumable {
+            cfg.work_dir = s.pull_checkpoint(&key(&cfg.work_dir))?;
+        }
+        cfg.models = s.models();
+        cfg.version = s.next_version(&cfg.name)?;
     }
     let cancel = CancellationToken::new();
     {
@@ -325,7 +355,19 @@ fn train_cmd(a: TrainArgs) -> Result<()> {
         let _ = ctrlc_thread(move || c.cancel());
     }
     let json = a.json;
-    let report = train::run(&cfg, &cancel, printer(json, cfg.architecture.name()))?;
+    let mut print = printer(json, cfg.architecture.name());
+    let report = train::run(&cfg, &cancel, |p| {
+        if let (Some(s), Progress::Checkpoint { path, .. }) = (&store, &p) {
+            // A checkpoint that did not reach the store costs a resume point, not the job.
+            if let Err(e) = s.push_checkpoint(path) {
+                tracing::warn!("checkpoint not pushed: {e}");
+            }
+        }
+        print(p)
+    })?;
+    if let Some(s) = &store {
+        s.publish(&report.name, report.version)?;
+    }
     if !json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     }
@@ -356,16 +398,37 @@ fn keypoints_cmd(a: KeypointArgs) -> Result<()> {
     if let Some(v) = a.seed {
         cfg.seed = v;
     }
+    let store = open_store(&a.store)?;
+    if let Some(s) = &store {
+        cfg.dataset = s.pull_dataset(&key(&cfg.dataset))?;
+        cfg.models = s.models();
+        cfg.version = s.next_version(&cfg.name)?;
+    }
     let cancel = CancellationToken::new();
     {
         let c = cancel.clone();
         let _ = ctrlc_thread(move || c.cancel());
     }
     let report = keypoints::run(&cfg, &cancel, printer(a.json, "dsae"))?;
+    if let Some(s) = &store {
+        s.publish(&report.name, report.version)?;
+    }
     if !a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     }
     Ok(())
+}
+
+fn open_store(a: &StoreArgs) -> Result<Option<StoreJob>> {
+    a.store
+        .as_deref()
+        .map(|url| StoreJob::open(url, &a.scratch).with_context(|| format!("store {url}")))
+        .transpose()
+}
+
+/// A `--dataset` / `--work-dir` given with `--store`: a key under it.
+fn key(p: &std::path::Path) -> String {
+    p.to_string_lossy().trim_matches('/').to_string()
 }
 
 /// Progress as JSON lines on stdout (`json`), or an indicatif progress bar (on a terminal) and

@@ -354,6 +354,96 @@ fn training_registers_a_policy_the_perception_service_loads_and_resumes_after_a_
     std::fs::remove_dir_all(root).unwrap();
 }
 
+/// `miles-trainer train --store`, as a cluster's pod runs it: the dataset read from the store,
+/// a pod killed after its first checkpoint, a new pod (same scratch path, emptied) resuming
+/// from the checkpoint in the store, the version published to the store's registry.
+#[test]
+fn a_store_job_resumes_from_the_stores_checkpoint_and_publishes_its_version() {
+    use std::io::BufRead;
+    let root = tmp("store");
+    let store = root.join("bucket");
+    demo_dataset(&store.join("runs/r1/dataset"), 1..5);
+    let url = format!("file://{}", store.display());
+    let scratch = root.join("pod");
+    let pod = |epochs: &str| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_miles-trainer"));
+        c.args(["train", "--store", &url, "--scratch"])
+            .arg(&scratch)
+            .args([
+                "--dataset",
+                "runs/r1/dataset",
+                "--work-dir",
+                "runs/r1/checkpoints/usb",
+                "--name",
+                "usb",
+                "--epochs",
+                epochs,
+                "--steps-per-epoch",
+                "3",
+                "--batch-size",
+                "4",
+                "--seq-len",
+                "6",
+                "--json",
+            ])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null());
+        c
+    };
+    let events = |out: &str| -> Vec<serde_json::Value> {
+        out.lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect()
+    };
+
+    // The first pod is lost right after its first epoch's checkpoint.
+    let mut first = pod("3").spawn().unwrap();
+    let lines = std::io::BufReader::new(first.stdout.take().unwrap()).lines();
+    for line in lines {
+        if line.unwrap().contains(r#""event":"checkpoint""#) {
+            break;
+        }
+    }
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let checkpoint = store.join("runs/r1/checkpoints/usb");
+    for f in ["model.bpk", "optimizer.bin", "state.json"] {
+        assert!(checkpoint.join(f).is_file(), "{f} not in the store");
+    }
+
+    // Its replacement resumes after epoch 1 and publishes v1.
+    let out = pod("3").output().unwrap();
+    assert!(out.status.success());
+    let ev = events(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(ev[0]["event"], "started");
+    assert_eq!(ev[0]["resumed_from_epoch"], 1);
+    let epochs: Vec<u64> = ev
+        .iter()
+        .filter(|e| e["event"] == "epoch")
+        .map(|e| e["epoch"].as_u64().unwrap())
+        .collect();
+    assert_eq!(epochs, [2, 3]);
+    assert_eq!(ev.last().unwrap()["event"], "finished");
+    assert_eq!(ev.last().unwrap()["version"], 1);
+    let v1 = store.join("policies/usb/1");
+    for f in ["policy.onnx", "policy.json", "weights.bpk"] {
+        assert!(v1.join(f).is_file(), "{f} not published");
+    }
+    assert!(
+        !checkpoint.join("state.json").exists(),
+        "a finished job is no resume point"
+    );
+
+    // The next job on another machine registers the store's next version.
+    let out = pod("1").output().unwrap();
+    assert!(out.status.success());
+    let ev = events(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(ev[0]["resumed_from_epoch"], 0);
+    assert_eq!(ev.last().unwrap()["version"], 2);
+    assert!(store.join("policies/usb/2/policy.json").is_file());
+    std::fs::remove_dir_all(root).unwrap();
+}
+
 #[test]
 fn bad_datasets_fail_fast_with_a_clear_message() {
     let root = tmp("bad");

@@ -39,7 +39,7 @@ use crate::events::Reporter;
 use crate::judge::{DemoGroundTruth, bottleneck_error, bottleneck_offset};
 use crate::report::{num, wilson};
 use crate::run_dir::{RunDir, has_episodes, read_json, write_json};
-use crate::trainer_child::{RegisteredPolicy, run_trainer};
+use crate::training::{RegisteredPolicy, Training, run_trainer};
 
 /// The run's demonstration as Self-Replay reads it: every recorded frame, in order.
 fn demo_frames(run: &RunDir) -> Result<Vec<miles::Observation>, JobError> {
@@ -499,11 +499,14 @@ pub async fn train(
     let name = network_name(cfg);
     let r = run_trainer(
         cfg,
-        "train-keypoints",
-        &cfg.self_replay.train_args,
-        &dataset,
-        None,
-        &name,
+        run,
+        Training {
+            subcommand: "train-keypoints",
+            args: &cfg.self_replay.train_args,
+            dataset: &dataset,
+            work_dir: None,
+            name: &name,
+        },
         rep,
     )
     .await?;

@@ -1,5 +1,5 @@
 //! MILES Algorithm 7: the MILES policy trained on the fused dataset and, when the evaluation
-//! wants it, the BC baseline on the demonstration alone — both by the trainer child process.
+//! wants it, the BC baseline on the demonstration alone — both by the trainer (its executor).
 
 use std::time::Instant;
 
@@ -9,7 +9,7 @@ use crate::config::JobConfig;
 use crate::error::JobError;
 use crate::events::Reporter;
 use crate::run_dir::{RunDir, has_episodes, write_json};
-use crate::trainer_child::{RegisteredPolicy, run_trainer};
+use crate::training::{RegisteredPolicy, Training, run_trainer};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainingSummary {
@@ -36,11 +36,14 @@ pub async fn train_policies(
     policies.push(
         run_trainer(
             cfg,
-            "train",
-            &cfg.train_args,
-            &run.dataset(),
-            Some(&run.checkpoints().join(&miles)),
-            &miles,
+            run,
+            Training {
+                subcommand: "train",
+                args: &cfg.train_args,
+                dataset: &run.dataset(),
+                work_dir: Some(&run.checkpoints().join(&miles)),
+                name: &miles,
+            },
             rep,
         )
         .await?,
@@ -50,11 +53,14 @@ pub async fn train_policies(
         policies.push(
             run_trainer(
                 cfg,
-                "train",
-                &cfg.baseline_train_args,
-                &run.demo(),
-                Some(&run.checkpoints().join(&bc)),
-                &bc,
+                run,
+                Training {
+                    subcommand: "train",
+                    args: &cfg.baseline_train_args,
+                    dataset: &run.demo(),
+                    work_dir: Some(&run.checkpoints().join(&bc)),
+                    name: &bc,
+                },
                 rep,
             )
             .await?,
