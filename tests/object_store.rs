@@ -5,6 +5,9 @@
 //!   committed before it, never half an episode or half a version.
 //! - `miles-perception` with the registry in S3 loads a version published there, and a newer
 //!   one once it is published (`LoadModel(name, 0)`), from an empty local registry.
+//! - Training as a Kubernetes Job: the executor against a fake cluster (kube's mock API service)
+//!   whose kubelet runs the real `miles-trainer` with the Job's arguments and Secret, on S3;
+//!   its first pod is lost after a checkpoint and the replacement resumes from the store.
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
@@ -393,4 +396,299 @@ async fn the_daemon_publishes_each_ended_jobs_run_and_new_policy_versions() {
     assert_eq!(remote.policy_versions("test-compact").await.unwrap(), [1]);
     cancel.cancel();
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A fake cluster: kube's mock API service answering the executor, and a "kubelet" that runs
+/// each pod of a created Job as a real process — the Job's command and arguments, its env and
+/// its Secret's keys as env — and lists the pod, with what it printed as its log, once it ended.
+/// Its first pod is lost (killed) after its first checkpoint, as a preempted GPU node would be.
+mod fake_cluster {
+    use std::collections::BTreeMap;
+    use std::io::{BufRead, BufReader, Read};
+    use std::process::{Command, Stdio};
+    use std::sync::{Arc, Mutex};
+
+    use http::{Method, Request, Response, StatusCode};
+    use kube::client::Body;
+    use serde_json::{Value, json};
+
+    pub const NS: &str = "lab";
+
+    #[derive(Default)]
+    pub struct Cluster {
+        pub secrets: BTreeMap<String, Vec<(String, String)>>,
+        job: Option<Value>,
+        pods: Vec<Value>,
+        logs: BTreeMap<String, String>,
+        outcome: Option<&'static str>,
+        pub pods_started: usize,
+    }
+
+    /// Runs one pod to its end (or its loss after the first checkpoint); its log and phase.
+    fn run_pod(container: &Value, env: &[(String, String)], lose_it: bool) -> (String, bool) {
+        let line: Vec<String> = container["command"]
+            .as_array()
+            .into_iter()
+            .chain(container["args"].as_array())
+            .flatten()
+            .map(|a| a.as_str().unwrap().to_string())
+            .collect();
+        let mut c = Command::new(miles_e2e::bin(&line[0]));
+        c.args(&line[1..])
+            .envs(env.iter().map(|(k, v)| (k, v)))
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let mut child = c.spawn().unwrap();
+        let mut log = String::new();
+        for l in BufReader::new(child.stdout.take().unwrap()).lines() {
+            let l = l.unwrap();
+            log.push_str(&l);
+            log.push('\n');
+            if lose_it && l.contains(r#""event":"checkpoint""#) {
+                child.kill().unwrap();
+                break;
+            }
+        }
+        let mut err = String::new();
+        let _ = child.stderr.take().unwrap().read_to_string(&mut err);
+        // The container's stderr is in its log too (JSON log lines: not progress).
+        log.push_str(&err);
+        let ok = child.wait().unwrap().success();
+        (log, ok)
+    }
+
+    /// The kubelet's work for a created Job: pods until one succeeds or the backoff limit.
+    fn kubelet(cluster: Arc<Mutex<Cluster>>, job: Value) {
+        let spec = &job["spec"]["template"]["spec"];
+        let container = spec["containers"][0].clone();
+        let mut env: Vec<(String, String)> = container["env"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|e| {
+                (
+                    e["name"].as_str().unwrap().into(),
+                    e["value"].as_str().unwrap().into(),
+                )
+            })
+            .collect();
+        for from in container["envFrom"].as_array().into_iter().flatten() {
+            let name = from["secretRef"]["name"].as_str().unwrap();
+            env.extend(
+                cluster
+                    .lock()
+                    .unwrap()
+                    .secrets
+                    .get(name)
+                    .cloned()
+                    .unwrap_or_default(),
+            );
+        }
+        let tries = job["spec"]["backoffLimit"].as_u64().unwrap() + 1;
+        for attempt in 0..tries {
+            let (log, ok) = run_pod(&container, &env, attempt == 0);
+            let name = format!("{}-{attempt}", job["metadata"]["name"].as_str().unwrap());
+            let mut c = cluster.lock().unwrap();
+            c.pods_started += 1;
+            c.pods.push(json!({
+                "metadata": {
+                    "name": name, "uid": format!("uid-{name}"),
+                    "creationTimestamp": format!("2026-12-21T10:00:0{attempt}Z"),
+                    "ownerReferences": [{"apiVersion": "batch/v1", "kind": "Job",
+                        "name": job["metadata"]["name"], "uid": job["metadata"]["uid"]}],
+                },
+                "spec": {"containers": [{"name": "trainer"}], "nodeName": "gpu-node"},
+                "status": {"phase": if ok { "Succeeded" } else { "Failed" }},
+            }));
+            c.logs.insert(name, log);
+            if ok {
+                c.outcome = Some("Complete");
+                return;
+            }
+        }
+        cluster.lock().unwrap().outcome = Some("Failed");
+    }
+
+    fn answer(
+        cluster: &Arc<Mutex<Cluster>>,
+        method: &Method,
+        path: &str,
+        body: Value,
+    ) -> (StatusCode, String) {
+        let route = path.split('?').next().unwrap();
+        let jobs = format!("/apis/batch/v1/namespaces/{NS}/jobs");
+        let pods = format!("/api/v1/namespaces/{NS}/pods");
+        let mut c = cluster.lock().unwrap();
+        match (method.clone(), route) {
+            (Method::POST, r) if r == jobs => {
+                let mut job = body;
+                job["metadata"]["uid"] = "job-1".into();
+                c.job = Some(job.clone());
+                let cl = cluster.clone();
+                let j = job.clone();
+                std::thread::spawn(move || kubelet(cl, j));
+                (StatusCode::CREATED, job.to_string())
+            }
+            (Method::GET, r) if r.starts_with(&jobs) => {
+                let mut job = c.job.clone().unwrap();
+                job["status"] = match c.outcome {
+                    Some(kind) => json!({"conditions": [{"type": kind, "status": "True"}]}),
+                    None => json!({"active": 1}),
+                };
+                (StatusCode::OK, job.to_string())
+            }
+            (Method::GET, r) if r == pods => (
+                StatusCode::OK,
+                json!({"apiVersion": "v1", "kind": "PodList", "metadata": {}, "items": c.pods})
+                    .to_string(),
+            ),
+            (Method::GET, r) if r.ends_with("/log") => {
+                let name = r.trim_end_matches("/log").rsplit('/').next().unwrap();
+                (StatusCode::OK, c.logs[name].clone())
+            }
+            _ => (StatusCode::NOT_FOUND, "{}".into()),
+        }
+    }
+
+    /// A kube client whose API server is the fake cluster.
+    pub fn client(cluster: Arc<Mutex<Cluster>>) -> kube::Client {
+        let (service, handle) = tower_test::mock::pair::<Request<Body>, Response<Body>>();
+        tokio::spawn(async move {
+            let mut handle = std::pin::pin!(handle);
+            while let Some((req, send)) = handle.next_request().await {
+                let (parts, body) = req.into_parts();
+                let bytes = body.collect_bytes().await.unwrap();
+                let body = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+                let path = parts.uri.path_and_query().unwrap().to_string();
+                let (code, text) = answer(&cluster, &parts.method, &path, body);
+                send.send_response(
+                    Response::builder()
+                        .status(code)
+                        .body(Body::from(text.into_bytes()))
+                        .unwrap(),
+                );
+            }
+        });
+        kube::Client::new(service, NS)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_training_job_on_a_cluster_runs_the_real_trainer_through_s3_and_resumes_a_lost_pod() {
+    use miles_orchestrator::config::KubernetesExecutor;
+    use miles_orchestrator::events::Reporter;
+    use miles_orchestrator::run_dir::RunDir;
+    use miles_orchestrator::training::Training;
+    use miles_orchestrator::training::kubernetes::KubeTrainer;
+    use std::sync::{Arc, Mutex};
+
+    let moto = start_moto("cluster");
+    let url = "s3://cluster/lab";
+    let dir = tmp("cluster");
+    let run = RunDir(dir.join("data/runs/r1"));
+    let mut store = DatasetStore::open(&run.dataset()).unwrap();
+    for i in 0..4 {
+        store.append(&test_episode(i, 14, 16)).unwrap();
+    }
+    let env = [
+        (
+            "AWS_ENDPOINT_URL",
+            format!("http://127.0.0.1:{}", moto.port),
+        ),
+        ("AWS_ALLOW_HTTP", "true".into()),
+        ("AWS_ACCESS_KEY_ID", "testing".into()),
+        ("AWS_SECRET_ACCESS_KEY", "testing".into()),
+        ("AWS_REGION", "us-east-1".into()),
+    ]
+    .map(|(k, v)| (k.to_string(), v));
+    let cluster = Arc::new(Mutex::new(fake_cluster::Cluster::default()));
+    cluster
+        .lock()
+        .unwrap()
+        .secrets
+        .insert("miles-store".into(), env.to_vec());
+    let exec = KubernetesExecutor {
+        namespace: fake_cluster::NS.into(),
+        store: url.into(),
+        poll_ms: 50,
+        ..KubernetesExecutor::default()
+    };
+    let models = dir.join("models");
+    let trainer = KubeTrainer::with_store(
+        fake_cluster::client(cluster.clone()),
+        &exec,
+        &models,
+        s3(&moto, url),
+    );
+    let events = Arc::new(Mutex::new(Vec::new()));
+    let sink = events.clone();
+    let rep = Reporter::new(move |e| sink.lock().unwrap().push(e));
+    let args: Vec<String> = [
+        "--epochs",
+        "3",
+        "--steps-per-epoch",
+        "2",
+        "--batch-size",
+        "2",
+        "--seq-len",
+        "4",
+    ]
+    .map(String::from)
+    .to_vec();
+    let checkpoints = run.checkpoints().join("t-miles");
+    let t = Training {
+        subcommand: "train",
+        args: &args,
+        dataset: &run.dataset(),
+        work_dir: Some(&checkpoints),
+        name: "t-miles",
+    };
+    let version = tokio::time::timeout(Duration::from_secs(300), trainer.train(&run, t, &rep))
+        .await
+        .expect("training on the fake cluster took over 5 min")
+        .unwrap();
+
+    assert_eq!(version, 1);
+    assert_eq!(
+        cluster.lock().unwrap().pods_started,
+        2,
+        "one pod lost, one replacement"
+    );
+    for f in ["policy.onnx", "policy.json"] {
+        assert!(
+            models.join("policies/t-miles/1").join(f).is_file(),
+            "{f} not fetched"
+        );
+    }
+    let ev = events.lock().unwrap();
+    let epochs: Vec<u32> = ev
+        .iter()
+        .filter(|e| e.kind == "epoch")
+        .map(|e| e.current)
+        .collect();
+    assert_eq!(epochs, [1, 2, 3], "the replacement resumed after epoch 1");
+    let kinds: Vec<&str> = ev
+        .iter()
+        .map(|e| e.kind.as_str())
+        .filter(|k| *k != "epoch")
+        .collect();
+    assert_eq!(
+        kinds,
+        ["uploaded", "submitted", "pod", "pod_failed", "resumed"]
+    );
+    // The store: the dataset the daemon uploaded, the version the pod published, no resume
+    // point left behind.
+    let remote = s3(&moto, url);
+    assert_eq!(remote.policy_versions("t-miles").await.unwrap(), [1]);
+    let copy = dir.join("copy");
+    remote
+        .pull_dir("runs/r1/checkpoints/t-miles", &copy)
+        .await
+        .unwrap();
+    assert!(copy.join("model.bpk").is_file());
+    assert!(
+        !copy.join("state.json").exists(),
+        "a finished job is no resume point"
+    );
+    let _ = std::fs::remove_dir_all(dir);
 }

@@ -96,6 +96,18 @@ impl KubeTrainer {
                 "train_executor kubernetes needs an object store the pod can reach: miles-orchestrator --store URL (or train_executor.store)".into(),
             ));
         }
+        let store = Remote::open(&exec.store)?;
+        Ok(Self::with_store(client, exec, models, store))
+    }
+
+    /// As [`KubeTrainer::new`], with the store already open (its options given, not read from
+    /// the environment).
+    pub fn with_store(
+        client: Client,
+        exec: &KubernetesExecutor,
+        models: &Path,
+        store: Remote,
+    ) -> Self {
         let (jobs, pods) = if exec.namespace.is_empty() {
             (
                 Api::default_namespaced(client.clone()),
@@ -107,13 +119,13 @@ impl KubeTrainer {
                 Api::namespaced(client, &exec.namespace),
             )
         };
-        Ok(Self {
+        Self {
             jobs,
             pods,
             exec: exec.clone(),
-            store: Remote::open(&exec.store)?,
+            store,
             models: models.into(),
-        })
+        }
     }
 
     /// One training run as a Job; the version the trainer registered.
