@@ -101,10 +101,12 @@ fn defaults(args: &ServeArgs) -> Result<JobConfig> {
         cfg.models_dir = m.clone();
     }
     // The cluster's trainer pods reach the daemon's store unless the executor names its own.
-    if let (TrainExecutor::Kubernetes(k), Some(store)) = (&mut cfg.train_executor, &args.store)
+    if let TrainExecutor::Kubernetes(k) = &mut cfg.train_executor
         && k.store.is_empty()
     {
-        k.store = store.clone();
+        k.store = args.store.clone().context(
+            "train_executor kubernetes: the trainer pods need an object store (--store URL, MILES_STORE, or train_executor.store)",
+        )?;
     }
     cfg.trainer = match &args.trainer {
         Some(t) => t.clone(),

@@ -3,7 +3,8 @@
 //! is free ([`super::fan_out`]), resets its scene as the human leaves it, returns to the
 //! segment's first waypoint by replay and collects the segment (Algorithm 1 over those
 //! waypoints). R is the first disturbance in the demonstration's order; a segment past an R
-//! found already is not started, and what one in flight keeps past R is not fused.
+//! found already is not started, one in flight is stopped as soon as an R before it is found
+//! (its robot is free for a segment that still counts), and nothing kept past R is fused.
 //!
 //! What differs from one robot collecting in order: each segment starts in the demonstration's
 //! scene, so a small change to the scene that the check let pass at one waypoint does not carry
@@ -16,7 +17,6 @@
 //! resumed collection goes on with each unfinished segment where it stopped.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use miles::demonstration::Demonstration;
@@ -27,7 +27,7 @@ use miles::miles::{
 };
 use miles_store::DatasetStore;
 use serde::{Deserialize, Serialize};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 
 use super::collect::{
     Collected, CollectionProgress, append_trajectory, clear_collection, describe, unavailable,
@@ -124,14 +124,14 @@ pub(super) async fn collect_segments(
         pool.len()
     ));
     // Where an earlier attempt found R already.
-    let stop = Arc::new(AtomicUsize::new(
+    let (stop, _) = watch::channel(
         progress
             .segments
             .iter()
             .filter_map(|s| s.disturbed_at)
             .min()
             .unwrap_or(usize::MAX),
-    ));
+    );
     let todo: Vec<usize> = (0..progress.segments.len())
         .filter(|&i| !progress.segments[i].done)
         .collect();
@@ -158,7 +158,7 @@ pub(super) async fn collect_segments(
         demo: demo.clone(),
         ccfg: ccfg.clone(),
         rep: rep.clone(),
-        stop: stop.clone(),
+        stop,
         tx: tx.clone(),
     };
     let worker = Arc::new(worker);
@@ -232,7 +232,7 @@ struct SegmentWorker {
     ccfg: CollectionConfig,
     rep: Reporter,
     /// The earliest R any segment found: segments that start past it are not needed.
-    stop: Arc<AtomicUsize>,
+    stop: watch::Sender<usize>,
     tx: mpsc::UnboundedSender<Note>,
 }
 
@@ -250,7 +250,7 @@ impl SegmentWorker {
         let mut next = waypoints.start;
         let mut resumes = 0;
         loop {
-            if next > self.stop.load(Ordering::SeqCst) {
+            if next > *self.stop.borrow() {
                 return Ok(None);
             }
             let cfg = &self.cfg;
@@ -259,28 +259,45 @@ impl SegmentWorker {
                 .await?;
             let robot_t0 = svc.robot.observe().await.ok().map(|o| o.state.time_s);
             let mut rng = waypoint_rng(&self.ccfg, next, resumes);
+            let from = next;
             let mut sink = SegmentSink {
                 seg,
                 next: &mut next,
                 tx: &self.tx,
             };
-            let result = collect_augmentations(
+            let collecting = collect_augmentations(
                 &mut svc.robot,
                 &mut svc.perception,
                 &self.demo,
                 &self.ccfg,
-                sink.from()..end,
+                from..end,
                 &mut rng,
                 &mut sink,
-            )
-            .await;
+            );
+            let result = tokio::select! {
+                r = collecting => r,
+                r = r_found_before(self.stop.subscribe(), from) => {
+                    // Dropping the collection cancels its motion; the simulator stops the arm.
+                    self.rep.emit(
+                        "segment_stopped",
+                        format!("segment {seg}: stopped, R = {r} was found before its waypoint {from}"),
+                        (from, 0),
+                        serde_json::json!({"segment": seg, "r": r, "from": from}),
+                    );
+                    return Ok(None);
+                }
+            };
             if let (Some(a), Ok(o)) = (robot_t0, svc.robot.observe().await) {
                 let _ = self.tx.send(Note::RobotTime(o.state.time_s - a));
             }
             match result {
                 Ok(outcome) => {
                     if outcome.disturbed {
-                        self.stop.fetch_min(outcome.r, Ordering::SeqCst);
+                        self.stop.send_if_modified(|r| {
+                            let earlier = outcome.r < *r;
+                            *r = (*r).min(outcome.r);
+                            earlier
+                        });
                     }
                     let ground_truth = svc.sim.ground_truth().await.ok();
                     return Ok(Some(SegmentEnd {
@@ -302,17 +319,21 @@ impl SegmentWorker {
     }
 }
 
+/// Resolves (with R) once a segment found R before waypoint `from`: all that a segment from
+/// there keeps would be past R. Never resolves otherwise.
+async fn r_found_before(mut stop: watch::Receiver<usize>, from: usize) -> usize {
+    let found = stop.wait_for(|r| *r < from).await.map(|r| *r);
+    match found {
+        Ok(r) => r,
+        Err(_) => std::future::pending().await,
+    }
+}
+
 /// A worker's sink: everything goes to the writer; it remembers where its segment stands.
 struct SegmentSink<'a> {
     seg: usize,
     next: &'a mut usize,
     tx: &'a mpsc::UnboundedSender<Note>,
-}
-
-impl SegmentSink<'_> {
-    fn from(&self) -> usize {
-        *self.next
-    }
 }
 
 impl CollectionSink for SegmentSink<'_> {
@@ -408,6 +429,22 @@ impl Writer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[tokio::test]
+    async fn a_segment_in_flight_is_stopped_once_r_is_found_before_it() {
+        use std::time::Duration;
+        let (stop, _) = watch::channel(usize::MAX);
+        let waiting = tokio::spawn(r_found_before(stop.subscribe(), 6));
+        // R after the segment's start: its waypoints before R still count.
+        stop.send_replace(9);
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        assert!(!waiting.is_finished());
+        stop.send_replace(4);
+        let r = tokio::time::timeout(Duration::from_secs(1), waiting).await;
+        assert_eq!(r.unwrap().unwrap(), 4);
+        // R already found before the start: at once.
+        assert_eq!(r_found_before(stop.subscribe(), 5).await, 4);
+    }
 
     #[test]
     fn segments_cover_the_demonstration_once_in_order() {
