@@ -586,7 +586,7 @@ async fn a_training_job_on_a_cluster_runs_the_real_trainer_through_s3_and_resume
     let url = "s3://cluster/lab";
     let dir = tmp("cluster");
     let run = RunDir(dir.join("data/runs/r1"));
-    let mut store = DatasetStore::open(&run.dataset()).unwrap();
+    let mut store = DatasetStore::open(run.dataset()).unwrap();
     for i in 0..4 {
         store.append(&test_episode(i, 14, 16)).unwrap();
     }
@@ -660,7 +660,7 @@ async fn a_training_job_on_a_cluster_runs_the_real_trainer_through_s3_and_resume
             "{f} not fetched"
         );
     }
-    let ev = events.lock().unwrap();
+    let ev = events.lock().unwrap().clone();
     let epochs: Vec<u32> = ev
         .iter()
         .filter(|e| e.kind == "epoch")
