@@ -90,9 +90,9 @@ fn start_moto(bucket: &str) -> Moto {
     moto
 }
 
-/// The store at `url` on the moto server, configured as a deployment's environment would be.
-fn s3(moto: &Moto, url: &str) -> Remote {
-    let opts = [
+/// The environment a deployment gives a service for the moto server.
+fn s3_env(moto: &Moto) -> Vec<(String, String)> {
+    [
         (
             "AWS_ENDPOINT_URL",
             format!("http://127.0.0.1:{}", moto.port),
@@ -101,8 +101,14 @@ fn s3(moto: &Moto, url: &str) -> Remote {
         ("AWS_ACCESS_KEY_ID", "testing".into()),
         ("AWS_SECRET_ACCESS_KEY", "testing".into()),
         ("AWS_REGION", "us-east-1".into()),
-    ];
-    Remote::open_with(url, opts.map(|(k, v)| (k.to_string(), v))).unwrap()
+    ]
+    .map(|(k, v)| (k.to_string(), v))
+    .to_vec()
+}
+
+/// The store at `url` on the moto server, configured as a deployment's environment would be.
+fn s3(moto: &Moto, url: &str) -> Remote {
+    Remote::open_with(url, s3_env(moto)).unwrap()
 }
 
 fn tmp(name: &str) -> PathBuf {
@@ -590,23 +596,13 @@ async fn a_training_job_on_a_cluster_runs_the_real_trainer_through_s3_and_resume
     for i in 0..4 {
         store.append(&test_episode(i, 14, 16)).unwrap();
     }
-    let env = [
-        (
-            "AWS_ENDPOINT_URL",
-            format!("http://127.0.0.1:{}", moto.port),
-        ),
-        ("AWS_ALLOW_HTTP", "true".into()),
-        ("AWS_ACCESS_KEY_ID", "testing".into()),
-        ("AWS_SECRET_ACCESS_KEY", "testing".into()),
-        ("AWS_REGION", "us-east-1".into()),
-    ]
-    .map(|(k, v)| (k.to_string(), v));
+    let env = s3_env(&moto);
     let cluster = Arc::new(Mutex::new(fake_cluster::Cluster::default()));
     cluster
         .lock()
         .unwrap()
         .secrets
-        .insert("miles-store".into(), env.to_vec());
+        .insert("miles-store".into(), env);
     let exec = KubernetesExecutor {
         namespace: fake_cluster::NS.into(),
         store: url.into(),

@@ -166,6 +166,9 @@ fn serve(cluster: Arc<Mutex<Cluster>>) -> kube::Client {
 struct Fixture {
     _dir: tempdir::Scratch,
     run: RunDir,
+    dataset: PathBuf,
+    checkpoints: PathBuf,
+    args: Vec<String>,
     store_url: String,
     models: PathBuf,
 }
@@ -213,9 +216,23 @@ impl Fixture {
         let models = dir.0.join("models");
         Self {
             store_url: format!("file://{}", store.display()),
+            dataset: run.dataset(),
+            checkpoints: run.checkpoints().join(POLICY),
+            args: ["--epochs", "2"].map(String::from).to_vec(),
             run,
             models,
             _dir: dir,
+        }
+    }
+
+    /// A training run of `POLICY` on the run's dataset (with its checkpoints if `resumable`).
+    fn training<'a>(&'a self, subcommand: &'a str, resumable: bool) -> Training<'a> {
+        Training {
+            subcommand,
+            args: &self.args,
+            dataset: &self.dataset,
+            work_dir: resumable.then_some(self.checkpoints.as_path()),
+            name: POLICY,
         }
     }
 
@@ -244,18 +261,19 @@ fn recorder() -> (Reporter, Arc<Mutex<Vec<Event>>>) {
     (Reporter::new(move |e| sink.lock().unwrap().push(e)), events)
 }
 
-fn train_args() -> Vec<String> {
-    ["--epochs", "2"].map(String::from).to_vec()
+/// The trainer's last progress line: version `v` registered.
+fn finished(v: u32) -> String {
+    progress(TrainingProgress::Finished {
+        version: v,
+        dir: format!("/tmp/miles-trainer/models/policies/{POLICY}/{v}").into(),
+    })
 }
 
 #[tokio::test]
 async fn a_run_submits_a_gpu_job_follows_a_replacement_pod_and_fetches_the_version() {
     let f = Fixture::new("replaced");
     f.trainer_published(3);
-    let finished = progress(TrainingProgress::Finished {
-        version: 3,
-        dir: "/tmp/miles-trainer/models/policies/x/3".into(),
-    });
+    let finished = finished(3);
     let cluster = Arc::new(Mutex::new(Cluster {
         pods: vec![
             FakePod {
@@ -284,15 +302,7 @@ async fn a_run_submits_a_gpu_job_follows_a_replacement_pod_and_fetches_the_versi
     let client = serve(cluster.clone());
     let trainer = KubeTrainer::new(client, &f.exec(), &f.models).unwrap();
     let (rep, events) = recorder();
-    let checkpoints = f.run.checkpoints().join(POLICY);
-    let args = train_args();
-    let t = Training {
-        subcommand: "train",
-        args: &args,
-        dataset: &f.run.dataset(),
-        work_dir: Some(&checkpoints),
-        name: POLICY,
-    };
+    let t = f.training("train", true);
     let version = trainer.train(&f.run, t, &rep).await.unwrap();
     assert_eq!(version, 3);
     assert!(
@@ -400,14 +410,7 @@ async fn a_cancelled_run_deletes_its_job_and_pods() {
     let cluster = Arc::new(Mutex::new(Cluster::default()));
     let client = serve(cluster.clone());
     let trainer = KubeTrainer::new(client, &f.exec(), &f.models).unwrap();
-    let args = train_args();
-    let t = Training {
-        subcommand: "train",
-        args: &args,
-        dataset: &f.run.dataset(),
-        work_dir: None,
-        name: POLICY,
-    };
+    let t = f.training("train", false);
     let rep = Reporter::log_only();
     let run = trainer.train(&f.run, t, &rep);
     // The Job never ends: the run is still following it when the job is cancelled.
@@ -442,14 +445,7 @@ async fn a_failed_job_fails_the_run_with_kubernetes_reason() {
         ..Cluster::default()
     }));
     let trainer = KubeTrainer::new(serve(cluster.clone()), &f.exec(), &f.models).unwrap();
-    let args = train_args();
-    let t = Training {
-        subcommand: "train-keypoints",
-        args: &args,
-        dataset: &f.run.dataset(),
-        work_dir: None,
-        name: POLICY,
-    };
+    let t = f.training("train-keypoints", false);
     let e = trainer
         .train(&f.run, t, &Reporter::log_only())
         .await
@@ -471,10 +467,7 @@ async fn a_failed_job_fails_the_run_with_kubernetes_reason() {
 async fn a_running_job_of_the_same_name_is_adopted_after_a_daemon_restart() {
     let f = Fixture::new("adopt");
     f.trainer_published(1);
-    let finished = progress(TrainingProgress::Finished {
-        version: 1,
-        dir: "/x".into(),
-    });
+    let finished = finished(1);
     let cluster = Arc::new(Mutex::new(Cluster {
         existing: Some(json!({
             "apiVersion": "batch/v1", "kind": "Job",
@@ -491,14 +484,7 @@ async fn a_running_job_of_the_same_name_is_adopted_after_a_daemon_restart() {
     }));
     let trainer = KubeTrainer::new(serve(cluster.clone()), &f.exec(), &f.models).unwrap();
     let (rep, events) = recorder();
-    let args = train_args();
-    let t = Training {
-        subcommand: "train",
-        args: &args,
-        dataset: &f.run.dataset(),
-        work_dir: None,
-        name: POLICY,
-    };
+    let t = f.training("train", false);
     assert_eq!(trainer.train(&f.run, t, &rep).await.unwrap(), 1);
     let kinds: Vec<String> = events
         .lock()
