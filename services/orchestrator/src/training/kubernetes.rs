@@ -137,7 +137,7 @@ impl KubeTrainer {
     ) -> Result<u32, JobError> {
         let keys = StoreKeys::of(run, &t)?;
         self.upload_dataset(t.dataset, &keys.dataset, rep).await?;
-        let manifest = job_for(&self.exec, self.store.url(), run, t)?;
+        let manifest = job_manifest(&self.exec, self.store.url(), &t, &keys)?;
         let uid = self.submit(manifest.clone(), rep).await?;
         let name = manifest.metadata.name.unwrap_or_default();
         let mut on_cancel = DeleteOnDrop {
@@ -286,11 +286,12 @@ impl KubeTrainer {
             logs.read.insert(pod_uid.clone(), n);
             if ended {
                 if phase == "Failed" {
+                    let why = termination(&pod);
                     rep.emit(
                         "pod_failed",
-                        format!("trainer pod {pod_name} failed: {}", termination(&pod)),
+                        format!("trainer pod {pod_name} failed: {why}"),
                         (0, 0),
-                        serde_json::json!({"pod": pod_name, "reason": termination(&pod)}),
+                        serde_json::json!({"pod": pod_name, "reason": why}),
                     );
                 }
                 logs.done.insert(pod_uid);
