@@ -170,39 +170,60 @@ def quantise_dino():
     print(f"dino-int8: {out}")
 
 
-def resize_dino(size):
+def resize_dino(size, blocks=None):
     """The int8 model at a smaller input: the exported graph interpolates DINOv2's position
     embeddings from the input's shape, so only the declared input dims change (symbolic). size
-    must be a multiple of the 14-pixel patch; the grid is size / 14."""
+    must be a multiple of the 14-pixel patch; the grid is size / 14. With `blocks`, the graph is
+    also cut after that many of the 12 transformer blocks (`dino-int8-SIZE-bBLOCKS`): the
+    tokens of the residual stream there, without the final layer norm (the disturbance check
+    compares them by cosine)."""
     import onnx
+    import onnx.utils
 
     src_dir = os.path.join(MODELS, "dino-int8")
     src_manifest = json.load(open(os.path.join(src_dir, "manifest.json")))
-    d = os.path.join(MODELS, f"dino-int8-{size}")
+    name = f"dino-int8-{size}" + (f"-b{blocks}" if blocks else "")
+    d = os.path.join(MODELS, name)
     os.makedirs(d, exist_ok=True)
-    out = os.path.join(d, f"dinov2_vits14_focus_backbone_int8_{size}.onnx")
+    out = os.path.join(d, f"dinov2_vits14_focus_backbone_int8_{size}" + (f"_b{blocks}" if blocks else "") + ".onnx")
     manifest_path = os.path.join(d, "manifest.json")
     if current(out, manifest_path, src_manifest["sha256"]):
-        print(f"dino-int8-{size}: {out}")
+        print(f"{name}: {out}")
         return
     model = onnx.load(os.path.join(src_dir, src_manifest["file"]))
     dims = model.graph.input[0].type.tensor_type.shape.dim
     dims[2].dim_param, dims[3].dim_param = "height", "width"
     onnx.save(model, out + ".part")
+    tokens = src_manifest["output"]["name"]
+    if blocks:
+        tokens = f"/backbone/encoder/layer.{blocks - 1}/Add_1_output_0"
+        onnx.utils.extract_model(out + ".part", out + ".part", [src_manifest["input"]["name"]], [tokens])
     os.replace(out + ".part", out)
     manifest = dict(src_manifest)
+    cut = f", cut after block {blocks} of 12 (no final layer norm)" if blocks else ""
     manifest.update(
-        name=f"{src_manifest['name']}-{size}",
-        description=src_manifest["description"] + f" Run at {size}x{size} input ({size // 14}x{size // 14} patches).",
+        name=f"{src_manifest['name']}-{size}" + (f"-b{blocks}" if blocks else ""),
+        description=src_manifest["description"] + f" Run at {size}x{size} input ({size // 14}x{size // 14} patches){cut}.",
         file=os.path.basename(out),
         sha256=sha256(out),
         source={"model": src_manifest["file"], "sha256": src_manifest["sha256"],
-                "change": "input height and width made symbolic"},
+                "change": "input height and width made symbolic" + (f"; outputs {tokens}" if blocks else "")},
     )
     manifest["input"] = dict(src_manifest["input"], size=size, resize=size)
-    manifest["output"] = dict(src_manifest["output"], grid=size // 14)
+    manifest["output"] = dict(src_manifest["output"], name=tokens, grid=size // 14)
     write_manifest(manifest_path, manifest)
-    print(f"dino-int8-{size}: {out}")
+    print(f"{name}: {out}")
+
+
+def variant(spec):
+    """`SIZE` or `SIZE:BLOCKS` (`--variant 126`, `--variant 168:8`): a smaller feature model for
+    the disturbance check, compared by `miles-perception bench --feature-model` and judged by
+    `miles calibrate` (docs/results.md)."""
+    size, _, blocks = spec.partition(":")
+    size, blocks = int(size), int(blocks) if blocks else None
+    if size % 14 or not 14 <= size <= 224 or (blocks is not None and not 1 <= blocks <= 12):
+        raise SystemExit(f"--variant {spec}: SIZE a multiple of 14 up to 224, BLOCKS 1-12")
+    return size, blocks
 
 
 if __name__ == "__main__":
@@ -210,3 +231,10 @@ if __name__ == "__main__":
     fetch_dino()
     quantise_dino()
     resize_dino(168)
+    resize_dino(112, 8)
+    args = sys.argv[1:]
+    while args:
+        if args[0] != "--variant" or len(args) < 2:
+            raise SystemExit("usage: fetch_models.py [--variant SIZE[:BLOCKS]]...")
+        resize_dino(*variant(args[1]))
+        args = args[2:]

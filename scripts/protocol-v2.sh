@@ -11,11 +11,13 @@
 # Single-stage tasks use test block BLOCK (seeds 40000 + 1000 BLOCK, …), Self-Replay's tasks
 # block BLOCK + 1.
 # The services run from a copy of the binaries (out/v2/bin), so the tree can be rebuilt
-# meanwhile; each task's runs, logs and tables land in out/v2/TASK.
+# meanwhile; each task's runs, logs and tables land in out/v2/TASK. JOBS names the script of
+# jobs run per task against the daemon (default scripts/protocol-v2-jobs.sh; the
+# architecture table's is scripts/architecture-jobs.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 : "${BLOCK:?set BLOCK, the test block these tables spend (docs/results.md lists the spent ones)}"
-export BLOCK EPISODES="${EPISODES:-50}"
+export BLOCK EPISODES="${EPISODES:-50}" JOBS="${JOBS:-scripts/protocol-v2-jobs.sh}"
 bash scripts/fetch-models.sh
 cargo build --locked -p miles-robot-sim -p miles-perception -p miles-trainer -p miles-orchestrator \
   --features miles-orchestrator/rerun   # the same build as run.sh and the test command
@@ -32,5 +34,5 @@ for task in "$@"; do
     bash -c 'exec bash scripts/with-service.sh MILES_ADDR "$BIN/miles-orchestrator" \
       --robot "$MILES_SIM" --perception "$MILES_PERCEPTION" --data "$DATA" \
       --models .cache/models --trainer "$BIN/miles-trainer" --no-resume -- \
-      bash scripts/protocol-v2-jobs.sh'
+      bash "$JOBS"'
 done
