@@ -25,7 +25,7 @@ if [ -n "${DATASET:-}" ]; then
   out="$(mktemp -d)"
   for arch in compact miles-resnet18; do
     echo "== training $arch on $feature: ${EPOCHS:-3} epochs of 50 steps on $DATASET"
-    /usr/bin/time -f "wall %e s" env BURN_DEVICE="$feature" "$trainer" train --dataset "$DATASET" \
+    time env BURN_DEVICE="$feature" "$trainer" train --dataset "$DATASET" \
       --models "$out/models" --name "gpu-check-$arch" --architecture "$arch" \
       --epochs "${EPOCHS:-3}" --steps-per-epoch 50
   done
