@@ -4,8 +4,8 @@
 # Prints the environment the build and the trainer need, for `eval`:
 #
 #   eval "$(bash scripts/libtorch-env.sh)"
-#   cargo build --release -p miles-trainer --features tch
-#   BURN_DEVICE=tch target/release/miles-trainer bench
+#   cargo build -p miles-trainer --features tch
+#   BURN_DEVICE=tch target/debug/miles-trainer bench --compare
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 venv="$root/.cache/libtorch-venv"
