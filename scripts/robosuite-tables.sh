@@ -7,16 +7,18 @@
 #
 #   BLOCK=0 EPISODES=50 bash scripts/robosuite-tables.sh lift door nut_assembly_square stack pick_place_can
 #
+# ROBOTS=K starts K bridges for the single-stage tasks (`miles run --robots K`): the evaluation's
+# episodes run on whichever bridge is free.
+#
 # The services run from a copy of the binaries (out/robosuite/bin), so the tree can be rebuilt
 # meanwhile; each task's runs, logs and tables land in out/robosuite/TASK.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 : "${BLOCK:?set BLOCK, the test block these tables spend (docs/results.md lists the spent ones)}"
-export BLOCK EPISODES="${EPISODES:-50}"
+export BLOCK EPISODES="${EPISODES:-50}" ROBOTS="${ROBOTS:-1}"
 py="$(bash scripts/robosuite-env.sh)"
 bash scripts/fetch-models.sh
-cargo build --locked -p miles-perception -p miles-trainer -p miles-orchestrator \
-  --features miles-orchestrator/rerun   # the same build as run.sh and the test command
+cargo build --workspace --locked --bins --features miles-orchestrator/rerun   # the test command's build
 mkdir -p out/robosuite/bin
 cp target/debug/miles target/debug/miles-perception target/debug/miles-trainer \
   target/debug/miles-orchestrator out/robosuite/bin/
@@ -41,7 +43,7 @@ for task in "$@"; do
       cp "$DATA/runs/$task/self-replay/evaluation.md" "$DATA/table.md"
       ;;
     *)
-      "$BIN/miles" run --robot-server robosuite --task "$task" --test-block "$BLOCK" \
+      "$BIN/miles" run --robot-server robosuite --task "$task" --test-block "$BLOCK" --robots "$ROBOTS" \
         --episodes "$EPISODES" --set 'evaluation.methods=["miles","replay","bc-demo"]' --data "$DATA"
       cp "$DATA/runs/$task/evaluation.md" "$DATA/table.md"
       ;;
