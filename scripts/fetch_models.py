@@ -14,9 +14,9 @@ writes them with their manifests into the models directory (default .cache/model
 - DINO int8: the same backbone with its MatMul weights dynamically quantised to int8 by
   onnxruntime.quantization (QInt8, per tensor): ~1.5x faster on CPU, patch features within
   cosine 0.998 of the fp32 model.
-- DINO int8 at 168 (`dino-int8-168`): the same file with symbolic input height and width, run at
-  168x168 (12x12 patches, 145 tokens): the graph interpolates the position embeddings from the
-  input's shape. About half the work of 224, and it separates the calibration's disturbances as
+- DINO int8 at 168 (`dino-int8-168`): the same file with its input fixed at 1x3x168x168
+  (12x12 patches, 145 tokens): the graph interpolates the position embeddings from the input's
+  shape, a constant ONNX Runtime folds when it builds the session. About half the work of 224, and it separates the calibration's disturbances as
   well (docs/results.md): the perception service uses it by default.
 
 Idempotent: files whose checksums already match are left alone.
@@ -59,15 +59,17 @@ def ok(path, digest):
     return os.path.exists(path) and sha256(path) == digest
 
 
-def current(out, manifest_path, source_sha=None):
+def current(out, manifest_path, source_sha=None, change=None):
     """The model file matches its manifest (and, for a derived model, the manifest names
-    `source_sha` as its source): nothing to do."""
+    `source_sha` as its source and `change` as the recipe that made it): nothing to do."""
     if not os.path.exists(manifest_path):
         return False
     with open(manifest_path) as f:
         m = json.load(f)
+    source = m.get("source", {})
     return ok(out, m.get("sha256", "")) and (
-        source_sha is None or m.get("source", {}).get("sha256") == source_sha)
+        source_sha is None or source.get("sha256") == source_sha) and (
+        change is None or source.get("change") == change)
 
 
 def write_manifest(manifest_path, manifest):
@@ -172,11 +174,14 @@ def quantise_dino():
 
 def resize_dino(size, blocks=None):
     """The int8 model at a smaller input: the exported graph interpolates DINOv2's position
-    embeddings from the input's shape, so only the declared input dims change (symbolic). size
-    must be a multiple of the 14-pixel patch; the grid is size / 14. With `blocks`, the graph is
-    also cut after that many of the 12 transformer blocks (`dino-int8-SIZE-bBLOCKS`): the
-    tokens of the residual stream there, without the final layer norm (the disturbance check
-    compares them by cosine)."""
+    embeddings from the input's shape, so only the declared input dims change. They are fixed
+    at 1 x 3 x size x size (the service checks one image at a time), so ONNX Runtime folds that
+    interpolation into a constant when the session is built instead of resizing the embeddings
+    on every run (with symbolic dims, Resize took ~18% of a 168x168 run; the outputs are equal
+    to the bit). size must be a multiple of the 14-pixel patch; the grid is size / 14. With
+    `blocks`, the graph is also cut after that many of the 12 transformer blocks
+    (`dino-int8-SIZE-bBLOCKS`): the tokens of the residual stream there, without the final
+    layer norm (the disturbance check compares them by cosine)."""
     import onnx
     import onnx.utils
 
@@ -187,16 +192,21 @@ def resize_dino(size, blocks=None):
     os.makedirs(d, exist_ok=True)
     out = os.path.join(d, f"dinov2_vits14_focus_backbone_int8_{size}" + (f"_b{blocks}" if blocks else "") + ".onnx")
     manifest_path = os.path.join(d, "manifest.json")
-    if current(out, manifest_path, src_manifest["sha256"]):
+    tokens = src_manifest["output"]["name"]
+    if blocks:
+        tokens = f"/backbone/encoder/layer.{blocks - 1}/Add_1_output_0"
+    change = f"input fixed at 1x3x{size}x{size}" + (f"; outputs {tokens}" if blocks else "")
+    if current(out, manifest_path, src_manifest["sha256"], change):
         print(f"{name}: {out}")
         return
     model = onnx.load(os.path.join(src_dir, src_manifest["file"]))
     dims = model.graph.input[0].type.tensor_type.shape.dim
-    dims[2].dim_param, dims[3].dim_param = "height", "width"
+    for dim, value in zip(dims, [1, 3, size, size]):
+        dim.ClearField("dim_param")
+        dim.dim_value = value
+    del model.graph.value_info[:]  # the 224x224 shapes the exporter recorded
     onnx.save(model, out + ".part")
-    tokens = src_manifest["output"]["name"]
     if blocks:
-        tokens = f"/backbone/encoder/layer.{blocks - 1}/Add_1_output_0"
         onnx.utils.extract_model(out + ".part", out + ".part", [src_manifest["input"]["name"]], [tokens])
     os.replace(out + ".part", out)
     manifest = dict(src_manifest)
@@ -206,8 +216,7 @@ def resize_dino(size, blocks=None):
         description=src_manifest["description"] + f" Run at {size}x{size} input ({size // 14}x{size // 14} patches){cut}.",
         file=os.path.basename(out),
         sha256=sha256(out),
-        source={"model": src_manifest["file"], "sha256": src_manifest["sha256"],
-                "change": "input height and width made symbolic" + (f"; outputs {tokens}" if blocks else "")},
+        source={"model": src_manifest["file"], "sha256": src_manifest["sha256"], "change": change},
     )
     manifest["input"] = dict(src_manifest["input"], size=size, resize=size)
     manifest["output"] = dict(src_manifest["output"], name=tokens, grid=size // 14)

@@ -43,12 +43,17 @@ def main():
     ap.add_argument("--manifest", required=True, help="a miles patch-feature manifest.json")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=60)
+    ap.add_argument("--profile", metavar="PREFIX",
+                    help="ONNX Runtime's per-operator profile, written to PREFIX_<timestamp>.json")
     a = ap.parse_args()
     with open(a.manifest) as f:
         m = json.load(f)
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.intra_op_num_threads = a.threads
+    if a.profile:
+        so.enable_profiling = True
+        so.profile_file_prefix = a.profile
     path = os.path.join(os.path.dirname(a.manifest), m["file"])
     session = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
     size, name, out = m["input"]["size"], m["input"]["name"], m["output"]["name"]
@@ -85,7 +90,7 @@ def main():
         framework=f"onnxruntime {ort.__version__} (Python)", model=m["name"], size=size, threads=a.threads,
         runs=a.runs, model_p50_ms=percentile(model_ms, 0.5), model_p99_ms=percentile(model_ms, 0.99),
         check_p50_ms=percentile(check_ms, 0.5), check_p99_ms=percentile(check_ms, 0.99),
-        similarity=similarity)))
+        similarity=similarity, profile=session.end_profiling() if a.profile else None)))
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 //! clients — all over loopback gRPC against this process's own server.
 
 use std::path::PathBuf;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use miles_proto::v1::{self, perception_client::PerceptionClient};
@@ -88,6 +88,11 @@ fn runtime_reference(
             "--runs",
             &runs.to_string(),
         ])
+        .args(config.ort_profile.iter().flat_map(|p| {
+            let mut prefix = p.clone().into_os_string();
+            prefix.push("-python");
+            [std::ffi::OsString::from("--profile"), prefix]
+        }))
         .output()
         .with_context(|| {
             format!(
@@ -117,6 +122,7 @@ pub fn run(
     compare: Option<PathBuf>,
 ) -> Result<()> {
     let loaded = load(&config, CancellationToken::new()).map_err(anyhow::Error::msg)?;
+    let features_ended = loaded.features.liveness().ended();
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
@@ -241,6 +247,8 @@ pub fn run(
         }
         cancel.cancel();
         let _ = server.await;
+        // The model is dropped (its ONNX Runtime profile written) on the actor's thread.
+        let _ = tokio::time::timeout(Duration::from_secs(10), features_ended).await;
         if let Some(path) = json {
             std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
         }

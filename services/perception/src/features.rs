@@ -85,6 +85,8 @@ pub struct FeatureModel {
     pub manifest: FeatureManifest,
     pub path: PathBuf,
     session: Session,
+    /// ONNX Runtime's profiler is on: its file is written when the model is dropped.
+    profiling: bool,
 }
 
 impl FeatureModel {
@@ -94,6 +96,17 @@ impl FeatureModel {
         manifest_path: &Path,
         threads: usize,
     ) -> Result<Self, PerceptionError> {
+        Self::load_profiled(env, manifest_path, threads, None)
+    }
+
+    /// [`FeatureModel::load`] with ONNX Runtime's per-operator profiler writing under
+    /// `profile` (see [`runtime::profiled_session`]).
+    pub fn load_profiled(
+        env: &Environment,
+        manifest_path: &Path,
+        threads: usize,
+        profile: Option<&Path>,
+    ) -> Result<Self, PerceptionError> {
         let manifest = FeatureManifest::read(manifest_path)?;
         let dir = manifest_path.parent().unwrap_or(Path::new("."));
         let path = dir.join(&manifest.file);
@@ -102,7 +115,7 @@ impl FeatureModel {
                 PerceptionError::Setup(format!("{m}; {FETCH_HINT}"))
             }
         })?;
-        let session = runtime::session(env, &bytes, threads)?;
+        let session = runtime::profiled_session(env, &bytes, threads, profile)?;
         if !session
             .inputs()
             .iter()
@@ -129,6 +142,7 @@ impl FeatureModel {
             manifest,
             path,
             session,
+            profiling: profile.is_some(),
         })
     }
 
@@ -167,5 +181,19 @@ impl FeatureModel {
         let mut patches = data[prefix * dim..].to_vec();
         vision::normalise_patches(&mut patches, dim);
         Ok((patches, elapsed))
+    }
+}
+
+/// Ends ONNX Runtime's profile (it writes the file) and says where it went.
+impl Drop for FeatureModel {
+    fn drop(&mut self) {
+        if self.profiling {
+            match self.session.end_profiling() {
+                Ok(file) => {
+                    tracing::info!(%file, "ONNX Runtime profile of the feature model written")
+                }
+                Err(e) => tracing::warn!(error = %e, "ONNX Runtime profile not written"),
+            }
+        }
     }
 }

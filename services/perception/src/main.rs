@@ -41,6 +41,12 @@ struct Cli {
     /// ONNX Runtime intra-op threads.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Profile the feature model with ONNX Runtime's profiler: every operator's time is written
+    /// to PREFIX_<timestamp>.json when the service stops (with `bench --compare`, Python's
+    /// session writes PREFIX-python_<timestamp>.json); compare them with
+    /// benches/reference/ort_profile.py.
+    #[arg(long, value_name = "PREFIX")]
+    ort_profile: Option<PathBuf>,
     #[command(flatten)]
     security: miles_proto::security::ServerSecurityArgs,
     #[command(subcommand)]
@@ -83,6 +89,7 @@ fn main() -> Result<()> {
             .as_deref()
             .map(miles_store::remote::Remote::open)
             .transpose()?,
+        ort_profile: cli.ort_profile,
         ..Default::default()
     };
     if let Some(Command::Bench {
@@ -96,6 +103,9 @@ fn main() -> Result<()> {
     }
     let cancel = CancellationToken::new();
     let loaded = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;
+    // The feature actor's thread drops the model (and ends an ONNX Runtime profile) after the
+    // server stops: wait for it before the process exits.
+    let features_ended = loaded.features.liveness().ended();
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async {
         miles_proto::server::cancel_on_signal(cancel.clone(), "shutting down");
@@ -105,6 +115,7 @@ fn main() -> Result<()> {
                 .await
                 .map_err(|e| anyhow::anyhow!(e))?;
         serve(listener, loaded, security, cancel).await?;
+        let _ = tokio::time::timeout(std::time::Duration::from_secs(10), features_ended).await;
         Ok(())
     })
 }

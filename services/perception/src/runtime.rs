@@ -85,11 +85,27 @@ pub fn session(
     model: &[u8],
     threads: usize,
 ) -> Result<ort::session::Session, PerceptionError> {
+    profiled_session(env, model, threads, None)
+}
+
+/// [`session`], with ONNX Runtime's profiler on when `profile` is given: every operator's
+/// kernel time is written to `<profile>_<timestamp>.json` (Chrome trace format) when the
+/// session ends, the same file Python's `SessionOptions.enable_profiling` writes, so the two
+/// runtimes' per-operator times can be compared (`benches/reference/ort_profile.py`).
+pub fn profiled_session(
+    env: &Environment,
+    model: &[u8],
+    threads: usize,
+    profile: Option<&Path>,
+) -> Result<ort::session::Session, PerceptionError> {
     use ort::session::builder::GraphOptimizationLevel;
-    Ok(ort::session::Session::builder(env)?
+    let mut builder = ort::session::Session::builder(env)?
         .with_optimization_level(GraphOptimizationLevel::Level3)
         .map_err(ort::Error::from)?
         .with_intra_threads(threads)
-        .map_err(ort::Error::from)?
-        .commit_from_memory(model)?)
+        .map_err(ort::Error::from)?;
+    if let Some(prefix) = profile {
+        builder = builder.with_profiling(prefix).map_err(ort::Error::from)?;
+    }
+    Ok(builder.commit_from_memory(model)?)
 }

@@ -48,6 +48,9 @@ pub struct PerceptionConfig {
     /// versions are brought into `<models>/policies` when models are listed or loaded, so a
     /// version published there (by a daemon elsewhere) is loaded by `LoadModel(name, 0)`.
     pub registry: Option<Remote>,
+    /// ONNX Runtime's per-operator profile of the feature model's session, written under this
+    /// prefix when the service stops (`<prefix>_<timestamp>.json`); off by default.
+    pub ort_profile: Option<PathBuf>,
 }
 
 impl Default for PerceptionConfig {
@@ -59,6 +62,7 @@ impl Default for PerceptionConfig {
             max_cached_references: 4096,
             max_sessions: 1024,
             registry: None,
+            ort_profile: None,
         }
     }
 }
@@ -146,7 +150,12 @@ pub fn load(
         .models
         .join(&config.feature_model)
         .join("manifest.json");
-    let model = FeatureModel::load(&env, &manifest, config.threads)?;
+    let model = FeatureModel::load_profiled(
+        &env,
+        &manifest,
+        config.threads,
+        config.ort_profile.as_deref(),
+    )?;
     let registry = config.registry.clone().map(|remote| RegistryMirror {
         remote,
         local: config.models.join("policies"),

@@ -142,3 +142,46 @@ fn check_separation(name: &str) {
         }
     }
 }
+
+/// `--ort-profile`: ONNX Runtime's profiler records every run of the feature model, and the
+/// derived model's fixed input lets it fold the position embeddings' interpolation into a
+/// constant (no Resize runs per check; scripts/fetch_models.py's `resize_dino`).
+#[test]
+fn the_profiler_records_each_run_and_no_resize() {
+    let dir = std::env::temp_dir().join(format!("miles-ort-profile-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let lib = runtime::find_library(&default_models_dir()).unwrap();
+    let env = runtime::environment(&lib).unwrap();
+    let manifest = default_models_dir()
+        .join(miles_perception::server::DEFAULT_FEATURE_MODEL)
+        .join("manifest.json");
+    let mut m = FeatureModel::load_profiled(&env, &manifest, 2, Some(&dir.join("p"))).unwrap();
+    let ep = reset(TaskKind::UsbInsertion, 3, Variation::default());
+    let img = wrist(&ep);
+    for _ in 0..2 {
+        m.extract(img.0, img.0, &img.1).unwrap();
+    }
+    drop(m);
+    let file = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|x| x == "json"))
+        .expect("a profile file");
+    let events: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    let runs = events.iter().filter(|e| e["name"] == "model_run").count();
+    assert_eq!(runs, 2, "{}", file.display());
+    let ops: std::collections::BTreeSet<&str> = events
+        .iter()
+        .filter_map(|e| e["args"]["op_name"].as_str())
+        .collect();
+    assert!(
+        ops.contains("MatMulIntegerToFloat") || ops.contains("DynamicQuantizeMatMul"),
+        "{ops:?}"
+    );
+    assert!(
+        !ops.contains("Resize"),
+        "the position embeddings are resized per run: {ops:?}"
+    );
+}
