@@ -16,7 +16,7 @@ use tracing::{debug, info, warn};
 use crate::demo::{DemoFrame, DemoRun};
 use crate::episode::{Episode, GroundTruth, Variation};
 use crate::motion::{Motion, MotionResult, MoveSpec};
-use crate::tasks::{TaskInfo, TaskKind};
+use crate::tasks::{Task, TaskInfo};
 use crate::world::{DT, RobotConfig};
 use miles_proto::metrics::Mailbox;
 
@@ -103,7 +103,7 @@ enum Request {
         tx: tmpsc::Sender<Observation>,
     },
     Reset {
-        task: TaskKind,
+        task: Task,
         seed: u64,
         variation: Variation,
         reply: Reply<Result<ResetReply, SimError>>,
@@ -113,7 +113,7 @@ enum Request {
         image: ImageSpec,
         tx: tmpsc::Sender<Result<DemoFrame, SimError>>,
     },
-    GroundTruth(Reply<(TaskKind, u64, GroundTruth)>),
+    GroundTruth(Reply<(Task, u64, GroundTruth)>),
     Overview {
         width: u32,
         height: u32,
@@ -140,7 +140,7 @@ impl SimHandle {
     /// (for clients written against a real arm's timing); otherwise they run as fast as the CPU allows.
     pub fn spawn(
         config: RobotConfig,
-        task: TaskKind,
+        task: Task,
         seed: u64,
         realtime: bool,
         cancel: CancellationToken,
@@ -237,7 +237,7 @@ impl SimHandle {
 
     pub async fn reset(
         &self,
-        task: TaskKind,
+        task: Task,
         seed: u64,
         variation: Variation,
     ) -> Result<ResetReply, SimError> {
@@ -265,7 +265,7 @@ impl SimHandle {
         Ok(rx)
     }
 
-    pub async fn ground_truth(&self) -> Result<(TaskKind, u64, GroundTruth), SimError> {
+    pub async fn ground_truth(&self) -> Result<(Task, u64, GroundTruth), SimError> {
         self.call(Request::GroundTruth).await
     }
 

@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::camera;
-use crate::tasks::{Evaluation, TaskKind, TaskScene, add_distractors, add_distractors_in_view};
+use crate::tasks::{Evaluation, Task, TaskScene, add_distractors, add_distractors_in_view};
 use crate::world::{Lighting, Placement, RobotConfig, Role, SceneBuilder, SimWorld};
 
 /// Appearance and sensor variation of an episode (the evaluation protocol's variations).
@@ -100,7 +100,7 @@ type FrameKey = (u64, u32, ImageEncoding);
 
 pub struct Episode {
     pub world: SimWorld,
-    pub task: TaskKind,
+    pub task: Task,
     pub scene: TaskScene,
     pub seed: u64,
     pub variation: Variation,
@@ -110,7 +110,13 @@ pub struct Episode {
 impl Episode {
     /// Builds the task's scene from `seed`, puts the robot at the demonstration start (holding the
     /// tool if the task starts grasped) and lets everything come to rest.
-    pub fn reset(task: TaskKind, seed: u64, variation: Variation, config: RobotConfig) -> Self {
+    pub fn reset(
+        task: impl Into<Task>,
+        seed: u64,
+        variation: Variation,
+        config: RobotConfig,
+    ) -> Self {
+        let task = task.into();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut b = SceneBuilder::new();
         if let Some(p) = variation.placement {
@@ -130,7 +136,7 @@ impl Episode {
         world.lighting = lighting_for(&mut rng, &variation);
         world.wrench_noise = variation.wrench_noise;
         if let Some((tool, width)) = scene.held {
-            let in_hand = scene.start * variation.grasp.draw(seed);
+            let in_hand = scene.start * variation.grasp.draw(seed) * scene.held_in_hand;
             world.place_object(tool, &in_hand);
             world.robot.gripper.command = Gripper::Close;
             world.robot.gripper.width = width;

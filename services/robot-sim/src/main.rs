@@ -15,7 +15,7 @@ use miles::robot::ImageEncoding;
 use miles_robot_sim::camera;
 use miles_robot_sim::demo::run_demonstration;
 use miles_robot_sim::episode::{Episode, Variation};
-use miles_robot_sim::tasks::TaskKind;
+use miles_robot_sim::tasks::Task;
 use miles_robot_sim::world::RobotConfig;
 use miles_robot_sim::{ServerConfig, serve};
 use tokio_util::sync::CancellationToken;
@@ -107,13 +107,9 @@ enum Command {
     },
 }
 
-fn task(name: &str) -> Result<TaskKind> {
-    TaskKind::from_name(name).with_context(|| {
-        format!(
-            "unknown task {name:?}; known: {}",
-            TaskKind::names().join(", ")
-        )
-    })
+fn task(name: &str) -> Result<Task> {
+    Task::from_name(name)
+        .with_context(|| format!("unknown task {name:?}; known: {}", Task::names().join(", ")))
 }
 
 fn main() -> Result<()> {
@@ -196,7 +192,7 @@ async fn listen(
 
 /// `miles-sim render`: the overview to `out` and the wrist view beside it.
 fn render(
-    task: TaskKind,
+    task: Task,
     seed: u64,
     variation: Variation,
     out: &std::path::Path,

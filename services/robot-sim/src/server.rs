@@ -30,7 +30,7 @@ use crate::camera::{DEFAULT_WRIST_SIZE, WRIST_SIZES};
 use crate::episode::{GraspRange, Variation};
 use crate::lease::{LeaseHandle, lease_status};
 use crate::motion::{MotionResult, MoveSpec};
-use crate::tasks::{ALL_TASKS, TaskInfo, TaskKind};
+use crate::tasks::{Task, TaskInfo, TaskKind};
 use crate::world::{Outcome, Placement, RobotConfig, camera_in_ee};
 
 /// Largest message either side may send: the largest image, a 1920x1080 RGB8 overview (6.2 MB),
@@ -41,7 +41,7 @@ pub const MAX_MESSAGE_BYTES: usize = 8 * 1024 * 1024;
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
     pub robot: RobotConfig,
-    pub task: TaskKind,
+    pub task: Task,
     pub seed: u64,
     /// Pace motions to wall-clock time instead of running as fast as possible.
     pub realtime: bool,
@@ -51,7 +51,7 @@ impl Default for ServerConfig {
     fn default() -> Self {
         Self {
             robot: RobotConfig::default(),
-            task: TaskKind::UsbInsertion,
+            task: TaskKind::UsbInsertion.into(),
             seed: 0,
             realtime: false,
         }
@@ -460,11 +460,11 @@ fn placement_from_pb(v: &v1::Variation) -> Result<Option<Placement>, Status> {
     }))
 }
 
-fn parse_task(name: &str) -> Result<TaskKind, Status> {
-    TaskKind::from_name(name).ok_or_else(|| {
+fn parse_task(name: &str) -> Result<Task, Status> {
+    Task::from_name(name).ok_or_else(|| {
         Status::invalid_argument(format!(
             "unknown task {name:?}; known tasks: {}",
-            TaskKind::names().join(", ")
+            Task::names().join(", ")
         ))
     })
 }
@@ -476,7 +476,7 @@ impl SimControl for SimService {
         _: Request<v1::ListTasksRequest>,
     ) -> Result<Response<v1::ListTasksResponse>, Status> {
         let tasks = tokio::task::spawn_blocking(|| {
-            ALL_TASKS
+            Task::all()
                 .iter()
                 .map(|t| {
                     // Object names of the task's scene as built for seed 0.

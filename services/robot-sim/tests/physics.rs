@@ -6,7 +6,7 @@ use miles::se3::{self, pose_from_xyz_rotvec};
 use miles_robot_sim::demo::run_demonstration;
 use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::motion::{Motion, MoveSpec, move_to, run_to_end};
-use miles_robot_sim::tasks::{ALL_TASKS, TaskKind};
+use miles_robot_sim::tasks::{Task, TaskKind};
 use miles_robot_sim::world::{Outcome, RobotConfig};
 use nalgebra::{Isometry3, Translation3, Vector3};
 
@@ -99,9 +99,9 @@ fn misaligned_insertion_is_unreachable() {
 #[test]
 fn every_demonstrator_succeeds() {
     let mut failures = Vec::new();
-    for task in ALL_TASKS {
+    for task in Task::all() {
         for seed in [1u64, 2, 3] {
-            let mut ep = episode(task, seed);
+            let mut ep = Episode::reset(task, seed, Variation::default(), RobotConfig::default());
             let name = task.info().name;
             match run_demonstration(&mut ep, 10.0, 64) {
                 Ok(frames) => {

@@ -65,6 +65,7 @@ pub fn usb(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     TaskScene {
         start,
         held: Some((stick, 0.008)),
+        held_in_hand: Isometry3::identity(),
         parts: vec![port, stick, bottle],
         feature: Isometry3::translation(0.0, 0.0, top),
         tip: Vector3::new(0.0, 0.0, tip),
@@ -114,6 +115,7 @@ pub fn plug(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     TaskScene {
         start,
         held: Some((plug, 0.03)),
+        held_in_hand: Isometry3::identity(),
         parts: vec![socket, plug, bottle],
         feature: Isometry3::translation(0.0, 0.0, top),
         tip: Vector3::new(0.0, 0.0, tip),
@@ -219,6 +221,7 @@ pub fn key(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     TaskScene {
         start,
         held: Some((key, 0.003)),
+        held_in_hand: Isometry3::identity(),
         parts: vec![base, rotor_obj, key, bottle],
         feature: Isometry3::translation(0.0, 0.0, top),
         tip: Vector3::new(0.0, 0.0, tip),
@@ -264,6 +267,7 @@ pub fn screwdriver(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     TaskScene {
         start,
         held: Some((tool, 0.014)),
+        held_in_hand: Isometry3::identity(),
         parts: vec![base, rotor_obj, tool, bottle],
         feature: Isometry3::translation(0.0, 0.0, top),
         tip: Vector3::new(0.0, 0.0, tip),

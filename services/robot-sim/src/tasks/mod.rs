@@ -5,6 +5,7 @@
 
 mod insertion;
 mod pick;
+pub mod stages;
 
 use miles::robot::Gripper;
 use miles::se3::Pose;
@@ -186,6 +187,88 @@ impl TaskKind {
     }
 }
 
+/// A task the simulator serves: a scene of the suite, whole or one stage of it.
+///
+/// `<parent>_s<n>` names stage n of a multi-stage task ([`stages`]): the parent's scene from
+/// the same seed, the parent demonstration's slice for that stage, and that stage's own
+/// success. A bare name is the whole task, exactly as before stages existed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Task {
+    pub kind: TaskKind,
+    pub stage: Option<u8>,
+}
+
+impl From<TaskKind> for Task {
+    fn from(kind: TaskKind) -> Self {
+        Self { kind, stage: None }
+    }
+}
+
+impl Task {
+    /// A base task's name, or `<parent>_s<n>` for a stage of a multi-stage task.
+    pub fn from_name(name: &str) -> Option<Self> {
+        if let Some(kind) = TaskKind::from_name(name) {
+            return Some(kind.into());
+        }
+        let (parent, n) = name.rsplit_once("_s")?;
+        let kind = TaskKind::from_name(parent)?;
+        // Digits only, no sign or leading zero: one spelling per stage.
+        let stage: u8 = (!n.starts_with('+') && (n == "0" || !n.starts_with('0')))
+            .then(|| n.parse().ok())
+            .flatten()?;
+        (stage < stages::count(kind)).then_some(Self {
+            kind,
+            stage: Some(stage),
+        })
+    }
+
+    /// Every task: the suite's, then the stages of its multi-stage tasks.
+    pub fn all() -> Vec<Self> {
+        let mut all: Vec<Self> = ALL_TASKS.iter().map(|&k| k.into()).collect();
+        for kind in ALL_TASKS {
+            all.extend((0..stages::count(kind)).map(|n| Self {
+                kind,
+                stage: Some(n),
+            }));
+        }
+        all
+    }
+
+    pub fn names() -> Vec<&'static str> {
+        Self::all().iter().map(|t| t.info().name).collect()
+    }
+
+    pub fn info(self) -> TaskInfo {
+        match self.stage {
+            None => self.kind.info(),
+            Some(n) => stages::info(self.kind, n),
+        }
+    }
+
+    /// Builds the scene from a seed: the parent's scene with the stage's start.
+    pub fn build(self, b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
+        let scene = self.kind.build(b, rng);
+        match self.stage {
+            None => scene,
+            Some(n) => stages::adapt(self.kind, n, scene, b),
+        }
+    }
+
+    pub fn demonstration(self, scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
+        match self.stage {
+            None => self.kind.demonstration(scene, world),
+            Some(n) => stages::demonstration(self.kind, n, scene, world),
+        }
+    }
+
+    pub fn evaluate(self, scene: &TaskScene, world: &SimWorld) -> Evaluation {
+        match self.stage {
+            None => self.kind.evaluate(scene, world),
+            Some(n) => stages::evaluate(self.kind, n, scene, world),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Evaluation {
     pub success: bool,
@@ -200,6 +283,10 @@ pub struct TaskScene {
     pub start: Pose,
     /// Object grasped at the start, and the gripper opening it needs.
     pub held: Option<(usize, f64)>,
+    /// Where that object's frame sits relative to the tool centre point when held: identity for
+    /// the tools (their frame is the grasp), the object's grasp for a stage that starts with
+    /// what the stage before picked up.
+    pub held_in_hand: Pose,
     /// The task's objects, by role in the task (meaning depends on the task).
     pub parts: Vec<usize>,
     /// Task-specific geometry: a feature (hole or slot top, grasp point) in its object's frame,

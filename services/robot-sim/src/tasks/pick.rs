@@ -41,9 +41,46 @@ fn object_at(at: Vector3<f64>, yaw: f64) -> Pose {
     )
 }
 
+/// How the demonstrator grasps an object whose frame is at its bottom centre.
+#[derive(Debug, Clone, Copy)]
+pub struct Grasp {
+    /// The object's height.
+    pub height_m: f64,
+    /// How far under its top the fingertips close.
+    pub below_top_m: f64,
+    /// The fingers' opening on it.
+    pub width_m: f64,
+}
+
+impl Grasp {
+    /// The tool-centre-point pose that grasps the object at `obj`.
+    pub fn tcp(&self, obj: &Pose) -> Pose {
+        tcp_over(obj, Vector3::zeros(), self.height_m - self.below_top_m)
+    }
+}
+
+/// The slice of bread, gripped by its crust (its thickness 14 mm).
+pub const BREAD_GRASP: Grasp = Grasp {
+    height_m: 0.091,
+    below_top_m: 0.025,
+    width_m: 0.014,
+};
+
+/// pick_and_place's 4 cm cube.
+pub const CUBE_GRASP: Grasp = Grasp {
+    height_m: 0.04,
+    below_top_m: 0.015,
+    width_m: 0.04,
+};
+
 /// Grasp an object of height `h` (frame at its bottom centre) at `grip_below_top` under its top.
 fn grasp_steps(obj: &Pose, h: f64, grip_below_top: f64, stage: u32) -> Vec<DemoStep> {
-    let at = tcp_over(obj, Vector3::zeros(), h - grip_below_top);
+    let at = Grasp {
+        height_m: h,
+        below_top_m: grip_below_top,
+        width_m: 0.0,
+    }
+    .tcp(obj);
     vec![
         DemoStep::Stage(stage),
         DemoStep::Move {
@@ -109,6 +146,7 @@ pub fn open_lid(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     TaskScene {
         start,
         held: None,
+        held_in_hand: Isometry3::identity(),
         parts: vec![bx, lid, bottle],
         feature: Isometry3::identity(),
         tip: Vector3::zeros(),
@@ -190,6 +228,7 @@ pub fn bread(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     TaskScene {
         start,
         held: None,
+        held_in_hand: Isometry3::identity(),
         parts: vec![toaster, bread, bottle],
         feature: Isometry3::translation(0.0, 0.0, 0.10),
         tip: Vector3::zeros(),
@@ -200,15 +239,21 @@ pub fn bread(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
 pub fn bread_script(scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
     let toaster = world.object_pose(scene.parts[0]);
     let bread = world.object_pose(scene.parts[1]);
-    let mut steps = grasp_steps(&bread, 0.091, 0.025, 0);
+    let g = BREAD_GRASP;
+    let mut steps = grasp_steps(&bread, g.height_m, g.below_top_m, 0);
     steps.push(DemoStep::Lift(0.12));
+    steps.extend(bread_place_steps(scene, &toaster));
+    steps
+}
+
+/// The bread carried into the slot of the toaster at `toaster` (stage 1).
+pub fn bread_place_steps(scene: &TaskScene, toaster: &Pose) -> Vec<DemoStep> {
     let slot_top = toaster * scene.feature;
     let goal = object_at(
         slot_top.translation.vector - Vector3::new(0.0, 0.0, scene.depth),
-        yaw_of(&toaster),
+        yaw_of(toaster),
     );
-    steps.extend(place_steps(&goal, scene.depth + 0.03, 1));
-    steps
+    place_steps(&goal, scene.depth + 0.03, 1)
 }
 
 pub fn evaluate_bread(scene: &TaskScene, world: &SimWorld) -> Evaluation {
@@ -248,6 +293,7 @@ pub fn pick_and_place(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     TaskScene {
         start,
         held: None,
+        held_in_hand: Isometry3::identity(),
         parts: vec![c, tray, bottle],
         feature: Isometry3::translation(0.0, 0.0, 0.005),
         tip: Vector3::zeros(),
@@ -258,15 +304,21 @@ pub fn pick_and_place(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
 pub fn pick_and_place_script(scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
     let cube = world.object_pose(scene.parts[0]);
     let tray = world.object_pose(scene.parts[1]);
-    let mut steps = grasp_steps(&cube, 0.04, 0.015, 0);
+    let g = CUBE_GRASP;
+    let mut steps = grasp_steps(&cube, g.height_m, g.below_top_m, 0);
     steps.push(DemoStep::Lift(0.08));
+    steps.extend(tray_place_steps(scene, &tray));
+    steps
+}
+
+/// The cube carried onto the floor of the tray at `tray` (stage 1).
+pub fn tray_place_steps(scene: &TaskScene, tray: &Pose) -> Vec<DemoStep> {
     let floor = tray * scene.feature;
     let goal = object_at(
         floor.translation.vector + Vector3::new(0.0, 0.0, 0.006),
-        yaw_of(&tray),
+        yaw_of(tray),
     );
-    steps.extend(place_steps(&goal, 0.07, 1));
-    steps
+    place_steps(&goal, 0.07, 1)
 }
 
 pub fn evaluate_pick_and_place(scene: &TaskScene, world: &SimWorld) -> Evaluation {
@@ -330,6 +382,7 @@ pub fn stack(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
     TaskScene {
         start,
         held: None,
+        held_in_hand: Isometry3::identity(),
         parts: vec![blue, green, red, bottle],
         feature: Isometry3::identity(),
         tip: Vector3::zeros(),
