@@ -11,7 +11,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use nalgebra::Vector3;
 
 use crate::interfaces::{InterfaceError, MotionOutcome, MoveResult, Perception, Policy, Robot};
-use crate::robot::{Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
+use crate::robot::{DepthImage, Gripper, Image, ImageEncoding, Observation, RobotState, Wrench};
 use crate::se3::Pose;
 use crate::vision::PatchSimilarity;
 
@@ -307,5 +307,120 @@ pub fn test_episode(index: u64, frames: usize, size: u32) -> crate::dataset::Epi
                 reached: i + 1 == frames,
             })
             .collect(),
+    }
+}
+
+/// A synthetic RGB-D look from `camera` (looking along its z) over a table at z = 0 with a red
+/// L-shaped block and a blue square, both moved by (dx, dy, yaw) about the origin.
+pub fn table_view(camera: Pose, size: u32, dx: f64, dy: f64, yaw: f64) -> (Image, DepthImage) {
+    let (w, h) = (size as usize, size as usize);
+    let fov = 60f64.to_radians();
+    let f = (h as f64 / 2.0) / (fov / 2.0).tan();
+    let mut rgb = vec![0u8; w * h * 3];
+    let mut depth = vec![0f32; w * h];
+    let inv = |p: nalgebra::Vector2<f64>| {
+        nalgebra::Rotation2::new(-yaw) * (p - nalgebra::Vector2::new(dx, dy))
+    };
+    for y in 0..h {
+        for x in 0..w {
+            let ray = camera.rotation
+                * Vector3::new(
+                    (x as f64 + 0.5 - w as f64 / 2.0) / f,
+                    (y as f64 + 0.5 - h as f64 / 2.0) / f,
+                    1.0,
+                );
+            let o = camera.translation.vector;
+            // Intersect the top faces (z = 0.03 for the objects), then the table.
+            let mut hit = None;
+            for (z, colour) in [(0.03, None), (0.0, Some([200u8, 200, 200]))] {
+                let s = (z - o.z) / ray.z;
+                if s <= 0.0 {
+                    continue;
+                }
+                let p = o + ray * s;
+                let local = inv(p.xy());
+                let c = match colour {
+                    Some(c) => Some(c),
+                    None => {
+                        let red = (0.0..0.06).contains(&local.x) && (0.0..0.02).contains(&local.y)
+                            || (0.0..0.02).contains(&local.x) && (0.0..0.05).contains(&local.y);
+                        let blue =
+                            (-0.07..-0.04).contains(&local.x) && (-0.05..-0.02).contains(&local.y);
+                        if red {
+                            Some([220, 30, 30])
+                        } else if blue {
+                            Some([30, 30, 220])
+                        } else {
+                            None
+                        }
+                    }
+                };
+                if let Some(c) = c {
+                    let cam = camera.inverse() * nalgebra::Point3::from(p);
+                    hit = Some((c, cam.z));
+                    break;
+                }
+            }
+            if let Some((c, z)) = hit {
+                rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
+                depth[y * w + x] = z as f32;
+            }
+        }
+    }
+    (
+        Image {
+            width: size,
+            height: size,
+            encoding: ImageEncoding::Rgb8,
+            data: rgb,
+        },
+        DepthImage {
+            width: size,
+            height: size,
+            metres: depth,
+        },
+    )
+}
+
+/// A [`KinematicArm`] with an RGB-D wrist camera at the hand, looking at [`table_view`]'s
+/// scene moved by `scene` = (dx, dy, yaw): what B.1 needs of a robot.
+pub struct RgbdKinematicArm {
+    pub arm: KinematicArm,
+    pub scene: (f64, f64, f64),
+    pub size: u32,
+}
+
+impl Robot for RgbdKinematicArm {
+    async fn observe(&mut self) -> Result<Observation, InterfaceError> {
+        self.arm.observe().await
+    }
+    async fn move_to(
+        &mut self,
+        target: Pose,
+        gripper: Gripper,
+        speed: f64,
+    ) -> Result<MoveResult, InterfaceError> {
+        self.arm.move_to(target, gripper, speed).await
+    }
+    async fn apply_action(
+        &mut self,
+        delta: Pose,
+        gripper: Gripper,
+        duration_s: f64,
+    ) -> Result<(MoveResult, Observation), InterfaceError> {
+        self.arm.apply_action(delta, gripper, duration_s).await
+    }
+}
+
+impl crate::miles::RgbdCamera for RgbdKinematicArm {
+    async fn look(&mut self) -> Result<crate::miles::RgbdLook, InterfaceError> {
+        let (dx, dy, yaw) = self.scene;
+        let (rgb, depth) = table_view(self.arm.pose, self.size, dx, dy, yaw);
+        Ok(crate::miles::RgbdLook {
+            rgb,
+            depth,
+            camera: self.arm.pose,
+            fov_y: 60f64.to_radians(),
+        })
     }
 }

@@ -468,77 +468,7 @@ pub async fn reach_demo_start<R: RgbdCamera>(
 mod tests {
     use super::*;
     use crate::se3::pose_from_xyz_rotvec;
-
-    /// A synthetic RGB-D look straight down from `height` over a table at z = 0 with a red
-    /// L-shaped block and a blue square, both moved by (dx, dy, yaw) about the origin.
-    fn view(camera: Pose, size: u32, dx: f64, dy: f64, yaw: f64) -> (Image, DepthImage) {
-        let (w, h) = (size as usize, size as usize);
-        let fov = 60f64.to_radians();
-        let f = (h as f64 / 2.0) / (fov / 2.0).tan();
-        let mut rgb = vec![0u8; w * h * 3];
-        let mut depth = vec![0f32; w * h];
-        let inv = |p: Vector2<f64>| rotate(-yaw, p - Vector2::new(dx, dy));
-        for y in 0..h {
-            for x in 0..w {
-                let ray = camera.rotation
-                    * Vector3::new(
-                        (x as f64 + 0.5 - w as f64 / 2.0) / f,
-                        (y as f64 + 0.5 - h as f64 / 2.0) / f,
-                        1.0,
-                    );
-                let o = camera.translation.vector;
-                // Intersect the top faces (z = 0.03 for the objects), then the table.
-                let mut hit = None;
-                for (z, colour) in [(0.03, None), (0.0, Some([200u8, 200, 200]))] {
-                    let s = (z - o.z) / ray.z;
-                    if s <= 0.0 {
-                        continue;
-                    }
-                    let p = o + ray * s;
-                    let local = inv(p.xy());
-                    let c = match colour {
-                        Some(c) => Some(c),
-                        None => {
-                            let red = (0.0..0.06).contains(&local.x)
-                                && (0.0..0.02).contains(&local.y)
-                                || (0.0..0.02).contains(&local.x) && (0.0..0.05).contains(&local.y);
-                            let blue = (-0.07..-0.04).contains(&local.x)
-                                && (-0.05..-0.02).contains(&local.y);
-                            if red {
-                                Some([220, 30, 30])
-                            } else if blue {
-                                Some([30, 30, 220])
-                            } else {
-                                None
-                            }
-                        }
-                    };
-                    if let Some(c) = c {
-                        let cam = camera.inverse() * Point3::from(p);
-                        hit = Some((c, cam.z));
-                        break;
-                    }
-                }
-                if let Some((c, z)) = hit {
-                    rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
-                    depth[y * w + x] = z as f32;
-                }
-            }
-        }
-        (
-            Image {
-                width: size,
-                height: size,
-                encoding: ImageEncoding::Rgb8,
-                data: rgb,
-            },
-            DepthImage {
-                width: size,
-                height: size,
-                metres: depth,
-            },
-        )
-    }
+    use crate::testing::table_view as view;
 
     fn looking_down(x: f64, y: f64, z: f64) -> Pose {
         pose_from_xyz_rotvec([x, y, z], [std::f64::consts::PI, 0.0, 0.0])

@@ -10,12 +10,15 @@
 //! - [`coarse_pose`]: B.1 — [`estimate_object_motion`] from the demonstration's first RGB-D view
 //!   to a live one (after [`self_mask`] removes the robot itself), [`start_for`], and the
 //!   whole B.1 procedure, [`reach_demo_start`].
+//! - [`chain`]: B.6 — a policy per stage, [`deploy_stages`] linking them through
+//!   [`return_to_default_pose`] and B.1 to each stage's start.
 //! - [`replay`]: Algorithm 8's second half — [`align_at_waypoint`] (beyond the paper) and
 //!   [`replay_demo_actions`], which calls [`contact`]'s search when a step is blocked.
 //!
 //! Algorithm 7 (training the policy) runs in the trainer service; the demonstration type is
 //! [`crate::demonstration::Demonstration`].
 
+pub mod chain;
 pub mod coarse_pose;
 pub mod collect;
 pub mod contact;
@@ -23,6 +26,10 @@ pub mod deploy;
 pub mod fuse;
 pub mod replay;
 
+pub use chain::{
+    ChainConfig, ChainOutcome, StageOutcome, StagePlan, deploy_stage, deploy_stages,
+    return_to_default_pose,
+};
 pub use coarse_pose::{
     CoarsePoseConfig, CoarsePoseError, ObjectMotion, ReachConfig, ReachError, Reached, RgbdCamera,
     RgbdLook, RgbdView, estimate_object_motion, reach_demo_start, self_mask, start_for,

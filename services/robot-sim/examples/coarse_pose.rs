@@ -7,7 +7,9 @@
 //! against the true object-relative start (the demo's start carried along with the objects).
 //!
 //! `cargo run --release -p miles-robot-sim --example coarse_pose -- [task] [starts]`
-//! (defaults usb_insertion, 20; `all` runs every task). Environment: `SIZE` (wrist image side,
+//! (defaults usb_insertion, 20; `all` runs every task, stage tasks included: for
+//! `bread_in_toaster_s1` the hand holds the bread from its perturbed home, as a chain of stage
+//! policies reaches stage 1 after the pick). Environment: `SIZE` (wrist image side,
 //! default 224), `DISTRACTORS` (default 0; placed in the view from the demo's start, `AWAY=1`: 16–24 cm
 //! off as in protocol version 1), `FOCUS` (the focus width, metres; 0 = off),
 //! `PLACEMENT=v1` (the tasks' own ±3 cm / ±15° instead of version 2's ±8 cm / ±30°).
@@ -17,7 +19,7 @@ use miles::robot::Gripper;
 use miles::se3::{Pose, SamplingRange, pose_error, sample_pose_within};
 use miles_robot_sim::episode::{Episode, Variation};
 use miles_robot_sim::in_process::InProcessArm;
-use miles_robot_sim::tasks::{ALL_TASKS, TaskKind};
+use miles_robot_sim::tasks::Task;
 use miles_robot_sim::world::RobotConfig;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
@@ -60,7 +62,7 @@ async fn coarse_pose(
 }
 
 async fn run_task(
-    task: TaskKind,
+    task: Task,
     starts: u64,
     size: u32,
     distractors: u32,
@@ -135,10 +137,10 @@ async fn main() {
     let starts: u64 = args.get(2).map_or(20, |a| a.parse().unwrap());
     let size = env_u("SIZE", 224);
     let distractors = env_u("DISTRACTORS", 0);
-    let tasks: Vec<TaskKind> = if name == "all" {
-        ALL_TASKS.to_vec()
+    let tasks: Vec<Task> = if name == "all" {
+        Task::all()
     } else {
-        vec![TaskKind::from_name(name).expect("a task name")]
+        vec![Task::from_name(name).expect("a task name")]
     };
     let mut rows = vec![];
     for task in tasks {
