@@ -109,7 +109,9 @@ pub struct EvalConfig {
     /// Any of `miles`, `miles-paper` (the paper's Algorithm 8: no fine alignment, no contact
     /// search), `replay` (open-loop demo replay), `replay+align+search` (the same with the
     /// deployment add-ons), `bc-demo` (BC on the demo alone), `bc-demo+align+search` (that
-    /// network deployed as MILES is: hand-over at R, the add-ons); or
+    /// network deployed as MILES is: hand-over at R, the add-ons), `miles-chain` (MILES B.6
+    /// on a multi-stage task: the stage runs `<task>_s0`, `<task>_s1`, … beside this run, each
+    /// stage's policy in turn, linked by the default pose and B.1); or
     /// `self-replay`, which evaluates the run's Self-Replay network (against replay, with and
     /// without distractors) instead.
     pub methods: Vec<String>,

@@ -1,6 +1,7 @@
 //! MILES evaluation: MILES Algorithm 8 on held-out seeds, every method on the same episodes —
 //! the MILES policy, open-loop replay of the demonstration, and BC on the demonstration alone —
-//! with the judge measuring between the policy's phase and the replay. Writes
+//! with the judge measuring between the policy's phase and the replay — and, for a
+//! multi-stage task, MILES B.6's chain of per-stage policies (`miles-chain`). Writes
 //! `<run>/evaluation.{json,md,png}`.
 
 use std::sync::Arc;
@@ -10,8 +11,8 @@ use std::time::Instant;
 use miles::demonstration::Demonstration;
 use miles::interfaces::Robot;
 use miles::miles::{
-    ContactSearchConfig, DeployConfig, complete_from_waypoint, replay_demo_actions,
-    run_policy_until_identity,
+    ChainConfig, ContactSearchConfig, DeployConfig, StagePlan, complete_from_waypoint, deploy,
+    deploy_stage, replay_demo_actions, return_to_default_pose, run_policy_until_identity,
 };
 use miles::robot::Gripper;
 use miles::se3::{Pose, sample_pose_within};
@@ -30,7 +31,7 @@ use crate::judge::{DemoGroundTruth, object_error, stop_error_vs_demo};
 use crate::report::{
     self, EvaluationReport, MethodResult, evaluation_markdown, mean, median, wilson,
 };
-use crate::run_dir::{RunDir, read_json, write_json};
+use crate::run_dir::{RunDir, has_episodes, read_json, write_json};
 use crate::stages::demo::{DemoStart, load_demo_start};
 use miles::miles::{ReachError, reach_demo_start};
 
@@ -44,6 +45,116 @@ enum Method {
     /// Open-loop replay of the demonstration from its start; with settings, aligned at the
     /// first waypoint and replayed with the contact search (the add-ons without a policy).
     Replay(Option<DeployConfig>),
+    /// MILES B.6: each stage's policy, demonstration and R in turn (the stage runs
+    /// `<task>_s0`, `<task>_s1`, … beside this run), linked by the default pose and B.1.
+    Chain(Arc<Vec<ChainStage>>),
+}
+
+/// One stage of a chain, from its own run: what Algorithm 8 and B.1 need at test time.
+struct ChainStage {
+    task: String,
+    demo: Demonstration,
+    r: usize,
+    start: DemoStart,
+    policy: String,
+}
+
+/// The stage runs of `cfg.task` beside `run` (`<task>_s0`, `<task>_s1`, … in the same runs
+/// directory, as `miles run --task <task>_s<n>` leaves them), each with its demonstration, R
+/// and B.1 look; at least two.
+fn load_chain(cfg: &JobConfig, run: &RunDir) -> Result<Vec<ChainStage>, JobError> {
+    let runs = run.0.parent().unwrap_or(&run.0);
+    let mut stages = vec![];
+    loop {
+        let task = format!("{}_s{}", cfg.task, stages.len());
+        let dir = RunDir(runs.join(&task));
+        if !has_episodes(&dir.demo()) {
+            break;
+        }
+        let mut stage_cfg = cfg.clone();
+        stage_cfg.task = task.clone();
+        let demo = load_demo(&stage_cfg, &dir)?;
+        let r = read_json::<CollectionSummary>(&dir.collection())?
+            .ok_or_else(|| {
+                JobError::Precondition(format!(
+                    "no collection result in {}: run the pipeline on {task} first",
+                    dir.0.display()
+                ))
+            })?
+            .outcome
+            .r;
+        let start = load_demo_start(&dir)?;
+        stages.push(ChainStage {
+            policy: format!("{task}-miles"),
+            task,
+            demo,
+            r,
+            start,
+        });
+    }
+    if stages.len() < 2 {
+        return Err(JobError::Precondition(format!(
+            "miles-chain runs the stage policies of {task}: runs {task}_s0, {task}_s1, … beside {} (found {}); train each first, e.g. `miles run --task {task}_s0`",
+            run.0.display(),
+            stages.len(),
+            task = cfg.task,
+        )));
+    }
+    Ok(stages)
+}
+
+/// MILES B.6 from stage 0's start (where `start_episode`'s B.1 left the arm): stage 0's
+/// policy and replay; then, per later stage, back to the default pose (`evaluation.start`'s
+/// home, unperturbed, the gripper kept) and [`deploy_stage`] — the gripper checked, B.1 to the
+/// stage's start, its policy and replay. Returns the policy steps and the stages that ran
+/// through; the chain ends at the first that did not.
+async fn run_chain(
+    cfg: &JobConfig,
+    svc: &mut Services,
+    stages: &[ChainStage],
+) -> Result<(usize, usize), JobError> {
+    let (mut steps, mut completed) = (0, 0);
+    for (n, stage) in stages.iter().enumerate() {
+        let robot = &mut svc.robot;
+        let mut policy = GrpcPolicy::new(&svc.perception, &stage.policy);
+        let out = if n == 0 {
+            deploy(robot, &mut policy, &stage.demo, stage.r, &cfg.deploy).await?
+        } else {
+            return_to_default_pose(robot, &cfg.evaluation.start.home(), &ChainConfig::default())
+                .await?;
+            let plan = StagePlan {
+                demo: &stage.demo,
+                r: stage.r,
+                look: &stage.start.look,
+                start: stage.start.start,
+                gripper: stage.start.gripper,
+            };
+            let s = deploy_stage(
+                robot,
+                &mut policy,
+                &plan,
+                &cfg.evaluation.start.reach,
+                &cfg.deploy,
+            )
+            .await?;
+            if let Some(e) = &s.reach_error {
+                tracing::warn!(stage = %stage.task, "B.1 failed: {e}");
+            }
+            match s.deploy {
+                Some(d) => d,
+                None => {
+                    tracing::debug!(stage = %stage.task, "the gripper does not match the stage's start");
+                    break;
+                }
+            }
+        };
+        steps += out.policy_steps;
+        if out.aborted.is_some() {
+            break;
+        }
+        completed += 1;
+    }
+    Ok((steps, completed))
 }
 
 #[derive(Default)]
@@ -61,6 +172,8 @@ struct EpisodeResult {
     probes: usize,
     /// Where B.1 left the hand against the demonstration's start (mm, degrees), if it ran.
     start_error: Option<(f64, f64)>,
+    /// A chain's stages that ran through (`miles-chain`).
+    stages_completed: Option<usize>,
 }
 
 /// One evaluation episode: reset (new object placement), start perturbed within the
@@ -91,13 +204,28 @@ async fn episode(
         demo_start
             .and_then(|d| stop_error_vs_demo(&demo_objects.start, &start_objects, &d.start, &p))
     });
-    let robot = &mut svc.robot;
     let t0 = Instant::now();
+    if let Method::Chain(stages) = method {
+        let (steps, completed) = run_chain(cfg, svc, stages).await?;
+        let wall_s = t0.elapsed().as_secs_f64();
+        let gt = svc.sim.ground_truth().await?;
+        return Ok(EpisodeResult {
+            success: gt.success,
+            steps,
+            wall_s,
+            progress: gt.progress,
+            object_error: object_error(&demo_objects.end, &gt.objects),
+            start_error,
+            stages_completed: Some(completed),
+            ..Default::default()
+        });
+    }
+    let robot = &mut svc.robot;
     let policy_run = match method {
         Method::Policy(model, r, deploy) => Some((model, *r, deploy)),
         // BC on the demo alone: no collection, so nothing to replay after it.
         Method::BcDemo(model) => Some((model, demo.len() - 1, &cfg.deploy)),
-        Method::Replay(_) => None,
+        Method::Replay(_) | Method::Chain(_) => None,
     };
     let (mut steps, mut loop_hz, mut stop_error) = (0, 0.0, None);
     let (mut aligned_error, mut probes) = (None, 0);
@@ -154,6 +282,7 @@ async fn episode(
         aligned_error,
         probes,
         start_error,
+        stages_completed: None,
     })
 }
 
@@ -251,11 +380,21 @@ pub async fn evaluate(
     rep: &Reporter,
 ) -> Result<EvaluationReport, JobError> {
     let t0 = Instant::now();
-    let demo = load_demo(cfg, run)?;
-    let r = collection_stop(cfg, run, &demo)?;
-    let demo_objects: DemoGroundTruth = read_json(&run.demo_ground_truth())?.unwrap_or_default();
+    let chain = match cfg.wants("miles-chain") {
+        true => Some(Arc::new(load_chain(cfg, run)?)),
+        false => None,
+    };
+    // A chain needs no demonstration of the whole task: its episodes start as stage 0's, whose
+    // task builds the same scene from the same seed and starts where the whole task does.
+    let base = match &chain {
+        Some(stages) if !has_episodes(&run.demo()) => RunDir(run.0.with_file_name(&stages[0].task)),
+        _ => run.clone(),
+    };
+    let demo = load_demo(cfg, &base)?;
+    let r = collection_stop(cfg, &base, &demo)?;
+    let demo_objects: DemoGroundTruth = read_json(&base.demo_ground_truth())?.unwrap_or_default();
     let demo_start = match cfg.evaluation.start.mode {
-        StartMode::Anywhere => Some(load_demo_start(run)?),
+        StartMode::Anywhere => Some(load_demo_start(&base)?),
         StartMode::OracleStart => None,
     };
     let (miles_name, bc_name) = (cfg.miles_policy(), cfg.bc_policy());
@@ -274,15 +413,21 @@ pub async fn evaluate(
             "bc-demo+align+search" => Method::Policy(bc_name.clone(), r, cfg.deploy.clone()),
             "replay" => Method::Replay(None),
             "replay+align+search" => Method::Replay(Some(cfg.deploy.clone())),
+            "miles-chain" => Method::Chain(chain.clone().expect("loaded above")),
             other => {
                 return Err(JobError::Invalid(format!(
-                    "unknown method {other:?}: miles, miles-paper, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
+                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
                 )));
             }
         };
         match &method {
             Method::Policy(model, ..) | Method::BcDemo(model) => {
                 load_model(&robots[0].perception, model).await?
+            }
+            Method::Chain(stages) => {
+                for stage in stages.iter() {
+                    load_model(&robots[0].perception, &stage.policy).await?
+                }
             }
             Method::Replay(_) => {}
         }
@@ -387,7 +532,8 @@ impl Episodes {
                 "progress": e.progress, "policy_steps": e.steps, "wall_s": e.wall_s,
                 "object_error": e.object_error, "stop_error": e.stop_error,
                 "aligned_error": e.aligned_error, "probes": e.probes,
-                "start_error": e.start_error, "robot": robot}),
+                "start_error": e.start_error, "stages_completed": e.stages_completed,
+                "robot": robot}),
         );
         Ok(e)
     }
@@ -430,8 +576,11 @@ fn episode_message(label: &str, seed: u64, e: &EpisodeResult) -> String {
     let start = e.start_error.map_or(String::new(), |(mm, deg)| {
         format!("B.1 start {mm:.1} mm / {deg:.1}° off, ")
     });
+    let chain = e
+        .stages_completed
+        .map_or(String::new(), |n| format!(", {n} stages ran through"));
     format!(
-        "{label} seed {seed}: {} ({start}progress {:.2}, {} policy steps{stop}{aligned}{probes}{object})",
+        "{label} seed {seed}: {} ({start}progress {:.2}, {} policy steps{chain}{stop}{aligned}{probes}{object})",
         if e.success { "success" } else { "failure" },
         e.progress,
         e.steps,
