@@ -617,3 +617,30 @@ fn method_result(label: &str, episodes: &[EpisodeResult]) -> MethodResult {
         mean_probes: episodes.iter().map(|e| e.probes).sum::<usize>() as f64 / n,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `miles-chain` without its stage runs says which runs it needs and how to make them.
+    #[test]
+    fn a_chain_without_its_stage_runs_names_them() {
+        let runs = std::env::temp_dir().join(format!("miles-chain-{}", std::process::id()));
+        std::fs::create_dir_all(runs.join("bread_in_toaster")).unwrap();
+        let cfg = JobConfig {
+            task: "bread_in_toaster".into(),
+            ..Default::default()
+        };
+        let e = load_chain(&cfg, &RunDir(runs.join("bread_in_toaster")))
+            .err()
+            .expect("no stage runs");
+        std::fs::remove_dir_all(&runs).unwrap();
+        assert!(matches!(e, JobError::Precondition(_)), "{e:?}");
+        let m = e.to_string();
+        assert!(
+            m.contains("bread_in_toaster_s0") && m.contains("found 0"),
+            "{m}"
+        );
+        assert!(m.contains("miles run --task bread_in_toaster_s0"), "{m}");
+    }
+}
