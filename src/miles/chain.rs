@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::coarse_pose::{ReachConfig, RgbdCamera, RgbdLook, reach_demo_start};
+use super::coarse_pose::{ReachConfig, ReachError, RgbdCamera, RgbdLook, reach_demo_start};
 use super::deploy::{DeployConfig, DeployError, DeployOutcome, deploy};
 use crate::demonstration::Demonstration;
 use crate::interfaces::{InterfaceError, MoveResult, Policy, Robot};
@@ -85,9 +85,38 @@ pub async fn return_to_default_pose<R: Robot>(
     robot.move_to(*default, state.gripper, cfg.speed).await
 }
 
-/// One stage: B.1 to its demonstration's start, then Algorithm 8 with its policy. A gripper
-/// that does not match the stage's start (proprioception: nothing to insert in the hand) stops
-/// the stage before it moves.
+/// Where a stage starts from: the gripper checked against the stage's start, then B.1 to it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StageStart {
+    /// B.1 brought the arm to the stage's start (as estimated).
+    Reached(Pose),
+    /// B.1's estimate failed: the stage runs from where the arm is, as a single-stage episode
+    /// does.
+    EstimateFailed(String),
+    /// The gripper does not match the stage's start (nothing held where the stage expects it):
+    /// the stage must not run.
+    GripperMismatch,
+}
+
+/// The gripper (proprioception) against the stage's start, then B.1 to that start.
+pub async fn reach_stage_start<R: RgbdCamera>(
+    robot: &mut R,
+    plan: &StagePlan<'_>,
+    reach: &ReachConfig,
+) -> Result<StageStart, InterfaceError> {
+    let gripper = robot.observe().await?.state.gripper;
+    if gripper != plan.gripper {
+        return Ok(StageStart::GripperMismatch);
+    }
+    match reach_demo_start(robot, plan.look, &plan.start, plan.gripper, reach).await {
+        Ok(r) => Ok(StageStart::Reached(r.pose)),
+        Err(ReachError::Estimate(e)) => Ok(StageStart::EstimateFailed(e.to_string())),
+        Err(ReachError::Robot(e)) => Err(e),
+    }
+}
+
+/// One stage: [`reach_stage_start`], then Algorithm 8 with its policy (not when the gripper
+/// does not match: the stage stops before it moves).
 pub async fn deploy_stage<R: RgbdCamera, P: Policy>(
     robot: &mut R,
     policy: &mut P,
@@ -95,25 +124,21 @@ pub async fn deploy_stage<R: RgbdCamera, P: Policy>(
     reach: &ReachConfig,
     cfg: &DeployConfig,
 ) -> Result<StageOutcome, DeployError> {
-    let gripper = robot
-        .observe()
+    let start = reach_stage_start(robot, plan, reach)
         .await
-        .map_err(DeployError::Robot)?
-        .state
-        .gripper;
-    if gripper != plan.gripper {
-        return Ok(StageOutcome {
-            reached: None,
-            reach_error: None,
-            gripper_mismatch: true,
-            deploy: None,
-        });
-    }
-    let (reached, reach_error) =
-        match reach_demo_start(robot, plan.look, &plan.start, plan.gripper, reach).await {
-            Ok(r) => (Some(r.pose), None),
-            Err(e) => (None, Some(e.to_string())),
-        };
+        .map_err(DeployError::Robot)?;
+    let (reached, reach_error) = match &start {
+        StageStart::GripperMismatch => {
+            return Ok(StageOutcome {
+                reached: None,
+                reach_error: None,
+                gripper_mismatch: true,
+                deploy: None,
+            });
+        }
+        StageStart::Reached(p) => (Some(*p), None),
+        StageStart::EstimateFailed(e) => (None, Some(e.clone())),
+    };
     let deploy = deploy(robot, policy, plan.demo, plan.r, cfg).await?;
     Ok(StageOutcome {
         reached,

@@ -27,8 +27,8 @@ pub mod fuse;
 pub mod replay;
 
 pub use chain::{
-    ChainConfig, ChainOutcome, StageOutcome, StagePlan, deploy_stage, deploy_stages,
-    return_to_default_pose,
+    ChainConfig, ChainOutcome, StageOutcome, StagePlan, StageStart, deploy_stage, deploy_stages,
+    reach_stage_start, return_to_default_pose,
 };
 pub use coarse_pose::{
     CoarsePoseConfig, CoarsePoseError, ObjectMotion, ReachConfig, ReachError, Reached, RgbdCamera,

@@ -111,7 +111,8 @@ pub struct EvalConfig {
     /// deployment add-ons), `bc-demo` (BC on the demo alone), `bc-demo+align+search` (that
     /// network deployed as MILES is: hand-over at R, the add-ons), `miles-chain` (MILES B.6
     /// on a multi-stage task: the stage runs `<task>_s0`, `<task>_s1`, … beside this run, each
-    /// stage's policy in turn, linked by the default pose and B.1); or
+    /// stage's policy in turn, linked by the default pose and B.1), `replay-chain` (the same
+    /// chain replaying each stage's demonstration instead); or
     /// `self-replay`, which evaluates the run's Self-Replay network (against replay, with and
     /// without distractors) instead.
     pub methods: Vec<String>,

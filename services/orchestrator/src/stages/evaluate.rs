@@ -11,8 +11,9 @@ use std::time::Instant;
 use miles::demonstration::Demonstration;
 use miles::interfaces::Robot;
 use miles::miles::{
-    ChainConfig, ContactSearchConfig, DeployConfig, StagePlan, complete_from_waypoint, deploy,
-    deploy_stage, replay_demo_actions, return_to_default_pose, run_policy_until_identity,
+    ChainConfig, ContactSearchConfig, DeployConfig, StagePlan, StageStart, complete_from_waypoint,
+    deploy, reach_stage_start, replay_demo_actions, return_to_default_pose,
+    run_policy_until_identity,
 };
 use miles::robot::Gripper;
 use miles::se3::{Pose, sample_pose_within};
@@ -46,8 +47,10 @@ enum Method {
     /// first waypoint and replayed with the contact search (the add-ons without a policy).
     Replay(Option<DeployConfig>),
     /// MILES B.6: each stage's policy, demonstration and R in turn (the stage runs
-    /// `<task>_s0`, `<task>_s1`, … beside this run), linked by the default pose and B.1.
-    Chain(Arc<Vec<ChainStage>>),
+    /// `<task>_s0`, `<task>_s1`, … beside this run), linked by the default pose and B.1; with
+    /// `false`, each stage's demonstration replayed open loop instead of its policy (what the
+    /// policies add to the same chain).
+    Chain(Arc<Vec<ChainStage>>, bool),
 }
 
 /// One stage of a chain, from its own run: what Algorithm 8 and B.1 need at test time.
@@ -103,25 +106,24 @@ fn load_chain(cfg: &JobConfig, run: &RunDir) -> Result<Vec<ChainStage>, JobError
     Ok(stages)
 }
 
-/// MILES B.6 from stage 0's start (where `start_episode`'s B.1 left the arm): stage 0's
-/// policy and replay; then, per later stage, back to the default pose (`evaluation.start`'s
-/// home, unperturbed, the gripper kept) and [`deploy_stage`] — the gripper checked, B.1 to the
-/// stage's start, its policy and replay. Returns the policy steps and the stages that ran
+/// MILES B.6 from stage 0's start (where `start_episode`'s B.1 left the arm): stage 0, then
+/// per later stage back to the default pose (`evaluation.start`'s home, unperturbed, the
+/// gripper kept) and [`reach_stage_start`] (the gripper checked, B.1 to the stage's start).
+/// A stage is its policy and the replay after R ([`deploy`], `policies`) or its
+/// demonstration's open-loop replay. Returns the policy steps and the stages that ran
 /// through; the chain ends at the first that did not.
 async fn run_chain(
     cfg: &JobConfig,
     svc: &mut Services,
     stages: &[ChainStage],
+    policies: bool,
 ) -> Result<(usize, usize), JobError> {
     let (mut steps, mut completed) = (0, 0);
     for (n, stage) in stages.iter().enumerate() {
         let robot = &mut svc.robot;
-        let mut policy = GrpcPolicy::new(&svc.perception, &stage.policy);
-        let out = if n == 0 {
-            deploy(robot, &mut policy, &stage.demo, stage.r, &cfg.deploy).await?
-        } else {
-            return_to_default_pose(robot, &cfg.evaluation.start.home(), &ChainConfig::default())
-                .await?;
+        if n > 0 {
+            let home = cfg.evaluation.start.home();
+            return_to_default_pose(robot, &home, &ChainConfig::default()).await?;
             let plan = StagePlan {
                 demo: &stage.demo,
                 r: stage.r,
@@ -129,25 +131,24 @@ async fn run_chain(
                 start: stage.start.start,
                 gripper: stage.start.gripper,
             };
-            let s = deploy_stage(
-                robot,
-                &mut policy,
-                &plan,
-                &cfg.evaluation.start.reach,
-                &cfg.deploy,
-            )
-            .await?;
-            if let Some(e) = &s.reach_error {
-                tracing::warn!(stage = %stage.task, "B.1 failed: {e}");
-            }
-            match s.deploy {
-                Some(d) => d,
-                None => {
+            match reach_stage_start(robot, &plan, &cfg.evaluation.start.reach).await? {
+                StageStart::Reached(_) => {}
+                StageStart::EstimateFailed(e) => {
+                    tracing::warn!(stage = %stage.task, "B.1 failed: {e}")
+                }
+                StageStart::GripperMismatch => {
                     tracing::debug!(stage = %stage.task, "the gripper does not match the stage's start");
                     break;
                 }
             }
-        };
+        }
+        if !policies {
+            replay_baseline(cfg, robot, &stage.demo).await?;
+            completed += 1;
+            continue;
+        }
+        let mut policy = GrpcPolicy::new(&svc.perception, &stage.policy);
+        let out = deploy(robot, &mut policy, &stage.demo, stage.r, &cfg.deploy).await?;
         steps += out.policy_steps;
         if out.aborted.is_some() {
             break;
@@ -205,8 +206,8 @@ async fn episode(
             .and_then(|d| stop_error_vs_demo(&demo_objects.start, &start_objects, &d.start, &p))
     });
     let t0 = Instant::now();
-    if let Method::Chain(stages) = method {
-        let (steps, completed) = run_chain(cfg, svc, stages).await?;
+    if let Method::Chain(stages, policies) = method {
+        let (steps, completed) = run_chain(cfg, svc, stages, *policies).await?;
         let wall_s = t0.elapsed().as_secs_f64();
         let gt = svc.sim.ground_truth().await?;
         return Ok(EpisodeResult {
@@ -225,7 +226,7 @@ async fn episode(
         Method::Policy(model, r, deploy) => Some((model, *r, deploy)),
         // BC on the demo alone: no collection, so nothing to replay after it.
         Method::BcDemo(model) => Some((model, demo.len() - 1, &cfg.deploy)),
-        Method::Replay(_) | Method::Chain(_) => None,
+        Method::Replay(_) | Method::Chain(..) => None,
     };
     let (mut steps, mut loop_hz, mut stop_error) = (0, 0.0, None);
     let (mut aligned_error, mut probes) = (None, 0);
@@ -380,7 +381,7 @@ pub async fn evaluate(
     rep: &Reporter,
 ) -> Result<EvaluationReport, JobError> {
     let t0 = Instant::now();
-    let chain = match cfg.wants("miles-chain") {
+    let chain = match cfg.wants("miles-chain") || cfg.wants("replay-chain") {
         true => Some(Arc::new(load_chain(cfg, run)?)),
         false => None,
     };
@@ -413,10 +414,11 @@ pub async fn evaluate(
             "bc-demo+align+search" => Method::Policy(bc_name.clone(), r, cfg.deploy.clone()),
             "replay" => Method::Replay(None),
             "replay+align+search" => Method::Replay(Some(cfg.deploy.clone())),
-            "miles-chain" => Method::Chain(chain.clone().expect("loaded above")),
+            "miles-chain" => Method::Chain(chain.clone().expect("loaded above"), true),
+            "replay-chain" => Method::Chain(chain.clone().expect("loaded above"), false),
             other => {
                 return Err(JobError::Invalid(format!(
-                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
+                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay-chain, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
                 )));
             }
         };
@@ -424,12 +426,12 @@ pub async fn evaluate(
             Method::Policy(model, ..) | Method::BcDemo(model) => {
                 load_model(&robots[0].perception, model).await?
             }
-            Method::Chain(stages) => {
+            Method::Chain(stages, true) => {
                 for stage in stages.iter() {
                     load_model(&robots[0].perception, &stage.policy).await?
                 }
             }
-            Method::Replay(_) => {}
+            Method::Replay(_) | Method::Chain(_, false) => {}
         }
         methods.push((m.clone(), method));
     }
