@@ -403,8 +403,19 @@ impl Registry {
                 "run {run:?}: a plain directory name, please"
             )));
         }
-        // What a job needs from earlier jobs of its run must be there already.
-        let dir = RunDir(self.env.data_root.join("runs").join(&run));
+        // What a job needs from earlier jobs of its run must be there already. A chain's
+        // evaluation (MILES B.6) runs on its stage runs: stage 0's demonstration starts it.
+        let chain_only = !config.evaluation.methods.is_empty()
+            && config
+                .evaluation
+                .methods
+                .iter()
+                .all(|m| m.ends_with("-chain"));
+        let needed_run = match kind {
+            JobKind::Evaluate if chain_only => format!("{}_s0", config.task),
+            _ => run.clone(),
+        };
+        let dir = RunDir(self.env.data_root.join("runs").join(&needed_run));
         let needs = match kind {
             JobKind::Collect | JobKind::Evaluate => Some(("demo", dir.demo())),
             JobKind::Train => Some(("collect", dir.dataset())),
@@ -414,7 +425,7 @@ impl Registry {
             && !crate::run_dir::has_episodes(&path)
         {
             return Err(JobError::Precondition(format!(
-                "run {run:?} has no {} yet: run a {job} job for it first",
+                "run {needed_run:?} has no {} yet: run a {job} job for it first",
                 path.file_name().unwrap_or_default().to_string_lossy()
             )));
         }

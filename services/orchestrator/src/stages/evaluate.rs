@@ -56,6 +56,8 @@ enum Method {
 /// One stage of a chain, from its own run: what Algorithm 8 and B.1 need at test time.
 struct ChainStage {
     task: String,
+    /// The judge's record of the stage demonstration's scene (its objects at the end).
+    objects: DemoGroundTruth,
     demo: Demonstration,
     r: usize,
     start: DemoStart,
@@ -89,6 +91,7 @@ fn load_chain(cfg: &JobConfig, run: &RunDir) -> Result<Vec<ChainStage>, JobError
         let start = load_demo_start(&dir)?;
         stages.push(ChainStage {
             policy: format!("{task}-miles"),
+            objects: read_json(&dir.demo_ground_truth())?.unwrap_or_default(),
             task,
             demo,
             r,
@@ -215,7 +218,10 @@ async fn episode(
             steps,
             wall_s,
             progress: gt.progress,
-            object_error: object_error(&demo_objects.end, &gt.objects),
+            // Against where the last stage's demonstration left the objects.
+            object_error: stages
+                .last()
+                .and_then(|s| object_error(&s.objects.end, &gt.objects)),
             start_error,
             stages_completed: Some(completed),
             ..Default::default()
