@@ -178,6 +178,10 @@ struct EpisodeResult {
     start_error: Option<(f64, f64)>,
     /// A chain's stages that ran through (`miles-chain`).
     stages_completed: Option<usize>,
+    /// Why the policy's phase or the replay stopped early (a safety limit, a refused step),
+    /// and whether the policy converged (predicted the identity) before it stopped.
+    aborted: Option<String>,
+    converged: Option<bool>,
 }
 
 /// One evaluation episode: reset (new object placement), start perturbed within the
@@ -236,6 +240,7 @@ async fn episode(
     };
     let (mut steps, mut loop_hz, mut stop_error) = (0, 0.0, None);
     let (mut aligned_error, mut probes) = (None, 0);
+    let (mut aborted, mut converged) = (None, None);
     match policy_run {
         // Algorithm 8 in its two phases, so that the judge can look in between.
         Some((model, r, deploy)) => {
@@ -244,6 +249,7 @@ async fn episode(
                 .await
                 .map_err(JobError::from)?;
             (steps, loop_hz) = (phase.steps, phase.loop_hz);
+            (aborted, converged) = (phase.aborted.clone(), Some(phase.converged));
             metrics::histogram!("miles_policy_loop_hz").record(loop_hz);
             let here = robot.observe().await?.state.ee_pose;
             let against_w_r = |p: &miles::se3::Pose| {
@@ -263,6 +269,7 @@ async fn episode(
                 if done.alignment.is_some() {
                     aligned_error = against_w_r(&done.start);
                 }
+                aborted = done.replay.aborted.clone().map(|m| format!("replay: {m}"));
                 probes = done.replay.searches.iter().map(|s| s.probes).sum();
             }
         }
@@ -290,6 +297,8 @@ async fn episode(
         probes,
         start_error,
         stages_completed: None,
+        aborted,
+        converged,
     })
 }
 
@@ -541,6 +550,7 @@ impl Episodes {
                 "object_error": e.object_error, "stop_error": e.stop_error,
                 "aligned_error": e.aligned_error, "probes": e.probes,
                 "start_error": e.start_error, "stages_completed": e.stages_completed,
+                "aborted": e.aborted, "converged": e.converged,
                 "robot": robot}),
         );
         Ok(e)
@@ -587,8 +597,17 @@ fn episode_message(label: &str, seed: u64, e: &EpisodeResult) -> String {
     let chain = e
         .stages_completed
         .map_or(String::new(), |n| format!(", {n} stages ran through"));
+    let converged = match e.converged {
+        Some(true) => ", converged",
+        Some(false) if e.aborted.is_none() => ", ran to the step limit",
+        _ => "",
+    };
+    let aborted = e
+        .aborted
+        .as_ref()
+        .map_or(String::new(), |m| format!(", stopped: {m}"));
     format!(
-        "{label} seed {seed}: {} ({start}progress {:.2}, {} policy steps{chain}{stop}{aligned}{probes}{object})",
+        "{label} seed {seed}: {} ({start}progress {:.2}, {} policy steps{converged}{aborted}{chain}{stop}{aligned}{probes}{object})",
         if e.success { "success" } else { "failure" },
         e.progress,
         e.steps,
