@@ -234,6 +234,7 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
     assert_eq!(again.len(), events.len());
 
     the_ablations_evaluate(&mut c).await;
+    a_chain_of_stage_policies_evaluates(&mut c).await;
     a_small_calibration_runs(&mut c, &data).await;
     a_training_is_cancelled_while_it_trains(&mut c).await;
     cancel.cancel();
@@ -506,6 +507,80 @@ async fn the_ablations_evaluate(c: &mut OrchestratorClient<Conn>) {
             (&runs[1]["success"], &runs[1]["progress"]),
             "the same seed gives the same episode on either robot: {runs:?}"
         );
+    }
+}
+
+/// MILES B.6, small: both stages of pick_and_place trained by pipelines of their own, then the
+/// whole task evaluated as a chain of their policies, and of their demonstrations' replays.
+async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
+    let start = |kind: v1::JobKind, task: &str, config: serde_json::Value| v1::StartJobRequest {
+        kind: kind as i32,
+        task: task.into(),
+        run: String::new(),
+        config_json: config.to_string(),
+    };
+    let methods = ["miles-chain", "replay-chain"];
+    // Before its stages are trained, the chain says what it needs.
+    let e = c
+        .start_job(start(
+            v1::JobKind::Evaluate,
+            "pick_and_place",
+            serde_json::json!({"evaluation": {"methods": methods}}),
+        ))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("pick_and_place_s0"), "{}", e.message());
+    for stage in ["pick_and_place_s0", "pick_and_place_s1"] {
+        let job = c
+            .start_job(start(
+                v1::JobKind::Pipeline,
+                stage,
+                serde_json::json!({"evaluation": {"methods": ["replay"]}}),
+            ))
+            .await
+            .unwrap()
+            .into_inner();
+        watch_until(c, &job.id, |_| false).await;
+        let done = get(c, &job.id).await;
+        assert_eq!(
+            done.state,
+            v1::JobState::Succeeded as i32,
+            "{stage}: {}",
+            done.error
+        );
+    }
+    let job = c
+        .start_job(start(
+            v1::JobKind::Evaluate,
+            "pick_and_place",
+            serde_json::json!({"evaluation": {"methods": methods}}),
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    let events = watch_until(c, &job.id, |_| false).await;
+    let done = get(c, &job.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let rows: Vec<&str> = r["evaluation"]["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(rows, methods, "{r}");
+    let episodes: Vec<serde_json::Value> = events
+        .iter()
+        .filter(|e| e.kind == "episode")
+        .map(|e| serde_json::from_str(&e.detail_json).unwrap())
+        .collect();
+    assert_eq!(episodes.len(), 2, "{episodes:?}");
+    for e in &episodes {
+        // Stage 0 ran in every chain (B.1 brought the arm to its start); how far the chain got
+        // after it is the episode's result.
+        let n = e["stages_completed"].as_u64().expect("a chain episode");
+        assert!((1..=2).contains(&n), "{e}");
     }
 }
 
