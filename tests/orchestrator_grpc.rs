@@ -464,6 +464,25 @@ fn the_pipeline_left_its_files(
     assert_eq!(lines, events);
 }
 
+/// The methods of an evaluation's result, in the order of its table.
+fn method_rows(result: &serde_json::Value) -> Vec<&str> {
+    result["evaluation"]["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["method"].as_str().unwrap())
+        .collect()
+}
+
+/// The JSON details of a job's `episode` events.
+fn episode_details(events: &[v1::JobEvent]) -> Vec<serde_json::Value> {
+    events
+        .iter()
+        .filter(|e| e.kind == "episode")
+        .map(|e| serde_json::from_str(&e.detail_json).unwrap())
+        .collect()
+}
+
 /// The methods that isolate what MILES contributes, on the pipeline's run: the paper's
 /// deployment alone, and the add-ons given to replay and to BC on the demo. The episodes spread
 /// over the daemon's two simulators; one seed twice in a row runs on both, with one result.
@@ -480,19 +499,9 @@ async fn the_ablations_evaluate(c: &mut OrchestratorClient<Conn>) {
     let done = get(c, &job.id).await;
     assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
     let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
-    let rows: Vec<&str> = r["evaluation"]["methods"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| m["method"].as_str().unwrap())
-        .collect();
-    assert_eq!(rows, methods, "{r}");
+    assert_eq!(method_rows(&r), methods, "{r}");
     assert_eq!(r["evaluation"]["robots"], 2, "{r}");
-    let episodes: Vec<serde_json::Value> = events
-        .iter()
-        .filter(|e| e.kind == "episode")
-        .map(|e| serde_json::from_str(&e.detail_json).unwrap())
-        .collect();
+    let episodes = episode_details(&events);
     assert_eq!(episodes.len(), 6);
     let on = |robot: u64| episodes.iter().filter(|e| e["robot"] == robot).count();
     assert!(
@@ -563,18 +572,8 @@ async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
     let done = get(c, &job.id).await;
     assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
     let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
-    let rows: Vec<&str> = r["evaluation"]["methods"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| m["method"].as_str().unwrap())
-        .collect();
-    assert_eq!(rows, methods, "{r}");
-    let episodes: Vec<serde_json::Value> = events
-        .iter()
-        .filter(|e| e.kind == "episode")
-        .map(|e| serde_json::from_str(&e.detail_json).unwrap())
-        .collect();
+    assert_eq!(method_rows(&r), methods, "{r}");
+    let episodes = episode_details(&events);
     assert_eq!(episodes.len(), 2, "{episodes:?}");
     for e in &episodes {
         // Stage 0 ran in every chain (B.1 brought the arm to its start); how far the chain got
