@@ -529,15 +529,15 @@ async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
         config_json: config.to_string(),
     };
     let methods = ["miles-chain", "replay-chain"];
-    // Before its stages are trained, the chain says what it needs.
-    let e = c
-        .start_job(start(
+    let chain = || {
+        start(
             v1::JobKind::Evaluate,
             "pick_and_place",
             serde_json::json!({"evaluation": {"methods": methods}}),
-        ))
-        .await
-        .unwrap_err();
+        )
+    };
+    // Before its stages are trained, the chain says what it needs.
+    let e = c.start_job(chain()).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
     assert!(e.message().contains("pick_and_place_s0"), "{}", e.message());
     for stage in ["pick_and_place_s0", "pick_and_place_s1"] {
@@ -559,15 +559,7 @@ async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
             done.error
         );
     }
-    let job = c
-        .start_job(start(
-            v1::JobKind::Evaluate,
-            "pick_and_place",
-            serde_json::json!({"evaluation": {"methods": methods}}),
-        ))
-        .await
-        .unwrap()
-        .into_inner();
+    let job = c.start_job(chain()).await.unwrap().into_inner();
     let events = watch_until(c, &job.id, |_| false).await;
     let done = get(c, &job.id).await;
     assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
