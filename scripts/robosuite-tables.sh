@@ -43,7 +43,9 @@ for task in "$@"; do
       cp "$DATA/runs/$task/self-replay/evaluation.md" "$DATA/table.md"
       ;;
     *)
-      "$BIN/miles" run --robot-server robosuite --task "$task" --test-block "$BLOCK" --robots "$ROBOTS" \
+      # A task shipped as a plug-in (services/robosuite-bridge/plugins/TASK.py) is loaded so.
+      plugin=(); [ -f "services/robosuite-bridge/plugins/$task.py" ] && plugin=(--task-module "services/robosuite-bridge/plugins/$task.py")
+      "$BIN/miles" run --robot-server robosuite --task "$task" "${plugin[@]}" --test-block "$BLOCK" --robots "$ROBOTS" \
         --episodes "$EPISODES" --set 'evaluation.methods=["miles","replay","bc-demo"]' --data "$DATA"
       cp "$DATA/runs/$task/evaluation.md" "$DATA/table.md"
       ;;

@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::coarse_pose::{ReachConfig, ReachError, RgbdCamera, RgbdLook, reach_demo_start};
+use super::coarse_pose::{ReachConfig, RgbdCamera, RgbdLook, reach_demo_start};
 use super::deploy::{DeployConfig, DeployError, DeployOutcome, deploy};
 use crate::demonstration::Demonstration;
 use crate::interfaces::{InterfaceError, MoveResult, Policy, Robot};
@@ -90,8 +90,8 @@ pub async fn return_to_default_pose<R: Robot>(
 pub enum StageStart {
     /// B.1 brought the arm to the stage's start (as estimated).
     Reached(Pose),
-    /// B.1's estimate failed: the stage runs from where the arm is, as a single-stage episode
-    /// does.
+    /// B.1's estimate failed, or the robot refused the move it led to (outside its
+    /// workspace): the stage runs from where the arm is, as a single-stage episode does.
     EstimateFailed(String),
     /// The gripper does not match the stage's start (nothing held where the stage expects it):
     /// the stage must not run.
@@ -110,8 +110,7 @@ pub async fn reach_stage_start<R: RgbdCamera>(
     }
     match reach_demo_start(robot, plan.look, &plan.start, plan.gripper, reach).await {
         Ok(r) => Ok(StageStart::Reached(r.pose)),
-        Err(ReachError::Estimate(e)) => Ok(StageStart::EstimateFailed(e.to_string())),
-        Err(ReachError::Robot(e)) => Err(e),
+        Err(e) => e.episode_goes_on().map(StageStart::EstimateFailed),
     }
 }
 

@@ -417,6 +417,21 @@ pub enum ReachError {
     Estimate(#[from] CoarsePoseError),
 }
 
+impl ReachError {
+    /// Whether an episode goes on from where the arm is: `Ok(why)` when the estimate failed or
+    /// the robot refused the move it led to (a target outside its workspace, as a real arm
+    /// refuses one); `Err` with the robot's error when the robot itself is gone.
+    pub fn episode_goes_on(self) -> Result<String, InterfaceError> {
+        match self {
+            Self::Estimate(e) => Ok(e.to_string()),
+            Self::Robot(InterfaceError::Rejected(m)) => {
+                Ok(format!("the robot refused B.1's move: {m}"))
+            }
+            Self::Robot(e) => Err(e),
+        }
+    }
+}
+
 /// What B.1 did: where the arm ended and each round's estimate.
 #[derive(Debug, Clone)]
 pub struct Reached {

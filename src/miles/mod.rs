@@ -12,6 +12,8 @@
 //!   whole B.1 procedure, [`reach_demo_start`].
 //! - [`chain`]: B.6 — a policy per stage, [`deploy_stages`] linking them through
 //!   [`return_to_default_pose`] and B.1 to each stage's start.
+//! - [`nearest`]: B.5 — [`select_nearest_demo`], the training demonstration whose image is
+//!   most similar to the live scene (DINO), for an unseen object instance.
 //! - [`replay`]: Algorithm 8's second half — [`align_at_waypoint`] (beyond the paper) and
 //!   [`replay_demo_actions`], which calls [`contact`]'s search when a step is blocked.
 //!
@@ -24,6 +26,7 @@ pub mod collect;
 pub mod contact;
 pub mod deploy;
 pub mod fuse;
+pub mod nearest;
 pub mod replay;
 
 pub use chain::{
@@ -44,6 +47,7 @@ pub use deploy::{
     DeployConfig, DeployError, DeployOutcome, PolicyPhase, deploy, run_policy_until_identity,
 };
 pub use fuse::fuse_augmentations_with_demo;
+pub use nearest::{DemoCandidate, NearestDemo, select_nearest_demo};
 pub use replay::{
     Completion, ReplayOutcome, align_at_waypoint, complete_from_waypoint, may_align_at,
     replay_demo_actions,

@@ -8,6 +8,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from miles.v1 import (
     robot_control_pb2 as rc,
@@ -19,6 +20,9 @@ from miles.v1 import (
 
 from miles_bridge import tasks
 from miles_bridge.server import Bridge, serve
+
+# The plug-ins shipped beside the bridge (its README's "Adding a task").
+SHIPPED = Path(__file__).resolve().parent.parent / "plugins"
 
 PLUGIN = '''
 from miles_bridge.tasks import TaskSpec
@@ -44,7 +48,8 @@ def plugin(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def channel(plugin):
-    bridge = Bridge(tasks.builtin() + tasks.load_module(plugin), "lift", 0)
+    shipped = tasks.load_module(SHIPPED / "nut_assembly_square_narrow.py")
+    bridge = Bridge(tasks.builtin() + tasks.load_module(plugin) + shipped, "lift", 0)
     server, port = serve(bridge, "127.0.0.1:0")
     ch = grpc.insecure_channel(f"127.0.0.1:{port}")
     yield ch
@@ -222,3 +227,19 @@ def test_the_controller_stiffness_is_the_one_asked_for_and_the_default_lags_less
     # A 5 mm step: the stiffer arm is further along after one period and no less settled later.
     assert moved[800.0][0] > moved[A.ROBOSUITE_KP][0] + 0.5, moved
     assert abs(moved[800.0][2] - 5.0) < 0.5, moved
+
+
+def test_the_narrowed_nut_plugin_draws_the_nut_within_its_range_and_its_demonstration_succeeds(sim):
+    ys, yaws = [], []
+    for seed in (1, 2, 3, 4):
+        sim.Reset(sc.ResetRequest(task="nut_assembly_square_narrow", seed=seed))
+        gt = sim.GetGroundTruth(sc.GetGroundTruthRequest())
+        nut = next(o.pose for o in gt.objects if o.name == "nut")
+        q = nut.orientation
+        ys.append(nut.position.y)
+        yaws.append(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_euler("xyz", degrees=True)[2])
+    # robosuite's default draws y over 11.5 cm and the yaw over the whole turn.
+    assert max(ys) - min(ys) <= 0.02 + 1e-3, ys
+    assert all(abs(y) <= 10.0 + 0.5 for y in yaws), yaws
+    list(sim.RunDemonstrator(sc.RunDemonstratorRequest(record_hz=10, image=ty.ImageRequest(size=64))))
+    assert sim.GetGroundTruth(sc.GetGroundTruthRequest()).success

@@ -125,6 +125,10 @@ enum Cmd {
         /// and the collection's demonstration segments spread across (on this machine's cores).
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64), conflicts_with = "robot")]
         robots: u16,
+        /// A task plug-in file the robosuite bridge loads (its README's "Adding a task"), e.g.
+        /// services/robosuite-bridge/plugins/nut_assembly_square_narrow.py; repeatable.
+        #[arg(long, value_name = "FILE", conflicts_with = "robot")]
+        task_module: Vec<PathBuf>,
         /// Record the jobs with Rerun: a directory (one `<job>.rrd` each) or a viewer's
         /// address (`rerun+http://127.0.0.1:9876/proxy`); needs a daemon built with the
         /// `rerun` feature.
@@ -384,7 +388,11 @@ fn spawn_service(bin: &std::path::Path, args: &[&str], log: &std::path::Path) ->
 /// The robosuite bridge serving `task`, from the venv scripts/robosuite-env.sh makes (or
 /// `MILES_ROBOSUITE_PYTHON`), run from the source tree (`MILES_ROBOSUITE_BRIDGE`, default
 /// ./services/robosuite-bridge).
-fn spawn_robosuite_bridge(task: &str, log: &std::path::Path) -> Result<Service> {
+fn spawn_robosuite_bridge(
+    task: &str,
+    task_modules: &[PathBuf],
+    log: &std::path::Path,
+) -> Result<Service> {
     let python = std::env::var_os("MILES_ROBOSUITE_PYTHON")
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(".cache/robosuite-venv/bin/python"));
@@ -402,6 +410,12 @@ fn spawn_robosuite_bridge(task: &str, log: &std::path::Path) -> Result<Service> 
     command
         .args(["-m", "miles_bridge", "--task", task])
         .current_dir(dir);
+    for module in task_modules {
+        // Absolute: the bridge runs from its own directory.
+        command
+            .arg("--task-module")
+            .arg(std::path::absolute(module)?);
+    }
     spawn_command("miles-robosuite-bridge", command, log)
 }
 
@@ -455,6 +469,8 @@ struct RobotPool {
     server: RobotServer,
     addrs: Vec<String>,
     start: usize,
+    /// Task plug-ins for the robosuite bridges started.
+    task_modules: Vec<PathBuf>,
 }
 
 async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
@@ -504,7 +520,11 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
                 RobotServer::Sim => spawn_service(&bin("miles-sim")?, &[], &log("miles-sim"))?,
                 RobotServer::Robosuite => {
                     let task = job.task.get_or_insert_with(|| "lift".into()).clone();
-                    spawn_robosuite_bridge(&task, &log("miles-robosuite-bridge"))?
+                    spawn_robosuite_bridge(
+                        &task,
+                        &opts.robot.task_modules,
+                        &log("miles-robosuite-bridge"),
+                    )?
                 }
             });
         }
@@ -684,14 +704,23 @@ async fn command(cli: Cli) -> Result<()> {
         robot_server,
         robot,
         robots,
+        task_module,
         rerun,
     } = cli.command
     {
+        anyhow::ensure!(
+            task_module.is_empty() || robot_server == RobotServer::Robosuite,
+            "--task-module is a robosuite bridge plug-in: it needs --robot-server robosuite"
+        );
+        if let Some(m) = task_module.iter().find(|m| !m.is_file()) {
+            anyhow::bail!("--task-module {}: no such file", m.display());
+        }
         let seeds = evaluation_seeds(episodes, test_block)?;
         let robot = RobotPool {
             server: robot_server,
             addrs: robot,
             start: robots.into(),
+            task_modules: task_module,
         };
         let opts = RunOptions {
             seeds,

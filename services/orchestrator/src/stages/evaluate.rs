@@ -334,15 +334,7 @@ pub(crate) async fn start_episode(
                 &start.reach,
             )
             .await;
-            match r {
-                Ok(r) => Some(r.pose),
-                // A failed estimate leaves the arm where it is: the episode runs from there.
-                Err(ReachError::Estimate(e)) => {
-                    tracing::warn!(seed, "B.1 failed: {e}");
-                    None
-                }
-                Err(ReachError::Robot(e)) => return Err(e.into()),
-            }
+            b1_outcome(seed, r)?
         }
         (StartMode::Anywhere, None) => {
             return Err(JobError::Precondition(
@@ -363,6 +355,24 @@ pub(crate) async fn start_episode(
         rng,
         reached,
     })
+}
+
+/// What an episode keeps of B.1: the pose it reached, or — when the estimate failed or the
+/// robot refused the move it led to (a target outside the workspace, as a real arm refuses
+/// one) — nothing, the arm left where it is and the episode run from there, a failure for the
+/// judge to record. A robot that is gone fails the job.
+fn b1_outcome(
+    seed: u64,
+    reached: Result<miles::miles::Reached, ReachError>,
+) -> Result<Option<Pose>, JobError> {
+    match reached {
+        Ok(r) => Ok(Some(r.pose)),
+        Err(e) => {
+            let why = e.episode_goes_on()?;
+            tracing::warn!(seed, "B.1 did not reach the start: {why}");
+            Ok(None)
+        }
+    }
 }
 
 /// Where an episode began: the judge's record of the objects, the generator the start drew
@@ -648,6 +658,17 @@ fn method_result(label: &str, episodes: &[EpisodeResult]) -> MethodResult {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use miles::interfaces::InterfaceError;
+
+    /// A B.1 move the robot refuses (outside its workspace) is one failed episode's start, not
+    /// the evaluation's end; a robot that is gone still ends it.
+    #[test]
+    fn a_refused_b1_move_leaves_the_episode_running_and_a_lost_robot_fails_the_job() {
+        let refused = ReachError::Robot(InterfaceError::Rejected("outside the workspace".into()));
+        assert!(matches!(b1_outcome(1, Err(refused)), Ok(None)));
+        let gone = ReachError::Robot(InterfaceError::Unavailable("connection refused".into()));
+        assert!(b1_outcome(1, Err(gone)).is_err());
+    }
 
     /// `miles-chain` without its stage runs says which runs it needs and how to make them.
     #[test]

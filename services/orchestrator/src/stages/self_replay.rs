@@ -36,7 +36,7 @@ use crate::config::StartMode;
 use crate::config::{JobConfig, Variation};
 use crate::error::JobError;
 use crate::events::Reporter;
-use crate::judge::{DemoGroundTruth, bottleneck_error, bottleneck_offset};
+use crate::judge::{DemoGroundTruth, bottleneck_error, bottleneck_offset, start_error_by_object};
 use crate::report::{num, wilson};
 use crate::run_dir::{RunDir, has_episodes, read_json, write_json};
 use crate::training::{RegisteredPolicy, Training, run_trainer};
@@ -696,6 +696,10 @@ impl Episodes {
         let start = self.demo_start.as_ref();
         let begin = start_episode(cfg, &mut svc, seed, variation, mode, start, gripper).await?;
         let (objects, mut rng) = (begin.objects, begin.rng);
+        // The judge's word on B.1, per object: which one it followed.
+        let b1 = begin.reached.zip(start).map_or(vec![], |(here, d)| {
+            start_error_by_object(&self.solver.demo_objects, &objects, &d.start, &here)
+        });
         let solved = if method == "self-replay" {
             self.solver.episode(&mut svc, &objects, &mut rng).await?
         } else {
@@ -706,9 +710,12 @@ impl Episodes {
         self.rep.emit(
             "episode",
             format!(
-                "{method} (distractors {}) seed {seed}: {}{}{}",
+                "{method} (distractors {}) seed {seed}: {}{}{}{}",
                 variation.distractors,
                 if gt.success { "success" } else { "failure" },
+                b1.iter()
+                    .map(|(n, mm, deg)| format!(", B.1 {mm:.1} mm / {deg:.1}° off {n}"))
+                    .collect::<String>(),
                 solved
                     .attempts
                     .iter()
@@ -724,7 +731,7 @@ impl Episodes {
                 "distractors": variation.distractors, "progress": gt.progress,
                 "interactions": solved.attempts, "interactions_world_mm": solved.world_mm,
                 "retries": solved.retries, "aligned": solved.aligned, "ended": solved.ended,
-                "robot": robot}),
+                "robot": robot, "b1_error": b1}),
         );
         Ok((solved, gt.success, gt.progress))
     }
