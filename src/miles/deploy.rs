@@ -19,6 +19,9 @@ pub enum DeployError {
     Robot(InterfaceError),
     #[error("policy: {0}")]
     Policy(InterfaceError),
+    /// B.5's choice of demonstration ([`super::nearest`]) needs the perception service.
+    #[error("perception: {0}")]
+    Perception(InterfaceError),
     #[error("fine alignment at w_R: {0}")]
     Servo(ServoError),
 }

@@ -6,8 +6,10 @@
 //! Algorithm 5 — the mean per-patch cosine similarity of DINO features — through the same
 //! [`Perception`] the disturbance check uses, with no threshold.
 
+use super::deploy::{DeployConfig, DeployError, DeployOutcome, run_policy_until_identity};
+use super::replay::complete_from_waypoint;
 use crate::demonstration::Demonstration;
-use crate::interfaces::{InterfaceError, Perception};
+use crate::interfaces::{InterfaceError, Perception, Policy, Robot};
 use crate::robot::Image;
 
 /// One training instance's demonstration, and the frame whose image stands for it (0 before
@@ -89,11 +91,64 @@ fn choose(similarities: Vec<f64>) -> NearestDemo {
     }
 }
 
+/// What B.5's deployment did: Algorithm 8's outcome, and which demonstration's tail it
+/// replayed (none when the policy phase ended on a safety stop).
+#[derive(Debug, Clone, PartialEq)]
+pub struct NearestDeployOutcome {
+    pub choice: Option<NearestDemo>,
+    pub deploy: DeployOutcome,
+}
+
+/// Algorithm 8 with B.5's choice: the (shared) policy until it predicts the identity, then the
+/// candidate whose image at its hand-over frame R_i is nearest the live wrist image, and that
+/// demonstration's remaining actions from R_i. `candidates[i].frame` is instance i's R.
+pub async fn deploy_nearest_demo<R: Robot, P: Perception, Q: Policy>(
+    robot: &mut R,
+    perception: &mut P,
+    policy: &mut Q,
+    candidates: &[DemoCandidate<'_>],
+    cfg: &DeployConfig,
+) -> Result<NearestDeployOutcome, DeployError> {
+    let phase = run_policy_until_identity(robot, policy, cfg).await?;
+    let mut deploy = DeployOutcome {
+        policy_steps: phase.steps,
+        converged: phase.converged,
+        replayed: 0,
+        aborted: phase.aborted,
+        loop_hz: phase.loop_hz,
+        alignment: None,
+        searches: vec![],
+    };
+    if deploy.aborted.is_some() {
+        return Ok(NearestDeployOutcome {
+            choice: None,
+            deploy,
+        });
+    }
+    let live = robot.observe().await.map_err(DeployError::Robot)?.wrist_rgb;
+    let choice = select_nearest_demo(perception, candidates, &live)
+        .await
+        .map_err(DeployError::Perception)?;
+    let chosen = candidates[choice.index];
+    if chosen.frame + 1 < chosen.demo.len() {
+        let done = complete_from_waypoint(robot, chosen.demo, chosen.frame, cfg).await?;
+        deploy.alignment = done.alignment;
+        deploy.replayed = done.replay.replayed;
+        deploy.aborted = done.replay.aborted;
+        deploy.searches = done.replay.searches;
+    }
+    Ok(NearestDeployOutcome {
+        choice: Some(choice),
+        deploy,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::robot::{Gripper, ImageEncoding};
-    use crate::testing::{ImageDino, block_on, observation, pose};
+    use crate::se3::pose_error;
+    use crate::testing::{ImageDino, KinematicArm, ServoingPolicy, block_on, observation, pose};
 
     fn image(value: u8) -> Image {
         Image {
@@ -148,5 +203,68 @@ mod tests {
         let far = [DemoCandidate { demo: &d, frame: 9 }];
         let e = block_on(select_nearest_demo(&mut dino, &far, &image(0))).unwrap_err();
         assert!(e.to_string().contains("no frame 9"), "{e}");
+    }
+
+    /// Two instances' demonstrations: the same approach to (0.5, 0, 0.18) at frame 2, then
+    /// tails that go down 2 cm (instance 0) and 5 cm (instance 1).
+    fn tailed_demo(task: &str, drop_m: f64, look: u8) -> Demonstration {
+        let poses = [
+            pose(0.5, 0.0, 0.2),
+            pose(0.5, 0.0, 0.19),
+            pose(0.5, 0.0, 0.18),
+            pose(0.5, 0.0, 0.18 - drop_m / 2.0),
+            pose(0.5, 0.0, 0.18 - drop_m),
+        ];
+        let frames = poses
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let mut o = observation(*p, Gripper::Open);
+                // Frame 2 is the hand-over image B.5 compares with the live one.
+                o.wrist_rgb = image(if k == 2 { look } else { 200 });
+                o
+            })
+            .collect();
+        Demonstration::from_observations(task, frames, poses.len())
+    }
+
+    #[test]
+    fn the_chosen_demonstrations_tail_is_replayed_from_where_the_policy_stopped() {
+        let demos = [tailed_demo("bin_i0", 0.02, 30), tailed_demo("bin_i1", 0.05, 40)];
+        let candidates: Vec<_> = demos
+            .iter()
+            .map(|demo| DemoCandidate { demo, frame: 2 })
+            .collect();
+        // The live scene at the stop looks like instance 1's hand-over image.
+        let mut arm = KinematicArm::at(pose(0.48, 0.02, 0.22)).with_camera(|_| image(40));
+        let mut policy = ServoingPolicy {
+            target: pose(0.5, 0.01, 0.18),
+            drift: false,
+            resets: 0,
+        };
+        let cfg = DeployConfig {
+            fine_align: false,
+            ..Default::default()
+        };
+        let mut dino = ImageDino::default();
+        let out = block_on(deploy_nearest_demo(
+            &mut arm,
+            &mut dino,
+            &mut policy,
+            &candidates,
+            &cfg,
+        ))
+        .unwrap();
+        assert!(out.deploy.converged, "{out:?}");
+        let choice = out.choice.expect("a choice after a converged policy");
+        assert_eq!(choice.index, 1);
+        assert_eq!(choice.similarities, vec![0.5, 1.0]);
+        // Instance 1's two tail steps, from the stop (shifted 1 cm in y): down 5 cm in all.
+        assert_eq!(out.deploy.replayed, 2);
+        let end = arm.moves.last().expect("the tail was replayed");
+        assert!(
+            pose_error(end, &pose(0.5, 0.01, 0.13)).translation_m < 1e-6,
+            "{end:?}"
+        );
     }
 }

@@ -13,7 +13,7 @@ use super::{
 };
 use crate::action::action_from_pose;
 use crate::dataset::{Episode, EpisodeKind, Frame};
-use crate::interfaces::{InterfaceError, MotionOutcome, Perception, Robot};
+use crate::interfaces::{InterfaceError, MotionOutcome, MoveResult, Perception, Robot};
 use crate::robot::{Gripper, ImageEncoding, Observation};
 use crate::se3::{Pose, interpolate, pose_error, relative_pose, sample_pose_within};
 
@@ -149,6 +149,66 @@ pub(super) async fn control_step<R: Robot>(
 /// stage's collection starts.
 pub fn reference_id(stage: &Stage) -> String {
     format!("self-replay-bottleneck-{}", stage.index)
+}
+
+/// How closely the demonstration's approach is followed on the way to a bottleneck.
+pub const APPROACH_TOLERANCE_M: f64 = 0.005;
+
+/// The arm counts as at the bottleneck for its reference image within this distance and
+/// angle: looser than any settle tolerance, far tighter than a move that met an obstacle
+/// (robosuite's PickPlaceCan: 124–404 mm short, the can against a bin wall).
+pub const AT_BOTTLENECK_M: f64 = 0.01;
+pub const AT_BOTTLENECK_RAD: f64 = 0.0873; // 5°
+
+/// "Go to state s_n" the way the demonstration went: from the approach's corner nearest the
+/// arm, through the corners that follow, to the bottleneck ([`Stage::approach_corners`]). A
+/// straight line from where the previous stage ended can cut through what the demonstration
+/// went around — on PickPlaceCan the carried can meets the bin walls. Stops at the first move
+/// that ends on a safety limit; returns the last move's result.
+pub async fn go_to_bottleneck<R: Robot>(
+    robot: &mut R,
+    stage: &Stage,
+    speed: f64,
+) -> Result<MoveResult, SelfReplayError> {
+    let here = robot.observe().await?.state.ee_pose;
+    let corners = stage.approach_corners(APPROACH_TOLERANCE_M);
+    let join = (0..corners.len())
+        .min_by(|&i, &j| {
+            let d = |k: usize| pose_error(&here, &corners[k]).translation_m;
+            d(i).total_cmp(&d(j))
+        })
+        .unwrap_or(0);
+    let mut last = None;
+    for p in &corners[join..] {
+        let m = robot.move_to(*p, stage.gripper, speed).await?;
+        let blocked = matches!(
+            m.outcome,
+            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
+        );
+        last = Some(m);
+        if blocked {
+            break;
+        }
+    }
+    match last {
+        Some(m) => Ok(m),
+        None => Ok(robot.move_to(stage.bottleneck, stage.gripper, speed).await?),
+    }
+}
+
+/// Why the arm is not at the stage's bottleneck after `arrival` (None when it is).
+pub fn missed_bottleneck(stage: &Stage, arrival: &MoveResult) -> Option<String> {
+    let e = pose_error(&arrival.pose, &stage.bottleneck);
+    (e.translation_m > AT_BOTTLENECK_M || e.rotation_rad > AT_BOTTLENECK_RAD).then(|| {
+        format!(
+            "the move to stage {}'s bottleneck ended {:?} {:.0} mm / {:.1}° from it (peak force {:.1} N)",
+            stage.index,
+            arrival.outcome,
+            e.translation_m * 1e3,
+            e.rotation_rad.to_degrees(),
+            arrival.peak_force_n
+        )
+    })
 }
 
 /// Takes the stage's reference image at the bottleneck (the arm is there).

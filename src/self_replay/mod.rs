@@ -38,8 +38,9 @@ use thiserror::Error;
 
 pub use active::{keep_above, sampling_floor};
 pub use collect::{
-    arrived, bottleneck_reached, check_env_disturbance, compute_optimal_action, reference_id,
-    sample_state, set_bottleneck_reference,
+    APPROACH_TOLERANCE_M, AT_BOTTLENECK_M, AT_BOTTLENECK_RAD, arrived, bottleneck_reached,
+    check_env_disturbance, compute_optimal_action, go_to_bottleneck, missed_bottleneck,
+    reference_id, sample_state, set_bottleneck_reference,
 };
 pub use config::{
     FlightConfig, RelocationConfig, SamplingConfig, SegmentationConfig, SelfReplayConfig,

@@ -109,12 +109,19 @@ pub struct StageCollection {
     /// reset of the scene (the stop itself is in the collection's disturbance list).
     #[serde(default)]
     pub resumed: usize,
+    /// The arm did not get to the bottleneck at the stage's start (why, measured): no reference
+    /// image, no flights; the round stops there.
+    #[serde(default)]
+    pub bottleneck_missed: Option<String>,
 }
 
 impl StageCollection {
-    /// The round cannot go on in this scene (a disturbance, or a relocation that failed).
+    /// The round cannot go on in this scene (a disturbance, a relocation that failed, a
+    /// bottleneck the arm did not get to).
     pub fn stopped(&self) -> bool {
-        self.disturbed.is_some() || self.relocation_failed.is_some()
+        self.disturbed.is_some()
+            || self.relocation_failed.is_some()
+            || self.bottleneck_missed.is_some()
     }
 
     /// Adds a relocated scene's collection to the stage's.
@@ -142,5 +149,6 @@ impl StageCollection {
         self.relocated_scenes += more.relocated_scenes;
         self.relocation_failed = more.relocation_failed;
         self.resumed += more.resumed;
+        self.bottleneck_missed = more.bottleneck_missed;
     }
 }

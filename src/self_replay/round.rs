@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{
     Collector, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
-    StageInference, StageNetworks, picks_up, replay_interaction, set_bottleneck_reference,
+    StageInference, StageNetworks, go_to_bottleneck, missed_bottleneck, picks_up, replay_interaction,
+    set_bottleneck_reference,
 };
 use crate::interfaces::{InterfaceError, Perception, Robot};
 use crate::robot::Observation;
@@ -116,9 +117,14 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         stage: &Stage,
         samples: Range<usize>,
     ) -> Result<StageCollection, SelfReplayError> {
-        self.robot
-            .move_to(stage.bottleneck, stage.gripper, self.cfg.flight.move_speed)
-            .await?;
+        let arrival = go_to_bottleneck(self.robot, stage, self.cfg.flight.move_speed).await?;
+        // A reference taken anywhere else would make every flight of the stage a disturbance.
+        if let Some(why) = missed_bottleneck(stage, &arrival) {
+            return Ok(StageCollection {
+                bottleneck_missed: Some(why),
+                ..StageCollection::default()
+            });
+        }
         if self.cfg.theta > 0.0 {
             set_bottleneck_reference(self.robot, self.perception, stage).await?;
         }
@@ -134,9 +140,7 @@ impl<R: Robot, P: Perception, G: Rng + Send, S: SelfReplaySink> Collector<'_, R,
         stage: &Stage,
     ) -> Result<(), SelfReplayError> {
         let speed = self.cfg.flight.move_speed;
-        self.robot
-            .move_to(stage.bottleneck, stage.gripper, speed)
-            .await?;
+        go_to_bottleneck(self.robot, stage, speed).await?;
         let (actions, _) = replay_interaction(self.robot, stage, stage.bottleneck, speed).await?;
         self.sink.event(SelfReplayEvent::InteractionReplayed {
             stage: stage.index,

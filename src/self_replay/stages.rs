@@ -27,12 +27,53 @@ pub struct Stage {
 }
 
 impl Stage {
+    /// The demonstration's approach reduced to its corners: the fewest of its poses whose
+    /// straight segments stay within `tolerance_m` of the demonstrated path
+    /// (Ramer–Douglas–Peucker on positions), first and last (the bottleneck) kept. The way to
+    /// the bottleneck that the demonstration showed free, in a few moves.
+    pub fn approach_corners(&self, tolerance_m: f64) -> Vec<Pose> {
+        if self.approach.len() < 2 {
+            return vec![self.bottleneck];
+        }
+        let mut keep = vec![false; self.approach.len()];
+        keep[0] = true;
+        keep[self.approach.len() - 1] = true;
+        keep_corners(&self.approach, 0, self.approach.len() - 1, tolerance_m, &mut keep);
+        self.approach
+            .iter()
+            .zip(keep)
+            .filter_map(|(p, k)| k.then_some(*p))
+            .collect()
+    }
+
     /// The interaction as relative actions between its consecutive poses (what is replayed).
     pub fn interaction_actions(&self) -> Vec<(Pose, Gripper)> {
         self.interaction
             .windows(2)
             .map(|w| (relative_pose(&w[0].0, &w[1].0), w[1].1))
             .collect()
+    }
+}
+
+/// Ramer–Douglas–Peucker between `path[a]` and `path[b]` (both kept): the pose farthest from
+/// the straight segment is kept when it lies over `tolerance_m` off, and both halves recurse.
+fn keep_corners(path: &[Pose], a: usize, b: usize, tolerance_m: f64, keep: &mut [bool]) {
+    let (pa, pb) = (path[a].translation.vector, path[b].translation.vector);
+    let off = |p: &Pose| {
+        let (v, ab) = (p.translation.vector - pa, pb - pa);
+        let t = (v.dot(&ab) / ab.norm_squared().max(1e-18)).clamp(0.0, 1.0);
+        (v - ab * t).norm()
+    };
+    let Some((far, d)) = (a + 1..b)
+        .map(|i| (i, off(&path[i])))
+        .max_by(|x, y| x.1.total_cmp(&y.1))
+    else {
+        return;
+    };
+    if d > tolerance_m {
+        keep[far] = true;
+        keep_corners(path, a, far, tolerance_m, keep);
+        keep_corners(path, far, b, tolerance_m, keep);
     }
 }
 

@@ -819,3 +819,96 @@ fn solving_reaches_each_bottleneck_then_replays_its_interaction() {
     assert_eq!(out.replayed.first(), Some(&0), "{out:?}");
     assert_eq!(out.interaction_starts[0], resting);
 }
+
+#[test]
+fn the_way_to_a_bottleneck_follows_the_demonstrations_corners() {
+    let frames = demo();
+    let stages = segment_demonstration(&frames, None, &SelfReplayConfig::default()).unwrap();
+    // The carry: up from the pick's retreat, across, down to 5 cm above the release.
+    let corners = stages[1].approach_corners(APPROACH_TOLERANCE_M);
+    let at: Vec<[f64; 3]> = corners
+        .iter()
+        .map(|p| {
+            let t = p.translation.vector;
+            [t.x, t.y, t.z].map(|v| (v * 1e3).round() / 1e3)
+        })
+        .collect();
+    assert_eq!(
+        at,
+        vec![[0.0, 0.0, 0.07], [0.0, 0.0, 0.1], [0.2, 0.0, 0.1], [0.2, 0.0, 0.08]]
+    );
+    // From the pick's retreat, the arm goes around, not straight down-and-across.
+    let mut arm = KinematicArm::at(corners[0]);
+    arm.gripper = Gripper::Close;
+    let m = block_on(go_to_bottleneck(&mut arm, &stages[1], 0.1)).unwrap();
+    assert_eq!(arm.moves, corners);
+    assert!(missed_bottleneck(&stages[1], &m).is_none());
+    // From near the bottleneck (a flight's end) it is one move.
+    let mut arm = KinematicArm::at(pose(0.21, 0.0, 0.09));
+    block_on(go_to_bottleneck(&mut arm, &stages[1], 0.1)).unwrap();
+    assert_eq!(arm.moves, vec![stages[1].bottleneck]);
+}
+
+/// The tests' arm with a wall at x = 0.15: a move beyond it stops where the arm is, on the
+/// force limit (a carried object against a bin wall).
+struct Walled(KinematicArm);
+
+impl crate::interfaces::Robot for Walled {
+    async fn observe(&mut self) -> Result<Observation, InterfaceError> {
+        self.0.observe().await
+    }
+    async fn move_to(
+        &mut self,
+        target: Pose,
+        gripper: Gripper,
+        speed: f64,
+    ) -> Result<crate::interfaces::MoveResult, InterfaceError> {
+        if target.translation.x <= 0.15 {
+            return self.0.move_to(target, gripper, speed).await;
+        }
+        Ok(crate::interfaces::MoveResult {
+            outcome: crate::interfaces::MotionOutcome::ForceLimit,
+            pose: self.0.pose,
+            peak_force_n: 45.0,
+        })
+    }
+    async fn apply_action(
+        &mut self,
+        delta: Pose,
+        gripper: Gripper,
+        duration_s: f64,
+    ) -> Result<(crate::interfaces::MoveResult, Observation), InterfaceError> {
+        self.0.apply_action(delta, gripper, duration_s).await
+    }
+}
+
+#[test]
+fn a_bottleneck_the_arm_cannot_get_to_gets_no_reference_and_no_flights() {
+    let frames = demo();
+    let cfg = with_samples(3);
+    let stages = segment_demonstration(&frames, None, &cfg).unwrap();
+    let mut arm = Walled(new_arm());
+    let mut sink = Sink::default();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let mut dino = CountingDino::calm();
+    let out = block_on(
+        Collector {
+            robot: &mut arm,
+            perception: &mut dino,
+            task: "t",
+            cfg: &cfg,
+            rng: &mut rng,
+            sink: &mut sink,
+        }
+        .collect_stages(&stages, Resume::default()),
+    )
+    .unwrap();
+    assert_eq!(out.len(), 2);
+    assert_eq!(out[0].trajectories, 3);
+    let why = out[1].bottleneck_missed.as_deref().expect("stage 1 missed");
+    assert!(why.contains("ForceLimit") && why.contains("stage 1"), "{why}");
+    assert!(out[1].stopped());
+    assert_eq!(out[1].trajectories, 0);
+    // Only stage 0's reference was taken; no flight of stage 1 was checked.
+    assert_eq!((dino.references, dino.checks), (1, 3));
+}

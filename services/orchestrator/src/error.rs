@@ -52,6 +52,7 @@ impl From<DeployError> for JobError {
         match e {
             DeployError::Robot(i)
             | DeployError::Policy(i)
+            | DeployError::Perception(i)
             | DeployError::Servo(miles::servo::ServoError::Robot(i)) => i.into(),
             other => Self::Failed(other.to_string()),
         }

@@ -191,10 +191,11 @@ async fn judge_stop(
 ) -> Option<DisturbanceStop> {
     let stage_start = sink.stage_start_objects().await;
     let Some((sample, similarity)) = last.disturbed else {
-        rep.log(format!(
-            "stage {stage} stopped: a relocation failed ({}); the scene is reset",
-            last.relocation_failed.as_deref().unwrap_or("?")
-        ));
+        let why = match (&last.bottleneck_missed, &last.relocation_failed) {
+            (Some(m), _) => format!("the arm did not get to its bottleneck ({m})"),
+            (None, r) => format!("a relocation failed ({})", r.as_deref().unwrap_or("?")),
+        };
+        rep.log(format!("stage {stage} stopped: {why}; the scene is reset"));
         return None;
     };
     let moved = match (stage_start, svc.sim.ground_truth().await) {
