@@ -46,7 +46,7 @@ echo "python orchestrator client (a demo job, watched) against live miles-orches
 # checked: its build script downloads cubecl's LLVM bundle from outside the registries.
 cargo check --locked -p miles-trainer --features wgpu
 echo "miles-trainer with the wgpu backend: compiles"
-(cd services/robosuite-bridge && "$rs_py" -m pytest -q -p no:cacheprovider tests) 2>&1 | grep -v 'robosuite WARNING' | tee "$log"
+(cd services/robosuite-bridge && "$rs_py" -m pytest -q -p no:cacheprovider -n 2 tests) 2>&1 | grep -v 'robosuite WARNING' | tee "$log"
 bridge_passed=$(sed -n 's/^\([0-9][0-9]*\) passed.*/\1/p' "$log" | tail -n 1)
 echo "robosuite bridge's pytest suite: ${bridge_passed:?no pytest summary} passed"
 echo "$((rust_passed + bridge_passed + 5)) passed, 0 failed"

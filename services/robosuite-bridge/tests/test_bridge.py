@@ -92,25 +92,26 @@ def test_reset_is_deterministic_per_seed(sim):
     assert a != c
 
 
-def test_every_builtin_demonstrator_solves_its_task_by_robosuites_check(sim):
-    for t in tasks.builtin():
-        for seed in (1, 2, 3):
-            sim.Reset(sc.ResetRequest(task=t.name, seed=seed))
-            frames = list(
-                sim.RunDemonstrator(
-                    sc.RunDemonstratorRequest(record_hz=10, image=ty.ImageRequest(size=64))
-                )
+# One case per task, so that `pytest -n 2` (the test command) spreads them over the cores.
+@pytest.mark.parametrize("t", tasks.builtin(), ids=lambda t: t.name)
+def test_every_builtin_demonstrator_solves_its_task_by_robosuites_check(sim, t):
+    for seed in (1, 2, 3):
+        sim.Reset(sc.ResetRequest(task=t.name, seed=seed))
+        frames = list(
+            sim.RunDemonstrator(
+                sc.RunDemonstratorRequest(record_hz=10, image=ty.ImageRequest(size=64))
             )
-            gt = sim.GetGroundTruth(sc.GetGroundTruthRequest())
-            assert gt.success, f"{t.name} seed {seed}: {gt}"
-            assert not gt.disturbed, gt.disturbance
-            times = [f.observation.state.time_s for f in frames]
-            assert len(frames) > 20
-            assert np.allclose(np.diff(times)[:-1], 0.1, atol=0.051), times[:5]
-            # One marked start per stage, in order (Self-Replay's bottlenecks).
-            assert [f.stage for f in frames if f.stage_start] == list(range(len(t.stages)))
-            img = frames[0].observation.wrist_rgb
-            assert (img.width, img.height, len(img.data)) == (64, 64, 64 * 64 * 3)
+        )
+        gt = sim.GetGroundTruth(sc.GetGroundTruthRequest())
+        assert gt.success, f"{t.name} seed {seed}: {gt}"
+        assert not gt.disturbed, gt.disturbance
+        times = [f.observation.state.time_s for f in frames]
+        assert len(frames) > 20
+        assert np.allclose(np.diff(times)[:-1], 0.1, atol=0.051), times[:5]
+        # One marked start per stage, in order (Self-Replay's bottlenecks).
+        assert [f.stage for f in frames if f.stage_start] == list(range(len(t.stages)))
+        img = frames[0].observation.wrist_rgb
+        assert (img.width, img.height, len(img.data)) == (64, 64, 64 * 64 * 3)
 
 
 def test_bad_input_is_invalid_argument_naming_the_field(robot, sim):
