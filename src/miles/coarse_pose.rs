@@ -76,6 +76,8 @@ pub enum CoarsePoseError {
     NothingAboveTable(&'static str),
     #[error("an RGB8 image and a depth image of the same size are needed")]
     BadImages,
+    #[error("{0}")]
+    NoMatch(&'static str),
 }
 
 /// The object's estimated motion from the demonstration's scene to this one (base frame:
@@ -449,34 +451,119 @@ pub async fn reach_demo_start<R: RgbdCamera>(
     gripper: Gripper,
     cfg: &ReachConfig,
 ) -> Result<Reached, ReachError> {
+    let looks = first_looks(robot, gripper, cfg).await?;
+    reach_from(robot, looks, demo, demo_start, None, gripper, cfg).await
+}
+
+/// B.1 among several demonstrations (MILES B.5, one per training instance): after the first
+/// looks, each candidate's demonstration look is matched against the live one, and the arm is
+/// brought to the start of the best match — the highest [`ObjectMotion::matched`], the lower
+/// residual on a tie. Returns the chosen index, what B.1 did, and every candidate's `matched`
+/// (0 where its estimate failed) for the episode's report.
+pub async fn reach_nearest_demo_start<R: RgbdCamera>(
+    robot: &mut R,
+    candidates: &[(&RgbdLook, Pose)],
+    gripper: Gripper,
+    cfg: &ReachConfig,
+) -> Result<(usize, Reached, Vec<f64>), ReachError> {
+    let looks = first_looks(robot, gripper, cfg).await?;
+    let estimates: Vec<Option<ObjectMotion>> = candidates
+        .iter()
+        .map(|(look, start)| estimate_against(look, start, &looks, cfg).ok())
+        .collect();
+    let best = (0..candidates.len())
+        .filter_map(|i| estimates[i].map(|m| (i, m)))
+        .max_by(|(_, a), (_, b)| {
+            a.matched
+                .total_cmp(&b.matched)
+                .then(b.residual_m.total_cmp(&a.residual_m))
+        });
+    let matched = estimates
+        .iter()
+        .map(|m| m.map_or(0.0, |m| m.matched))
+        .collect();
+    let Some((i, first)) = best else {
+        return Err(ReachError::Estimate(CoarsePoseError::NoMatch(
+            "no candidate demonstration matched the live view",
+        )));
+    };
+    let (look, start) = candidates[i];
+    let reached = reach_from(robot, looks, look, &start, Some(first), gripper, cfg).await?;
+    Ok((i, reached, matched))
+}
+
+/// B.1's first two looks (the second `lift_m` higher) and the self mask they give.
+struct FirstLooks {
+    latest: RgbdLook,
+    mask: Vec<bool>,
+    pose: Pose,
+}
+
+async fn first_looks<R: RgbdCamera>(
+    robot: &mut R,
+    gripper: Gripper,
+    cfg: &ReachConfig,
+) -> Result<FirstLooks, ReachError> {
     let first = robot.look().await?;
     let here = robot.observe().await?.state.ee_pose;
     let higher = Translation3::new(0.0, 0.0, cfg.lift_m) * here;
     robot.move_to(higher, gripper, cfg.speed).await?;
-    let mut latest = robot.look().await?;
+    let latest = robot.look().await?;
     let mask = self_mask(&first.depth, &latest.depth, 0.004, 0.30);
-    let focus = Some(demo_start.translation.vector.xy());
+    Ok(FirstLooks {
+        latest,
+        mask,
+        pose: higher,
+    })
+}
+
+/// The object's motion from `demo`'s scene to the latest look, focused on the demo's start.
+fn estimate_against(
+    demo: &RgbdLook,
+    demo_start: &Pose,
+    looks: &FirstLooks,
+    cfg: &ReachConfig,
+) -> Result<ObjectMotion, CoarsePoseError> {
+    estimate_object_motion(
+        &demo.view(),
+        Some(&looks.mask),
+        &looks.latest.view(),
+        Some(&looks.mask),
+        Some(demo_start.translation.vector.xy()),
+        &cfg.estimate,
+    )
+}
+
+/// B.1's rounds of estimate → move → look, from the first looks (`first`: round 0's estimate
+/// when it was already made).
+async fn reach_from<R: RgbdCamera>(
+    robot: &mut R,
+    mut looks: FirstLooks,
+    demo: &RgbdLook,
+    demo_start: &Pose,
+    mut first: Option<ObjectMotion>,
+    gripper: Gripper,
+    cfg: &ReachConfig,
+) -> Result<Reached, ReachError> {
     let mut estimates = Vec::with_capacity(cfg.rounds);
-    let mut pose = higher;
     for round in 0..cfg.rounds {
-        let m = estimate_object_motion(
-            &demo.view(),
-            Some(&mask),
-            &latest.view(),
-            Some(&mask),
-            focus,
-            &cfg.estimate,
-        )?;
+        let m = match first.take() {
+            Some(m) => m,
+            None => estimate_against(demo, demo_start, &looks, cfg)?,
+        };
         estimates.push(m);
-        pose = robot
+        looks.pose = robot
             .move_to(start_for(demo_start, &m), gripper, cfg.speed)
             .await?
             .pose;
         if round + 1 < cfg.rounds {
-            latest = robot.look().await?;
+            looks.latest = robot.look().await?;
         }
     }
-    Ok(Reached { pose, estimates })
+    Ok(Reached {
+        pose: looks.pose,
+        estimates,
+    })
 }
 
 #[cfg(test)]
@@ -568,5 +655,49 @@ mod tests {
         };
         let e = estimate_object_motion(&v, None, &v, None, None, &CoarsePoseConfig::default());
         assert_eq!(e.unwrap_err(), CoarsePoseError::NoDepth("demonstration"));
+    }
+
+    #[test]
+    fn among_several_demonstrations_b1_goes_to_the_start_of_the_one_that_matches() {
+        use crate::testing::{KinematicArm, RgbdKinematicArm, block_on};
+        let start = looking_down(0.0, 0.0, 0.3);
+        let mut at_demo = RgbdKinematicArm {
+            arm: KinematicArm::at(start),
+            scene: (0.0, 0.0, 0.0),
+            size: 128,
+        };
+        let seen = block_on(at_demo.look()).unwrap();
+        // Another instance's demonstration: the same shapes in other colours.
+        let mut other = seen.clone();
+        for px in other.rgb.data.chunks_mut(3) {
+            match *px {
+                [220, 30, 30] => px.copy_from_slice(&[30, 200, 40]),
+                [30, 30, 220] => px.copy_from_slice(&[230, 220, 40]),
+                _ => {}
+            }
+        }
+        let (dx, dy, yaw) = (0.03, -0.02, 12f64.to_radians());
+        let mut robot = RgbdKinematicArm {
+            arm: KinematicArm::at(looking_down(0.05, 0.04, 0.33)),
+            scene: (dx, dy, yaw),
+            size: 128,
+        };
+        let candidates = [(&other, start), (&seen, start)];
+        let (chosen, reached, matched) = block_on(reach_nearest_demo_start(
+            &mut robot,
+            &candidates,
+            Gripper::Open,
+            &ReachConfig::default(),
+        ))
+        .unwrap();
+        assert_eq!(chosen, 1, "{matched:?}");
+        assert!(matched[1] > 0.8 && matched[0] < matched[1], "{matched:?}");
+        // The start carried with the scene's motion.
+        let truth = nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::new(dx, dy, 0.0),
+            nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), yaw),
+        ) * start;
+        let e = crate::se3::pose_error(&reached.pose, &truth);
+        assert!(e.translation_m < 0.004, "{e:?}");
     }
 }

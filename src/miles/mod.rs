@@ -13,7 +13,9 @@
 //! - [`chain`]: B.6 — a policy per stage, [`deploy_stages`] linking them through
 //!   [`return_to_default_pose`] and B.1 to each stage's start.
 //! - [`nearest`]: B.5 — [`select_nearest_demo`], the training demonstration whose image is
-//!   most similar to the live scene (DINO), for an unseen object instance.
+//!   most similar to the live scene (DINO), for an unseen object instance, and
+//!   [`deploy_nearest_demo`], Algorithm 8 replaying that demonstration's tail;
+//!   [`reach_nearest_demo_start`] is B.1 among several demonstrations' first views.
 //! - [`replay`]: Algorithm 8's second half — [`align_at_waypoint`] (beyond the paper) and
 //!   [`replay_demo_actions`], which calls [`contact`]'s search when a step is blocked.
 //!
@@ -35,7 +37,8 @@ pub use chain::{
 };
 pub use coarse_pose::{
     CoarsePoseConfig, CoarsePoseError, ObjectMotion, ReachConfig, ReachError, Reached, RgbdCamera,
-    RgbdLook, RgbdView, estimate_object_motion, reach_demo_start, self_mask, start_for,
+    RgbdLook, RgbdView, estimate_object_motion, reach_demo_start, reach_nearest_demo_start,
+    self_mask, start_for,
 };
 pub use collect::{
     AugmentationTrajectory, CollectError, CollectionConfig, CollectionEvent, CollectionOutcome,
@@ -47,7 +50,9 @@ pub use deploy::{
     DeployConfig, DeployError, DeployOutcome, PolicyPhase, deploy, run_policy_until_identity,
 };
 pub use fuse::fuse_augmentations_with_demo;
-pub use nearest::{DemoCandidate, NearestDemo, select_nearest_demo};
+pub use nearest::{
+    DemoCandidate, NearestDemo, NearestDeployOutcome, deploy_nearest_demo, select_nearest_demo,
+};
 pub use replay::{
     Completion, ReplayOutcome, align_at_waypoint, complete_from_waypoint, may_align_at,
     replay_demo_actions,

@@ -230,7 +230,10 @@ mod tests {
 
     #[test]
     fn the_chosen_demonstrations_tail_is_replayed_from_where_the_policy_stopped() {
-        let demos = [tailed_demo("bin_i0", 0.02, 30), tailed_demo("bin_i1", 0.05, 40)];
+        let demos = [
+            tailed_demo("bin_i0", 0.02, 30),
+            tailed_demo("bin_i1", 0.05, 40),
+        ];
         let candidates: Vec<_> = demos
             .iter()
             .map(|demo| DemoCandidate { demo, frame: 2 })

@@ -192,7 +192,9 @@ pub async fn go_to_bottleneck<R: Robot>(
     }
     match last {
         Some(m) => Ok(m),
-        None => Ok(robot.move_to(stage.bottleneck, stage.gripper, speed).await?),
+        None => Ok(robot
+            .move_to(stage.bottleneck, stage.gripper, speed)
+            .await?),
     }
 }
 

@@ -8,8 +8,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{
     Collector, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage, StageCollection,
-    StageInference, StageNetworks, go_to_bottleneck, missed_bottleneck, picks_up, replay_interaction,
-    set_bottleneck_reference,
+    StageInference, StageNetworks, go_to_bottleneck, missed_bottleneck, picks_up,
+    replay_interaction, set_bottleneck_reference,
 };
 use crate::interfaces::{InterfaceError, Perception, Robot};
 use crate::robot::Observation;

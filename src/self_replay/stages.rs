@@ -38,7 +38,13 @@ impl Stage {
         let mut keep = vec![false; self.approach.len()];
         keep[0] = true;
         keep[self.approach.len() - 1] = true;
-        keep_corners(&self.approach, 0, self.approach.len() - 1, tolerance_m, &mut keep);
+        keep_corners(
+            &self.approach,
+            0,
+            self.approach.len() - 1,
+            tolerance_m,
+            &mut keep,
+        );
         self.approach
             .iter()
             .zip(keep)

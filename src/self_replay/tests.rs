@@ -835,7 +835,12 @@ fn the_way_to_a_bottleneck_follows_the_demonstrations_corners() {
         .collect();
     assert_eq!(
         at,
-        vec![[0.0, 0.0, 0.07], [0.0, 0.0, 0.1], [0.2, 0.0, 0.1], [0.2, 0.0, 0.08]]
+        vec![
+            [0.0, 0.0, 0.07],
+            [0.0, 0.0, 0.1],
+            [0.2, 0.0, 0.1],
+            [0.2, 0.0, 0.08]
+        ]
     );
     // From the pick's retreat, the arm goes around, not straight down-and-across.
     let mut arm = KinematicArm::at(corners[0]);
@@ -906,7 +911,10 @@ fn a_bottleneck_the_arm_cannot_get_to_gets_no_reference_and_no_flights() {
     assert_eq!(out.len(), 2);
     assert_eq!(out[0].trajectories, 3);
     let why = out[1].bottleneck_missed.as_deref().expect("stage 1 missed");
-    assert!(why.contains("ForceLimit") && why.contains("stage 1"), "{why}");
+    assert!(
+        why.contains("ForceLimit") && why.contains("stage 1"),
+        "{why}"
+    );
     assert!(out[1].stopped());
     assert_eq!(out[1].trajectories, 0);
     // Only stage 0's reference was taken; no flight of stage 1 was checked.
