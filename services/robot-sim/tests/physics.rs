@@ -222,3 +222,28 @@ fn an_impact_trips_the_force_limit_and_the_next_command_clears_it() {
     assert_eq!(r.outcome, Outcome::Settled, "{r:?}");
     assert!(!ep.world.robot_state().safety_stop);
 }
+
+#[test]
+fn a_marker_let_go_beside_the_bin_is_no_success() {
+    let task = Task::from_name("marker_in_bin_i6").unwrap();
+    let mut ep = Episode::reset(task, 1, Variation::default(), RobotConfig::default());
+    // 12 cm to the side of the narrowest bin, then open the hand there and wait 1.5 s.
+    let beside = Translation3::new(0.0, -0.12, 0.0) * ep.world.tcp_pose();
+    assert_eq!(
+        move_to(&mut ep.world, beside, 0.1).outcome,
+        Outcome::Settled
+    );
+    let m = Motion::action(
+        &mut ep.world,
+        &Isometry3::identity(),
+        Some(Gripper::Open),
+        1.5,
+    );
+    run_to_end(&mut ep.world, m);
+    // It was let go and fell to the table (its frame 2 cm under its top, 10 cm long).
+    let marker = ep.world.object_pose(ep.scene.parts[1]).translation.vector;
+    assert!(ep.world.robot.gripper.held.is_none());
+    assert!(marker.z < 0.05, "{marker:?}");
+    let e = ep.evaluate();
+    assert!(!e.success && e.progress == 0.0, "{e:?}");
+}

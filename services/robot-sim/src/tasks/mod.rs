@@ -3,6 +3,7 @@
 //! demonstration starts, scripts a demonstration from ground truth (as a human would show it),
 //! and judges success. Ground truth is only reachable through `SimControl`.
 
+pub mod bin;
 mod insertion;
 mod pick;
 pub mod stages;
@@ -38,9 +39,10 @@ pub enum TaskKind {
     BreadInToaster,
     PickAndPlace,
     StackBlocks,
+    MarkerInBin,
 }
 
-pub const ALL_TASKS: [TaskKind; 8] = [
+pub const ALL_TASKS: [TaskKind; 9] = [
     TaskKind::UsbInsertion,
     TaskKind::KeyInsertTwist,
     TaskKind::PlugInSocket,
@@ -49,6 +51,7 @@ pub const ALL_TASKS: [TaskKind; 8] = [
     TaskKind::BreadInToaster,
     TaskKind::PickAndPlace,
     TaskKind::StackBlocks,
+    TaskKind::MarkerInBin,
 ];
 
 /// Objects are placed within ±3 cm and ±15° of their nominal pose.
@@ -136,11 +139,37 @@ impl TaskKind {
                 500,
                 false,
             ),
+            TaskKind::MarkerInBin => base(
+                "marker_in_bin",
+                "Drop the grasped marker into the bin (bin instance 0 of 7; marker_in_bin_i<k> for the others).",
+                &["drop in bin"],
+                150,
+                true,
+            ),
         }
     }
 
-    /// Builds the scene of this task from a seed.
+    /// How many object instances the task comes in (1: just itself). Instance 0 is the bare
+    /// name; `<name>_i<k>` names instance k.
+    pub fn instances(self) -> u8 {
+        match self {
+            TaskKind::MarkerInBin => bin::BIN_INSTANCES.len() as u8,
+            _ => 1,
+        }
+    }
+
+    /// Builds the scene of this task (instance 0) from a seed.
     pub fn build(self, b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
+        self.build_instance(b, rng, 0)
+    }
+
+    /// Builds the scene of one of the task's instances from a seed.
+    pub fn build_instance(
+        self,
+        b: &mut SceneBuilder,
+        rng: &mut ChaCha8Rng,
+        instance: u8,
+    ) -> TaskScene {
         add_table(b);
         match self {
             TaskKind::UsbInsertion => insertion::usb(b, rng),
@@ -151,11 +180,16 @@ impl TaskKind {
             TaskKind::BreadInToaster => pick::bread(b, rng),
             TaskKind::PickAndPlace => pick::pick_and_place(b, rng),
             TaskKind::StackBlocks => pick::stack(b, rng),
+            TaskKind::MarkerInBin => bin::marker_in_bin(b, rng, instance),
         }
     }
 
-    /// The demonstration, scripted from the current ground truth.
+    /// The demonstration (instance 0), scripted from the current ground truth.
     pub fn demonstration(self, scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
+        self.demonstration_of(scene, world, 0)
+    }
+
+    fn demonstration_of(self, scene: &TaskScene, world: &SimWorld, instance: u8) -> Vec<DemoStep> {
         match self {
             TaskKind::UsbInsertion | TaskKind::PlugInSocket => {
                 insertion::insert_script(scene, world)
@@ -167,11 +201,16 @@ impl TaskKind {
             TaskKind::BreadInToaster => pick::bread_script(scene, world),
             TaskKind::PickAndPlace => pick::pick_and_place_script(scene, world),
             TaskKind::StackBlocks => pick::stack_script(scene, world),
+            TaskKind::MarkerInBin => bin::marker_in_bin_script(scene, world, instance),
         }
     }
 
-    /// Success, progress in [0, 1] and the stage the task is in.
+    /// Success, progress in [0, 1] and the stage the task is in (instance 0).
     pub fn evaluate(self, scene: &TaskScene, world: &SimWorld) -> Evaluation {
+        self.evaluate_of(scene, world, 0)
+    }
+
+    fn evaluate_of(self, scene: &TaskScene, world: &SimWorld, instance: u8) -> Evaluation {
         match self {
             TaskKind::UsbInsertion | TaskKind::PlugInSocket => {
                 insertion::evaluate_insert(scene, world)
@@ -183,25 +222,51 @@ impl TaskKind {
             TaskKind::BreadInToaster => pick::evaluate_bread(scene, world),
             TaskKind::PickAndPlace => pick::evaluate_pick_and_place(scene, world),
             TaskKind::StackBlocks => pick::evaluate_stack(scene, world),
+            TaskKind::MarkerInBin => bin::evaluate_marker_in_bin(scene, world, instance),
         }
     }
 }
 
-/// A task the simulator serves: a scene of the suite, whole or one stage of it.
+/// A task the simulator serves: a scene of the suite, whole or one stage of it, with one of
+/// its object instances.
 ///
 /// `<parent>_s<n>` names stage n of a multi-stage task ([`stages`]): the parent's scene from
 /// the same seed, the parent demonstration's slice for that stage, and that stage's own
-/// success. A bare name is the whole task, exactly as before stages existed.
+/// success. `<family>_i<k>` names instance k ≥ 1 of a task with object instances
+/// ([`TaskKind::instances`], MILES B.5): the same placement draws, another object. A bare
+/// name is the whole task with instance 0, exactly as before stages and instances existed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Task {
     pub kind: TaskKind,
     pub stage: Option<u8>,
+    pub instance: u8,
 }
 
 impl From<TaskKind> for Task {
     fn from(kind: TaskKind) -> Self {
-        Self { kind, stage: None }
+        Self {
+            kind,
+            stage: None,
+            instance: 0,
+        }
     }
+}
+
+/// The names of marker_in_bin's instances 1–6 (instance 0 is the bare name).
+const BIN_INSTANCE_NAMES: [&str; 6] = [
+    "marker_in_bin_i1",
+    "marker_in_bin_i2",
+    "marker_in_bin_i3",
+    "marker_in_bin_i4",
+    "marker_in_bin_i5",
+    "marker_in_bin_i6",
+];
+
+/// `n` as written once: digits only, no sign, no leading zero.
+fn canonical_number(n: &str) -> Option<u8> {
+    (!n.starts_with('+') && (n == "0" || !n.starts_with('0')))
+        .then(|| n.parse().ok())
+        .flatten()
 }
 
 impl Task {
@@ -210,25 +275,43 @@ impl Task {
         if let Some(kind) = TaskKind::from_name(name) {
             return Some(kind.into());
         }
+        if let Some((family, k)) = name.rsplit_once("_i")
+            && let Some(kind) = TaskKind::from_name(family)
+        {
+            // Instance 0 has the bare name only: one spelling per task.
+            let instance = canonical_number(k)?;
+            return (instance >= 1 && instance < kind.instances()).then_some(Self {
+                kind,
+                stage: None,
+                instance,
+            });
+        }
         let (parent, n) = name.rsplit_once("_s")?;
         let kind = TaskKind::from_name(parent)?;
-        // Digits only, no sign or leading zero: one spelling per stage.
-        let stage: u8 = (!n.starts_with('+') && (n == "0" || !n.starts_with('0')))
-            .then(|| n.parse().ok())
-            .flatten()?;
+        let stage = canonical_number(n)?;
         (stage < stages::count(kind)).then_some(Self {
             kind,
             stage: Some(stage),
+            instance: 0,
         })
     }
 
-    /// Every task: the suite's, then the stages of its multi-stage tasks.
+    /// Every task: the suite's, then the stages of its multi-stage tasks, then the other
+    /// instances of its tasks with object instances.
     pub fn all() -> Vec<Self> {
         let mut all: Vec<Self> = ALL_TASKS.iter().map(|&k| k.into()).collect();
         for kind in ALL_TASKS {
             all.extend((0..stages::count(kind)).map(|n| Self {
                 kind,
                 stage: Some(n),
+                instance: 0,
+            }));
+        }
+        for kind in ALL_TASKS {
+            all.extend((1..kind.instances()).map(|instance| Self {
+                kind,
+                stage: None,
+                instance,
             }));
         }
         all
@@ -239,15 +322,20 @@ impl Task {
     }
 
     pub fn info(self) -> TaskInfo {
-        match self.stage {
-            None => self.kind.info(),
-            Some(n) => stages::info(self.kind, n),
+        match (self.stage, self.instance) {
+            (Some(n), _) => stages::info(self.kind, n),
+            (None, 0) => self.kind.info(),
+            (None, k) => TaskInfo {
+                name: BIN_INSTANCE_NAMES[k as usize - 1],
+                description: "Drop the grasped marker into the bin (another bin instance: its size, height and colour differ).",
+                ..self.kind.info()
+            },
         }
     }
 
     /// Builds the scene from a seed: the parent's scene with the stage's start.
     pub fn build(self, b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
-        let scene = self.kind.build(b, rng);
+        let scene = self.kind.build_instance(b, rng, self.instance);
         match self.stage {
             None => scene,
             Some(n) => stages::adapt(self.kind, n, scene, b),
@@ -256,14 +344,14 @@ impl Task {
 
     pub fn demonstration(self, scene: &TaskScene, world: &SimWorld) -> Vec<DemoStep> {
         match self.stage {
-            None => self.kind.demonstration(scene, world),
+            None => self.kind.demonstration_of(scene, world, self.instance),
             Some(n) => stages::demonstration(self.kind, n, scene, world),
         }
     }
 
     pub fn evaluate(self, scene: &TaskScene, world: &SimWorld) -> Evaluation {
         match self.stage {
-            None => self.kind.evaluate(scene, world),
+            None => self.kind.evaluate_of(scene, world, self.instance),
             Some(n) => stages::evaluate(self.kind, n, scene, world),
         }
     }

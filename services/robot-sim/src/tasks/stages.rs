@@ -202,6 +202,13 @@ mod tests {
         }
         let staged = Task::all().iter().filter(|t| t.stage.is_some()).count();
         assert_eq!(staged, 4);
+        let instances: Vec<&str> = Task::all()
+            .iter()
+            .filter(|t| t.instance > 0)
+            .map(|t| t.info().name)
+            .collect();
+        assert_eq!(instances.len(), 6);
+        assert_eq!(instances[0], "marker_in_bin_i1");
         for bad in [
             "usb_insertion_s0",
             "bread_in_toaster_s2",
@@ -210,6 +217,11 @@ mod tests {
             "bread_in_toaster_s",
             "_s0",
             "pick_and_place_s-1",
+            "marker_in_bin_i0",
+            "marker_in_bin_i7",
+            "marker_in_bin_i01",
+            "marker_in_bin_s0",
+            "usb_insertion_i1",
         ] {
             assert_eq!(Task::from_name(bad), None, "{bad}");
         }
@@ -227,10 +239,12 @@ mod tests {
             let pick = Task {
                 kind,
                 stage: Some(0),
+                instance: 0,
             };
             let place = Task {
                 kind,
                 stage: Some(1),
+                instance: 0,
             };
             let s0 = pick.demonstration(&parent.scene, &parent.world);
             let s1 = place.demonstration(&parent.scene, &parent.world);
@@ -252,6 +266,7 @@ mod tests {
             let task = Task {
                 kind,
                 stage: Some(1),
+                instance: 0,
             };
             let ep = Episode::reset(task, 5, Variation::default(), RobotConfig::default());
             let parent = Episode::reset(kind, 5, Variation::default(), RobotConfig::default());
