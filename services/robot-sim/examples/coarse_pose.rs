@@ -12,9 +12,13 @@
 //! policies reaches stage 1 after the pick). Environment: `SIZE` (wrist image side,
 //! default 224), `DISTRACTORS` (default 0; placed in the view from the demo's start, `AWAY=1`: 16–24 cm
 //! off as in protocol version 1), `FOCUS` (the focus width, metres; 0 = off),
-//! `PLACEMENT=v1` (the tasks' own ±3 cm / ±15° instead of version 2's ±8 cm / ±30°).
+//! `PLACEMENT=v1` (the tasks' own ±3 cm / ±15° instead of version 2's ±8 cm / ±30°),
+//! `DEMO_TASK` (the demonstration's look from another task's scene: B.1 across object instances,
+//! e.g. `DEMO_TASK=marker_in_bin_i2` on `marker_in_bin_i3`), `AMONG` (comma-separated tasks whose
+//! demonstration looks B.1 chooses from, MILES B.5's `reach_nearest_demo_start`; the chosen one
+//! is printed per start).
 use miles::interfaces::Robot;
-use miles::miles::{ReachConfig, RgbdCamera, RgbdLook, reach_demo_start};
+use miles::miles::{ReachConfig, RgbdCamera, RgbdLook, reach_demo_start, reach_nearest_demo_start};
 use miles::robot::Gripper;
 use miles::se3::{Pose, SamplingRange, pose_error, sample_pose_within};
 use miles_robot_sim::episode::{Episode, Variation};
@@ -44,21 +48,43 @@ fn home() -> Pose {
     )
 }
 
-/// B.1 from wherever the arm is; returns the pose reached and the rounds' match fractions.
+/// B.1 from wherever the arm is, against one demonstration's look or (several) the best
+/// match among them; returns the pose reached, the rounds' match fractions and the chosen one.
 async fn coarse_pose(
     arm: &mut InProcessArm,
-    demo: &RgbdLook,
-    demo_start: &Pose,
+    demos: &[(RgbdLook, Pose)],
     gripper: Gripper,
-) -> Result<(Pose, Vec<f64>), String> {
+) -> Result<(Pose, Vec<f64>, usize), String> {
     let mut cfg = ReachConfig::default();
     if let Ok(f) = std::env::var("FOCUS") {
         cfg.estimate.focus_radius_m = f.parse::<f64>().expect("metres");
     }
-    let r = reach_demo_start(arm, demo, demo_start, gripper, &cfg)
-        .await
-        .map_err(|e| e.to_string())?;
-    Ok((r.pose, r.estimates.iter().map(|m| m.matched).collect()))
+    let (chosen, r) = if let [(look, start)] = demos {
+        let r = reach_demo_start(arm, look, start, gripper, &cfg).await;
+        (0, r.map_err(|e| e.to_string())?)
+    } else {
+        let candidates: Vec<(&RgbdLook, Pose)> = demos.iter().map(|(l, s)| (l, *s)).collect();
+        let (i, r, _) = reach_nearest_demo_start(arm, &candidates, gripper, &cfg)
+            .await
+            .map_err(|e| e.to_string())?;
+        (i, r)
+    };
+    Ok((
+        r.pose,
+        r.estimates.iter().map(|m| m.matched).collect(),
+        chosen,
+    ))
+}
+
+/// The demonstration's first look and start in `task`'s scene of seed 0.
+async fn demo_look(task: Task, size: u32, config: &RobotConfig) -> (RgbdLook, Pose, Gripper) {
+    let mut demo_arm = InProcessArm {
+        episode: Episode::reset(task, 0, Variation::default(), config.clone()),
+        image_size: size,
+    };
+    let look = demo_arm.look().await.expect("the demo's first look");
+    let start = demo_arm.episode.world.tcp_pose();
+    (look, start, demo_arm.episode.world.robot.gripper.command)
 }
 
 async fn run_task(
@@ -68,13 +94,21 @@ async fn run_task(
     distractors: u32,
 ) -> (Vec<f64>, Vec<f64>, usize) {
     let config = RobotConfig::default();
-    let mut demo_arm = InProcessArm {
-        episode: Episode::reset(task, 0, Variation::default(), config.clone()),
-        image_size: size,
+    let demo_tasks: Vec<Task> = match (std::env::var("AMONG"), std::env::var("DEMO_TASK")) {
+        (Ok(among), _) => among
+            .split(',')
+            .map(|n| Task::from_name(n).expect("a task name"))
+            .collect(),
+        (_, Ok(name)) => vec![Task::from_name(&name).expect("a task name")],
+        _ => vec![task],
     };
-    let demo = demo_arm.look().await.expect("the demo's first look");
-    let demo_start = demo_arm.episode.world.tcp_pose();
-    let gripper = demo_arm.episode.world.robot.gripper.command;
+    let mut demos = vec![];
+    let mut gripper = Gripper::Open;
+    for t in &demo_tasks {
+        let (look, start, g) = demo_look(*t, size, &config).await;
+        demos.push((look, start));
+        gripper = g;
+    }
     // Evaluation protocol version 2 widens the placement to ±8 cm / ±30° (PLACEMENT=v1: the
     // task's own ±3 cm / ±15°); the demonstration's scene keeps the task's own.
     let placement = match std::env::var("PLACEMENT").as_deref() {
@@ -106,17 +140,18 @@ async fn run_task(
         };
         let start = sample_pose_within(&home(), &range, &mut rng);
         let _ = arm.move_to(start, gripper, 0.2).await;
-        match coarse_pose(&mut arm, &demo, &demo_start, gripper).await {
-            Ok((reached, matched)) => {
+        match coarse_pose(&mut arm, &demos, gripper).await {
+            Ok((reached, matched, chosen)) => {
                 let e = pose_error(&reached, &truth);
                 let (t, r) = (e.translation_m, e.rotation_rad);
                 println!(
-                    "  {} seed {seed}: {:.1} mm, {:.1}°  (matched {:.2} → {:.2})",
+                    "  {} seed {seed}: {:.1} mm, {:.1}°  (matched {:.2} → {:.2}; demo of {})",
                     task.info().name,
                     t * 1e3,
                     r.to_degrees(),
                     matched[0],
-                    matched[1]
+                    matched[1],
+                    demo_tasks[chosen].info().name
                 );
                 mm.push(t * 1e3);
                 deg.push(r.to_degrees());
