@@ -16,7 +16,7 @@
 //! `DEMO_TASK` (the demonstration's look from another task's scene: B.1 across object instances,
 //! e.g. `DEMO_TASK=marker_in_bin_i2` on `marker_in_bin_i3`), `AMONG` (comma-separated tasks whose
 //! demonstration looks B.1 chooses from, MILES B.5's `reach_nearest_demo_start`; the chosen one
-//! is printed per start).
+//! is printed per start), `COLOUR_TOLERANCE` (B.1's colour gate; large = shape only).
 use miles::interfaces::Robot;
 use miles::miles::{ReachConfig, RgbdCamera, RgbdLook, reach_demo_start, reach_nearest_demo_start};
 use miles::robot::Gripper;
@@ -58,6 +58,9 @@ async fn coarse_pose(
     let mut cfg = ReachConfig::default();
     if let Ok(f) = std::env::var("FOCUS") {
         cfg.estimate.focus_radius_m = f.parse::<f64>().expect("metres");
+    }
+    if let Ok(c) = std::env::var("COLOUR_TOLERANCE") {
+        cfg.estimate.colour_tolerance = c.parse::<f64>().expect("a colour distance");
     }
     let (chosen, r) = if let [(look, start)] = demos {
         let r = reach_demo_start(arm, look, start, gripper, &cfg).await;
