@@ -112,7 +112,10 @@ pub struct EvalConfig {
     /// network deployed as MILES is: hand-over at R, the add-ons), `miles-chain` (MILES B.6
     /// on a multi-stage task: the stage runs `<task>_s0`, `<task>_s1`, … beside this run, each
     /// stage's policy in turn, linked by the default pose and B.1), `replay-chain` (the same
-    /// chain replaying each stage's demonstration instead); or
+    /// chain replaying each stage's demonstration instead), `miles-nearest` (MILES B.5 on an
+    /// object instance: B.1 among `nearest_among`'s runs, then the instance whose
+    /// demonstration's first image is nearest by DINO, its policy and tail), `replay-nearest`
+    /// (that instance's demonstration replayed instead); or
     /// `self-replay`, which evaluates the run's Self-Replay network (against replay, with and
     /// without distractors) instead.
     pub methods: Vec<String>,
@@ -122,6 +125,9 @@ pub struct EvalConfig {
     pub variation: Variation,
     /// Where each episode's arm starts (the same for every method).
     pub start: StartConfig,
+    /// MILES B.5: the training instances' runs (task names, each trained beside this run)
+    /// that `miles-nearest` / `replay-nearest` choose among.
+    pub nearest_among: Vec<String>,
 }
 
 impl Default for EvalConfig {
@@ -132,6 +138,7 @@ impl Default for EvalConfig {
             policy: None,
             variation: Variation::protocol_v2(),
             start: StartConfig::default(),
+            nearest_among: vec![],
         }
     }
 }

@@ -11,9 +11,9 @@ use std::time::Instant;
 use miles::demonstration::Demonstration;
 use miles::interfaces::Robot;
 use miles::miles::{
-    ChainConfig, ContactSearchConfig, DeployConfig, StagePlan, StageStart, complete_from_waypoint,
-    deploy, reach_stage_start, replay_demo_actions, return_to_default_pose,
-    run_policy_until_identity,
+    ChainConfig, ContactSearchConfig, DemoCandidate, DeployConfig, StagePlan, StageStart,
+    complete_from_waypoint, deploy, reach_nearest_demo_start, reach_stage_start,
+    replay_demo_actions, return_to_default_pose, run_policy_until_identity, select_nearest_demo,
 };
 use miles::robot::Gripper;
 use miles::se3::{Pose, sample_pose_within};
@@ -50,11 +50,17 @@ enum Method {
     /// `<task>_s0`, `<task>_s1`, … beside this run), linked by the default pose and B.1; with
     /// `false`, each stage's demonstration replayed open loop instead of its policy (what the
     /// policies add to the same chain).
-    Chain(Arc<Vec<ChainStage>>, bool),
+    Chain(Arc<Vec<TrainedRun>>, bool),
+    /// MILES B.5 on an object instance: B.1 among the training instances' runs
+    /// (`evaluation.nearest_among`), then the one whose demonstration's first image is nearest
+    /// the live one by DINO — its policy and the replay after its R, or (`false`) its
+    /// demonstration replayed open loop.
+    Nearest(Arc<Vec<TrainedRun>>, bool),
 }
 
-/// One stage of a chain, from its own run: what Algorithm 8 and B.1 need at test time.
-struct ChainStage {
+/// A run trained beside this one (a chain's stage, a B.5 training instance): what Algorithm 8
+/// and B.1 need at test time.
+struct TrainedRun {
     task: String,
     /// The judge's record of the stage demonstration's scene (its objects at the end).
     objects: DemoGroundTruth,
@@ -67,36 +73,11 @@ struct ChainStage {
 /// The stage runs of `cfg.task` beside `run` (`<task>_s0`, `<task>_s1`, … in the same runs
 /// directory, as `miles run --task <task>_s<n>` leaves them), each with its demonstration, R
 /// and B.1 look; at least two.
-fn load_chain(cfg: &JobConfig, run: &RunDir) -> Result<Vec<ChainStage>, JobError> {
-    let runs = run.0.parent().unwrap_or(&run.0);
+fn load_chain(cfg: &JobConfig, run: &RunDir) -> Result<Vec<TrainedRun>, JobError> {
     let mut stages = vec![];
-    loop {
-        let task = format!("{}_s{}", cfg.task, stages.len());
-        let dir = RunDir(runs.join(&task));
-        if !has_episodes(&dir.demo()) {
-            break;
-        }
-        let mut stage_cfg = cfg.clone();
-        stage_cfg.task = task.clone();
-        let demo = load_demo(&stage_cfg, &dir)?;
-        let r = read_json::<CollectionSummary>(&dir.collection())?
-            .ok_or_else(|| {
-                JobError::Precondition(format!(
-                    "no collection result in {}: run the pipeline on {task} first",
-                    dir.0.display()
-                ))
-            })?
-            .outcome
-            .r;
-        let start = load_demo_start(&dir)?;
-        stages.push(ChainStage {
-            policy: format!("{task}-miles"),
-            objects: read_json(&dir.demo_ground_truth())?.unwrap_or_default(),
-            task,
-            demo,
-            r,
-            start,
-        });
+    while let Some(stage) = load_trained_run(cfg, run, &format!("{}_s{}", cfg.task, stages.len()))?
+    {
+        stages.push(stage);
     }
     if stages.len() < 2 {
         return Err(JobError::Precondition(format!(
@@ -109,6 +90,154 @@ fn load_chain(cfg: &JobConfig, run: &RunDir) -> Result<Vec<ChainStage>, JobError
     Ok(stages)
 }
 
+/// The run of `task` beside `run` (in the same runs directory, as `miles run --task <task>`
+/// leaves it) with its demonstration, R, B.1 look and policy name; `None` without a
+/// demonstration there.
+fn load_trained_run(
+    cfg: &JobConfig,
+    run: &RunDir,
+    task: &str,
+) -> Result<Option<TrainedRun>, JobError> {
+    crate::config::check_task(task)?;
+    let runs = run.0.parent().unwrap_or(&run.0);
+    let dir = RunDir(runs.join(task));
+    if !has_episodes(&dir.demo()) {
+        return Ok(None);
+    }
+    let mut run_cfg = cfg.clone();
+    run_cfg.task = task.into();
+    let demo = load_demo(&run_cfg, &dir)?;
+    let r = read_json::<CollectionSummary>(&dir.collection())?
+        .ok_or_else(|| {
+            JobError::Precondition(format!(
+                "no collection result in {}: run the pipeline on {task} first",
+                dir.0.display()
+            ))
+        })?
+        .outcome
+        .r;
+    Ok(Some(TrainedRun {
+        policy: format!("{task}-miles"),
+        objects: read_json(&dir.demo_ground_truth())?.unwrap_or_default(),
+        start: load_demo_start(&dir)?,
+        task: task.into(),
+        demo,
+        r,
+    }))
+}
+
+/// MILES B.5's training instances (`evaluation.nearest_among`), each a trained run beside
+/// this one; at least two.
+fn load_instances(cfg: &JobConfig, run: &RunDir) -> Result<Vec<TrainedRun>, JobError> {
+    let among = &cfg.evaluation.nearest_among;
+    if among.len() < 2 {
+        return Err(JobError::Invalid(format!(
+            "miles-nearest chooses among the runs of two or more training instances: set evaluation.nearest_among (e.g. [\"{t}\", \"{t}_i1\"]; found {})",
+            among.len(),
+            t = cfg.task.split("_i").next().unwrap_or(&cfg.task)
+        )));
+    }
+    for task in among {
+        crate::config::check_task(task)?;
+    }
+    among
+        .iter()
+        .map(|task| {
+            load_trained_run(cfg, run, task)?.ok_or_else(|| {
+                JobError::Precondition(format!(
+                    "miles-nearest needs the run of {task} beside {}: train it first, e.g. `miles run --task {task}`",
+                    run.0.display()
+                ))
+            })
+        })
+        .collect()
+}
+
+/// What B.5 chose in an episode: B.1's best-matching instance (with every candidate's match)
+/// and DINO's nearest demonstration (with every similarity), whose policy and tail ran.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+struct NearestChoice {
+    b1: Option<String>,
+    b1_matched: Vec<f64>,
+    dino: String,
+    similarities: Vec<f64>,
+    margin: f64,
+}
+
+/// MILES B.5 from home: the scene of this (held-out) instance, the arm at home perturbed, B.1
+/// among the training instances' first looks, then B.5's choice by DINO between the live
+/// image and each demonstration's first one, and that instance's policy with the replay after
+/// its R (Algorithm 8) or its demonstration replayed open loop.
+async fn nearest_episode(
+    cfg: &JobConfig,
+    svc: &mut Services,
+    instances: &[TrainedRun],
+    policies: bool,
+    seed: u64,
+) -> Result<EpisodeResult, JobError> {
+    svc.sim
+        .reset(&cfg.task, seed, cfg.evaluation.variation.to_pb())
+        .await?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let start = &cfg.evaluation.start;
+    let gripper = instances[0].start.gripper;
+    let from = sample_pose_within(&start.home(), &start.home_range, &mut rng);
+    svc.robot
+        .move_to(from, gripper, cfg.collection.move_speed)
+        .await?;
+    let looks: Vec<_> = instances
+        .iter()
+        .map(|i| (&i.start.look, i.start.start))
+        .collect();
+    let mut choice = NearestChoice::default();
+    match reach_nearest_demo_start(&mut svc.robot, &looks, gripper, &start.reach).await {
+        Ok((i, _, matched)) => {
+            choice.b1 = Some(instances[i].task.clone());
+            choice.b1_matched = matched;
+        }
+        Err(e) => tracing::warn!(seed, "B.1 did not reach a start: {}", e.episode_goes_on()?),
+    }
+    let live = svc.robot.observe().await?.wrist_rgb;
+    let candidates: Vec<DemoCandidate> = instances
+        .iter()
+        .map(|i| DemoCandidate {
+            demo: &i.demo,
+            frame: 0,
+        })
+        .collect();
+    let nearest = select_nearest_demo(&mut svc.perception, &candidates, &live).await?;
+    let chosen = &instances[nearest.index];
+    (choice.dino, choice.similarities, choice.margin) =
+        (chosen.task.clone(), nearest.similarities, nearest.margin);
+    let t0 = Instant::now();
+    let (mut steps, mut aborted, mut converged) = (0, None, None);
+    if policies {
+        let mut policy = GrpcPolicy::new(&svc.perception, &chosen.policy);
+        let out = deploy(
+            &mut svc.robot,
+            &mut policy,
+            &chosen.demo,
+            chosen.r,
+            &cfg.deploy,
+        )
+        .await?;
+        (steps, aborted, converged) = (out.policy_steps, out.aborted, Some(out.converged));
+    } else {
+        replay_baseline(cfg, &mut svc.robot, &chosen.demo).await?;
+    }
+    let gt = svc.sim.ground_truth().await?;
+    Ok(EpisodeResult {
+        success: gt.success,
+        steps,
+        wall_s: t0.elapsed().as_secs_f64(),
+        progress: gt.progress,
+        aborted,
+        converged,
+        nearest: Some(choice),
+        ..Default::default()
+    })
+}
+
 /// MILES B.6 from stage 0's start (where `start_episode`'s B.1 left the arm): stage 0, then
 /// per later stage back to the default pose (`evaluation.start`'s home, unperturbed, the
 /// gripper kept) and [`reach_stage_start`] (the gripper checked, B.1 to the stage's start).
@@ -118,7 +247,7 @@ fn load_chain(cfg: &JobConfig, run: &RunDir) -> Result<Vec<ChainStage>, JobError
 async fn run_chain(
     cfg: &JobConfig,
     svc: &mut Services,
-    stages: &[ChainStage],
+    stages: &[TrainedRun],
     policies: bool,
 ) -> Result<(usize, usize), JobError> {
     let (mut steps, mut completed) = (0, 0);
@@ -178,6 +307,8 @@ struct EpisodeResult {
     start_error: Option<(f64, f64)>,
     /// A chain's stages that ran through (`miles-chain`).
     stages_completed: Option<usize>,
+    /// B.5's choices (`miles-nearest`, `replay-nearest`).
+    nearest: Option<NearestChoice>,
     /// Why the policy's phase or the replay stopped early (a safety limit, a refused step),
     /// and whether the policy converged (predicted the identity) before it stopped.
     aborted: Option<String>,
@@ -195,6 +326,9 @@ async fn episode(
     seed: u64,
     demo_start: Option<&DemoStart>,
 ) -> Result<EpisodeResult, JobError> {
+    if let Method::Nearest(instances, policies) = method {
+        return nearest_episode(cfg, svc, instances, *policies, seed).await;
+    }
     let variation = cfg.evaluation.variation;
     let begin = start_episode(
         cfg,
@@ -236,7 +370,7 @@ async fn episode(
         Method::Policy(model, r, deploy) => Some((model, *r, deploy)),
         // BC on the demo alone: no collection, so nothing to replay after it.
         Method::BcDemo(model) => Some((model, demo.len() - 1, &cfg.deploy)),
-        Method::Replay(_) | Method::Chain(..) => None,
+        Method::Replay(_) | Method::Chain(..) | Method::Nearest(..) => None,
     };
     let (mut steps, mut loop_hz, mut stop_error) = (0, 0.0, None);
     let (mut aligned_error, mut probes) = (None, 0);
@@ -297,6 +431,7 @@ async fn episode(
         probes,
         start_error,
         stages_completed: None,
+        nearest: None,
         aborted,
         converged,
     })
@@ -410,10 +545,21 @@ pub async fn evaluate(
         true => Some(Arc::new(load_chain(cfg, run)?)),
         false => None,
     };
+    let instances = match cfg.wants("miles-nearest") || cfg.wants("replay-nearest") {
+        true => Some(Arc::new(load_instances(cfg, run)?)),
+        false => None,
+    };
     // A chain needs no demonstration of the whole task: its episodes start as stage 0's, whose
-    // task builds the same scene from the same seed and starts where the whole task does.
-    let base = match &chain {
-        Some(stages) if !has_episodes(&run.demo()) => RunDir(run.0.with_file_name(&stages[0].task)),
+    // task builds the same scene from the same seed and starts where the whole task does. A
+    // held-out instance has no demonstration of its own either: its report's demonstration
+    // fields are the first training instance's.
+    let base = match (&chain, &instances) {
+        (Some(stages), _) if !has_episodes(&run.demo()) => {
+            RunDir(run.0.with_file_name(&stages[0].task))
+        }
+        (None, Some(runs)) if !has_episodes(&run.demo()) => {
+            RunDir(run.0.with_file_name(&runs[0].task))
+        }
         _ => run.clone(),
     };
     let demo = load_demo(cfg, &base)?;
@@ -441,9 +587,11 @@ pub async fn evaluate(
             "replay+align+search" => Method::Replay(Some(cfg.deploy.clone())),
             "miles-chain" => Method::Chain(chain.clone().expect("loaded above"), true),
             "replay-chain" => Method::Chain(chain.clone().expect("loaded above"), false),
+            "miles-nearest" => Method::Nearest(instances.clone().expect("loaded above"), true),
+            "replay-nearest" => Method::Nearest(instances.clone().expect("loaded above"), false),
             other => {
                 return Err(JobError::Invalid(format!(
-                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay-chain, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
+                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay-chain, miles-nearest, replay-nearest, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
                 )));
             }
         };
@@ -451,12 +599,12 @@ pub async fn evaluate(
             Method::Policy(model, ..) | Method::BcDemo(model) => {
                 load_model(&robots[0].perception, model).await?
             }
-            Method::Chain(stages, true) => {
-                for stage in stages.iter() {
-                    load_model(&robots[0].perception, &stage.policy).await?
+            Method::Chain(runs, true) | Method::Nearest(runs, true) => {
+                for r in runs.iter() {
+                    load_model(&robots[0].perception, &r.policy).await?
                 }
             }
-            Method::Replay(_) | Method::Chain(_, false) => {}
+            Method::Replay(_) | Method::Chain(_, false) | Method::Nearest(_, false) => {}
         }
         methods.push((m.clone(), method));
     }
@@ -560,6 +708,7 @@ impl Episodes {
                 "object_error": e.object_error, "stop_error": e.stop_error,
                 "aligned_error": e.aligned_error, "probes": e.probes,
                 "start_error": e.start_error, "stages_completed": e.stages_completed,
+                "nearest": e.nearest,
                 "aborted": e.aborted, "converged": e.converged,
                 "robot": robot}),
         );
@@ -607,6 +756,14 @@ fn episode_message(label: &str, seed: u64, e: &EpisodeResult) -> String {
     let chain = e
         .stages_completed
         .map_or(String::new(), |n| format!(", {n} stages ran through"));
+    let nearest = e.nearest.as_ref().map_or(String::new(), |n| {
+        format!(
+            ", B.1 chose {}, DINO chose {} (margin {:.3})",
+            n.b1.as_deref().unwrap_or("none"),
+            n.dino,
+            n.margin
+        )
+    });
     let converged = match e.converged {
         Some(true) => ", converged",
         Some(false) if e.aborted.is_none() => ", ran to the step limit",
@@ -617,7 +774,7 @@ fn episode_message(label: &str, seed: u64, e: &EpisodeResult) -> String {
         .as_ref()
         .map_or(String::new(), |m| format!(", stopped: {m}"));
     format!(
-        "{label} seed {seed}: {} ({start}progress {:.2}, {} policy steps{converged}{aborted}{chain}{stop}{aligned}{probes}{object})",
+        "{label} seed {seed}: {} ({start}progress {:.2}, {} policy steps{converged}{aborted}{chain}{nearest}{stop}{aligned}{probes}{object})",
         if e.success { "success" } else { "failure" },
         e.progress,
         e.steps,
@@ -690,5 +847,39 @@ mod tests {
             "{m}"
         );
         assert!(m.contains("miles run --task bread_in_toaster_s0"), "{m}");
+    }
+
+    /// `miles-nearest` needs two or more training instances, each a run beside this one, and
+    /// names what is missing; a name that is not a task is refused before any path is made.
+    #[test]
+    fn b5_without_its_instance_runs_says_what_to_train() {
+        let runs = std::env::temp_dir().join(format!("miles-nearest-{}", std::process::id()));
+        std::fs::create_dir_all(runs.join("marker_in_bin_i4")).unwrap();
+        let run = RunDir(runs.join("marker_in_bin_i4"));
+        let mut cfg = JobConfig {
+            task: "marker_in_bin_i4".into(),
+            ..Default::default()
+        };
+        let one = load_instances(&cfg, &run)
+            .err()
+            .expect("one is not a choice");
+        assert!(matches!(one, JobError::Invalid(_)), "{one:?}");
+        assert!(
+            one.to_string().contains("evaluation.nearest_among"),
+            "{one}"
+        );
+        cfg.evaluation.nearest_among = vec!["marker_in_bin".into(), "marker_in_bin_i1".into()];
+        let missing = load_instances(&cfg, &run).err().expect("no runs");
+        assert!(matches!(missing, JobError::Precondition(_)), "{missing:?}");
+        assert!(
+            missing
+                .to_string()
+                .contains("miles run --task marker_in_bin"),
+            "{missing}"
+        );
+        cfg.evaluation.nearest_among = vec!["marker_in_bin".into(), "../etc".into()];
+        let bad = load_instances(&cfg, &run).err().expect("not a task name");
+        std::fs::remove_dir_all(&runs).unwrap();
+        assert!(matches!(bad, JobError::Invalid(_)), "{bad:?}");
     }
 }
