@@ -153,6 +153,15 @@ fn load_instances(cfg: &JobConfig, run: &RunDir) -> Result<Vec<TrainedRun>, JobE
         .collect()
 }
 
+/// Whether every method is a B.5 one: then nothing of this run's own demonstration is used
+/// (a leave-one-out evaluation on a training instance must not report its R).
+fn only_nearest(cfg: &JobConfig) -> bool {
+    cfg.evaluation
+        .methods
+        .iter()
+        .all(|m| m == "miles-nearest" || m == "replay-nearest")
+}
+
 /// What B.5 chose in an episode: B.1's best-matching instance (with every candidate's match)
 /// and DINO's nearest demonstration (with every similarity), whose policy and tail ran.
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -557,7 +566,7 @@ pub async fn evaluate(
         (Some(stages), _) if !has_episodes(&run.demo()) => {
             RunDir(run.0.with_file_name(&stages[0].task))
         }
-        (None, Some(runs)) if !has_episodes(&run.demo()) => {
+        (None, Some(runs)) if !has_episodes(&run.demo()) || only_nearest(cfg) => {
             RunDir(run.0.with_file_name(&runs[0].task))
         }
         _ => run.clone(),
