@@ -404,15 +404,24 @@ impl Registry {
             )));
         }
         // What a job needs from earlier jobs of its run must be there already. A chain's
-        // evaluation (MILES B.6) runs on its stage runs: stage 0's demonstration starts it.
-        let chain_only = !config.evaluation.methods.is_empty()
-            && config
-                .evaluation
-                .methods
-                .iter()
-                .all(|m| m.ends_with("-chain"));
+        // evaluation (MILES B.6) runs on its stage runs: stage 0's demonstration starts it; a
+        // B.5 evaluation runs on its training instances' runs: the first one's.
+        let only = |suffix: &str| {
+            !config.evaluation.methods.is_empty()
+                && config.evaluation.methods.iter().all(|m| m.ends_with(suffix))
+        };
         let needed_run = match kind {
-            JobKind::Evaluate if chain_only => format!("{}_s0", config.task),
+            JobKind::Evaluate if only("-chain") => format!("{}_s0", config.task),
+            JobKind::Evaluate if only("-nearest") => {
+                let first = config.evaluation.nearest_among.first();
+                let first = first.ok_or_else(|| {
+                    JobError::Invalid(
+                        "miles-nearest chooses among the runs in evaluation.nearest_among, which is empty".into(),
+                    )
+                })?;
+                crate::config::check_task(first)?;
+                first.clone()
+            }
             _ => run.clone(),
         };
         let dir = RunDir(self.env.data_root.join("runs").join(&needed_run));
