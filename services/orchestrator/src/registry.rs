@@ -408,7 +408,11 @@ impl Registry {
         // B.5 evaluation runs on its training instances' runs: the first one's.
         let only = |suffix: &str| {
             !config.evaluation.methods.is_empty()
-                && config.evaluation.methods.iter().all(|m| m.ends_with(suffix))
+                && config
+                    .evaluation
+                    .methods
+                    .iter()
+                    .all(|m| m.ends_with(suffix))
         };
         let needed_run = match kind {
             JobKind::Evaluate if only("-chain") => format!("{}_s0", config.task),
