@@ -235,6 +235,7 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
 
     the_ablations_evaluate(&mut c).await;
     a_chain_of_stage_policies_evaluates(&mut c).await;
+    an_unseen_instance_takes_the_nearest_instances_policy(&mut c).await;
     a_small_calibration_runs(&mut c, &data).await;
     a_training_is_cancelled_while_it_trains(&mut c).await;
     cancel.cancel();
@@ -572,6 +573,62 @@ async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
         // after it is the episode's result.
         let n = e["stages_completed"].as_u64().expect("a chain episode");
         assert!((1..=2).contains(&n), "{e}");
+    }
+}
+
+/// MILES B.5, small: two bins trained by pipelines of their own, then a third bin evaluated by
+/// choosing among them per episode (B.1 among their first looks, DINO's nearest demonstration).
+async fn an_unseen_instance_takes_the_nearest_instances_policy(c: &mut OrchestratorClient<Conn>) {
+    let start = |kind: v1::JobKind, task: &str, config: serde_json::Value| v1::StartJobRequest {
+        kind: kind as i32,
+        task: task.into(),
+        run: String::new(),
+        config_json: config.to_string(),
+    };
+    let among = ["marker_in_bin", "marker_in_bin_i1"];
+    let methods = ["miles-nearest", "replay-nearest"];
+    let unseen = || {
+        start(
+            v1::JobKind::Evaluate,
+            "marker_in_bin_i2",
+            serde_json::json!({"evaluation": {"methods": methods, "nearest_among": among}}),
+        )
+    };
+    // Before the instances are trained, the evaluation says what it needs.
+    let e = c.start_job(unseen()).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("marker_in_bin"), "{}", e.message());
+    for task in among {
+        let job = c
+            .start_job(start(
+                v1::JobKind::Pipeline,
+                task,
+                serde_json::json!({"evaluation": {"methods": ["replay"]}}),
+            ))
+            .await
+            .unwrap()
+            .into_inner();
+        watch_until(c, &job.id, |_| false).await;
+        let done = get(c, &job.id).await;
+        assert_eq!(
+            done.state,
+            v1::JobState::Succeeded as i32,
+            "{task}: {}",
+            done.error
+        );
+    }
+    let job = c.start_job(unseen()).await.unwrap().into_inner();
+    let events = watch_until(c, &job.id, |_| false).await;
+    let done = get(c, &job.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    assert_eq!(method_rows(&r), methods, "{r}");
+    let episodes = episode_details(&events);
+    assert_eq!(episodes.len(), 2, "{episodes:?}");
+    for e in &episodes {
+        let n = &e["nearest"];
+        assert_eq!(n["similarities"].as_array().map(Vec::len), Some(2), "{e}");
+        assert!(among.contains(&n["dino"].as_str().unwrap_or("")), "{e}");
     }
 }
 
