@@ -448,6 +448,15 @@ impl DatasetStore {
         self.episode(entry, frames, size, &path)
     }
 
+    /// Appends every episode of `other` (in its catalog order, one at a time): MILES B.5's
+    /// shared policy trains on the training instances' fused datasets merged. Returns how many.
+    pub fn append_from(&mut self, other: &DatasetStore) -> Result<u64, StoreError> {
+        for e in other.episodes() {
+            self.append(&other.read(e.episode_index)?)?;
+        }
+        Ok(other.episodes().len() as u64)
+    }
+
     /// Every episode, in catalog order; each data file is read once.
     pub fn read_all(&self) -> Result<Vec<Episode>, StoreError> {
         let files: std::collections::BTreeSet<FileId> =

@@ -425,3 +425,20 @@ fn a_failed_append_leaves_nothing_for_the_next() {
     assert_eq!(back[1].frames, b.frames);
     fs::remove_dir_all(root).unwrap();
 }
+
+#[test]
+fn another_datasets_episodes_append_after_this_ones() {
+    let dir = tmp("merge");
+    let mut a = DatasetStore::open(dir.join("a")).unwrap();
+    a.append(&test_episode(0, 3, 8)).unwrap();
+    let mut b = DatasetStore::open(dir.join("b")).unwrap();
+    b.append(&test_episode(0, 2, 8)).unwrap();
+    b.append(&test_episode(0, 4, 8)).unwrap();
+    let b = DatasetStore::open_read_only(dir.join("b")).unwrap();
+    assert_eq!(a.append_from(&b).unwrap(), 2);
+    let a = DatasetStore::open_read_only(dir.join("a")).unwrap();
+    assert_eq!(a.episodes().len(), 3);
+    assert_eq!(a.total_frames(), 9);
+    assert_eq!(a.read(2).unwrap().frames.len(), 4);
+    let _ = std::fs::remove_dir_all(&dir);
+}

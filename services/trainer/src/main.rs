@@ -52,6 +52,14 @@ enum Command {
         )]
         python: PathBuf,
     },
+    /// Append every episode of each `--dataset` to the dataset at `--into` (made if missing):
+    /// MILES B.5's shared policy trains on the training instances' fused datasets merged.
+    Merge {
+        #[arg(long)]
+        into: PathBuf,
+        #[arg(long, required = true)]
+        dataset: Vec<PathBuf>,
+    },
     /// Print what a dataset holds (miles' or any LeRobot v3.0 dataset with embedded images)
     /// as JSON: its totals and episodes; with `--frames`, every frame's image digest
     /// (SHA-256 of the RGB bytes) and vectors, for comparing readers.
@@ -143,6 +151,21 @@ struct KeypointArgs {
     store: StoreArgs,
 }
 
+fn merge_cmd(into: &std::path::Path, datasets: &[PathBuf]) -> Result<()> {
+    let mut out = miles_store::DatasetStore::open(into)?;
+    for d in datasets {
+        let n = out.append_from(&miles_store::DatasetStore::open_read_only(d)?)?;
+        eprintln!("{}: {n} episodes", d.display());
+    }
+    println!(
+        "{}: {} episodes, {} frames",
+        into.display(),
+        out.episodes().len(),
+        out.total_frames()
+    );
+    Ok(())
+}
+
 fn inspect_cmd(dataset: &std::path::Path, frames: bool) -> Result<()> {
     use sha2::Digest;
     let store = miles_store::DatasetStore::open_read_only(dataset)?;
@@ -210,6 +233,7 @@ fn main() -> Result<()> {
         Command::Train(a) => train_cmd(*a),
         Command::TrainKeypoints(a) => keypoints_cmd(*a),
         Command::Inspect { dataset, frames } => inspect_cmd(&dataset, frames),
+        Command::Merge { into, dataset } => merge_cmd(&into, &dataset),
         Command::Bench {
             image_size,
             steps,
