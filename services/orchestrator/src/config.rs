@@ -115,7 +115,9 @@ pub struct EvalConfig {
     /// chain replaying each stage's demonstration instead), `miles-nearest` (MILES B.5 on an
     /// object instance: B.1 among `nearest_among`'s runs, then the instance whose
     /// demonstration's first image is nearest by DINO, its policy and tail), `replay-nearest`
-    /// (that instance's demonstration replayed instead); or
+    /// (that instance's demonstration replayed instead), `miles-shared-nearest` (the paper's
+    /// B.5: `policy`, trained on every training instance, then the tail of the demonstration
+    /// nearest by DINO where it stopped); or
     /// `self-replay`, which evaluates the run's Self-Replay network (against replay, with and
     /// without distractors) instead.
     pub methods: Vec<String>,

@@ -12,8 +12,9 @@ use miles::demonstration::Demonstration;
 use miles::interfaces::Robot;
 use miles::miles::{
     ChainConfig, ContactSearchConfig, DemoCandidate, DeployConfig, StagePlan, StageStart,
-    complete_from_waypoint, deploy, reach_nearest_demo_start, reach_stage_start,
-    replay_demo_actions, return_to_default_pose, run_policy_until_identity, select_nearest_demo,
+    complete_from_waypoint, deploy, deploy_nearest_demo, reach_nearest_demo_start,
+    reach_stage_start, replay_demo_actions, return_to_default_pose, run_policy_until_identity,
+    select_nearest_demo,
 };
 use miles::robot::Gripper;
 use miles::se3::{Pose, sample_pose_within};
@@ -52,10 +53,22 @@ enum Method {
     /// policies add to the same chain).
     Chain(Arc<Vec<TrainedRun>>, bool),
     /// MILES B.5 on an object instance: B.1 among the training instances' runs
-    /// (`evaluation.nearest_among`), then the one whose demonstration's first image is nearest
-    /// the live one by DINO — its policy and the replay after its R, or (`false`) its
-    /// demonstration replayed open loop.
-    Nearest(Arc<Vec<TrainedRun>>, bool),
+    /// (`evaluation.nearest_among`), then what [`NearestMode`] says.
+    Nearest(Arc<Vec<TrainedRun>>, NearestMode),
+}
+
+/// What B.5 deploys after B.1 among the training instances.
+#[derive(Clone)]
+enum NearestMode {
+    /// `miles-nearest`: the instance whose demonstration's first image is nearest the live one
+    /// by DINO — its own policy, then the replay after its R.
+    PerInstance,
+    /// `replay-nearest`: that instance's demonstration replayed open loop.
+    Replay,
+    /// `miles-shared-nearest` (the paper's B.5): one policy trained on every training instance
+    /// (`evaluation.policy`) until it predicts the identity, then the tail of the demonstration
+    /// whose image at its R is nearest the live one ([`deploy_nearest_demo`]).
+    Shared(String),
 }
 
 /// A run trained beside this one (a chain's stage, a B.5 training instance): what Algorithm 8
@@ -159,7 +172,7 @@ fn only_nearest(cfg: &JobConfig) -> bool {
     cfg.evaluation
         .methods
         .iter()
-        .all(|m| m == "miles-nearest" || m == "replay-nearest")
+        .all(|m| m.ends_with("-nearest"))
 }
 
 /// What B.5 chose in an episode: B.1's best-matching instance (with every candidate's match)
@@ -181,7 +194,7 @@ async fn nearest_episode(
     cfg: &JobConfig,
     svc: &mut Services,
     instances: &[TrainedRun],
-    policies: bool,
+    mode: &NearestMode,
     seed: u64,
 ) -> Result<EpisodeResult, JobError> {
     svc.sim
@@ -206,33 +219,61 @@ async fn nearest_episode(
         }
         Err(e) => tracing::warn!(seed, "B.1 did not reach a start: {}", e.episode_goes_on()?),
     }
-    let live = svc.robot.observe().await?.wrist_rgb;
-    let candidates: Vec<DemoCandidate> = instances
-        .iter()
-        .map(|i| DemoCandidate {
-            demo: &i.demo,
-            frame: 0,
-        })
-        .collect();
-    let nearest = select_nearest_demo(&mut svc.perception, &candidates, &live).await?;
-    let chosen = &instances[nearest.index];
-    (choice.dino, choice.similarities, choice.margin) =
-        (chosen.task.clone(), nearest.similarities, nearest.margin);
     let t0 = Instant::now();
     let (mut steps, mut aborted, mut converged) = (0, None, None);
-    if policies {
-        let mut policy = GrpcPolicy::new(&svc.perception, &chosen.policy);
-        let out = deploy(
+    if let NearestMode::Shared(name) = mode {
+        // The choice is made where the shared policy stops, against each demonstration's
+        // image at its R (whose tail is then replayed).
+        let candidates: Vec<DemoCandidate> = instances
+            .iter()
+            .map(|i| DemoCandidate {
+                demo: &i.demo,
+                frame: i.r,
+            })
+            .collect();
+        let mut policy = GrpcPolicy::new(&svc.perception, name);
+        let mut perception = svc.perception.clone();
+        let out = deploy_nearest_demo(
             &mut svc.robot,
+            &mut perception,
             &mut policy,
-            &chosen.demo,
-            chosen.r,
+            &candidates,
             &cfg.deploy,
         )
         .await?;
-        (steps, aborted, converged) = (out.policy_steps, out.aborted, Some(out.converged));
+        if let Some(n) = out.choice {
+            choice.dino = instances[n.index].task.clone();
+            (choice.similarities, choice.margin) = (n.similarities, n.margin);
+        }
+        let d = out.deploy;
+        (steps, aborted, converged) = (d.policy_steps, d.aborted, Some(d.converged));
     } else {
-        replay_baseline(cfg, &mut svc.robot, &chosen.demo).await?;
+        let live = svc.robot.observe().await?.wrist_rgb;
+        let candidates: Vec<DemoCandidate> = instances
+            .iter()
+            .map(|i| DemoCandidate {
+                demo: &i.demo,
+                frame: 0,
+            })
+            .collect();
+        let nearest = select_nearest_demo(&mut svc.perception, &candidates, &live).await?;
+        let chosen = &instances[nearest.index];
+        (choice.dino, choice.similarities, choice.margin) =
+            (chosen.task.clone(), nearest.similarities, nearest.margin);
+        if let NearestMode::PerInstance = mode {
+            let mut policy = GrpcPolicy::new(&svc.perception, &chosen.policy);
+            let out = deploy(
+                &mut svc.robot,
+                &mut policy,
+                &chosen.demo,
+                chosen.r,
+                &cfg.deploy,
+            )
+            .await?;
+            (steps, aborted, converged) = (out.policy_steps, out.aborted, Some(out.converged));
+        } else {
+            replay_baseline(cfg, &mut svc.robot, &chosen.demo).await?;
+        }
     }
     let gt = svc.sim.ground_truth().await?;
     Ok(EpisodeResult {
@@ -335,8 +376,8 @@ async fn episode(
     seed: u64,
     demo_start: Option<&DemoStart>,
 ) -> Result<EpisodeResult, JobError> {
-    if let Method::Nearest(instances, policies) = method {
-        return nearest_episode(cfg, svc, instances, *policies, seed).await;
+    if let Method::Nearest(instances, mode) = method {
+        return nearest_episode(cfg, svc, instances, mode, seed).await;
     }
     let variation = cfg.evaluation.variation;
     let begin = start_episode(
@@ -554,7 +595,10 @@ pub async fn evaluate(
         true => Some(Arc::new(load_chain(cfg, run)?)),
         false => None,
     };
-    let instances = match cfg.wants("miles-nearest") || cfg.wants("replay-nearest") {
+    let instances = match cfg.wants("miles-nearest")
+        || cfg.wants("replay-nearest")
+        || cfg.wants("miles-shared-nearest")
+    {
         true => Some(Arc::new(load_instances(cfg, run)?)),
         false => None,
     };
@@ -596,11 +640,28 @@ pub async fn evaluate(
             "replay+align+search" => Method::Replay(Some(cfg.deploy.clone())),
             "miles-chain" => Method::Chain(chain.clone().expect("loaded above"), true),
             "replay-chain" => Method::Chain(chain.clone().expect("loaded above"), false),
-            "miles-nearest" => Method::Nearest(instances.clone().expect("loaded above"), true),
-            "replay-nearest" => Method::Nearest(instances.clone().expect("loaded above"), false),
+            "miles-nearest" => Method::Nearest(
+                instances.clone().expect("loaded above"),
+                NearestMode::PerInstance,
+            ),
+            "replay-nearest" => Method::Nearest(
+                instances.clone().expect("loaded above"),
+                NearestMode::Replay,
+            ),
+            "miles-shared-nearest" => {
+                let name = cfg.evaluation.policy.clone().ok_or_else(|| {
+                    JobError::Invalid(
+                        "miles-shared-nearest deploys one policy trained on every training instance: name it in evaluation.policy (e.g. trained by `miles-trainer merge` + `miles-trainer train`)".into(),
+                    )
+                })?;
+                Method::Nearest(
+                    instances.clone().expect("loaded above"),
+                    NearestMode::Shared(name),
+                )
+            }
             other => {
                 return Err(JobError::Invalid(format!(
-                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay-chain, miles-nearest, replay-nearest, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
+                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay-chain, miles-nearest, replay-nearest, miles-shared-nearest, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
                 )));
             }
         };
@@ -608,12 +669,17 @@ pub async fn evaluate(
             Method::Policy(model, ..) | Method::BcDemo(model) => {
                 load_model(&robots[0].perception, model).await?
             }
-            Method::Chain(runs, true) | Method::Nearest(runs, true) => {
+            Method::Chain(runs, true) | Method::Nearest(runs, NearestMode::PerInstance) => {
                 for r in runs.iter() {
                     load_model(&robots[0].perception, &r.policy).await?
                 }
             }
-            Method::Replay(_) | Method::Chain(_, false) | Method::Nearest(_, false) => {}
+            Method::Nearest(_, NearestMode::Shared(name)) => {
+                load_model(&robots[0].perception, name).await?
+            }
+            Method::Replay(_)
+            | Method::Chain(_, false)
+            | Method::Nearest(_, NearestMode::Replay) => {}
         }
         methods.push((m.clone(), method));
     }
