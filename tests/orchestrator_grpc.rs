@@ -520,53 +520,66 @@ async fn the_ablations_evaluate(c: &mut OrchestratorClient<Conn>) {
     }
 }
 
-/// MILES B.6, small: both stages of pick_and_place trained by pipelines of their own, then the
-/// whole task evaluated as a chain of their policies, and of their demonstrations' replays.
-async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
-    let start = |kind: v1::JobKind, task: &str, config: serde_json::Value| v1::StartJobRequest {
+/// A request for a job of `kind` on `task` with these config overrides.
+fn request(kind: v1::JobKind, task: &str, config: serde_json::Value) -> v1::StartJobRequest {
+    v1::StartJobRequest {
         kind: kind as i32,
         task: task.into(),
         run: String::new(),
         config_json: config.to_string(),
-    };
-    let methods = ["miles-chain", "replay-chain"];
-    let chain = || {
-        start(
-            v1::JobKind::Evaluate,
-            "pick_and_place",
-            serde_json::json!({"evaluation": {"methods": methods}}),
-        )
-    };
-    // Before its stages are trained, the chain says what it needs.
-    let e = c.start_job(chain()).await.unwrap_err();
-    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
-    assert!(e.message().contains("pick_and_place_s0"), "{}", e.message());
-    for stage in ["pick_and_place_s0", "pick_and_place_s1"] {
-        let job = c
-            .start_job(start(
-                v1::JobKind::Pipeline,
-                stage,
-                serde_json::json!({"evaluation": {"methods": ["replay"]}}),
-            ))
-            .await
-            .unwrap()
-            .into_inner();
-        watch_until(c, &job.id, |_| false).await;
-        let done = get(c, &job.id).await;
-        assert_eq!(
-            done.state,
-            v1::JobState::Succeeded as i32,
-            "{stage}: {}",
-            done.error
-        );
     }
-    let job = c.start_job(chain()).await.unwrap().into_inner();
+}
+
+/// `task` trained by a pipeline of its own (evaluated by replay only), to its end.
+async fn train_by_pipeline(c: &mut OrchestratorClient<Conn>, task: &str) {
+    let config = serde_json::json!({"evaluation": {"methods": ["replay"]}});
+    let job = c
+        .start_job(request(v1::JobKind::Pipeline, task, config))
+        .await
+        .unwrap()
+        .into_inner();
+    watch_until(c, &job.id, |_| false).await;
+    let done = get(c, &job.id).await;
+    let ok = v1::JobState::Succeeded as i32;
+    assert_eq!(done.state, ok, "{task}: {}", done.error);
+}
+
+/// An evaluation that needs other runs: refused (naming `needs`) before they are trained,
+/// run to its end after `train`; its episodes' details, its rows checked against `methods`.
+async fn evaluation_on_trained_runs(
+    c: &mut OrchestratorClient<Conn>,
+    eval: v1::StartJobRequest,
+    needs: &str,
+    train: &[&str],
+    methods: &[&str],
+) -> Vec<serde_json::Value> {
+    let e = c.start_job(eval.clone()).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains(needs), "{}", e.message());
+    for task in train {
+        train_by_pipeline(c, task).await;
+    }
+    let job = c.start_job(eval).await.unwrap().into_inner();
     let events = watch_until(c, &job.id, |_| false).await;
     let done = get(c, &job.id).await;
     assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
     let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
     assert_eq!(method_rows(&r), methods, "{r}");
-    let episodes = episode_details(&events);
+    episode_details(&events)
+}
+
+/// MILES B.6, small: both stages of pick_and_place trained by pipelines of their own, then the
+/// whole task evaluated as a chain of their policies, and of their demonstrations' replays.
+async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
+    let methods = ["miles-chain", "replay-chain"];
+    let chain = request(
+        v1::JobKind::Evaluate,
+        "pick_and_place",
+        serde_json::json!({"evaluation": {"methods": methods}}),
+    );
+    let stages = ["pick_and_place_s0", "pick_and_place_s1"];
+    let episodes =
+        evaluation_on_trained_runs(c, chain, "pick_and_place_s0", &stages, &methods).await;
     assert_eq!(episodes.len(), 2, "{episodes:?}");
     for e in &episodes {
         // Stage 0 ran in every chain (B.1 brought the arm to its start); how far the chain got
@@ -579,51 +592,14 @@ async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
 /// MILES B.5, small: two bins trained by pipelines of their own, then a third bin evaluated by
 /// choosing among them per episode (B.1 among their first looks, DINO's nearest demonstration).
 async fn an_unseen_instance_takes_the_nearest_instances_policy(c: &mut OrchestratorClient<Conn>) {
-    let start = |kind: v1::JobKind, task: &str, config: serde_json::Value| v1::StartJobRequest {
-        kind: kind as i32,
-        task: task.into(),
-        run: String::new(),
-        config_json: config.to_string(),
-    };
     let among = ["marker_in_bin", "marker_in_bin_i1"];
     let methods = ["miles-nearest", "replay-nearest"];
-    let unseen = || {
-        start(
-            v1::JobKind::Evaluate,
-            "marker_in_bin_i2",
-            serde_json::json!({"evaluation": {"methods": methods, "nearest_among": among}}),
-        )
-    };
-    // Before the instances are trained, the evaluation says what it needs.
-    let e = c.start_job(unseen()).await.unwrap_err();
-    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
-    assert!(e.message().contains("marker_in_bin"), "{}", e.message());
-    for task in among {
-        let job = c
-            .start_job(start(
-                v1::JobKind::Pipeline,
-                task,
-                serde_json::json!({"evaluation": {"methods": ["replay"]}}),
-            ))
-            .await
-            .unwrap()
-            .into_inner();
-        watch_until(c, &job.id, |_| false).await;
-        let done = get(c, &job.id).await;
-        assert_eq!(
-            done.state,
-            v1::JobState::Succeeded as i32,
-            "{task}: {}",
-            done.error
-        );
-    }
-    let job = c.start_job(unseen()).await.unwrap().into_inner();
-    let events = watch_until(c, &job.id, |_| false).await;
-    let done = get(c, &job.id).await;
-    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
-    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
-    assert_eq!(method_rows(&r), methods, "{r}");
-    let episodes = episode_details(&events);
+    let unseen = request(
+        v1::JobKind::Evaluate,
+        "marker_in_bin_i2",
+        serde_json::json!({"evaluation": {"methods": methods, "nearest_among": among}}),
+    );
+    let episodes = evaluation_on_trained_runs(c, unseen, "marker_in_bin", &among, &methods).await;
     assert_eq!(episodes.len(), 2, "{episodes:?}");
     for e in &episodes {
         let n = &e["nearest"];

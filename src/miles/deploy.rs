@@ -166,23 +166,45 @@ pub async fn deploy<R: Robot, P: Policy>(
     cfg: &DeployConfig,
 ) -> Result<DeployOutcome, DeployError> {
     let phase = run_policy_until_identity(robot, policy, cfg).await?;
-    let mut out = DeployOutcome {
-        policy_steps: phase.steps,
-        converged: phase.converged,
-        replayed: 0,
-        aborted: phase.aborted,
-        loop_hz: phase.loop_hz,
-        alignment: None,
-        searches: vec![],
-    };
-    if out.aborted.is_none() && r + 1 < demo.len() {
+    let mut out = DeployOutcome::after_policy(phase);
+    if out.aborted.is_none() {
+        replay_tail(robot, demo, r, cfg, &mut out).await?;
+    }
+    Ok(out)
+}
+
+impl DeployOutcome {
+    /// Algorithm 8 after its closed-loop phase, nothing replayed yet.
+    pub(super) fn after_policy(phase: PolicyPhase) -> Self {
+        Self {
+            policy_steps: phase.steps,
+            converged: phase.converged,
+            replayed: 0,
+            aborted: phase.aborted,
+            loop_hz: phase.loop_hz,
+            alignment: None,
+            searches: vec![],
+        }
+    }
+}
+
+/// Algorithm 8's second half into `out`: when collection stopped at R < N − 1, the
+/// demonstration's remaining actions from where the policy stopped.
+pub(super) async fn replay_tail<R: Robot>(
+    robot: &mut R,
+    demo: &Demonstration,
+    r: usize,
+    cfg: &DeployConfig,
+    out: &mut DeployOutcome,
+) -> Result<(), DeployError> {
+    if r + 1 < demo.len() {
         let done = complete_from_waypoint(robot, demo, r, cfg).await?;
         out.alignment = done.alignment;
         out.replayed = done.replay.replayed;
         out.aborted = done.replay.aborted;
         out.searches = done.replay.searches;
     }
-    Ok(out)
+    Ok(())
 }
 
 #[cfg(test)]

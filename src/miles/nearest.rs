@@ -6,8 +6,9 @@
 //! Algorithm 5 — the mean per-patch cosine similarity of DINO features — through the same
 //! [`Perception`] the disturbance check uses, with no threshold.
 
-use super::deploy::{DeployConfig, DeployError, DeployOutcome, run_policy_until_identity};
-use super::replay::complete_from_waypoint;
+use super::deploy::{
+    DeployConfig, DeployError, DeployOutcome, replay_tail, run_policy_until_identity,
+};
 use crate::demonstration::Demonstration;
 use crate::interfaces::{InterfaceError, Perception, Policy, Robot};
 use crate::robot::Image;
@@ -110,15 +111,7 @@ pub async fn deploy_nearest_demo<R: Robot, P: Perception, Q: Policy>(
     cfg: &DeployConfig,
 ) -> Result<NearestDeployOutcome, DeployError> {
     let phase = run_policy_until_identity(robot, policy, cfg).await?;
-    let mut deploy = DeployOutcome {
-        policy_steps: phase.steps,
-        converged: phase.converged,
-        replayed: 0,
-        aborted: phase.aborted,
-        loop_hz: phase.loop_hz,
-        alignment: None,
-        searches: vec![],
-    };
+    let mut deploy = DeployOutcome::after_policy(phase);
     if deploy.aborted.is_some() {
         return Ok(NearestDeployOutcome {
             choice: None,
@@ -130,13 +123,7 @@ pub async fn deploy_nearest_demo<R: Robot, P: Perception, Q: Policy>(
         .await
         .map_err(DeployError::Perception)?;
     let chosen = candidates[choice.index];
-    if chosen.frame + 1 < chosen.demo.len() {
-        let done = complete_from_waypoint(robot, chosen.demo, chosen.frame, cfg).await?;
-        deploy.alignment = done.alignment;
-        deploy.replayed = done.replay.replayed;
-        deploy.aborted = done.replay.aborted;
-        deploy.searches = done.replay.searches;
-    }
+    replay_tail(robot, chosen.demo, chosen.frame, cfg, &mut deploy).await?;
     Ok(NearestDeployOutcome {
         choice: Some(choice),
         deploy,
