@@ -9,7 +9,7 @@ use rand::Rng;
 
 use super::{
     Collector, SelfReplayConfig, SelfReplayError, SelfReplayEvent, SelfReplaySink, Stage,
-    StageCollection,
+    StageCollection, stages::stops_interaction,
 };
 use crate::action::action_from_pose;
 use crate::dataset::{Episode, EpisodeKind, Frame};
@@ -181,10 +181,7 @@ pub async fn go_to_bottleneck<R: Robot>(
     let mut last = None;
     for p in &corners[join..] {
         let m = robot.move_to(*p, stage.gripper, speed).await?;
-        let blocked = matches!(
-            m.outcome,
-            MotionOutcome::ForceLimit | MotionOutcome::WorkspaceLimit | MotionOutcome::Stopped
-        );
+        let blocked = stops_interaction(m.outcome);
         last = Some(m);
         if blocked {
             break;
