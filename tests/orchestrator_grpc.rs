@@ -590,19 +590,28 @@ async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
 }
 
 /// MILES B.5, small: two bins trained by pipelines of their own, then a third bin evaluated by
-/// choosing among them per episode (B.1 among their first looks, DINO's nearest demonstration).
+/// choosing among them per episode (B.1 among their first looks, DINO's nearest demonstration),
+/// and by the baseline that draws one of them.
 async fn an_unseen_instance_takes_the_nearest_instances_policy(c: &mut OrchestratorClient<Conn>) {
     let among = ["marker_in_bin", "marker_in_bin_i1"];
-    let methods = ["miles-nearest", "replay-nearest"];
+    let methods = ["miles-nearest", "replay-nearest", "replay-random"];
     let unseen = request(
         v1::JobKind::Evaluate,
         "marker_in_bin_i2",
         serde_json::json!({"evaluation": {"methods": methods, "nearest_among": among}}),
     );
     let episodes = evaluation_on_trained_runs(c, unseen, "marker_in_bin", &among, &methods).await;
-    assert_eq!(episodes.len(), 2, "{episodes:?}");
+    assert_eq!(episodes.len(), 3, "{episodes:?}");
     for e in &episodes {
         let n = &e["nearest"];
+        if e["method"] == "replay-random" {
+            // B.1 ran against the drawn instance's look alone; DINO chose nothing.
+            let drawn = n["drawn"].as_str().unwrap_or("");
+            assert!(among.contains(&drawn), "{e}");
+            assert!(n["b1"].is_null() || n["b1"] == drawn, "{e}");
+            assert_eq!(n["similarities"].as_array().map(Vec::len), Some(0), "{e}");
+            continue;
+        }
         assert_eq!(n["similarities"].as_array().map(Vec::len), Some(2), "{e}");
         assert!(among.contains(&n["dino"].as_str().unwrap_or("")), "{e}");
     }

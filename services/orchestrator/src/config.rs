@@ -115,7 +115,9 @@ pub struct EvalConfig {
     /// chain replaying each stage's demonstration instead), `miles-nearest` (MILES B.5 on an
     /// object instance: B.1 among `nearest_among`'s runs, then the instance whose
     /// demonstration's first image is nearest by DINO, its policy and tail), `replay-nearest`
-    /// (that instance's demonstration replayed instead), `miles-shared-nearest` (the paper's
+    /// (that instance's demonstration replayed instead), `replay-random` (B.5's baseline: a
+    /// training instance drawn by the seed, B.1 to its start, its demonstration replayed),
+    /// `miles-shared-nearest` (the paper's
     /// B.5: `policy`, trained on every training instance, then the tail of the demonstration
     /// nearest by DINO where it stopped); or
     /// `self-replay`, which evaluates the run's Self-Replay network (against replay, with and
@@ -128,7 +130,8 @@ pub struct EvalConfig {
     /// Where each episode's arm starts (the same for every method).
     pub start: StartConfig,
     /// MILES B.5: the training instances' runs (task names, each trained beside this run)
-    /// that `miles-nearest` / `replay-nearest` choose among.
+    /// that `miles-nearest`, `replay-nearest`, `replay-random` and `miles-shared-nearest`
+    /// choose among.
     pub nearest_among: Vec<String>,
 }
 

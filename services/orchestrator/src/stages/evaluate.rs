@@ -18,7 +18,7 @@ use miles::miles::{
 };
 use miles::robot::Gripper;
 use miles::se3::{Pose, sample_pose_within};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::collect::CollectionSummary;
@@ -65,6 +65,9 @@ enum NearestMode {
     PerInstance,
     /// `replay-nearest`: that instance's demonstration replayed open loop.
     Replay,
+    /// `replay-random` (B.5's baseline): a training instance drawn by the episode's seed, B.1
+    /// to its demonstration's start, that demonstration replayed open loop.
+    Random,
     /// `miles-shared-nearest` (the paper's B.5): one policy trained on every training instance
     /// (`evaluation.policy`) until it predicts the identity, then the tail of the demonstration
     /// whose image at its R is nearest the live one ([`deploy_nearest_demo`]).
@@ -172,7 +175,7 @@ fn only_nearest(cfg: &JobConfig) -> bool {
     cfg.evaluation
         .methods
         .iter()
-        .all(|m| m.ends_with("-nearest"))
+        .all(|m| m.ends_with("-nearest") || m == "replay-random")
 }
 
 /// What B.5 chose in an episode: B.1's best-matching instance (with every candidate's match)
@@ -181,6 +184,8 @@ fn only_nearest(cfg: &JobConfig) -> bool {
 struct NearestChoice {
     b1: Option<String>,
     b1_matched: Vec<f64>,
+    /// `replay-random`'s draw (then B.1 runs against its look alone and DINO chooses nothing).
+    drawn: Option<String>,
     dino: String,
     similarities: Vec<f64>,
     margin: f64,
@@ -212,16 +217,29 @@ async fn nearest_episode(
         .map(|i| (&i.start.look, i.start.start))
         .collect();
     let mut choice = NearestChoice::default();
-    match reach_nearest_demo_start(&mut svc.robot, &looks, gripper, &start.reach).await {
+    // The baseline's draw comes from a stream of its own: the start above is every method's.
+    let among = match mode {
+        NearestMode::Random => {
+            let k = ChaCha8Rng::seed_from_u64(seed ^ 0xd1ce).random_range(0..instances.len());
+            choice.drawn = Some(instances[k].task.clone());
+            k..k + 1
+        }
+        _ => 0..instances.len(),
+    };
+    match reach_nearest_demo_start(&mut svc.robot, &looks[among.clone()], gripper, &start.reach)
+        .await
+    {
         Ok((i, _, matched)) => {
-            choice.b1 = Some(instances[i].task.clone());
+            choice.b1 = Some(instances[among.start + i].task.clone());
             choice.b1_matched = matched;
         }
         Err(e) => tracing::warn!(seed, "B.1 did not reach a start: {}", e.episode_goes_on()?),
     }
     let t0 = Instant::now();
     let (mut steps, mut aborted, mut converged) = (0, None, None);
-    if let NearestMode::Shared(name) = mode {
+    if let NearestMode::Random = mode {
+        replay_baseline(cfg, &mut svc.robot, &instances[among.start].demo).await?;
+    } else if let NearestMode::Shared(name) = mode {
         // The choice is made where the shared policy stops, against each demonstration's
         // image at its R (whose tail is then replayed).
         let candidates: Vec<DemoCandidate> = instances
@@ -597,6 +615,7 @@ pub async fn evaluate(
     };
     let instances = match cfg.wants("miles-nearest")
         || cfg.wants("replay-nearest")
+        || cfg.wants("replay-random")
         || cfg.wants("miles-shared-nearest")
     {
         true => Some(Arc::new(load_instances(cfg, run)?)),
@@ -648,6 +667,10 @@ pub async fn evaluate(
                 instances.clone().expect("loaded above"),
                 NearestMode::Replay,
             ),
+            "replay-random" => Method::Nearest(
+                instances.clone().expect("loaded above"),
+                NearestMode::Random,
+            ),
             "miles-shared-nearest" => {
                 let name = cfg.evaluation.policy.clone().ok_or_else(|| {
                     JobError::Invalid(
@@ -661,7 +684,7 @@ pub async fn evaluate(
             }
             other => {
                 return Err(JobError::Invalid(format!(
-                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay-chain, miles-nearest, replay-nearest, miles-shared-nearest, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
+                    "unknown method {other:?}: miles, miles-paper, miles-chain, replay-chain, miles-nearest, replay-nearest, replay-random, miles-shared-nearest, replay, replay+align+search, bc-demo or bc-demo+align+search (or self-replay alone, for a Self-Replay run)"
                 )));
             }
         };
@@ -679,7 +702,7 @@ pub async fn evaluate(
             }
             Method::Replay(_)
             | Method::Chain(_, false)
-            | Method::Nearest(_, NearestMode::Replay) => {}
+            | Method::Nearest(_, NearestMode::Replay | NearestMode::Random) => {}
         }
         methods.push((m.clone(), method));
     }
@@ -831,14 +854,18 @@ fn episode_message(label: &str, seed: u64, e: &EpisodeResult) -> String {
     let chain = e
         .stages_completed
         .map_or(String::new(), |n| format!(", {n} stages ran through"));
-    let nearest = e.nearest.as_ref().map_or(String::new(), |n| {
-        format!(
-            ", B.1 chose {}, DINO chose {} (margin {:.3})",
-            n.b1.as_deref().unwrap_or("none"),
-            n.dino,
-            n.margin
-        )
-    });
+    let nearest = e
+        .nearest
+        .as_ref()
+        .map_or(String::new(), |n| match &n.drawn {
+            Some(drawn) => format!(", drew {drawn}"),
+            None => format!(
+                ", B.1 chose {}, DINO chose {} (margin {:.3})",
+                n.b1.as_deref().unwrap_or("none"),
+                n.dino,
+                n.margin
+            ),
+        });
     let converged = match e.converged {
         Some(true) => ", converged",
         Some(false) if e.aborted.is_none() => ", ran to the step limit",
