@@ -235,7 +235,7 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
 
     the_ablations_evaluate(&mut c).await;
     a_chain_of_stage_policies_evaluates(&mut c).await;
-    an_unseen_instance_takes_the_nearest_instances_policy(&mut c).await;
+    a_multi_demo_job_evaluates_an_unseen_instance(&mut c, &data).await;
     a_small_calibration_runs(&mut c, &data).await;
     a_training_is_cancelled_while_it_trains(&mut c).await;
     cancel.cancel();
@@ -589,31 +589,89 @@ async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
     }
 }
 
-/// MILES B.5, small: two bins trained by pipelines of their own, then a third bin evaluated by
-/// choosing among them per episode (B.1 among their first looks, DINO's nearest demonstration),
-/// and by the baseline that draws one of them.
-async fn an_unseen_instance_takes_the_nearest_instances_policy(c: &mut OrchestratorClient<Conn>) {
+/// MILES B.5, small: a multi-demo job refused with an instance on both sides; an evaluation of
+/// a third bin refused before the training bins exist; then the job trains two bins (each a
+/// run of its own), the shared policy on both, and evaluates the third bin by B.5's methods.
+async fn a_multi_demo_job_evaluates_an_unseen_instance(
+    c: &mut OrchestratorClient<Conn>,
+    data: &Path,
+) {
     let among = ["marker_in_bin", "marker_in_bin_i1"];
-    let methods = ["miles-nearest", "replay-nearest", "replay-random"];
+    let b5 = |eval: &[&str]| {
+        let config =
+            serde_json::json!({"multi_demo": {"train_instances": among, "eval_instances": eval}});
+        request(v1::JobKind::MultiDemo, "marker_in_bin", config)
+    };
+    let e = c.start_job(b5(&["marker_in_bin_i1"])).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert!(
+        e.message().contains("both a training and a held-out"),
+        "{}",
+        e.message()
+    );
     let unseen = request(
         v1::JobKind::Evaluate,
         "marker_in_bin_i2",
-        serde_json::json!({"evaluation": {"methods": methods, "nearest_among": among}}),
+        serde_json::json!({"evaluation": {"methods": ["miles-nearest"], "nearest_among": among}}),
     );
-    let episodes = evaluation_on_trained_runs(c, unseen, "marker_in_bin", &among, &methods).await;
-    assert_eq!(episodes.len(), 3, "{episodes:?}");
+    let e = c.start_job(unseen).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("marker_in_bin"), "{}", e.message());
+
+    let job = c
+        .start_job(b5(&["marker_in_bin_i2"]))
+        .await
+        .unwrap()
+        .into_inner();
+    let events = watch_until(c, &job.id, |_| false).await;
+    let done = get(c, &job.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let instances = r["instances"].as_array().unwrap();
+    assert_eq!(instances.len(), 2, "{r}");
+    for i in instances {
+        assert_eq!(i["reused"], false, "{i}");
+        assert!(i["r"].as_u64().unwrap() >= 1, "{i}");
+    }
+    assert_eq!(r["shared"]["name"], "marker_in_bin-shared-miles", "{r}");
+    let methods = [
+        "miles-shared-nearest",
+        "miles-nearest",
+        "replay-nearest",
+        "replay-random",
+    ];
+    let evaluation = &r["evaluations"][0];
+    let rows: Vec<_> = evaluation["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| &m["method"])
+        .collect();
+    assert_eq!(rows, methods, "{r}");
+    assert_eq!(evaluation["task"], "marker_in_bin_i2", "{r}");
+    let runs = data.join("runs");
+    assert!(runs.join("marker_in_bin_i1/training.json").is_file());
+    assert!(runs.join("marker_in_bin_i2/evaluation.json").is_file());
+    assert!(runs.join("marker_in_bin/multi-demo/summary.json").is_file());
+    let episodes = episode_details(&events);
+    assert_eq!(episodes.len(), 4, "{episodes:?}");
     for e in &episodes {
         let n = &e["nearest"];
-        if e["method"] == "replay-random" {
-            // B.1 ran against the drawn instance's look alone; DINO chose nothing.
-            let drawn = n["drawn"].as_str().unwrap_or("");
-            assert!(among.contains(&drawn), "{e}");
-            assert!(n["b1"].is_null() || n["b1"] == drawn, "{e}");
-            assert_eq!(n["similarities"].as_array().map(Vec::len), Some(0), "{e}");
-            continue;
+        match e["method"].as_str().unwrap() {
+            "replay-random" => {
+                // B.1 ran against the drawn instance's look alone; DINO chose nothing.
+                let drawn = n["drawn"].as_str().unwrap_or("");
+                assert!(among.contains(&drawn), "{e}");
+                assert!(n["b1"].is_null() || n["b1"] == drawn, "{e}");
+                assert_eq!(n["similarities"].as_array().map(Vec::len), Some(0), "{e}");
+            }
+            // The shared policy's choice is made where it stops, if it stopped.
+            "miles-shared-nearest" => assert!(n.is_object(), "{e}"),
+            _ => {
+                assert_eq!(n["similarities"].as_array().map(Vec::len), Some(2), "{e}");
+                assert!(among.contains(&n["dino"].as_str().unwrap_or("")), "{e}");
+            }
         }
-        assert_eq!(n["similarities"].as_array().map(Vec::len), Some(2), "{e}");
-        assert!(among.contains(&n["dino"].as_str().unwrap_or("")), "{e}");
     }
 }
 

@@ -47,6 +47,8 @@ pub struct JobConfig {
     pub reconnect: ReconnectConfig,
     /// Self-Replay jobs: the algorithm's parameters, training and evaluation.
     pub self_replay: SelfReplayJobConfig,
+    /// Multi-demonstration jobs (MILES B.5): the instances trained and those evaluated.
+    pub multi_demo: MultiDemoConfig,
 }
 
 impl Default for JobConfig {
@@ -72,6 +74,7 @@ impl Default for JobConfig {
             calibration: CalibrationConfig::default(),
             reconnect: ReconnectConfig::default(),
             self_replay: SelfReplayJobConfig::default(),
+            multi_demo: MultiDemoConfig::default(),
         }
     }
 }
@@ -394,6 +397,91 @@ pub struct SelfReplayJobConfig {
     pub resumes_per_stage: u32,
 }
 
+/// MILES B.5's evaluation methods: each chooses among the training instances' runs
+/// (`evaluation.nearest_among`) and needs no demonstration of the evaluated instance.
+pub const B5_METHODS: [&str; 4] = [
+    "miles-shared-nearest",
+    "miles-nearest",
+    "replay-nearest",
+    "replay-random",
+];
+
+/// A multi-demonstration job (MILES B.5): one demonstration, collection and policy per
+/// training instance (each a run of its own, `runs/<instance>`), one shared policy on their
+/// fused datasets merged, and B.5's methods on each held-out instance (its evaluation in
+/// `runs/<instance>/evaluation.*`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MultiDemoConfig {
+    /// The training instances' task names (two or more), e.g. `marker_in_bin`,
+    /// `marker_in_bin_i1`, …; an instance whose run already holds a trained policy is reused.
+    pub train_instances: Vec<String>,
+    /// The held-out instances evaluated (none of them a training instance).
+    pub eval_instances: Vec<String>,
+    /// The methods run on every held-out instance: B.5's (`miles-shared-nearest`,
+    /// `miles-nearest`, `replay-nearest`, `replay-random`).
+    pub methods: Vec<String>,
+    /// Trainer arguments of the shared policy (empty: `train_args`, the instances' budget).
+    pub shared_train_args: Vec<String>,
+    /// B.1's colour gate across instances (`evaluation.start.reach.estimate.colour_tolerance`
+    /// for the held-out instances): bins of other colours than every training bin's need a
+    /// wider gate than one scene's default (45), chosen by leave-one-out on the training bins.
+    pub colour_tolerance: f64,
+}
+
+impl Default for MultiDemoConfig {
+    fn default() -> Self {
+        Self {
+            train_instances: vec![],
+            eval_instances: vec![],
+            methods: args(&B5_METHODS),
+            shared_train_args: vec![],
+            colour_tolerance: 120.0,
+        }
+    }
+}
+
+impl MultiDemoConfig {
+    /// What a multi-demonstration job refuses before it starts: fewer than two training
+    /// instances, no held-out one, an instance on both sides, a method that is not B.5's.
+    pub fn check(&self) -> Result<(), JobError> {
+        let example = "e.g. --set 'multi_demo.train_instances=[\"marker_in_bin\",\"marker_in_bin_i1\"]' --set 'multi_demo.eval_instances=[\"marker_in_bin_i5\"]'";
+        if self.train_instances.len() < 2 || self.eval_instances.is_empty() {
+            return Err(JobError::Invalid(format!(
+                "a multi-demo job trains two or more instances and evaluates one or more others: set multi_demo.train_instances ({} now) and multi_demo.eval_instances ({} now), {example}",
+                self.train_instances.len(),
+                self.eval_instances.len()
+            )));
+        }
+        for task in self.train_instances.iter().chain(&self.eval_instances) {
+            check_task(task)?;
+        }
+        if let Some(both) = self
+            .eval_instances
+            .iter()
+            .find(|e| self.train_instances.contains(e))
+        {
+            return Err(JobError::Invalid(format!(
+                "{both} is both a training and a held-out instance: B.5 evaluates instances it did not train on"
+            )));
+        }
+        match self
+            .methods
+            .iter()
+            .find(|m| !B5_METHODS.contains(&m.as_str()))
+        {
+            _ if self.methods.is_empty() => {
+                Err(JobError::Invalid("multi_demo.methods is empty".into()))
+            }
+            Some(m) => Err(JobError::Invalid(format!(
+                "multi_demo.methods: {m:?} is not a B.5 method ({})",
+                B5_METHODS.join(", ")
+            ))),
+            None => Ok(()),
+        }
+    }
+}
+
 fn default_resumes() -> u32 {
     3
 }
@@ -418,7 +506,8 @@ impl Default for SelfReplayJobConfig {
 /// are the daemon's own configuration (`miles-orchestrator --trainer`, `--models`, `--config`).
 const DAEMON_ONLY: [&str; 3] = ["trainer", "models_dir", "train_executor"];
 
-/// Trainer flags a job may pass (`train_args`, `baseline_train_args`, `self_replay.train_args`):
+/// Trainer flags a job may pass (`train_args`, `baseline_train_args`, `self_replay.train_args`,
+/// `multi_demo.shared_train_args`):
 /// the training budget and hyper-parameters, each with a number — never a path, a name or a
 /// config file, which would let a caller choose what the trainer reads and writes.
 const TRAIN_FLAGS: [&str; 8] = [
@@ -454,6 +543,7 @@ pub fn check_overrides(
         &["train_args"][..],
         &["baseline_train_args"],
         &["self_replay", "train_args"],
+        &["multi_demo", "shared_train_args"],
     ] {
         let v = path.iter().try_fold(overrides, |v, k| v.get(*k));
         if let Some(args) = v {
@@ -589,5 +679,37 @@ mod tests {
         .unwrap();
         assert!(super::check_task("usb_insertion").is_ok());
         assert!(super::check_task("../etc").is_err());
+    }
+
+    #[test]
+    fn a_multi_demo_job_needs_two_training_instances_and_a_held_out_one_apart() {
+        let cfg = |train: &[&str], eval: &[&str], methods: Option<&[&str]>| {
+            let mut c = super::MultiDemoConfig {
+                train_instances: train.iter().map(|s| s.to_string()).collect(),
+                eval_instances: eval.iter().map(|s| s.to_string()).collect(),
+                ..Default::default()
+            };
+            if let Some(m) = methods {
+                c.methods = m.iter().map(|s| s.to_string()).collect();
+            }
+            c.check().map_err(|e| e.to_string())
+        };
+        let (a, b, c) = ("marker_in_bin", "marker_in_bin_i1", "marker_in_bin_i5");
+        assert!(cfg(&[a, b], &[c], None).is_ok());
+        assert!(cfg(&[a], &[c], None).unwrap_err().contains("two or more"));
+        assert!(
+            cfg(&[a, b], &[], None)
+                .unwrap_err()
+                .contains("eval_instances")
+        );
+        assert!(cfg(&[a, b], &[b], None).unwrap_err().contains("both"));
+        assert!(cfg(&[a, "../x"], &[c], None).is_err());
+        let m = cfg(&[a, b], &[c], Some(&["miles"])).unwrap_err();
+        assert!(m.contains("not a B.5 method"), "{m}");
+        assert!(cfg(&[a, b], &[c], Some(&[])).unwrap_err().contains("empty"));
+        // Its trainer arguments are checked as every other job's.
+        let defaults = serde_json::to_value(super::JobConfig::default()).unwrap();
+        let bad = serde_json::json!({"multi_demo": {"shared_train_args": ["--work-dir", "/"]}});
+        assert!(super::check_overrides(&bad, &defaults).is_err());
     }
 }

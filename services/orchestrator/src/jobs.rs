@@ -16,7 +16,7 @@ use crate::events::{Event, Reporter};
 use crate::recording::{Recorder, RerunTarget, Sample, Tap};
 use crate::robot_owner::{Lease, RobotHandle};
 use crate::run_dir::RunDir;
-use crate::stages::{calibrate, collect, demo, evaluate, self_replay, train};
+use crate::stages::{calibrate, collect, demo, evaluate, multi_demo, self_replay, train};
 
 /// Where a job task sends what happens to it (the registry, in the daemon).
 pub trait JobSink: Clone + Send + Sync + 'static {
@@ -41,6 +41,7 @@ pub enum JobKind {
     Evaluate,
     Calibrate,
     SelfReplay,
+    MultiDemo,
 }
 
 impl JobKind {
@@ -53,6 +54,7 @@ impl JobKind {
             Self::Evaluate => "evaluate",
             Self::Calibrate => "calibrate",
             Self::SelfReplay => "self_replay",
+            Self::MultiDemo => "multi_demo",
         }
     }
 }
@@ -191,6 +193,7 @@ async fn run_kind(
         JobKind::Calibrate => job.calibrate(leased(lease)).await,
         JobKind::SelfReplay => job.self_replay(lease).await,
         JobKind::Pipeline => job.pipeline(leased(lease)).await,
+        JobKind::MultiDemo => job.multi_demo(leased(lease)).await,
     }
 }
 
@@ -423,6 +426,99 @@ impl<S: JobSink> Job<'_, S> {
             "wall_s": t0.elapsed().as_secs_f64(),
         }))
     }
+
+    /// MILES B.5: per training instance its demonstration, collection and policy in its own
+    /// run (as a pipeline makes them; one trained earlier is reused), the shared policy on
+    /// their fused datasets merged (the robot given back meanwhile), then B.5's methods on
+    /// every held-out instance, each written to that instance's run.
+    async fn multi_demo(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
+        let t0 = std::time::Instant::now();
+        let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
+        let mut lease = Some(lease);
+        let mut instances = vec![];
+        for task in &cfg.multi_demo.train_instances {
+            let (icfg, irun) = (multi_demo::instance_config(cfg, task), run.sibling(task));
+            let reused = multi_demo::is_trained(&irun);
+            if reused {
+                self.rep.log(format!("{task}: trained earlier, reused"));
+            } else {
+                let held = match lease.take() {
+                    Some(l) => l,
+                    None => self.reacquire().await?,
+                };
+                self.train_instance(&icfg, &irun, held).await?;
+            }
+            instances.push(instance_summary(task, &irun, reused)?);
+        }
+        drop(lease.take());
+        let rep = self.rep.stage("train");
+        let runs = cfg.multi_demo.train_instances.iter();
+        let merged =
+            multi_demo::merge_datasets(run, runs.map(|t| run.sibling(t)).collect(), &rep).await?;
+        let shared = multi_demo::train_shared(cfg, run, &rep).await?;
+        self.stage_done("train-shared");
+        let leases = self.with_idle_robots(self.reacquire().await?).await;
+        let pool = self.pool_services(&leases);
+        let mut evaluations = vec![];
+        for task in &cfg.multi_demo.eval_instances {
+            let ecfg = multi_demo::eval_config(cfg, task);
+            let rep = self.rep.stage("evaluate");
+            evaluations.push(evaluate::evaluate(&ecfg, &run.sibling(task), &pool, &rep).await?);
+        }
+        let markdown = multi_demo::markdown(&instances, merged, &shared, &evaluations);
+        let out = serde_json::json!({
+            "instances": instances,
+            "merged": {"episodes": merged.0, "frames": merged.1},
+            "shared": shared,
+            "evaluations": evaluations,
+            "markdown": markdown,
+            "wall_s": t0.elapsed().as_secs_f64(),
+        });
+        crate::run_dir::write_json(&run.multi_demo().join("summary.json"), &out)?;
+        Ok(out)
+    }
+
+    /// One training instance as a pipeline trains it, without its evaluation: demonstration
+    /// (unless an earlier attempt of this job recorded it), collection (resumed after a
+    /// crash), training with the robot given back.
+    async fn train_instance(
+        &self,
+        cfg: &JobConfig,
+        run: &RunDir,
+        lease: Lease,
+    ) -> Result<(), JobError> {
+        let demo_stage = format!("demo {}", cfg.task);
+        let resume = self.done(&demo_stage);
+        if !resume {
+            let mut svc = self.services(&lease);
+            demo::record_demo(cfg, run, &mut svc, &self.rep.stage("demo")).await?;
+            self.stage_done(&demo_stage);
+        }
+        let leases = self.with_idle_robots(lease).await;
+        let pool = self.pool_services(&leases);
+        let rep = self.rep.stage("collect");
+        collect::collect(cfg, run, &self.ctx.data_root, pool, &rep, resume).await?;
+        drop(leases);
+        train::train_policies(cfg, run, &self.rep.stage("train")).await?;
+        self.stage_done(&format!("instance {}", cfg.task));
+        Ok(())
+    }
+}
+
+/// What the job reports of a training instance, read back from its run.
+fn instance_summary(
+    task: &str,
+    run: &RunDir,
+    reused: bool,
+) -> Result<multi_demo::InstanceSummary, JobError> {
+    let c: Option<collect::CollectionSummary> = crate::run_dir::read_json(&run.collection())?;
+    Ok(multi_demo::InstanceSummary {
+        task: task.into(),
+        reused,
+        r: c.as_ref().map(|c| c.outcome.r),
+        demo_waypoints: c.as_ref().map(|c| c.waypoints),
+        fused_episodes: c.as_ref().map(|c| c.fused_episodes),
+    })
 }
 
 fn evaluation_header(cfg: &JobConfig) -> String {

@@ -388,10 +388,13 @@ impl Registry {
         if config.evaluation.seeds.is_empty()
             && matches!(
                 kind,
-                JobKind::Evaluate | JobKind::Pipeline | JobKind::SelfReplay
+                JobKind::Evaluate | JobKind::Pipeline | JobKind::SelfReplay | JobKind::MultiDemo
             )
         {
             return Err(JobError::Invalid("evaluation.seeds is empty".into()));
+        }
+        if kind == JobKind::MultiDemo {
+            config.multi_demo.check()?;
         }
         let run = if run.is_empty() {
             config.task.clone()
@@ -406,17 +409,11 @@ impl Registry {
         // What a job needs from earlier jobs of its run must be there already. A chain's
         // evaluation (MILES B.6) runs on its stage runs: stage 0's demonstration starts it; a
         // B.5 evaluation runs on its training instances' runs: the first one's.
-        let only = |suffix: &str| {
-            !config.evaluation.methods.is_empty()
-                && config
-                    .evaluation
-                    .methods
-                    .iter()
-                    .all(|m| m.ends_with(suffix))
-        };
+        let methods = &config.evaluation.methods;
+        let only = |of: fn(&str) -> bool| !methods.is_empty() && methods.iter().all(|m| of(m));
         let needed_run = match kind {
-            JobKind::Evaluate if only("-chain") => format!("{}_s0", config.task),
-            JobKind::Evaluate if only("-nearest") => {
+            JobKind::Evaluate if only(|m| m.ends_with("-chain")) => format!("{}_s0", config.task),
+            JobKind::Evaluate if only(|m| crate::config::B5_METHODS.contains(&m)) => {
                 let first = config.evaluation.nearest_among.first();
                 let first = first.ok_or_else(|| {
                     JobError::Invalid(

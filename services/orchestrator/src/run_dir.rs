@@ -52,6 +52,18 @@ impl RunDir {
     pub fn self_replay_dataset(&self) -> PathBuf {
         self.self_replay().join("dataset")
     }
+    /// A multi-demonstration job's own files (MILES B.5): the merged dataset, the shared
+    /// policy's checkpoints, the summary; its instances are runs of their own beside this one.
+    pub fn multi_demo(&self) -> PathBuf {
+        self.0.join("multi-demo")
+    }
+    pub fn multi_demo_dataset(&self) -> PathBuf {
+        self.multi_demo().join("dataset")
+    }
+    /// The run named `name` in the same runs directory (a B.5 instance's, a B.6 stage's).
+    pub fn sibling(&self, name: &str) -> RunDir {
+        RunDir(self.0.parent().unwrap_or(&self.0).join(name))
+    }
 }
 
 pub fn has_episodes(dir: &Path) -> bool {

@@ -53,9 +53,10 @@ pub fn kind_from_pb(k: i32) -> Result<JobKind, Status> {
         Ok(v1::JobKind::Evaluate) => JobKind::Evaluate,
         Ok(v1::JobKind::Calibrate) => JobKind::Calibrate,
         Ok(v1::JobKind::SelfReplay) => JobKind::SelfReplay,
+        Ok(v1::JobKind::MultiDemo) => JobKind::MultiDemo,
         _ => {
             return Err(Status::invalid_argument(format!(
-                "kind = {k}: one of PIPELINE, DEMO, COLLECT, TRAIN, EVALUATE, CALIBRATE"
+                "kind = {k}: one of PIPELINE, DEMO, COLLECT, TRAIN, EVALUATE, CALIBRATE, SELF_REPLAY, MULTI_DEMO"
             )));
         }
     })
@@ -70,6 +71,7 @@ fn kind_to_pb(k: JobKind) -> v1::JobKind {
         JobKind::Evaluate => v1::JobKind::Evaluate,
         JobKind::Calibrate => v1::JobKind::Calibrate,
         JobKind::SelfReplay => v1::JobKind::SelfReplay,
+        JobKind::MultiDemo => v1::JobKind::MultiDemo,
     }
 }
 

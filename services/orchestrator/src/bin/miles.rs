@@ -135,7 +135,7 @@ enum Cmd {
         #[arg(long, value_name = "DIR|URL")]
         rerun: Option<String>,
     },
-    /// Start a job: pipeline, demo, collect, train, evaluate, calibrate or self-replay.
+    /// Start a job: pipeline, demo, collect, train, evaluate, calibrate, self-replay or multi-demo.
     Start {
         kind: String,
         #[command(flatten)]
@@ -191,9 +191,10 @@ fn kind(name: &str) -> Result<v1::JobKind> {
         "evaluate" | "eval" => v1::JobKind::Evaluate,
         "calibrate" => v1::JobKind::Calibrate,
         "self-replay" | "self_replay" => v1::JobKind::SelfReplay,
+        "multi-demo" | "multi_demo" => v1::JobKind::MultiDemo,
         _ => {
             return Err(exit::usage(format!(
-                "unknown job kind {name:?}: pipeline, demo, collect, train, evaluate, calibrate, self-replay"
+                "unknown job kind {name:?}: pipeline, demo, collect, train, evaluate, calibrate, self-replay, multi-demo"
             )));
         }
     })

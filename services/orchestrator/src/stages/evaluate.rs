@@ -172,10 +172,7 @@ fn load_instances(cfg: &JobConfig, run: &RunDir) -> Result<Vec<TrainedRun>, JobE
 /// Whether every method is a B.5 one: then nothing of this run's own demonstration is used
 /// (a leave-one-out evaluation on a training instance must not report its R).
 fn only_nearest(cfg: &JobConfig) -> bool {
-    cfg.evaluation
-        .methods
-        .iter()
-        .all(|m| m.ends_with("-nearest") || m == "replay-random")
+    (cfg.evaluation.methods.iter()).all(|m| crate::config::B5_METHODS.contains(&m.as_str()))
 }
 
 /// What B.5 chose in an episode: B.1's best-matching instance (with every candidate's match)

@@ -7,6 +7,8 @@
 //! - [`evaluate`]: MILES Algorithm 8 on held-out seeds against replay and demo-only BC;
 //! - [`self_replay`]: Self-Replay's stages (segmentation, collection, keypoint training,
 //!   evaluation);
+//! - [`multi_demo`]: MILES B.5's steps over object instances (instance runs, the merged
+//!   dataset and shared policy, held-out evaluations);
 //! - [`calibrate`]: θ calibration of the disturbance check (evaluation tooling);
 //! - [`fan_out`]: independent work (evaluation episodes, collection segments) spread over the robots a job holds.
 
@@ -16,5 +18,6 @@ pub mod collect_pool;
 pub mod demo;
 pub mod evaluate;
 pub mod fan_out;
+pub mod multi_demo;
 pub mod self_replay;
 pub mod train;
