@@ -461,9 +461,10 @@ impl<S: JobSink> Job<'_, S> {
         let pool = self.pool_services(&leases);
         let mut evaluations = vec![];
         for task in &cfg.multi_demo.eval_instances {
-            let ecfg = multi_demo::eval_config(cfg, task);
+            let (ecfg, erun) = (multi_demo::eval_config(cfg, task), run.sibling(task));
+            std::fs::create_dir_all(&erun.0)?;
             let rep = self.rep.stage("evaluate");
-            evaluations.push(evaluate::evaluate(&ecfg, &run.sibling(task), &pool, &rep).await?);
+            evaluations.push(evaluate::evaluate(&ecfg, &erun, &pool, &rep).await?);
         }
         let markdown = multi_demo::markdown(&instances, merged, &shared, &evaluations);
         let out = serde_json::json!({
