@@ -1,5 +1,6 @@
 //! Insertion tasks with the tool already in the hand (as in the MILES paper): USB stick, three-pin
-//! plug, key (insert + twist against a sprung lock) and screwdriver (insert in slot + twist).
+//! plug, key (insert + twist against a sprung lock) and screwdriver (insert in slot + twist). The USB
+//! port comes in [`USB_INSTANCES`] (MILES B.5: housings and hole placements that differ).
 
 use miles::se3::Pose;
 use nalgebra::{Isometry3, Point3, Translation3, Vector3};
@@ -32,20 +33,60 @@ fn start_over(fixture: &Pose, feature_top: f64, tip: f64) -> Pose {
     )
 }
 
-pub fn usb(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
+/// One USB port fixture (MILES B.5's control family, `usb_insertion_i<k>`): the housing's half
+/// sizes (its height sets the port plate's, and so the feature top's, height above the table)
+/// and colour, and where the port's hole sits on the plate. The plate, the hole's size (0.4 mm
+/// clearance per side) and its depth are every instance's: the insertion itself is alike, the
+/// scene around it differs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PortShape {
+    pub housing_half_m: [f64; 3],
+    pub colour: [f32; 3],
+    pub hole_offset_m: [f64; 2],
+}
+
+const fn port(housing_half_m: [f64; 3], colour: [f32; 3], hole_offset_m: [f64; 2]) -> PortShape {
+    PortShape {
+        housing_half_m,
+        colour,
+        hole_offset_m,
+    }
+}
+
+/// The seven ports: 0 is usb_insertion's own; 0–4 train, 5 held out within their range, 6
+/// beyond it (the largest and tallest housing, the hole furthest off centre).
+pub const USB_INSTANCES: [PortShape; 7] = [
+    port([0.03, 0.025, 0.015], [0.35, 0.37, 0.40], [0.0, 0.0]),
+    port([0.035, 0.03, 0.01], [0.85, 0.85, 0.82], [0.006, 0.0]),
+    port([0.028, 0.022, 0.02], [0.7, 0.15, 0.12], [-0.006, 0.004]),
+    port([0.04, 0.028, 0.0125], [0.2, 0.55, 0.25], [0.0, -0.005]),
+    port([0.032, 0.032, 0.0225], [0.85, 0.75, 0.2], [0.008, 0.006]),
+    port([0.033, 0.027, 0.016], [0.1, 0.55, 0.55], [-0.004, -0.003]),
+    port([0.045, 0.036, 0.03], [0.4, 0.2, 0.5], [-0.009, 0.007]),
+];
+
+/// The port plate over the housing: its half sizes and thickness (every instance's).
+const PORT_PLATE_M: [f64; 3] = [0.02, 0.015, 0.015];
+
+pub fn usb(b: &mut SceneBuilder, rng: &mut ChaCha8Rng, instance: u8) -> TaskScene {
+    let shape = &USB_INSTANCES[instance as usize];
     let port_pose = randomised(b, rng, 0.5, 0.0, 0.0);
-    let top = 0.045;
+    let [hx, hy, hz] = shape.housing_half_m;
+    let [px, py, thickness] = PORT_PLATE_M;
+    let top = 2.0 * hz + thickness;
+    let [cr, cg, cb] = shape.colour;
     let mut parts = vec![Part::cuboid(
-        [0.0, 0.0, 0.015],
-        [0.03, 0.025, 0.015],
-        PLASTIC_GREY,
+        [0.0, 0.0, hz],
+        [hx, hy, hz],
+        Material::noisy(cr, cg, cb, 150.0, 0.1),
     )];
+    let [ox, oy] = shape.hole_offset_m;
     parts.extend(holed(
-        0.02,
-        0.015,
-        0.03,
-        0.015,
-        &[Rect::new(0.0, 0.0, 0.0064, 0.00265)],
+        px,
+        py,
+        2.0 * hz,
+        thickness,
+        &[Rect::new(ox, oy, 0.0064, 0.00265)],
         PORT_BLACK,
     ));
     let port = b.add_object("usb_port", Role::Fixture, BodyKind::Fixed, port_pose, parts);
@@ -67,7 +108,7 @@ pub fn usb(b: &mut SceneBuilder, rng: &mut ChaCha8Rng) -> TaskScene {
         held: Some((stick, 0.008)),
         held_in_hand: Isometry3::identity(),
         parts: vec![port, stick, bottle],
-        feature: Isometry3::translation(0.0, 0.0, top),
+        feature: Isometry3::translation(ox, oy, top),
         tip: Vector3::new(0.0, 0.0, tip),
         depth: 0.011,
     }

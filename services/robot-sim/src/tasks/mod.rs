@@ -80,7 +80,7 @@ impl TaskKind {
         match self {
             TaskKind::UsbInsertion => base(
                 "usb_insertion",
-                "Insert the grasped USB stick into its port (0.4 mm clearance per side).",
+                "Insert the grasped USB stick into its port (0.4 mm clearance per side; port instance 0 of 7, usb_insertion_i<k> for the others).",
                 &["insert"],
                 150,
                 true,
@@ -154,6 +154,7 @@ impl TaskKind {
     pub fn instances(self) -> u8 {
         match self {
             TaskKind::MarkerInBin => bin::BIN_INSTANCES.len() as u8,
+            TaskKind::UsbInsertion => insertion::USB_INSTANCES.len() as u8,
             _ => 1,
         }
     }
@@ -172,7 +173,7 @@ impl TaskKind {
     ) -> TaskScene {
         add_table(b);
         match self {
-            TaskKind::UsbInsertion => insertion::usb(b, rng),
+            TaskKind::UsbInsertion => insertion::usb(b, rng, instance),
             TaskKind::KeyInsertTwist => insertion::key(b, rng),
             TaskKind::PlugInSocket => insertion::plug(b, rng),
             TaskKind::Screwdriver => insertion::screwdriver(b, rng),
@@ -252,7 +253,8 @@ impl From<TaskKind> for Task {
     }
 }
 
-/// The names of marker_in_bin's instances 1–6 (instance 0 is the bare name).
+/// The names of instances 1–6 of the tasks with object instances (instance 0 is the bare
+/// name), and what each family's instances are.
 const BIN_INSTANCE_NAMES: [&str; 6] = [
     "marker_in_bin_i1",
     "marker_in_bin_i2",
@@ -261,6 +263,27 @@ const BIN_INSTANCE_NAMES: [&str; 6] = [
     "marker_in_bin_i5",
     "marker_in_bin_i6",
 ];
+const USB_INSTANCE_NAMES: [&str; 6] = [
+    "usb_insertion_i1",
+    "usb_insertion_i2",
+    "usb_insertion_i3",
+    "usb_insertion_i4",
+    "usb_insertion_i5",
+    "usb_insertion_i6",
+];
+
+fn instance_info(kind: TaskKind, k: u8) -> (&'static str, &'static str) {
+    match kind {
+        TaskKind::UsbInsertion => (
+            USB_INSTANCE_NAMES[k as usize - 1],
+            "Insert the grasped USB stick into its port (another port instance: its housing's size, height and colour and the hole's place on it differ).",
+        ),
+        _ => (
+            BIN_INSTANCE_NAMES[k as usize - 1],
+            "Drop the grasped marker into the bin (another bin instance: its size, height and colour differ).",
+        ),
+    }
+}
 
 /// `n` as written once: digits only, no sign, no leading zero.
 fn canonical_number(n: &str) -> Option<u8> {
@@ -325,11 +348,14 @@ impl Task {
         match (self.stage, self.instance) {
             (Some(n), _) => stages::info(self.kind, n),
             (None, 0) => self.kind.info(),
-            (None, k) => TaskInfo {
-                name: BIN_INSTANCE_NAMES[k as usize - 1],
-                description: "Drop the grasped marker into the bin (another bin instance: its size, height and colour differ).",
-                ..self.kind.info()
-            },
+            (None, k) => {
+                let (name, description) = instance_info(self.kind, k);
+                TaskInfo {
+                    name,
+                    description,
+                    ..self.kind.info()
+                }
+            }
         }
     }
 

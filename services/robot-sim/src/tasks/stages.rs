@@ -207,8 +207,9 @@ mod tests {
             .filter(|t| t.instance > 0)
             .map(|t| t.info().name)
             .collect();
-        assert_eq!(instances.len(), 6);
-        assert_eq!(instances[0], "marker_in_bin_i1");
+        assert_eq!(instances.len(), 12);
+        assert!(instances.contains(&"marker_in_bin_i1"), "{instances:?}");
+        assert!(instances.contains(&"usb_insertion_i6"), "{instances:?}");
         for bad in [
             "usb_insertion_s0",
             "bread_in_toaster_s2",
@@ -221,7 +222,8 @@ mod tests {
             "marker_in_bin_i7",
             "marker_in_bin_i01",
             "marker_in_bin_s0",
-            "usb_insertion_i1",
+            "usb_insertion_i7",
+            "usb_insertion_i0",
         ] {
             assert_eq!(Task::from_name(bad), None, "{bad}");
         }
