@@ -130,7 +130,7 @@ class JobFailed(RuntimeError):
 
 class Orchestrator:
     """miles.v1.Orchestrator: start, watch and read jobs (demo, collect, train, evaluate,
-    pipeline, calibrate, self-replay)."""
+    pipeline, calibrate, self-replay, multi-demo)."""
 
     def __init__(self, channel: grpc.Channel):
         self.channel = channel
