@@ -234,7 +234,7 @@ async fn a_pipeline_job_runs_from_demo_to_evaluation_and_bad_requests_are_refuse
     assert_eq!(again.len(), events.len());
 
     the_ablations_evaluate(&mut c).await;
-    a_chain_of_stage_policies_evaluates(&mut c).await;
+    a_multi_stage_job_chains_its_stage_policies(&mut c, &data).await;
     a_multi_demo_job_evaluates_an_unseen_instance(&mut c, &data).await;
     a_small_calibration_runs(&mut c, &data).await;
     a_training_is_cancelled_while_it_trains(&mut c).await;
@@ -530,56 +530,46 @@ fn request(kind: v1::JobKind, task: &str, config: serde_json::Value) -> v1::Star
     }
 }
 
-/// `task` trained by a pipeline of its own (evaluated by replay only), to its end.
-async fn train_by_pipeline(c: &mut OrchestratorClient<Conn>, task: &str) {
-    let config = serde_json::json!({"evaluation": {"methods": ["replay"]}});
-    let job = c
-        .start_job(request(v1::JobKind::Pipeline, task, config))
-        .await
-        .unwrap()
-        .into_inner();
-    watch_until(c, &job.id, |_| false).await;
-    let done = get(c, &job.id).await;
-    let ok = v1::JobState::Succeeded as i32;
-    assert_eq!(done.state, ok, "{task}: {}", done.error);
-}
-
-/// An evaluation that needs other runs: refused (naming `needs`) before they are trained,
-/// run to its end after `train`; its episodes' details, its rows checked against `methods`.
-async fn evaluation_on_trained_runs(
+/// MILES B.6, small: an evaluation of the chain refused before its stage runs exist, a
+/// multi-stage job refused with one stage; then the job trains both stages of pick_and_place
+/// (each a run of its own) and evaluates the whole task as a chain of their policies, and of
+/// their demonstrations' replays.
+async fn a_multi_stage_job_chains_its_stage_policies(
     c: &mut OrchestratorClient<Conn>,
-    eval: v1::StartJobRequest,
-    needs: &str,
-    train: &[&str],
-    methods: &[&str],
-) -> Vec<serde_json::Value> {
-    let e = c.start_job(eval.clone()).await.unwrap_err();
-    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
-    assert!(e.message().contains(needs), "{}", e.message());
-    for task in train {
-        train_by_pipeline(c, task).await;
-    }
-    let job = c.start_job(eval).await.unwrap().into_inner();
-    let events = watch_until(c, &job.id, |_| false).await;
-    let done = get(c, &job.id).await;
-    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
-    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
-    assert_eq!(method_rows(&r), methods, "{r}");
-    episode_details(&events)
-}
-
-/// MILES B.6, small: both stages of pick_and_place trained by pipelines of their own, then the
-/// whole task evaluated as a chain of their policies, and of their demonstrations' replays.
-async fn a_chain_of_stage_policies_evaluates(c: &mut OrchestratorClient<Conn>) {
+    data: &Path,
+) {
     let methods = ["miles-chain", "replay-chain"];
     let chain = request(
         v1::JobKind::Evaluate,
         "pick_and_place",
         serde_json::json!({"evaluation": {"methods": methods}}),
     );
-    let stages = ["pick_and_place_s0", "pick_and_place_s1"];
-    let episodes =
-        evaluation_on_trained_runs(c, chain, "pick_and_place_s0", &stages, &methods).await;
+    let e = c.start_job(chain).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("pick_and_place_s0"), "{}", e.message());
+    let b6 = |stages: usize| {
+        let config = serde_json::json!({"multi_stage": {"stages": stages}});
+        request(v1::JobKind::MultiStage, "pick_and_place", config)
+    };
+    let e = c.start_job(b6(1)).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+
+    let job = c.start_job(b6(2)).await.unwrap().into_inner();
+    let events = watch_until(c, &job.id, |_| false).await;
+    let done = get(c, &job.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let stages: Vec<_> = r["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| &s["task"])
+        .collect();
+    assert_eq!(stages, ["pick_and_place_s0", "pick_and_place_s1"], "{r}");
+    assert_eq!(method_rows(&r), methods, "{r}");
+    assert!(data.join("runs/pick_and_place_s1/training.json").is_file());
+    assert!(data.join("runs/pick_and_place/evaluation.json").is_file());
+    let episodes = episode_details(&events);
     assert_eq!(episodes.len(), 2, "{episodes:?}");
     for e in &episodes {
         // Stage 0 ran in every chain (B.1 brought the arm to its start); how far the chain got

@@ -49,6 +49,8 @@ pub struct JobConfig {
     pub self_replay: SelfReplayJobConfig,
     /// Multi-demonstration jobs (MILES B.5): the instances trained and those evaluated.
     pub multi_demo: MultiDemoConfig,
+    /// Multi-stage jobs (MILES B.6): the stages trained and the chain's methods.
+    pub multi_stage: MultiStageConfig,
 }
 
 impl Default for JobConfig {
@@ -75,6 +77,7 @@ impl Default for JobConfig {
             reconnect: ReconnectConfig::default(),
             self_replay: SelfReplayJobConfig::default(),
             multi_demo: MultiDemoConfig::default(),
+            multi_stage: MultiStageConfig::default(),
         }
     }
 }
@@ -482,6 +485,58 @@ impl MultiDemoConfig {
     }
 }
 
+/// A multi-stage job (MILES B.6): a demonstration, collection and policy per stage of the task
+/// (`<task>_s0`, `<task>_s1`, …, each a run of its own beside the job's), then the chain of
+/// their policies evaluated on the whole task (in the job's run).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MultiStageConfig {
+    /// How many stages the task is cut into (the simulator's `<task>_s<n>` tasks; two for
+    /// bread_in_toaster and pick_and_place).
+    pub stages: usize,
+    /// The chain's methods: `miles-chain`, `replay-chain`.
+    pub methods: Vec<String>,
+}
+
+impl Default for MultiStageConfig {
+    fn default() -> Self {
+        Self {
+            stages: 2,
+            methods: args(&CHAIN_METHODS),
+        }
+    }
+}
+
+/// MILES B.6's evaluation methods: each runs the stage runs `<task>_s<n>` in turn.
+pub const CHAIN_METHODS: [&str; 2] = ["miles-chain", "replay-chain"];
+
+impl MultiStageConfig {
+    /// What a multi-stage job refuses before it starts: fewer than two stages, no method or one
+    /// that is not a chain's.
+    pub fn check(&self) -> Result<(), JobError> {
+        if self.stages < 2 {
+            return Err(JobError::Invalid(format!(
+                "multi_stage.stages = {}: a chain has two or more stages",
+                self.stages
+            )));
+        }
+        match self
+            .methods
+            .iter()
+            .find(|m| !CHAIN_METHODS.contains(&m.as_str()))
+        {
+            _ if self.methods.is_empty() => {
+                Err(JobError::Invalid("multi_stage.methods is empty".into()))
+            }
+            Some(m) => Err(JobError::Invalid(format!(
+                "multi_stage.methods: {m:?} is not a chain method ({})",
+                CHAIN_METHODS.join(", ")
+            ))),
+            None => Ok(()),
+        }
+    }
+}
+
 fn default_resumes() -> u32 {
     3
 }
@@ -711,5 +766,29 @@ mod tests {
         let defaults = serde_json::to_value(super::JobConfig::default()).unwrap();
         let bad = serde_json::json!({"multi_demo": {"shared_train_args": ["--work-dir", "/"]}});
         assert!(super::check_overrides(&bad, &defaults).is_err());
+    }
+
+    #[test]
+    fn a_multi_stage_job_needs_two_stages_and_chain_methods() {
+        let cfg = |stages: usize, methods: &[&str]| {
+            super::MultiStageConfig {
+                stages,
+                methods: methods.iter().map(|s| s.to_string()).collect(),
+            }
+            .check()
+            .map_err(|e| e.to_string())
+        };
+        assert!(super::MultiStageConfig::default().check().is_ok());
+        assert!(
+            cfg(1, &["miles-chain"])
+                .unwrap_err()
+                .contains("two or more")
+        );
+        assert!(cfg(2, &[]).unwrap_err().contains("empty"));
+        assert!(
+            cfg(2, &["miles"])
+                .unwrap_err()
+                .contains("not a chain method")
+        );
     }
 }

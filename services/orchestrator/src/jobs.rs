@@ -42,6 +42,7 @@ pub enum JobKind {
     Calibrate,
     SelfReplay,
     MultiDemo,
+    MultiStage,
 }
 
 impl JobKind {
@@ -55,6 +56,7 @@ impl JobKind {
             Self::Calibrate => "calibrate",
             Self::SelfReplay => "self_replay",
             Self::MultiDemo => "multi_demo",
+            Self::MultiStage => "multi_stage",
         }
     }
 }
@@ -194,6 +196,7 @@ async fn run_kind(
         JobKind::SelfReplay => job.self_replay(lease).await,
         JobKind::Pipeline => job.pipeline(leased(lease)).await,
         JobKind::MultiDemo => job.multi_demo(leased(lease)).await,
+        JobKind::MultiStage => job.multi_stage(leased(lease)).await,
     }
 }
 
@@ -437,7 +440,11 @@ impl<S: JobSink> Job<'_, S> {
         let mut lease = Some(lease);
         let mut instances = vec![];
         for task in &cfg.multi_demo.train_instances {
-            let (icfg, irun) = (multi_demo::instance_config(cfg, task), run.sibling(task));
+            let methods = &cfg.multi_demo.methods;
+            let (icfg, irun) = (
+                multi_demo::sub_config(cfg, task, methods),
+                run.sibling(task),
+            );
             let reused = multi_demo::is_trained(&irun);
             if reused {
                 self.rep.log(format!("{task}: trained earlier, reused"));
@@ -477,6 +484,56 @@ impl<S: JobSink> Job<'_, S> {
         });
         crate::run_dir::write_json(&run.multi_demo().join("summary.json"), &out)?;
         Ok(out)
+    }
+
+    /// MILES B.6: per stage `<task>_s<n>` its demonstration, collection and policy in its own
+    /// run (as a pipeline makes them; one trained earlier is reused), then the chain of the
+    /// stage policies evaluated on the whole task in this job's run.
+    async fn multi_stage(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
+        let t0 = std::time::Instant::now();
+        let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
+        let mut lease = Some(lease);
+        let mut stages = vec![];
+        for n in 0..cfg.multi_stage.stages {
+            let task = format!("{}_s{n}", cfg.task);
+            let methods = &cfg.multi_stage.methods;
+            let (scfg, srun) = (
+                multi_demo::sub_config(cfg, &task, methods),
+                run.sibling(&task),
+            );
+            let reused = multi_demo::is_trained(&srun);
+            if reused {
+                self.rep.log(format!("{task}: trained earlier, reused"));
+            } else {
+                let held = match lease.take() {
+                    Some(l) => l,
+                    None => self.reacquire().await?,
+                };
+                self.train_instance(&scfg, &srun, held).await?;
+            }
+            stages.push(instance_summary(&task, &srun, reused)?);
+        }
+        let held = match lease.take() {
+            Some(l) => l,
+            None => self.reacquire().await?,
+        };
+        let leases = self.with_idle_robots(held).await;
+        let pool = self.pool_services(&leases);
+        let mut ecfg = cfg.clone();
+        ecfg.evaluation.methods = cfg.multi_stage.methods.clone();
+        let evaluation = evaluate::evaluate(&ecfg, run, &pool, &self.rep.stage("evaluate")).await?;
+        let markdown = format!(
+            "{}\n{}",
+            multi_demo::runs_markdown("stage", &stages),
+            crate::report::evaluation_markdown(&evaluation)
+        );
+        Ok(serde_json::json!({
+            "stages": stages,
+            "evaluation": evaluation,
+            "plot": run.evaluation("png"),
+            "markdown": markdown,
+            "wall_s": t0.elapsed().as_secs_f64(),
+        }))
     }
 
     /// One training instance as a pipeline trains it, without its evaluation: demonstration

@@ -388,13 +388,19 @@ impl Registry {
         if config.evaluation.seeds.is_empty()
             && matches!(
                 kind,
-                JobKind::Evaluate | JobKind::Pipeline | JobKind::SelfReplay | JobKind::MultiDemo
+                JobKind::Evaluate
+                    | JobKind::Pipeline
+                    | JobKind::SelfReplay
+                    | JobKind::MultiDemo
+                    | JobKind::MultiStage
             )
         {
             return Err(JobError::Invalid("evaluation.seeds is empty".into()));
         }
-        if kind == JobKind::MultiDemo {
-            config.multi_demo.check()?;
+        match kind {
+            JobKind::MultiDemo => config.multi_demo.check()?,
+            JobKind::MultiStage => config.multi_stage.check()?,
+            _ => {}
         }
         let run = if run.is_empty() {
             config.task.clone()

@@ -54,9 +54,10 @@ pub fn kind_from_pb(k: i32) -> Result<JobKind, Status> {
         Ok(v1::JobKind::Calibrate) => JobKind::Calibrate,
         Ok(v1::JobKind::SelfReplay) => JobKind::SelfReplay,
         Ok(v1::JobKind::MultiDemo) => JobKind::MultiDemo,
+        Ok(v1::JobKind::MultiStage) => JobKind::MultiStage,
         _ => {
             return Err(Status::invalid_argument(format!(
-                "kind = {k}: one of PIPELINE, DEMO, COLLECT, TRAIN, EVALUATE, CALIBRATE, SELF_REPLAY, MULTI_DEMO"
+                "kind = {k}: one of PIPELINE, DEMO, COLLECT, TRAIN, EVALUATE, CALIBRATE, SELF_REPLAY, MULTI_DEMO, MULTI_STAGE"
             )));
         }
     })
@@ -72,6 +73,7 @@ fn kind_to_pb(k: JobKind) -> v1::JobKind {
         JobKind::Calibrate => v1::JobKind::Calibrate,
         JobKind::SelfReplay => v1::JobKind::SelfReplay,
         JobKind::MultiDemo => v1::JobKind::MultiDemo,
+        JobKind::MultiStage => v1::JobKind::MultiStage,
     }
 }
 

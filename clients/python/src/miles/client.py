@@ -130,7 +130,7 @@ class JobFailed(RuntimeError):
 
 class Orchestrator:
     """miles.v1.Orchestrator: start, watch and read jobs (demo, collect, train, evaluate,
-    pipeline, calibrate, self-replay, multi-demo)."""
+    pipeline, calibrate, self-replay, multi-demo, multi-stage)."""
 
     def __init__(self, channel: grpc.Channel):
         self.channel = channel

@@ -135,7 +135,7 @@ enum Cmd {
         #[arg(long, value_name = "DIR|URL")]
         rerun: Option<String>,
     },
-    /// Start a job: pipeline, demo, collect, train, evaluate, calibrate, self-replay or multi-demo.
+    /// Start a job: pipeline, demo, collect, train, evaluate, calibrate, self-replay, multi-demo or multi-stage.
     Start {
         kind: String,
         #[command(flatten)]
@@ -192,9 +192,10 @@ fn kind(name: &str) -> Result<v1::JobKind> {
         "calibrate" => v1::JobKind::Calibrate,
         "self-replay" | "self_replay" => v1::JobKind::SelfReplay,
         "multi-demo" | "multi_demo" => v1::JobKind::MultiDemo,
+        "multi-stage" | "multi_stage" => v1::JobKind::MultiStage,
         _ => {
             return Err(exit::usage(format!(
-                "unknown job kind {name:?}: pipeline, demo, collect, train, evaluate, calibrate, self-replay, multi-demo"
+                "unknown job kind {name:?}: pipeline, demo, collect, train, evaluate, calibrate, self-replay, multi-demo, multi-stage"
             )));
         }
     })

@@ -2,7 +2,8 @@
 //! demonstration, collection and policy, exactly as a pipeline makes them), the shared policy
 //! trains on their fused datasets merged, and every held-out instance is evaluated by B.5's
 //! methods choosing among the training instances. The job sequencing these is
-//! `Job::multi_demo` (jobs.rs); this module holds its steps.
+//! `Job::multi_demo` (jobs.rs); this module holds its steps, and the sub-run helpers that
+//! `Job::multi_stage` (MILES B.6: a run per stage) shares.
 
 use serde::Serialize;
 
@@ -13,12 +14,12 @@ use crate::report::{EvaluationReport, evaluation_markdown};
 use crate::run_dir::RunDir;
 use crate::training::{RegisteredPolicy, Training, run_trainer};
 
-/// An instance's own configuration: the job's, on the instance's task, wanting B.5's methods
-/// only (so no demo-only baseline is trained for it).
-pub fn instance_config(cfg: &JobConfig, task: &str) -> JobConfig {
+/// A training instance's (or a chain stage's) own configuration: the job's, on its task,
+/// wanting the job's methods only (none of them trains a demo-only baseline).
+pub fn sub_config(cfg: &JobConfig, task: &str, methods: &[String]) -> JobConfig {
     let mut c = cfg.clone();
     c.task = task.into();
-    c.evaluation.methods = cfg.multi_demo.methods.clone();
+    c.evaluation.methods = methods.to_vec();
     c
 }
 
@@ -96,14 +97,14 @@ pub async fn train_shared(
 /// A held-out instance's evaluation: B.5's methods choosing among the training instances, the
 /// shared policy, B.1's colour gate across instances.
 pub fn eval_config(cfg: &JobConfig, task: &str) -> JobConfig {
-    let mut c = instance_config(cfg, task);
+    let mut c = sub_config(cfg, task, &cfg.multi_demo.methods);
     c.evaluation.nearest_among = cfg.multi_demo.train_instances.clone();
     c.evaluation.policy = Some(shared_policy(cfg));
     c.evaluation.start.reach.estimate.colour_tolerance = cfg.multi_demo.colour_tolerance;
     c
 }
 
-/// One training instance as the job leaves it.
+/// One training instance (or chain stage) as the job leaves it.
 #[derive(Debug, Clone, Serialize)]
 pub struct InstanceSummary {
     pub task: String,
@@ -114,18 +115,12 @@ pub struct InstanceSummary {
     pub fused_episodes: Option<usize>,
 }
 
-/// The job's report: the instances, the merged dataset, then each held-out instance's table.
-pub fn markdown(
-    instances: &[InstanceSummary],
-    merged: (usize, u64),
-    shared: &RegisteredPolicy,
-    evaluations: &[EvaluationReport],
-) -> String {
-    let mut s = String::from(
-        "| training instance | demo waypoints | R | fused episodes | |\n|---|---|---|---|---|\n",
-    );
+/// The sub-runs a job trained (or reused), one row each: what `what` is, its waypoints and R.
+pub fn runs_markdown(what: &str, runs: &[InstanceSummary]) -> String {
+    let mut s =
+        format!("| {what} | demo waypoints | R | fused episodes | |\n|---|---|---|---|---|\n");
     let or_dash = |v: Option<usize>| v.map_or("—".into(), |v| v.to_string());
-    for i in instances {
+    for i in runs {
         s += &format!(
             "| {} | {} | {} | {} | {} |\n",
             i.task,
@@ -135,6 +130,17 @@ pub fn markdown(
             if i.reused { "reused" } else { "trained" }
         );
     }
+    s
+}
+
+/// The job's report: the instances, the merged dataset, then each held-out instance's table.
+pub fn markdown(
+    instances: &[InstanceSummary],
+    merged: (usize, u64),
+    shared: &RegisteredPolicy,
+    evaluations: &[EvaluationReport],
+) -> String {
+    let mut s = runs_markdown("training instance", instances);
     s += &format!(
         "\nshared policy `{}` v{} on {} episodes / {} frames ({:.0} s)\n",
         shared.name, shared.version, merged.0, merged.1, shared.wall_s
