@@ -567,6 +567,11 @@ async fn a_multi_stage_job_chains_its_stage_policies(
         .collect();
     assert_eq!(stages, ["pick_and_place_s0", "pick_and_place_s1"], "{r}");
     assert_eq!(method_rows(&r), methods, "{r}");
+    let md = r["markdown"].as_str().unwrap();
+    assert!(
+        md.contains("over the runs of pick_and_place_s0, pick_and_place_s1"),
+        "{md}"
+    );
     assert!(data.join("runs/pick_and_place_s1/training.json").is_file());
     assert!(data.join("runs/pick_and_place/evaluation.json").is_file());
     let episodes = episode_details(&events);
@@ -639,6 +644,12 @@ async fn a_multi_demo_job_evaluates_an_unseen_instance(
         .collect();
     assert_eq!(rows, methods, "{r}");
     assert_eq!(evaluation["task"], "marker_in_bin_i2", "{r}");
+    // No R of its own: the table names the runs it chose among instead.
+    let md = r["markdown"].as_str().unwrap();
+    assert!(
+        md.contains("over the runs of marker_in_bin, marker_in_bin_i1"),
+        "{md}"
+    );
     let runs = data.join("runs");
     assert!(runs.join("marker_in_bin_i1/training.json").is_file());
     assert!(runs.join("marker_in_bin_i2/evaluation.json").is_file());

@@ -66,6 +66,11 @@ pub struct EvaluationReport {
     /// Robots the episodes ran across (at once).
     #[serde(default = "one")]
     pub robots: usize,
+    /// The runs every method ran over, when none is the evaluated run's own (a B.5 evaluation's
+    /// training instances, a B.6 chain's stages): each has its own demonstration and R, so `r`
+    /// and `demo_waypoints` are only the first one's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub over_runs: Vec<String>,
 }
 
 fn one() -> usize {
@@ -126,13 +131,18 @@ pub fn start_words(start: StartMode) -> &'static str {
 pub fn evaluation_markdown(r: &EvaluationReport) -> String {
     let start = start_words(r.start);
     let mut s = format!(
-        "task `{}`, {} held-out seeds ({}–{}), {start}, R = {} of {} waypoints{}, {:.0} s on {} robot{}\n\n| method | success | 95% CI | progress | B.1 start vs demo start mm (median) | policy stop vs w_R mm (median) | aligned vs w_R mm (median) | contact probes (mean) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "task `{}`, {} held-out seeds ({}–{}), {start}, {}{}, {:.0} s on {} robot{}\n\n| method | success | 95% CI | progress | B.1 start vs demo start mm (median) | policy stop vs w_R mm (median) | aligned vs w_R mm (median) | contact probes (mean) | object error mm (median) | mean policy steps | mean wall s | loop Hz |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         r.task,
         r.seeds.len(),
         r.seeds.first().copied().unwrap_or(0),
         r.seeds.last().copied().unwrap_or(0),
-        r.r,
-        r.demo_waypoints,
+        match r.over_runs.as_slice() {
+            [] => format!("R = {} of {} waypoints", r.r, r.demo_waypoints),
+            runs => format!(
+                "over the runs of {} (each its own demonstration and R)",
+                runs.join(", ")
+            ),
+        },
         if r.variation == Variation::default() {
             String::new()
         } else {

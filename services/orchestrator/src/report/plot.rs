@@ -206,6 +206,7 @@ mod tests {
             ],
             wall_s: 1.0,
             robots: 1,
+            over_runs: vec![],
         };
         let chart = success_bars(&report).unwrap();
         for text in [

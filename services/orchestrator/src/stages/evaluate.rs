@@ -621,15 +621,16 @@ pub async fn evaluate(
     // A chain needs no demonstration of the whole task: its episodes start as stage 0's, whose
     // task builds the same scene from the same seed and starts where the whole task does. A
     // held-out instance has no demonstration of its own either: its report's demonstration
-    // fields are the first training instance's.
-    let base = match (&chain, &instances) {
+    // fields are the first training instance's (and the report names the runs it ran over).
+    let tasks = |runs: &[TrainedRun]| runs.iter().map(|r| r.task.clone()).collect();
+    let (base, over_runs) = match (&chain, &instances) {
         (Some(stages), _) if !has_episodes(&run.demo()) => {
-            RunDir(run.0.with_file_name(&stages[0].task))
+            (run.sibling(&stages[0].task), tasks(stages))
         }
         (None, Some(runs)) if !has_episodes(&run.demo()) || only_nearest(cfg) => {
-            RunDir(run.0.with_file_name(&runs[0].task))
+            (run.sibling(&runs[0].task), tasks(runs))
         }
-        _ => run.clone(),
+        _ => (run.clone(), vec![]),
     };
     let demo = load_demo(cfg, &base)?;
     let r = collection_stop(cfg, &base, &demo)?;
@@ -742,6 +743,7 @@ pub async fn evaluate(
         methods: results,
         wall_s: t0.elapsed().as_secs_f64(),
         robots: robots.len(),
+        over_runs,
     };
     write_json(&run.evaluation("json"), &report)?;
     std::fs::write(run.evaluation("md"), evaluation_markdown(&report))?;
