@@ -437,27 +437,14 @@ impl<S: JobSink> Job<'_, S> {
     async fn multi_demo(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
         let t0 = std::time::Instant::now();
         let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
-        let mut lease = Some(lease);
-        let mut instances = vec![];
-        for task in &cfg.multi_demo.train_instances {
-            let methods = &cfg.multi_demo.methods;
-            let (icfg, irun) = (
-                multi_demo::sub_config(cfg, task, methods),
-                run.sibling(task),
-            );
-            let reused = multi_demo::is_trained(&irun);
-            if reused {
-                self.rep.log(format!("{task}: trained earlier, reused"));
-            } else {
-                let held = match lease.take() {
-                    Some(l) => l,
-                    None => self.reacquire().await?,
-                };
-                self.train_instance(&icfg, &irun, held).await?;
-            }
-            instances.push(instance_summary(task, &irun, reused)?);
-        }
-        drop(lease.take());
+        let (instances, lease) = self
+            .train_sub_runs(
+                &cfg.multi_demo.train_instances,
+                &cfg.multi_demo.methods,
+                lease,
+            )
+            .await?;
+        drop(lease);
         let rep = self.rep.stage("train");
         let runs = cfg.multi_demo.train_instances.iter();
         let merged =
@@ -492,28 +479,13 @@ impl<S: JobSink> Job<'_, S> {
     async fn multi_stage(&self, lease: Lease) -> Result<serde_json::Value, JobError> {
         let t0 = std::time::Instant::now();
         let (cfg, run) = (&self.ctx.cfg, &self.ctx.run);
-        let mut lease = Some(lease);
-        let mut stages = vec![];
-        for n in 0..cfg.multi_stage.stages {
-            let task = format!("{}_s{n}", cfg.task);
-            let methods = &cfg.multi_stage.methods;
-            let (scfg, srun) = (
-                multi_demo::sub_config(cfg, &task, methods),
-                run.sibling(&task),
-            );
-            let reused = multi_demo::is_trained(&srun);
-            if reused {
-                self.rep.log(format!("{task}: trained earlier, reused"));
-            } else {
-                let held = match lease.take() {
-                    Some(l) => l,
-                    None => self.reacquire().await?,
-                };
-                self.train_instance(&scfg, &srun, held).await?;
-            }
-            stages.push(instance_summary(&task, &srun, reused)?);
-        }
-        let held = match lease.take() {
+        let tasks: Vec<String> = (0..cfg.multi_stage.stages)
+            .map(|n| format!("{}_s{n}", cfg.task))
+            .collect();
+        let (stages, lease) = self
+            .train_sub_runs(&tasks, &cfg.multi_stage.methods, lease)
+            .await?;
+        let held = match lease {
             Some(l) => l,
             None => self.reacquire().await?,
         };
@@ -536,10 +508,39 @@ impl<S: JobSink> Job<'_, S> {
         }))
     }
 
-    /// One training instance as a pipeline trains it, without its evaluation: demonstration
-    /// (unless an earlier attempt of this job recorded it), collection (resumed after a
-    /// crash), training with the robot given back.
-    async fn train_instance(
+    /// Each of `tasks` trained in a run of its own beside the job's, as a pipeline trains it
+    /// (one trained earlier is reused), wanting `methods`; the lease comes back unless a sub-run
+    /// took it (training gives the robot back).
+    async fn train_sub_runs(
+        &self,
+        tasks: &[String],
+        methods: &[String],
+        lease: Lease,
+    ) -> Result<(Vec<multi_demo::InstanceSummary>, Option<Lease>), JobError> {
+        let mut lease = Some(lease);
+        let mut trained = vec![];
+        for task in tasks {
+            let sub = self.ctx.run.sibling(task);
+            let reused = multi_demo::is_trained(&sub);
+            if reused {
+                self.rep.log(format!("{task}: trained earlier, reused"));
+            } else {
+                let held = match lease.take() {
+                    Some(l) => l,
+                    None => self.reacquire().await?,
+                };
+                let cfg = multi_demo::sub_config(&self.ctx.cfg, task, methods);
+                self.train_sub_run(&cfg, &sub, held).await?;
+            }
+            trained.push(instance_summary(task, &sub, reused)?);
+        }
+        Ok((trained, lease))
+    }
+
+    /// One sub-run (a training instance, a chain stage) as a pipeline trains it, without its
+    /// evaluation: demonstration (unless an earlier attempt of this job recorded it),
+    /// collection (resumed after a crash), training with the robot given back.
+    async fn train_sub_run(
         &self,
         cfg: &JobConfig,
         run: &RunDir,
