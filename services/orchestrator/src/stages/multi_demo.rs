@@ -53,7 +53,7 @@ pub async fn merge_datasets(
         }
         let mut out = miles_store::DatasetStore::open(&into)?;
         for (i, r) in instances.iter().enumerate() {
-            let n = out.append_from(&miles_store::DatasetStore::open_read_only(&r.dataset())?)?;
+            let n = out.append_from(&miles_store::DatasetStore::open_read_only(r.dataset())?)?;
             rep.emit(
                 "merged",
                 format!("{}: {n} episodes", r.0.display()),
