@@ -475,6 +475,18 @@ fn method_rows(result: &serde_json::Value) -> Vec<&str> {
         .collect()
 }
 
+/// A job started and watched to its end, which must be a success: its result and its events.
+async fn run_to_success(
+    c: &mut OrchestratorClient<Conn>,
+    job: v1::StartJobRequest,
+) -> (serde_json::Value, Vec<v1::JobEvent>) {
+    let job = c.start_job(job).await.unwrap().into_inner();
+    let events = watch_until(c, &job.id, |_| false).await;
+    let done = get(c, &job.id).await;
+    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
+    (serde_json::from_str(&done.result_json).unwrap(), events)
+}
+
 /// The JSON details of a job's `episode` events.
 fn episode_details(events: &[v1::JobEvent]) -> Vec<serde_json::Value> {
     events
@@ -554,11 +566,7 @@ async fn a_multi_stage_job_chains_its_stage_policies(
     let e = c.start_job(b6(1)).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
 
-    let job = c.start_job(b6(2)).await.unwrap().into_inner();
-    let events = watch_until(c, &job.id, |_| false).await;
-    let done = get(c, &job.id).await;
-    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
-    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let (r, events) = run_to_success(c, b6(2)).await;
     let stages: Vec<_> = r["stages"]
         .as_array()
         .unwrap()
@@ -613,15 +621,7 @@ async fn a_multi_demo_job_evaluates_an_unseen_instance(
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
     assert!(e.message().contains("marker_in_bin"), "{}", e.message());
 
-    let job = c
-        .start_job(b5(&["marker_in_bin_i2"]))
-        .await
-        .unwrap()
-        .into_inner();
-    let events = watch_until(c, &job.id, |_| false).await;
-    let done = get(c, &job.id).await;
-    assert_eq!(done.state, v1::JobState::Succeeded as i32, "{}", done.error);
-    let r: serde_json::Value = serde_json::from_str(&done.result_json).unwrap();
+    let (r, events) = run_to_success(c, b5(&["marker_in_bin_i2"])).await;
     let instances = r["instances"].as_array().unwrap();
     assert_eq!(instances.len(), 2, "{r}");
     for i in instances {

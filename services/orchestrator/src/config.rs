@@ -468,20 +468,12 @@ impl MultiDemoConfig {
                 "{both} is both a training and a held-out instance: B.5 evaluates instances it did not train on"
             )));
         }
-        match self
-            .methods
-            .iter()
-            .find(|m| !B5_METHODS.contains(&m.as_str()))
-        {
-            _ if self.methods.is_empty() => {
-                Err(JobError::Invalid("multi_demo.methods is empty".into()))
-            }
-            Some(m) => Err(JobError::Invalid(format!(
-                "multi_demo.methods: {m:?} is not a B.5 method ({})",
-                B5_METHODS.join(", ")
-            ))),
-            None => Ok(()),
-        }
+        check_methods(
+            "multi_demo.methods",
+            &self.methods,
+            &B5_METHODS,
+            "a B.5 method",
+        )
     }
 }
 
@@ -520,20 +512,31 @@ impl MultiStageConfig {
                 self.stages
             )));
         }
-        match self
-            .methods
-            .iter()
-            .find(|m| !CHAIN_METHODS.contains(&m.as_str()))
-        {
-            _ if self.methods.is_empty() => {
-                Err(JobError::Invalid("multi_stage.methods is empty".into()))
-            }
-            Some(m) => Err(JobError::Invalid(format!(
-                "multi_stage.methods: {m:?} is not a chain method ({})",
-                CHAIN_METHODS.join(", ")
-            ))),
-            None => Ok(()),
-        }
+        check_methods(
+            "multi_stage.methods",
+            &self.methods,
+            &CHAIN_METHODS,
+            "a chain method",
+        )
+    }
+}
+
+/// A job's methods (`field`): one or more, each of `allowed`.
+fn check_methods(
+    field: &str,
+    methods: &[String],
+    allowed: &[&str],
+    what: &str,
+) -> Result<(), JobError> {
+    if methods.is_empty() {
+        return Err(JobError::Invalid(format!("{field} is empty")));
+    }
+    match methods.iter().find(|m| !allowed.contains(&m.as_str())) {
+        Some(m) => Err(JobError::Invalid(format!(
+            "{field}: {m:?} is not {what} ({})",
+            allowed.join(", ")
+        ))),
+        None => Ok(()),
     }
 }
 
