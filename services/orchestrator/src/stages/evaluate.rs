@@ -115,8 +115,7 @@ fn load_trained_run(
     task: &str,
 ) -> Result<Option<TrainedRun>, JobError> {
     crate::config::check_task(task)?;
-    let runs = run.0.parent().unwrap_or(&run.0);
-    let dir = RunDir(runs.join(task));
+    let dir = run.sibling(task);
     if !has_episodes(&dir.demo()) {
         return Ok(None);
     }
@@ -606,15 +605,12 @@ pub async fn evaluate(
     rep: &Reporter,
 ) -> Result<EvaluationReport, JobError> {
     let t0 = Instant::now();
-    let chain = match cfg.wants("miles-chain") || cfg.wants("replay-chain") {
+    let wants_any = |methods: &[&str]| methods.iter().any(|m| cfg.wants(m));
+    let chain = match wants_any(&crate::config::CHAIN_METHODS) {
         true => Some(Arc::new(load_chain(cfg, run)?)),
         false => None,
     };
-    let instances = match cfg.wants("miles-nearest")
-        || cfg.wants("replay-nearest")
-        || cfg.wants("replay-random")
-        || cfg.wants("miles-shared-nearest")
-    {
+    let instances = match wants_any(&crate::config::B5_METHODS) {
         true => Some(Arc::new(load_instances(cfg, run)?)),
         false => None,
     };
