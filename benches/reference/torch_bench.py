@@ -1,12 +1,14 @@
 """The peer of `miles-trainer bench`: the same three networks and the same training step in PyTorch.
 
-One step = forward, masked MSE (the BC policies) or the keypoint network's four-part loss (weights
+One step = the batch from host memory (a copy, as burn's step builds its tensors from the host
+batch), forward, masked MSE (the BC policies) or the keypoint network's four-part loss (weights
 1, 1, 0.3, 0.3 as the trainer's defaults), backward and an AdamW update (lr 1e-3 and burn's
 defaults: weight decay 1e-4, eps 1e-5), on synthetic data of the shapes `miles-trainer bench` uses: 16
 sequences x 8 frames at S x S for the BC policies, 32 frames at 64 x 64 with 16 keypoints for
 Self-Replay's network. The LSTM is `torch.nn.LSTM`, what a PyTorch user would write.
 
-Prints one JSON object per network on stdout:
+Prints one JSON object per network on stdout (the BC policies with their step's parts in seconds,
+"phases": {"upload", "forward", "backward", "optimizer"}):
   {"network": "compact", "image_size": 64, "batch": 16, "seq": 8, "frames_per_s": ..., ...}
 
   python benches/reference/torch_bench.py --image-size 64 --steps 6 --threads 2
@@ -137,21 +139,33 @@ def bench_policy(architecture, size, steps):
     b, t = 16, 8
     model = BcPolicy(architecture).train()
     optim = adamw(model)
-    images = torch.randn(b, t, 3, size, size)
-    wrench = torch.randn(b, t, 6)
-    action = torch.rand(b, t, 7) * 2 - 1
-    mask = torch.ones(b, t)
+    host = [torch.randn(b, t, 3, size, size), torch.randn(b, t, 6), torch.rand(b, t, 7) * 2 - 1, torch.ones(b, t)]
+    phases = dict(upload=0.0, forward=0.0, backward=0.0, optimizer=0.0)
+    timed = [0]
 
     def step():
+        t0 = time.perf_counter()
+        # The batch from host memory, as burn's step builds its tensors from the host batch.
+        images, wrench, action, mask = (x.clone() for x in host)
+        t1 = time.perf_counter()
         optim.zero_grad(set_to_none=True)
         err = (model(images, wrench) - action).square() * mask.unsqueeze(2)
         loss = err.sum() / (mask.sum().clamp(min=1) * 7)
+        loss.item()  # burn's step reads the loss back before the backward pass
+        t2 = time.perf_counter()
         loss.backward()
+        t3 = time.perf_counter()
         optim.step()
+        t4 = time.perf_counter()
+        if timed[0] > 0:  # the warm-up step is not counted
+            for k, d in zip(phases, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                phases[k] += d
+        timed[0] += 1
 
     dt = seconds_per_step(step, steps)
     return dict(network=architecture, image_size=size, batch=b, seq=t, frames=b * t, seconds_per_step=dt,
-                frames_per_s=b * t / dt, parameters=sum(p.numel() for p in model.parameters()))
+                frames_per_s=b * t / dt, parameters=sum(p.numel() for p in model.parameters()),
+                phases={k: v / max(steps, 1) for k, v in phases.items()})
 
 
 def bench_dsae(steps):

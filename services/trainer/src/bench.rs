@@ -5,12 +5,12 @@
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::AdamWConfig;
+use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 
 use crate::TrainError;
 use crate::nets::{Architecture, BcPolicy, PolicyConfig};
-use crate::train::{masked_mse, optimizer_step, to_tensors};
+use crate::train::{masked_mse, to_tensors};
 
 pub struct Throughput {
     pub batch: usize,
@@ -18,6 +18,21 @@ pub struct Throughput {
     pub frames_per_s: f64,
     pub seconds_per_step: f64,
     pub parameters: usize,
+    /// Where a step's time goes (BC policies only).
+    pub phases: Option<Phases>,
+}
+
+/// Mean wall seconds per step of each part of the step (the CPU backends run eagerly, so each
+/// part's kernels have finished when the next starts).
+#[derive(Debug, Clone, Copy, Default, serde::Deserialize)]
+pub struct Phases {
+    /// The host batch into tensors on the device.
+    pub upload: f64,
+    /// Forward pass and loss, up to reading the loss back.
+    pub forward: f64,
+    pub backward: f64,
+    /// Gradients collected per parameter and the AdamW update.
+    pub optimizer: f64,
 }
 
 /// Seconds per call of `step` over `steps` calls (at least one), after one warm-up call
@@ -44,19 +59,48 @@ pub fn throughput(arch: Architecture, size: u32, steps: usize) -> Result<Through
     let mut optim = AdamWConfig::new().init();
     let n = batch * seq;
     let b = crate::data::Batch::random(batch, seq, size, 0);
+    let mut phases = Phases::default();
+    let mut timed = 0usize;
+    // The step `optimizer_step` takes in training, its parts timed; the warm-up not counted.
     let step = |model: BcPolicy| {
+        let t0 = Instant::now();
         let (images, wrench, action, mask) = to_tensors(&b, size, &device);
+        let t1 = Instant::now();
         let (pred, _) = model.forward(images, wrench, None);
         let loss = masked_mse(pred, action, mask);
-        Ok(optimizer_step(model, loss, &mut optim, 1e-3, (0, 0))?.0)
+        if !loss.clone().into_scalar::<f32>().is_finite() {
+            return Err(TrainError::Diverged { epoch: 0, step: 0 });
+        }
+        let t2 = Instant::now();
+        let grads = loss.backward();
+        let t3 = Instant::now();
+        let grads = GradientsParams::from_grads(grads, &model);
+        let model = optim.step(1e-3, model, grads);
+        let t4 = Instant::now();
+        if timed > 0 {
+            phases.upload += (t1 - t0).as_secs_f64();
+            phases.forward += (t2 - t1).as_secs_f64();
+            phases.backward += (t3 - t2).as_secs_f64();
+            phases.optimizer += (t4 - t3).as_secs_f64();
+        }
+        timed += 1;
+        Ok(model)
     };
     let (model, dt) = seconds_per_step(model, steps, step)?;
+    let k = steps.max(1) as f64;
+    let phases = Phases {
+        upload: phases.upload / k,
+        forward: phases.forward / k,
+        backward: phases.backward / k,
+        optimizer: phases.optimizer / k,
+    };
     Ok(Throughput {
         batch,
         seq,
         frames_per_s: n as f64 / dt,
         seconds_per_step: dt,
         parameters: model.num_params(),
+        phases: Some(phases),
     })
 }
 
@@ -69,6 +113,9 @@ pub struct Reference {
     pub parameters: usize,
     pub framework: String,
     pub threads: usize,
+    /// The BC policies' step by part, as [`Throughput::phases`].
+    #[serde(default)]
+    pub phases: Option<Phases>,
 }
 
 /// The PyTorch reference script, where this source tree keeps it.
@@ -113,4 +160,24 @@ pub fn pytorch_reference(
         .filter(|l| l.starts_with('{'))
         .map(|l| serde_json::from_str(l).map_err(|e| format!("bad reference line {l:?}: {e}")))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_phases_are_the_step() {
+        let r = throughput(Architecture::Compact, 32, 2).unwrap();
+        let p = r.phases.expect("a BC policy's step by part");
+        let parts = [p.upload, p.forward, p.backward, p.optimizer];
+        assert!(parts.iter().all(|&s| s > 0.0), "{p:?}");
+        // The parts are the step but for the loop and the timer reads.
+        let sum: f64 = parts.iter().sum();
+        assert!(
+            sum <= r.seconds_per_step && sum >= 0.9 * r.seconds_per_step,
+            "{p:?} against {} s/step",
+            r.seconds_per_step
+        );
+    }
 }

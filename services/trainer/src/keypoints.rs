@@ -642,6 +642,7 @@ pub fn throughput(
         frames_per_s: batch_size as f64 / dt,
         seconds_per_step: dt,
         parameters: model.num_params(),
+        phases: None,
     })
 }
 

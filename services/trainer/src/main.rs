@@ -274,7 +274,10 @@ fn bench_cmd(
             r.seconds_per_step,
             r.parameters
         );
-        burn.push((a.name(), r.frames_per_s));
+        if let Some(p) = r.phases {
+            println!("{:<16} {}", "", phases_line(&p));
+        }
+        burn.push((a.name(), r.frames_per_s, r.phases));
     }
     let d = miles_trainer::nets::DsaeConfig {
         keypoints: 16,
@@ -291,7 +294,7 @@ fn bench_cmd(
         r.parameters,
         d.keypoints
     );
-    burn.push(("self-replay-dsae", r.frames_per_s));
+    burn.push(("self-replay-dsae", r.frames_per_s, None));
     let Some(python) = compare else {
         return Ok(());
     };
@@ -301,7 +304,7 @@ fn bench_cmd(
         .and_then(|v| v.parse::<usize>().ok())
         .filter(|&n| n > 0)
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let names: Vec<&str> = burn.iter().map(|(n, _)| *n).collect();
+    let names: Vec<&str> = burn.iter().map(|(n, _, _)| *n).collect();
     let torch = miles_trainer::bench::pytorch_reference(python, &names, image_size, steps, threads)
         .map_err(anyhow::Error::msg)?;
     let framework = torch.first().map_or("pytorch", |r| r.framework.as_str());
@@ -310,7 +313,8 @@ fn bench_cmd(
         "{:<16} {:>10} {:>10} {:>13}",
         "network", "burn", "pytorch", "burn/pytorch"
     );
-    for (name, fps) in burn {
+    let mut both_phases = Vec::new();
+    for (name, fps, phases) in burn {
         let Some(t) = torch.iter().find(|t| t.network == name) else {
             anyhow::bail!("the reference printed nothing for {name}");
         };
@@ -319,8 +323,27 @@ fn bench_cmd(
             t.frames_per_s,
             fps / t.frames_per_s
         );
+        if let (Some(b), Some(p)) = (phases, t.phases) {
+            both_phases.push((name, b, p));
+        }
+    }
+    for (name, b, p) in both_phases {
+        println!("\n{name}, ms per step:");
+        println!("  burn     {}", phases_line(&b));
+        println!("  pytorch  {}", phases_line(&p));
     }
     Ok(())
+}
+
+/// A step's parts in milliseconds.
+fn phases_line(p: &miles_trainer::bench::Phases) -> String {
+    format!(
+        "upload {:.2}  forward+loss {:.2}  backward {:.2}  optimizer {:.2}",
+        p.upload * 1e3,
+        p.forward * 1e3,
+        p.backward * 1e3,
+        p.optimizer * 1e3
+    )
 }
 
 fn train_cmd(a: TrainArgs) -> Result<()> {
