@@ -16,7 +16,7 @@ use burn::nn::BatchNorm;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use miles_trainer::data::Batch;
-use miles_trainer::nets::{Architecture, BcPolicy, PolicyConfig};
+use miles_trainer::nets::{Architecture, BcPolicy, Dsae, DsaeConfig, PolicyConfig};
 use miles_trainer::train::{masked_mse, to_tensors};
 
 /// Every float parameter's gradient, in the module's order, as host vectors (`None` for batch
@@ -51,8 +51,8 @@ fn relative_difference(a: &[f32], b: &[f32]) -> f32 {
         .fold(0f32, f32::max)
 }
 
-/// Every batch norm's running mean and variance, as the forward pass left them.
-fn running_statistics(model: &BcPolicy) -> Vec<Vec<f32>> {
+/// The policy's batch norms, in order.
+fn policy_norms(model: &BcPolicy) -> Vec<&BatchNorm> {
     let mut norms: Vec<&BatchNorm> = Vec::new();
     if let Some(c) = &model.compact {
         norms.extend(c.layers.iter().map(|l| &l.bn));
@@ -65,10 +65,10 @@ fn running_statistics(model: &BcPolicy) -> Vec<Vec<f32>> {
         }
     }
     norms
-        .iter()
-        .flat_map(|bn| [bn.running_mean.value_sync(), bn.running_var.value_sync()])
-        .map(host)
-        .collect()
+}
+
+fn dsae_norms(model: &Dsae) -> Vec<&BatchNorm> {
+    vec![&model.c1.bn, &model.c2.bn]
 }
 
 /// What one training step computed, on the host.
@@ -80,41 +80,42 @@ struct Step {
     statistics: Vec<Vec<f32>>,
 }
 
-/// One training step's loss, gradients and running statistics on `device`.
-fn one_step(model: BcPolicy, batch: &Batch, size: usize, device: &Device) -> Step {
+/// One training step of `model` on `device`: the loss, every gradient and the running
+/// statistics of the batch norms `norms` names.
+fn one_step<M: Module>(
+    model: M,
+    device: &Device,
+    loss: impl Fn(&M, &Device) -> Tensor<1>,
+    norms: impl Fn(&M) -> Vec<&BatchNorm>,
+) -> Step {
     let model = model.fork(device);
-    let (images, wrench, action, mask) = to_tensors(batch, size, device);
-    let (pred, _) = model.forward(images, wrench, None);
-    let loss = masked_mse(pred, action, mask);
-    let value = loss.clone().into_scalar::<f32>();
-    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    let l = loss(&model, device);
+    let value = l.clone().into_scalar::<f32>();
+    let grads = GradientsParams::from_grads(l.backward(), &model);
     let mut visitor = Collect {
         grads: &grads,
         out: Vec::new(),
     };
     model.visit(&mut visitor);
+    let statistics = norms(&model)
+        .iter()
+        .flat_map(|bn| [bn.running_mean.value_sync(), bn.running_var.value_sync()])
+        .map(host)
+        .collect();
     Step {
         loss: value,
         grads: visitor.out,
-        statistics: running_statistics(&model),
+        statistics,
     }
 }
 
-fn backends_agree(arch: Architecture, size: usize) {
-    let flex = Device::flex().autodiff();
-    flex.seed(3);
-    let cfg = PolicyConfig::new(arch, size);
-    let record = BcPolicy::new(&cfg, &flex).into_record();
-    // The same weights twice, each with running statistics of its own (a clone shares them).
-    let initial = || BcPolicy::new(&cfg, &flex).load_record(record.clone());
-    let batch = Batch::random(3, 4, size, 11);
-    let a = one_step(initial(), &batch, size, &flex);
-    let b = one_step(initial(), &batch, size, &Device::libtorch().autodiff());
-    let (loss_flex, loss_tch) = (a.loss, b.loss);
-
+/// The two backends' steps agree: loss, every gradient, every running statistic.
+fn assert_agree(what: &str, a: &Step, b: &Step, norms: usize, parameters: usize) {
     assert!(
-        (loss_flex - loss_tch).abs() <= 1e-4 * loss_flex.abs().max(1.0),
-        "loss: flex {loss_flex}, LibTorch {loss_tch}"
+        (a.loss - b.loss).abs() <= 1e-4 * a.loss.abs().max(1.0),
+        "{what}: loss: flex {}, LibTorch {}",
+        a.loss,
+        b.loss
     );
     assert_eq!(a.grads.len(), b.grads.len());
     let mut gradients = 0;
@@ -122,41 +123,102 @@ fn backends_agree(arch: Architecture, size: usize) {
         let (ga, gb) = match (ga, gb) {
             (Some(ga), Some(gb)) => (ga, gb),
             (None, None) => continue,
-            _ => panic!("{name}: a gradient on one backend only"),
+            _ => panic!("{what}: {name}: a gradient on one backend only"),
         };
         gradients += 1;
         let worst = relative_difference(ga, gb);
         assert!(
             worst <= 2e-3,
-            "{}: gradient {name} differs by {worst} of its largest entry",
-            arch.name()
+            "{what}: gradient {name} differs by {worst} of its largest entry"
         );
     }
-    let norms = match arch {
-        Architecture::Compact => 3,
-        Architecture::MilesResnet18 => 20,
-    };
-    // Every weight, bias, batch-norm scale and shift.
-    assert!(gradients >= 3 * norms + 8, "{gradients} gradients compared");
+    assert!(
+        gradients >= parameters,
+        "{what}: {gradients} gradients compared"
+    );
     assert_eq!(a.statistics.len(), 2 * norms);
     for (i, (sa, sb)) in a.statistics.iter().zip(&b.statistics).enumerate() {
         let worst = relative_difference(sa, sb);
         assert!(
             worst <= 1e-4,
-            "{}: batch norm {}'s running {} differs by {worst}",
-            arch.name(),
+            "{what}: batch norm {}'s running {} differs by {worst}",
             i / 2,
             ["mean", "variance"][i % 2]
         );
     }
 }
 
+fn policy_backends_agree(arch: Architecture, size: usize) {
+    let flex = Device::flex().autodiff();
+    flex.seed(3);
+    let cfg = PolicyConfig::new(arch, size);
+    let record = BcPolicy::new(&cfg, &flex).into_record();
+    // The same weights twice, each with running statistics of its own (a clone shares them).
+    let initial = || BcPolicy::new(&cfg, &flex).load_record(record.clone());
+    let batch = Batch::random(3, 4, size, 11);
+    let loss = |model: &BcPolicy, device: &Device| {
+        let (images, wrench, action, mask) = to_tensors(&batch, size, device);
+        let (pred, _) = model.forward(images, wrench, None);
+        masked_mse(pred, action, mask)
+    };
+    let a = one_step(initial(), &flex, loss, policy_norms);
+    let b = one_step(
+        initial(),
+        &Device::libtorch().autodiff(),
+        loss,
+        policy_norms,
+    );
+    let norms = policy_norms(&initial()).len();
+    assert_eq!(
+        norms,
+        match arch {
+            Architecture::Compact => 3,
+            Architecture::MilesResnet18 => 20,
+        }
+    );
+    // Every weight, bias, batch-norm scale and shift.
+    assert_agree(arch.name(), &a, &b, norms, 3 * norms + 8);
+}
+
 #[test]
 fn compact_gradients_agree_with_flex() {
-    backends_agree(Architecture::Compact, 64);
+    policy_backends_agree(Architecture::Compact, 64);
 }
 
 #[test]
 fn resnet18_gradients_agree_with_flex() {
-    backends_agree(Architecture::MilesResnet18, 32);
+    policy_backends_agree(Architecture::MilesResnet18, 32);
+}
+
+/// The keypoint network: a convolution with a bias, the spatial softmax, the heads.
+#[test]
+fn keypoint_network_gradients_agree_with_flex() {
+    let flex = Device::flex().autodiff();
+    flex.seed(5);
+    let cfg = DsaeConfig::default();
+    let record = Dsae::new(&cfg, &flex).into_record();
+    let initial = || Dsae::new(&cfg, &flex).load_record(record.clone());
+    let (b, size) = (4, cfg.image_size);
+    let pixels: Vec<f32> = (0..b * 3 * size * size)
+        .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
+        .collect();
+    // Every output in the loss, so every head's gradient is compared.
+    let loss = |model: &Dsae, device: &Device| {
+        let x = Tensor::<4>::from_data(TensorData::new(pixels.clone(), [b, 3, size, size]), device);
+        let o = model.forward(x);
+        [
+            o.keypoints,
+            o.reconstruction,
+            o.action,
+            o.stage_logits,
+            o.reached_logit,
+        ]
+        .into_iter()
+        .map(|t| t.square().mean())
+        .reduce(|x, y| x + y)
+        .expect("outputs")
+    };
+    let a = one_step(initial(), &flex, loss, dsae_norms);
+    let bt = one_step(initial(), &Device::libtorch().autodiff(), loss, dsae_norms);
+    assert_agree("self-replay-dsae", &a, &bt, 2, 12);
 }
