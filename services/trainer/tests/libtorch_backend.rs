@@ -5,7 +5,7 @@
 //!
 //! ```sh
 //! eval "$(bash scripts/libtorch-env.sh)"
-//! cargo test --workspace --locked --features miles-trainer/tch --test libtorch_backend
+//! cargo test -p miles-trainer --locked --features tch --test libtorch_backend
 //! ```
 #![cfg(feature = "tch")]
 // burn-tch, and so `Device::libtorch`, is deprecated upstream: vendor/README.md.
