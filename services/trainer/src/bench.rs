@@ -63,8 +63,10 @@ pub fn throughput(arch: Architecture, size: u32, steps: usize) -> Result<Through
     let mut timed = 0usize;
     // The step `optimizer_step` takes in training, its parts timed; the warm-up not counted.
     let step = |model: BcPolicy| {
+        // Training samples a fresh batch every step and moves it in; the bench reuses one.
+        let batch = b.clone();
         let t0 = Instant::now();
-        let (images, wrench, action, mask) = to_tensors(&b, size, &device);
+        let (images, wrench, action, mask) = to_tensors(batch, size, &device);
         let t1 = Instant::now();
         let (pred, _) = model.forward(images, wrench, None);
         let loss = masked_mse(pred, action, mask);

@@ -146,6 +146,7 @@ pub fn prepare(
 
 /// A batch of windows, flattened row-major: images [b, t, 3, s, s], wrench [b, t, 6],
 /// actions [b, t, 7], mask [b, t] (0 where a short episode was padded).
+#[derive(Clone)]
 pub struct Batch {
     pub b: usize,
     pub t: usize,

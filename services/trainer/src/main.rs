@@ -44,6 +44,11 @@ enum Command {
         /// with as many threads, and print both side by side with the ratio.
         #[arg(long)]
         compare: bool,
+        /// With --compare: measure burn then PyTorch this many times, alternated, and print
+        /// each network's median ratio and its range (one shared machine's speed drifts from
+        /// minute to minute by more than the gaps measured).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        rounds: u32,
         /// The Python that imports torch (`bash scripts/torch-env.sh` installs one).
         #[arg(
             long,
@@ -239,30 +244,70 @@ fn main() -> Result<()> {
             steps,
             architecture,
             compare,
+            rounds,
             python,
         } => bench_cmd(
             image_size,
             steps,
             architecture,
-            compare.then_some(python.as_path()),
+            compare.then_some((python.as_path(), rounds)),
         ),
     }
 }
 
 /// `miles-trainer bench`: burn's frames/s per network, and PyTorch's beside them with
-/// `--compare`.
+/// `--compare` (`rounds` times, alternated).
 fn bench_cmd(
     image_size: u32,
     steps: usize,
     architecture: Option<Architecture>,
-    compare: Option<&std::path::Path>,
+    compare: Option<(&std::path::Path, u32)>,
 ) -> Result<()> {
     let archs = match architecture {
         Some(a) => vec![a],
         None => vec![Architecture::Compact, Architecture::MilesResnet18],
     };
+    let Some((python, rounds)) = compare else {
+        bench_burn(&archs, image_size, steps)?;
+        return Ok(());
+    };
+    let mut ratios: Vec<(&'static str, Vec<f64>)> = Vec::new();
+    for round in 1..=rounds {
+        if rounds > 1 {
+            println!("\n== round {round} of {rounds}");
+        }
+        let burn = bench_burn(&archs, image_size, steps)?;
+        for (name, ratio) in compare_with_pytorch(python, burn, image_size, steps)? {
+            match ratios.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, r)) => r.push(ratio),
+                None => ratios.push((name, vec![ratio])),
+            }
+        }
+    }
+    if rounds > 1 {
+        println!("\nburn/pytorch over {rounds} rounds (burn first in each):");
+        println!("{:<16} {:>7} {:>13}", "network", "median", "range");
+        for (name, mut r) in ratios {
+            r.sort_by(f64::total_cmp);
+            let median = if r.len() % 2 == 1 {
+                r[r.len() / 2]
+            } else {
+                (r[r.len() / 2 - 1] + r[r.len() / 2]) / 2.0
+            };
+            let range = format!("{:.2}–{:.2}", r[0], r[r.len() - 1]);
+            println!("{name:<16} {median:>7.2} {range:>13}");
+        }
+    }
+    Ok(())
+}
+
+/// One network's burn measurement: name, frames/s and (BC policies) the step's parts.
+type BurnFigure = (&'static str, f64, Option<miles_trainer::bench::Phases>);
+
+/// burn's throughput of each BC network and the keypoint network, printed as measured.
+fn bench_burn(archs: &[Architecture], image_size: u32, steps: usize) -> Result<Vec<BurnFigure>> {
     let mut burn = Vec::new();
-    for a in &archs {
+    for a in archs {
         let r = miles_trainer::bench::throughput(*a, image_size, steps)?;
         println!(
             "{:<16} {}²  batch {}×{}  {:>8.1} frames/s  ({:.3} s/step, {} params)",
@@ -295,9 +340,17 @@ fn bench_cmd(
         d.keypoints
     );
     burn.push(("self-replay-dsae", r.frames_per_s, None));
-    let Some(python) = compare else {
-        return Ok(());
-    };
+    Ok(burn)
+}
+
+/// The same networks and step in PyTorch right after burn's, printed side by side; returns
+/// each network's burn/PyTorch ratio.
+fn compare_with_pytorch(
+    python: &std::path::Path,
+    burn: Vec<BurnFigure>,
+    image_size: u32,
+    steps: usize,
+) -> Result<Vec<(&'static str, f64)>> {
     // burn's rayon pool: RAYON_NUM_THREADS, else one thread per core.
     let threads = std::env::var("RAYON_NUM_THREADS")
         .ok()
@@ -313,16 +366,18 @@ fn bench_cmd(
         "{:<16} {:>10} {:>10} {:>13}",
         "network", "burn", "pytorch", "burn/pytorch"
     );
+    let mut ratios = Vec::new();
     let mut both_phases = Vec::new();
     for (name, fps, phases) in burn {
         let Some(t) = torch.iter().find(|t| t.network == name) else {
             anyhow::bail!("the reference printed nothing for {name}");
         };
+        let ratio = fps / t.frames_per_s;
         println!(
-            "{name:<16} {fps:>10.1} {:>10.1} {:>13.2}",
-            t.frames_per_s,
-            fps / t.frames_per_s
+            "{name:<16} {fps:>10.1} {:>10.1} {ratio:>13.2}",
+            t.frames_per_s
         );
+        ratios.push((name, ratio));
         if let (Some(b), Some(p)) = (phases, t.phases) {
             both_phases.push((name, b, p));
         }
@@ -332,7 +387,7 @@ fn bench_cmd(
         println!("  burn     {}", phases_line(&b));
         println!("  pytorch  {}", phases_line(&p));
     }
-    Ok(())
+    Ok(ratios)
 }
 
 /// A step's parts in milliseconds.

@@ -285,35 +285,54 @@ impl PackedLstm {
         }
     }
 
-    /// `x`: [batch, seq, input] → hidden states [batch, seq, H] and the final (h, c).
+    /// `x`: [batch, seq, input] → hidden states [batch, seq, H] and the final (h, c); a missing
+    /// state is zero.
+    ///
+    /// Written for the autodiff graph's size, which is what a step costs at these shapes: both
+    /// biases join the whole sequence's input projection once; one sigmoid covers the packed
+    /// gates (the g quarter's is unused) and the three sigmoid gates are read out of it; a zero
+    /// state skips the first step's recurrent matmul and forget product (exactly: they are 0).
     pub fn forward(
         &self,
         x: Tensor<3>,
         state: Option<(Tensor<2>, Tensor<2>)>,
     ) -> (Tensor<3>, (Tensor<2>, Tensor<2>)) {
         let [b, t, _] = x.dims();
-        let h4 = 4 * self.hidden;
-        let device = x.device();
-        let zx = self.wx.forward(x); // [b, t, 4H]
-        let (mut h, mut c) = state.unwrap_or_else(|| {
-            (
-                Tensor::zeros([b, self.hidden], &device),
-                Tensor::zeros([b, self.hidden], &device),
-            )
-        });
+        let (hs, h4) = (self.hidden, 4 * self.hidden);
+        let zx = self.input_projection(x); // [b, t, 4H]
+        let wh = self.wh.weight.val(); // [H, 4H]
+        let (mut h, mut c) = state.unzip();
         let mut outs = Vec::with_capacity(t);
         for step in 0..t {
-            let z = zx.clone().narrow(1, step, 1).reshape([b, h4]) + self.wh.forward(h);
-            let g = z.chunk(4, 1);
-            let i = sigmoid(g[0].clone());
-            let f = sigmoid(g[1].clone());
-            let cand = tanh(g[2].clone());
-            let o = sigmoid(g[3].clone());
-            c = f * c + i * cand;
-            h = o * tanh(c.clone());
-            outs.push(h.clone().unsqueeze_dim(1));
+            let mut z = zx.clone().narrow(1, step, 1).reshape([b, h4]);
+            if let Some(h) = h {
+                z = z + h.matmul(wh.clone());
+            }
+            let s = sigmoid(z.clone());
+            let i = s.clone().narrow(1, 0, hs);
+            let f = s.clone().narrow(1, hs, hs);
+            let o = s.narrow(1, 3 * hs, hs);
+            let g = tanh(z.narrow(1, 2 * hs, hs));
+            let c_next = match c {
+                Some(c) => f * c + i * g,
+                None => i * g,
+            };
+            let h_next = o * tanh(c_next.clone());
+            outs.push(h_next.clone().unsqueeze_dim(1));
+            (h, c) = (Some(h_next), Some(c_next));
         }
-        (Tensor::cat(outs, 1), (h, c))
+        let zero = || Tensor::zeros([b, hs], &zx.device());
+        let state = (h.unwrap_or_else(zero), c.unwrap_or_else(zero));
+        (Tensor::cat(outs, 1), state)
+    }
+
+    /// `x · Wx + bx + bh` for the whole sequence: [batch, seq, 4H].
+    fn input_projection(&self, x: Tensor<3>) -> Tensor<3> {
+        let zx = self.wx.forward(x);
+        match &self.wh.bias {
+            Some(bh) => zx + bh.val().unsqueeze::<3>(),
+            None => zx,
+        }
     }
 }
 
@@ -559,5 +578,74 @@ fn select(outputs: Vec<Tensor<2>>, pick: Option<Tensor<2>>) -> Tensor<2> {
             let all = Tensor::stack::<3>(outputs, 1);
             (all * pick.reshape([b, s, 1])).sum_dim(1).reshape([b, n])
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn lstm_and_input(t: usize) -> (PackedLstm, Tensor<3>) {
+        let device = Device::default();
+        device.seed(7);
+        let lstm = PackedLstm::new(5, 4, &device);
+        let x = Tensor::random([3, t, 5], Distribution::Normal(0.0, 1.0), &device);
+        (lstm, x)
+    }
+
+    fn assert_close<const D: usize>(a: Tensor<D>, b: Tensor<D>) {
+        let diff = (a - b).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "max abs difference {diff}");
+    }
+
+    /// The textbook cell, PyTorch's gate order (i, f, g, o), each bias added at every step.
+    fn reference_step(
+        l: &PackedLstm,
+        x: Tensor<2>,
+        (h, c): (Tensor<2>, Tensor<2>),
+    ) -> (Tensor<2>, Tensor<2>) {
+        let g = (l.wx.forward(x) + l.wh.forward(h)).chunk(4, 1);
+        let (i, f) = (sigmoid(g[0].clone()), sigmoid(g[1].clone()));
+        let (cand, o) = (tanh(g[2].clone()), sigmoid(g[3].clone()));
+        let c = f * c + i * cand;
+        (o * tanh(c.clone()), c)
+    }
+
+    #[test]
+    fn the_packed_lstm_is_the_textbook_cell() {
+        let (lstm, x) = lstm_and_input(6);
+        let device = x.device();
+        let state = (
+            Tensor::random([3, 4], Distribution::Normal(0.0, 1.0), &device),
+            Tensor::random([3, 4], Distribution::Normal(0.0, 1.0), &device),
+        );
+        for initial in [None, Some(state)] {
+            let (hs, (h, c)) = lstm.forward(x.clone(), initial.clone());
+            let mut s = initial.unwrap_or_else(|| {
+                (
+                    Tensor::zeros([3, 4], &device),
+                    Tensor::zeros([3, 4], &device),
+                )
+            });
+            for step in 0..6 {
+                let xt = x.clone().narrow(1, step, 1).reshape([3, 5]);
+                s = reference_step(&lstm, xt, s);
+                assert_close(hs.clone().narrow(1, step, 1).reshape([3, 4]), s.0.clone());
+            }
+            assert_close(h, s.0);
+            assert_close(c, s.1);
+        }
+    }
+
+    #[test]
+    fn a_sequence_split_in_two_carries_its_state() {
+        let (lstm, x) = lstm_and_input(8);
+        let (whole, (h, c)) = lstm.forward(x.clone(), None);
+        let (first, state) = lstm.forward(x.clone().narrow(1, 0, 3), None);
+        let (second, (h2, c2)) = lstm.forward(x.narrow(1, 3, 5), Some(state));
+        assert_close(whole, Tensor::cat(vec![first, second], 1));
+        assert_close(h, h2);
+        assert_close(c, c2);
     }
 }

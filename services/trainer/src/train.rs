@@ -180,18 +180,18 @@ fn split(n: usize, fraction: f64) -> Vec<bool> {
     out
 }
 
+/// A host batch into tensors on `device`, its buffers moved, not copied, into the tensor data
+/// (the one copy left is the device's own).
 pub fn to_tensors(
-    b: &data::Batch,
+    b: data::Batch,
     size: usize,
     device: &Device,
 ) -> (Tensor<5>, Tensor<3>, Tensor<3>, Tensor<2>) {
-    let images = Tensor::<5>::from_data(
-        TensorData::new(b.images.clone(), [b.b, b.t, 3, size, size]),
-        device,
-    );
-    let wrench = Tensor::<3>::from_data(TensorData::new(b.wrench.clone(), [b.b, b.t, 6]), device);
-    let action = Tensor::<3>::from_data(TensorData::new(b.action.clone(), [b.b, b.t, 7]), device);
-    let mask = Tensor::<2>::from_data(TensorData::new(b.mask.clone(), [b.b, b.t]), device);
+    let (n, t) = (b.b, b.t);
+    let images = Tensor::<5>::from_data(TensorData::new(b.images, [n, t, 3, size, size]), device);
+    let wrench = Tensor::<3>::from_data(TensorData::new(b.wrench, [n, t, 6]), device);
+    let action = Tensor::<3>::from_data(TensorData::new(b.action, [n, t, 7]), device);
+    let mask = Tensor::<2>::from_data(TensorData::new(b.mask, [n, t]), device);
     (images, wrench, action, mask)
 }
 
@@ -499,7 +499,7 @@ impl EpochSteps<'_> {
                 &cfg.augment,
                 &mut rng,
             );
-            let (images, wrench, action, mask) = to_tensors(&batch, size, self.device);
+            let (images, wrench, action, mask) = to_tensors(batch, size, self.device);
             let (pred, _) = model.forward(images, wrench, None);
             let loss = masked_mse(pred, action, mask);
             let l;

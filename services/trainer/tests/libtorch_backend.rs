@@ -157,7 +157,7 @@ fn policy_backends_agree(arch: Architecture, size: usize) {
     let initial = || BcPolicy::new(&cfg, &flex).load_record(record.clone());
     let batch = Batch::random(3, 4, size, 11);
     let loss = |model: &BcPolicy, device: &Device| {
-        let (images, wrench, action, mask) = to_tensors(&batch, size, device);
+        let (images, wrench, action, mask) = to_tensors(batch.clone(), size, device);
         let (pred, _) = model.forward(images, wrench, None);
         masked_mse(pred, action, mask)
     };

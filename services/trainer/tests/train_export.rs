@@ -54,7 +54,7 @@ fn trained_a_little(arch: Architecture, size: usize) -> BcPolicy {
     let mut optim = AdamWConfig::new().init();
     for s in 0..2 {
         let b = random_batch(2, 3, size, s);
-        let (images, wrench, action, mask) = to_tensors(&b, size, &device);
+        let (images, wrench, action, mask) = to_tensors(b, size, &device);
         let (pred, _) = model.forward(images, wrench, None);
         let loss = masked_mse(pred, action, mask);
         let grads = GradientsParams::from_grads(loss.backward(), &model);
