@@ -285,54 +285,35 @@ impl PackedLstm {
         }
     }
 
-    /// `x`: [batch, seq, input] → hidden states [batch, seq, H] and the final (h, c); a missing
-    /// state is zero.
-    ///
-    /// Written for the autodiff graph's size, which is what a step costs at these shapes: both
-    /// biases join the whole sequence's input projection once; one sigmoid covers the packed
-    /// gates (the g quarter's is unused) and the three sigmoid gates are read out of it; a zero
-    /// state skips the first step's recurrent matmul and forget product (exactly: they are 0).
+    /// `x`: [batch, seq, input] → hidden states [batch, seq, H] and the final (h, c).
     pub fn forward(
         &self,
         x: Tensor<3>,
         state: Option<(Tensor<2>, Tensor<2>)>,
     ) -> (Tensor<3>, (Tensor<2>, Tensor<2>)) {
         let [b, t, _] = x.dims();
-        let (hs, h4) = (self.hidden, 4 * self.hidden);
-        let zx = self.input_projection(x); // [b, t, 4H]
-        let wh = self.wh.weight.val(); // [H, 4H]
-        let (mut h, mut c) = state.unzip();
+        let h4 = 4 * self.hidden;
+        let device = x.device();
+        let zx = self.wx.forward(x); // [b, t, 4H]
+        let (mut h, mut c) = state.unwrap_or_else(|| {
+            (
+                Tensor::zeros([b, self.hidden], &device),
+                Tensor::zeros([b, self.hidden], &device),
+            )
+        });
         let mut outs = Vec::with_capacity(t);
         for step in 0..t {
-            let mut z = zx.clone().narrow(1, step, 1).reshape([b, h4]);
-            if let Some(h) = h {
-                z = z + h.matmul(wh.clone());
-            }
-            let s = sigmoid(z.clone());
-            let i = s.clone().narrow(1, 0, hs);
-            let f = s.clone().narrow(1, hs, hs);
-            let o = s.narrow(1, 3 * hs, hs);
-            let g = tanh(z.narrow(1, 2 * hs, hs));
-            let c_next = match c {
-                Some(c) => f * c + i * g,
-                None => i * g,
-            };
-            let h_next = o * tanh(c_next.clone());
-            outs.push(h_next.clone().unsqueeze_dim(1));
-            (h, c) = (Some(h_next), Some(c_next));
+            let z = zx.clone().narrow(1, step, 1).reshape([b, h4]) + self.wh.forward(h);
+            let g = z.chunk(4, 1);
+            let i = sigmoid(g[0].clone());
+            let f = sigmoid(g[1].clone());
+            let cand = tanh(g[2].clone());
+            let o = sigmoid(g[3].clone());
+            c = f * c + i * cand;
+            h = o * tanh(c.clone());
+            outs.push(h.clone().unsqueeze_dim(1));
         }
-        let zero = || Tensor::zeros([b, hs], &zx.device());
-        let state = (h.unwrap_or_else(zero), c.unwrap_or_else(zero));
-        (Tensor::cat(outs, 1), state)
-    }
-
-    /// `x · Wx + bx + bh` for the whole sequence: [batch, seq, 4H].
-    fn input_projection(&self, x: Tensor<3>) -> Tensor<3> {
-        let zx = self.wx.forward(x);
-        match &self.wh.bias {
-            Some(bh) => zx + bh.val().unsqueeze::<3>(),
-            None => zx,
-        }
+        (Tensor::cat(outs, 1), (h, c))
     }
 }
 
