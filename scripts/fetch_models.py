@@ -17,7 +17,11 @@ writes them with their manifests into the models directory (default .cache/model
 - DINO int8 at 168 (`dino-int8-168`): the same file with its input fixed at 1x3x168x168
   (12x12 patches, 145 tokens): the graph interpolates the position embeddings from the input's
   shape, a constant ONNX Runtime folds when it builds the session. About half the work of 224, and it separates the calibration's disturbances as
-  well (docs/results.md): the perception service uses it by default.
+  well (docs/results.md); the perception service's default until 2026-12-24.
+- DINO int8 at 112, 8 blocks (`dino-int8-112-b8`): input fixed at 1x3x112x112 (8x8 patches, 65
+  tokens), the graph cut after the 8th of 12 blocks (the residual stream, no final layer norm). A
+  quarter of the 168 model's time and the widest margin around the paper's threshold of the
+  models calibrated (docs/benchmarks.md): the perception service uses it by default.
 
 Idempotent: files whose checksums already match are left alone.
 """

@@ -7,7 +7,7 @@
 #
 # BIN (default target/debug) holds the binaries; MODELS (default .cache/models) is the models
 # directory of perception and the daemon; PERCEPTION_ARGS are more flags for miles-perception
-# (e.g. "--feature-model dino-int8-112-b8").
+# (e.g. "--feature-model dino-int8-168").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ "$#" -ge 2 ] && [ "$2" = "--" ] || { echo "usage: $0 DATA -- MILES_ARGS..." >&2; exit 2; }

@@ -86,7 +86,7 @@ fn scratch(name: &str) -> (PathBuf, PathBuf) {
     let models = root.join("models");
     std::fs::create_dir_all(&models).unwrap();
     let real = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.cache/models");
-    for d in ["onnxruntime", "dino-int8-168"] {
+    for d in ["onnxruntime", "dino-int8-112-b8"] {
         std::os::unix::fs::symlink(real.join(d), models.join(d)).unwrap();
     }
     (root, models)

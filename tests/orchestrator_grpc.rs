@@ -48,7 +48,7 @@ fn root(name: &str) -> (PathBuf, PathBuf) {
     let _ = std::fs::remove_dir_all(&root);
     let models = root.join("models");
     std::fs::create_dir_all(&models).unwrap();
-    for d in ["onnxruntime", "dino-int8-168"] {
+    for d in ["onnxruntime", "dino-int8-112-b8"] {
         std::os::unix::fs::symlink(real_models().join(d), models.join(d)).unwrap();
     }
     (root, models)

@@ -81,7 +81,7 @@ async fn disturbance_checks_with_a_cached_reference() {
         .unwrap()
         .into_inner();
     let fm = info.feature_model.unwrap();
-    assert_eq!((fm.patches, fm.dim, fm.input_size), (144, 384, 168));
+    assert_eq!((fm.patches, fm.dim, fm.input_size), (64, 384, 112));
 
     let mut ep = scene(TaskKind::PickAndPlace, 5);
     let demo = ep.capture(224, ImageEncoding::Rgb8);
@@ -94,7 +94,7 @@ async fn disturbance_checks_with_a_cached_reference() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(r.patches, 144);
+    assert_eq!(r.patches, 64);
 
     let check = |image: v1::Image| v1::CheckDisturbanceRequest {
         reference: Some(v1::check_disturbance_request::Reference::ReferenceId(

@@ -8,7 +8,7 @@ pixel centres, by torch's interpolate) and normalised, then per check run, the p
 against a reference's tokens and their mean, whose value (`similarity`, the bench's two images) tells
 whether the service preprocesses as torch does. Prints one JSON object on stdout.
 
-  python benches/reference/ort_bench.py --manifest .cache/models/dino-int8-168/manifest.json --threads 2
+  python benches/reference/ort_bench.py --manifest .cache/models/dino-int8-112-b8/manifest.json --threads 2
 """
 
 import argparse

@@ -29,8 +29,9 @@ struct Cli {
     /// Models directory (onnxruntime/ and dino/); default $MILES_MODELS or the workspace's .cache/models.
     #[arg(long)]
     models: Option<PathBuf>,
-    /// Feature model directory under the models directory: dino-int8-168 (int8 at 168², the
-    /// default), dino-int8 (int8 at 224²) or dino (fp32 at 224²).
+    /// Feature model directory under the models directory: dino-int8-112-b8 (int8 at 112², 8 of
+    /// 12 blocks, the default), dino-int8-168 (int8 at 168²), dino-int8 (int8 at 224²) or dino
+    /// (fp32 at 224²).
     #[arg(long, default_value = miles_perception::server::DEFAULT_FEATURE_MODEL)]
     feature_model: String,
     /// An object store holding the policy registry (s3://bucket/prefix, gs://…, az://…,

@@ -21,9 +21,10 @@ use crate::features::FeatureModel;
 use crate::policy_actor::{ModelEntry, PolicyHandle};
 use crate::{PerceptionError, runtime};
 
-/// The int8 DINO backbone at 168² (12×12 patches): about half the work of 224², and it separates
-/// the calibration's disturbances as well (docs/results.md).
-pub const DEFAULT_FEATURE_MODEL: &str = "dino-int8-168";
+/// The int8 DINO backbone at 112² (8×8 patches), cut after 8 of its 12 blocks: a quarter of the
+/// 168² model's time per check, and the widest margin around θ of the models calibrated
+/// (docs/benchmarks.md#smaller-feature-models-fewer-patches-fewer-blocks).
+pub const DEFAULT_FEATURE_MODEL: &str = "dino-int8-112-b8";
 /// The MILES paper's similarity threshold θ.
 pub const DEFAULT_THRESHOLD: f64 = 0.94;
 /// Images larger than this are refused rather than resampled.
@@ -36,8 +37,8 @@ pub const MAX_MESSAGE_BYTES: usize =
 pub struct PerceptionConfig {
     /// Directory with `onnxruntime/` and `dino/manifest.json` (scripts/fetch-models.sh fills it).
     pub models: PathBuf,
-    /// Feature model directory under `models`: `dino-int8-168` by default (int8 at 168²), `dino-int8`
-    /// (int8 at 224²) or `dino` (fp32 at 224²).
+    /// Feature model directory under `models`: `dino-int8-112-b8` by default (int8 at 112², 8
+    /// blocks), `dino-int8-168` (int8 at 168²), `dino-int8` (int8 at 224²) or `dino` (fp32 at 224²).
     pub feature_model: String,
     /// ONNX Runtime intra-op threads per session.
     pub threads: usize,

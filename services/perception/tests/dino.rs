@@ -43,7 +43,7 @@ fn model() -> FeatureModel {
 #[test]
 fn the_same_image_scores_one() {
     let mut m = model();
-    assert_eq!(m.manifest.patches(), 144);
+    assert_eq!(m.manifest.patches(), 64);
     let ep = reset(TaskKind::UsbInsertion, 3, Variation::default());
     let a = wrist(&ep);
     let s = sim(&mut m, &a, &a);
@@ -65,7 +65,7 @@ fn int8_features_match_fp32() {
 
 #[test]
 fn lighting_changes_stay_above_threshold_and_disturbances_fall_below() {
-    for name in ["dino", "dino-int8", "dino-int8-168"] {
+    for name in ["dino", "dino-int8", "dino-int8-168", "dino-int8-112-b8"] {
         check_separation(name);
     }
 }
@@ -112,9 +112,10 @@ fn check_separation(name: &str) {
         moved.world.run_for(0.5);
         let s_moved = sim(&mut m, &a, &wrist(&moved));
         println!(
-            "{name} {task:?}: lighting {:.3} (min {:.3}), bottle knocked {:.3} ({:.0}% below), moved {:.3} (p05 {:.3})",
+            "{name} {task:?}: lighting {:.3} (min {:.3}, {:.0}% below), bottle knocked {:.3} ({:.0}% below), moved {:.3} (p05 {:.3})",
             s_light.mean,
             s_light.min,
+            100.0 * s_light.fraction_below,
             s_knock.mean,
             100.0 * s_knock.fraction_below,
             s_moved.mean,
@@ -125,13 +126,18 @@ fn check_separation(name: &str) {
         assert!(s_knock.disturbed(), "{task:?} knocked: {s_knock:?}");
         // The per-patch statistics separate with a wide margin, also for a moved object that
         // covers little of the view (the USB port under the stick).
+        // The 8×8 grid of the 112² model (64 patches) gives each patch 2.25× the 12×12 grid's
+        // area, so a toppled bottle or a moved object takes fewer patches below θ with it: its
+        // bounds are looser (measured: knocked 14–22% below θ, a moved lid's p05 0.83).
+        let coarse = s_light.patches < 100;
+        let (knocked_fraction, moved_p05) = if coarse { (0.1, 0.85) } else { (0.2, 0.8) };
         assert!(s_light.min > 0.85, "{task:?} lighting: {s_light:?}");
         assert!(
-            s_knock.fraction_below > 0.2,
+            s_knock.fraction_below > knocked_fraction,
             "{task:?} knocked: {s_knock:?}"
         );
         assert!(
-            s_moved.fraction_below > 0.05 && s_moved.p05 < 0.8,
+            s_moved.fraction_below > 0.05 && s_moved.p05 < moved_p05,
             "{task:?} moved: {s_moved:?}"
         );
         if task == TaskKind::PickAndPlace {

@@ -501,7 +501,7 @@ async fn run(job: JobArgs, opts: RunOptions) -> Result<()> {
     };
     anyhow::ensure!(
         // miles-perception's DEFAULT_FEATURE_MODEL (this crate does not link perception).
-        models.join("dino-int8-168").is_dir() && models.join("onnxruntime").is_dir(),
+        models.join("dino-int8-112-b8").is_dir() && models.join("onnxruntime").is_dir(),
         "{} lacks the ONNX Runtime library or the DINO model: run scripts/fetch-models.sh",
         models.display()
     );
