@@ -10,7 +10,7 @@
 //!   trainer writes and perception reads), [`progress`] (what the trainer reports while it
 //!   runs), [`validate`] (checks for numbers from clients,
 //!   shared by every service), [`codec`] (PNG in memory), [`seeds`] (the evaluation
-//!   protocol's seed split).
+//!   protocol's seed split), [`stats`] (the median reports and benchmarks print).
 //! - The traits the algorithms run over: [`interfaces`] (`Robot`, `Perception`, `Policy`).
 //! - [`miles`]: MILES (Algorithms 1–6 and 8); [`self_replay`]: Self-Replay (segmentation,
 //!   Algorithms 1–3); [`servo`]: fine alignment by the wrist image, used by both (beyond the
@@ -34,6 +34,7 @@ pub mod se3;
 pub mod seeds;
 pub mod self_replay;
 pub mod servo;
+pub mod stats;
 #[cfg(any(test, feature = "testing"))]
 pub mod testing;
 pub mod validate;

@@ -287,14 +287,14 @@ fn bench_cmd(
     if rounds > 1 {
         println!("\nburn/pytorch over {rounds} rounds (burn first in each):");
         println!("{:<16} {:>7} {:>13}", "network", "median", "range");
-        for (name, mut r) in ratios {
-            r.sort_by(f64::total_cmp);
-            let median = if r.len() % 2 == 1 {
-                r[r.len() / 2]
-            } else {
-                (r[r.len() / 2 - 1] + r[r.len() / 2]) / 2.0
-            };
-            let range = format!("{:.2}–{:.2}", r[0], r[r.len() - 1]);
+        for (name, r) in ratios {
+            let median = miles::stats::median(r.iter().copied());
+            let (lo, hi) = r
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
+                    (lo.min(x), hi.max(x))
+                });
+            let range = format!("{lo:.2}–{hi:.2}");
             println!("{name:<16} {median:>7.2} {range:>13}");
         }
     }

@@ -100,15 +100,7 @@ pub fn mean(v: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
-pub fn median(v: impl Iterator<Item = f64>) -> f64 {
-    let mut v: Vec<f64> = v.collect();
-    v.sort_by(f64::total_cmp);
-    match v.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => v[n / 2],
-        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
-    }
-}
+pub use miles::stats::median;
 
 /// A table's number: a dash, never NaN, where a value does not apply.
 pub fn num(v: f64, digits: usize) -> String {
