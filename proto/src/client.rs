@@ -141,7 +141,9 @@ pub enum ConnectError {
 }
 
 impl ClientSecurity {
-    /// `host:port` or a full URI, as an endpoint with Nagle off, the call deadline and TLS.
+    /// `host:port` or a full URI, as an endpoint with Nagle off, large HTTP/2 frames
+    /// ([`crate::server::MAX_FRAME_SIZE`]: images in replies such as `Capture`'s), the call
+    /// deadline and TLS.
     pub fn endpoint(&self, addr: &str) -> Result<Endpoint, ConnectError> {
         let tls = self.tls.is_some() || addr.starts_with("https://");
         let uri = if addr.contains("://") {
@@ -157,6 +159,7 @@ impl ClientSecurity {
                 source,
             })?
             .tcp_nodelay(true)
+            .max_frame_size(crate::server::MAX_FRAME_SIZE)
             .timeout(self.call_timeout)
             .connect_timeout(Duration::from_secs(5));
         if tls {

@@ -1,7 +1,7 @@
 //! What every miles gRPC server does alike ([`serve`]): its own services, health (SERVING for
 //! each), reflection of exactly those services (v1 and v1alpha, so older grpcurl builds work
-//! too), connections with Nagle's algorithm off, the token and TLS of [`Security`], and a
-//! graceful shutdown.
+//! too), connections with Nagle's algorithm off and large HTTP/2 frames, the token and TLS of
+//! [`Security`], and a graceful shutdown.
 
 use std::future::Future;
 
@@ -23,6 +23,13 @@ pub fn incoming_nodelay(listener: TcpListener) -> impl Stream<Item = std::io::Re
         Ok(conn)
     })
 }
+
+/// The largest HTTP/2 frame payload our servers and clients accept (`SETTINGS_MAX_FRAME_SIZE`;
+/// HTTP/2's default is 16 KiB). A 224² RGB8 image (150 kB) then travels in one DATA frame
+/// instead of ten: on loopback its transfer went from 0.17–0.30 to 0.12–0.15 ms
+/// (`miles-perception bench`). A frame this size holds the connection for ~0.1 ms, so calls
+/// sharing it wait at most that long behind one.
+pub const MAX_FRAME_SIZE: u32 = 1 << 20;
 
 /// How a binary writes its log lines: text for people, one JSON object per line for a log
 /// collector (Loki, Elasticsearch, `jq`).
@@ -133,7 +140,7 @@ pub async fn serve(
                 .await;
         }
     });
-    let mut builder = tonic::transport::Server::builder();
+    let mut builder = tonic::transport::Server::builder().max_frame_size(MAX_FRAME_SIZE);
     if let Some(tls) = security.tls() {
         crate::security::use_ring_for_tls();
         builder = builder.tls_config(tls)?;

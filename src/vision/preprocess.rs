@@ -37,28 +37,50 @@ pub fn preprocess_rgb8(
     let scale = p.resize as f32 / width.min(height) as f32;
     let (sw, sh) = (width as f32 * scale, height as f32 * scale);
     let (ox, oy) = ((sw - p.size as f32) / 2.0, (sh - p.size as f32) / 2.0);
-    let n = (p.size * p.size) as usize;
+    let size = p.size as usize;
+    let n = size * size;
     let mut out = vec![0f32; 3 * n];
     let (w, h) = (width as usize, height as usize);
-    for y in 0..p.size as usize {
-        // Pixel centres of the output mapped back into the source image.
-        let sy = ((y as f32 + 0.5 + oy) / scale - 0.5).clamp(0.0, (h - 1) as f32);
-        let (y0, fy) = (sy.floor() as usize, sy.fract());
-        let y1 = (y0 + 1).min(h - 1);
-        for x in 0..p.size as usize {
-            let sx = ((x as f32 + 0.5 + ox) / scale - 0.5).clamp(0.0, (w - 1) as f32);
-            let (x0, fx) = (sx.floor() as usize, sx.fract());
-            let x1 = (x0 + 1).min(w - 1);
+    // The columns' taps are the same on every row: computed once.
+    let columns: Vec<Tap> = (0..size).map(|x| Tap::at(x, ox, scale, w)).collect();
+    for y in 0..size {
+        let row = Tap::at(y, oy, scale, h);
+        let (r0, r1) = (
+            &rgb[row.i0 * w * 3..][..w * 3],
+            &rgb[row.i1 * w * 3..][..w * 3],
+        );
+        for (x, col) in columns.iter().enumerate() {
+            let (a, b) = (col.i0 * 3, col.i1 * 3);
             for c in 0..3 {
-                let at = |xx: usize, yy: usize| rgb[(yy * w + xx) * 3 + c] as f32;
-                let top = at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx;
-                let bottom = at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx;
-                let v = (top * (1.0 - fy) + bottom * fy) / 255.0;
-                out[c * n + y * p.size as usize + x] = (v - p.mean[c]) / p.std[c];
+                let top = r0[a + c] as f32 * (1.0 - col.f) + r0[b + c] as f32 * col.f;
+                let bottom = r1[a + c] as f32 * (1.0 - col.f) + r1[b + c] as f32 * col.f;
+                let v = (top * (1.0 - row.f) + bottom * row.f) / 255.0;
+                out[c * n + y * size + x] = (v - p.mean[c]) / p.std[c];
             }
         }
     }
     Ok(out)
+}
+
+/// One output coordinate's two source taps and the weight of the second.
+struct Tap {
+    i0: usize,
+    i1: usize,
+    f: f32,
+}
+
+impl Tap {
+    /// Output pixel `i`'s centre mapped back into a source side of `len` pixels (offset `o`
+    /// after scaling by `scale`), clamped to the edge.
+    fn at(i: usize, o: f32, scale: f32, len: usize) -> Self {
+        let s = ((i as f32 + 0.5 + o) / scale - 0.5).clamp(0.0, (len - 1) as f32);
+        let i0 = s.floor() as usize;
+        Tap {
+            i0,
+            i1: (i0 + 1).min(len - 1),
+            f: s.fract(),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -119,6 +141,47 @@ mod tests {
         };
         let out = preprocess_rgb8(8, 4, &rgb, &p).unwrap();
         assert!(out[0] < 0.01 && out[3] > 0.99, "{:?}", &out[..4]);
+    }
+
+    /// The per-pixel formula the loop hoists: every value equal to the bit.
+    #[test]
+    fn resampling_equals_the_per_pixel_formula() {
+        let (w, h) = (37usize, 23usize);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7919 % 251) as u8).collect();
+        let p = Preprocess {
+            size: 16,
+            resize: 19,
+            ..imagenet(16)
+        };
+        let out = preprocess_rgb8(w as u32, h as u32, &rgb, &p).unwrap();
+        let scale = p.resize as f32 / h as f32;
+        let (ox, oy) = (
+            (w as f32 * scale - 16.0) / 2.0,
+            (h as f32 * scale - 16.0) / 2.0,
+        );
+        let n = 16 * 16;
+        for y in 0..16 {
+            let sy = ((y as f32 + 0.5 + oy) / scale - 0.5).clamp(0.0, (h - 1) as f32);
+            let (y0, fy) = (sy.floor() as usize, sy.fract());
+            let y1 = (y0 + 1).min(h - 1);
+            for x in 0..16 {
+                let sx = ((x as f32 + 0.5 + ox) / scale - 0.5).clamp(0.0, (w - 1) as f32);
+                let (x0, fx) = (sx.floor() as usize, sx.fract());
+                let x1 = (x0 + 1).min(w - 1);
+                for c in 0..3 {
+                    let at = |xx: usize, yy: usize| rgb[(yy * w + xx) * 3 + c] as f32;
+                    let top = at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx;
+                    let bottom = at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx;
+                    let v = (top * (1.0 - fy) + bottom * fy) / 255.0;
+                    let expected = (v - p.mean[c]) / p.std[c];
+                    assert_eq!(
+                        out[c * n + y * 16 + x].to_bits(),
+                        expected.to_bits(),
+                        "({x}, {y}, {c})"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

@@ -115,11 +115,83 @@ fn runtime_reference(
     Ok(serde_json::from_str(line)?)
 }
 
+/// One run of the disturbance-check loop: the client's wall time per call and the service's
+/// model time, in ms.
+#[derive(Clone)]
+struct Latency {
+    p50: f64,
+    p99: f64,
+    model_p50: f64,
+    similarity: f64,
+}
+
+/// `n` checks in a row, each request built before its timer starts.
+async fn check_latency(
+    c: &mut PerceptionClient<tonic::transport::Channel>,
+    req: &impl Fn() -> v1::CheckDisturbanceRequest,
+    n: usize,
+) -> Result<Latency> {
+    let (mut wall, mut model, mut similarity) = (Vec::new(), Vec::new(), 0.0);
+    for _ in 0..n {
+        let request = req();
+        let t = Instant::now();
+        let r = c.check_disturbance(request).await?.into_inner();
+        wall.push(t.elapsed().as_secs_f64() * 1e3);
+        model.push(r.elapsed_ms);
+        similarity = r.mean_similarity;
+    }
+    wall.sort_by(f64::total_cmp);
+    model.sort_by(f64::total_cmp);
+    Ok(Latency {
+        p50: pct(&wall, 0.5),
+        p99: pct(&wall, 0.99),
+        model_p50: pct(&model, 0.5),
+        similarity,
+    })
+}
+
+/// The parts of a check's wall time outside the model: a call through gRPC and the actor that
+/// runs nothing (`GetPerceptionInfo`), and the check's 224² image sent and rejected by the
+/// server's validation before it reaches the actor (an out-of-range threshold). p50s, ms.
+async fn round_trips(
+    c: &mut PerceptionClient<tonic::transport::Channel>,
+    live: &v1::Image,
+    n: usize,
+) -> Result<(f64, f64)> {
+    let mut info = Vec::new();
+    let mut rejected = Vec::new();
+    for _ in 0..n {
+        let t = Instant::now();
+        c.get_perception_info(v1::GetPerceptionInfoRequest {})
+            .await?;
+        info.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        let r = c
+            .check_disturbance(v1::CheckDisturbanceRequest {
+                reference: Some(v1::check_disturbance_request::Reference::ReferenceId(
+                    "ref".into(),
+                )),
+                image: Some(live.clone()),
+                threshold: 2.0,
+            })
+            .await;
+        rejected.push(t.elapsed().as_secs_f64() * 1e3);
+        anyhow::ensure!(
+            r.as_ref()
+                .is_err_and(|s| s.code() == tonic::Code::InvalidArgument),
+            "a threshold of 2 was not rejected: {r:?}"
+        );
+    }
+    info.sort_by(f64::total_cmp);
+    rejected.sort_by(f64::total_cmp);
+    Ok((pct(&info, 0.5), pct(&rejected, 0.5)))
+}
+
 pub fn run(
     config: PerceptionConfig,
     quick: bool,
     json: Option<PathBuf>,
-    compare: Option<PathBuf>,
+    compare: Option<(PathBuf, usize)>,
 ) -> Result<()> {
     let loaded = load(&config, CancellationToken::new()).map_err(anyhow::Error::msg)?;
     let features_ended = loaded.features.liveness().ended();
@@ -134,49 +206,66 @@ pub fn run(
         println!("miles-perception bench ({} intra-op threads)", config.threads);
 
         c.set_reference(v1::SetReferenceRequest { id: "ref".into(), image: Some(image(224, 1)) }).await?;
+        // Built once: the timed calls clone it (~20 µs) instead of regenerating the texture.
+        let live = image(224, 2);
         let req = || v1::CheckDisturbanceRequest {
             reference: Some(v1::check_disturbance_request::Reference::ReferenceId("ref".into())),
-            image: Some(image(224, 2)),
+            image: Some(live.clone()),
             threshold: 0.0,
         };
         for _ in 0..3 {
             c.check_disturbance(req()).await?;
         }
         let n = if quick { 10 } else { 60 };
-        let (mut wall, mut model, mut similarity) = (Vec::new(), Vec::new(), 0.0);
-        for _ in 0..n {
-            let t = Instant::now();
-            let r = c.check_disturbance(req()).await?.into_inner();
-            wall.push(t.elapsed().as_secs_f64() * 1e3);
-            model.push(r.elapsed_ms);
-            similarity = r.mean_similarity;
-        }
-        wall.sort_by(f64::total_cmp);
-        model.sort_by(f64::total_cmp);
+        let first = check_latency(&mut c, &req, n).await?;
         println!(
             "\nCheckDisturbance, cached reference, 224² RGB8: p50 {:.1} ms, p99 {:.1} ms (model p50 {:.1} ms)",
-            pct(&wall, 0.5),
-            pct(&wall, 0.99),
-            pct(&model, 0.5)
+            first.p50, first.p99, first.model_p50
         );
+        let (info, rejected) = round_trips(&mut c, &live, n).await?;
+        println!("  round trips: GetPerceptionInfo (gRPC and the actor, no model) p50 {info:.2} ms; the 224² image sent and rejected before the actor p50 {rejected:.2} ms");
         // "224": the image sent; the model's own input size is in its manifest.
-        report.insert("check_224_ms".into(), serde_json::json!({"p50": pct(&wall, 0.5), "p99": pct(&wall, 0.99), "model_p50": pct(&model, 0.5)}));
-        if let Some(python) = &compare {
-            let r = runtime_reference(python, &config, n)?;
-            println!(
-                "  the same file in {} ({} threads): session.run p50 {:.1} ms, whole check in numpy p50 {:.1} ms; service/runtime {:.2}",
-                r.framework,
-                config.threads,
-                r.model_p50_ms,
-                r.check_p50_ms,
-                pct(&wall, 0.5) / r.model_p50_ms
-            );
-            println!(
-                "  mean similarity of the two images: service {similarity:.5}, torch-preprocessed {:.5} (difference {:.1e})",
-                r.similarity,
-                (similarity - r.similarity).abs()
-            );
-            report.insert("reference".into(), serde_json::json!({"framework": r.framework, "model_p50": r.model_p50_ms, "check_p50": r.check_p50_ms, "similarity": r.similarity, "service_similarity": similarity}));
+        report.insert("check_224_ms".into(), serde_json::json!({"p50": first.p50, "p99": first.p99, "model_p50": first.model_p50, "info_round_trip_p50": info, "image_rejected_p50": rejected}));
+        if let Some((python, rounds)) = &compare {
+            let mut measured = Vec::new();
+            for round in 1..=*rounds {
+                let service = if round == 1 { first.clone() } else { check_latency(&mut c, &req, n).await? };
+                let r = runtime_reference(python, &config, n)?;
+                println!(
+                    "  {}the same file in {} ({} threads): session.run p50 {:.1} ms, whole check in numpy p50 {:.1} ms; service/runtime: model {:.2}, whole check {:.2}",
+                    if *rounds > 1 { format!("round {round}: service check p50 {:.1} ms, model p50 {:.1} ms; ", service.p50, service.model_p50) } else { String::new() },
+                    r.framework,
+                    config.threads,
+                    r.model_p50_ms,
+                    r.check_p50_ms,
+                    service.model_p50 / r.model_p50_ms,
+                    service.p50 / r.model_p50_ms
+                );
+                if round == 1 {
+                    println!(
+                        "  mean similarity of the two images: service {:.5}, torch-preprocessed {:.5} (difference {:.1e})",
+                        service.similarity,
+                        r.similarity,
+                        (service.similarity - r.similarity).abs()
+                    );
+                    report.insert("reference".into(), serde_json::json!({"framework": r.framework, "model_p50": r.model_p50_ms, "check_p50": r.check_p50_ms, "similarity": r.similarity, "service_similarity": service.similarity}));
+                }
+                measured.push((service, r));
+            }
+            if *rounds > 1 {
+                let ratios = |f: &dyn Fn(&Latency, &Reference) -> f64| {
+                    let v: Vec<f64> = measured.iter().map(|(s, r)| f(s, r)).collect();
+                    let (lo, hi) = v.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+                    (miles::stats::median(v.iter().copied()), lo, hi)
+                };
+                let model = ratios(&|s, r| s.model_p50 / r.model_p50_ms);
+                let check = ratios(&|s, r| s.p50 / r.model_p50_ms);
+                println!(
+                    "  service/runtime over {rounds} alternated rounds, median (range): model {:.2} ({:.2}–{:.2}), whole check {:.2} ({:.2}–{:.2})",
+                    model.0, model.1, model.2, check.0, check.1, check.2
+                );
+                report.insert("rounds".into(), serde_json::json!({"rounds": rounds, "model_ratio_median": model.0, "check_ratio_median": check.0}));
+            }
         }
 
         let clients = 4;
@@ -203,7 +292,8 @@ pub fn run(
         if let Some(policy) = ["bench-compact", "test-compact"].into_iter().find(|n| models.iter().any(|m| m.name == *n)) {
             c.load_model(v1::LoadModelRequest { name: policy.into(), version: 0 }).await?;
             let s = c.create_session(v1::CreateSessionRequest { model: policy.into() }).await?.into_inner();
-            let act = |id: u64| v1::ActRequest { session_id: id, observation: Some(observation(64)) };
+            let obs = std::sync::Arc::new(observation(64));
+            let act = move |id: u64| v1::ActRequest { session_id: id, observation: Some((*obs).clone()) };
             for _ in 0..10 {
                 c.act(act(s.session_id)).await?;
             }
@@ -229,6 +319,7 @@ pub fn run(
             for _ in 0..clients {
                 let mut cc = c.clone();
                 let id = cc.create_session(v1::CreateSessionRequest { model: policy.into() }).await?.into_inner().session_id;
+                let act = act.clone();
                 tasks.push(tokio::spawn(async move {
                     for _ in 0..n / 4 {
                         cc.act(act(id)).await?;

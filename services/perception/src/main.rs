@@ -66,6 +66,10 @@ enum Command {
         /// (benches/reference/ort_bench.py, same threads) and print both side by side.
         #[arg(long)]
         compare: bool,
+        /// With `--compare`: measure the service and the Python peer this many times, alternated,
+        /// and print the median ratio (one run moves with the shared host's load).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        rounds: u32,
         /// The Python that imports onnxruntime (`bash scripts/torch-env.sh` installs one).
         #[arg(
             long,
@@ -97,10 +101,16 @@ fn main() -> Result<()> {
         quick,
         json,
         compare,
+        rounds,
         python,
     }) = cli.command
     {
-        return bench::run(config, quick, json, compare.then_some(python));
+        return bench::run(
+            config,
+            quick,
+            json,
+            compare.then_some((python, rounds as usize)),
+        );
     }
     let cancel = CancellationToken::new();
     let loaded = load(&config, cancel.clone()).map_err(anyhow::Error::msg)?;
