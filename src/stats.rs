@@ -11,9 +11,25 @@ pub fn median(v: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
+/// The smallest and largest of `v`; (+∞, −∞) when empty.
+pub fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
+    v.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+        (lo.min(x), hi.max(x))
+    })
+}
+
 #[cfg(test)]
 mod tests {
-    use super::median;
+    use super::{median, range};
+
+    #[test]
+    fn the_range_of_a_set() {
+        assert_eq!(range([3.0, 1.0, 2.0].into_iter()), (1.0, 3.0));
+        assert_eq!(
+            range(std::iter::empty()),
+            (f64::INFINITY, f64::NEG_INFINITY)
+        );
+    }
 
     #[test]
     fn the_median_of_odd_even_and_empty_sets() {

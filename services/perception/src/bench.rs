@@ -255,7 +255,7 @@ pub fn run(
             if *rounds > 1 {
                 let ratios = |f: &dyn Fn(&Latency, &Reference) -> f64| {
                     let v: Vec<f64> = measured.iter().map(|(s, r)| f(s, r)).collect();
-                    let (lo, hi) = v.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+                    let (lo, hi) = miles::stats::range(v.iter().copied());
                     (miles::stats::median(v.iter().copied()), lo, hi)
                 };
                 let model = ratios(&|s, r| s.model_p50 / r.model_p50_ms);

@@ -289,11 +289,7 @@ fn bench_cmd(
         println!("{:<16} {:>7} {:>13}", "network", "median", "range");
         for (name, r) in ratios {
             let median = miles::stats::median(r.iter().copied());
-            let (lo, hi) = r
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
-                    (lo.min(x), hi.max(x))
-                });
+            let (lo, hi) = miles::stats::range(r.iter().copied());
             let range = format!("{lo:.2}–{hi:.2}");
             println!("{name:<16} {median:>7.2} {range:>13}");
         }
