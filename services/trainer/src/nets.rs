@@ -78,12 +78,16 @@ fn conv(
         .init(d)
 }
 
-/// A 2-D convolution, the same computation as `conv.forward`; a patchify convolution (kernel
-/// = stride, no padding) goes as one matrix product over the permuted input instead. Its
-/// backward pass is then two matrix products, where burn flex's own convolution backward
-/// computes the weight gradient as a convolution with the batch as channels. (The general
-/// im2col by strided slices was measured no faster than burn's convolution: the slices'
-/// backward costs what the products save.)
+/// A 2-D convolution, the same computation as `conv.forward`. On burn flex, a patchify
+/// convolution (kernel = stride, no padding) goes as one matrix product per image over the
+/// permuted input, the weight broadcast over the batch: its backward pass is then two matrix
+/// products, where flex's own convolution backward computes the weight gradient as a
+/// convolution with the batch as channels. Batched per image, the product lands in NCHW order
+/// (one product over the whole batch leaves the channels outermost, and the batch norm and
+/// the convolution after it then read a strided view). Other backends keep their own
+/// convolution: LibTorch's (oneDNN) is faster than the product there (docs/benchmarks.md).
+/// (The general im2col by strided slices was measured no faster than flex's convolution: the
+/// slices' backward costs what the products save.)
 pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let [cout, cin, kh, kw] = conv.weight.dims();
     let [n, _, h, w] = x.dims();
@@ -95,24 +99,21 @@ pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         && conv.groups == 1
         && h % kh == 0
         && w % kw == 0;
-    if !patchify {
+    if !patchify || x.device().inner() != Device::flex() {
         return conv.forward(x);
     }
     let (ho, wo) = (h / kh, w / kw);
-    // Rows in the weight's (cin, kh, kw) order, one column per output pixel of the batch.
+    // Per image, rows in the weight's (cin, kh, kw) order and one column per output pixel.
     let cols = x
         .reshape([n, cin, ho, kh, wo, kw])
-        .permute([1, 3, 5, 0, 2, 4])
-        .reshape([cin * kh * kw, n * ho * wo]);
-    let mut out = conv
-        .weight
-        .val()
-        .reshape([cout, cin * kh * kw])
-        .matmul(cols);
+        .permute([0, 1, 3, 5, 2, 4])
+        .reshape([n, cin * kh * kw, ho * wo]);
+    let weight: Tensor<3> = conv.weight.val().reshape([1, cout, cin * kh * kw]);
+    let mut out = weight.matmul(cols);
     if let Some(b) = &conv.bias {
-        out = out + b.val().reshape([cout, 1]);
+        out = out + b.val().reshape([1, cout, 1]);
     }
-    out.reshape([cout, n, ho, wo]).swap_dims(0, 1)
+    out.reshape([n, cout, ho, wo])
 }
 
 /// Conv → batch norm → ReLU.
@@ -591,6 +592,35 @@ mod tests {
         let (cand, o) = (tanh(g[2].clone()), sigmoid(g[3].clone()));
         let c = f * c + i * cand;
         (o * tanh(c.clone()), c)
+    }
+
+    /// The patchify product is the convolution, forward and all gradients, with and without a
+    /// bias.
+    #[test]
+    fn the_patchify_product_is_the_convolution() {
+        // The product is flex's path; the other backends run the convolution itself.
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        for bias in [false, true] {
+            let c = conv(3, 5, 4, 4, 0, bias, &device);
+            let x = Tensor::<4>::random([2, 3, 8, 12], Distribution::Normal(0.0, 1.0), &device)
+                .require_grad();
+            let (ours, theirs) = (conv_forward(&c, x.clone()), c.forward(x.clone()));
+            assert_eq!(ours.dims(), [2, 5, 2, 3]);
+            assert_close(ours.clone(), theirs.clone());
+            let weights =
+                Tensor::<4>::random([2, 5, 2, 3], Distribution::Normal(0.0, 1.0), &device);
+            let g_ours = (ours * weights.clone()).sum().backward();
+            let g_theirs = (theirs * weights).sum().backward();
+            assert_close(x.grad(&g_ours).unwrap(), x.grad(&g_theirs).unwrap());
+            assert_close(
+                c.weight.grad(&g_ours).unwrap(),
+                c.weight.grad(&g_theirs).unwrap(),
+            );
+            if let Some(b) = &c.bias {
+                assert_close(b.grad(&g_ours).unwrap(), b.grad(&g_theirs).unwrap());
+            }
+        }
     }
 
     #[test]
