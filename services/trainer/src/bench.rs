@@ -142,6 +142,14 @@ pub fn pytorch_reference(
     for n in networks {
         cmd.args(["--network", n]);
     }
+    if crate::heap::enabled() {
+        // Like for like: the peer's glibc keeps its heap between steps as this process's does.
+        let tunables = match std::env::var("GLIBC_TUNABLES") {
+            Ok(t) if !t.is_empty() => format!("{t}:{}", crate::heap::glibc_tunables()),
+            _ => crate::heap::glibc_tunables(),
+        };
+        cmd.env("GLIBC_TUNABLES", tunables);
+    }
     let out = cmd.output().map_err(|e| {
         format!(
             "cannot run {}: {e} (bash scripts/torch-env.sh installs PyTorch and prints its python)",

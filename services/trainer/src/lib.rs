@@ -6,12 +6,14 @@
 //! - [`data`]: dataset → normalised tensors, windows, augmentation.
 //! - [`train`]: the job: checkpoints, resume, cancellation, progress, registration.
 //! - [`export`]: the networks as ONNX graphs.
+//! - [`heap`]: glibc's heap kept between training steps (the binary sets it first).
 //! - [`report`]: the loss plot.
 //! - [`store_job`]: `--store`, a job whose dataset, checkpoints and registry are in object storage.
 
 pub mod bench;
 pub mod data;
 pub mod export;
+pub mod heap;
 pub mod keypoints;
 pub mod nets;
 pub mod report;

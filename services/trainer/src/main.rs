@@ -223,6 +223,7 @@ fn inspect_cmd(dataset: &std::path::Path, frames: bool) -> Result<()> {
 }
 
 fn main() -> Result<()> {
+    let heap_kept = miles_trainer::heap::keep_freed_memory();
     // The daemon that spawns it passes its own MILES_LOG_FORMAT on (text, or json lines).
     let fmt = tracing_subscriber::fmt()
         .with_env_filter(
@@ -234,6 +235,10 @@ fn main() -> Result<()> {
     } else {
         fmt.init();
     }
+    tracing::debug!(
+        heap_kept,
+        "glibc's heap kept between steps (MILES_TRAINER_HEAP)"
+    );
     match Cli::parse().command {
         Command::Train(a) => train_cmd(*a),
         Command::TrainKeypoints(a) => keypoints_cmd(*a),
@@ -271,6 +276,12 @@ fn bench_cmd(
         bench_burn(&archs, image_size, steps)?;
         return Ok(());
     };
+    if miles_trainer::heap::enabled() {
+        println!(
+            "(PyTorch runs with this process's heap: GLIBC_TUNABLES={}; MILES_TRAINER_HEAP=default leaves both to glibc's defaults)",
+            miles_trainer::heap::glibc_tunables()
+        );
+    }
     let mut ratios: Vec<(&'static str, Vec<f64>)> = Vec::new();
     for round in 1..=rounds {
         if rounds > 1 {
