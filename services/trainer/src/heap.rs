@@ -5,7 +5,8 @@
 //! kernel once more than 128 KiB of it is free. A training step allocates and frees the same
 //! megabytes of activations and gradients every step, so by default each step gets them as
 //! fresh pages, zero-filled and faulted in one by one — in a virtual machine, where a page fault
-//! is expensive, a large part of the step (docs/benchmarks.md, "The heap between steps").
+//! is expensive, a large part of the step (docs/benchmarks.md, "The stem on LibTorch, and the
+//! heap between steps").
 //! [`keep_freed_memory`] raises both thresholds, so that the step reuses what the last one freed;
 //! the process keeps its peak heap, as PyTorch's GPU caching allocator keeps its peak.
 
