@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::prelude::*;
 
 use crate::TrainError;
@@ -56,7 +56,7 @@ pub fn throughput(arch: Architecture, size: u32, steps: usize) -> Result<Through
     let device = Device::default().autodiff();
     device.seed(0);
     let model = BcPolicy::new(&PolicyConfig::new(arch, size), &device);
-    let mut optim = AdamWConfig::new().init();
+    let mut optim = crate::adamw::AdamW::default().init();
     let n = batch * seq;
     let b = crate::data::Batch::random(batch, seq, size, 0);
     let mut phases = Phases::default();

@@ -9,7 +9,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::AdamWConfig;
 use burn::prelude::*;
 use burn::tensor::activation::{log_softmax, softplus};
 use rand::{Rng, SeedableRng};
@@ -155,28 +154,42 @@ struct Batch {
 
 fn batch(samples: &[&Sample], cfg: &KeypointTrainConfig, stages: usize, device: &Device) -> Batch {
     let (s, r, b) = (cfg.image_size as usize, cfg.recon_size, samples.len());
-    let cat = |f: &dyn Fn(&Sample) -> Vec<f32>| samples.iter().flat_map(|x| f(x)).collect();
-    let onehot = |x: &Sample| {
-        (0..stages)
-            .map(|i| f32::from(u8::from(i == x.stage)))
-            .collect()
+    // Each field of every sample, one after another, copied a slice at a time (an iterator
+    // over cloned vectors goes element by element: ~1 ms a step for a batch of 32 images).
+    let cat = |f: &dyn Fn(&Sample, &mut Vec<f32>)| {
+        let mut out = Vec::new();
+        for x in samples {
+            f(x, &mut out);
+        }
+        out
     };
     Batch {
-        images: Tensor::from_data(
-            TensorData::new(cat(&|x| x.image.clone()), [b, 3, s, s]),
+        images: data(
+            cat(&|x, o| o.extend_from_slice(&x.image)),
+            [b, 3, s, s],
             device,
         ),
-        targets: Tensor::from_data(
-            TensorData::new(cat(&|x| x.target.clone()), [b, cfg.recon_channels * r * r]),
+        targets: data(
+            cat(&|x, o| o.extend_from_slice(&x.target)),
+            [b, cfg.recon_channels * r * r],
             device,
         ),
-        actions: Tensor::from_data(TensorData::new(cat(&|x| x.action.to_vec()), [b, 7]), device),
-        stage_onehot: Tensor::from_data(TensorData::new(cat(&onehot), [b, stages]), device),
-        reached: Tensor::from_data(
-            TensorData::new(cat(&|x| vec![f32::from(u8::from(x.reached))]), [b, 1]),
+        actions: data(cat(&|x, o| o.extend_from_slice(&x.action)), [b, 7], device),
+        stage_onehot: data(
+            cat(&|x, o| o.extend((0..stages).map(|i| f32::from(u8::from(i == x.stage))))),
+            [b, stages],
+            device,
+        ),
+        reached: data(
+            cat(&|x, o| o.push(f32::from(u8::from(x.reached)))),
+            [b, 1],
             device,
         ),
     }
+}
+
+fn data<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(values, shape), device)
 }
 
 /// The weighted sum of the four losses; `pos_weight` balances the rare "reached" frames.
@@ -302,9 +315,7 @@ pub fn run(
         per_stage_heads: cfg.per_stage_heads,
     };
     let mut model = Dsae::new(&dcfg, &device);
-    let mut optim = AdamWConfig::new()
-        .with_weight_decay(cfg.weight_decay)
-        .init();
+    let mut optim = crate::adamw::AdamW::new(cfg.weight_decay).init();
     let parameters = model.num_params();
     on_progress(Progress::Started {
         episodes: prepared.len(),
@@ -629,7 +640,7 @@ pub fn throughput(
         .collect();
     let refs: Vec<&Sample> = samples.iter().collect();
     let model = Dsae::new(dcfg, &device);
-    let mut optim = AdamWConfig::new().init();
+    let mut optim = crate::adamw::AdamW::default().init();
     let step = |model: Dsae| {
         let b = batch(&refs, &cfg, dcfg.stages, &device);
         let l = loss(&model, b, &cfg.weights, 4.0);

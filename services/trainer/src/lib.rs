@@ -3,6 +3,7 @@
 //! the perception service.
 //!
 //! - [`nets`]: the networks (ResNet-18 or compact CNN + force MLP + LSTM; the DSAE).
+//! - [`adamw`]: AdamW, burn's update in fewer tensor operations.
 //! - [`data`]: dataset → normalised tensors, windows, augmentation.
 //! - [`train`]: the job: checkpoints, resume, cancellation, progress, registration.
 //! - [`export`]: the networks as ONNX graphs.
@@ -10,6 +11,7 @@
 //! - [`report`]: the loss plot.
 //! - [`store_job`]: `--store`, a job whose dataset, checkpoints and registry are in object storage.
 
+pub mod adamw;
 pub mod bench;
 pub mod data;
 pub mod export;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::prelude::*;
 use miles::dataset::{Episode, validate_episodes};
 use miles_store::{DatasetStore, write_atomic};
@@ -282,9 +282,7 @@ pub fn run(
     device.seed(cfg.seed);
     let pcfg = PolicyConfig::new(cfg.architecture, cfg.image_size as usize);
     let model = BcPolicy::new(&pcfg, &device);
-    let optim = AdamWConfig::new()
-        .with_weight_decay(cfg.weight_decay)
-        .init();
+    let optim = crate::adamw::AdamW::new(cfg.weight_decay).init();
     let work = cfg.work_dir();
     std::fs::create_dir_all(&work)
         .map_err(|e| TrainError::Io(format!("{}: {e}", work.display())))?;
