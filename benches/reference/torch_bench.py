@@ -12,10 +12,16 @@ Prints one JSON object per network on stdout (the BC policies with their step's 
   {"network": "compact", "image_size": 64, "batch": 16, "seq": 8, "frames_per_s": ..., ...}
 
   python benches/reference/torch_bench.py --image-size 64 --steps 6 --threads 2
+
+With --turns (one BC network), it takes turns with `miles-trainer bench --compare --turns K`:
+after a warm-up step it prints {"ready": true}, then for each line "N" on stdin runs N steps and
+prints {"seconds": [each step's wall seconds], "phases": {the parts, summed over the N}}, until
+stdin closes.
 """
 
 import argparse
 import json
+import sys
 import time
 
 import torch
@@ -122,9 +128,13 @@ class Dsae(nn.Module):
         return self.decoder(kp), self.action(kp), self.stage(kp), self.reached(kp)
 
 
+ADAMW_FUSED = False  # --adamw fused: one ATen kernel for all parameters (PyTorch's CPU default is a loop)
+
+
 def adamw(model):
     """burn's AdamWConfig::new() with the bench's learning rate."""
-    return torch.optim.AdamW(model.parameters(), lr=1e-3, betas=(0.9, 0.999), eps=1e-5, weight_decay=1e-4)
+    return torch.optim.AdamW(model.parameters(), lr=1e-3, betas=(0.9, 0.999), eps=1e-5, weight_decay=1e-4,
+                             fused=ADAMW_FUSED)
 
 
 def seconds_per_step(step, steps):
@@ -135,7 +145,22 @@ def seconds_per_step(step, steps):
     return (time.perf_counter() - t0) / max(steps, 1)
 
 
-def bench_policy(architecture, size, steps):
+def serve_turns(step, phases):
+    """--turns: the steps each stdin line asks for, each one timed, and the turn's step parts
+    summed (`phases`, which `step` adds to)."""
+    step()  # warm-up, as seconds_per_step's
+    print(json.dumps({"ready": True}), flush=True)
+    for line in sys.stdin:
+        seconds, before = [], dict(phases)
+        for _ in range(int(line)):
+            t0 = time.perf_counter()
+            step()
+            seconds.append(time.perf_counter() - t0)
+        parts = {k: phases[k] - before[k] for k in phases}
+        print(json.dumps({"seconds": seconds, "phases": parts}), flush=True)
+
+
+def bench_policy(architecture, size, steps, turns=False):
     b, t = 16, 8
     model = BcPolicy(architecture).train()
     optim = adamw(model)
@@ -162,6 +187,8 @@ def bench_policy(architecture, size, steps):
                 phases[k] += d
         timed[0] += 1
 
+    if turns:
+        return serve_turns(step, phases)
     dt = seconds_per_step(step, steps)
     return dict(network=architecture, image_size=size, batch=b, seq=t, frames=b * t, seconds_per_step=dt,
                 frames_per_s=b * t / dt, parameters=sum(p.numel() for p in model.parameters()),
@@ -198,13 +225,23 @@ def main():
     ap.add_argument("--threads", type=int, default=0, help="intra-op threads (0: PyTorch's default)")
     ap.add_argument("--network", action="append", choices=["compact", "miles-resnet18", "self-replay-dsae"],
                     help="repeatable; all three when absent")
+    ap.add_argument("--adamw", choices=["for-loop", "fused"], default="for-loop",
+                    help="PyTorch's CPU default (a loop of tensor ops per parameter), or fused=True")
+    ap.add_argument("--turns", action="store_true",
+                    help="take turns with miles-trainer bench (one BC network): see above")
     a = ap.parse_args()
+    global ADAMW_FUSED
+    ADAMW_FUSED = a.adamw == "fused"
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     torch.manual_seed(0)
+    if a.turns:
+        if a.network is None or len(a.network) != 1 or a.network[0] == "self-replay-dsae":
+            ap.error("--turns takes one --network, compact or miles-resnet18")
+        return bench_policy(a.network[0], a.image_size, 0, turns=True)
     for net in a.network or ["compact", "miles-resnet18", "self-replay-dsae"]:
         r = bench_dsae(a.steps) if net == "self-replay-dsae" else bench_policy(net, a.image_size, a.steps)
-        r.update(framework=f"pytorch {torch.__version__}", threads=torch.get_num_threads())
+        r.update(framework=f"pytorch {torch.__version__}" + (", fused AdamW" if ADAMW_FUSED else ""), threads=torch.get_num_threads())
         print(json.dumps(r), flush=True)
 
 

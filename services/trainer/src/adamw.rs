@@ -53,6 +53,11 @@ impl Optimizer for AdamW {
         grad: Tensor<D>,
         state: Option<Self::State<D>>,
     ) -> (Tensor<D>, Option<Self::State<D>>) {
+        #[cfg(feature = "tch")]
+        let (tensor, grad, state) = match libtorch::step(self, lr, tensor, grad, state) {
+            Ok(done) => return done,
+            Err(inputs) => inputs,
+        };
         let momentum = update_moments(self, grad, state.map(|s| s.momentum));
         let tensor = update_parameter(self, lr, tensor, &momentum);
         (tensor, Some(AdamWState::new(momentum)))
@@ -106,17 +111,100 @@ fn update_parameter<const D: usize>(
     }
 }
 
+/// On LibTorch (`--features tch`), the whole step as one ATen kernel, PyTorch's
+/// `AdamW(fused=True)`: one pass over the parameter, its gradient and its moments, in place.
+#[cfg(feature = "tch")]
+#[allow(deprecated)] // burn marks its LibTorch backend deprecated; vendor/ carries a patched copy
+mod libtorch {
+    use super::AdamW;
+    use burn::optim::{AdamWState, AdaptiveMomentumState, LearningRate};
+    use burn::prelude::*;
+    use burn_tch::{AdamWStep, LibTorch, fused_adamw};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    pub(super) static FUSED_STEPS: AtomicUsize = AtomicUsize::new(0);
+
+    type Inputs<const D: usize> = (Tensor<D>, Tensor<D>, Option<AdamWState<D>>);
+    type Stepped<const D: usize> = (Tensor<D>, Option<AdamWState<D>>);
+
+    /// The fused step where the parameter lives on LibTorch's CPU device and the kernel takes
+    /// it; the inputs back otherwise (the tensor-op step then runs). (The inputs are moved
+    /// back, not boxed: once per parameter and step.)
+    #[allow(clippy::result_large_err)]
+    pub(super) fn step<const D: usize>(
+        a: &AdamW,
+        lr: LearningRate,
+        tensor: Tensor<D>,
+        grad: Tensor<D>,
+        state: Option<AdamWState<D>>,
+    ) -> Result<Stepped<D>, Inputs<D>> {
+        if tensor.device().inner() != Device::libtorch() {
+            return Err((tensor, grad, state));
+        }
+        let prim = |t: Tensor<D>| t.try_into_primitive::<LibTorch>().expect("on LibTorch");
+        let wrap = |t| Tensor::<D>::from_primitive::<LibTorch>(t);
+        let fresh = state.is_none();
+        let (time, m, v) = match state {
+            Some(s) => (s.momentum.time, s.momentum.moment_1, s.momentum.moment_2),
+            None => (0, tensor.zeros_like(), tensor.zeros_like()),
+        };
+        let h = AdamWStep {
+            step: time + 1,
+            lr,
+            beta1: a.beta_1 as f64,
+            beta2: a.beta_2 as f64,
+            weight_decay: a.weight_decay as f64,
+            eps: a.epsilon as f64,
+        };
+        let g = prim(grad);
+        let moments =
+            |time, m, v| AdamWState::new(AdaptiveMomentumState::new(time, wrap(m), wrap(v)));
+        match fused_adamw(prim(tensor), &g, prim(m), prim(v), h) {
+            Ok([p, m, v]) => {
+                FUSED_STEPS.fetch_add(1, Ordering::Relaxed);
+                Ok((wrap(p), Some(moments(time + 1, m, v))))
+            }
+            Err([p, m, v]) => Err((wrap(p), wrap(g), (!fresh).then(|| moments(time, m, v)))),
+        }
+    }
+}
+
+/// How many parameter updates took LibTorch's fused kernel in this process (0 without
+/// `--features tch`): what the LibTorch backend test checks the path by.
+pub fn fused_steps() -> usize {
+    #[cfg(feature = "tch")]
+    {
+        libtorch::FUSED_STEPS.load(std::sync::atomic::Ordering::Relaxed)
+    }
+    #[cfg(not(feature = "tch"))]
+    {
+        0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use burn::nn::{Linear, LinearConfig};
     use burn::optim::{AdamWConfig, GradientsParams};
 
+    /// `steps` steps of `optim` on one linear layer from fixed weights and inputs (no random
+    /// draws: tests share burn's generator across threads).
     fn train(mut optim: ModuleOptimizer, steps: usize) -> Vec<f32> {
         let device = Device::default().autodiff();
-        device.seed(7);
+        let fixed = |n: usize, k: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i * k % 23) as f32 - 11.0) / 10.0)
+                .collect()
+        };
         let mut model: Linear = LinearConfig::new(5, 3).init(&device);
-        let x = Tensor::<2>::random([8, 5], burn::tensor::Distribution::Default, &device);
+        model.weight = model.weight.map(|_| {
+            Tensor::from_data(TensorData::new(fixed(15, 7), [5, 3]), &device).require_grad()
+        });
+        model.bias = model.bias.map(|b| {
+            b.map(|_| Tensor::from_data(TensorData::new(fixed(3, 5), [3]), &device).require_grad())
+        });
+        let x = Tensor::<2>::from_data(TensorData::new(fixed(40, 13), [8, 5]), &device);
         for i in 0..steps {
             let y = model.forward(x.clone().mul_scalar(1.0 + i as f32 * 0.1));
             let loss = y.square().mean();

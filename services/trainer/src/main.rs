@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use miles_trainer::bench::PeerAdamW;
 use miles_trainer::keypoints::{self, KeypointTrainConfig};
 use miles_trainer::nets::Architecture;
 use miles_trainer::store_job::StoreJob;
@@ -56,6 +57,15 @@ enum Command {
             default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../../.cache/torch-venv/bin/python")
         )]
         python: PathBuf,
+        /// With --compare: PyTorch's AdamW as it defaults on the CPU (a loop of tensor ops
+        /// per parameter) or `fused=True` (one kernel; the LibTorch backend's step is fused).
+        #[arg(long, value_enum, default_value_t = PeerAdamW::ForLoop)]
+        peer_adamw: PeerAdamW,
+        /// With --compare: the BC networks' steps in turns of this many, burn's and PyTorch's
+        /// alternating between two live processes for --steps steps each (instead of whole
+        /// runs one after the other), and the ratio of their median steps.
+        #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+        turns: Option<u32>,
     },
     /// Append every episode of each `--dataset` to the dataset at `--into` (made if missing):
     /// MILES B.5's shared policy trains on the training instances' fused datasets merged.
@@ -251,12 +261,23 @@ fn main() -> Result<()> {
             compare,
             rounds,
             python,
-        } => bench_cmd(
-            image_size,
-            steps,
-            architecture,
-            compare.then_some((python.as_path(), rounds)),
-        ),
+            peer_adamw,
+            turns,
+        } => match (compare, turns) {
+            (true, Some(k)) => bench_in_turns(
+                image_size,
+                steps,
+                architecture,
+                (python.as_path(), peer_adamw),
+                k as usize,
+            ),
+            _ => bench_cmd(
+                image_size,
+                steps,
+                architecture,
+                compare.then_some((python.as_path(), rounds, peer_adamw)),
+            ),
+        },
     }
 }
 
@@ -266,13 +287,13 @@ fn bench_cmd(
     image_size: u32,
     steps: usize,
     architecture: Option<Architecture>,
-    compare: Option<(&std::path::Path, u32)>,
+    compare: Option<(&std::path::Path, u32, PeerAdamW)>,
 ) -> Result<()> {
     let archs = match architecture {
         Some(a) => vec![a],
         None => vec![Architecture::Compact, Architecture::MilesResnet18],
     };
-    let Some((python, rounds)) = compare else {
+    let Some((python, rounds, adamw)) = compare else {
         bench_burn(&archs, image_size, steps)?;
         return Ok(());
     };
@@ -288,7 +309,7 @@ fn bench_cmd(
             println!("\n== round {round} of {rounds}");
         }
         let burn = bench_burn(&archs, image_size, steps)?;
-        for (name, ratio) in compare_with_pytorch(python, burn, image_size, steps)? {
+        for (name, ratio) in compare_with_pytorch(python, burn, image_size, steps, adamw)? {
             match ratios.iter_mut().find(|(n, _)| *n == name) {
                 Some((_, r)) => r.push(ratio),
                 None => ratios.push((name, vec![ratio])),
@@ -306,6 +327,98 @@ fn bench_cmd(
         }
     }
     Ok(())
+}
+
+/// `bench --compare --turns K`: each BC network's step, burn's and PyTorch's in turns of `K`.
+fn bench_in_turns(
+    image_size: u32,
+    steps: usize,
+    architecture: Option<Architecture>,
+    (python, adamw): (&std::path::Path, PeerAdamW),
+    per_turn: usize,
+) -> Result<()> {
+    let archs = match architecture {
+        Some(a) => vec![a],
+        None => vec![Architecture::Compact, Architecture::MilesResnet18],
+    };
+    let threads = burn_threads();
+    for a in archs {
+        let mut peer =
+            miles_trainer::bench::PeerTurns::start(python, a.name(), image_size, threads, adamw)
+                .map_err(anyhow::Error::msg)?;
+        let (r, turns) = miles_trainer::bench::throughput_beside(
+            a,
+            image_size,
+            steps,
+            Some((&mut peer, per_turn)),
+        )?;
+        let ms = |v: &[f64]| {
+            let (lo, hi) = quartiles(v);
+            format!(
+                "{:.2} ms ({:.2}–{:.2})",
+                median(v) * 1e3,
+                lo * 1e3,
+                hi * 1e3
+            )
+        };
+        println!(
+            "{} {}², burn and PyTorch ({adamw:?} AdamW, {threads} threads) in turns of {per_turn}, {} steps each; median step (quartiles):",
+            a.name(),
+            image_size,
+            turns.ours.len()
+        );
+        println!("  burn     {}", ms(&turns.ours));
+        println!("  pytorch  {}", ms(&turns.peer));
+        // Each turn's pair: PyTorch's median step over burn's (burn's pace relative to PyTorch's).
+        let per_pair: Vec<f64> = turns
+            .ours
+            .chunks(per_turn)
+            .zip(turns.peer.chunks(per_turn))
+            .map(|(o, p)| median(p) / median(o))
+            .collect();
+        let (lo, hi) = quartiles(&per_pair);
+        println!(
+            "  burn/pytorch {:.2} (the medians); per turn {:.2} (quartiles {lo:.2}–{hi:.2}, {} turns)",
+            median(&turns.peer) / median(&turns.ours),
+            median(&per_pair),
+            per_pair.len()
+        );
+        if let Some(p) = r.phases {
+            let k = turns.peer.len().max(1) as f64;
+            let q = &turns.peer_phases;
+            let peer = miles_trainer::bench::Phases {
+                upload: q.upload / k,
+                forward: q.forward / k,
+                backward: q.backward / k,
+                optimizer: q.optimizer / k,
+            };
+            println!("  ms per step by part, mean:");
+            println!("    burn     {}", phases_line(&p));
+            println!("    pytorch  {}", phases_line(&peer));
+        }
+    }
+    Ok(())
+}
+
+fn median(v: &[f64]) -> f64 {
+    miles::stats::median(v.iter().copied())
+}
+
+/// The lower and upper quartiles (nearest rank).
+fn quartiles(v: &[f64]) -> (f64, f64) {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let at = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
+    (at(0.25), at(0.75))
+}
+
+/// burn's rayon pool: RAYON_NUM_THREADS, else one thread per core (the peer gets as many).
+fn burn_threads() -> usize {
+    std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
 /// One network's burn measurement: name, frames/s and (BC policies) the step's parts.
@@ -357,16 +470,13 @@ fn compare_with_pytorch(
     burn: Vec<BurnFigure>,
     image_size: u32,
     steps: usize,
+    adamw: PeerAdamW,
 ) -> Result<Vec<(&'static str, f64)>> {
-    // burn's rayon pool: RAYON_NUM_THREADS, else one thread per core.
-    let threads = std::env::var("RAYON_NUM_THREADS")
-        .ok()
-        .and_then(|v| v.parse::<usize>().ok())
-        .filter(|&n| n > 0)
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = burn_threads();
     let names: Vec<&str> = burn.iter().map(|(n, _, _)| *n).collect();
-    let torch = miles_trainer::bench::pytorch_reference(python, &names, image_size, steps, threads)
-        .map_err(anyhow::Error::msg)?;
+    let torch =
+        miles_trainer::bench::pytorch_reference(python, &names, image_size, steps, threads, adamw)
+            .map_err(anyhow::Error::msg)?;
     let framework = torch.first().map_or("pytorch", |r| r.framework.as_str());
     println!("\nthe same step in {framework} ({threads} threads), frames/s:");
     println!(

@@ -222,3 +222,63 @@ fn keypoint_network_gradients_agree_with_flex() {
     let bt = one_step(initial(), &Device::libtorch().autodiff(), loss, dsae_norms);
     assert_agree("self-replay-dsae", &a, &bt, 2, 12);
 }
+
+/// A linear layer trained 20 steps with the trainer's AdamW, on burn flex (the tensor-op step)
+/// and on LibTorch (ATen's fused kernel, in place): the same parameters after, and every
+/// update on LibTorch went through the fused kernel.
+#[test]
+fn fused_adamw_on_libtorch_is_the_tensor_op_step() {
+    use burn::nn::{Linear, LinearConfig};
+    use miles_trainer::adamw::{AdamW, fused_steps};
+
+    let flex = Device::flex().autodiff();
+    flex.seed(9);
+    let record = LinearConfig::new(6, 4).init(&flex).into_record();
+    let x: Vec<f32> = (0..8 * 6)
+        .map(|i| ((i * 37 % 17) as f32 - 8.0) / 5.0)
+        .collect();
+    let train = |device: &Device| {
+        let mut model: Linear = LinearConfig::new(6, 4)
+            .init(&flex)
+            .load_record(record.clone())
+            .fork(device);
+        let mut optim = AdamW::new(0.05).init();
+        let x = Tensor::<2>::from_data(TensorData::new(x.clone(), [8, 6]), device);
+        for i in 0..20 {
+            let loss = model
+                .forward(x.clone().mul_scalar(1.0 + i as f32 * 0.05))
+                .sub_scalar(0.3)
+                .square()
+                .mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(1e-2, model, grads);
+        }
+        [host(model.weight.val()), host(model.bias.unwrap().val())]
+    };
+    let before = fused_steps();
+    let a = train(&flex);
+    assert_eq!(fused_steps(), before, "flex took the fused kernel");
+    let b = train(&Device::libtorch().autodiff());
+    assert_eq!(
+        fused_steps() - before,
+        2 * 20,
+        "weight and bias, 20 steps each"
+    );
+    let start = host(
+        LinearConfig::new(6, 4)
+            .init(&flex)
+            .load_record(record.clone())
+            .weight
+            .val(),
+    );
+    for (name, (pa, pb)) in ["weight", "bias"].iter().zip(a.iter().zip(&b)) {
+        for (x, y) in pa.iter().zip(pb) {
+            assert!(
+                (x - y).abs() <= 1e-5 * x.abs().max(1.0),
+                "{name}: flex {x}, LibTorch {y}"
+            );
+        }
+    }
+    // The 20 steps moved the weights (the comparison is not between two untouched copies).
+    assert!(a[0].iter().zip(&start).any(|(x, s)| (x - s).abs() > 0.05));
+}
