@@ -286,34 +286,49 @@ impl PackedLstm {
         }
     }
 
-    /// `x`: [batch, seq, input] → hidden states [batch, seq, H] and the final (h, c).
+    /// `x`: [batch, seq ≥ 1, input] → hidden states [batch, seq, H] and the final (h, c); no
+    /// `state` is the zero state. The graph is kept small, each op being a node burn's autodiff
+    /// walks back: both biases added once to the sequence's input projection, one sigmoid over
+    /// the packed gates, no recurrent term from the zero state (LibTorch's compact step 1–4%
+    /// faster than the textbook cell's graph; docs/benchmarks.md).
     pub fn forward(
         &self,
         x: Tensor<3>,
         state: Option<(Tensor<2>, Tensor<2>)>,
     ) -> (Tensor<3>, (Tensor<2>, Tensor<2>)) {
         let [b, t, _] = x.dims();
-        let h4 = 4 * self.hidden;
-        let device = x.device();
-        let zx = self.wx.forward(x); // [b, t, 4H]
-        let (mut h, mut c) = state.unwrap_or_else(|| {
-            (
-                Tensor::zeros([b, self.hidden], &device),
-                Tensor::zeros([b, self.hidden], &device),
-            )
-        });
+        let hd = self.hidden;
+        let h4 = 4 * hd;
+        // Both biases added once, to the whole sequence's input projection.
+        let bias = match (&self.wx.bias, &self.wh.bias) {
+            (Some(bx), Some(bh)) => Some(bx.val() + bh.val()),
+            (Some(b), None) | (None, Some(b)) => Some(b.val()),
+            (None, None) => None,
+        };
+        let zx = burn::tensor::module::linear(x, self.wx.weight.val(), bias); // [b, t, 4H]
+        let mut hc = state;
         let mut outs = Vec::with_capacity(t);
         for step in 0..t {
-            let z = zx.clone().narrow(1, step, 1).reshape([b, h4]) + self.wh.forward(h);
-            let g = z.chunk(4, 1);
-            let i = sigmoid(g[0].clone());
-            let f = sigmoid(g[1].clone());
-            let cand = tanh(g[2].clone());
-            let o = sigmoid(g[3].clone());
-            c = f * c + i * cand;
-            h = o * tanh(c.clone());
+            let zs = zx.clone().narrow(1, step, 1).reshape([b, h4]);
+            // From a zero state (no `state` given) the first step has no recurrent term.
+            let z = match &hc {
+                Some((h, _)) => zs + h.clone().matmul(self.wh.weight.val()),
+                None => zs,
+            };
+            // One sigmoid over the packed gates (i, f, o read from it), tanh of the candidate.
+            let s = sigmoid(z.clone());
+            let i = s.clone().narrow(1, 0, hd);
+            let o = s.clone().narrow(1, 3 * hd, hd);
+            let cand = tanh(z.narrow(1, 2 * hd, hd));
+            let c = match hc {
+                Some((_, c)) => s.narrow(1, hd, hd) * c + i * cand,
+                None => i * cand,
+            };
+            let h = o * tanh(c.clone());
             outs.push(h.clone().unsqueeze_dim(1));
+            hc = Some((h, c));
         }
+        let (h, c) = hc.expect("at least one step");
         (Tensor::cat(outs, 1), (h, c))
     }
 }
