@@ -247,7 +247,7 @@ impl PeerTurns {
             stdin,
             stdout,
         };
-        let ready: serde_json::Value = peer.read_line()?;
+        let ready: serde_json::Value = peer.read_line("before its turns")?;
         if ready.get("ready") != Some(&serde_json::Value::Bool(true)) {
             return Err(format!("the reference did not start its turns: {ready}"));
         }
@@ -266,15 +266,25 @@ impl PeerTurns {
             seconds: Vec<f64>,
             phases: Phases,
         }
-        let turn: Turn = self.read_line()?;
+        let turn: Turn = self.read_line("during its turns")?;
         Ok((turn.seconds, turn.phases))
     }
 
-    fn read_line<T: serde::de::DeserializeOwned>(&mut self) -> Result<T, String> {
+    /// One JSON line from the peer; `when` says where in the protocol, for the error.
+    fn read_line<T: serde::de::DeserializeOwned>(&mut self, when: &str) -> Result<T, String> {
         use std::io::BufRead;
         let mut line = String::new();
         match self.stdout.read_line(&mut line) {
-            Ok(0) => Err("the reference exited during its turns".to_string()),
+            Ok(0) => {
+                let status = match self.child.wait() {
+                    Ok(s) => s.to_string(),
+                    Err(e) => e.to_string(),
+                };
+                Err(format!(
+                    "the reference ({}) exited {when} ({status}; its stderr is above)",
+                    reference_script().display()
+                ))
+            }
             Ok(_) => {
                 serde_json::from_str(&line).map_err(|e| format!("bad reference line {line:?}: {e}"))
             }

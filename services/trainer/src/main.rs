@@ -59,12 +59,12 @@ enum Command {
         python: PathBuf,
         /// With --compare: PyTorch's AdamW as it defaults on the CPU (a loop of tensor ops
         /// per parameter) or `fused=True` (one kernel; the LibTorch backend's step is fused).
-        #[arg(long, value_enum, default_value_t = PeerAdamW::ForLoop)]
+        #[arg(long, value_enum, default_value_t = PeerAdamW::ForLoop, requires = "compare")]
         peer_adamw: PeerAdamW,
         /// With --compare: the BC networks' steps in turns of this many, burn's and PyTorch's
         /// alternating between two live processes for --steps steps each (instead of whole
         /// runs one after the other), and the ratio of their median steps.
-        #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+        #[arg(long, value_parser = clap::value_parser!(u32).range(1..), requires = "compare", conflicts_with = "rounds")]
         turns: Option<u32>,
     },
     /// Append every episode of each `--dataset` to the dataset at `--into` (made if missing):
@@ -404,7 +404,7 @@ fn median(v: &[f64]) -> f64 {
     miles::stats::median(v.iter().copied())
 }
 
-/// The lower and upper quartiles (nearest rank).
+/// The lower and upper quartiles (the sorted values at the rounded linear index).
 fn quartiles(v: &[f64]) -> (f64, f64) {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);

@@ -225,7 +225,9 @@ fn keypoint_network_gradients_agree_with_flex() {
 
 /// A linear layer trained 20 steps with the trainer's AdamW, on burn flex (the tensor-op step)
 /// and on LibTorch (ATen's fused kernel, in place): the same parameters after, and every
-/// update on LibTorch went through the fused kernel.
+/// update on LibTorch went through the fused kernel; and on LibTorch with a clone of the
+/// layer held over each step (the kernel must not write into shared storage): the tensor-op
+/// step, the same parameters again. (One test: the fused-update counter is process-wide.)
 #[test]
 fn fused_adamw_on_libtorch_is_the_tensor_op_step() {
     use burn::nn::{Linear, LinearConfig};
@@ -237,7 +239,7 @@ fn fused_adamw_on_libtorch_is_the_tensor_op_step() {
     let x: Vec<f32> = (0..8 * 6)
         .map(|i| ((i * 37 % 17) as f32 - 8.0) / 5.0)
         .collect();
-    let train = |device: &Device| {
+    let train = |device: &Device, hold_a_clone: bool| {
         let mut model: Linear = LinearConfig::new(6, 4)
             .init(&flex)
             .load_record(record.clone())
@@ -251,18 +253,27 @@ fn fused_adamw_on_libtorch_is_the_tensor_op_step() {
                 .square()
                 .mean();
             let grads = GradientsParams::from_grads(loss.backward(), &model);
+            let held = hold_a_clone.then(|| model.clone());
             model = optim.step(1e-2, model, grads);
+            drop(held);
         }
         [host(model.weight.val()), host(model.bias.unwrap().val())]
     };
     let before = fused_steps();
-    let a = train(&flex);
+    let a = train(&flex, false);
     assert_eq!(fused_steps(), before, "flex took the fused kernel");
-    let b = train(&Device::libtorch().autodiff());
+    let b = train(&Device::libtorch().autodiff(), false);
     assert_eq!(
         fused_steps() - before,
         2 * 20,
         "weight and bias, 20 steps each"
+    );
+    let fused = fused_steps();
+    let c = train(&Device::libtorch().autodiff(), true);
+    assert_eq!(
+        fused_steps(),
+        fused,
+        "the kernel wrote into shared parameters"
     );
     let start = host(
         LinearConfig::new(6, 4)
@@ -271,12 +282,14 @@ fn fused_adamw_on_libtorch_is_the_tensor_op_step() {
             .weight
             .val(),
     );
-    for (name, (pa, pb)) in ["weight", "bias"].iter().zip(a.iter().zip(&b)) {
-        for (x, y) in pa.iter().zip(pb) {
-            assert!(
-                (x - y).abs() <= 1e-5 * x.abs().max(1.0),
-                "{name}: flex {x}, LibTorch {y}"
-            );
+    for other in [&b, &c] {
+        for (name, (pa, pb)) in ["weight", "bias"].iter().zip(a.iter().zip(other)) {
+            for (x, y) in pa.iter().zip(pb) {
+                assert!(
+                    (x - y).abs() <= 1e-5 * x.abs().max(1.0),
+                    "{name}: flex {x}, LibTorch {y}"
+                );
+            }
         }
     }
     // The 20 steps moved the weights (the comparison is not between two untouched copies).
