@@ -35,6 +35,27 @@ pub struct Phases {
     pub optimizer: f64,
 }
 
+impl Phases {
+    /// Adds `other`'s parts to these.
+    pub fn add(&mut self, other: &Phases) {
+        self.upload += other.upload;
+        self.forward += other.forward;
+        self.backward += other.backward;
+        self.optimizer += other.optimizer;
+    }
+
+    /// These parts, summed over `steps` steps, per step.
+    pub fn per_step(&self, steps: usize) -> Phases {
+        let k = steps.max(1) as f64;
+        Phases {
+            upload: self.upload / k,
+            forward: self.forward / k,
+            backward: self.backward / k,
+            optimizer: self.optimizer / k,
+        }
+    }
+}
+
 /// Seconds per call of `step` over `steps` calls (at least one), after one warm-up call
 /// (allocations, kernel selection).
 pub(crate) fn seconds_per_step<M>(
@@ -120,13 +141,7 @@ pub fn throughput_beside(
             )
         }
     };
-    let k = steps.max(1) as f64;
-    let phases = Phases {
-        upload: phases.upload / k,
-        forward: phases.forward / k,
-        backward: phases.backward / k,
-        optimizer: phases.optimizer / k,
-    };
+    let phases = phases.per_step(steps.max(1));
     let throughput = Throughput {
         batch,
         seq,
@@ -159,11 +174,7 @@ fn take_turns<M>(
         }
         let (seconds, p) = peer(n).map_err(TrainError::Io)?;
         turns.peer.extend(seconds);
-        let sum = &mut turns.peer_phases;
-        sum.upload += p.upload;
-        sum.forward += p.forward;
-        sum.backward += p.backward;
-        sum.optimizer += p.optimizer;
+        turns.peer_phases.add(&p);
     }
     Ok(model)
 }

@@ -289,10 +289,7 @@ fn bench_cmd(
     architecture: Option<Architecture>,
     compare: Option<(&std::path::Path, u32, PeerAdamW)>,
 ) -> Result<()> {
-    let archs = match architecture {
-        Some(a) => vec![a],
-        None => vec![Architecture::Compact, Architecture::MilesResnet18],
-    };
+    let archs = bc_networks(architecture);
     let Some((python, rounds, adamw)) = compare else {
         bench_burn(&archs, image_size, steps)?;
         return Ok(());
@@ -337,10 +334,7 @@ fn bench_in_turns(
     (python, adamw): (&std::path::Path, PeerAdamW),
     per_turn: usize,
 ) -> Result<()> {
-    let archs = match architecture {
-        Some(a) => vec![a],
-        None => vec![Architecture::Compact, Architecture::MilesResnet18],
-    };
+    let archs = bc_networks(architecture);
     let threads = burn_threads();
     for a in archs {
         let mut peer =
@@ -384,20 +378,21 @@ fn bench_in_turns(
             per_pair.len()
         );
         if let Some(p) = r.phases {
-            let k = turns.peer.len().max(1) as f64;
-            let q = &turns.peer_phases;
-            let peer = miles_trainer::bench::Phases {
-                upload: q.upload / k,
-                forward: q.forward / k,
-                backward: q.backward / k,
-                optimizer: q.optimizer / k,
-            };
+            let peer = turns.peer_phases.per_step(turns.peer.len());
             println!("  ms per step by part, mean:");
             println!("    burn     {}", phases_line(&p));
             println!("    pytorch  {}", phases_line(&peer));
         }
     }
     Ok(())
+}
+
+/// The BC network asked for, or both.
+fn bc_networks(architecture: Option<Architecture>) -> Vec<Architecture> {
+    match architecture {
+        Some(a) => vec![a],
+        None => vec![Architecture::Compact, Architecture::MilesResnet18],
+    }
 }
 
 fn median(v: &[f64]) -> f64 {
