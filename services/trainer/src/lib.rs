@@ -17,6 +17,8 @@ pub mod data;
 pub mod export;
 pub mod heap;
 pub mod keypoints;
+#[cfg(feature = "tch")]
+pub mod libtorch_lstm;
 pub mod nets;
 pub mod report;
 pub mod store_job;

@@ -296,6 +296,11 @@ impl PackedLstm {
         x: Tensor<3>,
         state: Option<(Tensor<2>, Tensor<2>)>,
     ) -> (Tensor<3>, (Tensor<2>, Tensor<2>)) {
+        #[cfg(feature = "tch")]
+        let x = match self.libtorch_sequence(x, state.is_none()) {
+            Ok(done) => return done,
+            Err(x) => x,
+        };
         let [b, t, _] = x.dims();
         let hd = self.hidden;
         let h4 = 4 * hd;
@@ -330,6 +335,34 @@ impl PackedLstm {
         }
         let (h, c) = hc.expect("at least one step");
         (Tensor::cat(outs, 1), (h, c))
+    }
+
+    /// On LibTorch under autodiff, from the zero state with both biases: the whole sequence as
+    /// one op, ATen's `lstm` with LibTorch's backward (what `torch.nn.LSTM` runs); `x` back
+    /// otherwise.
+    #[cfg(feature = "tch")]
+    #[allow(clippy::type_complexity, clippy::result_large_err)]
+    fn libtorch_sequence(
+        &self,
+        x: Tensor<3>,
+        from_zero: bool,
+    ) -> Result<(Tensor<3>, (Tensor<2>, Tensor<2>)), Tensor<3>> {
+        let (Some(bx), Some(bh), true) = (&self.wx.bias, &self.wh.bias, from_zero) else {
+            return Err(x);
+        };
+        let [b, t, _] = x.dims();
+        let inputs = (
+            x,
+            self.wx.weight.val(),
+            self.wh.weight.val(),
+            bx.val(),
+            bh.val(),
+        );
+        let out = crate::libtorch_lstm::sequence(inputs).map_err(|(x, ..)| x)?;
+        let hs = out.clone().narrow(1, 0, t);
+        let h = hs.clone().narrow(1, t - 1, 1).reshape([b, self.hidden]);
+        let c = out.narrow(1, t, 1).reshape([b, self.hidden]);
+        Ok((hs, (h, c)))
     }
 }
 

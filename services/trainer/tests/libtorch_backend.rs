@@ -223,6 +223,66 @@ fn keypoint_network_gradients_agree_with_flex() {
     assert_agree("self-replay-dsae", &a, &bt, 2, 12);
 }
 
+/// The policy's LSTM alone, from the zero state, on LibTorch through ATen's `lstm` and on flex
+/// through burn's cell: the same hidden states, final state and gradients (of the input and of
+/// every weight and bias) for a loss that reads all three outputs, and the LibTorch side took
+/// ATen's path (the counter is the thread's).
+#[test]
+fn aten_lstm_is_burns_cell() {
+    use miles_trainer::libtorch_lstm::sequences;
+    let flex = Device::flex().autodiff();
+    flex.seed(9);
+    let cfg = PolicyConfig::new(Architecture::Compact, 32);
+    let record = BcPolicy::new(&cfg, &flex).into_record();
+    let (b, t, f) = (3, 5, cfg.image_features + cfg.wrench_features);
+    let xs: Vec<f32> = (0..b * t * f)
+        .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
+        .collect();
+    let run = |device: &Device| {
+        let lstm = BcPolicy::new(&cfg, &flex)
+            .load_record(record.clone())
+            .lstm
+            .fork(device);
+        let x =
+            Tensor::<3>::from_data(TensorData::new(xs.clone(), [b, t, f]), device).require_grad();
+        let (hs, (h, c)) = lstm.forward(x.clone(), None);
+        let outputs = [host(hs.clone()), host(h.clone()), host(c.clone())];
+        let loss = hs.square().mean() + (h * 0.5).sum() + c.powf_scalar(3.0).mean();
+        let grads = loss.backward();
+        let gx = host(x.grad(&grads).expect("x's gradient"));
+        let params = GradientsParams::from_grads(grads, &lstm);
+        let mut visitor = Collect {
+            grads: &params,
+            out: Vec::new(),
+        };
+        lstm.visit(&mut visitor);
+        (outputs, gx, visitor.out)
+    };
+    let before = sequences();
+    let (out_a, gx_a, grads_a) = run(&flex);
+    assert_eq!(sequences(), before, "flex took ATen's LSTM");
+    let (out_b, gx_b, grads_b) = run(&Device::libtorch().autodiff());
+    assert_eq!(sequences(), before + 1, "LibTorch ran burn's cell");
+    for (what, (a, b)) in ["hidden states", "h", "c"]
+        .iter()
+        .zip(out_a.iter().zip(&out_b))
+    {
+        let worst = relative_difference(a, b);
+        assert!(worst <= 1e-5, "{what} differ by {worst}");
+    }
+    let worst = relative_difference(&gx_a, &gx_b);
+    assert!(worst <= 1e-4, "the input's gradient differs by {worst}");
+    assert_eq!(grads_a.len(), 4, "two weights, two biases");
+    for ((name, a), (_, b)) in grads_a.iter().zip(&grads_b) {
+        let (a, b) = (
+            a.as_ref().expect("flex gradient"),
+            b.as_ref().expect("LibTorch gradient"),
+        );
+        let worst = relative_difference(a, b);
+        assert!(worst <= 1e-4, "gradient {name} differs by {worst}");
+    }
+}
+
 /// A linear layer trained 20 steps with the trainer's AdamW, on burn flex (the tensor-op step)
 /// and on LibTorch (ATen's fused kernel, in place): the same parameters after, and every
 /// update on LibTorch went through the fused kernel; and on LibTorch with a clone of the

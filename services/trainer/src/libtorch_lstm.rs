@@ -1,0 +1,106 @@
+//! On LibTorch (`--features tch`), the packed LSTM's whole sequence as one autodiff op: ATen's
+//! `lstm` forward, what `torch.nn.LSTM` runs, and LibTorch's own backward through it
+//! (vendor/burn-tch/src/lstm.rs), where the cell written in burn's tensor ops records ~10
+//! nodes a time step for burn's autodiff to walk back.
+#![allow(deprecated)] // burn marks its LibTorch backend deprecated; vendor/ carries a patched copy
+
+use burn::prelude::*;
+use burn_autodiff::Autodiff;
+use burn_autodiff::checkpoint::base::Checkpointer;
+use burn_autodiff::checkpoint::strategy::NoCheckpointing;
+use burn_autodiff::grads::Gradients;
+use burn_autodiff::ops::{Backward, Ops, OpsKind};
+use burn_tch::{LibTorch, LstmTape, lstm_forward};
+
+use std::cell::Cell;
+
+type Tracked = Autodiff<LibTorch, NoCheckpointing>;
+
+thread_local! {
+    static SEQUENCES: Cell<usize> = const { Cell::new(0) };
+}
+
+/// How many sequences took ATen's LSTM on this thread: what the LibTorch backend test checks
+/// the path by (tests run on threads of their own).
+pub fn sequences() -> usize {
+    SEQUENCES.get()
+}
+
+/// The inputs of one sequence: x [batch, seq, input], the packed weights w_ih [input, 4H] and
+/// w_hh [H, 4H], and both biases [4H].
+pub(crate) type LstmInputs = (Tensor<3>, Tensor<2>, Tensor<2>, Tensor<1>, Tensor<1>);
+
+/// [batch, seq + 1, H] (the hidden states, then the final cell state) from the zero state,
+/// where all five inputs are LibTorch tensors under burn's autodiff; the inputs back otherwise.
+#[allow(clippy::result_large_err)]
+pub(crate) fn sequence(inputs: LstmInputs) -> Result<Tensor<3>, LstmInputs> {
+    let (x, wx, wh, bx, bh) = inputs;
+    let tracked = [
+        x.device(),
+        wx.device(),
+        wh.device(),
+        bx.device(),
+        bh.device(),
+    ]
+    .iter()
+    .all(|d| d.is_autodiff() && d.clone().inner() == Device::libtorch());
+    if !tracked {
+        return Err((x, wx, wh, bx, bh));
+    }
+    let x = x
+        .try_into_primitive::<Tracked>()
+        .expect("on LibTorch with autodiff");
+    let wx = wx
+        .try_into_primitive::<Tracked>()
+        .expect("on LibTorch with autodiff");
+    let wh = wh
+        .try_into_primitive::<Tracked>()
+        .expect("on LibTorch with autodiff");
+    let bx = bx
+        .try_into_primitive::<Tracked>()
+        .expect("on LibTorch with autodiff");
+    let bh = bh
+        .try_into_primitive::<Tracked>()
+        .expect("on LibTorch with autodiff");
+    let nodes = [x.node(), wx.node(), wh.node(), bx.node(), bh.node()];
+    let run = || {
+        lstm_forward(
+            x.primitive(),
+            wx.primitive(),
+            wh.primitive(),
+            bx.primitive(),
+            bh.primitive(),
+        )
+    };
+    let out = match LstmBackward
+        .prepare::<NoCheckpointing>(nodes)
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => {
+            let (value, tape) = run();
+            prep.finish(tape, value)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(run().0),
+    };
+    SEQUENCES.set(SEQUENCES.get() + 1);
+    Ok(Tensor::from_primitive::<Tracked>(out))
+}
+
+/// Hands the output's gradient to the tape and each input's gradient to its node.
+#[derive(Debug)]
+struct LstmBackward;
+
+impl Backward<LibTorch, 5> for LstmBackward {
+    type State = LstmTape;
+
+    fn backward(self, ops: Ops<LstmTape, 5>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let grad = grads.consume::<LibTorch>(&ops.node);
+        let input_grads = ops.state.backward(&grad);
+        for (parent, g) in ops.parents.into_iter().zip(input_grads) {
+            if let Some(node) = parent {
+                grads.register::<LibTorch>(node.id, g);
+            }
+        }
+    }
+}
