@@ -6,7 +6,7 @@
 //! nodes; the export test holds the two to 1e-4.
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
+use burn::nn::pool::{AvgPool2dConfig, MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::prelude::*;
 use burn::tensor::activation::{relu, sigmoid, softmax, tanh};
@@ -167,12 +167,11 @@ impl CompactCnn {
             x = l.forward(x);
         }
         // 2×2 average pooling of the last map keeps coarse layout (where things are), which a
-        // global average would throw away; flatten 64 × 2 × 2.
+        // global average would throw away; flatten 64 × 2 × 2. One pooling op each way (what
+        // PyTorch's adaptive pooling runs), not two reductions.
         let [b, c, h, w] = x.dims();
-        let x = x
-            .reshape([b, c, 2, h / 2, 2, w / 2])
-            .mean_dim(5)
-            .mean_dim(3);
+        let window = [h / 2, w / 2];
+        let x = AvgPool2dConfig::new(window).with_strides(window).init().forward(x);
         relu(self.fc.forward(x.reshape([b, c * 4])))
     }
 }
