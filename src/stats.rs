@@ -18,9 +18,28 @@ pub fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
     })
 }
 
+/// The lower and upper quartiles: the sorted values at the rounded linear index (NaN when
+/// empty).
+pub fn quartiles(v: impl Iterator<Item = f64>) -> (f64, f64) {
+    let mut s: Vec<f64> = v.collect();
+    if s.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    s.sort_by(f64::total_cmp);
+    let at = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
+    (at(0.25), at(0.75))
+}
+
 #[cfg(test)]
 mod tests {
-    use super::{median, range};
+    use super::{median, quartiles, range};
+
+    #[test]
+    fn the_quartiles_of_a_set() {
+        assert_eq!(quartiles([5.0, 1.0, 4.0, 2.0, 3.0].into_iter()), (2.0, 4.0));
+        assert_eq!(quartiles([7.0].into_iter()), (7.0, 7.0));
+        assert!(quartiles(std::iter::empty()).0.is_nan());
+    }
 
     #[test]
     fn the_range_of_a_set() {

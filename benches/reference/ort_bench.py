@@ -9,11 +9,16 @@ against a reference's tokens and their mean, whose value (`similarity`, the benc
 whether the service preprocesses as torch does. Prints one JSON object on stdout.
 
   python benches/reference/ort_bench.py --manifest .cache/models/dino-int8-112-b8/manifest.json --threads 2
+
+With --turns, it takes turns with `miles-perception bench --compare --turns K`: after its warm-up
+it prints {"ready": true}, then for each line "N" on stdin runs N checks and prints
+{"model_ms": [each session.run], "check_ms": [each whole check]}, until stdin closes.
 """
 
 import argparse
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -43,6 +48,8 @@ def main():
     ap.add_argument("--manifest", required=True, help="a miles patch-feature manifest.json")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=60)
+    ap.add_argument("--turns", action="store_true",
+                    help="take turns with `miles-perception bench --compare --turns K` over stdin/stdout")
     ap.add_argument("--profile", metavar="PREFIX",
                     help="ONNX Runtime's per-operator profile, written to PREFIX_<timestamp>.json")
     a = ap.parse_args()
@@ -78,14 +85,26 @@ def main():
     x = tensor(bench_image(224, 2))[None]
     for _ in range(3):
         session.run([out], {name: x})
-    model_ms, check_ms = [], []
-    for _ in range(a.runs):
-        t = time.perf_counter()
-        session.run([out], {name: x})
-        model_ms.append((time.perf_counter() - t) * 1e3)
-        t = time.perf_counter()
-        similarity = float((tokens(x) * reference).sum(1).mean())
-        check_ms.append((time.perf_counter() - t) * 1e3)
+
+    def runs(n):
+        """n times: session.run alone, then the whole check in numpy; each in ms."""
+        model_ms, check_ms, similarity = [], [], None
+        for _ in range(n):
+            t = time.perf_counter()
+            session.run([out], {name: x})
+            model_ms.append((time.perf_counter() - t) * 1e3)
+            t = time.perf_counter()
+            similarity = float((tokens(x) * reference).sum(1).mean())
+            check_ms.append((time.perf_counter() - t) * 1e3)
+        return model_ms, check_ms, similarity
+
+    if a.turns:
+        print(json.dumps({"ready": True}), flush=True)
+        for line in sys.stdin:
+            model_ms, check_ms, _ = runs(int(line))
+            print(json.dumps({"model_ms": model_ms, "check_ms": check_ms}), flush=True)
+        return
+    model_ms, check_ms, similarity = runs(a.runs)
     print(json.dumps(dict(
         framework=f"onnxruntime {ort.__version__} (Python)", model=m["name"], size=size, threads=a.threads,
         runs=a.runs, model_p50_ms=percentile(model_ms, 0.5), model_p99_ms=percentile(model_ms, 0.99),

@@ -43,19 +43,27 @@ pub fn preprocess_rgb8(
     let (w, h) = (width as usize, height as usize);
     // The columns' taps are the same on every row: computed once.
     let columns: Vec<Tap> = (0..size).map(|x| Tap::at(x, ox, scale, w)).collect();
+    // `(v / 255 − mean) / std` as one multiply and one add a value: no division in the loop.
+    let gain: [f32; 3] = std::array::from_fn(|c| 1.0 / (255.0 * p.std[c]));
+    let offset: [f32; 3] = std::array::from_fn(|c| -p.mean[c] / p.std[c]);
+    // Bilinear is separable: each output row blends its two source rows first (over whole
+    // rows, which vectorises), then reads two taps per column from the blend.
+    let mut blend = vec![0f32; w * 3];
     for y in 0..size {
         let row = Tap::at(y, oy, scale, h);
         let (r0, r1) = (
             &rgb[row.i0 * w * 3..][..w * 3],
             &rgb[row.i1 * w * 3..][..w * 3],
         );
-        for (x, col) in columns.iter().enumerate() {
-            let (a, b) = (col.i0 * 3, col.i1 * 3);
-            for c in 0..3 {
-                let top = r0[a + c] as f32 * (1.0 - col.f) + r0[b + c] as f32 * col.f;
-                let bottom = r1[a + c] as f32 * (1.0 - col.f) + r1[b + c] as f32 * col.f;
-                let v = (top * (1.0 - row.f) + bottom * row.f) / 255.0;
-                out[c * n + y * size + x] = (v - p.mean[c]) / p.std[c];
+        for ((v, &a), &b) in blend.iter_mut().zip(r0).zip(r1) {
+            *v = a as f32 * (1.0 - row.f) + b as f32 * row.f;
+        }
+        // One channel's plane at a time: each output row is written in order.
+        for (c, plane) in out.chunks_exact_mut(n).enumerate() {
+            let dst = &mut plane[y * size..][..size];
+            for (d, col) in dst.iter_mut().zip(&columns) {
+                let v = blend[col.i0 * 3 + c] * (1.0 - col.f) + blend[col.i1 * 3 + c] * col.f;
+                *d = v * gain[c] + offset[c];
             }
         }
     }
@@ -143,7 +151,9 @@ mod tests {
         assert!(out[0] < 0.01 && out[3] > 0.99, "{:?}", &out[..4]);
     }
 
-    /// The per-pixel formula the loop hoists: every value equal to the bit.
+    /// The per-pixel formula the loop hoists: every value within 1e-5 (the loop blends rows
+    /// before columns and folds the normalisation into one multiply and one add, which round
+    /// differently).
     #[test]
     fn resampling_equals_the_per_pixel_formula() {
         let (w, h) = (37usize, 23usize);
@@ -174,10 +184,10 @@ mod tests {
                     let bottom = at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx;
                     let v = (top * (1.0 - fy) + bottom * fy) / 255.0;
                     let expected = (v - p.mean[c]) / p.std[c];
-                    assert_eq!(
-                        out[c * n + y * 16 + x].to_bits(),
-                        expected.to_bits(),
-                        "({x}, {y}, {c})"
+                    let got = out[c * n + y * 16 + x];
+                    assert!(
+                        (got - expected).abs() <= 1e-5,
+                        "({x}, {y}, {c}): {got} against {expected}"
                     );
                 }
             }

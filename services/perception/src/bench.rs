@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use miles_proto::v1::{self, perception_client::PerceptionClient};
 use tokio_util::sync::CancellationToken;
 
+use miles_perception::features::FeatureManifest;
 use miles_perception::server::{PerceptionConfig, load, serve};
 
 fn pct(sorted: &[f64], p: f64) -> f64 {
@@ -66,20 +67,29 @@ struct Reference {
     similarity: f64,
 }
 
-/// Runs benches/reference/ort_bench.py on the feature model's manifest with `python`.
-fn runtime_reference(
+/// How the Python peer is measured beside the service (`bench --compare`).
+pub struct Compare {
+    /// The Python that imports onnxruntime.
+    pub python: PathBuf,
+    /// Whole runs of each, alternated (`--rounds`).
+    pub rounds: usize,
+    /// Or both alive, alternating this many checks each (`--turns K`).
+    pub turns: Option<usize>,
+}
+
+/// benches/reference/ort_bench.py on the feature model's manifest, `runs` checks, with the
+/// service's threads (and its ONNX Runtime profile prefix, `-python` appended).
+fn reference_command(
     python: &std::path::Path,
     config: &PerceptionConfig,
     runs: usize,
-) -> Result<Reference> {
-    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../benches/reference/ort_bench.py");
+) -> std::process::Command {
     let manifest = config
         .models
         .join(&config.feature_model)
         .join("manifest.json");
-    let out = std::process::Command::new(python)
-        .arg(&script)
+    let mut cmd = std::process::Command::new(python);
+    cmd.arg(reference_script())
         .arg("--manifest")
         .arg(&manifest)
         .args([
@@ -92,18 +102,34 @@ fn runtime_reference(
             let mut prefix = p.clone().into_os_string();
             prefix.push("-python");
             [std::ffi::OsString::from("--profile"), prefix]
-        }))
+        }));
+    cmd
+}
+
+fn reference_script() -> PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/reference/ort_bench.py")
+}
+
+fn cannot_run(python: &std::path::Path) -> String {
+    format!(
+        "running {} (bash scripts/torch-env.sh installs it)",
+        python.display()
+    )
+}
+
+/// Runs benches/reference/ort_bench.py on the feature model's manifest with `python`.
+fn runtime_reference(
+    python: &std::path::Path,
+    config: &PerceptionConfig,
+    runs: usize,
+) -> Result<Reference> {
+    let out = reference_command(python, config, runs)
         .output()
-        .with_context(|| {
-            format!(
-                "running {} (bash scripts/torch-env.sh installs it)",
-                python.display()
-            )
-        })?;
+        .with_context(|| cannot_run(python))?;
     anyhow::ensure!(
         out.status.success(),
         "{} failed ({}): {}",
-        script.display(),
+        reference_script().display(),
         out.status,
         String::from_utf8_lossy(&out.stderr).trim()
     );
@@ -115,6 +141,151 @@ fn runtime_reference(
     Ok(serde_json::from_str(line)?)
 }
 
+/// The Python peer kept alive, taking turns with the service (ort_bench.py --turns): both are
+/// timed in the same seconds of a host whose speed drifts.
+struct PeerTurns {
+    child: std::process::Child,
+    stdin: Option<std::process::ChildStdin>,
+    stdout: std::io::BufReader<std::process::ChildStdout>,
+}
+
+/// One turn of the peer's: each `session.run`'s and each whole check's ms.
+#[derive(serde::Deserialize)]
+struct PeerTurn {
+    model_ms: Vec<f64>,
+    check_ms: Vec<f64>,
+}
+
+impl PeerTurns {
+    /// Starts the peer and waits for its warm-up.
+    fn start(python: &std::path::Path, config: &PerceptionConfig) -> Result<Self> {
+        use std::process::Stdio;
+        let mut child = reference_command(python, config, 0)
+            .arg("--turns")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| cannot_run(python))?;
+        let stdin = child.stdin.take();
+        let stdout = std::io::BufReader::new(child.stdout.take().expect("piped"));
+        let mut peer = Self {
+            child,
+            stdin,
+            stdout,
+        };
+        let ready: serde_json::Value = peer.read_line("before its turns")?;
+        anyhow::ensure!(
+            ready.get("ready") == Some(&serde_json::Value::Bool(true)),
+            "the reference did not start its turns: {ready}"
+        );
+        Ok(peer)
+    }
+
+    /// `n` of the peer's checks.
+    fn checks(&mut self, n: usize) -> Result<PeerTurn> {
+        use std::io::Write;
+        let stdin = self.stdin.as_mut().expect("open until drop");
+        writeln!(stdin, "{n}")
+            .and_then(|_| stdin.flush())
+            .context("the reference's turns")?;
+        self.read_line("during its turns")
+    }
+
+    /// One JSON line from the peer; `when` says where in the protocol, for the error.
+    fn read_line<T: serde::de::DeserializeOwned>(&mut self, when: &str) -> Result<T> {
+        use std::io::BufRead;
+        let mut line = String::new();
+        if self
+            .stdout
+            .read_line(&mut line)
+            .context("the reference's turns")?
+            == 0
+        {
+            let status = self.child.wait().map(|s| s.to_string());
+            anyhow::bail!(
+                "the reference ({}) exited {when} ({}; its stderr is above)",
+                reference_script().display(),
+                status.unwrap_or_else(|e| e.to_string())
+            );
+        }
+        serde_json::from_str(&line).with_context(|| format!("bad reference line {line:?}"))
+    }
+}
+
+impl Drop for PeerTurns {
+    /// Closing its stdin ends the peer's loop; then it is reaped.
+    fn drop(&mut self) {
+        drop(self.stdin.take());
+        let _ = self.child.wait();
+    }
+}
+
+/// Each turn's medians: the service's whole check and model time, the peer's `session.run`
+/// and whole check in numpy (ms).
+struct TurnMedians {
+    check: f64,
+    model: f64,
+    peer_model: f64,
+    peer_check: f64,
+}
+
+/// `total` checks of each side, alternating `per_turn` of the service's with as many of the
+/// peer's.
+async fn in_turns(
+    c: &mut PerceptionClient<tonic::transport::Channel>,
+    req: &impl Fn() -> v1::CheckDisturbanceRequest,
+    peer: &mut PeerTurns,
+    per_turn: usize,
+    total: usize,
+) -> Result<Vec<TurnMedians>> {
+    let median = |v: &[f64]| miles::stats::median(v.iter().copied());
+    let mut turns = Vec::new();
+    let mut done = 0;
+    while done < total {
+        let k = per_turn.min(total - done);
+        let service = check_latency(c, req, k).await?;
+        // The server is idle while the peer runs: this thread may block on its pipe.
+        let p = tokio::task::block_in_place(|| peer.checks(k))?;
+        turns.push(TurnMedians {
+            check: service.p50,
+            model: service.model_p50,
+            peer_model: median(&p.model_ms),
+            peer_check: median(&p.check_ms),
+        });
+        done += k;
+    }
+    Ok(turns)
+}
+
+/// Prints the turns' medians and per-turn ratios (median and quartiles).
+fn report_turns(turns: &[TurnMedians], per_turn: usize, total: usize) -> serde_json::Value {
+    let stat = |f: &dyn Fn(&TurnMedians) -> f64| {
+        let v = || turns.iter().map(f);
+        let (lo, hi) = miles::stats::quartiles(v());
+        (miles::stats::median(v()), lo, hi)
+    };
+    let show = |(m, lo, hi): (f64, f64, f64)| format!("{m:.2} ({lo:.2}–{hi:.2})");
+    println!(
+        "  in turns of {per_turn}, {total} checks each, per turn median (quartiles): service check {} ms, model {} ms; the runtime's session.run {} ms, whole check in numpy {} ms",
+        show(stat(&|t| t.check)),
+        show(stat(&|t| t.model)),
+        show(stat(&|t| t.peer_model)),
+        show(stat(&|t| t.peer_check))
+    );
+    let model = stat(&|t| t.model / t.peer_model);
+    let check = stat(&|t| t.check / t.peer_model);
+    let numpy = stat(&|t| t.check / t.peer_check);
+    println!(
+        "  service/runtime per turn ({} turns): model {}, whole check {} (of session.run), whole check against numpy's {}",
+        turns.len(),
+        show(model),
+        show(check),
+        show(numpy)
+    );
+    serde_json::json!({"per_turn": per_turn, "turns": turns.len(), "model_ratio_median": model.0, "check_ratio_median": check.0, "check_vs_numpy_ratio_median": numpy.0})
+}
+
 /// One run of the disturbance-check loop: the client's wall time per call and the service's
 /// model time, in ms.
 #[derive(Clone)]
@@ -123,6 +294,26 @@ struct Latency {
     p99: f64,
     model_p50: f64,
     similarity: f64,
+}
+
+/// The feature model's preprocessing of `image` (resize, crop, normalise), `n` times: p50 ms.
+fn preprocess_p50(config: &PerceptionConfig, image: &v1::Image, n: usize) -> Result<f64> {
+    let manifest = config
+        .models
+        .join(&config.feature_model)
+        .join("manifest.json");
+    let p = FeatureManifest::read(&manifest)
+        .map_err(anyhow::Error::msg)?
+        .preprocess();
+    let mut ms = Vec::with_capacity(n);
+    for _ in 0..n {
+        let t = Instant::now();
+        let x = miles::vision::preprocess_rgb8(image.width, image.height, &image.data, &p)?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+        std::hint::black_box(x);
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok(pct(&ms, 0.5))
 }
 
 /// `n` checks in a row, each request built before its timer starts.
@@ -191,7 +382,7 @@ pub fn run(
     config: PerceptionConfig,
     quick: bool,
     json: Option<PathBuf>,
-    compare: Option<(PathBuf, usize)>,
+    compare: Option<Compare>,
 ) -> Result<()> {
     let loaded = load(&config, CancellationToken::new()).map_err(anyhow::Error::msg)?;
     let features_ended = loaded.features.liveness().ended();
@@ -222,11 +413,19 @@ pub fn run(
             "\nCheckDisturbance, cached reference, 224² RGB8: p50 {:.1} ms, p99 {:.1} ms (model p50 {:.1} ms)",
             first.p50, first.p99, first.model_p50
         );
+        let preprocess = preprocess_p50(&config, &live, 10 * n)?;
+        println!("  the check's preprocessing alone (224² RGB8 → the model's input, in this process): p50 {preprocess:.3} ms");
         let (info, rejected) = round_trips(&mut c, &live, n).await?;
         println!("  round trips: GetPerceptionInfo (gRPC and the actor, no model) p50 {info:.2} ms; the 224² image sent and rejected before the actor p50 {rejected:.2} ms");
         // "224": the image sent; the model's own input size is in its manifest.
-        report.insert("check_224_ms".into(), serde_json::json!({"p50": first.p50, "p99": first.p99, "model_p50": first.model_p50, "info_round_trip_p50": info, "image_rejected_p50": rejected}));
-        if let Some((python, rounds)) = &compare {
+        report.insert("check_224_ms".into(), serde_json::json!({"p50": first.p50, "p99": first.p99, "model_p50": first.model_p50, "preprocess_p50": preprocess, "info_round_trip_p50": info, "image_rejected_p50": rejected}));
+        if let Some(Compare { python, turns: Some(per_turn), .. }) = &compare {
+            let mut peer = PeerTurns::start(python, &config)?;
+            let total = 4 * n;
+            let turns = in_turns(&mut c, &req, &mut peer, *per_turn, total).await?;
+            drop(peer);
+            report.insert("turns".into(), report_turns(&turns, *per_turn, total));
+        } else if let Some(Compare { python, rounds, .. }) = &compare {
             let mut measured = Vec::new();
             for round in 1..=*rounds {
                 let service = if round == 1 { first.clone() } else { check_latency(&mut c, &req, n).await? };

@@ -70,6 +70,11 @@ enum Command {
         /// and print the median ratio (one run moves with the shared host's load).
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
         rounds: u32,
+        /// With `--compare`: keep the peer alive and alternate K checks of the service's with K
+        /// of the runtime's (4 × 60 each), printing each turn's ratio (median, quartiles) — the
+        /// fair measure on a host whose speed drifts.
+        #[arg(long, value_name = "K", requires = "compare", conflicts_with = "rounds", value_parser = clap::value_parser!(u32).range(1..))]
+        turns: Option<u32>,
         /// The Python that imports onnxruntime (`bash scripts/torch-env.sh` installs one).
         #[arg(
             long,
@@ -102,6 +107,7 @@ fn main() -> Result<()> {
         json,
         compare,
         rounds,
+        turns,
         python,
     }) = cli.command
     {
@@ -109,7 +115,11 @@ fn main() -> Result<()> {
             config,
             quick,
             json,
-            compare.then_some((python, rounds as usize)),
+            compare.then_some(bench::Compare {
+                python,
+                rounds: rounds as usize,
+                turns: turns.map(|k| k as usize),
+            }),
         );
     }
     let cancel = CancellationToken::new();

@@ -399,12 +399,8 @@ fn median(v: &[f64]) -> f64 {
     miles::stats::median(v.iter().copied())
 }
 
-/// The lower and upper quartiles (the sorted values at the rounded linear index).
 fn quartiles(v: &[f64]) -> (f64, f64) {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let at = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
-    (at(0.25), at(0.75))
+    miles::stats::quartiles(v.iter().copied())
 }
 
 /// burn's rayon pool: RAYON_NUM_THREADS, else one thread per core (the peer gets as many).

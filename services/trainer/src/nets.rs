@@ -171,7 +171,10 @@ impl CompactCnn {
         // PyTorch's adaptive pooling runs), not two reductions.
         let [b, c, h, w] = x.dims();
         let window = [h / 2, w / 2];
-        let x = AvgPool2dConfig::new(window).with_strides(window).init().forward(x);
+        let x = AvgPool2dConfig::new(window)
+            .with_strides(window)
+            .init()
+            .forward(x);
         relu(self.fc.forward(x.reshape([b, c * 4])))
     }
 }
