@@ -392,7 +392,12 @@ pub fn run(
         let addr = listener.local_addr()?;
         let cancel = CancellationToken::new();
         let server = tokio::spawn(serve(listener, loaded, Default::default(), cancel.clone()));
-        let mut c = PerceptionClient::connect(format!("http://{addr}")).await?;
+        // The endpoint every miles client uses (Nagle off, large frames), not tonic's defaults.
+        let channel = miles_proto::client::ClientSecurity::default()
+            .endpoint(&addr.to_string())?
+            .connect()
+            .await?;
+        let mut c = PerceptionClient::new(channel);
         let mut report = serde_json::Map::new();
         println!("miles-perception bench ({} intra-op threads)", config.threads);
 
