@@ -1,7 +1,8 @@
 //! On LibTorch (`--features tch`), the packed LSTM's whole sequence as one autodiff op: ATen's
 //! `lstm` forward, what `torch.nn.LSTM` runs, and LibTorch's own backward through it
 //! (vendor/burn-tch/src/lstm.rs), where the cell written in burn's tensor ops records ~10
-//! nodes a time step for burn's autodiff to walk back.
+//! nodes a time step for burn's autodiff to walk back; without autodiff (validation), ATen's
+//! forward alone.
 #![allow(deprecated)] // burn marks its LibTorch backend deprecated; vendor/ carries a patched copy
 
 use burn::prelude::*;
@@ -10,7 +11,7 @@ use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_autodiff::grads::Gradients;
 use burn_autodiff::ops::{Backward, Ops, OpsKind};
-use burn_tch::{LibTorch, LstmTape, lstm_forward};
+use burn_tch::{LibTorch, LstmTape, lstm_forward, lstm_inference};
 
 use std::cell::Cell;
 
@@ -31,21 +32,27 @@ pub fn sequences() -> usize {
 pub(crate) type LstmInputs = (Tensor<3>, Tensor<2>, Tensor<2>, Tensor<1>, Tensor<1>);
 
 /// [batch, seq + 1, H] (the hidden states, then the final cell state) from the zero state,
-/// where all five inputs are LibTorch tensors under burn's autodiff; the inputs back otherwise.
+/// where all five inputs are LibTorch tensors: under burn's autodiff as one op with its
+/// backward, without it ATen's forward alone. The inputs back otherwise.
 #[allow(clippy::result_large_err)]
 pub(crate) fn sequence(inputs: LstmInputs) -> Result<Tensor<3>, LstmInputs> {
     let (x, wx, wh, bx, bh) = inputs;
-    let tracked = [
+    let devices = [
         x.device(),
         wx.device(),
         wh.device(),
         bx.device(),
         bh.device(),
-    ]
-    .iter()
-    .all(|d| d.is_autodiff() && d.clone().inner() == Device::libtorch());
-    if !tracked {
+    ];
+    let on_libtorch = devices
+        .iter()
+        .all(|d| d.clone().inner() == Device::libtorch());
+    let tracked = devices.iter().filter(|d| d.is_autodiff()).count();
+    if !on_libtorch || (tracked != 0 && tracked != devices.len()) {
         return Err((x, wx, wh, bx, bh));
+    }
+    if tracked == 0 {
+        return Ok(inference((x, wx, wh, bx, bh)));
     }
     let x = x
         .try_into_primitive::<Tracked>()
@@ -85,6 +92,15 @@ pub(crate) fn sequence(inputs: LstmInputs) -> Result<Tensor<3>, LstmInputs> {
     };
     SEQUENCES.set(SEQUENCES.get() + 1);
     Ok(Tensor::from_primitive::<Tracked>(out))
+}
+
+/// ATen's forward alone, on plain LibTorch tensors.
+fn inference((x, wx, wh, bx, bh): LstmInputs) -> Tensor<3> {
+    let x = x.try_into_primitive::<LibTorch>().expect("on LibTorch");
+    let [wx, wh] = [wx, wh].map(|w| w.try_into_primitive::<LibTorch>().expect("on LibTorch"));
+    let [bx, bh] = [bx, bh].map(|b| b.try_into_primitive::<LibTorch>().expect("on LibTorch"));
+    SEQUENCES.set(SEQUENCES.get() + 1);
+    Tensor::from_primitive::<LibTorch>(lstm_inference(&x, &wx, &wh, &bx, &bh))
 }
 
 /// Hands the output's gradient to the tape and each input's gradient to its node.

@@ -339,8 +339,8 @@ impl PackedLstm {
         (Tensor::cat(outs, 1), (h, c))
     }
 
-    /// On LibTorch under autodiff, from the zero state with both biases: the whole sequence as
-    /// one op, ATen's `lstm` with LibTorch's backward (what `torch.nn.LSTM` runs); `x` back
+    /// On LibTorch, from the zero state with both biases: the whole sequence as one op, ATen's
+    /// `lstm` (what `torch.nn.LSTM` runs), under autodiff with LibTorch's backward; `x` back
     /// otherwise.
     #[cfg(feature = "tch")]
     #[allow(clippy::type_complexity, clippy::result_large_err)]

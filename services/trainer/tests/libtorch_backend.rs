@@ -226,7 +226,8 @@ fn keypoint_network_gradients_agree_with_flex() {
 /// The policy's LSTM alone, from the zero state, on LibTorch through ATen's `lstm` and on flex
 /// through burn's cell: the same hidden states, final state and gradients (of the input and of
 /// every weight and bias) for a loss that reads all three outputs, and the LibTorch side took
-/// ATen's path (the counter is the thread's).
+/// ATen's path (the counter is the thread's); and without autodiff, the same outputs through
+/// ATen's forward alone.
 #[test]
 fn aten_lstm_is_burns_cell() {
     use miles_trainer::libtorch_lstm::sequences;
@@ -280,6 +281,24 @@ fn aten_lstm_is_burns_cell() {
         );
         let worst = relative_difference(a, b);
         assert!(worst <= 1e-4, "gradient {name} differs by {worst}");
+    }
+    // Without autodiff (validation): ATen's forward alone, the same outputs.
+    let plain = Device::libtorch();
+    let lstm = BcPolicy::new(&cfg, &flex)
+        .load_record(record.clone())
+        .lstm
+        .valid()
+        .fork(&plain);
+    let x = Tensor::<3>::from_data(TensorData::new(xs.clone(), [b, t, f]), &plain);
+    let (hs, (h, c)) = lstm.forward(x, None);
+    assert_eq!(sequences(), before + 2, "plain LibTorch ran burn's cell");
+    for (what, (a, b)) in
+        ["hidden states", "h", "c"]
+            .iter()
+            .zip(out_a.iter().zip(&[host(hs), host(h), host(c)]))
+    {
+        let worst = relative_difference(a, b);
+        assert!(worst <= 1e-5, "without autodiff, {what} differ by {worst}");
     }
 }
 
