@@ -54,41 +54,43 @@ pub(crate) fn sequence(inputs: LstmInputs) -> Result<Tensor<3>, LstmInputs> {
     if tracked == 0 {
         return Ok(inference((x, wx, wh, bx, bh)));
     }
-    let x = x
-        .try_into_primitive::<Tracked>()
-        .expect("on LibTorch with autodiff");
-    let wx = wx
-        .try_into_primitive::<Tracked>()
-        .expect("on LibTorch with autodiff");
-    let wh = wh
-        .try_into_primitive::<Tracked>()
-        .expect("on LibTorch with autodiff");
-    let bx = bx
-        .try_into_primitive::<Tracked>()
-        .expect("on LibTorch with autodiff");
-    let bh = bh
-        .try_into_primitive::<Tracked>()
-        .expect("on LibTorch with autodiff");
-    let nodes = [x.node(), wx.node(), wh.node(), bx.node(), bh.node()];
-    let run = || {
-        lstm_forward(
-            x.primitive(),
-            wx.primitive(),
-            wh.primitive(),
-            bx.primitive(),
-            bh.primitive(),
-        )
+    // Another gradient-checkpointing strategy than the trainer's (none) is another backend
+    // type: the cell then runs as elsewhere. (Clones: the conversion consumes its tensor.)
+    let (Ok(xp), Ok(wxp), Ok(whp), Ok(bxp), Ok(bhp)) = (
+        x.clone().try_into_primitive::<Tracked>(),
+        wx.clone().try_into_primitive::<Tracked>(),
+        wh.clone().try_into_primitive::<Tracked>(),
+        bx.clone().try_into_primitive::<Tracked>(),
+        bh.clone().try_into_primitive::<Tracked>(),
+    ) else {
+        return Err((x, wx, wh, bx, bh));
     };
+    drop((x, wx, wh, bx, bh));
+    let (x, wx, wh, bx, bh) = (xp, wxp, whp, bxp, bhp);
+    let nodes = [x.node(), wx.node(), wh.node(), bx.node(), bh.node()];
     let out = match LstmBackward
         .prepare::<NoCheckpointing>(nodes)
         .compute_bound()
         .stateful()
     {
         OpsKind::Tracked(prep) => {
-            let (value, tape) = run();
+            let (value, tape) = lstm_forward(
+                x.primitive(),
+                wx.primitive(),
+                wh.primitive(),
+                bx.primitive(),
+                bh.primitive(),
+            );
             prep.finish(tape, value)
         }
-        OpsKind::UnTracked(prep) => prep.finish(run().0),
+        // Nothing asks for a gradient: ATen's forward alone, no graph.
+        OpsKind::UnTracked(prep) => prep.finish(lstm_inference(
+            x.primitive(),
+            wx.primitive(),
+            wh.primitive(),
+            bx.primitive(),
+            bh.primitive(),
+        )),
     };
     SEQUENCES.set(SEQUENCES.get() + 1);
     Ok(Tensor::from_primitive::<Tracked>(out))
