@@ -48,12 +48,16 @@ pub fn preprocess_rgb8(
     let offset: [f32; 3] = std::array::from_fn(|c| -p.mean[c] / p.std[c]);
     // Bilinear is separable: each output row blends its two source rows first (over whole
     // rows, which vectorises), then reads two taps per column from the blend.
-    let mut blend = vec![0f32; w * 3];
+    // Only the source columns the taps read (the crop's, not a wide frame's whole row).
+    let first = columns.first().map_or(0, |t| t.i0);
+    let last = columns.last().map_or(0, |t| t.i1);
+    let span = (first * 3)..((last + 1) * 3);
+    let mut blend = vec![0f32; span.len()];
     for y in 0..size {
         let row = Tap::at(y, oy, scale, h);
         let (r0, r1) = (
-            &rgb[row.i0 * w * 3..][..w * 3],
-            &rgb[row.i1 * w * 3..][..w * 3],
+            &rgb[row.i0 * w * 3..][span.clone()],
+            &rgb[row.i1 * w * 3..][span.clone()],
         );
         for ((v, &a), &b) in blend.iter_mut().zip(r0).zip(r1) {
             *v = a as f32 * (1.0 - row.f) + b as f32 * row.f;
@@ -62,7 +66,8 @@ pub fn preprocess_rgb8(
         for (c, plane) in out.chunks_exact_mut(n).enumerate() {
             let dst = &mut plane[y * size..][..size];
             for (d, col) in dst.iter_mut().zip(&columns) {
-                let v = blend[col.i0 * 3 + c] * (1.0 - col.f) + blend[col.i1 * 3 + c] * col.f;
+                let (a, b) = ((col.i0 - first) * 3 + c, (col.i1 - first) * 3 + c);
+                let v = blend[a] * (1.0 - col.f) + blend[b] * col.f;
                 *d = v * gain[c] + offset[c];
             }
         }

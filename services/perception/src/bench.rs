@@ -239,7 +239,12 @@ async fn in_turns(
     per_turn: usize,
     total: usize,
 ) -> Result<Vec<TurnMedians>> {
-    let median = |v: &[f64]| miles::stats::median(v.iter().copied());
+    // The service's p50 is `pct(…, 0.5)`: the peer's turn is read with the same estimator.
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        pct(&v, 0.5)
+    };
     let mut turns = Vec::new();
     let mut done = 0;
     while done < total {

@@ -71,8 +71,8 @@ enum Command {
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
         rounds: u32,
         /// With `--compare`: keep the peer alive and alternate K checks of the service's with K
-        /// of the runtime's (4 × 60 each), printing each turn's ratio (median, quartiles) — the
-        /// fair measure on a host whose speed drifts.
+        /// of the runtime's (4 × 60 each, 4 × 10 with `--quick`), printing the per-turn ratios'
+        /// median and quartiles — the fair measure on a host whose speed drifts.
         #[arg(long, value_name = "K", requires = "compare", conflicts_with = "rounds", value_parser = clap::value_parser!(u32).range(1..))]
         turns: Option<u32>,
         /// The Python that imports onnxruntime (`bash scripts/torch-env.sh` installs one).

@@ -104,6 +104,13 @@ impl TrainConfig {
                 self.image_size
             ));
         }
+        if self.architecture == Architecture::Compact && !self.image_size.is_multiple_of(32) {
+            return bad(format!(
+                "image_size {} must be a multiple of 32 for the compact CNN (its last map, a 16th \
+                 of the image on a side, is averaged into 2 × 2 cells)",
+                self.image_size
+            ));
+        }
         if self.epochs == 0 || self.batch_size == 0 || self.seq_len == 0 {
             return bad("epochs, batch_size and seq_len must be positive".into());
         }
@@ -700,4 +707,22 @@ pub(crate) fn register(
 
 pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_compact_cnn_needs_an_image_size_that_pools_into_two_by_two() {
+        let with = |architecture, image_size| TrainConfig {
+            architecture,
+            image_size,
+            ..Default::default()
+        };
+        assert!(with(Architecture::Compact, 64).check().is_ok());
+        let e = with(Architecture::Compact, 80).check().unwrap_err();
+        assert!(e.to_string().contains("multiple of 32"), "{e}");
+        assert!(with(Architecture::MilesResnet18, 80).check().is_ok());
+    }
 }
