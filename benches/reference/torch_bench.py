@@ -13,6 +13,10 @@ Prints one JSON object per network on stdout (the BC policies with their step's 
 
   python benches/reference/torch_bench.py --image-size 64 --steps 6 --threads 2
 
+With --device cuda (the GPU check, scripts/gpu-bench.sh), the networks and the optimizer's state
+live on the GPU, each step uploads its batch from host memory, and every timed step ends with
+torch.cuda.synchronize().
+
 With --turns (one BC network), it takes turns with `miles-trainer bench --compare --turns K`:
 after a warm-up step it prints {"ready": true}, then for each line "N" on stdin runs N steps and
 prints {"seconds": [each step's wall seconds], "phases": {the parts, summed over the N}}, until
@@ -27,6 +31,14 @@ import time
 import torch
 from torch import nn
 import torch.nn.functional as F
+
+DEVICE = torch.device("cpu")
+
+
+def sync():
+    """The step's kernels finished (a GPU runs them asynchronously; on the CPU a no-op)."""
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize()
 
 
 def conv_bn(cin, cout, k, stride, pad):
@@ -162,7 +174,7 @@ def serve_turns(step, phases):
 
 def bench_policy(architecture, size, steps, turns=False):
     b, t = 16, 8
-    model = BcPolicy(architecture).train()
+    model = BcPolicy(architecture).train().to(DEVICE)
     optim = adamw(model)
     host = [torch.randn(b, t, 3, size, size), torch.randn(b, t, 6), torch.rand(b, t, 7) * 2 - 1, torch.ones(b, t)]
     phases = dict(upload=0.0, forward=0.0, backward=0.0, optimizer=0.0)
@@ -171,7 +183,7 @@ def bench_policy(architecture, size, steps, turns=False):
     def step():
         t0 = time.perf_counter()
         # The batch from host memory, as burn's step builds its tensors from the host batch.
-        images, wrench, action, mask = (x.clone() for x in host)
+        images, wrench, action, mask = (x.clone() if DEVICE.type == "cpu" else x.to(DEVICE) for x in host)
         t1 = time.perf_counter()
         optim.zero_grad(set_to_none=True)
         err = (model(images, wrench) - action).square() * mask.unsqueeze(2)
@@ -181,6 +193,7 @@ def bench_policy(architecture, size, steps, turns=False):
         loss.backward()
         t3 = time.perf_counter()
         optim.step()
+        sync()
         t4 = time.perf_counter()
         if timed[0] > 0:  # the warm-up step is not counted
             for k, d in zip(phases, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
@@ -197,21 +210,23 @@ def bench_policy(architecture, size, steps, turns=False):
 
 def bench_dsae(steps):
     b, size, k = 32, 64, 16
-    model = Dsae(keypoints=k).train()
+    model = Dsae(keypoints=k).train().to(DEVICE)
     optim = adamw(model)
-    images = torch.rand(b, 3, size, size) * 4 - 2
-    target = torch.rand(b, 16 * 16)
-    action = torch.full((b, 7), 0.1)
-    stage = torch.arange(b) % 2
-    reached = (torch.arange(b) % 5 == 0).float().unsqueeze(1)
+    images = (torch.rand(b, 3, size, size) * 4 - 2).to(DEVICE)
+    target = torch.rand(b, 16 * 16).to(DEVICE)
+    action = torch.full((b, 7), 0.1).to(DEVICE)
+    stage = (torch.arange(b) % 2).to(DEVICE)
+    reached = (torch.arange(b) % 5 == 0).float().unsqueeze(1).to(DEVICE)
+    pos_weight = torch.tensor(4.0).to(DEVICE)
 
     def step():
         optim.zero_grad(set_to_none=True)
         recon, act, stage_logits, reached_logit = model(images)
         loss = (F.mse_loss(recon, target) + F.mse_loss(act, action) + 0.3 * F.cross_entropy(stage_logits, stage)
-                + 0.3 * F.binary_cross_entropy_with_logits(reached_logit, reached, pos_weight=torch.tensor(4.0)))
+                + 0.3 * F.binary_cross_entropy_with_logits(reached_logit, reached, pos_weight=pos_weight))
         loss.backward()
         optim.step()
+        sync()
 
     dt = seconds_per_step(step, steps)
     return dict(network="self-replay-dsae", image_size=size, batch=b, seq=1, frames=b, seconds_per_step=dt,
@@ -227,11 +242,13 @@ def main():
                     help="repeatable; all three when absent")
     ap.add_argument("--adamw", choices=["for-loop", "fused"], default="for-loop",
                     help="PyTorch's CPU default (a loop of tensor ops per parameter), or fused=True")
+    ap.add_argument("--device", default="cpu", help="cpu, or cuda for the GPU check")
     ap.add_argument("--turns", action="store_true",
                     help="take turns with miles-trainer bench (one BC network): see above")
     a = ap.parse_args()
-    global ADAMW_FUSED
+    global ADAMW_FUSED, DEVICE
     ADAMW_FUSED = a.adamw == "fused"
+    DEVICE = torch.device(a.device)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -241,7 +258,8 @@ def main():
         return bench_policy(a.network[0], a.image_size, 0, turns=True)
     for net in a.network or ["compact", "miles-resnet18", "self-replay-dsae"]:
         r = bench_dsae(a.steps) if net == "self-replay-dsae" else bench_policy(net, a.image_size, a.steps)
-        r.update(framework=f"pytorch {torch.__version__}" + (", fused AdamW" if ADAMW_FUSED else ""), threads=torch.get_num_threads())
+        r.update(framework=f"pytorch {torch.__version__}" + (", fused AdamW" if ADAMW_FUSED else ""), threads=torch.get_num_threads(),
+                 device=torch.cuda.get_device_name() if DEVICE.type == "cuda" else "cpu")
         print(json.dumps(r), flush=True)
 
 
