@@ -44,7 +44,9 @@ check() {
   for device in wgpu flex; do
     for arch in compact miles-resnet18; do
       echo "== bench $arch on $device ($steps steps)"
-      BURN_DEVICE="$device" "$bin/miles-trainer" bench --architecture "$arch" --steps "$steps"
+      # (On llvmpipe the process can crash on its way out, after its figures: go on.)
+      BURN_DEVICE="$device" "$bin/miles-trainer" bench --architecture "$arch" --steps "$steps" ||
+        echo "(the bench exited with status $?)"
     done
   done
   if python3 -c "import torch, sys; sys.exit(not torch.cuda.is_available())" 2>/dev/null; then
@@ -73,28 +75,32 @@ case "$mode" in
     ;;
   prepare)
     build "$gpu/bin"
-    # Debug info off: the carried tree is limited to 64 MiB.
-    objcopy --strip-debug "$gpu/bin/miles-trainer"
-    objcopy --strip-debug "$gpu/bin/gpu_backend"
+    # The carried tree is limited to 64 MiB: no symbols, and packed (~35 MB from ~160).
+    strip -s "$gpu/bin/miles-trainer" "$gpu/bin/gpu_backend"
+    if [ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ]; then
+      echo "== the agreement test on llvmpipe (Mesa's software Vulkan)"
+      XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}" "$gpu/bin/gpu_backend" --test-threads 1 ||
+        echo "(it did not agree on llvmpipe: docs/benchmarks.md)"
+    fi
+    XZ_OPT="-6 -T2" tar -C "$gpu" -cJf "$gpu/bin.tar.xz" bin
+    rm -rf "$gpu/bin"
     # The Vulkan and EGL loaders the device machine's image lacks (device/README.md).
     rm -rf "$gpu/debs" /tmp/gpu-bench-apt && mkdir -p "$gpu/debs" /tmp/gpu-bench-apt/partial
     apt_o=(-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/gpu-bench-apt)
     apt-get "${apt_o[@]}" update -qq
     (cd "$gpu/debs" && apt-get "${apt_o[@]}" download -qq libvulkan1 libegl1 libglvnd0)
     du -sh "$gpu"
-    if [ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ]; then
-      echo "== the agreement test on llvmpipe (Mesa's software Vulkan)"
-      XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}" "$gpu/bin/gpu_backend" --test-threads 1 ||
-        echo "(it did not agree on llvmpipe: docs/benchmarks.md)"
-    fi
     echo "ready: run(command=\"bash scripts/gpu-bench.sh device\", carry=[\".gpu\"])"
     ;;
   device)
     for f in "$gpu"/debs/*.deb; do dpkg -x "$f" /; done
     ldconfig
     icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
-    [ -e "$icd" ] && export VK_DRIVER_FILES="$icd"
-    check "$gpu/bin"
+    if [ -e "$icd" ]; then export VK_DRIVER_FILES="$icd"; fi
+    # Python's tarfile: the image may lack xz.
+    python3 -c "import tarfile, sys; tarfile.open(sys.argv[1]).extractall(sys.argv[2])" \
+      "$gpu/bin.tar.xz" /tmp/gpu-bench
+    check /tmp/gpu-bench/bin
     ;;
   *)
     echo "usage: gpu-bench.sh [prepare|device]" >&2
