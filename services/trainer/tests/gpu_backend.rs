@@ -11,14 +11,23 @@
 
 mod common;
 
+use burn::module::Module;
 use burn::prelude::*;
 use burn::tensor::DeviceKind;
-use common::{keypoint_backends_agree, policy_backends_agree};
+use common::{host, keypoint_backends_agree, policy_backends_agree, relative_difference};
 use miles_trainer::nets::Architecture;
 
 /// The adapter wgpu picks (a discrete GPU first; llvmpipe where it is the only one).
 fn gpu() -> Device {
     Device::wgpu(DeviceKind::DefaultDevice).autodiff()
+}
+
+/// Each named output of one op on flex and on the GPU agrees within 1e-5 of its largest entry.
+fn assert_outputs_agree(op: &str, flex: &[(&str, Vec<f32>)], gpu: &[(&str, Vec<f32>)]) {
+    for ((what, a), (_, b)) in flex.iter().zip(gpu) {
+        let worst = relative_difference(a, b);
+        assert!(worst <= 1e-5, "{op}: {what} differs by {worst}");
+    }
 }
 
 #[test]
@@ -40,10 +49,8 @@ fn keypoint_network_gradients_agree_with_flex() {
 /// input's and the weight's gradients agree with flex to float rounding.
 #[test]
 fn resnet18_convolutions_agree_with_flex() {
-    use burn::module::Module;
     use burn::nn::PaddingConfig2d;
     use burn::nn::conv::Conv2dConfig;
-    use common::{host, relative_difference};
     for (cin, cout, k, s, p, hw, n) in [
         (128, 256, 3, 2, 1, 4, 12),
         (256, 256, 3, 1, 1, 2, 12),
@@ -73,21 +80,14 @@ fn resnet18_convolutions_agree_with_flex() {
             let w = y.clone().detach().sin();
             let loss = (y.clone() * w).sum();
             let g = loss.backward();
-            (
-                host(y),
-                host(x.grad(&g).unwrap()),
-                host(conv.weight.grad(&g).unwrap()),
-            )
+            [
+                ("output", host(y)),
+                ("dx", host(x.grad(&g).unwrap())),
+                ("dw", host(conv.weight.grad(&g).unwrap())),
+            ]
         };
-        let (ya, xa, wa) = run(&flex);
-        let (yb, xb, wb) = run(&gpu());
-        for (what, a, b) in [("output", ya, yb), ("dx", xa, xb), ("dw", wa, wb)] {
-            let worst = relative_difference(&a, &b);
-            assert!(
-                worst <= 1e-5,
-                "{cin}->{cout} k{k} s{s} at {hw}²: {what} differs by {worst}"
-            );
-        }
+        let op = format!("{cin}->{cout} k{k} s{s} at {hw}²");
+        assert_outputs_agree(&op, &run(&flex), &run(&gpu()));
     }
 }
 
@@ -95,9 +95,7 @@ fn resnet18_convolutions_agree_with_flex() {
 /// offset from zero: the output and the gradients agree with flex to float rounding.
 #[test]
 fn small_batch_norms_agree_with_flex() {
-    use burn::module::Module;
     use burn::nn::BatchNormConfig;
-    use common::{host, relative_difference};
     for (c, hw, n, offset) in [
         (256, 2, 12, 0.0f32),
         (256, 2, 12, 3.0),
@@ -118,26 +116,14 @@ fn small_batch_norms_agree_with_flex() {
             let w = x.clone().detach().cos();
             let loss = (y.clone() * w).sum();
             let g = loss.backward();
-            (
-                host(y),
-                host(x.grad(&g).unwrap()),
-                host(bn.gamma.grad(&g).unwrap()),
-                host(bn.beta.grad(&g).unwrap()),
-            )
+            [
+                ("output", host(y)),
+                ("dx", host(x.grad(&g).unwrap())),
+                ("dgamma", host(bn.gamma.grad(&g).unwrap())),
+                ("dbeta", host(bn.beta.grad(&g).unwrap())),
+            ]
         };
-        let a = run(&flex);
-        let b = run(&gpu());
-        for (what, x, y) in [
-            ("output", &a.0, &b.0),
-            ("dx", &a.1, &b.1),
-            ("dgamma", &a.2, &b.2),
-            ("dbeta", &a.3, &b.3),
-        ] {
-            let worst = relative_difference(x, y);
-            assert!(
-                worst <= 1e-5,
-                "batch norm {c} at {hw}² + {offset}: {what} differs by {worst}"
-            );
-        }
+        let op = format!("batch norm {c} at {hw}² + {offset}");
+        assert_outputs_agree(&op, &run(&flex), &run(&gpu()));
     }
 }
